@@ -1,0 +1,1 @@
+"""Vectorized multi-agent environments with ground-truth safety (numpy only, no torch)."""

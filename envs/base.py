@@ -1,0 +1,82 @@
+"""The batched environment contract shared by every shieldkit environment.
+
+Shapes use fixed letters: B environments, K agents, A actions per agent.
+
+Auto-reset semantics (same-step, as gymnasium's ``AutoresetMode.SAME_STEP``): when
+environment b terminates or truncates in ``step``, it is reset inside that same call. The
+returned ``obs[b]`` and ``state()[b]`` are then the first observation of the new episode, and the
+last observation of the finished episode is in ``info["final_obs"][b]`` (and
+``info["final_state"][b]``). ``reward[b]``, ``terminated[b]``, ``truncated[b]`` and
+``info["unsafe"][b]`` always describe the transition that was just taken.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+StepResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]
+"""``(obs [B, K, obs_dim] uint8, reward [B] float32, terminated [B] bool, truncated [B] bool,
+info)``; ``info`` holds at least ``unsafe`` [B] bool, ``final_obs`` [B, K, obs_dim] and
+``final_state`` [B, state_dim]."""
+
+
+@runtime_checkable
+class VecEnv(Protocol):
+    """B copies of one cooperative K-agent environment, stepped together."""
+
+    env_id: str
+    """Environment id (``gridworld`` or ``overcooked``)."""
+    layout_name: str
+    """Layout name, or the path of the layout file it was read from."""
+    num_envs: int
+    """B, the number of parallel environments."""
+    num_agents: int
+    """K, the number of agents."""
+    num_actions: int
+    """A, the size of each agent's discrete action space."""
+    obs_dim: int
+    """Length of one agent's flattened observation."""
+    state_dim: int
+    """Length of the flattened global state (the centralized critic's input)."""
+    horizon: int
+    """Episode length limit; reaching it truncates (it never terminates)."""
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset all B environments; returns ``(obs [B, K, obs_dim] uint8, info)``."""
+        ...
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Take joint actions ``[B, K]`` (integers in ``[0, A)``); see the module docstring."""
+        ...
+
+    def state(self) -> np.ndarray:
+        """Global state ``[B, state_dim]`` uint8 of the current (post-reset) states."""
+        ...
+
+    def render(self, index: int = 0) -> np.ndarray:
+        """An RGB picture ``[H, W, 3]`` uint8 of environment ``index``."""
+        ...
+
+
+def check_actions(actions: Any, num_envs: int, num_agents: int, num_actions: int) -> np.ndarray:
+    """Validate joint actions: shape ``[B, K]``, integer values in ``[0, A)``.
+
+    Raises ``ValueError`` with the expected and the received shape or the bad value.
+    """
+    arr = np.asarray(actions)
+    if arr.shape != (num_envs, num_agents):
+        raise ValueError(
+            f"actions must have shape (num_envs, agents) = ({num_envs}, {num_agents}), "
+            f"got {arr.shape}"
+        )
+    if arr.dtype.kind not in "iu":
+        if arr.dtype.kind == "f" and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
+            arr = arr.astype(np.int64)
+        else:
+            raise ValueError(f"actions must be integers, got dtype {arr.dtype}")
+    if arr.size and (arr.min() < 0 or arr.max() >= num_actions):
+        bad = arr[(arr < 0) | (arr >= num_actions)].flat[0]
+        raise ValueError(f"action {bad} out of range: actions are integers in [0, {num_actions})")
+    return arr

@@ -1,0 +1,146 @@
+"""The ``shieldkit`` command line (contract in DESIGN.md).
+
+Exit codes: 0 success / property holds, 1 verification found a violation, 2 bad input or
+usage. Errors are one line on stderr, never a traceback. Each subcommand's work lives in its
+own module, imported lazily so that ``shieldkit envs`` does not pay for torch or z3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+EXIT_OK = 0
+EXIT_VIOLATION = 1
+EXIT_BAD_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but usage errors exit 2 with one line (argparse prints the usage too)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"shieldkit: error: {message}\n")
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
+def _cmd_envs(args: argparse.Namespace) -> int:
+    from shieldkit.envs import describe_envs
+
+    print(describe_envs())
+    return EXIT_OK
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from shieldkit.train import run_train_command
+
+    return run_train_command(args)
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from shieldkit.verify.command import run_verify_command
+
+    return run_verify_command(args)
+
+
+def _cmd_prove(args: argparse.Namespace) -> int:
+    from shieldkit.verify.prove import run_prove_command
+
+    return run_prove_command(args)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from shieldkit.verify.report import run_report_command
+
+    return run_report_command(args)
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from shieldkit.experiment import run_experiment_command
+
+    return run_experiment_command(args)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from shieldkit.demo import run_demo_command
+
+    return run_demo_command(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand; each sets ``func`` to its handler."""
+    parser = _Parser(prog="shieldkit", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def add(name: str, func: Callable[[argparse.Namespace], int], help: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=help)
+        p.set_defaults(func=func)
+        return p
+
+    add("envs", _cmd_envs, "list environments, layouts and agent counts")
+
+    p = add("train", _cmd_train, "train MAPPO with a learned shield (or a baseline)")
+    p.add_argument("env", help="environment id: gridworld or overcooked")
+    p.add_argument("--layout", default=None, help="layout name or layout file")
+    p.add_argument("--agents", type=int, default=None, help="number of agents K")
+    p.add_argument("--method", choices=["shielded", "unshielded", "reward-aug"], default="shielded")
+    p.add_argument("--preset", choices=["paper", "quick", "ci"], default="quick")
+    p.add_argument("--steps", type=int, default=None, help="total environment steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num-envs", type=int, default=None, help="parallel environments B")
+    p.add_argument("--out", default=None, help="run directory (resumes if it holds a checkpoint)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config field (repeatable)")
+    p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard logs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    p = add("verify", _cmd_verify, "check a shield exhaustively and/or with z3")
+    p.add_argument("path", help="run directory, learned shield file, or table shield file")
+    p.add_argument("--method", choices=["exhaustive", "z3", "both"], default="exhaustive")
+    p.add_argument("--json", default=None, metavar="FILE", help="write the verification JSON")
+    p.add_argument("--report", default=None, metavar="DIR", help="write a report directory")
+    p.add_argument("--episodes", type=int, default=20,
+                   help="rollout episodes for sampled audits (Overcooked)")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = add("prove", _cmd_prove, "z3 proofs of the architecture's guarantees")
+    p.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")
+
+    p = add("report", _cmd_report, "learning curves, shield statistics and verification")
+    p.add_argument("runs", nargs="+", help="run directories")
+    p.add_argument("--out", required=True, help="report directory")
+
+    p = add("experiment", _cmd_experiment, "reproduce the paper's experiments")
+    p.add_argument("name", choices=["paper"])
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--preset", choices=["paper", "quick", "ci"], default="paper")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--address", default=None, help="Ray cluster address")
+    p.add_argument("--workers", type=int, default=None, help="local processes")
+    p.add_argument("--out", required=True)
+
+    p = add("demo", _cmd_demo, "quick shielded run on ISR, then verify, prove and report")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--steps", type=int, default=None)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``shieldkit`` script; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        code: int = args.func(args)
+        return code
+    except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        msg = str(exc) if not isinstance(exc, OSError) or not exc.filename else \
+            f"{exc.strerror}: {exc.filename}"
+        sys.stderr.write(f"shieldkit: error: {msg}\n")
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        sys.stderr.write("shieldkit: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Verification of learned and hand-written shields: exhaustive, z3, sampled audits, reports."""
