@@ -1,1 +1,83 @@
-"""Vectorized multi-agent environments with ground-truth safety (numpy only, no torch)."""
+"""Vectorized multi-agent environments with ground-truth safety (numpy only, no torch).
+
+``make(env_id, layout=..., agents=K, num_envs=B, seed=...)`` builds a batched ``VecEnv``
+(see ``shieldkit.envs.base`` for the contract and the auto-reset semantics);
+``parallel_env(...)`` gives a PettingZoo ``ParallelEnv`` view of one environment.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from shieldkit.envs.base import VecEnv
+
+ENV_IDS = ("gridworld", "overcooked")
+"""The environment ids ``make`` knows."""
+
+
+def make(
+    env_id: str,
+    layout: str | Path | None = None,
+    agents: int | None = None,
+    num_envs: int = 1,
+    seed: int | None = None,
+    **overrides: Any,
+) -> VecEnv:
+    """A batched environment. ``overrides`` are fields of the environment's config dataclass.
+
+    Raises ``ValueError`` for an unknown env or layout (naming the known ones), too many agents
+    for the layout, or an unknown option.
+    """
+    if env_id == "gridworld":
+        from shieldkit.envs.gridworld import make_gridworld
+
+        return make_gridworld(layout, agents, num_envs, seed, **overrides)
+    if env_id == "overcooked":
+        from shieldkit.envs.overcooked import make_overcooked
+
+        return make_overcooked(
+            str(layout) if layout is not None else "cramped_room",
+            agents if agents is not None else 2,
+            num_envs,
+            seed,
+            **overrides,
+        )
+    raise ValueError(f"unknown environment {env_id!r}: known environments are {', '.join(ENV_IDS)}")
+
+
+def parallel_env(env_id: str, render_mode: str | None = None, **kwargs: Any) -> Any:
+    """A PettingZoo ``ParallelEnv`` over one environment of ``make(env_id, **kwargs)``."""
+    from shieldkit.envs.pettingzoo_env import ShieldkitParallelEnv
+
+    return ShieldkitParallelEnv(env_id, render_mode=render_mode, **kwargs)
+
+
+def describe_envs() -> str:
+    """A table of environments, layouts and agent counts (``shieldkit envs``)."""
+    from shieldkit.envs.gridworld import BUILTIN_LAYOUTS, load_layout
+
+    rows = [("env", "layout", "agents", "notes")]
+    for name in BUILTIN_LAYOUTS:
+        lay = load_layout(name)
+        rows.append(
+            (
+                "gridworld",
+                name,
+                f"1-{lay.max_agents}",
+                f"{lay.height}x{lay.width}, {len(lay.floor_cells)} floor cells",
+            )
+        )
+    rows.append(("gridworld", "<file.txt>", "1-#goals", "any layout file ('#', '.', digits)"))
+    try:
+        from shieldkit.envs.overcooked import BUILTIN_LAYOUTS as OC_LAYOUTS
+    except ImportError:
+        OC_LAYOUTS = ("cramped_room", "coordination_ring")
+    for name in OC_LAYOUTS:
+        rows.append(("overcooked", name, "2", "onion soup, horizon 500"))
+    rows.append(("overcooked", "<file.layout>", "2", "any reference .layout file"))
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
+
+
+__all__ = ["ENV_IDS", "VecEnv", "describe_envs", "make", "parallel_env"]

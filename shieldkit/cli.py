@@ -72,7 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="shieldkit", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    def add(name: str, func: Callable[[argparse.Namespace], int], help: str) -> argparse.ArgumentParser:
+    def add(
+        name: str, func: Callable[[argparse.Namespace], int], help: str
+    ) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help, description=help)
         p.set_defaults(func=func)
         return p
@@ -89,8 +91,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-envs", type=int, default=None, help="parallel environments B")
     p.add_argument("--out", default=None, help="run directory (resumes if it holds a checkpoint)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any config field (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any config field (repeatable)",
+    )
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard logs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -99,8 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["exhaustive", "z3", "both"], default="exhaustive")
     p.add_argument("--json", default=None, metavar="FILE", help="write the verification JSON")
     p.add_argument("--report", default=None, metavar="DIR", help="write a report directory")
-    p.add_argument("--episodes", type=int, default=20,
-                   help="rollout episodes for sampled audits (Overcooked)")
+    p.add_argument(
+        "--episodes", type=int, default=20, help="rollout episodes for sampled audits (Overcooked)"
+    )
     p.add_argument("--seed", type=int, default=0)
 
     p = add("prove", _cmd_prove, "z3 proofs of the architecture's guarantees")
@@ -133,8 +141,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         code: int = args.func(args)
         return code
     except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
-        msg = str(exc) if not isinstance(exc, OSError) or not exc.filename else \
-            f"{exc.strerror}: {exc.filename}"
+        msg = (
+            str(exc)
+            if not isinstance(exc, OSError) or not exc.filename
+            else f"{exc.strerror}: {exc.filename}"
+        )
         sys.stderr.write(f"shieldkit: error: {msg}\n")
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

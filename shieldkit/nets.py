@@ -8,6 +8,7 @@ networks (the safety functions F_i* and the actors pi_i*) are stored as stacked 
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -43,13 +44,16 @@ class GroupedMLP(nn.Module):
     """K independent MLPs (ReLU, Xavier normal) evaluated together: [B, K, in] -> [B, K, out]."""
 
     def __init__(
-        self, members: int, in_features: int, out_features: int,
+        self,
+        members: int,
+        in_features: int,
+        out_features: int,
         hidden: Sequence[int] = PAPER_HIDDEN,
     ) -> None:
         super().__init__()
         sizes = [in_features, *hidden, out_features]
         self.layers = nn.ModuleList(
-            GroupedLinear(members, a, b) for a, b in zip(sizes[:-1], sizes[1:])
+            GroupedLinear(members, a, b) for a, b in itertools.pairwise(sizes)
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -66,7 +70,7 @@ def mlp(in_features: int, out_features: int, hidden: Sequence[int] = PAPER_HIDDE
     """A plain MLP (ReLU, Xavier normal weights, zero biases): [B, in] -> [B, out]."""
     sizes = [in_features, *hidden, out_features]
     layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+    for i, (a, b) in enumerate(itertools.pairwise(sizes)):
         linear = nn.Linear(a, b)
         nn.init.xavier_normal_(linear.weight)
         nn.init.zeros_(linear.bias)

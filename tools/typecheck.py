@@ -21,8 +21,11 @@ def stage() -> Path:
     if STAGE.exists():
         shutil.rmtree(STAGE)
     pkg = STAGE / "shieldkit"
-    for src_dir, dst_dir in ((ROOT / "shieldkit", pkg), (ROOT / "envs", pkg / "envs"),
-                             (ROOT / "verify", pkg / "verify")):
+    for src_dir, dst_dir in (
+        (ROOT / "shieldkit", pkg),
+        (ROOT / "envs", pkg / "envs"),
+        (ROOT / "verify", pkg / "verify"),
+    ):
         for src in src_dir.rglob("*.py"):
             dst = dst_dir / src.relative_to(src_dir)
             dst.parent.mkdir(parents=True, exist_ok=True)
