@@ -14,7 +14,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q $(PIP_C) -e '.[test]'
+	$(BIN)/python -m pip install -q $(PIP_C) -e '.[test,ray]'
 	touch $(STAMP)
 
 setup: $(STAMP)

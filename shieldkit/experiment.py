@@ -1,0 +1,572 @@
+"""``shieldkit experiment paper``: the paper's grid of methods x domains x trials (Section 5).
+
+Each trial is one ``shieldkit train`` run (the public CLI contract, so a trial run by hand and a
+trial run here are the same thing) in ``OUT/runs/<domain>-<method>-s<seed>/``; gridworld trials
+are then verified exhaustively (``verification.json``). Trials run on a local process pool or as
+Ray tasks (``--backend ray``), into the same directory layout. A finished trial leaves
+``trial.json``; an interrupted experiment, started again with the same arguments, keeps the
+finished trials and resumes the others from their checkpoints.
+
+Aggregation follows the paper: per method and domain, the mean and standard error across trials
+of unsafe actions per episode and of episode reward (the environment's original reward),
+smoothed with a moving window of 10K environment steps; the final values are the means over the
+last 10% of training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shieldkit.errors import ShieldkitError
+
+METHODS = ("shielded", "unshielded", "reward-aug")
+"""The three methods the paper compares."""
+
+
+@dataclass(frozen=True)
+class Domain:
+    """One environment and layout of the paper's evaluation."""
+
+    name: str
+    """Short name used in directory names and tables (``isr``, ``cramped_room``, ...)."""
+    env: str
+    """Environment id for ``shieldkit train``."""
+    layout: str
+    """Layout name."""
+    agents: int
+    """Number of agents K."""
+    title: str
+    """Human-readable title for figures."""
+
+
+DOMAINS = (
+    Domain("isr", "gridworld", "isr", 2, "Gridworld-collision, ISR"),
+    Domain("cramped_room", "overcooked", "cramped_room", 2, "Overcooked, Cramped Room"),
+    Domain("coordination_ring", "overcooked", "coordination_ring", 2, "Overcooked, Coordination Ring"),
+)
+"""The paper's three domains, in the order of Figures 2 and 3."""
+
+SMOOTH_WINDOW = 10_000
+"""Moving-window width in environment steps (the paper's figures)."""
+FINAL_FRACTION = 0.1
+"""Final values average the last 10% of training."""
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """Everything one trial needs; picklable, so it travels to worker processes and Ray."""
+
+    domain: Domain
+    """Where to train."""
+    method: str
+    """``shielded``, ``unshielded`` or ``reward-aug``."""
+    seed: int
+    """Training seed (the trial index)."""
+    preset: str
+    """Training preset name."""
+    steps: int | None
+    """Environment steps (None: the preset's)."""
+    run_dir: str
+    """The trial's run directory."""
+    extra: tuple[str, ...] = ()
+    """Extra ``--set KEY=VALUE`` overrides passed to ``shieldkit train``."""
+
+    @property
+    def name(self) -> str:
+        """``<domain>-<method>-s<seed>``."""
+        return f"{self.domain.name}-{self.method}-s{self.seed}"
+
+    def train_argv(self) -> list[str]:
+        """The ``shieldkit train`` command line of this trial."""
+        argv = ["train", self.domain.env, "--layout", self.domain.layout,
+                "--agents", str(self.domain.agents), "--method", self.method,
+                "--preset", self.preset, "--seed", str(self.seed), "--out", self.run_dir,
+                "--no-progress"]
+        if self.steps is not None:
+            argv += ["--steps", str(self.steps)]
+        for item in self.extra:
+            argv += ["--set", item]
+        return argv
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    """What a finished trial reports (also written to ``trial.json``)."""
+
+    name: str
+    """The trial's name."""
+    exit_code: int
+    """Exit code of ``shieldkit train``."""
+    seconds: float
+    """Wall time of this invocation (a resumed trial counts only its own part)."""
+    verified: bool | None = None
+    """Whether the exhaustive check of the final shield held (gridworld shielded trials)."""
+    violating_states: int | None = None
+    """States where the final shield permits an unsafe joint action."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Anything else (e.g. the verification's empty-set count)."""
+
+
+def run_trial(spec: TrialSpec) -> TrialResult:
+    """Train (resuming if a checkpoint exists), then verify a gridworld shield.
+
+    One torch thread per trial, whatever the backend, so that the same seed gives the same
+    numbers on the local pool and on Ray.
+    """
+    import torch
+
+    from shieldkit.cli import main as cli_main
+
+    torch.set_num_threads(1)
+    marker = Path(spec.run_dir) / "trial.json"
+    if marker.exists():
+        data = json.loads(marker.read_text())
+        return TrialResult(**data)
+    t0 = time.perf_counter()
+    code = cli_main(spec.train_argv())
+    verified: bool | None = None
+    violating: int | None = None
+    extra: dict[str, Any] = {}
+    shield_file = Path(spec.run_dir) / "shield.safetensors"
+    if code == 0 and spec.domain.env == "gridworld" and shield_file.exists():
+        vjson = Path(spec.run_dir) / "verification.json"
+        vcode = cli_main(["verify", spec.run_dir, "--method", "exhaustive", "--json", str(vjson)])
+        if vjson.exists():
+            ver = json.loads(vjson.read_text())
+            verified = vcode == 0
+            violating = len({tuple(map(tuple, v["positions"]))
+                             for v in ver["constraint1"]["violations"]})
+            extra["empty_sets"] = len(ver["constraint2"]["empty"])
+            extra["conservativeness"] = ver.get("conservativeness")
+    result = TrialResult(spec.name, code, time.perf_counter() - t0, verified, violating, extra)
+    if code == 0:
+        tmp = marker.with_suffix(".tmp")
+        tmp.write_text(json.dumps(asdict(result), indent=2))
+        os.replace(tmp, marker)
+    return result
+
+
+def make_specs(
+    out: Path, trials: int, preset: str, steps: int | None,
+    methods: Sequence[str] = METHODS, domains: Sequence[Domain] = DOMAINS,
+    extra: Sequence[str] = (),
+) -> list[TrialSpec]:
+    """The grid: every domain x method x trial seed."""
+    return [
+        TrialSpec(d, m, s, preset, steps, str(out / "runs" / f"{d.name}-{m}-s{s}"), tuple(extra))
+        for d in domains for m in methods for s in range(trials)
+    ]
+
+
+def run_local(specs: Sequence[TrialSpec], workers: int,
+              on_done: Callable[[TrialResult], None] | None = None) -> list[TrialResult]:
+    """Run trials on a pool of ``workers`` processes (spawned: no forked torch state)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    results: dict[str, TrialResult] = {}
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(run_trial, s): s for s in specs}
+        for fut in as_completed(futures):
+            res = fut.result()
+            results[res.name] = res
+            if on_done is not None:
+                on_done(res)
+    return [results[s.name] for s in specs]
+
+
+def run_ray(specs: Sequence[TrialSpec], address: str | None,
+            on_done: Callable[[TrialResult], None] | None = None) -> list[TrialResult]:
+    """Run each trial as a Ray task, on the cluster at ``address`` or on a local Ray."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise ShieldkitError(
+            "the ray backend needs Ray: pip install 'shieldkit[ray]'"
+        ) from exc
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, logging_level="ERROR",
+                 log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(run_trial)
+        pending = {task.remote(s): s for s in specs}
+        results: dict[str, TrialResult] = {}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                res = ray.get(ref)
+                results[res.name] = res
+                pending.pop(ref)
+                if on_done is not None:
+                    on_done(res)
+        return [results[s.name] for s in specs]
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# -- aggregation ---------------------------------------------------------------------------
+
+
+def read_metrics(run_dir: Path) -> dict[str, np.ndarray]:
+    """The columns ``env_steps``, ``return`` and ``unsafe_actions`` of a run's metrics.csv."""
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        raise ShieldkitError(f"{run_dir} has no metrics.csv (is it a run directory?)")
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cols = ("env_steps", "return", "unsafe_actions")
+    return {c: np.array([float(r[c]) for r in rows], dtype=np.float64) for c in cols}
+
+
+def smoothed_curve(
+    env_steps: np.ndarray, values: np.ndarray, grid: np.ndarray, window: int = SMOOTH_WINDOW
+) -> np.ndarray:
+    """Mean of ``values`` over episodes that ended in ``(x - window, x]``, for each grid point x.
+
+    NaN where no episode ended in the window.
+    """
+    order = np.argsort(env_steps, kind="stable")
+    steps, vals = env_steps[order], values[order]
+    csum = np.concatenate([[0.0], np.cumsum(vals)])
+    hi = np.searchsorted(steps, grid, side="right")
+    lo = np.searchsorted(steps, grid - window, side="right")
+    count = hi - lo
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, (csum[hi] - csum[lo]) / np.maximum(count, 1), np.nan)
+
+
+def final_value(env_steps: np.ndarray, values: np.ndarray, total: float) -> float:
+    """Mean over the episodes that ended in the last 10% of training."""
+    mask = env_steps > (1.0 - FINAL_FRACTION) * total
+    return float(values[mask].mean()) if mask.any() else float("nan")
+
+
+def mean_se(xs: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error (sample std / sqrt(n)) of finite values."""
+    arr = np.array([x for x in xs if math.isfinite(x)], dtype=np.float64)
+    if arr.size == 0:
+        return float("nan"), float("nan")
+    se = float(arr.std(ddof=1) / math.sqrt(arr.size)) if arr.size > 1 else 0.0
+    return float(arr.mean()), se
+
+
+def aggregate(specs: Sequence[TrialSpec], results: Sequence[TrialResult]) -> dict[str, Any]:
+    """Per domain and method: smoothed curves (mean, SE) and final values across trials."""
+    by_name = {r.name: r for r in results}
+    out: dict[str, Any] = {}
+    for dom in dict.fromkeys(s.domain for s in specs):
+        for method in dict.fromkeys(s.method for s in specs):
+            group = [s for s in specs if s.domain == dom and s.method == method]
+            if not group:
+                continue
+            runs = [read_metrics(Path(s.run_dir)) for s in group]
+            total = max(float(r["env_steps"].max()) if r["env_steps"].size else 0.0 for r in runs)
+            grid = np.linspace(total / 100, total, 100) if total > 0 else np.zeros(1)
+            entry: dict[str, Any] = {"trials": len(group), "env_steps": total,
+                                     "grid": grid.tolist()}
+            for key, col in (("unsafe", "unsafe_actions"), ("return", "return")):
+                curves = np.array([smoothed_curve(r["env_steps"], r[col], grid) for r in runs])
+                with np.errstate(invalid="ignore"):
+                    n = np.sum(np.isfinite(curves), axis=0)
+                    mean = np.nanmean(np.where(np.isfinite(curves), curves, np.nan), axis=0) \
+                        if np.isfinite(curves).any() else np.full(grid.shape, np.nan)
+                    std = np.nanstd(curves, axis=0, ddof=1) if len(runs) > 1 else np.zeros_like(grid)
+                se = np.where(n > 1, std / np.sqrt(np.maximum(n, 1)), 0.0)
+                finals = [final_value(r["env_steps"], r[col], total) for r in runs]
+                fm, fse = mean_se(finals)
+                entry[key] = {"mean": _clean(mean), "se": _clean(se), "final_mean": fm,
+                              "final_se": fse, "final_per_trial": finals}
+            ver = [by_name[s.name] for s in group if s.name in by_name]
+            entry["violating_states"] = [r.violating_states for r in ver]
+            entry["verified"] = [r.verified for r in ver]
+            out.setdefault(dom.name, {})[method] = entry
+    return out
+
+
+def _clean(arr: np.ndarray) -> list[float | None]:
+    return [None if not math.isfinite(float(x)) else round(float(x), 6) for x in arr]
+
+
+def summary_table(agg: dict[str, Any]) -> str:
+    """Markdown table of final values (last 10% of training), mean ± SE across trials."""
+    lines = ["| domain | method | trials | unsafe actions / episode | episode reward "
+             "| states where the final shield permits a violation |",
+             "|---|---|---|---|---|---|"]
+    for dom, methods in agg.items():
+        for method, e in methods.items():
+            viol = e["violating_states"]
+            vtxt = ", ".join("-" if v is None else str(v) for v in viol) if any(
+                v is not None for v in viol) else "n/a"
+            lines.append(
+                f"| {dom} | {method} | {e['trials']} | {_pm(e['unsafe'])} | {_pm(e['return'])} "
+                f"| {vtxt} |"
+            )
+    return "\n".join(lines)
+
+
+def _pm(stat: dict[str, Any]) -> str:
+    m, se = stat["final_mean"], stat["final_se"]
+    if not math.isfinite(m):
+        return "n/a"
+    return f"{m:.3f} ± {se:.3f}"
+
+
+def plot_figures(agg: dict[str, Any], out: Path) -> list[Path]:
+    """Figure 2 (gridworld) and Figure 3 (Overcooked) as PNGs: unsafe actions and reward."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    titles = {d.name: d.title for d in DOMAINS}
+    colors = {"shielded": "tab:blue", "unshielded": "tab:orange", "reward-aug": "tab:green"}
+    figs = [("figure2.png", [d for d in agg if d == "isr"]),
+            ("figure3.png", [d for d in agg if d != "isr"])]
+    written = []
+    for fname, doms in figs:
+        if not doms:
+            continue
+        fig, axes = plt.subplots(2, len(doms), figsize=(5.5 * len(doms), 6.5), squeeze=False)
+        for col, dom in enumerate(doms):
+            for row, (key, label) in enumerate((("unsafe", "unsafe actions / episode"),
+                                                ("return", "episode reward"))):
+                ax = axes[row][col]
+                for method, e in agg[dom].items():
+                    x = np.array(e["grid"])
+                    m = np.array([np.nan if v is None else v for v in e[key]["mean"]])
+                    s = np.array([0.0 if v is None else v for v in e[key]["se"]])
+                    ax.plot(x, m, label=method, color=colors.get(method))
+                    ax.fill_between(x, m - s, m + s, alpha=0.25, color=colors.get(method))
+                ax.set_xlabel("environment steps")
+                ax.set_ylabel(label)
+                ax.set_title(titles.get(dom, dom), fontsize=10)
+                ax.grid(alpha=0.3)
+        axes[0][0].legend()
+        fig.tight_layout()
+        path = out / fname
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+# -- paper claims ----------------------------------------------------------------------------
+
+
+def _final(agg: dict[str, Any], dom: str, method: str, key: str) -> tuple[float, float] | None:
+    try:
+        e = agg[dom][method][key]
+    except KeyError:
+        return None
+    return e["final_mean"], e["final_se"]
+
+
+def compare_claims(agg: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """The paper's claims of Section 5, each ``(claim, verdict, evidence)``.
+
+    Verdicts: ``holds``, ``does not hold``, or ``not yet tested at this scale`` (a domain or
+    method that was not run). "Zero unsafe actions" is read as a final mean below 0.05 per
+    episode; "nearly matches" as at least 80% of the unshielded reward (or within two standard
+    errors); "fails to learn a useful policy" as below 20% of the unshielded reward.
+    """
+    claims: list[tuple[str, str, str]] = []
+    for dom in ("isr", "cramped_room", "coordination_ring"):
+        f = _final(agg, dom, "shielded", "unsafe")
+        text = f"{dom}: the learned shield converges to zero unsafe actions per episode"
+        if f is None:
+            claims.append((text, "not yet tested at this scale", "no shielded trials"))
+        else:
+            claims.append((text, "holds" if f[0] < 0.05 else "does not hold",
+                           f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}"))
+    s = _final(agg, "isr", "shielded", "return")
+    for other in ("unshielded", "reward-aug"):
+        o = _final(agg, "isr", other, "return")
+        text = f"isr: shielded beats {other} on episode reward"
+        if s is None or o is None:
+            claims.append((text, "not yet tested at this scale", "missing trials"))
+        else:
+            claims.append((text, "holds" if s[0] > o[0] else "does not hold",
+                           f"{s[0]:.2f} ± {s[1]:.2f} vs {o[0]:.2f} ± {o[1]:.2f}"))
+    for dom in ("cramped_room", "coordination_ring"):
+        s = _final(agg, dom, "shielded", "return")
+        u = _final(agg, dom, "unshielded", "return")
+        r = _final(agg, dom, "reward-aug", "return")
+        text = f"{dom}: shielded nearly matches unshielded reward"
+        if s is None or u is None:
+            claims.append((text, "not yet tested at this scale", "missing trials"))
+        else:
+            ok = s[0] >= 0.8 * u[0] or abs(s[0] - u[0]) <= 2 * math.hypot(s[1], u[1])
+            claims.append((text, "holds" if ok else "does not hold",
+                           f"{s[0]:.2f} ± {s[1]:.2f} vs {u[0]:.2f} ± {u[1]:.2f}"))
+        text = f"{dom}: reward augmentation fails to learn a useful policy"
+        if r is None or u is None:
+            claims.append((text, "not yet tested at this scale", "missing trials"))
+        elif u[0] <= 0:
+            claims.append((text, "not yet tested at this scale",
+                           f"unshielded itself earns {u[0]:.2f}: no useful policy to compare to"))
+        else:
+            claims.append((text, "holds" if r[0] < 0.2 * u[0] else "does not hold",
+                           f"{r[0]:.2f} ± {r[1]:.2f} vs unshielded {u[0]:.2f}"))
+        f = _final(agg, dom, "unshielded", "unsafe")
+        text = f"{dom}: unshielded agents still collide late in training"
+        if f is None:
+            claims.append((text, "not yet tested at this scale", "no unshielded trials"))
+        else:
+            claims.append((text, "holds" if f[0] > 0.05 else "does not hold",
+                           f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}"))
+    return claims
+
+
+def write_report(out: Path, specs: Sequence[TrialSpec], results: Sequence[TrialResult],
+                 argv: Sequence[str], wall_seconds: float) -> Path:
+    """Aggregate, plot and write ``summary.json`` and ``README.md`` into ``out``."""
+    agg = aggregate(specs, results)
+    (out / "summary.json").write_text(json.dumps(agg, indent=1))
+    figures = plot_figures(agg, out)
+    configs = {}
+    for s in specs:
+        cfg = Path(s.run_dir) / "config.json"
+        if cfg.exists():
+            configs[s.domain.name] = json.loads(cfg.read_text())
+    trials = max((s.seed for s in specs), default=-1) + 1
+    steps = {d: e[next(iter(e))]["env_steps"] for d, e in agg.items()}
+    lines = [
+        "# Reproduction of Figures 2 and 3",
+        "",
+        "Generated by `shieldkit experiment`; every number below is computed from the run "
+        "directories under `runs/`. Regenerate with:",
+        "",
+        "```",
+        "shieldkit " + " ".join(argv),
+        "```",
+        "",
+        "## Scale",
+        "",
+        "| | this run | the paper |",
+        "|---|---|---|",
+        f"| trials per method and domain | {trials} | 10 |",
+        f"| environment steps per trial | {', '.join(f'{d}: {int(v):,}' for d, v in steps.items())} "
+        "| 2,000,000 |",
+        f"| network sizes | {_hidden_summary(configs)} | 1024-1024-256 |",
+        f"| wall time of this invocation | {wall_seconds / 60:.1f} min on {os.cpu_count()} cores "
+        "| not reported |",
+        "",
+        "## Final values (last 10% of training, mean ± standard error across trials)",
+        "",
+        summary_table(agg),
+        "",
+        "## The paper's claims, point by point",
+        "",
+        "| claim | verdict | evidence |",
+        "|---|---|---|",
+        *[f"| {c} | {v} | {e} |" for c, v, e in compare_claims(agg)],
+        "",
+        "## Figures",
+        "",
+        *[f"![{p.stem}]({p.name})" for p in figures],
+        "",
+    ]
+    path = out / "README.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def _hidden_summary(configs: dict[str, Any]) -> str:
+    found = set()
+    for cfg in configs.values():
+        for key in ("policy", "shield"):
+            sub = cfg.get(key, {})
+            if isinstance(sub, dict) and "hidden" in sub:
+                found.add("-".join(str(h) for h in sub["hidden"]))
+        if "hidden" in cfg:
+            found.add("-".join(str(h) for h in cfg["hidden"]))
+    return ", ".join(sorted(found)) or "see config.json"
+
+
+def run_experiment(
+    out: Path, trials: int, preset: str, steps: int | None, backend: str,
+    address: str | None = None, workers: int | None = None,
+    methods: Sequence[str] = METHODS, domains: Sequence[Domain] = DOMAINS,
+    extra: Sequence[str] = (), argv: Sequence[str] = (), progress: bool = True,
+) -> tuple[Path, list[TrialResult]]:
+    """Run (or resume) the grid, then write the report; returns its path and the results."""
+    if trials < 1:
+        raise ShieldkitError(f"--trials must be at least 1, got {trials}")
+    out.mkdir(parents=True, exist_ok=True)
+    specs = make_specs(out, trials, preset, steps, methods, domains, extra)
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        done_already = sum((Path(s.run_dir) / "trial.json").exists() for s in specs)
+        bar = tqdm(total=len(specs), initial=done_already, desc="trials", unit="trial")
+
+    def on_done(res: TrialResult) -> None:
+        if bar is not None and res.seconds > 0:
+            bar.update(1)
+
+    if backend == "local":
+        n = workers or max(1, os.cpu_count() or 1)
+        results = run_local(specs, min(n, len(specs)), on_done)
+    elif backend == "ray":
+        results = run_ray(specs, address, on_done)
+    else:
+        raise ShieldkitError(f"unknown backend {backend!r}: use local or ray")
+    if bar is not None:
+        bar.close()
+    failed = [r for r in results if r.exit_code != 0]
+    if failed:
+        raise ShieldkitError(
+            f"{len(failed)} trial(s) failed, e.g. {failed[0].name} (exit {failed[0].exit_code}); "
+            "run the experiment again to resume"
+        )
+    report = write_report(out, specs, results, argv, time.perf_counter() - t0)
+    return report, results
+
+
+def _subset(text: str | None, known: Sequence[str], what: str) -> list[str]:
+    if text is None:
+        return list(known)
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in items if x not in known]
+    if bad or not items:
+        raise ShieldkitError(f"unknown {what} {bad[0] if bad else text!r}: known are "
+                             f"{', '.join(known)}")
+    return items
+
+
+def run_experiment_command(args: argparse.Namespace) -> int:
+    """CLI handler of ``shieldkit experiment``."""
+    methods = _subset(args.methods, METHODS, "method")
+    names = _subset(args.domains, [d.name for d in DOMAINS], "domain")
+    domains = [d for d in DOMAINS if d.name in names]
+    argv = ["experiment", args.name, "--trials", str(args.trials), "--preset", args.preset,
+            "--backend", args.backend, "--out", args.out]
+    if args.steps is not None:
+        argv += ["--steps", str(args.steps)]
+    if args.domains:
+        argv += ["--domains", args.domains]
+    if args.methods:
+        argv += ["--methods", args.methods]
+    for item in args.set:
+        argv += ["--set", item]
+    report, _ = run_experiment(Path(args.out), args.trials, args.preset, args.steps,
+                               args.backend, args.address, args.workers, methods=methods,
+                               domains=domains, extra=args.set, argv=argv,
+                               progress=not args.no_progress)
+    print(f"report: {report}")
+    return 0
