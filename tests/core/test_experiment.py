@@ -1,0 +1,119 @@
+"""``shieldkit experiment``: the grid runs, aggregates like the paper, resumes, and Ray agrees."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shieldkit.experiment import (
+    DOMAINS,
+    aggregate,
+    compare_claims,
+    final_value,
+    make_specs,
+    mean_se,
+    run_experiment,
+    smoothed_curve,
+)
+
+ISR_ONLY = [d for d in DOMAINS if d.name == "isr"]
+TINY = ("--steps", "600")
+
+
+def test_the_moving_window_averages_episodes_that_ended_inside_it() -> None:
+    steps = np.array([100.0, 5_000.0, 12_000.0, 30_000.0])
+    vals = np.array([1.0, 3.0, 5.0, 7.0])
+    grid = np.array([5_000.0, 12_000.0, 20_000.0, 30_000.0])
+    out = smoothed_curve(steps, vals, grid, window=10_000)
+    assert out[0] == pytest.approx(2.0)  # episodes at 100 and 5,000
+    assert out[1] == pytest.approx(4.0)  # 5,000 and 12,000 (100 is outside (2,000, 12,000])
+    assert out[2] == pytest.approx(5.0)
+    assert out[3] == pytest.approx(7.0)
+
+
+def test_the_final_value_is_the_mean_over_the_last_tenth_of_training() -> None:
+    steps = np.array([10.0, 50.0, 91.0, 100.0])
+    assert final_value(steps, np.array([9.0, 9.0, 1.0, 3.0]), total=100.0) == pytest.approx(2.0)
+
+
+def test_the_standard_error_uses_the_sample_deviation() -> None:
+    m, se = mean_se([1.0, 2.0, 3.0])
+    assert m == pytest.approx(2.0) and se == pytest.approx(1.0 / np.sqrt(3.0))
+
+
+def test_claims_missing_domains_are_not_yet_tested() -> None:
+    verdicts = {c: v for c, v, _ in compare_claims({})}
+    assert set(verdicts.values()) == {"not yet tested at this scale"}
+
+
+def _table(out: Path) -> dict[str, object]:
+    summary = json.loads((out / "summary.json").read_text())
+    return {
+        f"{dom}/{m}": (e["unsafe"]["final_per_trial"], e["return"]["final_per_trial"],
+                       e["violating_states"])
+        for dom, methods in summary.items() for m, e in methods.items()
+    }
+
+
+def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(tmp_path: Path) -> None:
+    out = tmp_path / "exp"
+    report, results = run_experiment(
+        out, trials=2, preset="ci", steps=int(TINY[1]), backend="local", workers=2,
+        methods=("shielded", "unshielded"), domains=ISR_ONLY, progress=False,
+    )
+    assert all(r.exit_code == 0 for r in results)
+    text = report.read_text()
+    assert "| isr | shielded | 2 |" in text and "## The paper's claims, point by point" in text
+    assert (out / "figure2.png").exists()
+    shielded = [r for r in results if "shielded-" in r.name and "un" not in r.name]
+    assert all(r.violating_states is not None for r in shielded)
+    first = _table(out)
+    stamp = (out / "runs" / "isr-shielded-s0" / "metrics.csv").stat().st_mtime_ns
+    run_experiment(out, trials=2, preset="ci", steps=int(TINY[1]), backend="local", workers=2,
+                   methods=("shielded", "unshielded"), domains=ISR_ONLY, progress=False)
+    assert (out / "runs" / "isr-shielded-s0" / "metrics.csv").stat().st_mtime_ns == stamp
+    assert _table(out) == first
+
+
+def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
+    argv = [sys.executable, "-m", "shieldkit.cli", "experiment", "paper", "--trials", "2",
+            "--preset", "ci", *TINY, "--domains", "isr", "--methods", "shielded",
+            "--workers", "1", "--no-progress"]
+    whole = tmp_path / "whole"
+    subprocess.run([*argv, "--out", str(whole)], check=True, capture_output=True)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*argv, "--out", str(killed)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(killed.glob("runs/*/trial.json")):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert list(killed.glob("runs/*/trial.json")), "no trial finished before the kill"
+    subprocess.run([*argv, "--out", str(killed)], check=True, capture_output=True)
+    assert _table(killed) == _table(whole)
+
+
+@pytest.mark.ray
+def test_the_ray_backend_gives_the_same_table_as_the_local_pool(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    common = dict(trials=2, preset="ci", steps=int(TINY[1]), methods=("shielded",),
+                  domains=ISR_ONLY, progress=False)
+    run_experiment(tmp_path / "local", backend="local", workers=2, **common)  # type: ignore[arg-type]
+    run_experiment(tmp_path / "ray", backend="ray", **common)  # type: ignore[arg-type]
+    assert _table(tmp_path / "ray") == _table(tmp_path / "local")
+
+
+def test_specs_cover_every_domain_method_and_trial(tmp_path: Path) -> None:
+    specs = make_specs(tmp_path, trials=3, preset="quick", steps=None)
+    assert len(specs) == 27
+    assert len({s.run_dir for s in specs}) == 27
+    assert aggregate([], []) == {}
