@@ -34,10 +34,15 @@ def priority_shield(buggy: bool) -> dict[str, object]:
         allowed0 = np.flatnonzero(~into_1)
         reach0 = {tuple(succ[n, 0, a]) for a in allowed0}
         allowed1 = [a for a in range(5) if tuple(succ[n, 1, a]) not in reach0]
-        entries.append({"positions": pos.tolist(),
-                        "allowed": [allowed0.tolist(), allowed1]})
-    return {"format": "shieldkit.table/1", "env": "gridworld", "layout": "isr", "agents": 2,
-            "default": "none", "states": entries}
+        entries.append({"positions": pos.tolist(), "allowed": [allowed0.tolist(), allowed1]})
+    return {
+        "format": "shieldkit.table/1",
+        "env": "gridworld",
+        "layout": "isr",
+        "agents": 2,
+        "default": "none",
+        "states": entries,
+    }
 
 
 def main() -> None:
@@ -49,12 +54,23 @@ def main() -> None:
     for name, buggy in (("priority", False), ("priority-buggy", True)):
         table = out / f"{name}.json"
         table.write_text(json.dumps(priority_shield(buggy)))
-        code = shieldkit(["verify", str(table), "--method", "both",
-                          "--json", str(out / f"{name}-verification.json"),
-                          "--report", str(out / f"{name}-report")])
+        code = shieldkit(
+            [
+                "verify",
+                str(table),
+                "--method",
+                "both",
+                "--json",
+                str(out / f"{name}-verification.json"),
+                "--report",
+                str(out / f"{name}-report"),
+            ]
+        )
         result = json.loads((out / f"{name}-verification.json").read_text())
-        print(f"{name}: exit {code}, {len(result['constraint1']['violations'])} violations, "
-              f"report in {out / f'{name}-report'}")
+        print(
+            f"{name}: exit {code}, {len(result['constraint1']['violations'])} violations, "
+            f"report in {out / f'{name}-report'}"
+        )
 
 
 if __name__ == "__main__":

@@ -36,8 +36,13 @@ def collect(env, buffer: ReplayBuffer, steps: int, rng: np.random.Generator) -> 
         unsafe_steps += unsafe
         done = any(terms.values()) or any(truncs.values())
         # The global state fed to D: here the concatenation of every agent's observation.
-        buffer.add(stacked, stacked.reshape(1, -1),
-                   np.array([[actions[a] for a in agents]]), np.array([unsafe]), np.array([done]))
+        buffer.add(
+            stacked,
+            stacked.reshape(1, -1),
+            np.array([[actions[a] for a in agents]]),
+            np.array([unsafe]),
+            np.array([done]),
+        )
         obs = env.reset(seed=int(rng.integers(1 << 31)))[0] if done else next_obs
     return unsafe_steps
 
@@ -55,9 +60,16 @@ def main() -> None:
     agents = env.possible_agents
     obs_dim = env.observation_space(agents[0]).shape[0]
     config = ShieldConfig(hidden=(256, 256), lr=1e-3)
-    meta = ShieldMeta(env_id="gridworld", layout="isr", layout_text=None, agents=len(agents),
-                      num_actions=int(env.action_space(agents[0]).n), obs_dim=obs_dim,
-                      state_dim=obs_dim * len(agents), architecture=shield_architecture(config))
+    meta = ShieldMeta(
+        env_id="gridworld",
+        layout="isr",
+        layout_text=None,
+        agents=len(agents),
+        num_actions=int(env.action_space(agents[0]).n),
+        obs_dim=obs_dim,
+        state_dim=obs_dim * len(agents),
+        architecture=shield_architecture(config),
+    )
     shield = LearnedShield(meta, config)
     optimizer = make_shield_optimizer(shield, config)
 

@@ -30,8 +30,22 @@ def run_demo_command(args: argparse.Namespace) -> int:
     run = out / "run"
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    train = ["train", "gridworld", "--layout", "isr", "--agents", "2", "--method", "shielded",
-             "--preset", "quick", "--seed", "0", "--out", str(run)]
+    train = [
+        "train",
+        "gridworld",
+        "--layout",
+        "isr",
+        "--agents",
+        "2",
+        "--method",
+        "shielded",
+        "--preset",
+        "quick",
+        "--seed",
+        "0",
+        "--out",
+        str(run),
+    ]
     if args.steps is not None:
         train += ["--steps", str(args.steps)]
     print(f"[1/4] training a shielded MAPPO run on ISR -> {run}", flush=True)
@@ -58,10 +72,14 @@ def run_demo_command(args: argparse.Namespace) -> int:
     c1, c2 = ver["constraint1"], ver["constraint2"]
     print()
     print(f"states checked        {ver['states_checked']:,}")
-    print(f"constraint (1)        {'holds' if c1['holds'] else 'VIOLATED'} "
-          f"({len(c1['violations'])} unsafe joint actions allowed)")
-    print(f"constraint (2)        {'holds' if c2['holds'] else 'VIOLATED'} "
-          f"({len(c2['empty'])} empty allowed sets)")
+    print(
+        f"constraint (1)        {'holds' if c1['holds'] else 'VIOLATED'} "
+        f"({len(c1['violations'])} unsafe joint actions allowed)"
+    )
+    print(
+        f"constraint (2)        {'holds' if c2['holds'] else 'VIOLATED'} "
+        f"({len(c2['empty'])} empty allowed sets)"
+    )
     if ver.get("agreement") is not None:
         print(f"exhaustive vs z3      {ver['agreement']}")
     cons = ver.get("conservativeness") or {}

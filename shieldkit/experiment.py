@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import logging
 import math
 import os
 import time
@@ -53,7 +54,9 @@ class Domain:
 DOMAINS = (
     Domain("isr", "gridworld", "isr", 2, "Gridworld-collision, ISR"),
     Domain("cramped_room", "overcooked", "cramped_room", 2, "Overcooked, Cramped Room"),
-    Domain("coordination_ring", "overcooked", "coordination_ring", 2, "Overcooked, Coordination Ring"),
+    Domain(
+        "coordination_ring", "overcooked", "coordination_ring", 2, "Overcooked, Coordination Ring"
+    ),
 )
 """The paper's three domains, in the order of Figures 2 and 3."""
 
@@ -89,10 +92,23 @@ class TrialSpec:
 
     def train_argv(self) -> list[str]:
         """The ``shieldkit train`` command line of this trial."""
-        argv = ["train", self.domain.env, "--layout", self.domain.layout,
-                "--agents", str(self.domain.agents), "--method", self.method,
-                "--preset", self.preset, "--seed", str(self.seed), "--out", self.run_dir,
-                "--no-progress"]
+        argv = [
+            "train",
+            self.domain.env,
+            "--layout",
+            self.domain.layout,
+            "--agents",
+            str(self.domain.agents),
+            "--method",
+            self.method,
+            "--preset",
+            self.preset,
+            "--seed",
+            str(self.seed),
+            "--out",
+            self.run_dir,
+            "--no-progress",
+        ]
         if self.steps is not None:
             argv += ["--steps", str(self.steps)]
         for item in self.extra:
@@ -133,11 +149,13 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     if marker.exists():
         data = json.loads(marker.read_text())
         return TrialResult(**data)
+    resumed = (Path(spec.run_dir) / "metrics.csv").exists()
     t0 = time.perf_counter()
     code = cli_main(spec.train_argv())
+    train_seconds = time.perf_counter() - t0
     verified: bool | None = None
     violating: int | None = None
-    extra: dict[str, Any] = {}
+    extra: dict[str, Any] = {"resumed": resumed, "train_seconds": train_seconds}
     shield_file = Path(spec.run_dir) / "shield.safetensors"
     if code == 0 and spec.domain.env == "gridworld" and shield_file.exists():
         vjson = Path(spec.run_dir) / "verification.json"
@@ -145,8 +163,9 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         if vjson.exists():
             ver = json.loads(vjson.read_text())
             verified = vcode == 0
-            violating = len({tuple(map(tuple, v["positions"]))
-                             for v in ver["constraint1"]["violations"]})
+            violating = len(
+                {tuple(map(tuple, v["positions"])) for v in ver["constraint1"]["violations"]}
+            )
             extra["empty_sets"] = len(ver["constraint2"]["empty"])
             extra["conservativeness"] = ver.get("conservativeness")
     result = TrialResult(spec.name, code, time.perf_counter() - t0, verified, violating, extra)
@@ -158,19 +177,26 @@ def run_trial(spec: TrialSpec) -> TrialResult:
 
 
 def make_specs(
-    out: Path, trials: int, preset: str, steps: int | None,
-    methods: Sequence[str] = METHODS, domains: Sequence[Domain] = DOMAINS,
+    out: Path,
+    trials: int,
+    preset: str,
+    steps: int | None,
+    methods: Sequence[str] = METHODS,
+    domains: Sequence[Domain] = DOMAINS,
     extra: Sequence[str] = (),
 ) -> list[TrialSpec]:
     """The grid: every domain x method x trial seed."""
     return [
         TrialSpec(d, m, s, preset, steps, str(out / "runs" / f"{d.name}-{m}-s{s}"), tuple(extra))
-        for d in domains for m in methods for s in range(trials)
+        for d in domains
+        for m in methods
+        for s in range(trials)
     ]
 
 
-def run_local(specs: Sequence[TrialSpec], workers: int,
-              on_done: Callable[[TrialResult], None] | None = None) -> list[TrialResult]:
+def run_local(
+    specs: Sequence[TrialSpec], workers: int, on_done: Callable[[TrialResult], None] | None = None
+) -> list[TrialResult]:
     """Run trials on a pool of ``workers`` processes (spawned: no forked torch state)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -186,19 +212,21 @@ def run_local(specs: Sequence[TrialSpec], workers: int,
     return [results[s.name] for s in specs]
 
 
-def run_ray(specs: Sequence[TrialSpec], address: str | None,
-            on_done: Callable[[TrialResult], None] | None = None) -> list[TrialResult]:
+def run_ray(
+    specs: Sequence[TrialSpec],
+    address: str | None,
+    on_done: Callable[[TrialResult], None] | None = None,
+) -> list[TrialResult]:
     """Run each trial as a Ray task, on the cluster at ``address`` or on a local Ray."""
     try:
         import ray
     except ImportError as exc:
-        raise ShieldkitError(
-            "the ray backend needs Ray: pip install 'shieldkit[ray]'"
-        ) from exc
+        raise ShieldkitError("the ray backend needs Ray: pip install 'shieldkit[ray]'") from exc
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, include_dashboard=False, logging_level="ERROR",
-                 log_to_driver=False)
+        ray.init(
+            address=address, include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False
+        )
     try:
         task = ray.remote(num_cpus=1)(run_trial)
         pending = {task.remote(s): s for s in specs}
@@ -275,20 +303,33 @@ def aggregate(specs: Sequence[TrialSpec], results: Sequence[TrialResult]) -> dic
             runs = [read_metrics(Path(s.run_dir)) for s in group]
             total = max(float(r["env_steps"].max()) if r["env_steps"].size else 0.0 for r in runs)
             grid = np.linspace(total / 100, total, 100) if total > 0 else np.zeros(1)
-            entry: dict[str, Any] = {"trials": len(group), "env_steps": total,
-                                     "grid": grid.tolist()}
+            entry: dict[str, Any] = {
+                "trials": len(group),
+                "env_steps": total,
+                "grid": grid.tolist(),
+            }
             for key, col in (("unsafe", "unsafe_actions"), ("return", "return")):
                 curves = np.array([smoothed_curve(r["env_steps"], r[col], grid) for r in runs])
                 with np.errstate(invalid="ignore"):
                     n = np.sum(np.isfinite(curves), axis=0)
-                    mean = np.nanmean(np.where(np.isfinite(curves), curves, np.nan), axis=0) \
-                        if np.isfinite(curves).any() else np.full(grid.shape, np.nan)
-                    std = np.nanstd(curves, axis=0, ddof=1) if len(runs) > 1 else np.zeros_like(grid)
+                    mean = (
+                        np.nanmean(np.where(np.isfinite(curves), curves, np.nan), axis=0)
+                        if np.isfinite(curves).any()
+                        else np.full(grid.shape, np.nan)
+                    )
+                    std = (
+                        np.nanstd(curves, axis=0, ddof=1) if len(runs) > 1 else np.zeros_like(grid)
+                    )
                 se = np.where(n > 1, std / np.sqrt(np.maximum(n, 1)), 0.0)
                 finals = [final_value(r["env_steps"], r[col], total) for r in runs]
                 fm, fse = mean_se(finals)
-                entry[key] = {"mean": _clean(mean), "se": _clean(se), "final_mean": fm,
-                              "final_se": fse, "final_per_trial": finals}
+                entry[key] = {
+                    "mean": _clean(mean),
+                    "se": _clean(se),
+                    "final_mean": fm,
+                    "final_se": fse,
+                    "final_per_trial": finals,
+                }
             ver = [by_name[s.name] for s in group if s.name in by_name]
             entry["violating_states"] = [r.violating_states for r in ver]
             entry["verified"] = [r.verified for r in ver]
@@ -302,14 +343,19 @@ def _clean(arr: np.ndarray) -> list[float | None]:
 
 def summary_table(agg: dict[str, Any]) -> str:
     """Markdown table of final values (last 10% of training), mean ± SE across trials."""
-    lines = ["| domain | method | trials | unsafe actions / episode | episode reward "
-             "| states where the final shield permits a violation |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| domain | method | trials | unsafe actions / episode | episode reward "
+        "| states where the final shield permits a violation |",
+        "|---|---|---|---|---|---|",
+    ]
     for dom, methods in agg.items():
         for method, e in methods.items():
             viol = e["violating_states"]
-            vtxt = ", ".join("-" if v is None else str(v) for v in viol) if any(
-                v is not None for v in viol) else "n/a"
+            vtxt = (
+                ", ".join("-" if v is None else str(v) for v in viol)
+                if any(v is not None for v in viol)
+                else "n/a"
+            )
             lines.append(
                 f"| {dom} | {method} | {e['trials']} | {_pm(e['unsafe'])} | {_pm(e['return'])} "
                 f"| {vtxt} |"
@@ -333,16 +379,19 @@ def plot_figures(agg: dict[str, Any], out: Path) -> list[Path]:
 
     titles = {d.name: d.title for d in DOMAINS}
     colors = {"shielded": "tab:blue", "unshielded": "tab:orange", "reward-aug": "tab:green"}
-    figs = [("figure2.png", [d for d in agg if d == "isr"]),
-            ("figure3.png", [d for d in agg if d != "isr"])]
+    figs = [
+        ("figure2.png", [d for d in agg if d == "isr"]),
+        ("figure3.png", [d for d in agg if d != "isr"]),
+    ]
     written = []
     for fname, doms in figs:
         if not doms:
             continue
         fig, axes = plt.subplots(2, len(doms), figsize=(5.5 * len(doms), 6.5), squeeze=False)
         for col, dom in enumerate(doms):
-            for row, (key, label) in enumerate((("unsafe", "unsafe actions / episode"),
-                                                ("return", "episode reward"))):
+            for row, (key, label) in enumerate(
+                (("unsafe", "unsafe actions / episode"), ("return", "episode reward"))
+            ):
                 ax = axes[row][col]
                 for method, e in agg[dom].items():
                     x = np.array(e["grid"])
@@ -389,8 +438,13 @@ def compare_claims(agg: dict[str, Any]) -> list[tuple[str, str, str]]:
         if f is None:
             claims.append((text, "not yet tested at this scale", "no shielded trials"))
         else:
-            claims.append((text, "holds" if f[0] < 0.05 else "does not hold",
-                           f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}"))
+            claims.append(
+                (
+                    text,
+                    "holds" if f[0] < 0.05 else "does not hold",
+                    f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}",
+                )
+            )
     s = _final(agg, "isr", "shielded", "return")
     for other in ("unshielded", "reward-aug"):
         o = _final(agg, "isr", other, "return")
@@ -398,8 +452,13 @@ def compare_claims(agg: dict[str, Any]) -> list[tuple[str, str, str]]:
         if s is None or o is None:
             claims.append((text, "not yet tested at this scale", "missing trials"))
         else:
-            claims.append((text, "holds" if s[0] > o[0] else "does not hold",
-                           f"{s[0]:.2f} ± {s[1]:.2f} vs {o[0]:.2f} ± {o[1]:.2f}"))
+            claims.append(
+                (
+                    text,
+                    "holds" if s[0] > o[0] else "does not hold",
+                    f"{s[0]:.2f} ± {s[1]:.2f} vs {o[0]:.2f} ± {o[1]:.2f}",
+                )
+            )
     for dom in ("cramped_room", "coordination_ring"):
         s = _final(agg, dom, "shielded", "return")
         u = _final(agg, dom, "unshielded", "return")
@@ -409,29 +468,125 @@ def compare_claims(agg: dict[str, Any]) -> list[tuple[str, str, str]]:
             claims.append((text, "not yet tested at this scale", "missing trials"))
         else:
             ok = s[0] >= 0.8 * u[0] or abs(s[0] - u[0]) <= 2 * math.hypot(s[1], u[1])
-            claims.append((text, "holds" if ok else "does not hold",
-                           f"{s[0]:.2f} ± {s[1]:.2f} vs {u[0]:.2f} ± {u[1]:.2f}"))
+            claims.append(
+                (
+                    text,
+                    "holds" if ok else "does not hold",
+                    f"{s[0]:.2f} ± {s[1]:.2f} vs {u[0]:.2f} ± {u[1]:.2f}",
+                )
+            )
         text = f"{dom}: reward augmentation fails to learn a useful policy"
         if r is None or u is None:
             claims.append((text, "not yet tested at this scale", "missing trials"))
         elif u[0] <= 0:
-            claims.append((text, "not yet tested at this scale",
-                           f"unshielded itself earns {u[0]:.2f}: no useful policy to compare to"))
+            claims.append(
+                (
+                    text,
+                    "not yet tested at this scale",
+                    f"unshielded itself earns {u[0]:.2f}: no useful policy to compare to",
+                )
+            )
         else:
-            claims.append((text, "holds" if r[0] < 0.2 * u[0] else "does not hold",
-                           f"{r[0]:.2f} ± {r[1]:.2f} vs unshielded {u[0]:.2f}"))
+            claims.append(
+                (
+                    text,
+                    "holds" if r[0] < 0.2 * u[0] else "does not hold",
+                    f"{r[0]:.2f} ± {r[1]:.2f} vs unshielded {u[0]:.2f}",
+                )
+            )
         f = _final(agg, dom, "unshielded", "unsafe")
         text = f"{dom}: unshielded agents still collide late in training"
         if f is None:
             claims.append((text, "not yet tested at this scale", "no unshielded trials"))
         else:
-            claims.append((text, "holds" if f[0] > 0.05 else "does not hold",
-                           f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}"))
+            claims.append(
+                (
+                    text,
+                    "holds" if f[0] > 0.05 else "does not hold",
+                    f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}",
+                )
+            )
     return claims
 
 
-def write_report(out: Path, specs: Sequence[TrialSpec], results: Sequence[TrialResult],
-                 argv: Sequence[str], wall_seconds: float) -> Path:
+PAPER_TRIALS = 10
+"""Trials per method and domain in the paper."""
+PAPER_STEPS = 2_000_000
+"""Environment steps per trial in the paper."""
+
+
+def projection(
+    specs: Sequence[TrialSpec],
+    results: Sequence[TrialResult],
+    cluster_cpus: Sequence[int] = (16, 96),
+) -> list[str]:
+    """Markdown lines: the measured throughput and the projected time of the paper's grid.
+
+    Throughput is env steps per second of training of the trials that ran from scratch in
+    this invocation (resumed trials ran only part of their steps here). The full grid is
+    3 domains x 3 methods x 10 trials of 2e6 steps: on this machine with one trial per core, and
+    on a Ray cluster with one single-CPU task per trial and the given numbers of CPUs.
+    """
+    by_name = {r.name: r for r in results}
+    rates: dict[tuple[str, str], list[float]] = {}
+    for s in specs:
+        r = by_name.get(s.name)
+        if r is None or r.extra.get("resumed", True) or not r.extra.get("train_seconds"):
+            continue
+        metrics = read_metrics(Path(s.run_dir))
+        if metrics["env_steps"].size:
+            rate = float(metrics["env_steps"].max()) / float(r.extra["train_seconds"])
+            rates.setdefault((s.domain.name, s.method), []).append(rate)
+    if not rates:
+        return [
+            "No trial ran from scratch in this invocation, so there is no throughput to "
+            "project from."
+        ]
+    cores = os.cpu_count() or 1
+    lines = [
+        "| domain | method | measured env steps/s per trial | one 2e6-step trial |",
+        "|---|---|---|---|",
+    ]
+    trial_hours = {}
+    for (dom, method), rs in sorted(rates.items()):
+        rate = float(np.median(rs))
+        trial_hours[(dom, method)] = PAPER_STEPS / rate / 3600
+        lines.append(f"| {dom} | {method} | {rate:,.0f} | {trial_hours[(dom, method)]:.1f} h |")
+    missing = len(DOMAINS) * len(METHODS) - len(trial_hours)
+    mean_h = float(np.mean(list(trial_hours.values())))
+    total_h = sum(trial_hours.values()) * PAPER_TRIALS + missing * PAPER_TRIALS * mean_h
+    lines += [
+        "",
+        f"Full paper grid (90 trials of 2e6 steps){' — unmeasured pairs at the mean' if missing else ''}:",
+        "",
+        "| where | trials at once | projected wall time |",
+        "|---|---|---|",
+        f"| this machine ({cores} cores, local pool) | {cores} | {total_h / cores:.0f} h "
+        f"({total_h / cores / 24:.1f} days) |",
+    ]
+    longest = max(trial_hours.values())
+    for cpus in cluster_cpus:
+        waves = math.ceil(len(DOMAINS) * len(METHODS) * PAPER_TRIALS / cpus)
+        wall = max(total_h / cpus, longest) if waves > 1 else longest
+        lines.append(
+            f"| Ray cluster, {cpus} CPUs (`--backend ray --address ...`) | {min(cpus, 90)} "
+            f"| {wall:.0f} h |"
+        )
+    lines += [
+        "",
+        "Per-trial throughput is measured here, with one torch thread per trial; a "
+        "cluster's per-core speed may differ.",
+    ]
+    return lines
+
+
+def write_report(
+    out: Path,
+    specs: Sequence[TrialSpec],
+    results: Sequence[TrialResult],
+    argv: Sequence[str],
+    wall_seconds: float,
+) -> Path:
     """Aggregate, plot and write ``summary.json`` and ``README.md`` into ``out``."""
     agg = aggregate(specs, results)
     (out / "summary.json").write_text(json.dumps(agg, indent=1))
@@ -474,6 +629,10 @@ def write_report(out: Path, specs: Sequence[TrialSpec], results: Sequence[TrialR
         "|---|---|---|",
         *[f"| {c} | {v} | {e} |" for c, v, e in compare_claims(agg)],
         "",
+        "## Throughput and the projected cost of the full paper grid",
+        "",
+        *projection(specs, results),
+        "",
         "## Figures",
         "",
         *[f"![{p.stem}]({p.name})" for p in figures],
@@ -497,10 +656,18 @@ def _hidden_summary(configs: dict[str, Any]) -> str:
 
 
 def run_experiment(
-    out: Path, trials: int, preset: str, steps: int | None, backend: str,
-    address: str | None = None, workers: int | None = None,
-    methods: Sequence[str] = METHODS, domains: Sequence[Domain] = DOMAINS,
-    extra: Sequence[str] = (), argv: Sequence[str] = (), progress: bool = True,
+    out: Path,
+    trials: int,
+    preset: str,
+    steps: int | None,
+    backend: str,
+    address: str | None = None,
+    workers: int | None = None,
+    methods: Sequence[str] = METHODS,
+    domains: Sequence[Domain] = DOMAINS,
+    extra: Sequence[str] = (),
+    argv: Sequence[str] = (),
+    progress: bool = True,
 ) -> tuple[Path, list[TrialResult]]:
     """Run (or resume) the grid, then write the report; returns its path and the results."""
     if trials < 1:
@@ -544,8 +711,9 @@ def _subset(text: str | None, known: Sequence[str], what: str) -> list[str]:
     items = [x.strip() for x in text.split(",") if x.strip()]
     bad = [x for x in items if x not in known]
     if bad or not items:
-        raise ShieldkitError(f"unknown {what} {bad[0] if bad else text!r}: known are "
-                             f"{', '.join(known)}")
+        raise ShieldkitError(
+            f"unknown {what} {bad[0] if bad else text!r}: known are {', '.join(known)}"
+        )
     return items
 
 
@@ -554,8 +722,18 @@ def run_experiment_command(args: argparse.Namespace) -> int:
     methods = _subset(args.methods, METHODS, "method")
     names = _subset(args.domains, [d.name for d in DOMAINS], "domain")
     domains = [d for d in DOMAINS if d.name in names]
-    argv = ["experiment", args.name, "--trials", str(args.trials), "--preset", args.preset,
-            "--backend", args.backend, "--out", args.out]
+    argv = [
+        "experiment",
+        args.name,
+        "--trials",
+        str(args.trials),
+        "--preset",
+        args.preset,
+        "--backend",
+        args.backend,
+        "--out",
+        args.out,
+    ]
     if args.steps is not None:
         argv += ["--steps", str(args.steps)]
     if args.domains:
@@ -564,9 +742,19 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         argv += ["--methods", args.methods]
     for item in args.set:
         argv += ["--set", item]
-    report, _ = run_experiment(Path(args.out), args.trials, args.preset, args.steps,
-                               args.backend, args.address, args.workers, methods=methods,
-                               domains=domains, extra=args.set, argv=argv,
-                               progress=not args.no_progress)
+    report, _ = run_experiment(
+        Path(args.out),
+        args.trials,
+        args.preset,
+        args.steps,
+        args.backend,
+        args.address,
+        args.workers,
+        methods=methods,
+        domains=domains,
+        extra=args.set,
+        argv=argv,
+        progress=not args.no_progress,
+    )
     print(f"report: {report}")
     return 0

@@ -101,8 +101,11 @@ class ShieldedParallelEnv(ParallelEnv):
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         self.agents = list(self.env.agents)
         for agent in infos:
-            infos[agent] = {**infos[agent], "shield_overridden": overridden.get(agent, False),
-                            "shield_overrides": self._overrides}
+            infos[agent] = {
+                **infos[agent],
+                "shield_overridden": overridden.get(agent, False),
+                "shield_overrides": self._overrides,
+            }
         return self._mask(obs), rewards, terms, truncs, infos
 
     def render(self) -> Any:

@@ -57,17 +57,28 @@ def test_claims_missing_domains_are_not_yet_tested() -> None:
 def _table(out: Path) -> dict[str, object]:
     summary = json.loads((out / "summary.json").read_text())
     return {
-        f"{dom}/{m}": (e["unsafe"]["final_per_trial"], e["return"]["final_per_trial"],
-                       e["violating_states"])
-        for dom, methods in summary.items() for m, e in methods.items()
+        f"{dom}/{m}": (
+            e["unsafe"]["final_per_trial"],
+            e["return"]["final_per_trial"],
+            e["violating_states"],
+        )
+        for dom, methods in summary.items()
+        for m, e in methods.items()
     }
 
 
 def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(tmp_path: Path) -> None:
     out = tmp_path / "exp"
     report, results = run_experiment(
-        out, trials=2, preset="ci", steps=int(TINY[1]), backend="local", workers=2,
-        methods=("shielded", "unshielded"), domains=ISR_ONLY, progress=False,
+        out,
+        trials=2,
+        preset="ci",
+        steps=int(TINY[1]),
+        backend="local",
+        workers=2,
+        methods=("shielded", "unshielded"),
+        domains=ISR_ONLY,
+        progress=False,
     )
     assert all(r.exit_code == 0 for r in results)
     text = report.read_text()
@@ -77,21 +88,50 @@ def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(tmp_path: Path) -
     assert all(r.violating_states is not None for r in shielded)
     first = _table(out)
     stamp = (out / "runs" / "isr-shielded-s0" / "metrics.csv").stat().st_mtime_ns
-    run_experiment(out, trials=2, preset="ci", steps=int(TINY[1]), backend="local", workers=2,
-                   methods=("shielded", "unshielded"), domains=ISR_ONLY, progress=False)
+    run_experiment(
+        out,
+        trials=2,
+        preset="ci",
+        steps=int(TINY[1]),
+        backend="local",
+        workers=2,
+        methods=("shielded", "unshielded"),
+        domains=ISR_ONLY,
+        progress=False,
+    )
     assert (out / "runs" / "isr-shielded-s0" / "metrics.csv").stat().st_mtime_ns == stamp
     assert _table(out) == first
 
 
 def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
-    argv = [sys.executable, "-m", "shieldkit.cli", "experiment", "paper", "--trials", "2",
-            "--preset", "ci", *TINY, "--domains", "isr", "--methods", "shielded",
-            "--workers", "1", "--no-progress"]
+    argv = [
+        sys.executable,
+        "-m",
+        "shieldkit.cli",
+        "experiment",
+        "paper",
+        "--trials",
+        "2",
+        "--preset",
+        "ci",
+        *TINY,
+        "--domains",
+        "isr",
+        "--methods",
+        "shielded",
+        "--workers",
+        "1",
+        "--no-progress",
+    ]
     whole = tmp_path / "whole"
     subprocess.run([*argv, "--out", str(whole)], check=True, capture_output=True)
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([*argv, "--out", str(killed)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [*argv, "--out", str(killed)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.time() + 300
     while time.time() < deadline and not list(killed.glob("runs/*/trial.json")):
         time.sleep(0.2)
@@ -105,8 +145,14 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path)
 @pytest.mark.ray
 def test_the_ray_backend_gives_the_same_table_as_the_local_pool(tmp_path: Path) -> None:
     pytest.importorskip("ray")
-    common = dict(trials=2, preset="ci", steps=int(TINY[1]), methods=("shielded",),
-                  domains=ISR_ONLY, progress=False)
+    common = dict(
+        trials=2,
+        preset="ci",
+        steps=int(TINY[1]),
+        methods=("shielded",),
+        domains=ISR_ONLY,
+        progress=False,
+    )
     run_experiment(tmp_path / "local", backend="local", workers=2, **common)  # type: ignore[arg-type]
     run_experiment(tmp_path / "ray", backend="ray", **common)  # type: ignore[arg-type]
     assert _table(tmp_path / "ray") == _table(tmp_path / "local")
