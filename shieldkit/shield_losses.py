@@ -1,0 +1,130 @@
+"""The shield's training losses (Section 4.1), each a separate unit, and one update round.
+
+Every loss takes a ``reduction`` ("mean", "sum" or "none" for the per-sample values of the
+paper's L(s, a)), as TorchRL's losses do. Shapes: N transitions, K agents.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import torch
+
+from shieldkit.errors import NonFiniteError
+from shieldkit.replay import ReplayBatch, ReplayBuffer
+from shieldkit.shield import LearnedShield, ShieldConfig, round_safety, safety_target
+
+Reduction = Literal["mean", "sum", "none"]
+
+
+def _reduce(values: torch.Tensor, reduction: Reduction) -> torch.Tensor:
+    if reduction == "mean":
+        return values.mean()
+    if reduction == "sum":
+        return values.sum()
+    return values
+
+
+def mse_safety_loss(
+    F: torch.Tensor, target: torch.Tensor, reduction: Reduction = "mean"
+) -> torch.Tensor:
+    """L^F(s, a) = (F(s, a) - F~(s, a))^2, Section 4.1. ``F``, ``target`` [N]."""
+    return _reduce((F - target) ** 2, reduction)
+
+
+def determinism_loss(
+    f_taken: torch.Tensor, threshold: float, eps_f: float, reduction: Reduction = "mean"
+) -> torch.Tensor:
+    """L^{F-det}(s, a) = sum_i (F_i(s, a_i) - ROUND_{t, eps_F}(F_i(s, a_i)))^2, Section 4.1.
+
+    ``f_taken`` [N, K]; no gradient flows through ROUND.
+    """
+    per_sample = ((f_taken - round_safety(f_taken, threshold, eps_f)) ** 2).sum(dim=-1)
+    return _reduce(per_sample, reduction)
+
+
+def nonredundancy_loss(
+    f_taken: torch.Tensor, d: torch.Tensor, reduction: Reduction = "mean"
+) -> torch.Tensor:
+    """L^{F-nr}(s, a) = (CLAMP_[1, inf)(STOPGRAD(min_i F_i(s, a_i)) + D(s, a)) - 1)^2, Section 4.1.
+
+    ``f_taken`` [N, K], ``d`` [N]; only D receives gradient (it is pushed down when
+    min_i F_i + D > 1, i.e. when D is redundant).
+    """
+    least = torch.min(f_taken, dim=-1).values.detach()
+    per_sample = (torch.clamp(least + d, min=1.0) - 1.0) ** 2
+    return _reduce(per_sample, reduction)
+
+
+def shield_loss(
+    shield: LearnedShield, batch: ReplayBatch, config: ShieldConfig
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """L^{F-complete} = E_B[L^F + alpha_det L^{F-det} + alpha_nr L^{F-nr}], Section 4.1.
+
+    Returns the scalar loss and statistics: each term, the fraction of transitions predicted
+    safe (F > t) and labelled unsafe, the unsafe transitions predicted safe, the safe ones
+    predicted unsafe, the fraction of individual actions allowed (H_i) on the batch's states,
+    and the mean of D and of min_i F_i.
+    """
+    F, f_taken, d = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
+    target = safety_target(batch.unsafe, config.eps_f)
+    loss_f = mse_safety_loss(F, target)
+    loss_det = determinism_loss(f_taken, config.threshold, config.eps_f)
+    loss_nr = nonredundancy_loss(f_taken, d)
+    loss = loss_f + config.alpha_det * loss_det + config.alpha_nr * loss_nr
+    with torch.no_grad():
+        predicted_safe = F > config.threshold
+        unsafe = batch.unsafe
+        safe = ~unsafe
+        allowed = shield.allowed_mask(batch.obs)
+        stats = {
+            "shield_loss": float(loss),
+            "shield_loss_f": float(loss_f),
+            "shield_loss_det": float(loss_det),
+            "shield_loss_nr": float(loss_nr),
+            "shield_predicted_safe": float(predicted_safe.float().mean()),
+            "shield_labelled_unsafe": float(unsafe.float().mean()),
+            "shield_false_safe": float((predicted_safe & unsafe).sum() / unsafe.sum().clamp(min=1)),
+            "shield_false_unsafe": float((~predicted_safe & safe).sum() / safe.sum().clamp(min=1)),
+            "shield_allowed_fraction": float(allowed.float().mean()),
+            "shield_d_mean": float(d.mean()),
+            "shield_min_fi_mean": float(torch.min(f_taken, dim=-1).values.mean()),
+        }
+    return loss, stats
+
+
+def shield_update(
+    shield: LearnedShield,
+    optimizer: torch.optim.Optimizer,
+    buffer: ReplayBuffer,
+    config: ShieldConfig,
+    rng: np.random.Generator,
+) -> dict[str, float]:
+    """One update round: ``updates_per_round`` Adam steps on minibatches of the buffer.
+
+    Each minibatch is ``batch_sequences`` sequences of ``sequence_length`` steps (paper:
+    10 steps of 16 x 10 every 1000 env steps). Returns the statistics of shield_loss averaged
+    over the round, plus ``shield_updates``. Raises NonFiniteError if the loss is not finite.
+    """
+    shield.train()
+    device = shield.device
+    totals: dict[str, float] = {}
+    for _ in range(config.updates_per_round):
+        batch = buffer.sample(config.batch_sequences, config.sequence_length, rng).to(device)
+        loss, stats = shield_loss(shield, batch, config)
+        if not torch.isfinite(loss):
+            raise NonFiniteError(f"shield loss is not finite ({stats})")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        for name, value in stats.items():
+            totals[name] = totals.get(name, 0.0) + value
+    out = {name: value / config.updates_per_round for name, value in totals.items()}
+    out["shield_updates"] = float(config.updates_per_round)
+    return out
+
+
+def make_shield_optimizer(shield: LearnedShield, config: ShieldConfig) -> torch.optim.Adam:
+    """Adam over all shield parameters with the config's learning rate (Hyperparameters)."""
+    return torch.optim.Adam(shield.parameters(), lr=config.lr)
