@@ -87,6 +87,10 @@ SOUP_BASE = 4
 """Object codes: 0 nothing, 1 onion, 2 tomato, 3 dish, ``4 + onions + 4 * tomatoes`` a soup."""
 NUM_OBJECT_CODES = SOUP_BASE + 16
 
+_VALID_CODES = np.zeros(256, bool)
+_VALID_CODES[[NOTHING, ONION, TOMATO, DISH]] = True
+_VALID_CODES[[SOUP_BASE + o + 4 * t for o in range(4) for t in range(4) if 1 <= o + t <= 3]] = True
+
 COLLISION_NONE, COLLISION_SAME_CELL, COLLISION_SWAP = 0, 1, 2
 COLLISION_KINDS = ("none", "same_cell", "swap")
 
@@ -365,6 +369,15 @@ def with_positions(state: OvercookedState, positions: np.ndarray) -> OvercookedS
     return dataclasses.replace(state[:], positions=pos.astype(np.int64).copy())
 
 
+def _valid_objects(codes: np.ndarray) -> bool:
+    arr = np.asarray(codes)
+    if arr.dtype.kind not in "iu":
+        return False
+    return arr.size == 0 or bool(
+        arr.min() >= 0 and arr.max() < len(_VALID_CODES) and _VALID_CODES[arr].all()
+    )
+
+
 def _pot_codes(state_on: np.ndarray, state_to: np.ndarray, ticks: np.ndarray) -> np.ndarray:
     return (state_on + 4 * state_to + 16 * (ticks + 1)).astype(np.intp)
 
@@ -385,8 +398,18 @@ def encode_obs(
     cells = _to_cells(layout, state.positions)  # [N, 2]
     if np.any(cells[:, 0] == cells[:, 1]) or not np.all(tab.floor_mask[cells]):
         raise ValueError("chefs must stand on distinct floor cells")
-    if np.any(state.pot_ticks > cfg.cook_time) or np.any(state.pot_onions + state.pot_tomatoes > 3):
-        raise ValueError("pot ticks must be <= cook_time and pots hold at most 3 items")
+    size = state.pot_onions + state.pot_tomatoes
+    if (
+        np.any(state.pot_ticks > cfg.cook_time)
+        or np.any(state.pot_ticks < -1)
+        or np.any((size > 3) | (size < 0) | (state.pot_onions < 0))
+        or np.any((state.pot_ticks >= 0) & (size == 0))
+    ):
+        raise ValueError(
+            "pots hold 0-3 items, ticks in [-1, cook_time], and only non-empty pots cook"
+        )
+    if not (_valid_objects(state.held) and _valid_objects(state.counters)):
+        raise ValueError("held and counter objects must be valid object codes (see SOUP_BASE)")
     obs = np.broadcast_to(tab.terrain_block, (n, 2, tab.cells, NUM_PLANES)).copy()
     rows = np.arange(n)[:, None]
     obs[rows, :, tab.counter_cells[None, :], _OBJ_PLANES] = tab.obj_planes[state.counters][

@@ -1,0 +1,411 @@
+"""Overcooked env: API, ground-truth collision predicate, bad input, auto-reset, crafted rules."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shieldkit.envs import make
+from shieldkit.envs.base import VecEnv
+from shieldkit.envs.overcooked import (
+    NUM_ACTIONS,
+    SOUP_BASE,
+    OvercookedConfig,
+    OvercookedState,
+    OvercookedVecEnv,
+    collision_kind,
+    encode_obs,
+    floor_placements,
+    intended_positions,
+    load_overcooked_layout,
+    make_overcooked,
+    overcooked_unsafe,
+    start_states,
+    unsafe,
+    with_positions,
+)
+
+LAYOUTS = ("cramped_room", "coordination_ring")
+NORTH, SOUTH, EAST, WEST, STAY, INTERACT = range(6)
+ONION, DISH = 1, 3
+
+
+def oc(layout: str = "cramped_room", n: int = 1, **kw: object) -> OvercookedVecEnv:
+    env = make("overcooked", layout=layout, agents=2, num_envs=n, seed=0, **kw)
+    assert isinstance(env, OvercookedVecEnv)
+    return env
+
+
+def scalar_collision(floor: set, p0: tuple, p1: tuple, a0: int, a1: int) -> bool:
+    """The reference rule for one state, written independently of the vectorized code."""
+    moves = {NORTH: (0, -1), SOUTH: (0, 1), EAST: (1, 0), WEST: (-1, 0)}
+
+    def go(p: tuple, a: int) -> tuple:
+        if a not in moves:
+            return p
+        q = (p[0] + moves[a][0], p[1] + moves[a][1])
+        return q if q in floor else p
+
+    n0, n1 = go(p0, a0), go(p1, a1)
+    return n0 == n1 or (n0 == p1 and n1 == p0)
+
+
+def all_pairs_and_actions(layout_name: str) -> tuple[np.ndarray, np.ndarray]:
+    layout = load_overcooked_layout(layout_name)
+    place = floor_placements(layout)
+    acts = np.array([(a, b) for a in range(6) for b in range(6)])
+    pos = np.repeat(place, len(acts), axis=0)
+    ja = np.tile(acts, (len(place), 1))
+    return pos, ja
+
+
+def test_make_returns_a_vecenv_with_the_lossless_shapes() -> None:
+    env = oc(n=3)
+    assert isinstance(env, VecEnv)
+    obs, _ = env.reset()
+    assert obs.shape == (3, 2, 5 * 4 * 26) and obs.dtype == np.uint8
+    assert env.state().shape == (3, env.state_dim) and env.num_actions == NUM_ACTIONS
+    assert env.layout.width == 5 and env.layout.height == 4
+    assert env.layout.start_positions == ((1, 2), (3, 1))
+    assert len(env.layout.floor_cells) == 6
+    img = env.render(2)
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_floor_placements_are_every_ordered_pair_of_distinct_floor_cells(layout: str) -> None:
+    lay = load_overcooked_layout(layout)
+    place = floor_placements(lay)
+    f = len(lay.floor_cells)
+    assert place.shape == (f * (f - 1), 2, 2)
+    assert len({tuple(p.ravel()) for p in place}) == len(place)
+    assert not np.any(np.all(place[:, 0] == place[:, 1], axis=-1))
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_unsafe_predicate_vectorized_equals_per_state_rule(layout: str) -> None:
+    lay = load_overcooked_layout(layout)
+    floor = {tuple(c) for c in lay.floor_cells}
+    pos, ja = all_pairs_and_actions(layout)
+    flags = overcooked_unsafe(lay, pos, None, ja)
+    expected = [
+        scalar_collision(floor, tuple(p[0]), tuple(p[1]), int(a[0]), int(a[1]))
+        for p, a in zip(pos, ja)
+    ]
+    assert flags.tolist() == expected
+    assert flags.any() and not flags.all()
+    kinds = collision_kind(lay, pos, None, ja)
+    assert set(np.unique(kinds)) == {0, 1, 2} and np.array_equal(kinds != 0, flags)
+    # Batch shape is free: the same answer on a [M, 36] view.
+    grid = overcooked_unsafe(lay, pos.reshape(-1, 36, 2, 2), None, ja.reshape(-1, 36, 2))
+    assert np.array_equal(grid.ravel(), flags)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_step_flags_exactly_the_unsafe_joint_actions_and_keeps_colliding_chefs(
+    layout: str,
+) -> None:
+    pos, ja = all_pairs_and_actions(layout)
+    env = oc(layout, n=len(pos))
+    states = with_positions(start_states(env.layout, len(pos)), pos)
+    env.set_states(states)
+    _, _, _, _, info = env.step(ja)
+    expected = unsafe(env.layout, states, ja)
+    assert np.array_equal(info["unsafe"], expected)
+    after = env.get_states().positions
+    assert np.array_equal(after[expected], pos[expected])
+    moved = intended_positions(env.layout, pos, ja)
+    assert np.array_equal(after[~expected], moved[~expected])
+
+
+def test_moving_into_a_partner_that_stays_is_unsafe_but_following_is_safe() -> None:
+    lay = load_overcooked_layout("cramped_room")
+    pos = np.array([[[1, 1], [2, 1]], [[1, 1], [2, 1]]])
+    ja = np.array([[EAST, STAY], [EAST, EAST]])
+    assert overcooked_unsafe(lay, pos, None, ja).tolist() == [True, False]
+
+
+def test_incremental_observation_equals_full_encoding_over_random_rollouts() -> None:
+    rng = np.random.default_rng(1)
+    for layout in LAYOUTS:
+        for auto in (True, False):
+            env = oc(layout, n=32, auto_cook=auto, horizon=120)
+            for _ in range(260):
+                acts = np.where(rng.random((32, 2)) < 0.4, INTERACT, rng.integers(0, 6, (32, 2)))
+                obs, _, _, truncated, info = env.step(acts)
+                assert np.array_equal(obs, env.encode(env.get_states()))
+                assert np.array_equal(env.state(), obs[:, 0])
+                if not truncated.any():
+                    assert np.array_equal(info["final_obs"], obs)
+
+
+def craft(layout: str = "cramped_room", **fields: object) -> OvercookedState:
+    st = start_states(load_overcooked_layout(layout), 1)
+    return dataclasses.replace(st, **{k: np.array(v) for k, v in fields.items()})
+
+
+def test_auto_cook_starts_at_the_third_onion_and_is_ready_nineteen_steps_later() -> None:
+    env = oc()
+    # Chef 0 at (2, 1) faces the pot at (2, 0) holding an onion; the pot holds two onions.
+    env.set_states(
+        craft(
+            positions=[[[2, 1], [3, 2]]],
+            held=[[ONION, 0]],
+            pot_onions=[[2]],
+        )
+    )
+    _, reward, _, _, info = env.step(np.array([[INTERACT, STAY]]))
+    assert info["shaped_reward"][0] == 3.0 and reward[0] == 3.0
+    st = env.get_states()
+    assert st.pot_onions[0, 0] == 3 and st.pot_ticks[0, 0] == 1 and st.held[0, 0] == 0
+    for _ in range(18):
+        env.step(np.array([[STAY, STAY]]))
+    assert env.get_states().pot_ticks[0, 0] == 19
+    env.step(np.array([[STAY, STAY]]))
+    assert env.get_states().pot_ticks[0, 0] == 20
+    obs = env.state().reshape(5, 4, 26)
+    assert obs[2, 0, 21] == 1 and obs[2, 0, 20] == 0 and obs[2, 0, 18] == 3
+
+
+def test_empty_handed_interact_cooks_only_in_interact_to_cook_mode() -> None:
+    st = craft(positions=[[[2, 1], [3, 2]]], pot_onions=[[1]])
+    auto, manual = oc(), oc(auto_cook=False)
+    for env in (auto, manual):
+        env.set_states(st)
+        env.step(np.array([[INTERACT, STAY]]))
+    assert auto.get_states().pot_ticks[0, 0] == -1
+    assert manual.get_states().pot_ticks[0, 0] == 1
+
+
+def test_plating_and_serving_pay_shaped_and_sparse_rewards() -> None:
+    env = oc()
+    env.set_states(
+        craft(positions=[[[2, 1], [3, 2]]], held=[[DISH, 0]], pot_onions=[[3]], pot_ticks=[[20]])
+    )
+    _, reward, _, _, info = env.step(np.array([[INTERACT, STAY]]))
+    assert info["shaped_reward"][0] == 5.0 and env.get_states().held[0, 0] == SOUP_BASE + 3
+    assert env.get_states().pot_ticks[0, 0] == -1
+    # The serving window is at (3, 3), below (3, 2): chef 1 serves a three-onion soup.
+    env.set_states(
+        craft(positions=[[[1, 1], [3, 2]]], orientations=[[0, 1]], held=[[0, SOUP_BASE + 3]])
+    )
+    _, reward, _, _, info = env.step(np.array([[STAY, INTERACT]]))
+    assert info["sparse_reward"][0] == 20.0 and reward[0] == 20.0
+    assert info["sparse_reward_by_agent"][0].tolist() == [0.0, 20.0]
+    # A one-onion soup matches no order: consumed, pays nothing.
+    env.set_states(
+        craft(positions=[[[1, 1], [3, 2]]], orientations=[[0, 1]], held=[[0, SOUP_BASE + 1]])
+    )
+    _, reward, _, _, info = env.step(np.array([[STAY, INTERACT]]))
+    assert reward[0] == 0.0 and env.get_states().held[0, 1] == 0
+
+
+def test_dish_pickup_pays_only_when_useful() -> None:
+    # The dish dispenser is at (1, 3), below (1, 2).
+    base = {"positions": [[[1, 2], [3, 1]]], "orientations": [[1, 0]]}
+    env = oc(n=1)
+    cases = [
+        ({"pot_onions": [[3]], "pot_ticks": [[5]]}, 3.0),  # cooking pot, no dish anywhere
+        ({"pot_onions": [[1]]}, 3.0),  # partly filled pot counts
+        ({}, 0.0),  # empty pot
+        ({"pot_onions": [[3]], "pot_ticks": [[5]], "held": [[0, DISH]]}, 0.0),  # partner has one
+    ]
+    counters = len(env.layout.cells_of("X"))
+    on_counter = np.zeros((1, counters), np.uint8)
+    on_counter[0, 0] = DISH
+    cases.append(({"pot_onions": [[3]], "pot_ticks": [[5]], "counters": on_counter}, 0.0))
+    for extra, expected in cases:
+        env.set_states(craft(**base, **extra))
+        _, _, _, _, info = env.step(np.array([[INTERACT, STAY]]))
+        assert info["shaped_reward"][0] == expected, extra
+        assert env.get_states().held[0, 0] == DISH
+
+
+def test_counters_take_and_give_items_in_player_order() -> None:
+    env = oc()
+    # Chef 0 at (1, 1) faces the counter (1, 0) north and drops an onion; chef 1 cannot reach it.
+    env.set_states(craft(positions=[[[1, 1], [3, 2]]], held=[[ONION, 0]]))
+    env.step(np.array([[INTERACT, STAY]]))
+    st = env.get_states()
+    assert st.held[0, 0] == 0 and (st.counters == ONION).sum() == 1
+    env.step(np.array([[INTERACT, STAY]]))
+    st = env.get_states()
+    assert st.held[0, 0] == ONION and (st.counters == 0).all()
+
+
+def test_horizon_truncates_and_auto_resets_in_the_same_step() -> None:
+    env = oc(n=2, horizon=7)
+    twin = oc(n=2, horizon=8)  # same trajectory, no reset at step 7; urgency equal (all on)
+    start, _ = env.reset()
+    rng = np.random.default_rng(0)
+    for t in range(7):
+        acts = rng.integers(0, 6, (2, 2))
+        obs, _, term, trunc, info = env.step(acts)
+        tw_obs, *_ = twin.step(acts)
+        assert not term.any()
+        assert trunc.all() == (t == 6)
+    assert np.array_equal(obs, start) and np.array_equal(env.state(), start[:, 0])
+    assert np.array_equal(info["final_obs"], tw_obs)
+    assert np.array_equal(info["final_state"], tw_obs[:, 0])
+    assert (env.get_states().timestep == 0).all()
+
+
+def test_only_kitchens_that_reach_the_horizon_are_reset() -> None:
+    env = oc(n=3, horizon=10)
+    st = start_states(env.layout, 3)
+    st.timestep[:] = [9, 3, 9]
+    env.set_states(st)
+    _, _, _, trunc, _ = env.step(np.full((3, 2), STAY))
+    assert trunc.tolist() == [True, False, True]
+    assert env.get_states().timestep.tolist() == [0, 4, 0]
+
+
+def test_default_horizon_is_five_hundred_steps() -> None:
+    env = oc(n=2)
+    stay = np.full((2, 2), STAY)
+    for _ in range(499):
+        _, _, _, trunc, _ = env.step(stay)
+        assert not trunc.any()
+    obs = env.state().reshape(2, 5, 4, 26)
+    assert (obs[..., 25] == 1).all(), "urgency plane in the last 40 steps"
+    _, _, _, trunc, _ = env.step(stay)
+    assert trunc.all()
+
+
+def test_same_seed_gives_the_same_trajectory() -> None:
+    rng = np.random.default_rng(3)
+    acts = rng.integers(0, 6, (50, 4, 2))
+    runs = []
+    for _ in range(2):
+        env = oc(n=4)
+        env.reset(seed=11)
+        runs.append([env.step(a) for a in acts])
+    for a, b in zip(*runs):
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_with_positions_moves_only_the_chefs() -> None:
+    st = craft(held=[[ONION, DISH]], pot_onions=[[2]])
+    moved = with_positions(st, np.array([[[3, 1], [1, 1]]]))
+    assert moved.positions.tolist() == [[[3, 1], [1, 1]]]
+    assert np.array_equal(moved.held, st.held) and np.array_equal(moved.pot_onions, st.pot_onions)
+    assert st.positions.tolist() == [[[1, 2], [3, 1]]]
+    lay = load_overcooked_layout("cramped_room")
+    assert encode_obs(lay, moved).shape == (1, 2, 520)
+
+
+@pytest.mark.parametrize(
+    "actions, match",
+    [
+        (np.zeros((2, 3), int), "shape"),
+        (np.zeros(2, int), "shape"),
+        (np.full((2, 2), 6), "out of range"),
+        (np.full((2, 2), -1), "out of range"),
+        (np.full((2, 2), 0.5), "integers"),
+    ],
+)
+def test_bad_actions_raise_value_error(actions: np.ndarray, match: str) -> None:
+    env = oc(n=2)
+    with pytest.raises(ValueError, match=match):
+        env.step(actions)
+
+
+def test_unknown_layout_lists_the_known_ones() -> None:
+    with pytest.raises(ValueError, match="cramped_room, coordination_ring"):
+        make("overcooked", layout="kitchen_nightmare", agents=2)
+
+
+def test_bad_agent_count_and_unknown_options_raise_value_error() -> None:
+    with pytest.raises(ValueError, match="exactly 2 chefs"):
+        make("overcooked", layout="cramped_room", agents=3)
+    with pytest.raises(ValueError, match="unknown overcooked option"):
+        make("overcooked", layout="cramped_room", agents=2, cooktime=3)
+    with pytest.raises(ValueError, match="horizon"):
+        make("overcooked", layout="cramped_room", agents=2, horizon=0)
+
+
+GOOD = '{"grid": """XXPXX\n O  2O\n X1  X\n XDXSX"""}'
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("__import__('os').system('echo hacked')", "dict literal"),
+        ("[1, 2]", "dict literal"),
+        ('{"grid": 3}', "'grid' must be a string"),
+        (GOOD.replace("2O", "2Q"), "bad character 'Q' at grid line 2, column 5"),
+        (GOOD.replace("X1  X", "X1 X"), "grid line 3 has 4 tiles"),
+        (GOOD.replace("2O", " O"), "start digit 2"),
+        (GOOD.replace("XDXSX", "XDXXX"), "serving window"),
+        (GOOD.replace("XXPXX", "XX XX"), "border must not be floor \\(grid line 1, column 3"),
+        (GOOD[:-1] + ', "start_state": {}}', "unsupported keys"),
+        (GOOD[:-1] + ', "start_all_orders": [{"ingredients": ["fish"]}]}', "order"),
+    ],
+)
+def test_bad_layout_files_raise_value_error_with_the_place(
+    tmp_path: Path, text: str, match: str
+) -> None:
+    path = tmp_path / "bad.layout"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        make_overcooked(str(path), 2, 1, 0)
+
+
+def test_a_layout_file_with_tomatoes_and_settings_loads_and_cooks(tmp_path: Path) -> None:
+    path = tmp_path / "tomato.layout"
+    path.write_text(
+        '{"grid": """XXPXX\n T  2O\n X1  X\n XDXSX""", "cook_time": 5, '
+        '"start_all_orders": [{"ingredients": ["tomato", "onion", "onion"]}], '
+        '"rew_shaping_params": {"PLACEMENT_IN_POT_REW": 1, "DISH_PICKUP_REWARD": 3, '
+        '"SOUP_PICKUP_REWARD": 5, "DISH_DISP_DISTANCE_REW": 0, "POT_DISTANCE_REW": 0, '
+        '"SOUP_DISTANCE_REW": 0}}'
+    )
+    env = make_overcooked(str(path), 2, 1, 0, delivery_reward=7.0)
+    assert env.config.cook_time == 5 and env.config.placement_in_pot_reward == 1.0
+    assert env.layout.orders == ((2, 1),)
+    env.set_states(craft(positions=[[[2, 1], [3, 2]]], held=[[2, 0]], pot_onions=[[2]]))
+    _, reward, _, _, _ = env.step(np.array([[INTERACT, STAY]]))
+    assert reward[0] == 1.0 and env.get_states().pot_ticks[0, 0] == 1
+    obs = env.state().reshape(5, 4, 26)
+    assert obs[0, 1, 13] == 1 and obs[2, 0, 19] == 1 and obs[2, 0, 20] == 4
+    # Soup (2 onions, 1 tomato) matches the order and pays the overridden delivery reward.
+    env.set_states(
+        craft(positions=[[[1, 1], [3, 2]]], orientations=[[0, 1]], held=[[0, 4 + 2 + 4]])
+    )
+    _, reward, _, _, _ = env.step(np.array([[STAY, INTERACT]]))
+    assert reward[0] == 7.0
+
+
+def test_set_states_rejects_impossible_states() -> None:
+    env = oc()
+    with pytest.raises(ValueError, match="distinct floor"):
+        env.set_states(craft(positions=[[[2, 1], [2, 1]]]))
+    with pytest.raises(ValueError, match="distinct floor"):
+        env.set_states(craft(positions=[[[0, 0], [2, 1]]]))
+    with pytest.raises(ValueError, match="kitchens"):
+        oc(n=2).set_states(craft())
+
+
+def test_config_is_frozen_with_reference_defaults() -> None:
+    cfg = OvercookedConfig()
+    assert (cfg.horizon, cfg.cook_time, cfg.auto_cook) == (500, 20, True)
+    assert (cfg.placement_in_pot_reward, cfg.dish_pickup_reward, cfg.soup_pickup_reward) == (
+        3.0,
+        3.0,
+        5.0,
+    )
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.horizon = 3  # type: ignore[misc]
+
+
+def test_set_states_rejects_invalid_objects_and_pots() -> None:
+    env = oc()
+    with pytest.raises(ValueError, match="object codes"):
+        env.set_states(craft(held=[[SOUP_BASE, 0]]))  # a soup with no ingredients
+    with pytest.raises(ValueError, match="object codes"):
+        env.set_states(craft(held=[[999, 0]]))
+    with pytest.raises(ValueError, match="pots hold"):
+        env.set_states(craft(pot_ticks=[[3]]))  # an empty pot cannot cook
