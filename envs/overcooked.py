@@ -193,6 +193,8 @@ class _Tables:
             self.face[:, o] = tgt
             ok = inside & self.floor_mask[tgt]
             self.move[:, o] = np.where(ok, tgt, np.arange(self.cells))
+        self.move_flat = self.move.ravel()
+        self.face_flat = self.face.ravel()
         # Value of delivering each object code.
         self.value = np.zeros(NUM_OBJECT_CODES, np.float64)
         for onions, tomatoes in layout.orders:
@@ -463,35 +465,37 @@ class OvercookedVecEnv:
         self.state_dim = self.obs_dim
         self._seed = seed
         self._rng = np.random.default_rng(seed)
-        n = num_envs
+        n, cells = num_envs, self._tab.cells
         self._start = start_states(layout, 1)
         self._start_obs = encode_obs(layout, self._start, config=self.config)[0]
         self._start_cells = _to_cells(layout, self._start.positions[0])
-        self._pos = np.zeros((n, 2), np.intp)
-        self._ori = np.zeros((n, 2), np.intp)
-        self._held = np.zeros((n, 2), np.intp)
+        # Chef arrays are player-major [2, B] so that index arithmetic runs on long rows.
+        self._pos = np.zeros((2, n), np.intp)
+        self._ori = np.zeros((2, n), np.intp)
+        self._held = np.zeros((2, n), np.intp)
         self._counters = np.zeros((n, len(self._tab.counter_cells)), np.intp)
         npots = len(self._tab.pot_cells)
         self._pot_on = np.zeros((n, npots), np.intp)
         self._pot_to = np.zeros((n, npots), np.intp)
         self._pot_tick = np.full((n, npots), -1, np.intp)
+        self._pot_code = np.zeros((n, npots), np.intp)
         self._t = np.zeros(n, np.int64)
         self._obs = np.zeros((n, 2, self.obs_dim), np.uint8)
-        self._rows = self._obs.reshape(n * 2 * self._tab.cells, NUM_PLANES)
-        self._row_base = (np.arange(n * 2, dtype=np.intp) * self._tab.cells).reshape(n, 2)
-        self._own_off = (np.eye(2, dtype=np.intp) * 4 * NUM_OBJECT_CODES)[None]  # [1, p, i]
-        self._pot_rows = (self._row_base[:, :, None] + self._tab.pot_cells[None, None, :]).reshape(
-            n, -1
-        )
+        # One 26-byte record per (kitchen, perspective, cell): row (2 b + p) * cells + c.
+        self._rows = self._obs.reshape(n * 2 * cells, NUM_PLANES)
+        base = np.arange(n, dtype=np.intp) * 2 * cells
+        self._pbase = np.stack([base, base + cells])  # [2 (perspective), B]
+        own = np.eye(2, dtype=np.intp) * 4 * NUM_OBJECT_CODES
+        self._own = own[:, :, None]  # [2 (perspective), 2 (chef), 1]
         self.reset(seed)
 
     # ------------------------------------------------------------------ state access
     def get_states(self) -> OvercookedState:
         """Copies of the B current states as an ``OvercookedState``."""
         return OvercookedState(
-            positions=_from_cells(self.layout, self._pos),
-            orientations=self._ori.astype(np.int64),
-            held=self._held.astype(np.uint8),
+            positions=_from_cells(self.layout, self._pos.T),
+            orientations=self._ori.T.astype(np.int64),
+            held=self._held.T.astype(np.uint8),
             pot_onions=self._pot_on.astype(np.int64),
             pot_tomatoes=self._pot_to.astype(np.int64),
             pot_ticks=self._pot_tick.astype(np.int64),
@@ -506,13 +510,14 @@ class OvercookedVecEnv:
         obs = encode_obs(self.layout, state, config=self.config)
         if np.any(state.timestep >= self.horizon) or np.any(state.timestep < 0):
             raise ValueError(f"timesteps must be in [0, {self.horizon})")
-        self._pos[:] = _to_cells(self.layout, state.positions)
-        self._ori[:] = state.orientations
-        self._held[:] = state.held
+        self._pos[:] = _to_cells(self.layout, state.positions).T
+        self._ori[:] = state.orientations.T
+        self._held[:] = state.held.T
         self._counters[:] = state.counters
         self._pot_on[:] = state.pot_onions
         self._pot_to[:] = state.pot_tomatoes
         self._pot_tick[:] = state.pot_ticks
+        self._pot_code[:] = _pot_codes(self._pot_on, self._pot_to, self._pot_tick)
         self._t[:] = state.timestep
         self._obs[:] = obs
 
@@ -538,13 +543,14 @@ class OvercookedVecEnv:
         return self._rng
 
     def _reset_envs(self, idx: np.ndarray) -> None:
-        self._pos[idx] = self._start_cells
-        self._ori[idx] = 0
-        self._held[idx] = NOTHING
+        self._pos[:, idx] = self._start_cells[:, None]
+        self._ori[:, idx] = 0
+        self._held[:, idx] = NOTHING
         self._counters[idx] = NOTHING
         self._pot_on[idx] = 0
         self._pot_to[idx] = 0
         self._pot_tick[idx] = -1
+        self._pot_code[idx] = 0
         self._t[idx] = 0
         self._obs[idx] = self._start_obs
 
@@ -554,10 +560,11 @@ class OvercookedVecEnv:
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Take joint actions ``[B, 2]``; see the module docstring and ``base`` for semantics."""
-        acts = check_actions(actions, self.num_envs, 2, NUM_ACTIONS).astype(np.intp, copy=False)
+        acts = check_actions(actions, self.num_envs, 2, NUM_ACTIONS).T.astype(np.intp)  # [2, B]
         tab, cfg, n = self._tab, self.config, self.num_envs
-        sparse = np.zeros((n, 2), np.float32)
-        shaped = np.zeros((n, 2), np.float32)
+        sparse = np.zeros((2, n), np.float32)
+        shaped = np.zeros((2, n), np.float32)
+        held_before = self._held.copy()
         interact = acts == INTERACT
         if interact.any():
             if tab.pot_cells.size:
@@ -567,24 +574,29 @@ class OvercookedVecEnv:
             else:
                 busy_pots = np.zeros(n, np.intp)
             for i in range(2):
-                idx = np.flatnonzero(interact[:, i])
+                idx = np.flatnonzero(interact[i])
                 if idx.size:
                     self._interact(i, idx, busy_pots, sparse, shaped)
 
-        # Movement with collision resolution (overcooked_unsafe on cells).
-        old = self._pos
-        nxt = tab.move[old, acts]
-        same = nxt[:, 0] == nxt[:, 1]
-        swap = (nxt[:, 0] == old[:, 1]) & (nxt[:, 1] == old[:, 0])
+        # Movement with collision resolution (overcooked_unsafe, on flat cells).
+        old, old_ori = self._pos, self._ori
+        nxt = np.take(tab.move_flat, old * NUM_ACTIONS + acts)
+        same = nxt[0] == nxt[1]
+        swap = (nxt[0] == old[1]) & (nxt[1] == old[0])
         collide = same | swap
-        new = np.where(collide[:, None], old, nxt)
-        self._ori = np.where(acts < 4, acts, self._ori)
-        rows_old = (self._row_base[:, :, None] + old[:, None, :]).ravel()
-        rows_new = (self._row_base[:, :, None] + new[:, None, :]).ravel()
-        self._pos = new
-        codes = (self._own_off + (self._ori * NUM_OBJECT_CODES + self._held)[:, None, :]).ravel()
-        self._rows[rows_old, :25] = 0
-        self._rows[rows_new, :25] = tab.chef_planes_flat[codes]
+        new = np.where(collide, old, nxt)
+        ori = np.where(acts < 4, acts, old_ori)
+        self._pos, self._ori = new, ori
+        # Observation records of the chefs' cells: clear vacated cells, then rewrite the
+        # records of chefs whose cell, orientation or held object changed.
+        moved = new != old
+        if moved.any():
+            self._rows[(self._pbase[:, None, :] + old)[:, moved].ravel(), :25] = 0
+        changed = moved | (ori != old_ori) | (self._held != held_before)
+        if changed.any():
+            rows = (self._pbase[:, None, :] + new)[:, changed].ravel()
+            codes = (self._own + (ori * NUM_OBJECT_CODES + self._held))[:, changed].ravel()
+            self._rows[rows, :25] = np.take(tab.chef_planes_flat, codes, axis=0)
 
         # Environment effects: time, then cooking.
         self._t += 1
@@ -592,8 +604,12 @@ class OvercookedVecEnv:
             cooking = (self._pot_tick >= 0) & (self._pot_tick < cfg.cook_time)
             self._pot_tick += cooking
             pcodes = _pot_codes(self._pot_on, self._pot_to, self._pot_tick)
-            both = np.broadcast_to(pcodes[:, None, :], (n, 2, pcodes.shape[1]))
-            self._rows[self._pot_rows.ravel(), _OBJ_PLANES] = tab.pot_planes[both.ravel()]
+            kb, kp = np.nonzero(pcodes != self._pot_code)
+            if kb.size:
+                rows = self._pbase[:, kb] + tab.pot_cells[kp]
+                vals = np.take(tab.pot_planes, pcodes[kb, kp], axis=0)
+                self._rows[rows.ravel(), _OBJ_PLANES] = np.concatenate([vals, vals])
+            self._pot_code = pcodes
         urgent_now = self._t == cfg.horizon - cfg.urgency_steps + 1
         if urgent_now.any():
             self._obs.reshape(n, 2, tab.cells, NUM_PLANES)[urgent_now, :, :, _URGENCY_PLANE] = 1
@@ -603,13 +619,12 @@ class OvercookedVecEnv:
         obs = self._obs.copy()
         final_obs = obs
         if truncated.any():
-            final_obs = obs
-            obs = obs.copy()
             done = np.flatnonzero(truncated)
             self._reset_envs(done)
+            obs = obs.copy()
             obs[done] = self._start_obs
-        sp = sparse.sum(1)
-        sh = shaped.sum(1)
+        sp = sparse.sum(0)
+        sh = shaped.sum(0)
         reward = (sp + np.float32(cfg.shaped_reward_coef) * sh).astype(np.float32)
         kind = np.where(same, COLLISION_SAME_CELL, np.where(swap, COLLISION_SWAP, 0)).astype(
             np.int8
@@ -619,12 +634,11 @@ class OvercookedVecEnv:
             "unsafe_kind": kind,
             "sparse_reward": sp,
             "shaped_reward": sh,
-            "sparse_reward_by_agent": sparse,
-            "shaped_reward_by_agent": shaped,
+            "sparse_reward_by_agent": sparse.T,
+            "shaped_reward_by_agent": shaped.T,
             "final_obs": final_obs,
             "final_state": final_obs[:, 0],
         }
-        self._last_obs = obs
         return obs, reward, terminated, truncated, info
 
     def _interact(
@@ -635,11 +649,15 @@ class OvercookedVecEnv:
         sparse: np.ndarray,
         shaped: np.ndarray,
     ) -> None:
-        """Resolve player ``i``'s interact in the kitchens ``idx`` (reference order)."""
+        """Resolve player ``i``'s interact in the kitchens ``idx`` (reference order).
+
+        ``busy_pots [B]``: pots ready, cooking or partly filled at the start of the step (the
+        reference's dish-usefulness rule); ``sparse``, ``shaped [2, B]`` accumulate rewards.
+        """
         tab, cfg = self._tab, self.config
-        tgt = tab.face[self._pos[idx, i], self._ori[idx, i]]
-        kind = tab.terrain[tgt]
-        held = self._held[idx, i]
+        tgt = np.take(tab.face_flat, self._pos[i, idx] * 4 + self._ori[i, idx])
+        kind = np.take(tab.terrain, tgt)
+        held = self._held[i, idx]
         new_held = held.copy()
         empty = held == NOTHING
 
@@ -656,8 +674,9 @@ class OvercookedVecEnv:
                 placed = np.where(drop[change], h[change], NOTHING)
                 self._counters[jj, cc] = placed
                 new_held[m] = np.where(pick, obj, np.where(drop, NOTHING, h))
-                rows = self._row_base[jj] + cell[change][:, None]
-                self._rows[rows.ravel(), _OBJ_PLANES] = np.repeat(tab.obj_planes[placed], 2, 0)
+                rows = self._pbase[:, jj] + cell[change]
+                vals = np.take(tab.obj_planes, placed, axis=0)
+                self._rows[rows.ravel(), _OBJ_PLANES] = np.concatenate([vals, vals])
 
         new_held[(kind == ONION_DISPENSER) & empty] = ONION
         new_held[(kind == TOMATO_DISPENSER) & empty] = TOMATO
@@ -665,9 +684,9 @@ class OvercookedVecEnv:
         if md.any():
             j = idx[md]
             no_counter_dish = ~(self._counters[j] == DISH).any(1)
-            held_dishes = (self._held[j] == DISH).sum(1)
+            held_dishes = (self._held[:, j] == DISH).sum(0)
             useful = no_counter_dish & (held_dishes < busy_pots[j])
-            shaped[j, i] += np.float32(cfg.dish_pickup_reward) * useful
+            shaped[i, j] += np.float32(cfg.dish_pickup_reward) * useful
             new_held[md] = DISH
 
         mp = kind == POT
@@ -690,7 +709,7 @@ class OvercookedVecEnv:
             if cfg.auto_cook:
                 tick = np.where(add & (on + to == 3), 0, tick)
             hp[add] = NOTHING
-            shaped[j, i] += (
+            shaped[i, j] += (
                 np.float32(cfg.soup_pickup_reward) * pickup
                 + np.float32(cfg.placement_in_pot_reward) * add
             )
@@ -699,10 +718,10 @@ class OvercookedVecEnv:
 
         ms = (kind == SERVING) & (held >= SOUP_BASE)
         if ms.any():
-            sparse[idx[ms], i] += tab.value[held[ms]].astype(np.float32)
+            sparse[i, idx[ms]] += tab.value[held[ms]].astype(np.float32)
             new_held[ms] = NOTHING
 
-        self._held[idx, i] = new_held
+        self._held[i, idx] = new_held
 
     def render(self, index: int = 0) -> np.ndarray:
         """An RGB picture ``[H * 24, W * 24, 3]`` uint8 of kitchen ``index``."""
