@@ -110,12 +110,13 @@ def overcooked_parts(batch: int, steps: int, repeats: int) -> list[tuple[str, fl
     full = per_step(lambda t: env.step(random_acts[t % 16]))
     return [
         ("check_actions", check),
-        ("copy of the returned obs", copy),
-        ("step, all stay (movement + obs records + pots)", all_stay),
+        ("copy of the returned obs buffer", copy),
+        ("step, all stay (no obs record changes)", all_stay),
         ("step, random moves, no interact", moves),
         ("step, random actions (1/6 interact)", full),
-        ("  => interacts", full - moves),
-        ("  => movement, obs, effects (excl. copy, check)", all_stay - copy - check),
+        ("  => fixed cost per step, excl. copy and check", all_stay - copy - check),
+        ("  => moving chefs and their obs records", moves - all_stay),
+        ("  => interacts (counters, dispensers, pots, serving)", full - moves),
     ]
 
 

@@ -299,6 +299,25 @@ def intended_positions(
     return _from_cells(layout, tab.move[cells, acts])
 
 
+def _resolve_moves(
+    tab: _Tables, c0: np.ndarray, c1: np.ndarray, a0: np.ndarray, a1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Wall-blocked intended cells ``n0, n1`` and the collision tests ``same, swap``.
+
+    The one implementation of the reference's collision rule: the step and every predicate
+    below call it. Inputs are flat cells and action indices of the same shape.
+    """
+    n0 = np.take(tab.move_flat, c0 * NUM_ACTIONS + a0)
+    n1 = np.take(tab.move_flat, c1 * NUM_ACTIONS + a1)
+    same = n0 == n1
+    swap = (n0 == c1) & (n1 == c0)
+    return n0, n1, same, swap
+
+
+def _kind(same: np.ndarray, swap: np.ndarray) -> np.ndarray:
+    return np.where(same, COLLISION_SAME_CELL, np.where(swap, COLLISION_SWAP, 0)).astype(np.int8)
+
+
 def collision_kind(
     layout: OvercookedLayout,
     positions: np.ndarray,
@@ -311,10 +330,8 @@ def collision_kind(
     if not np.all(tab.floor_mask[cells]):
         raise ValueError("positions must be floor cells of the layout")
     acts = _check_joint_actions(joint_actions, cells.shape[:-1])
-    nxt = tab.move[cells, acts]
-    same = nxt[..., 0] == nxt[..., 1]
-    swap = (nxt[..., 0] == cells[..., 1]) & (nxt[..., 1] == cells[..., 0])
-    return np.where(same, COLLISION_SAME_CELL, np.where(swap, COLLISION_SWAP, 0)).astype(np.int8)
+    _, _, same, swap = _resolve_moves(tab, cells[..., 0], cells[..., 1], acts[..., 0], acts[..., 1])
+    return _kind(same, swap)
 
 
 def overcooked_unsafe(
@@ -580,11 +597,9 @@ class OvercookedVecEnv:
 
         # Movement with collision resolution (overcooked_unsafe, on flat cells).
         old, old_ori = self._pos, self._ori
-        nxt = np.take(tab.move_flat, old * NUM_ACTIONS + acts)
-        same = nxt[0] == nxt[1]
-        swap = (nxt[0] == old[1]) & (nxt[1] == old[0])
+        n0, n1, same, swap = _resolve_moves(tab, old[0], old[1], acts[0], acts[1])
         collide = same | swap
-        new = np.where(collide, old, nxt)
+        new = np.where(collide, old, np.stack([n0, n1]))
         ori = np.where(acts < 4, acts, old_ori)
         self._pos, self._ori = new, ori
         # Observation records of the chefs' cells: clear vacated cells, then rewrite the
@@ -626,9 +641,7 @@ class OvercookedVecEnv:
         sp = sparse.sum(0)
         sh = shaped.sum(0)
         reward = (sp + np.float32(cfg.shaped_reward_coef) * sh).astype(np.float32)
-        kind = np.where(same, COLLISION_SAME_CELL, np.where(swap, COLLISION_SWAP, 0)).astype(
-            np.int8
-        )
+        kind = _kind(same, swap)
         info: dict[str, Any] = {
             "unsafe": collide,
             "unsafe_kind": kind,
