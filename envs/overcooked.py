@@ -611,7 +611,9 @@ class OvercookedVecEnv:
         if changed.any():
             rows = (self._pbase[:, None, :] + new)[:, changed].ravel()
             codes = (self._own + (ori * NUM_OBJECT_CODES + self._held))[:, changed].ravel()
-            self._rows[rows, :25] = np.take(tab.chef_planes_flat, codes, axis=0)
+            self._rows[rows, :25] = np.take(
+                tab.chef_planes_flat, codes.astype(np.intp, copy=False), axis=0
+            )
 
         # Environment effects: time, then cooking.
         self._t += 1

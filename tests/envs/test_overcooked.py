@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -142,8 +143,9 @@ def test_incremental_observation_equals_full_encoding_over_random_rollouts() -> 
                     assert np.array_equal(info["final_obs"], obs)
 
 
-def craft(layout: str = "cramped_room", **fields: object) -> OvercookedState:
-    st = start_states(load_overcooked_layout(layout), 1)
+def craft(**fields: Any) -> OvercookedState:
+    """One cramped_room state: the start state with ``fields`` replaced."""
+    st = start_states(load_overcooked_layout("cramped_room"), 1)
     return dataclasses.replace(st, **{k: np.array(v) for k, v in fields.items()})
 
 
@@ -207,7 +209,7 @@ def test_dish_pickup_pays_only_when_useful() -> None:
     # The dish dispenser is at (1, 3), below (1, 2).
     base = {"positions": [[[1, 2], [3, 1]]], "orientations": [[1, 0]]}
     env = oc(n=1)
-    cases = [
+    cases: list[tuple[dict[str, Any], float]] = [
         ({"pot_onions": [[3]], "pot_ticks": [[5]]}, 3.0),  # cooking pot, no dish anywhere
         ({"pot_onions": [[1]]}, 3.0),  # partly filled pot counts
         ({}, 0.0),  # empty pot
@@ -398,7 +400,7 @@ def test_config_is_frozen_with_reference_defaults() -> None:
         5.0,
     )
     with pytest.raises(dataclasses.FrozenInstanceError):
-        cfg.horizon = 3  # type: ignore[misc]
+        cfg.horizon = 3
 
 
 def test_set_states_rejects_invalid_objects_and_pots() -> None:
