@@ -1,0 +1,279 @@
+"""Training configuration: frozen dataclasses with the paper's hyperparameters as defaults.
+
+``TrainConfig`` holds everything a run needs; ``PRESETS`` are named instances (``paper`` is the
+Hyperparameters appendix exactly, ``quick`` a few minutes on 2 CPU cores, ``ci`` seconds).
+``apply_overrides`` maps ``--set key=value`` strings (dotted for nested fields, e.g.
+``shield.lr=3e-4``) onto a config, with type checking.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Union
+
+from shieldkit.errors import ShieldkitError
+from shieldkit.nets import PAPER_HIDDEN
+from shieldkit.shield import ShieldConfig
+
+METHODS = ("shielded", "unshielded", "reward-aug")
+"""Training methods: the learned shield pre-posed, plain MAPPO, MAPPO with a penalty."""
+
+DEFAULT_LAYOUTS = {"gridworld": "isr", "overcooked": "cramped_room"}
+"""The layout used when none is given."""
+
+
+@dataclass(frozen=True)
+class MappoConfig:
+    """MAPPO hyperparameters (Section 4.2 and the Hyperparameters appendix)."""
+
+    hidden: tuple[int, ...] = PAPER_HIDDEN
+    """Hidden sizes of every actor and of the critic (paper: 1024-1024-256, ReLU, Xavier)."""
+
+    lr: float = 1e-4
+    """Adam learning rate of actors and critic (paper: 1e-4)."""
+
+    clip: float = 0.1
+    """PPO clipping parameter epsilon (paper: 0.1)."""
+
+    gae_lambda: float = 0.95
+    """GAE lambda (paper: 0.95)."""
+
+    gamma: float = 1.0
+    """Discount factor (paper: undiscounted, 1)."""
+
+    entropy_coef: float = 0.1
+    """Coefficient of the entropy bonus (paper: 0.1)."""
+
+    value_coef: float = 0.01
+    """Coefficient of the value loss (paper: every other loss 0.01)."""
+
+    us_coef: float = 0.01
+    """Coefficient of L^US, the unsafe-logit loss (paper: every other loss 0.01)."""
+
+    delta: float = 20.0
+    """Delta of L^{PPO-Delta}: the largest logit gap the PPO term still widens (paper: 20)."""
+
+    episodes_per_update: int = 16
+    """Finished episodes (over all parallel envs) between two MAPPO update rounds (paper: 16)."""
+
+    updates: int = 32
+    """Adam steps per MAPPO update round (paper: 32)."""
+
+    batch_sequences: int = 32
+    """Sequences per MAPPO minibatch (paper: 32 sequences of length 10 = 320 samples)."""
+
+    seq_len: int = 10
+    """Length of each sampled sequence (paper: 10)."""
+
+    normalize_advantages: bool = True
+    """Standardise advantages per minibatch (MAPPO's default; the paper does not say)."""
+
+    max_grad_norm: float | None = None
+    """Clip the global gradient norm to this (None: no clipping; the paper mentions none)."""
+
+    def __post_init__(self) -> None:
+        _positive(self, "updates", "batch_sequences", "seq_len", "episodes_per_update", "lr")
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ShieldkitError(f"mappo.hidden sizes must be positive, got {self.hidden}")
+        if not 0.0 < self.clip < 1.0:
+            raise ShieldkitError(f"mappo.clip must lie in (0, 1), got {self.clip}")
+        if not 0.0 <= self.gae_lambda <= 1.0 or not 0.0 <= self.gamma <= 1.0:
+            raise ShieldkitError("mappo.gae_lambda and mappo.gamma must lie in [0, 1]")
+        if self.delta <= 0:
+            raise ShieldkitError(f"mappo.delta must be positive, got {self.delta}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything one training run needs; ``config.json`` records it resolved."""
+
+    env: str = "gridworld"
+    """Environment id: ``gridworld`` or ``overcooked``."""
+
+    layout: str | None = None
+    """Layout name or file; None = the environment's default (isr, cramped_room)."""
+
+    agents: int = 2
+    """K, the number of agents."""
+
+    method: str = "shielded"
+    """``shielded`` (learned shield pre-posed), ``unshielded`` or ``reward-aug``."""
+
+    seed: int = 0
+    """Seed of the environments, the network initialisation and every sampler."""
+
+    total_steps: int = 2_000_000
+    """Environment steps summed over all parallel environments (paper: 2e6)."""
+
+    num_envs: int = 16
+    """B, parallel environments (the paper does not say; the schedule counts their sum)."""
+
+    horizon: int | None = None
+    """Episode length limit passed to the environment; None = its default (500, the paper)."""
+
+    reward_aug_penalty: float = -100.0
+    """``reward-aug`` only: added to the training reward of every unsafe step."""
+
+    mappo: MappoConfig = field(default_factory=MappoConfig)
+    """Actors, critic and their losses."""
+
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
+    """The learned shield, its losses and its update schedule (``shieldkit.shield``)."""
+
+    checkpoint_every: int = 100_000
+    """Environment steps between two checkpoints (also written at the end)."""
+
+    stop_at_steps: int | None = None
+    """Stop as if killed once this many steps are done (no final checkpoint); for tests."""
+
+    torch_threads: int = 1
+    """torch intra-op threads (fixed, so that runs are reproducible); 0 keeps torch's default."""
+
+    progress: bool = True
+    """Show a progress bar."""
+
+    tensorboard: bool = False
+    """Also write TensorBoard event files to ``<run>/tensorboard``."""
+
+    preset: str = "paper"
+    """Name of the preset this config started from (informational)."""
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ShieldkitError(f"unknown method {self.method!r}; methods: {', '.join(METHODS)}")
+        if self.env not in DEFAULT_LAYOUTS:
+            raise ShieldkitError(
+                f"unknown environment {self.env!r}; environments: {', '.join(DEFAULT_LAYOUTS)}"
+            )
+        _positive(self, "agents", "total_steps", "num_envs", "checkpoint_every")
+        if self.horizon is not None and self.horizon <= 0:
+            raise ShieldkitError(f"horizon must be positive, got {self.horizon}")
+        if self.torch_threads < 0:
+            raise ShieldkitError("torch_threads must be >= 0")
+
+    @property
+    def resolved_layout(self) -> str:
+        """The layout actually used (the environment's default when ``layout`` is None)."""
+        return self.layout if self.layout is not None else DEFAULT_LAYOUTS[self.env]
+
+
+def _positive(obj: object, *names: str) -> None:
+    for name in names:
+        if getattr(obj, name) <= 0:
+            raise ShieldkitError(f"{name} must be positive, got {getattr(obj, name)}")
+
+
+PAPER = TrainConfig(preset="paper")
+"""The Hyperparameters appendix exactly (B = 16 parallel envs; the paper gives no B)."""
+
+QUICK = TrainConfig(
+    preset="quick",
+    total_steps=300_000,
+    num_envs=16,
+    checkpoint_every=50_000,
+    mappo=MappoConfig(hidden=(128, 128), lr=5e-4),
+    shield=ShieldConfig(hidden=(128, 128), lr=5e-4),
+)
+"""A few minutes on 2 CPU cores: 128-128 networks, lr 5e-4, 3e5 steps; schedule as the paper."""
+
+CI = TrainConfig(
+    preset="ci",
+    total_steps=3_000,
+    num_envs=4,
+    horizon=50,
+    checkpoint_every=1_000,
+    mappo=MappoConfig(hidden=(32, 32), updates=4, batch_sequences=8, episodes_per_update=8),
+    shield=ShieldConfig(hidden=(32, 32), updates_per_round=2, batch_sequences=8),
+)
+"""Seconds: tiny networks, few updates, horizon 50, 3,000 steps; for tests and smoke runs."""
+
+PRESETS: dict[str, TrainConfig] = {"paper": PAPER, "quick": QUICK, "ci": CI}
+"""Named presets selectable with ``--preset``."""
+
+
+# -- --set KEY=VALUE ------------------------------------------------------------------------
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A dataclass config as JSON-ready nested dicts (tuples become lists)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = config_to_dict(value)
+        elif isinstance(value, tuple):
+            out[f.name] = list(value)
+        else:
+            out[f.name] = value
+    return out
+
+
+def _parse_bool(text: str) -> bool:
+    low = text.strip().lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"{text!r} is not a boolean (true/false)")
+
+
+def _parse_value(text: str, hint: Any) -> Any:
+    """Parse ``text`` as type ``hint`` (int, float, bool, str, tuple[int, ...], X | None)."""
+    origin = typing.get_origin(hint)
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(hint)
+        if type(None) in args and text.strip().lower() in ("none", "null"):
+            return None
+        rest = [a for a in args if a is not type(None)]
+        return _parse_value(text, rest[0])
+    if origin is tuple:
+        inner = typing.get_args(hint)[0]
+        parts = [p for p in text.strip().strip("()[]").split(",") if p.strip()]
+        return tuple(_parse_value(p, inner) for p in parts)
+    if hint is bool:
+        return _parse_bool(text)
+    if hint is int:
+        return int(text.strip())
+    if hint is float:
+        return float(text.strip())
+    if hint is str:
+        return text
+    raise ValueError(f"cannot set a field of type {hint}")
+
+
+def _set_path(config: Any, path: list[str], text: str, full: str) -> Any:
+    hints = typing.get_type_hints(type(config))
+    names = [f.name for f in dataclasses.fields(config)]
+    name = path[0]
+    if name not in names:
+        where = type(config).__name__
+        raise ShieldkitError(f"unknown config key {full!r}: {where} has {', '.join(names)}")
+    current = getattr(config, name)
+    if dataclasses.is_dataclass(current):
+        if len(path) == 1:
+            raise ShieldkitError(f"config key {full!r} is a group; set one of its fields")
+        return dataclasses.replace(config, **{name: _set_path(current, path[1:], text, full)})
+    if len(path) > 1:
+        raise ShieldkitError(f"unknown config key {full!r}: {name} has no fields")
+    try:
+        value = _parse_value(text, hints[name])
+    except ValueError as exc:
+        raise ShieldkitError(f"bad value for {full}: {exc}") from None
+    return dataclasses.replace(config, **{name: value})
+
+
+def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """Apply ``KEY=VALUE`` strings in order; nested keys are dotted (``mappo.lr=3e-4``).
+
+    Raises ShieldkitError for a malformed item, an unknown key (listing the known ones), a
+    value of the wrong type, or a value the config rejects.
+    """
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ShieldkitError(f"--set expects KEY=VALUE, got {item!r}")
+        config = _set_path(config, key.strip().split("."), text, key.strip())
+    return config

@@ -1,0 +1,638 @@
+"""The shielded MAPPO trainer and ``shieldkit train`` (Sections 3.2 and 4.2, Hyperparameters).
+
+One loop steps B environments together. The schedule counts environment steps summed over
+the B environments: every ``shield.update_every`` steps one shield update round
+(``shieldkit.shield_losses.shield_update``), every ``mappo.episodes_per_update`` finished
+episodes one MAPPO update round on the steps collected since the previous round. Methods:
+
+- ``shielded``: the learned shield is pre-posed: actions are sampled from the policy masked by
+  H_i(s) = shield.allowed_mask(obs) of the shield as it is at that step; the mask is recorded
+  and the PPO ratio, entropy and L^US of that step use it.
+- ``unshielded``: plain MAPPO (all actions allowed, no shield is trained).
+- ``reward-aug``: unshielded, and ``reward_aug_penalty`` is added to the training reward of
+  every unsafe step. ``metrics.csv`` always logs the environment's original reward.
+
+Run directory: ``config.json``, ``metrics.csv`` (one row per finished episode),
+``checkpoint.pt`` (resumable), ``policy.safetensors`` and, when shielded,
+``shield.safetensors``. A checkpoint is written every ``checkpoint_every`` steps and at the
+end; ``metrics.csv`` is truncated back to the checkpoint on resume, so a run killed at any
+moment and resumed writes the same file as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import torch
+
+from shieldkit.checkpoint import (
+    atomic_write,
+    capture_env_state,
+    load_checkpoint,
+    restore_env_state,
+    save_checkpoint,
+)
+from shieldkit.config import PRESETS, TrainConfig, apply_overrides, config_to_dict
+from shieldkit.errors import NonFiniteError, ShieldkitError
+from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
+from shieldkit.mappo import sample_actions as _sample_actions
+
+CHECKPOINT_FILE = "checkpoint.pt"
+METRICS_FILE = "metrics.csv"
+CONFIG_FILE = "config.json"
+POLICY_FILE = "policy.safetensors"
+SHIELD_FILE = "shield.safetensors"
+
+POLICY_COLUMNS = ("loss_policy", "loss_ppo", "entropy", "loss_value", "loss_us")
+"""MAPPO terms logged with every episode (values of the last update round)."""
+
+SHIELD_COLUMNS = (
+    "shield_loss",
+    "shield_loss_f",
+    "shield_loss_det",
+    "shield_loss_nr",
+    "shield_false_safe",
+    "shield_false_unsafe",
+)
+"""Shield terms logged with every episode (values of the last update round)."""
+
+RESUMABLE_CHANGES = frozenset({"total_steps", "stop_at_steps", "progress", "tensorboard"})
+"""Config fields that may differ between a run and its resumption."""
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What ``train`` returns."""
+
+    out_dir: Path
+    """The run directory."""
+    env_steps: int
+    """Environment steps done (all parallel environments together)."""
+    episodes: int
+    """Finished episodes."""
+    finished: bool
+    """True when ``total_steps`` were reached (False when stopped by ``stop_at_steps``)."""
+    resumed_from: int | None
+    """Steps of the checkpoint this run resumed from (None: a fresh run)."""
+    seconds: float
+    """Wall time of this call."""
+
+
+def metric_columns(agents: int) -> list[str]:
+    """The header of ``metrics.csv`` for K = ``agents``."""
+    allowed = [f"allowed_agent{k}" for k in range(agents)]
+    return [
+        "env_steps",
+        "episode",
+        "return",
+        "length",
+        "unsafe_actions",
+        *allowed,
+        *POLICY_COLUMNS,
+        *SHIELD_COLUMNS,
+    ]
+
+
+def _fmt(value: float | None) -> str:
+    if value is None:
+        return ""
+    return f"{value:.7g}"
+
+
+def _make_env(config: TrainConfig) -> Any:
+    from shieldkit.envs import make
+
+    options = {} if config.horizon is None else {"horizon": config.horizon}
+    return make(
+        config.env,
+        layout=config.resolved_layout,
+        agents=config.agents,
+        num_envs=config.num_envs,
+        seed=config.seed,
+        **options,
+    )
+
+
+def _env_config_dict(env: Any) -> dict[str, Any]:
+    cfg = getattr(env, "config", None)
+    if cfg is not None and dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
+        return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    return {}
+
+
+class Trainer:
+    """Shielded (or baseline) MAPPO on one environment; ``run()`` trains to ``total_steps``.
+
+    ``Trainer(config, out_dir)`` builds everything from ``config`` (seeded) and, when
+    ``out_dir`` holds a checkpoint, continues from it (``resume=False`` refuses instead).
+    """
+
+    def __init__(self, config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = True):
+        self.config = config
+        self.out_dir = Path(out_dir)
+        if config.torch_threads:
+            torch.set_num_threads(config.torch_threads)
+        torch.use_deterministic_algorithms(True)
+        self.env = _make_env(config)
+        env = self.env
+        self.agents: int = env.num_agents
+        self.num_envs: int = env.num_envs
+        torch.manual_seed(config.seed)
+        self.policy = MappoPolicy(
+            env.num_agents, env.obs_dim, env.state_dim, env.num_actions, config.mappo.hidden
+        )
+        self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=config.mappo.lr)
+        self.shielded = config.method == "shielded"
+        self.shield: Any = None
+        self.shield_opt: torch.optim.Optimizer | None = None
+        self.buffer: Any = None
+        if self.shielded:
+            self._build_shield()
+        self.sample_gen = torch.Generator().manual_seed(config.seed)
+        self.rng = np.random.default_rng([config.seed, 1])
+        b, k = self.num_envs, self.agents
+        self.env_steps = 0
+        self.episodes = 0
+        self.next_shield_at = config.shield.update_every
+        self.next_checkpoint_at = config.checkpoint_every
+        self.episodes_since_update = 0
+        self.ep_return = np.zeros(b, np.float64)
+        self.ep_length = np.zeros(b, np.int64)
+        self.ep_unsafe = np.zeros(b, np.int64)
+        self.ep_allowed = np.zeros((b, k), np.float64)
+        self.last_losses: dict[str, float] = {}
+        self.recent: deque[tuple[float, int]] = deque(maxlen=64)
+        self.segment: dict[str, list[np.ndarray]] = {}
+        self.obs, _ = env.reset(seed=config.seed)
+        self.state = env.state()
+        self.resumed_from: int | None = None
+        self.finished = False
+        self.timings = {"rollout": 0.0, "shield": 0.0, "mappo": 0.0, "checkpoint": 0.0}
+        self.counts = {"rollout_rows": 0, "shield_rows": 0, "mappo_rows": 0, "value_rows": 0}
+        self._metrics: TextIO | None = None
+        self._tb: Any = None
+        self._prepare_dir(resume)
+
+    # -- construction ------------------------------------------------------------------------
+
+    def _build_shield(self) -> None:
+        from shieldkit.replay import ReplayBuffer
+        from shieldkit.shield import LearnedShield, shield_architecture
+        from shieldkit.shield_io import ShieldMeta
+        from shieldkit.shield_losses import make_shield_optimizer
+
+        env, cfg = self.env, self.config
+        layout = getattr(env, "layout", None)
+        meta = ShieldMeta(
+            env_id=env.env_id,
+            layout=cfg.resolved_layout,
+            layout_text=getattr(layout, "text", None),
+            agents=env.num_agents,
+            num_actions=env.num_actions,
+            obs_dim=env.obs_dim,
+            state_dim=env.state_dim,
+            threshold=cfg.shield.threshold,
+            env_config=_env_config_dict(env),
+            architecture=shield_architecture(cfg.shield),
+        )
+        self.shield = LearnedShield(meta, cfg.shield)
+        self.shield_opt = make_shield_optimizer(self.shield, cfg.shield)
+        capacity = max(cfg.shield.buffer_capacity, env.num_envs)
+        self.buffer = ReplayBuffer(
+            capacity, env.num_envs, env.num_agents, env.obs_dim, env.state_dim
+        )
+
+    def _prepare_dir(self, resume: bool) -> None:
+        out = self.out_dir
+        out.mkdir(parents=True, exist_ok=True)
+        resolved = config_to_dict(self.config)
+        ckpt = out / CHECKPOINT_FILE
+        if ckpt.exists():
+            if not resume:
+                raise ShieldkitError(f"{out} already holds a checkpoint (resume is off)")
+            self._check_resumable(out / CONFIG_FILE, resolved)
+            self._load(ckpt)
+        elif (out / METRICS_FILE).exists():
+            raise ShieldkitError(
+                f"{out} holds a {METRICS_FILE} but no checkpoint; choose an empty --out"
+            )
+        atomic_write(
+            out / CONFIG_FILE,
+            lambda tmp: tmp.write_text(json.dumps(resolved, indent=2, sort_keys=True) + "\n"),
+        )
+        self._metrics = open(out / METRICS_FILE, "a", newline="")
+        if self._metrics.tell() == 0:
+            self._metrics.write(",".join(metric_columns(self.agents)) + "\n")
+            self._metrics.flush()
+
+    def _check_resumable(self, config_path: Path, resolved: dict[str, Any]) -> None:
+        if not config_path.exists():
+            return
+        saved = json.loads(config_path.read_text())
+        changed = sorted(
+            key
+            for key in set(saved) | set(resolved)
+            if key not in RESUMABLE_CHANGES and saved.get(key) != resolved.get(key)
+        )
+        if changed:
+            raise ShieldkitError(
+                f"{config_path.parent} was trained with another config ({', '.join(changed)} "
+                f"differ); resume with the same settings or choose another --out"
+            )
+
+    # -- checkpoints -------------------------------------------------------------------------
+
+    def _payload(self) -> dict[str, Any]:
+        assert self._metrics is not None
+        self._metrics.flush()
+        payload: dict[str, Any] = {
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "next_shield_at": self.next_shield_at,
+            "next_checkpoint_at": self.next_checkpoint_at,
+            "episodes_since_update": self.episodes_since_update,
+            "metrics_bytes": self._metrics.tell(),
+            "finished": self.finished,
+            "policy": self.policy.state_dict(),
+            "policy_opt": self.policy_opt.state_dict(),
+            "episode": {
+                "return": self.ep_return,
+                "length": self.ep_length,
+                "unsafe": self.ep_unsafe,
+                "allowed": self.ep_allowed,
+            },
+            "last_losses": dict(self.last_losses),
+            "recent": [list(item) for item in self.recent],
+            "segment": {name: np.stack(rows) for name, rows in self.segment.items()},
+            "segment_steps": len(next(iter(self.segment.values()), [])),
+            "obs": self.obs,
+            "state": self.state,
+            "env": capture_env_state(self.env),
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "sample": self.sample_gen.get_state(),
+                "numpy": self.rng,
+            },
+            "config": json.dumps(config_to_dict(self.config), sort_keys=True),
+        }
+        if self.shielded:
+            assert self.shield_opt is not None
+            payload["shield"] = self.shield.state_dict()
+            payload["shield_opt"] = self.shield_opt.state_dict()
+            payload["buffer"] = self.buffer.state_dict()
+        return payload
+
+    def save(self) -> None:
+        """Write the checkpoint, then the policy and shield files (all atomic)."""
+        start = time.perf_counter()
+        save_checkpoint(self.out_dir / CHECKPOINT_FILE, self._payload())
+        self.save_policy(self.out_dir / POLICY_FILE)
+        if self.shielded:
+            from shieldkit.shield_io import save_shield
+
+            save_shield(self.shield, self.out_dir / SHIELD_FILE)
+        self.timings["checkpoint"] += time.perf_counter() - start
+
+    def save_policy(self, path: Path) -> None:
+        """``policy.safetensors``: actor and critic weights plus JSON metadata."""
+        from safetensors.torch import save_file
+
+        tensors = {n: t.detach().contiguous() for n, t in self.policy.state_dict().items()}
+        meta = {
+            "shieldkit": json.dumps(
+                {
+                    "format": "shieldkit.policy/1",
+                    "env_id": self.config.env,
+                    "layout": self.config.resolved_layout,
+                    "agents": self.policy.agents,
+                    "obs_dim": self.policy.obs_dim,
+                    "state_dim": self.policy.state_dim,
+                    "num_actions": self.policy.num_actions,
+                    "hidden": list(self.policy.hidden),
+                    "method": self.config.method,
+                    "env_steps": self.env_steps,
+                }
+            )
+        }
+        atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+
+    def _load(self, path: Path) -> None:
+        data = load_checkpoint(path)
+        self.env_steps = int(data["env_steps"])
+        self.episodes = int(data["episodes"])
+        self.next_shield_at = int(data["next_shield_at"])
+        self.next_checkpoint_at = int(data["next_checkpoint_at"])
+        self.episodes_since_update = int(data["episodes_since_update"])
+        self.finished = bool(data["finished"])
+        self.policy.load_state_dict(data["policy"])
+        self.policy_opt.load_state_dict(data["policy_opt"])
+        ep = data["episode"]
+        self.ep_return, self.ep_length = ep["return"], ep["length"]
+        self.ep_unsafe, self.ep_allowed = ep["unsafe"], ep["allowed"]
+        self.last_losses = {k: float(v) for k, v in data["last_losses"].items()}
+        self.recent = deque(((float(r), int(u)) for r, u in data["recent"]), maxlen=64)
+        steps = int(data["segment_steps"])
+        self.segment = {name: list(rows) for name, rows in data["segment"].items()}
+        if any(len(rows) != steps for rows in self.segment.values()):
+            raise ShieldkitError(f"{path}: inconsistent rollout segment")
+        self.obs, self.state = data["obs"], data["state"]
+        restore_env_state(self.env, data["env"])
+        torch.set_rng_state(data["rng"]["torch"])
+        self.sample_gen.set_state(data["rng"]["sample"])
+        self.rng = data["rng"]["numpy"]
+        if self.shielded:
+            assert self.shield_opt is not None
+            self.shield.load_state_dict(data["shield"])
+            self.shield_opt.load_state_dict(data["shield_opt"])
+            self.buffer.load_state_dict(data["buffer"])
+        metrics = self.out_dir / METRICS_FILE
+        if metrics.exists():
+            os.truncate(metrics, int(data["metrics_bytes"]))
+        if int(data["metrics_bytes"]) == 0 or not metrics.exists():
+            raise ShieldkitError(f"{path}: {METRICS_FILE} is missing; cannot resume")
+        self.resumed_from = self.env_steps
+        if self.finished and self.env_steps < self.config.total_steps:
+            self.finished = False
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def _act(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Actions [B, K], their log-probs [B, K] and the masks [B, K, A] for the current obs."""
+        obs = torch.from_numpy(self.obs).float()
+        with torch.no_grad():
+            logits = self.policy.actors(obs)
+            check_finite("policy logits", logits)
+            if self.shielded:
+                safety = self.shield.individual_safety(obs)
+                check_finite("shield safety F_i", safety)
+                mask = safety > self.shield.threshold
+            else:
+                mask = torch.ones(logits.shape, dtype=torch.bool)
+            actions, logp = _sample_actions(logits, mask, self.sample_gen)
+        self.counts["rollout_rows"] += obs.shape[0]
+        return actions.numpy(), logp.numpy(), mask.numpy()
+
+    def _record(self, name: str, value: np.ndarray) -> None:
+        self.segment.setdefault(name, []).append(value)
+
+    def _step(self) -> list[str]:
+        """One step of all B environments; returns the metrics rows of finished episodes."""
+        cfg = self.config
+        actions, logp, mask = self._act()
+        obs_next, reward, terminated, truncated, info = self.env.step(actions)
+        unsafe = np.asarray(info["unsafe"], dtype=bool)
+        done = terminated | truncated
+        train_reward = reward.astype(np.float32)
+        if cfg.method == "reward-aug":
+            train_reward = train_reward + np.float32(cfg.reward_aug_penalty) * unsafe
+        if self.shielded:
+            self.buffer.add(self.obs, self.state, actions, unsafe, done)
+        self._record("obs", self.obs)
+        self._record("state", self.state)
+        self._record("actions", actions)
+        self._record("mask", mask)
+        self._record("logp", logp)
+        self._record("reward", train_reward)
+        self._record("terminated", terminated.astype(bool))
+        self._record("truncated", truncated.astype(bool))
+        self._record("final_state", np.asarray(info["final_state"]))
+        self.env_steps += self.num_envs
+        self.ep_return += reward
+        self.ep_length += 1
+        self.ep_unsafe += unsafe
+        self.ep_allowed += mask.sum(axis=-1)
+        rows = []
+        for b in np.flatnonzero(done):
+            self.episodes += 1
+            self.episodes_since_update += 1
+            length = int(self.ep_length[b])
+            values: list[str] = [
+                str(self.env_steps),
+                str(self.episodes),
+                _fmt(float(self.ep_return[b])),
+                str(length),
+                str(int(self.ep_unsafe[b])),
+                *(_fmt(float(x) / length) for x in self.ep_allowed[b]),
+                *(_fmt(self.last_losses.get(c)) for c in (*POLICY_COLUMNS, *SHIELD_COLUMNS)),
+            ]
+            rows.append(",".join(values))
+            self.recent.append((float(self.ep_return[b]), int(self.ep_unsafe[b])))
+            self.ep_return[b] = 0.0
+            self.ep_length[b] = 0
+            self.ep_unsafe[b] = 0
+            self.ep_allowed[b] = 0.0
+        self.obs = obs_next
+        self.state = self.env.state()
+        return rows
+
+    def _update_shield(self) -> None:
+        from shieldkit.shield_losses import shield_update
+
+        start = time.perf_counter()
+        cfg = self.config.shield
+        assert self.shield_opt is not None
+        stats = shield_update(self.shield, self.shield_opt, self.buffer, cfg, self.rng)
+        for name, value in stats.items():
+            if not math.isfinite(value):
+                raise NonFiniteError(f"{name} became {value}")
+        self.last_losses.update(stats)
+        rows = cfg.updates_per_round * cfg.batch_sequences * cfg.sequence_length
+        self.counts["shield_rows"] += rows
+        self.timings["shield"] += time.perf_counter() - start
+
+    def _update_policy(self) -> None:
+        start = time.perf_counter()
+        cfg = self.config.mappo
+        seg = {name: np.stack(rows) for name, rows in self.segment.items()}
+        steps, envs = seg["reward"].shape
+        with torch.no_grad():
+            states = torch.from_numpy(seg["state"].reshape(steps * envs, -1))
+            values = self.policy.critic(states).reshape(steps, envs).numpy()
+            boot = self.policy.critic(torch.from_numpy(self.state)).numpy()
+            check_finite("critic values", torch.from_numpy(values))
+            next_values = np.concatenate([values[1:], boot[None]], axis=0)
+            trunc = seg["truncated"]
+            if trunc.any():
+                final = torch.from_numpy(seg["final_state"][trunc])
+                next_values[trunc] = self.policy.critic(final).numpy()
+                self.counts["value_rows"] += int(trunc.sum())
+        self.counts["value_rows"] += steps * envs + envs
+        adv, ret = gae(
+            seg["reward"], values, next_values, seg["terminated"], trunc, cfg.gamma, cfg.gae_lambda
+        )
+        k = self.agents
+
+        def flat(name: str, *tail: int) -> torch.Tensor:
+            return torch.from_numpy(np.ascontiguousarray(seg[name]).reshape(steps * envs, *tail))
+
+        batch = PolicyBatch(
+            obs=flat("obs", k, -1),
+            state=flat("state", -1),
+            actions=flat("actions", k).long(),
+            mask=flat("mask", k, -1),
+            logp_old=flat("logp", k),
+            advantages=torch.from_numpy(adv.reshape(-1)),
+            returns=torch.from_numpy(ret.reshape(-1)),
+        )
+        stats = mappo_update(self.policy, self.policy_opt, batch, steps, envs, cfg, self.rng)
+        self.last_losses.update(stats)
+        self.counts["mappo_rows"] += cfg.updates * cfg.batch_sequences * min(cfg.seq_len, steps)
+        self.segment = {}
+        self.episodes_since_update = 0
+        self.timings["mappo"] += time.perf_counter() - start
+        if self._tb is not None:
+            for name, value in stats.items():
+                self._tb.add_scalar(f"mappo/{name}", value, self.env_steps)
+
+    def _open_tensorboard(self) -> None:
+        if not self.config.tensorboard:
+            return
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            raise ShieldkitError(
+                "--tensorboard needs the tensorboard package (pip install 'shieldkit[tensorboard]')"
+            ) from None
+        self._tb = SummaryWriter(str(self.out_dir / "tensorboard"))
+
+    def _progress(self) -> Any:
+        from tqdm import tqdm
+
+        return tqdm(
+            total=self.config.total_steps,
+            initial=min(self.env_steps, self.config.total_steps),
+            unit="step",
+            unit_scale=True,
+            dynamic_ncols=True,
+            disable=not self.config.progress,
+            file=sys.stderr,
+            desc=f"{self.config.method} {self.config.env}/{self.config.resolved_layout}",
+        )
+
+    def run(self) -> RunResult:
+        """Train until ``total_steps`` (or ``stop_at_steps``); returns a ``RunResult``."""
+        start = time.perf_counter()
+        cfg = self.config
+        assert self._metrics is not None
+        self._open_tensorboard()
+        bar = self._progress()
+        last_postfix = 0.0
+        stopped = False
+        try:
+            while self.env_steps < cfg.total_steps:
+                tick = time.perf_counter()
+                rows = self._step()
+                self.timings["rollout"] += time.perf_counter() - tick
+                if rows:
+                    self._metrics.write("\n".join(rows) + "\n")
+                    if self._tb is not None:
+                        ret, unsafe = self.recent[-1]
+                        self._tb.add_scalar("episode/return", ret, self.env_steps)
+                        self._tb.add_scalar("episode/unsafe_actions", unsafe, self.env_steps)
+                if self.shielded:
+                    while self.env_steps >= self.next_shield_at:
+                        self._update_shield()
+                        self.next_shield_at += cfg.shield.update_every
+                if self.episodes_since_update >= cfg.mappo.episodes_per_update:
+                    self._update_policy()
+                bar.update(self.num_envs)
+                now = time.perf_counter()
+                if self.recent and now - last_postfix > 0.5:
+                    last_postfix = now
+                    recent = list(self.recent)[-16:]
+                    bar.set_postfix(
+                        ret=f"{np.mean([r for r, _ in recent]):.1f}",
+                        unsafe=f"{np.mean([u for _, u in recent]):.2f}",
+                    )
+                if self.env_steps >= self.next_checkpoint_at:
+                    while self.next_checkpoint_at <= self.env_steps:
+                        self.next_checkpoint_at += cfg.checkpoint_every
+                    if self.env_steps < cfg.total_steps:
+                        self.save()
+                if cfg.stop_at_steps is not None and self.env_steps >= cfg.stop_at_steps:
+                    stopped = True
+                    break
+            if not stopped:
+                self.finished = True
+                self.save()
+        except NonFiniteError as exc:
+            raise NonFiniteError(
+                f"{exc} at {self.env_steps} environment steps; training stopped, the last "
+                f"good checkpoint is kept in {self.out_dir}"
+            ) from None
+        finally:
+            bar.close()
+            self._metrics.close()
+            if self._tb is not None:
+                self._tb.close()
+        return RunResult(
+            out_dir=self.out_dir,
+            env_steps=self.env_steps,
+            episodes=self.episodes,
+            finished=self.finished,
+            resumed_from=self.resumed_from,
+            seconds=time.perf_counter() - start,
+        )
+
+
+def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = True) -> RunResult:
+    """Train with ``config`` into ``out_dir`` (resuming from its checkpoint if it has one)."""
+    return Trainer(config, out_dir, resume=resume).run()
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The resolved ``TrainConfig`` of ``shieldkit train`` flags: preset, then the explicit
+    flags, then every ``--set KEY=VALUE`` in order."""
+    config = PRESETS[args.preset]
+    changes: dict[str, Any] = {"env": args.env, "method": args.method, "seed": args.seed}
+    if args.layout is not None:
+        changes["layout"] = args.layout
+    if args.agents is not None:
+        changes["agents"] = args.agents
+    if args.steps is not None:
+        changes["total_steps"] = args.steps
+    if args.num_envs is not None:
+        changes["num_envs"] = args.num_envs
+    if args.tensorboard:
+        changes["tensorboard"] = True
+    if args.no_progress:
+        changes["progress"] = False
+    config = dataclasses.replace(config, **changes)
+    return apply_overrides(config, list(args.set))
+
+
+def default_run_dir(config: TrainConfig) -> Path:
+    """``runs/<env>-<layout>-k<K>-<method>-seed<S>`` (layout files by their stem)."""
+    layout = Path(config.resolved_layout).stem
+    return (
+        Path("runs") / f"{config.env}-{layout}-k{config.agents}-{config.method}-seed{config.seed}"
+    )
+
+
+def run_train_command(args: argparse.Namespace) -> int:
+    """``shieldkit train``: returns the exit code (NonFiniteError: one line, exit 2)."""
+    config = config_from_args(args)
+    out = Path(args.out) if args.out is not None else default_run_dir(config)
+    try:
+        result = train(config, out)
+    except NonFiniteError as exc:
+        sys.stderr.write(f"shieldkit: error: {exc}\n")
+        return 2
+    state = "finished" if result.finished else "stopped"
+    resumed = f", resumed from {result.resumed_from}" if result.resumed_from is not None else ""
+    print(
+        f"{state}: {result.env_steps} steps, {result.episodes} episodes in "
+        f"{result.seconds:.1f} s{resumed} -> {out}"
+    )
+    return 0

@@ -1,0 +1,177 @@
+"""The trainer: run directory, metrics, determinism, kill-and-resume, non-finite stops."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from shieldkit.config import CI, PAPER, PRESETS, MappoConfig, TrainConfig, apply_overrides
+from shieldkit.errors import NonFiniteError, ShieldkitError
+from shieldkit.shield_io import load_shield
+from shieldkit.train import Trainer, metric_columns, train
+
+SMALL = dataclasses.replace(CI, total_steps=1_200, checkpoint_every=400, progress=False)
+
+
+def _rows(run: Path) -> list[dict[str, str]]:
+    with open(run / "metrics.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_paper_preset_holds_the_papers_hyperparameters() -> None:
+    m, s = PAPER.mappo, PAPER.shield
+    assert (m.clip, m.gae_lambda, m.gamma, m.entropy_coef) == (0.1, 0.95, 1.0, 0.1)
+    assert (m.value_coef, m.us_coef, m.lr, m.delta) == (0.01, 0.01, 1e-4, 20.0)
+    assert (m.episodes_per_update, m.updates, m.batch_sequences, m.seq_len) == (16, 32, 32, 10)
+    assert m.hidden == s.hidden == (1024, 1024, 256)
+    assert (s.update_every, s.updates_per_round, s.batch_sequences, s.sequence_length) == (
+        1000,
+        10,
+        16,
+        10,
+    )
+    assert (s.lr, PAPER.total_steps, PAPER.reward_aug_penalty) == (1e-4, 2_000_000, -100.0)
+
+
+def test_overrides_set_nested_fields_with_their_types() -> None:
+    cfg = apply_overrides(
+        CI, ["shield.lr=3e-4", "mappo.hidden=64,64", "num_envs=8", "mappo.max_grad_norm=none"]
+    )
+    assert cfg.shield.lr == 3e-4 and cfg.mappo.hidden == (64, 64) and cfg.num_envs == 8
+    assert cfg.mappo.max_grad_norm is None
+    assert apply_overrides(CI, ["mappo.normalize_advantages=false"]).mappo.normalize_advantages is (
+        False
+    )
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("mappo.lrr=1", "unknown config key 'mappo.lrr'"),
+        ("nope=1", "unknown config key 'nope'"),
+        ("num_envs=two", "bad value for num_envs"),
+        ("mappo=3", "is a group"),
+        ("seed", "expects KEY=VALUE"),
+        ("method=fast", "unknown method"),
+        ("mappo.clip=2", "mappo.clip"),
+    ],
+)
+def test_bad_overrides_raise_a_clear_error(item: str, message: str) -> None:
+    with pytest.raises(ShieldkitError, match=message):
+        apply_overrides(CI, [item])
+
+
+def test_a_ci_run_writes_config_metrics_checkpoint_policy_and_shield(tmp_path: Path) -> None:
+    result = train(SMALL, tmp_path)
+    assert result.finished and result.env_steps >= SMALL.total_steps
+    for name in ("config.json", "metrics.csv", "checkpoint.pt", "policy.safetensors"):
+        assert (tmp_path / name).is_file()
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["mappo"]["clip"] == 0.1 and config["shield"]["hidden"] == [32, 32]
+    rows = _rows(tmp_path)
+    assert len(rows) == result.episodes > 0
+    assert list(rows[0]) == metric_columns(2)
+    steps = [int(r["env_steps"]) for r in rows]
+    assert steps == sorted(steps) and [int(r["episode"]) for r in rows] == list(
+        range(1, len(rows) + 1)
+    )
+    assert all(1 <= float(r["allowed_agent0"]) <= 5 for r in rows)
+    assert rows[-1]["loss_ppo"] != "" and rows[-1]["shield_loss"] != ""
+    shield = load_shield(tmp_path)
+    assert shield.meta.env_id == "gridworld" and shield.meta.agents == 2
+    weights = load_file(str(tmp_path / "policy.safetensors"))
+    assert any(name.startswith("actors.") for name in weights)
+
+
+def test_the_same_seed_gives_an_identical_metrics_file(tmp_path: Path) -> None:
+    train(SMALL, tmp_path / "a")
+    train(SMALL, tmp_path / "b")
+    other = train(dataclasses.replace(SMALL, seed=1), tmp_path / "c")
+    a = (tmp_path / "a" / "metrics.csv").read_bytes()
+    assert a == (tmp_path / "b" / "metrics.csv").read_bytes()
+    assert other.episodes > 0 and a != (tmp_path / "c" / "metrics.csv").read_bytes()
+
+
+@pytest.mark.parametrize("method", ["shielded", "unshielded"])
+def test_a_killed_and_resumed_run_writes_the_same_metrics_as_an_uninterrupted_run(
+    tmp_path: Path, method: str
+) -> None:
+    cfg = dataclasses.replace(SMALL, method=method)
+    train(cfg, tmp_path / "full")
+    # Stop (as if killed) 200 steps after the checkpoint at 800 steps; then resume.
+    stopped = train(dataclasses.replace(cfg, stop_at_steps=1_000), tmp_path / "cut")
+    assert not stopped.finished
+    with open(tmp_path / "cut" / "metrics.csv", "a") as fh:
+        fh.write("12345,999,-1")  # a torn row, as a kill in the middle of a write leaves it
+    resumed = train(cfg, tmp_path / "cut")
+    assert resumed.resumed_from is not None and 400 <= resumed.resumed_from <= 1_000
+    assert resumed.finished
+    full = (tmp_path / "full" / "metrics.csv").read_bytes()
+    assert full == (tmp_path / "cut" / "metrics.csv").read_bytes()
+    a = load_file(str(tmp_path / "full" / "policy.safetensors"))
+    b = load_file(str(tmp_path / "cut" / "policy.safetensors"))
+    assert all(torch.equal(a[name], b[name]) for name in a)
+
+
+def test_resuming_with_another_config_is_refused(tmp_path: Path) -> None:
+    train(dataclasses.replace(SMALL, stop_at_steps=500), tmp_path)
+    with pytest.raises(ShieldkitError, match="another config"):
+        train(dataclasses.replace(SMALL, seed=5), tmp_path)
+
+
+def test_a_finished_run_can_be_extended_with_more_steps(tmp_path: Path) -> None:
+    train(SMALL, tmp_path)
+    longer = train(dataclasses.replace(SMALL, total_steps=1_600), tmp_path)
+    assert longer.finished and longer.env_steps >= 1_600
+
+
+def test_reward_augmentation_logs_the_environments_original_reward(tmp_path: Path) -> None:
+    base = dataclasses.replace(SMALL, method="reward-aug", reward_aug_penalty=-1e6)
+    train(base, tmp_path)
+    rows = _rows(tmp_path)
+    unsafe_returns = [float(r["return"]) for r in rows if int(r["unsafe_actions"]) > 0]
+    assert unsafe_returns and min(unsafe_returns) > -1e5
+    assert all(float(r["allowed_agent0"]) == 5 for r in rows)
+
+
+def test_a_nan_in_training_stops_with_a_named_error_and_keeps_the_last_checkpoint(
+    tmp_path: Path,
+) -> None:
+    cfg = dataclasses.replace(
+        SMALL, total_steps=4_000, mappo=dataclasses.replace(SMALL.mappo, lr=1e30)
+    )
+    with pytest.raises(NonFiniteError, match=r"(logits|loss|values|gradient).* became (NaN|inf)"):
+        train(cfg, tmp_path)
+    assert (
+        not (tmp_path / "checkpoint.pt").exists()
+        or torch.load(tmp_path / "checkpoint.pt", weights_only=True)["env_steps"] < 4_000
+    )
+
+
+def test_checkpoints_load_with_weights_only(tmp_path: Path) -> None:
+    train(SMALL, tmp_path)
+    data = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert data["format"] == "shieldkit.checkpoint/1" and data["finished"] is True
+
+
+def test_the_shielded_trainer_samples_only_actions_its_shield_allows(tmp_path: Path) -> None:
+    trainer = Trainer(SMALL, tmp_path)
+    for _ in range(50):
+        actions, _, mask = trainer._act()
+        allowed = trainer.shield.allowed(trainer.obs)
+        assert np.array_equal(mask, allowed)
+        assert mask[np.arange(len(actions))[:, None], np.arange(2)[None, :], actions].all()
+        trainer._step()
+
+
+def test_every_preset_is_a_valid_config() -> None:
+    for name, cfg in PRESETS.items():
+        assert isinstance(cfg, TrainConfig) and cfg.preset == name
+        assert isinstance(cfg.mappo, MappoConfig)
