@@ -34,6 +34,7 @@ on the wall-blocked intended positions), ``timestep [N, T]``, and the two player
 from __future__ import annotations
 
 import argparse
+import ast
 import collections
 from pathlib import Path
 
@@ -160,10 +161,14 @@ def chef_action(
         return plan.act_towards(pos, orient, pots["idle_full"])
     if use_counters and pots["idle_partial"] and rng.random() < 0.05:
         return plan.act_towards(pos, orient, pots["idle_partial"])
+    tomato = mdp.get_tomato_dispenser_locations()
     other_busy = other.held_object is not None and other.held_object.name in ("dish", "soup")
     if (pots["ready"] or pots["cooking"]) and (not other_busy or rng.random() < 0.3):
         return plan.act_towards(pos, orient, mdp.get_dish_dispenser_locations())
-    return plan.act_towards(pos, orient, mdp.get_onion_dispenser_locations())
+    onion = mdp.get_onion_dispenser_locations()
+    if tomato and (not onion or rng.random() < 0.2):
+        return plan.act_towards(pos, orient, tomato)
+    return plan.act_towards(pos, orient, onion)
 
 
 def bump_action(plan: Planner, state: object, i: int) -> int:
@@ -265,11 +270,30 @@ def play(mdp: OvercookedGridworld, steps: int, seed: int, obs_every: int) -> dic
     return out
 
 
+def load_mdp(name: str) -> OvercookedGridworld:
+    """A reference layout by name, or a ``.layout`` file (read with ``ast.literal_eval``)."""
+    if not name.endswith(".layout"):
+        return OvercookedGridworld.from_layout_name(name)
+    params = ast.literal_eval(Path(name).read_text())
+    rows = [row.strip() for row in params.pop("grid").split("\n")]
+    params["layout_name"] = Path(name).stem
+    return OvercookedGridworld.from_grid(rows, params)
+
+
 def main() -> None:
     """Write ``<out>/<layout>.npz`` for every layout given."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("tests/fixtures/overcooked"))
-    ap.add_argument("--layouts", nargs="+", default=["cramped_room", "coordination_ring"])
+    ap.add_argument(
+        "--layouts",
+        nargs="+",
+        default=[
+            "cramped_room",
+            "coordination_ring",
+            "tests/fixtures/overcooked/tomato_room.layout",
+        ],
+        help="reference layout names or .layout files",
+    )
     ap.add_argument("--trajectories", type=int, default=24)
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--obs-every", type=int, default=1)
@@ -277,7 +301,8 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     for li, name in enumerate(args.layouts):
-        mdp = OvercookedGridworld.from_layout_name(name)
+        mdp = load_mdp(name)
+        name = Path(name).stem
         eps = [
             play(mdp, args.steps, args.seed + 1000 * li + n, args.obs_every)
             for n in range(args.trajectories)
@@ -301,7 +326,7 @@ def main() -> None:
         np.savez_compressed(path, **compact)
         deliveries = int((data["sparse"] > 0).sum())
         print(
-            f"{name}: {args.trajectories} x {args.steps} steps, deliveries {deliveries}, "
+            f"{name}: {args.trajectories} x {args.steps} steps, paid deliveries {deliveries}, "
             f"soup pickups {int((data['shaped'] == 5).sum())}, "
             f"collisions {int(data['collision'].sum())}, -> {path} "
             f"({path.stat().st_size / 1e3:.0f} kB)"

@@ -17,7 +17,15 @@ from shieldkit.envs import make
 from shieldkit.envs.overcooked import OvercookedVecEnv, overcooked_unsafe
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures" / "overcooked"
-LAYOUTS = ("cramped_room", "coordination_ring")
+LAYOUTS = ("cramped_room", "coordination_ring", "tomato_room")
+"""``tomato_room`` is a layout file of the fixtures (two pots, tomatoes, two orders, a bonus
+order, cook time 12, delivery reward 15, custom reward shaping): it checks that reference
+``.layout`` files load with the reference's meaning."""
+
+
+def layout_arg(name: str) -> str:
+    path = FIXTURES / f"{name}.layout"
+    return str(path) if path.exists() else name
 
 
 def load(name: str) -> dict[str, np.ndarray]:
@@ -39,7 +47,12 @@ def replay(request: pytest.FixtureRequest) -> dict[str, object]:
     fx = load(request.param)
     n, steps = fx["actions"].shape[:2]
     env = make(
-        "overcooked", layout=request.param, num_envs=n, seed=0, auto_cook=False, horizon=steps
+        "overcooked",
+        layout=layout_arg(request.param),
+        num_envs=n,
+        seed=0,
+        auto_cook=False,
+        horizon=steps,
     )
     assert isinstance(env, OvercookedVecEnv)
     pots = order(env, "P", fx["pot_positions"])
@@ -80,12 +93,15 @@ def test_fixtures_cover_deliveries_cooking_counters_and_collisions(replay: dict)
     fx = replay["fx"]
     n, steps = fx["actions"].shape[:2]
     assert n >= 20 and steps == 500
-    assert (fx["sparse"] == 20).sum() >= 50, "scripted segments must deliver soups"
-    assert (fx["shaped"] == 5).any() and (fx["shaped"] == 3).any()
+    assert (fx["sparse"] > 0).sum() >= 50, "scripted segments must deliver soups"
+    assert len(np.unique(fx["shaped"])) >= 3, "placement, dish and soup pickup rewards"
     assert fx["collision"].sum() >= 100
     assert (fx["counters"] != 0).any(), "items parked on counters"
-    assert (fx["pot_ticks"] >= 20).any(), "soups cooked to ready"
-    assert ((fx["held"] >= 4) & (fx["held"] != 7)).any(), "soups that match no order"
+    env = replay["env"]
+    assert (fx["pot_ticks"] >= env.config.cook_time).any(), "soups cooked to ready"
+    paying = {4 + o + 4 * t for o, t in env.layout.orders}
+    soups = np.unique(fx["held"][fx["held"] >= 4])
+    assert set(soups) - paying, "soups that match no order"
 
 
 def test_start_observation_matches_reference(replay: dict) -> None:
