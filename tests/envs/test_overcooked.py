@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 
 from shieldkit.envs import make
 from shieldkit.envs.base import VecEnv
@@ -411,3 +413,41 @@ def test_set_states_rejects_invalid_objects_and_pots() -> None:
         env.set_states(craft(held=[[999, 0]]))
     with pytest.raises(ValueError, match="pots hold"):
         env.set_states(craft(pot_ticks=[[3]]))  # an empty pot cannot cook
+
+
+def random_states(layout_name: str, n: int, rng: np.random.Generator) -> OvercookedState:
+    """``n`` random valid kitchens: any placement, held items, counter items, pot contents."""
+    lay = load_overcooked_layout(layout_name)
+    place = floor_placements(lay)
+    soups = [SOUP_BASE + o + 4 * t for o in range(4) for t in range(4) if 1 <= o + t <= 3]
+    objects = np.array([0, 1, 2, 3, *soups])
+    st = start_states(lay, n)
+    st.positions = place[rng.integers(len(place), size=n)]
+    st.orientations = rng.integers(4, size=(n, 2))
+    st.held = objects[rng.integers(len(objects), size=(n, 2))].astype(np.uint8)
+    counters = objects[rng.integers(len(objects), size=st.counters.shape)]
+    st.counters = np.where(rng.random(st.counters.shape) < 0.3, counters, 0).astype(np.uint8)
+    size = rng.integers(4, size=st.pot_onions.shape)
+    st.pot_tomatoes = rng.integers(0, size + 1)
+    st.pot_onions = size - st.pot_tomatoes
+    ticks = rng.integers(-1, 21, size=size.shape)
+    st.pot_ticks = np.where(size > 0, ticks, -1)
+    st.timestep = rng.integers(0, 500, size=n)
+    return st
+
+
+@settings(max_examples=25)
+@given(seed=hst.integers(0, 2**32 - 1), layout=hst.sampled_from(LAYOUTS), auto=hst.booleans())
+def test_from_any_valid_state_steps_keep_obs_lossless_and_flags_ground_truth(
+    seed: int, layout: str, auto: bool
+) -> None:
+    rng = np.random.default_rng(seed)
+    env = oc(layout, n=16, auto_cook=auto)
+    env.set_states(random_states(layout, 16, rng))
+    for _ in range(25):
+        before = env.get_states()
+        acts = np.where(rng.random((16, 2)) < 0.4, INTERACT, rng.integers(0, 6, (16, 2)))
+        obs, _, _, trunc, info = env.step(acts)
+        assert np.array_equal(info["unsafe"], unsafe(env.layout, before, acts))
+        assert np.array_equal(obs, env.encode(env.get_states()))
+        assert np.array_equal(info["final_obs"][~trunc], obs[~trunc])
