@@ -33,8 +33,10 @@ global state is player 0's encoding (it is lossless).
 Audit / verification API (arbitrary batches of N states, not only the current ones):
 
 - ``OvercookedState``: struct of arrays, positions ``(x, y)`` (see the class).
-- ``env.get_states() -> OvercookedState`` (copies, N = B); ``env.set_states(state)``.
-- ``encode_obs(layout, state, horizon=500) -> uint8 [N, 2, obs_dim]``.
+- ``env.get_states() -> OvercookedState`` (copies, N = B); ``env.set_states(state)`` (any
+  valid states, e.g. to step audited states); ``start_states(layout, n)``.
+- ``encode_obs(layout, state, horizon=500, config=None) -> uint8 [N, 2, obs_dim]`` (and
+  ``env.encode(state)`` with the env's config); ``state[idx]`` selects / repeats states.
 - ``with_positions(state, positions [N, 2, 2]) -> OvercookedState`` (held items move along).
 - ``floor_placements(layout) -> int [M, 2, 2]``: every ordered placement of the two chefs on
   distinct floor cells, lexicographic over ``layout.floor_cells``.
@@ -456,7 +458,8 @@ class OvercookedVecEnv:
     and ``shaped_reward`` float32 [B] (team sums), ``sparse_reward_by_agent`` and
     ``shaped_reward_by_agent`` float32 [B, 2], ``final_obs`` [B, 2, obs_dim] and ``final_state``
     [B, state_dim]: the observation / state the transition reached, before any auto-reset (for
-    an environment that did not finish it equals ``obs`` / ``state()``).
+    an environment that did not finish it equals ``obs`` / ``state()``). The returned ``obs``
+    is a fresh array every step; the env updates its own buffer in place.
     """
 
     env_id = "overcooked"
