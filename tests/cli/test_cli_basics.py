@@ -57,7 +57,9 @@ def test_too_many_agents_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
 def test_the_installed_script_runs_without_a_traceback() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "shieldkit.cli", "train", "nowhere"],
-        capture_output=True, text=True, check=False,
+        capture_output=True,
+        text=True,
+        check=False,
     )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "known environments" in proc.stderr
