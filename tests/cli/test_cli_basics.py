@@ -62,4 +62,4 @@ def test_the_installed_script_runs_without_a_traceback() -> None:
         check=False,
     )
     assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr and "known environments" in proc.stderr
+    assert "Traceback" not in proc.stderr and "gridworld, overcooked" in proc.stderr
