@@ -6,7 +6,11 @@ Runs ONLY in a throw-away virtual environment outside the repository, for exampl
     /tmp/ocref/bin/pip install overcooked-ai==1.1.0 scipy "numpy<2"
     /tmp/ocref/bin/python tools/gen_overcooked_fixtures.py --out tests/fixtures/overcooked
 
-It imports nothing but ``overcooked_ai_py`` and numpy; shieldkit never imports it. For each
+It imports nothing but ``overcooked_ai_py`` and numpy; shieldkit never imports it.
+``--old-dynamics`` (cooking starts automatically at three ingredients, shieldkit's default
+``auto_cook=True``) needs the reference's development version, which 1.1.0 lacks: put the
+``src`` folder of a checkout of github.com/HumanCompatibleAI/overcooked_ai on ``PYTHONPATH``
+(its ``overcooked_ai_py/__init__.py`` only registers a gymnasium env and may be emptied). For each
 layout it plays ``--trajectories`` episodes of ``--steps`` joint actions from the standard
 start state with ``OvercookedGridworld.get_state_transition`` (interact-to-cook dynamics) and
 writes one compressed ``.npz`` per layout. Actions come from segments of four kinds, so that
@@ -270,11 +274,12 @@ def play(mdp: OvercookedGridworld, steps: int, seed: int, obs_every: int) -> dic
     return out
 
 
-def load_mdp(name: str) -> OvercookedGridworld:
+def load_mdp(name: str, old_dynamics: bool) -> OvercookedGridworld:
     """A reference layout by name, or a ``.layout`` file (read with ``ast.literal_eval``)."""
+    extra = {"old_dynamics": True} if old_dynamics else {}
     if not name.endswith(".layout"):
-        return OvercookedGridworld.from_layout_name(name)
-    params = ast.literal_eval(Path(name).read_text())
+        return OvercookedGridworld.from_layout_name(name, **extra)
+    params = {**ast.literal_eval(Path(name).read_text()), **extra}
     rows = [row.strip() for row in params.pop("grid").split("\n")]
     params["layout_name"] = Path(name).stem
     return OvercookedGridworld.from_grid(rows, params)
@@ -298,11 +303,17 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--obs-every", type=int, default=1)
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument(
+        "--old-dynamics",
+        action="store_true",
+        help="cooking starts at three items (needs the reference's development version, "
+        "which has OvercookedGridworld(old_dynamics=True)); writes <layout>_auto_cook.npz",
+    )
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     for li, name in enumerate(args.layouts):
-        mdp = load_mdp(name)
-        name = Path(name).stem
+        mdp = load_mdp(name, args.old_dynamics)
+        name = Path(name).stem + ("_auto_cook" if args.old_dynamics else "")
         eps = [
             play(mdp, args.steps, args.seed + 1000 * li + n, args.obs_every)
             for n in range(args.trajectories)

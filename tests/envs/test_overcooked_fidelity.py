@@ -1,9 +1,12 @@
-"""Replay trajectories recorded with the reference ``overcooked-ai==1.1.0`` through our env.
+"""Replay trajectories recorded with the reference ``overcooked-ai`` through our env.
 
 The fixtures come from ``tools/gen_overcooked_fixtures.py`` (run in a throw-away venv with the
 reference installed); they hold the reference's state, rewards, collision flag and both
-players' lossless encodings after every one of 500 steps, for 24 trajectories per layout. The
-reference has the interact-to-cook dynamics, so the replay uses ``auto_cook=False``.
+players' lossless encodings after every one of 500 steps, for 24 trajectories per layout.
+``<layout>.npz`` were recorded with ``overcooked-ai==1.1.0`` (interact-to-cook dynamics,
+replayed with ``auto_cook=False``); ``<layout>_auto_cook.npz`` with the reference's
+development version and ``old_dynamics=True`` (cooking starts at three ingredients, replayed
+with the default ``auto_cook=True``).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from shieldkit.envs.overcooked import OvercookedVecEnv, overcooked_unsafe
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures" / "overcooked"
 LAYOUTS = ("cramped_room", "coordination_ring", "tomato_room")
+CASES = [(layout, auto) for auto in (False, True) for layout in LAYOUTS]
 """``tomato_room`` is a layout file of the fixtures (two pots, tomatoes, two orders, a bonus
 order, cook time 12, delivery reward 15, custom reward shaping): it checks that reference
 ``.layout`` files load with the reference's meaning."""
@@ -41,17 +45,20 @@ def order(env: OvercookedVecEnv, tile: str, positions: np.ndarray) -> np.ndarray
     return np.array([int(np.flatnonzero(theirs == c)[0]) for c in ours])
 
 
-@pytest.fixture(scope="module", params=LAYOUTS)
+@pytest.fixture(
+    scope="module", params=CASES, ids=[f"{lay}-{'auto' if a else 'interact'}" for lay, a in CASES]
+)
 def replay(request: pytest.FixtureRequest) -> dict[str, object]:
     """Replay every fixture trajectory of one layout (all of them in one batch)."""
-    fx = load(request.param)
+    layout, auto = request.param
+    fx = load(layout + ("_auto_cook" if auto else ""))
     n, steps = fx["actions"].shape[:2]
     env = make(
         "overcooked",
-        layout=layout_arg(request.param),
+        layout=layout_arg(layout),
         num_envs=n,
         seed=0,
-        auto_cook=False,
+        auto_cook=auto,
         horizon=steps,
     )
     assert isinstance(env, OvercookedVecEnv)
@@ -80,6 +87,7 @@ def replay(request: pytest.FixtureRequest) -> dict[str, object]:
     return {
         "fx": fx,
         "env": env,
+        "auto": auto,
         "obs0": obs0,
         "pots": pots,
         "counters": counters,
@@ -101,7 +109,8 @@ def test_fixtures_cover_deliveries_cooking_counters_and_collisions(replay: dict)
     assert (fx["pot_ticks"] >= env.config.cook_time).any(), "soups cooked to ready"
     paying = {4 + o + 4 * t for o, t in env.layout.orders}
     soups = np.unique(fx["held"][fx["held"] >= 4])
-    assert set(soups) - paying, "soups that match no order"
+    if not replay["auto"] or env.layout.name.endswith(".layout"):
+        assert set(soups) - paying, "soups that match no order"
 
 
 def test_start_observation_matches_reference(replay: dict) -> None:
