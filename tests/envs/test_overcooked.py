@@ -102,6 +102,9 @@ def test_unsafe_predicate_vectorized_equals_per_state_rule(layout: str) -> None:
     assert flags.any() and not flags.all()
     kinds = collision_kind(lay, pos, None, ja)
     assert set(np.unique(kinds)) == {0, 1, 2} and np.array_equal(kinds != 0, flags)
+    # One state at a time (batch shape ()) gives the same answers as the whole batch.
+    for k in range(0, len(pos), 7):
+        assert bool(overcooked_unsafe(lay, pos[k], None, ja[k])) == flags[k]
     # Batch shape is free: the same answer on a [M, 36] view.
     grid = overcooked_unsafe(lay, pos.reshape(-1, 36, 2, 2), None, ja.reshape(-1, 36, 2))
     assert np.array_equal(grid.ravel(), flags)
