@@ -792,10 +792,10 @@ def render_state(
         obj(int(c) // layout.height, int(c) % layout.height, int(state.counters[0, k]))
     for k, c in enumerate(layout.cells_of("P")):
         x, y = int(c) // layout.height, int(c) % layout.height
-        items = int(state.pot_onions[0, k] + state.pot_tomatoes[0, k])
+        onions, tomatoes = int(state.pot_onions[0, k]), int(state.pot_tomatoes[0, k])
         tick = int(state.pot_ticks[0, k])
-        for s in range(items):
-            box(x, y, 4 + 6 * s, 8 + 6 * s, (250, 220, 40))
+        for s in range(onions + tomatoes):
+            box(x, y, 4 + 6 * s, 8 + 6 * s, _OBJ_COLORS[ONION if s < onions else TOMATO])
         if tick >= 0:
             frac = min(tick, cfg.cook_time) / cfg.cook_time
             img[y * tile + 20 : y * tile + 23, x * tile + 2 : x * tile + 2 + int(20 * frac)] = (
