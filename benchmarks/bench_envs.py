@@ -26,6 +26,7 @@ import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -52,12 +53,20 @@ for _ in range(repeats):
             if key == "lossless":
                 mdp.lossless_state_encoding(state, horizon=500)
         rates[key].append(steps / (time.perf_counter() - start))
-print(json.dumps({k: sorted(v)[len(v) // 2] for k, v in rates.items()}))
+print(json.dumps({k: [sorted(v)[len(v) // 2], min(v), max(v)] for k, v in rates.items()}))
 """
 
 
-def median_rate(run: Callable[[], int], repeats: int, warmup: int = 1) -> float:
-    """Median of ``steps / seconds`` over ``repeats`` calls of ``run`` (which returns steps)."""
+class Rate(NamedTuple):
+    """Steps per second over the repeats: the median and the slowest / fastest repeat."""
+
+    median: float
+    low: float
+    high: float
+
+
+def median_rate(run: Callable[[], int], repeats: int, warmup: int = 1) -> Rate:
+    """``steps / seconds`` over ``repeats`` calls of ``run`` (which returns steps)."""
     for _ in range(warmup):
         run()
     rates = []
@@ -65,10 +74,10 @@ def median_rate(run: Callable[[], int], repeats: int, warmup: int = 1) -> float:
         start = time.perf_counter()
         steps = run()
         rates.append(steps / (time.perf_counter() - start))
-    return statistics.median(rates)
+    return Rate(statistics.median(rates), min(rates), max(rates))
 
 
-def vec_env_rate(env_id: str, layout: str, batch: int, steps: int, repeats: int) -> float:
+def vec_env_rate(env_id: str, layout: str, batch: int, steps: int, repeats: int) -> Rate:
     """Env steps per second of ``make(env_id)`` at ``batch`` with random joint actions."""
     env = make(env_id, layout=layout, agents=2, num_envs=batch, seed=0)
     env.reset(seed=0)
@@ -98,7 +107,7 @@ def overcooked_parts(batch: int, steps: int, repeats: int) -> list[tuple[str, fl
                 fn(t)
             return steps
 
-        return 1e6 / median_rate(run, repeats)
+        return 1e6 / median_rate(run, repeats).median
 
     check = per_step(lambda t: check_actions(random_acts[t % 16], batch, 2, 6))
     copy = per_step(lambda t: buf.copy())
@@ -120,7 +129,7 @@ def overcooked_parts(batch: int, steps: int, repeats: int) -> list[tuple[str, fl
     ]
 
 
-def pettingzoo_rate(env_id: str, layout: str, steps: int, repeats: int) -> float:
+def pettingzoo_rate(env_id: str, layout: str, steps: int, repeats: int) -> Rate:
     """Env steps per second of ``parallel_env`` in a plain Python loop (one environment)."""
     env = parallel_env(env_id, layout=layout, agents=2, seed=0)
     rng = np.random.default_rng(0)
@@ -137,7 +146,7 @@ def pettingzoo_rate(env_id: str, layout: str, steps: int, repeats: int) -> float
     return median_rate(run, repeats)
 
 
-def reference_rates(python: str, steps: int, repeats: int) -> dict[str, float] | str:
+def reference_rates(python: str, steps: int, repeats: int) -> dict[str, Rate] | str:
     """The reference's steps/s (``transition`` and ``lossless``) or why it could not run."""
     if not Path(python).exists():
         return f"not installed ({python} missing)"
@@ -154,8 +163,8 @@ def reference_rates(python: str, steps: int, repeats: int) -> dict[str, float] |
     if out.returncode != 0:
         last = (out.stderr.strip().splitlines() or ["?"])[-1]
         return f"not installed ({last})"
-    rates: dict[str, float] = json.loads(out.stdout.strip().splitlines()[-1])
-    return rates
+    rates = json.loads(out.stdout.strip().splitlines()[-1])
+    return {key: Rate(*values) for key, values in rates.items()}
 
 
 def main() -> None:
@@ -172,12 +181,14 @@ def main() -> None:
         return max(5, int(steps * scale))
 
     affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"machine: nproc={affinity} ({platform.processor() or platform.machine()}), "
+        f"load average {load:.1f} at start, "
         f"python {platform.python_version()}, numpy {np.__version__}; medians of {reps} repeats, "
         "uniformly random joint actions"
     )
-    rows: list[tuple[str, str, float | str]] = []
+    rows: list[tuple[str, str, Rate | str]] = []
     oc_1024 = vec_env_rate("overcooked", "cramped_room", 1024, n(400), reps)
     oc_4096 = vec_env_rate("overcooked", "cramped_room", 4096, n(150), reps)
     ring_4096 = vec_env_rate("overcooked", "coordination_ring", 4096, n(150), reps)
@@ -200,18 +211,24 @@ def main() -> None:
         ("shieldkit PettingZoo parallel_env gridworld ISR (Python loop)", "1", pz_gw),
         ("shieldkit gridworld ISR, K=2, obs", "4096", gw_4096),
     ]
-    ref_rate = ref["lossless"] if isinstance(ref, dict) else None
+    ref_rate = ref["lossless"].median if isinstance(ref, dict) else None
     width = max(len(r[0]) for r in rows)
-    print(f"\n{'environment':<{width}}  {'B':>5}  {'env steps/s':>13}  {'x reference':>11}")
+    print(
+        f"\n{'environment':<{width}}  {'B':>5}  {'env steps/s':>13}  {'x reference':>11}  "
+        "range over repeats"
+    )
     for name, batch, rate in rows:
         if isinstance(rate, str):
             print(f"{name:<{width}}  {batch:>5}  {rate}")
             continue
-        ratio = f"{rate / ref_rate:,.1f}" if ref_rate else "-"
-        print(f"{name:<{width}}  {batch:>5}  {rate:>13,.0f}  {ratio:>11}")
+        ratio = f"{rate.median / ref_rate:,.1f}" if ref_rate else "-"
+        print(
+            f"{name:<{width}}  {batch:>5}  {rate.median:>13,.0f}  {ratio:>11}  "
+            f"{rate.low:,.0f} - {rate.high:,.0f}"
+        )
     print(
-        f"\ntargets: Overcooked B=4096 >= 1,000,000/s: {oc_4096 / 1e6:.2f}x of target; "
-        f"gridworld B=4096 >= 5,000,000/s: {gw_4096 / 5e6:.2f}x of target; "
+        f"\ntargets: Overcooked B=4096 >= 1,000,000/s: {oc_4096.median / 1e6:.2f}x of target; "
+        f"gridworld B=4096 >= 5,000,000/s: {gw_4096.median / 5e6:.2f}x of target; "
         "JaxMARL's JAX Overcooked on this CPU: 500,000-680,000/s (reference note)"
     )
     print("\nOvercooked step at B=4096, parts (microseconds per step of all B kitchens):")
