@@ -35,8 +35,7 @@ def make_env_at(layout: Layout, cells: list[tuple[int, int]], **cfg: object) -> 
     """A one-env gridworld placed at the given positions."""
     env = GridworldVecEnv(layout, len(cells), 1, seed=0, config=GridworldConfig(**cfg))  # type: ignore[arg-type]
     env.reset()
-    env._cells[0] = [r * layout.width + c for r, c in cells]
-    env._flat = env._encode(env._cells)
+    env.place(np.array([cells]))
     return env
 
 
@@ -271,7 +270,7 @@ def test_the_pettingzoo_view_passes_the_api_and_seed_tests() -> None:
 def test_the_pettingzoo_view_flags_unsafe_steps_and_ends_the_episode() -> None:
     env = parallel_env("gridworld", layout=None, agents=2)
     env.reset(seed=0)
-    env.vec_env._cells[0] = [ISR.width * 1 + 1, ISR.width * 1 + 2]
+    env.vec_env.place(np.array([[[1, 1], [1, 2]]]))
     _, rewards, terms, _, infos = env.step({"agent_0": RIGHT, "agent_1": LEFT})
     assert infos["agent_0"]["unsafe"] and terms["agent_1"] and rewards["agent_0"] == -100.0
     assert env.agents == []
