@@ -1,0 +1,330 @@
+"""Table shields: hand-written or exported allowed sets, one entry per gridworld state.
+
+File format ``shieldkit.table/1`` (DESIGN.md)::
+
+    {"format": "shieldkit.table/1", "env": "gridworld", "layout": "isr" or a layout path,
+     "agents": 2, "default": "all" | "none" | [[actions of agent 0], [actions of agent 1], ...],
+     "states": [{"positions": [[r, c], ...], "allowed": [[actions of agent 0], ...]}, ...]}
+
+``default`` gives the allowed sets of every state that is not listed. A listed state that is
+not a state of the layout (a wall, off the grid, two agents on one cell, the wrong number of
+agents) is bad input: :class:`~shieldkit.errors.ShieldFileError` naming the state's index.
+
+A :class:`TableShield` implements the ``Shield`` protocol: it decodes the positions from each
+observation (``decode_positions``), looks them up, and answers F_i(s, a_i) = 1.0 for allowed
+and 0.0 for blocked actions (so every decision is 0.5 away from the threshold t = 0.5).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shieldkit.envs.gridworld import (
+    NUM_ACTIONS,
+    Layout,
+    decode_positions,
+    load_layout,
+    obs_dim,
+)
+from shieldkit.errors import ShieldFileError, ShieldkitError
+from shieldkit.shield_io import TABLE_FORMAT, ShieldMeta
+
+AllowedFn = Callable[[np.ndarray], Any]
+"""``positions int [K, 2] -> allowed``: a bool ``[K, A]`` mask or K lists of actions."""
+
+
+def _cell_keys(layout: Layout, positions: np.ndarray) -> np.ndarray:
+    """One int64 key per state: the agents' flat cells as digits in base H*W. ``[N, K, 2] -> [N]``."""
+    cells = positions[..., 0].astype(np.int64) * layout.width + positions[..., 1]
+    base = layout.height * layout.width
+    weights = base ** np.arange(positions.shape[-2], dtype=np.int64)
+    return (cells * weights).sum(axis=-1)
+
+
+def _mask_from_lists(lists: Any, agents: int, where: str) -> np.ndarray:
+    """K lists of action indices -> bool ``[K, A]``; ShieldFileError naming ``where``."""
+    if not isinstance(lists, list) or len(lists) != agents:
+        raise ShieldFileError(f"{where}: expected {agents} lists of actions, one per agent")
+    mask = np.zeros((agents, NUM_ACTIONS), dtype=bool)
+    for i, acts in enumerate(lists):
+        if not isinstance(acts, list):
+            raise ShieldFileError(f"{where}: agent {i}'s actions are not a list")
+        for a in acts:
+            if not isinstance(a, int) or isinstance(a, bool) or not 0 <= a < NUM_ACTIONS:
+                raise ShieldFileError(
+                    f"{where}: agent {i} has action {a!r}; actions are 0..{NUM_ACTIONS - 1}"
+                )
+            mask[i, a] = True
+    return mask
+
+
+def _coerce_mask(value: Any, agents: int, where: str) -> np.ndarray:
+    """A bool ``[K, A]`` mask from a mask or K lists of actions (what ``AllowedFn`` returns)."""
+    if isinstance(value, np.ndarray) and value.dtype == np.bool_:
+        if value.shape != (agents, NUM_ACTIONS):
+            raise ShieldkitError(
+                f"{where}: mask of shape {value.shape}, expected {(agents, NUM_ACTIONS)}"
+            )
+        return value.copy()
+    return _mask_from_lists([list(map(int, acts)) for acts in value], agents, where)
+
+
+def check_state(layout: Layout, positions: Any, agents: int, where: str) -> np.ndarray:
+    """Validate one state; returns int ``[K, 2]``. ShieldFileError says what is wrong with it."""
+    if (
+        not isinstance(positions, list | tuple | np.ndarray)
+        or len(positions) != agents
+        or not all(
+            isinstance(p, list | tuple | np.ndarray)
+            and len(p) == 2
+            and all(isinstance(x, int | np.integer) and not isinstance(x, bool) for x in p)
+            for p in positions
+        )
+    ):
+        raise ShieldFileError(f"{where}: positions must be {agents} [row, col] pairs of integers")
+    pos = np.asarray(positions, dtype=np.int64).reshape(agents, 2)
+    for i, (r, c) in enumerate(pos):
+        if not (0 <= r < layout.height and 0 <= c < layout.width):
+            raise ShieldFileError(
+                f"{where}: agent {i} at ({r}, {c}) is off the {layout.height}x{layout.width} grid"
+            )
+        if layout.walls[r, c]:
+            raise ShieldFileError(f"{where}: agent {i} at ({r}, {c}) is on a wall")
+    cells = {(int(r), int(c)) for r, c in pos}
+    if len(cells) != agents:
+        raise ShieldFileError(f"{where}: two agents on one cell {pos.tolist()}")
+    return pos
+
+
+class TableShield:
+    """A shield given by a table of allowed sets (the ``Shield`` protocol; gridworld only).
+
+    ``states`` int ``[M, K, 2]`` listed states with ``masks`` bool ``[M, K, A]``; every other
+    state gets ``default`` bool ``[K, A]``.
+    """
+
+    def __init__(
+        self,
+        layout: Layout,
+        agents: int,
+        states: np.ndarray,
+        masks: np.ndarray,
+        default: np.ndarray,
+        layout_ref: str | None = None,
+        threshold: float = 0.5,
+    ) -> None:
+        self.layout = layout
+        self.agents = agents
+        states = np.asarray(states, dtype=np.int64).reshape(-1, agents, 2)
+        masks = np.asarray(masks, dtype=bool).reshape(-1, agents, NUM_ACTIONS)
+        keys = _cell_keys(layout, states)
+        order = np.argsort(keys, kind="stable")
+        self._keys = keys[order]
+        self._masks = masks[order]
+        self.states = states[order]
+        """Listed states, int ``[M, K, 2]`` (sorted by key)."""
+        self.default = np.asarray(default, dtype=bool).reshape(agents, NUM_ACTIONS)
+        """Allowed sets of unlisted states, bool ``[K, A]``."""
+        dim = obs_dim(layout, agents)
+        self._meta = ShieldMeta(
+            env_id="gridworld",
+            layout=layout_ref if layout_ref is not None else layout.name,
+            layout_text=layout.text,
+            agents=agents,
+            num_actions=NUM_ACTIONS,
+            obs_dim=dim,
+            state_dim=dim,
+            threshold=threshold,
+            env_config={},
+            architecture={"kind": "table", "listed_states": len(self._keys)},
+            format=TABLE_FORMAT,
+        )
+
+    @property
+    def meta(self) -> ShieldMeta:
+        """Environment description (``format`` is ``shieldkit.table/1``)."""
+        return self._meta
+
+    def allowed_for_positions(self, positions: np.ndarray) -> np.ndarray:
+        """H_i(s) for states given by positions: int ``[N, K, 2] -> bool [N, K, A]``."""
+        keys = _cell_keys(self.layout, np.asarray(positions, dtype=np.int64))
+        out = np.broadcast_to(self.default, (len(keys), self.agents, NUM_ACTIONS)).copy()
+        if len(self._keys):
+            idx = np.searchsorted(self._keys, keys)
+            idx_c = np.minimum(idx, len(self._keys) - 1)
+            hit = self._keys[idx_c] == keys
+            out[hit] = self._masks[idx_c[hit]]
+        return out
+
+    def allowed(self, obs: np.ndarray) -> np.ndarray:
+        """The Shield protocol: ``obs`` ``[B, K, obs_dim]`` -> bool ``[B, K, A]``."""
+        obs = np.asarray(obs)
+        expected = (self.agents, self._meta.obs_dim)
+        if obs.ndim != 3 or obs.shape[1:] != expected:
+            raise ShieldkitError(
+                f"table shield expects observations of shape [B, {expected[0]}, {expected[1]}], "
+                f"got {list(obs.shape)}"
+            )
+        try:
+            positions = decode_positions(self.layout, obs[:, 0, :])
+        except ValueError as exc:
+            raise ShieldkitError(f"table shield: {exc}") from None
+        return self.allowed_for_positions(positions)
+
+    def safety(self, obs: np.ndarray) -> np.ndarray:
+        """The Shield protocol: F_i(s, a_i) = 1.0 if allowed else 0.0, float32 ``[B, K, A]``."""
+        return self.allowed(obs).astype(np.float32)
+
+    def to_json(self) -> dict[str, Any]:
+        """The table file form (``default`` as explicit lists, every listed state)."""
+
+        def lists(mask: np.ndarray) -> list[list[int]]:
+            return [np.flatnonzero(m).tolist() for m in mask]
+
+        return {
+            "format": TABLE_FORMAT,
+            "env": "gridworld",
+            "layout": self._meta.layout,
+            "agents": self.agents,
+            "default": lists(self.default),
+            "states": [
+                {"positions": s.tolist(), "allowed": lists(m)}
+                for s, m in zip(self.states, self._masks)
+            ],
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write the table file; returns the path."""
+        target = Path(path)
+        target.write_text(json.dumps(self.to_json()) + "\n")
+        return target
+
+    @classmethod
+    def from_function(
+        cls,
+        layout: Layout | str,
+        agents: int,
+        fn: AllowedFn,
+        states: np.ndarray | None = None,
+        default: str | np.ndarray = "none",
+    ) -> TableShield:
+        """A table listing ``fn(positions)`` for every state (or for ``states`` int ``[M, K, 2]``).
+
+        ``fn`` returns a bool ``[K, A]`` mask or K lists of actions; unlisted states get
+        ``default`` (``"all"``, ``"none"`` or a bool ``[K, A]`` mask).
+        """
+        from shieldkit.envs.gridworld import enumerate_states
+
+        lay = load_layout(layout) if isinstance(layout, str) else layout
+        listed = enumerate_states(lay, agents) if states is None else np.asarray(states)
+        masks = (
+            np.stack(
+                [
+                    _coerce_mask(fn(s), agents, f"allowed sets of state {i}")
+                    for i, s in enumerate(listed)
+                ]
+            )
+            if len(listed)
+            else np.zeros((0, agents, NUM_ACTIONS), dtype=bool)
+        )
+        return cls(lay, agents, listed, masks, _default_mask(default, agents, "default"))
+
+
+def _default_mask(default: Any, agents: int, where: str) -> np.ndarray:
+    """``"all"``, ``"none"``, a bool mask or K lists of actions -> bool ``[K, A]``."""
+    if isinstance(default, str):
+        if default == "all":
+            return np.ones((agents, NUM_ACTIONS), dtype=bool)
+        if default == "none":
+            return np.zeros((agents, NUM_ACTIONS), dtype=bool)
+        raise ShieldFileError(f'{where}: must be "all", "none" or one list of actions per agent')
+    if isinstance(default, np.ndarray):
+        return _coerce_mask(default, agents, where)
+    return _mask_from_lists(default, agents, where)
+
+
+def table_shield_from_dict(raw: Mapping[str, Any], source: str = "table shield") -> TableShield:
+    """Validate a parsed table file and build the shield (ShieldFileError with one clear line)."""
+    if not isinstance(raw, Mapping):
+        raise ShieldFileError(f"{source}: a table shield must be a JSON object")
+    if raw.get("format") != TABLE_FORMAT:
+        raise ShieldFileError(f"{source}: format {raw.get('format')!r}, expected {TABLE_FORMAT!r}")
+    missing = [k for k in ("env", "layout", "agents", "default", "states") if k not in raw]
+    if missing:
+        raise ShieldFileError(f"{source}: missing field {missing[0]!r}")
+    if raw["env"] != "gridworld":
+        raise ShieldFileError(
+            f"{source}: table shields are for env 'gridworld', not {raw['env']!r}"
+        )
+    layout_ref = raw["layout"]
+    if not isinstance(layout_ref, str):
+        raise ShieldFileError(f"{source}: layout must be a layout name or a path")
+    try:
+        layout = load_layout(layout_ref)
+    except ValueError as exc:
+        raise ShieldFileError(f"{source}: {exc}") from None
+    agents = raw["agents"]
+    if (
+        not isinstance(agents, int)
+        or isinstance(agents, bool)
+        or not 1 <= agents <= layout.max_agents
+    ):
+        raise ShieldFileError(
+            f"{source}: agents must be an integer from 1 to {layout.max_agents} for layout "
+            f"{layout.name}, got {agents!r}"
+        )
+    default = _default_mask(raw["default"], agents, f"{source}: default")
+    entries = raw["states"]
+    if not isinstance(entries, list):
+        raise ShieldFileError(f"{source}: states must be a list")
+    states = np.zeros((len(entries), agents, 2), dtype=np.int64)
+    masks = np.zeros((len(entries), agents, NUM_ACTIONS), dtype=bool)
+    for n, entry in enumerate(entries):
+        where = f"{source}: state {n}"
+        if not isinstance(entry, Mapping) or "positions" not in entry or "allowed" not in entry:
+            raise ShieldFileError(f'{where}: needs "positions" and "allowed"')
+        states[n] = check_state(layout, entry["positions"], agents, where)
+        masks[n] = _mask_from_lists(entry["allowed"], agents, where)
+    seen: dict[int, int] = {}
+    for n, key in enumerate(_cell_keys(layout, states).tolist()):
+        if key in seen:
+            raise ShieldFileError(
+                f"{source}: state {n}: positions {states[n].tolist()} already listed as state "
+                f"{seen[key]}"
+            )
+        seen[key] = n
+    return TableShield(layout, agents, states, masks, default, layout_ref=layout_ref)
+
+
+def load_table_shield(path: str | Path) -> TableShield:
+    """Read a table shield file (format ``shieldkit.table/1``); ShieldFileError on bad input."""
+    p = Path(path)
+    if not p.is_file():
+        raise ShieldFileError(f"table shield file not found: {p}")
+    try:
+        raw = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ShieldFileError(f"{p}: not a table shield (invalid JSON: {exc})") from None
+    except OSError as exc:
+        raise ShieldFileError(f"cannot read {p}: {exc.strerror}") from None
+    return table_shield_from_dict(raw, str(p))
+
+
+def stay_only(layout: Layout | str, agents: int) -> TableShield:
+    """The table shield that lets every agent only stay (action 0), in every state."""
+    lay = load_layout(layout) if isinstance(layout, str) else layout
+    default = np.zeros((agents, NUM_ACTIONS), dtype=bool)
+    default[:, 0] = True
+    return TableShield(
+        lay, agents, np.zeros((0, agents, 2)), np.zeros((0, agents, NUM_ACTIONS)), default
+    )
+
+
+def masks_from_lists(lists: Sequence[Sequence[int]], agents: int) -> np.ndarray:
+    """K lists of actions -> bool ``[K, A]`` (a convenience for tests and examples)."""
+    return _mask_from_lists([list(map(int, a)) for a in lists], agents, "allowed sets")
