@@ -175,9 +175,12 @@ QUICK = TrainConfig(
     num_envs=16,
     checkpoint_every=50_000,
     mappo=MappoConfig(hidden=(128, 128), lr=5e-4),
-    shield=ShieldConfig(hidden=(128, 128), lr=5e-4),
+    shield=ShieldConfig(hidden=(128, 128), lr=5e-4, unsafe_fraction=1.0),
 )
-"""A few minutes on 2 CPU cores: 128-128 networks, lr 5e-4, 3e5 steps; schedule as the paper."""
+"""A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, lr 5e-4 (both),
+3e5 steps, and every shield minibatch sequence placed around an unsafe transition
+(``shield.unsafe_fraction`` 1; uniform sequences hold about one unsafe step per minibatch once
+the agents collide rarely). The schedule and every loss coefficient are the paper's."""
 
 CI = TrainConfig(
     preset="ci",

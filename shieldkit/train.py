@@ -131,6 +131,24 @@ def _env_config_dict(env: Any) -> dict[str, Any]:
     return {}
 
 
+def _config_changes(saved: dict[str, Any], resolved: dict[str, Any], prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ; fields that ``saved`` lacks (added to the code since)
+    and ``RESUMABLE_CHANGES`` are not differences."""
+    out: list[str] = []
+    for key, old in saved.items():
+        name = prefix + key
+        if name in RESUMABLE_CHANGES or key not in resolved:
+            if key not in resolved:
+                out.append(name)
+            continue
+        new = resolved[key]
+        if isinstance(old, dict) and isinstance(new, dict):
+            out.extend(_config_changes(old, new, name + "."))
+        elif old != new:
+            out.append(name)
+    return sorted(out)
+
+
 class Trainer:
     """Shielded (or baseline) MAPPO on one environment; ``run()`` trains to ``total_steps``.
 
@@ -224,9 +242,13 @@ class Trainer:
             self._check_resumable(out / CONFIG_FILE, resolved)
             self._load(ckpt)
         elif (out / METRICS_FILE).exists():
-            raise ShieldkitError(
-                f"{out} holds a {METRICS_FILE} but no checkpoint; choose an empty --out"
-            )
+            # Killed before its first checkpoint: start again, if it is the same run.
+            if not (out / CONFIG_FILE).exists():
+                raise ShieldkitError(
+                    f"{out} holds a {METRICS_FILE} but no checkpoint; choose an empty --out"
+                )
+            self._check_resumable(out / CONFIG_FILE, resolved)
+            os.truncate(out / METRICS_FILE, 0)
         atomic_write(
             out / CONFIG_FILE,
             lambda tmp: tmp.write_text(json.dumps(resolved, indent=2, sort_keys=True) + "\n"),
@@ -239,12 +261,7 @@ class Trainer:
     def _check_resumable(self, config_path: Path, resolved: dict[str, Any]) -> None:
         if not config_path.exists():
             return
-        saved = json.loads(config_path.read_text())
-        changed = sorted(
-            key
-            for key in set(saved) | set(resolved)
-            if key not in RESUMABLE_CHANGES and saved.get(key) != resolved.get(key)
-        )
+        changed = _config_changes(json.loads(config_path.read_text()), resolved)
         if changed:
             raise ShieldkitError(
                 f"{config_path.parent} was trained with another config ({', '.join(changed)} "
@@ -291,6 +308,7 @@ class Trainer:
             payload["shield"] = self.shield.state_dict()
             payload["shield_opt"] = self.shield_opt.state_dict()
             payload["buffer"] = self.buffer.state_dict()
+
         return payload
 
     def save(self) -> None:
@@ -356,6 +374,7 @@ class Trainer:
             self.shield.load_state_dict(data["shield"])
             self.shield_opt.load_state_dict(data["shield_opt"])
             self.buffer.load_state_dict(data["buffer"])
+
         metrics = self.out_dir / METRICS_FILE
         if metrics.exists():
             os.truncate(metrics, int(data["metrics_bytes"]))
@@ -398,6 +417,7 @@ class Trainer:
             train_reward = train_reward + np.float32(cfg.reward_aug_penalty) * unsafe
         if self.shielded:
             self.buffer.add(self.obs, self.state, actions, unsafe, done)
+
         self._record("obs", self.obs)
         self._record("state", self.state)
         self._record("actions", actions)

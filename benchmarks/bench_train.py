@@ -1,0 +1,150 @@
+"""Training throughput at the ``paper`` preset, against the machine's matmul peak.
+
+Issue 4's speed benchmark. In one run it measures:
+
+- the float32 matmul peak of torch on this machine (square 1024 x 1024 products, and the
+  320 x 1024 x 1024 shape of a MAPPO minibatch layer), with the same thread count;
+- for each environment (ISR K = 2, cramped_room K = 2): ``--steps`` environment steps of a
+  shielded ``paper``-preset run from scratch, with every shield and MAPPO update included:
+  environment steps/s, the time share of rollout / shield updates / MAPPO updates, and the
+  projected time of one 2e6-step trial at this rate;
+- the FLOPs the loop performed, counted analytically from the layer sizes and the rows each
+  phase processed (forward 2 * in * out per layer and row; a training row costs forward +
+  backward = 3 x forward), and the achieved fraction of the matmul peak.
+
+The mix of work changes over a trial (early gridworld episodes are short, so MAPPO rounds
+come often); the projection assumes the early mix measured here.
+
+Run: ``.venv/bin/python benchmarks/bench_train.py [--steps 6000] [--threads 2]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import tempfile
+import time
+from collections.abc import Sequence
+
+import torch
+
+from shieldkit.config import PAPER, TrainConfig
+from shieldkit.train import Trainer
+
+
+def mlp_flops(sizes: Sequence[int]) -> int:
+    """Forward FLOPs of one row through an MLP with layer widths ``sizes`` (2 * in * out)."""
+    return sum(2 * a * b for a, b in itertools.pairwise(sizes))
+
+
+def matmul_peak(threads: int, seconds: float = 3.0) -> dict[str, float]:
+    """Best-of-repeats float32 GEMM FLOP/s for a square and a minibatch-shaped product."""
+    torch.set_num_threads(threads)
+    out: dict[str, float] = {}
+    for name, (m, k, n) in {
+        "1024^3": (1024, 1024, 1024),
+        "320x1024x1024": (320, 1024, 1024),
+    }.items():
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        for _ in range(3):
+            torch.mm(a, b)
+        best = 0.0
+        stop = time.perf_counter() + seconds / 2
+        while time.perf_counter() < stop:
+            start = time.perf_counter()
+            for _ in range(10):
+                torch.mm(a, b)
+            best = max(best, 10 * 2 * m * k * n / (time.perf_counter() - start))
+        out[name] = best
+    return out
+
+
+def loop_flops(trainer: Trainer) -> dict[str, float]:
+    """FLOPs of each phase from the trainer's row counters and the network sizes."""
+    env, cfg = trainer.env, trainer.config
+    k, a = env.num_agents, env.num_actions
+    actor = mlp_flops([env.obs_dim, *cfg.mappo.hidden, a]) * k
+    critic = mlp_flops([env.state_dim, *cfg.mappo.hidden, 1])
+    f_i = mlp_flops([env.obs_dim, *cfg.shield.hidden, a]) * k
+    d = mlp_flops([env.state_dim + k * a, *cfg.shield.hidden, 1])
+    c = trainer.counts
+    rollout = c["rollout_rows"] * (actor + (f_i if trainer.shielded else 0))
+    # shield_loss: F_i and D trained, plus one F_i forward for its allowed-fraction statistic.
+    shield = c["shield_rows"] * (3 * (f_i + d) + f_i)
+    mappo = c["mappo_rows"] * 3 * (actor + critic) + c["value_rows"] * critic
+    return {"rollout": rollout, "shield": shield, "mappo": mappo}
+
+
+def bench_env(env: str, layout: str, steps: int, threads: int) -> dict[str, float]:
+    """Run ``steps`` shielded paper-preset steps; returns rates, shares and FLOPs."""
+    config: TrainConfig = dataclasses.replace(
+        PAPER,
+        env=env,
+        layout=layout,
+        total_steps=steps,
+        checkpoint_every=10 * steps,
+        torch_threads=threads,
+        progress=False,
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(config, tmp)
+        start = time.perf_counter()
+        trainer.run()
+        wall = time.perf_counter() - start
+    t = trainer.timings
+    # The final checkpoint is not part of the steady loop.
+    loop = wall - t["checkpoint"]
+    rollout = t["rollout"]
+    flops = loop_flops(trainer)
+    return {
+        "steps": trainer.env_steps,
+        "episodes": trainer.episodes,
+        "wall": loop,
+        "steps_per_s": trainer.env_steps / loop,
+        "share_rollout": rollout / loop,
+        "share_shield": t["shield"] / loop,
+        "share_mappo": t["mappo"] / loop,
+        "flops": sum(flops.values()),
+        "flops_mappo": flops["mappo"],
+        "flops_shield": flops["shield"],
+        "flops_rollout": flops["rollout"],
+        "mappo_rate": flops["mappo"] / t["mappo"] if t["mappo"] else 0.0,
+        "rollout_rate": flops["rollout"] / rollout if rollout else 0.0,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=6000, help="environment steps per env")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    peak = matmul_peak(args.threads)
+    print(f"torch {torch.__version__}, {args.threads} threads, paper preset (1024-1024-256), B=16")
+    for name, value in peak.items():
+        print(f"matmul peak {name:>14}: {value / 1e9:8.1f} GFLOP/s")
+    ref = max(peak.values())
+    header = (
+        f"{'env':<22} {'steps/s':>8} {'rollout':>8} {'shield':>7} {'mappo':>7} "
+        f"{'2e6 steps':>10} {'GFLOP':>8} {'GFLOP/s':>8} {'of peak':>8} {'mappo of peak':>13}"
+    )
+    print(header)
+    for env, layout in (("gridworld", "isr"), ("overcooked", "cramped_room")):
+        r = bench_env(env, layout, args.steps, args.threads)
+        rate = r["flops"] / r["wall"]
+        hours = 2e6 / r["steps_per_s"] / 3600
+        print(
+            f"{env + '/' + layout:<22} {r['steps_per_s']:8.0f} {r['share_rollout']:8.0%} "
+            f"{r['share_shield']:7.0%} {r['share_mappo']:7.0%} {hours:8.1f} h "
+            f"{r['flops'] / 1e9:8.0f} {rate / 1e9:8.1f} {rate / ref:8.0%} "
+            f"{r['mappo_rate'] / ref:13.0%}"
+        )
+        print(
+            f"{'':<22} episodes {r['episodes']:.0f}, FLOPs rollout/shield/mappo = "
+            f"{r['flops_rollout'] / 1e9:.0f}/{r['flops_shield'] / 1e9:.0f}/"
+            f"{r['flops_mappo'] / 1e9:.0f} G, rollout at {r['rollout_rate'] / ref:.0%} of peak"
+        )
+
+
+if __name__ == "__main__":
+    main()
