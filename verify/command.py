@@ -1,0 +1,166 @@
+"""``shieldkit verify PATH [--method exhaustive|z3|both] [--json FILE] [--report DIR]``.
+
+PATH is a run directory (its ``shield.safetensors``), a learned shield file, or a table shield
+file. Gridworld shields are checked on every state (exhaustively, with z3, or both); Overcooked
+shields get a sampled audit (statistical, not a proof). Exit code: 0 when both constraints
+hold (and the methods agree), 1 when a violation is found, 2 for bad input (a ShieldkitError,
+which the CLI prints as one line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from shieldkit.errors import ShieldFileError, ShieldkitError
+from shieldkit.shield_io import Shield, load_shield
+from shieldkit.verify.results import VerificationResult
+
+EXIT_OK = 0
+EXIT_VIOLATION = 1
+
+METHODS = ("exhaustive", "z3", "both")
+"""Values of ``--method``."""
+
+
+def _check_run_config(run_dir: Path, shield: Shield) -> None:
+    """ShieldFileError when the run's config.json names another env, layout or agent count."""
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.is_file():
+        return
+    try:
+        cfg = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ShieldFileError(f"{cfg_path}: not valid JSON") from None
+    if not isinstance(cfg, dict):
+        raise ShieldFileError(f"{cfg_path}: not a JSON object")
+    meta = shield.meta
+    problems = []
+    if cfg.get("env") not in (None, meta.env_id):
+        problems.append(f"env {cfg['env']!r} but the shield is for {meta.env_id!r}")
+    if cfg.get("agents") not in (None, meta.agents):
+        problems.append(f"{cfg['agents']} agents but the shield has {meta.agents}")
+    if cfg.get("layout") not in (None, meta.layout):
+        problems.append(f"layout {cfg['layout']!r} but the shield is for {meta.layout!r}")
+    if problems:
+        raise ShieldFileError(f"{run_dir}: the run's config.json says {problems[0]}")
+
+
+def load_for_verify(path: str | Path) -> Shield:
+    """Load the shield at ``path`` (run dir, .safetensors or table JSON) and check it is sane."""
+    p = Path(path)
+    if not p.exists():
+        raise ShieldFileError(f"no such shield file or run directory: {p}")
+    shield = load_shield(p)
+    if p.is_dir():
+        _check_run_config(p, shield)
+    return shield
+
+
+def verify_shield(
+    shield: Shield,
+    method: str = "exhaustive",
+    *,
+    episodes: int = 20,
+    seed: int = 0,
+    z3_query: str = "auto",
+) -> VerificationResult:
+    """Verify any shield: gridworld -> exhaustive / z3 / both, Overcooked -> sampled audit."""
+    if method not in METHODS:
+        raise ShieldkitError(f"unknown method {method!r}: use exhaustive, z3 or both")
+    env = shield.meta.env_id
+    if env == "overcooked":
+        if method == "z3":
+            raise ShieldkitError(
+                "z3 verification needs a finite gridworld; Overcooked shields get a sampled "
+                "audit (use --method exhaustive)"
+            )
+        from shieldkit.verify.sampled import verify_sampled
+
+        return verify_sampled(shield, episodes=episodes, seed=seed)
+    if env != "gridworld":
+        raise ShieldkitError(f"cannot verify a shield for environment {env!r}")
+    from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
+
+    evaluation = evaluate_shield(shield)
+    if method == "exhaustive":
+        return verify_exhaustive(shield, evaluation=evaluation)
+    from shieldkit.verify import smt
+
+    if method == "z3":
+        return smt.verify_z3(shield, evaluation=evaluation, query=z3_query)
+    return smt.verify_both(shield, evaluation=evaluation, query=z3_query)
+
+
+def summary_lines(result: VerificationResult) -> list[str]:
+    """A short human-readable summary of a result (what ``shieldkit verify`` prints)."""
+    lines = [
+        f"shield      {result.env} / {result.layout} / K={result.agents}, method {result.method}",
+        f"states      {result.states_checked:,} checked, {result.joint_actions_checked:,} joint "
+        f"actions classified, {result.seconds:.2f} s",
+    ]
+    c1 = "holds" if result.constraint1_holds else f"VIOLATED in {len(result.violations)} states"
+    c2 = "holds" if result.constraint2_holds else f"VIOLATED: {len(result.empty)} empty sets"
+    lines.append(f"constraint (1) no allowed unsafe joint action: {c1}")
+    for v in result.violations[:10]:
+        lines.append(
+            f"    {list(map(list, v.positions))} joint action {list(v.joint_action)} ({v.kind})"
+        )
+    if len(result.violations) > 10:
+        lines.append(f"    ... and {len(result.violations) - 10} more (see --json / --report)")
+    lines.append(f"constraint (2) every allowed set nonempty:     {c2}")
+    if result.agreement is not None:
+        a = result.agreement
+        word = "agree" if a.agree else f"DISAGREE on {len(a.disagreements)} states"
+        lines.append(f"exhaustive vs z3: {word} ({a.states_compared:,} states compared)")
+    lines.append(
+        f"conservativeness {result.conservativeness_count:,} safe joint actions blocked "
+        f"({result.conservativeness_fraction:.1%})"
+    )
+    if result.margin is not None:
+        lines.append(f"margin      min |F_i - t| = {result.margin:.3g}")
+    if result.sampled is not None:
+        s = result.sampled
+        bound = (
+            f"; 95% upper bound on the violation rate {s.violation_rate_upper_bound:.3g}"
+            if s.violation_rate_upper_bound is not None
+            else ""
+        )
+        lines.append(
+            f"sampled     {s.episodes} episodes, {s.visited_states:,} visited states{bound}"
+        )
+        lines.append(f"            ({s.note})")
+    lines.append("verdict     " + ("CERTIFIED" if result.holds else "VIOLATION FOUND"))
+    if result.method == "sampled":
+        lines[-1] = "verdict     " + ("no violation found" if result.holds else "VIOLATION FOUND")
+    return lines
+
+
+def exit_code(result: VerificationResult) -> int:
+    """0 when the result holds, 1 otherwise."""
+    return EXIT_OK if result.holds else EXIT_VIOLATION
+
+
+def run_verify_command(args: argparse.Namespace) -> int:
+    """CLI handler of ``shieldkit verify``."""
+    method = getattr(args, "method", "exhaustive")
+    shield = load_for_verify(args.path)
+    result = verify_shield(
+        shield,
+        method,
+        episodes=int(getattr(args, "episodes", 20)),
+        seed=int(getattr(args, "seed", 0)),
+    )
+    print("\n".join(summary_lines(result)))
+    json_path: Any = getattr(args, "json", None)
+    if json_path:
+        result.write_json(json_path)
+    report_dir: Any = getattr(args, "report", None)
+    if report_dir:
+        from shieldkit.verify.report import write_report
+
+        index = write_report(result, report_dir)
+        print(f"report      {index}")
+    return exit_code(result)

@@ -1,0 +1,447 @@
+"""Verification reports: Markdown, a self-contained HTML page, the JSON, and PNG pictures.
+
+``write_report(result, DIR)`` (``shieldkit verify --report DIR``) writes
+
+- ``verification.json``: the DESIGN.md JSON,
+- ``summary.png``: the summary table (states, joint actions, violations, empty sets,
+  conservativeness, margin, time),
+- ``violations.png``: the first 50 violating states drawn on the grid, agents and the
+  offending joint action (arrows; a ring for "stay"); every violation is listed in the text,
+- ``allowed_heatmap.png``: per agent and cell, the mean number of actions the shield allows
+  that agent when it stands there,
+- ``report.md`` and ``index.html`` (PNGs embedded as base64, so the page is one file).
+
+``shieldkit report RUN_DIR... --out DIR`` (:func:`run_report_command`) verifies each run's
+shield, adds learning curves from ``metrics.csv`` (return and unsafe actions per episode
+against environment steps), and writes one page with a section per run.
+
+Pictures are drawn with matplotlib's Agg canvas on explicit ``Figure`` objects (no pyplot,
+no global backend switch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import csv
+import html
+import io
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shieldkit.verify.results import VerificationResult
+
+MAX_DRAWN = 50
+"""Violating states drawn in ``violations.png`` (all are listed in the text)."""
+
+_AGENT_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b")
+_ARROWS = {0: (0.0, 0.0), 1: (-1.0, 0.0), 2: (1.0, 0.0), 3: (0.0, -1.0), 4: (0.0, 1.0)}
+
+
+@dataclass(frozen=True)
+class RunSection:
+    """One run (or one shield) of a report."""
+
+    name: str
+    """Section title (the run directory's name)."""
+    result: VerificationResult
+    """Its verification."""
+    metrics: dict[str, np.ndarray] | None = None
+    """Columns of ``metrics.csv`` (``env_steps``, ``return``, ``unsafe_actions``, ...)."""
+
+
+def _figure(width: float, height: float) -> Any:
+    """A matplotlib Figure on an Agg canvas."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.savefig(path, format="png", bbox_inches="tight")
+    return path
+
+
+def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
+    """The summary table of one result as (quantity, value) rows."""
+    rows = [
+        ("shield", f"{result.env} / {result.layout} / K={result.agents}"),
+        ("method", result.method),
+        ("states checked", f"{result.states_checked:,}"),
+        ("joint actions classified", f"{result.joint_actions_checked:,}"),
+        (
+            "constraint (1) violations",
+            "none" if result.constraint1_holds else f"{len(result.violations):,} states",
+        ),
+        (
+            "constraint (2) empty sets",
+            "none" if result.constraint2_holds else f"{len(result.empty):,}",
+        ),
+        (
+            "conservativeness",
+            f"{result.conservativeness_count:,} safe joint actions blocked "
+            f"({result.conservativeness_fraction:.1%})",
+        ),
+        ("margin min |F_i - t|", "n/a" if result.margin is None else f"{result.margin:.3g}"),
+        ("time", f"{result.seconds:.2f} s"),
+    ]
+    if result.agreement is not None:
+        a = result.agreement
+        rows.insert(
+            6,
+            (
+                "exhaustive vs z3",
+                "agree" if a.agree else f"DISAGREE on {len(a.disagreements)} states",
+            ),
+        )
+    if result.sampled is not None:
+        s = result.sampled
+        bound = s.violation_rate_upper_bound
+        rows.append(("sampled episodes / visited states", f"{s.episodes} / {s.visited_states:,}"))
+        rows.append(
+            (
+                f"{s.confidence:.0%} upper bound on violation rate",
+                "n/a (violations found)" if bound is None else f"{bound:.3g} ({s.note})",
+            )
+        )
+    verdict = "holds" if result.holds else "VIOLATION FOUND"
+    rows.append(("verdict", verdict))
+    return rows
+
+
+def draw_summary(results: Sequence[RunSection], path: Path) -> Path:
+    """``summary.png``: the summary table (one column per run)."""
+    names = [s.name for s in results]
+    rows = [summary_rows(s.result) for s in results]
+    labels = [label for label, _ in rows[0]]
+    cells = [[dict(r).get(label, "") for r in rows] for label in labels]
+    fig = _figure(3.2 + 3.6 * len(results), 0.36 * (len(labels) + 1) + 0.3)
+    ax = fig.add_subplot(111)
+    ax.axis("off")
+    table = ax.table(
+        cellText=cells, rowLabels=labels, colLabels=names, loc="center", cellLoc="left"
+    )
+    table.auto_set_font_size(False)
+    table.set_fontsize(9)
+    table.scale(1.0, 1.3)
+    return _save(fig, path)
+
+
+def _layout_of(result: VerificationResult) -> Any:
+    ev = result.extra.get("evaluation")
+    return None if ev is None else ev.layout
+
+
+def _draw_grid(ax: Any, layout: Any) -> None:
+    """Walls dark, floor light, goals tinted with their agent's colour."""
+    from matplotlib.colors import to_rgb
+
+    img = np.where(layout.walls[..., None], 0.25, 0.95) * np.ones(3)
+    for i, (r, c) in enumerate(layout.goals):
+        img[r, c] = 0.55 * np.array(to_rgb(_AGENT_COLORS[i % len(_AGENT_COLORS)])) + 0.45
+    ax.imshow(img, interpolation="nearest")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def draw_violations(result: VerificationResult, path: Path, limit: int = MAX_DRAWN) -> Path | None:
+    """``violations.png``: the first ``limit`` violating states with their joint actions."""
+    layout = _layout_of(result)
+    shown = result.violations[:limit]
+    if layout is None or not shown:
+        return None
+    cols = min(5, len(shown))
+    rows = (len(shown) + cols - 1) // cols
+    fig = _figure(2.2 * cols, 2.4 * rows * layout.height / max(layout.width, 1) + 0.3)
+    for n, v in enumerate(shown):
+        ax = fig.add_subplot(rows, cols, n + 1)
+        _draw_grid(ax, layout)
+        for i, ((r, c), a) in enumerate(zip(v.positions, v.joint_action)):
+            color = _AGENT_COLORS[i % len(_AGENT_COLORS)]
+            ax.plot(c, r, "o", color=color, markersize=7)
+            dr, dc = _ARROWS.get(int(a), (0.0, 0.0))
+            if dr == 0 and dc == 0:
+                ax.plot(c, r, "o", markerfacecolor="none", markeredgecolor="black", markersize=11)
+            else:
+                ax.annotate(
+                    "",
+                    xy=(c + 0.8 * dc, r + 0.8 * dr),
+                    xytext=(c, r),
+                    arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.4},
+                )
+        ax.set_title(f"{v.kind} {list(v.joint_action)}", fontsize=7)
+    fig.suptitle(
+        f"{len(shown)} of {len(result.violations)} violating states (arrows: offending joint action)",
+        fontsize=9,
+    )
+    return _save(fig, path)
+
+
+def draw_allowed_heatmap(result: VerificationResult, path: Path) -> Path | None:
+    """``allowed_heatmap.png``: mean |H_k(s)| per cell where agent k stands, per agent."""
+    ev = result.extra.get("evaluation")
+    if ev is None or len(ev.states) == 0:
+        return None
+    layout, k = ev.layout, ev.agents
+    from matplotlib import colormaps
+
+    cmap = colormaps["viridis"].with_extremes(bad="0.3")  # walls and unvisited cells grey
+    counts = ev.allowed.sum(axis=-1)  # [N, K]
+    fig = _figure(3.2 * k, 3.2 * layout.height / max(layout.width, 1) + 0.6)
+    for i in range(k):
+        total = np.zeros((layout.height, layout.width))
+        seen = np.zeros((layout.height, layout.width))
+        np.add.at(total, (ev.states[:, i, 0], ev.states[:, i, 1]), counts[:, i])
+        np.add.at(seen, (ev.states[:, i, 0], ev.states[:, i, 1]), 1)
+        mean = np.where(seen > 0, total / np.maximum(seen, 1), np.nan)
+        ax = fig.add_subplot(1, k, i + 1)
+        im = ax.imshow(mean, vmin=0, vmax=ev.allowed.shape[-1], cmap=cmap, interpolation="nearest")
+        ax.set_title(f"agent {i}: mean allowed actions", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        gr, gc = layout.goals[i]
+        ax.plot(gc, gr, "*", color="white", markersize=9)
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    return _save(fig, path)
+
+
+def draw_learning_curves(sections: Sequence[RunSection], path: Path) -> Path | None:
+    """``learning_curves.png``: return and unsafe actions per episode vs environment steps."""
+    with_metrics = [s for s in sections if s.metrics and len(s.metrics.get("env_steps", [])) > 0]
+    if not with_metrics:
+        return None
+    fig = _figure(10, 3.4)
+    ax_ret, ax_uns = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    for s in with_metrics:
+        m = s.metrics or {}
+        steps = m["env_steps"]
+        for ax, key in ((ax_ret, "return"), (ax_uns, "unsafe_actions")):
+            if key in m:
+                ax.plot(steps, m[key], lw=0.6, alpha=0.35)
+                window = max(1, len(steps) // 50)
+                if window > 1:
+                    smooth = np.convolve(m[key], np.ones(window) / window, mode="valid")
+                    ax.plot(steps[window - 1 :], smooth, lw=1.6, label=s.name)
+                else:
+                    ax.lines[-1].set_label(s.name)
+    ax_ret.set(xlabel="environment steps", ylabel="return per episode", title="Return")
+    ax_uns.set(
+        xlabel="environment steps", ylabel="unsafe actions per episode", title="Unsafe actions"
+    )
+    for ax in (ax_ret, ax_uns):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray]:
+    """The numeric columns of a ``metrics.csv`` (empty cells become NaN)."""
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return {}
+    out: dict[str, np.ndarray] = {}
+    for key in rows[0]:
+        try:
+            out[key] = np.array(
+                [float(r[key]) if r[key] not in ("", None) else np.nan for r in rows]
+            )
+        except ValueError:
+            continue
+    return out
+
+
+def _violation_lines(result: VerificationResult) -> list[str]:
+    lines = []
+    for n, v in enumerate(result.violations):
+        lines.append(
+            f"| {n} | {[list(p) for p in v.positions]} | {list(v.joint_action)} | {v.kind} |"
+        )
+    return lines
+
+
+def _md_section(section: RunSection, images: dict[str, Path], base: Path) -> list[str]:
+    r = section.result
+    out = [f"## {section.name}", "", "| quantity | value |", "|---|---|"]
+    out += [f"| {k} | {v} |" for k, v in summary_rows(r)]
+    out.append("")
+    if r.method == "sampled":
+        out += ["*Sampled audit: statistical, not a proof.*", ""]
+    for title, img in images.items():
+        out += [f"![{title}]({img.relative_to(base).as_posix()})", ""]
+    if r.violations:
+        out += [
+            f"### Constraint (1): {len(r.violations)} violating states",
+            "",
+            "| # | positions | joint action | kind |",
+            "|---|---|---|---|",
+            *_violation_lines(r),
+            "",
+        ]
+    if r.empty:
+        out += [
+            f"### Constraint (2): {len(r.empty)} empty allowed sets",
+            "",
+            "| positions | agent |",
+            "|---|---|",
+        ]
+        out += [f"| {[list(p) for p in e.positions]} | {e.agent} |" for e in r.empty]
+        out.append("")
+    if r.agreement is not None and not r.agreement.agree:
+        out += [
+            "### Exhaustive vs z3 disagreements",
+            "",
+            "| positions | check | exhaustive | z3 |",
+            "|---|---|---|---|",
+        ]
+        out += [
+            f"| {[list(p) for p in d.positions]} | {d.check} | {d.exhaustive} | {d.z3} |"
+            for d in r.agreement.disagreements
+        ]
+        out.append("")
+    return out
+
+
+def _html_table(rows: Sequence[Sequence[str]], header: Sequence[str] | None = None) -> str:
+    head = (
+        ""
+        if header is None
+        else "<tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr>"
+    )
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>" for row in rows
+    )
+    return f"<table>{head}{body}</table>"
+
+
+def _img_tag(path: Path) -> str:
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    return f'<img alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}">'
+
+
+def _html_section(section: RunSection, images: dict[str, Path]) -> str:
+    r = section.result
+    parts = [
+        f"<h2>{html.escape(section.name)}</h2>",
+        _html_table(summary_rows(r), ("quantity", "value")),
+    ]
+    if r.method == "sampled":
+        parts.append("<p><em>Sampled audit: statistical, not a proof.</em></p>")
+    parts += [f"<h3>{html.escape(t)}</h3>{_img_tag(p)}" for t, p in images.items()]
+    if r.violations:
+        parts.append(f"<h3>Constraint (1): {len(r.violations)} violating states</h3>")
+        parts.append(
+            _html_table(
+                [
+                    (str(n), str([list(p) for p in v.positions]), str(list(v.joint_action)), v.kind)
+                    for n, v in enumerate(r.violations)
+                ],
+                ("#", "positions", "joint action", "kind"),
+            )
+        )
+    if r.empty:
+        parts.append(f"<h3>Constraint (2): {len(r.empty)} empty allowed sets</h3>")
+        parts.append(
+            _html_table(
+                [(str([list(p) for p in e.positions]), str(e.agent)) for e in r.empty],
+                ("positions", "agent"),
+            )
+        )
+    if r.agreement is not None and not r.agreement.agree:
+        parts.append("<h3>Exhaustive vs z3 disagreements</h3>")
+        parts.append(
+            _html_table(
+                [
+                    (str([list(p) for p in d.positions]), d.check, str(d.exhaustive), str(d.z3))
+                    for d in r.agreement.disagreements
+                ],
+                ("positions", "check", "exhaustive", "z3"),
+            )
+        )
+    return "\n".join(parts)
+
+
+_CSS = (
+    "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
+    "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #ccc;padding:3px 8px;"
+    "font-size:13px;text-align:left}img{max-width:100%}"
+)
+
+
+def write_sections(sections: Sequence[RunSection], out: str | Path, title: str) -> Path:
+    """Write the report of ``sections`` into ``out``; returns the path of ``index.html``."""
+    base = Path(out)
+    base.mkdir(parents=True, exist_ok=True)
+    multi = len(sections) > 1
+    images_of: list[dict[str, Path]] = []
+    for n, s in enumerate(sections):
+        folder = base / f"{n:02d}-{_slug(s.name)}" if multi else base
+        folder.mkdir(parents=True, exist_ok=True)
+        s.result.write_json(folder / "verification.json")
+        images: dict[str, Path] = {}
+        images["Summary"] = draw_summary([s], folder / "summary.png")
+        drawn = draw_violations(s.result, folder / "violations.png")
+        if drawn is not None:
+            images["Violating states"] = drawn
+        heat = draw_allowed_heatmap(s.result, folder / "allowed_heatmap.png")
+        if heat is not None:
+            images["Allowed actions per cell"] = heat
+        images_of.append(images)
+    curves = draw_learning_curves(sections, base / "learning_curves.png")
+    md = [f"# {title}", ""]
+    page = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>"
+    ]
+    if curves is not None:
+        md += ["## Learning curves", "", f"![learning curves]({curves.name})", ""]
+        page.append(f"<h2>Learning curves</h2>{_img_tag(curves)}")
+    for s, images in zip(sections, images_of):
+        md += _md_section(s, images, base)
+        page.append(_html_section(s, images))
+    page.append("</body></html>")
+    (base / "report.md").write_text("\n".join(md) + "\n")
+    index = base / "index.html"
+    index.write_text("\n".join(page) + "\n")
+    return index
+
+
+def _slug(name: str) -> str:
+    keep = "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in name)
+    return keep.strip("-") or "run"
+
+
+def write_report(result: VerificationResult, out: str | Path, name: str | None = None) -> Path:
+    """``shieldkit verify --report DIR``: the report of one verification; returns index.html."""
+    label = name or f"{result.env} {result.layout} K={result.agents}"
+    return write_sections([RunSection(label, result)], out, "shieldkit verification report")
+
+
+def run_report_command(args: argparse.Namespace) -> int:
+    """``shieldkit report RUN_DIR... --out DIR``: verify each run, add its learning curves.
+
+    Exit 0 when every run's shield holds, 1 when any verification found a violation.
+    """
+    from shieldkit.errors import ShieldkitError
+    from shieldkit.verify.command import load_for_verify, verify_shield
+
+    sections = []
+    for run in args.runs:
+        path = Path(run)
+        if not path.is_dir():
+            raise ShieldkitError(f"not a run directory: {path}")
+        shield = load_for_verify(path)
+        result = verify_shield(shield, "exhaustive")
+        metrics_file = path / "metrics.csv"
+        metrics = read_metrics(metrics_file) if metrics_file.is_file() else None
+        sections.append(RunSection(path.name or str(path), result, metrics))
+    index = write_sections(sections, args.out, "shieldkit training and verification report")
+    print(f"report written to {index}")
+    return 0 if all(s.result.holds for s in sections) else 1
