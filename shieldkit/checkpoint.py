@@ -110,9 +110,21 @@ def capture_env_state(env: Any) -> dict[str, Any]:
 
 
 def restore_env_state(env: Any, state: dict[str, Any]) -> None:
-    """Put ``capture_env_state`` output back into ``env``."""
+    """Put ``capture_env_state`` output back into ``env`` (a freshly built one of the same
+    config: arrays are overwritten in place, so views between them stay views)."""
     if "get_state" in state:
         env.set_state(state["get_state"])
         return
     for name, value in state.items():
-        setattr(env, name, value.copy() if isinstance(value, np.ndarray) else value)
+        current = getattr(env, name, None)
+        if (
+            isinstance(value, np.ndarray)
+            and isinstance(current, np.ndarray)
+            and current.shape == value.shape
+            and current.dtype == value.dtype
+        ):
+            # In place: an environment's arrays may be views of one another (a flat buffer and
+            # its reshaped rows); replacing one attribute would cut that link.
+            np.copyto(current, value)
+        else:
+            setattr(env, name, value.copy() if isinstance(value, np.ndarray) else value)

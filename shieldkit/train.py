@@ -192,8 +192,9 @@ class Trainer:
         self.last_losses: dict[str, float] = {}
         self.recent: deque[tuple[float, int]] = deque(maxlen=64)
         self.segment: dict[str, list[np.ndarray]] = {}
-        self.obs, _ = env.reset(seed=config.seed)
-        self.state = env.state()
+        obs, _ = env.reset(seed=config.seed)
+        self.obs = np.array(obs, copy=True)
+        self.state = np.array(env.state(), copy=True)
         self.resumed_from: int | None = None
         self.finished = False
         self.timings = {"rollout": 0.0, "shield": 0.0, "mappo": 0.0, "checkpoint": 0.0}
@@ -410,7 +411,12 @@ class Trainer:
         cfg = self.config
         actions, logp, mask = self._act()
         obs_next, reward, terminated, truncated, info = self.env.step(actions)
-        unsafe = np.asarray(info["unsafe"], dtype=bool)
+        # Copies: an environment may hand out views of buffers that its next step overwrites.
+        obs_next = np.array(obs_next, copy=True)
+        reward = np.array(reward, dtype=np.float64, copy=True)
+        terminated = np.array(terminated, dtype=bool, copy=True)
+        truncated = np.array(truncated, dtype=bool, copy=True)
+        unsafe = np.array(info["unsafe"], dtype=bool, copy=True)
         done = terminated | truncated
         train_reward = reward.astype(np.float32)
         if cfg.method == "reward-aug":
@@ -426,7 +432,7 @@ class Trainer:
         self._record("reward", train_reward)
         self._record("terminated", terminated.astype(bool))
         self._record("truncated", truncated.astype(bool))
-        self._record("final_state", np.asarray(info["final_state"]))
+        self._record("final_state", np.array(info["final_state"], copy=True))
         self.env_steps += self.num_envs
         self.ep_return += reward
         self.ep_length += 1
@@ -453,7 +459,7 @@ class Trainer:
             self.ep_unsafe[b] = 0
             self.ep_allowed[b] = 0.0
         self.obs = obs_next
-        self.state = self.env.state()
+        self.state = np.array(self.env.state(), copy=True)
         return rows
 
     def _update_shield(self) -> None:

@@ -120,6 +120,15 @@ def test_a_killed_and_resumed_run_writes_the_same_metrics_as_an_uninterrupted_ru
     assert all(torch.equal(a[name], b[name]) for name in a)
 
 
+def test_an_overcooked_run_resumes_to_the_same_metrics(tmp_path: Path) -> None:
+    cfg = dataclasses.replace(SMALL, env="overcooked", total_steps=800, checkpoint_every=400)
+    train(cfg, tmp_path / "full")
+    train(dataclasses.replace(cfg, stop_at_steps=600), tmp_path / "cut")
+    assert train(cfg, tmp_path / "cut").resumed_from == 400
+    full = (tmp_path / "full" / "metrics.csv").read_bytes()
+    assert full.count(b"\n") > 1 and full == (tmp_path / "cut" / "metrics.csv").read_bytes()
+
+
 def test_resuming_with_another_config_is_refused(tmp_path: Path) -> None:
     train(dataclasses.replace(SMALL, stop_at_steps=500), tmp_path)
     with pytest.raises(ShieldkitError, match="another config"):
