@@ -155,6 +155,13 @@ class ReplayBuffer:
                 raise ShieldkitError(
                     f"replay buffer: {name} has shape {list(array.shape)}, expected {list(shape)}"
                 )
+        values = {
+            "obs": _as_uint8("obs", arrays["obs"][0]),
+            "state": _as_uint8("state", arrays["state"][0]),
+            "joint_actions": _as_uint8("joint_actions", arrays["joint_actions"][0]),
+            "unsafe": arrays["unsafe"][0].astype(np.bool_),
+            "done": arrays["done"][0].astype(np.bool_),
+        }
         if self._added < self.steps_per_env:
             slot = self._added
         else:  # full: overwrite each stream's oldest step
@@ -164,11 +171,8 @@ class ReplayBuffer:
         while len(self._blocks) <= block_index:
             self._blocks.append(self._new_block())
         block = self._blocks[block_index]
-        block["obs"][:, offset] = _as_uint8("obs", arrays["obs"][0])
-        block["state"][:, offset] = _as_uint8("state", arrays["state"][0])
-        block["joint_actions"][:, offset] = _as_uint8("joint_actions", arrays["joint_actions"][0])
-        block["unsafe"][:, offset] = arrays["unsafe"][0].astype(np.bool_)
-        block["done"][:, offset] = arrays["done"][0].astype(np.bool_)
+        for name, value in values.items():
+            block[name][:, offset] = value
         self._added += 1
 
     def _gather(self, name: str, envs: np.ndarray, slots: np.ndarray) -> np.ndarray:
@@ -181,24 +185,55 @@ class ReplayBuffer:
             out[rows] = self._blocks[int(index)][name][envs[rows], offsets[rows]]
         return out
 
+    def unsafe_steps(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where the held unsafe transitions are: (env [U], step [U], 0 = oldest held step)."""
+        held = self.steps_held
+        envs, steps = [], []
+        for index, block in enumerate(self._blocks):
+            env, offset = np.nonzero(block["unsafe"])
+            logical = (index * self._block_steps + offset - self._start) % self.steps_per_env
+            keep = (index * self._block_steps + offset < self.steps_per_env) & (logical < held)
+            envs.append(env[keep])
+            steps.append(logical[keep])
+        if not envs:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.concatenate(envs).astype(np.int64), np.concatenate(steps).astype(np.int64)
+
     def sample(
-        self, num_sequences: int, sequence_length: int, rng: np.random.Generator
+        self,
+        num_sequences: int,
+        sequence_length: int,
+        rng: np.random.Generator,
+        unsafe_fraction: float = 0.0,
     ) -> ReplayBatch:
         """``num_sequences`` runs of ``sequence_length`` consecutive steps of one environment.
 
-        Environments and start steps are drawn uniformly with ``rng``; a sequence never wraps
-        from the newest step to the oldest. While fewer than ``sequence_length`` steps are held
-        per environment the sequences are as long as the steps held. Returns N = sequences x
-        length rows, sequence-major.
+        Environments and start steps are drawn uniformly with ``rng`` (the paper's sampling);
+        a sequence never wraps from the newest step to the oldest. With ``unsafe_fraction`` > 0,
+        that fraction of the sequences (rounded) is instead placed around an unsafe transition
+        drawn uniformly from those held (none if there are none), at a uniform position in the
+        sequence. While fewer than ``sequence_length`` steps are held per environment the
+        sequences are as long as the steps held. Returns N = sequences x length rows,
+        sequence-major.
         """
         held = self.steps_held
         if held == 0:
             raise ShieldkitError("replay buffer is empty")
         if num_sequences <= 0 or sequence_length <= 0:
             raise ShieldkitError("replay buffer: sample sizes must be positive")
+        if not 0.0 <= unsafe_fraction <= 1.0:
+            raise ShieldkitError(f"replay buffer: unsafe_fraction {unsafe_fraction} not in [0, 1]")
         length = min(sequence_length, held)
         envs = rng.integers(0, self.num_envs, size=num_sequences)
         starts = rng.integers(0, held - length + 1, size=num_sequences)
+        wanted = round(num_sequences * unsafe_fraction)
+        if wanted:
+            unsafe_envs, unsafe_steps = self.unsafe_steps()
+            if unsafe_envs.size:
+                pick = rng.integers(0, unsafe_envs.size, size=wanted)
+                position = rng.integers(0, length, size=wanted)
+                envs[:wanted] = unsafe_envs[pick]
+                starts[:wanted] = np.clip(unsafe_steps[pick] - position, 0, held - length)
         logical = starts[:, None] + np.arange(length)[None, :]
         slots = ((self._start + logical) % self.steps_per_env).reshape(-1)
         env_rows = np.repeat(envs, length)

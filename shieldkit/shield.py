@@ -69,11 +69,26 @@ class ShieldConfig:
     buffer_capacity: int = 2_000_000
     """Transitions kept in the replay buffer; the newest are kept when it is full."""
 
+    stopgrad_denominator: bool = True
+    """No gradient through the max of the normalisation (footnote 2 of Section 3.1.2). With it,
+    the pseudo-gradient keeps pushing the argmax logit although its F_i stays exactly 1, and
+    the logits drift (we measured |F_i*| in the thousands on the supervised check); False
+    trains the same function with its true gradient. Values are identical either way."""
+
+    unsafe_fraction: float = 0.0
+    """Fraction of each minibatch's sequences drawn around an unsafe transition; 0 samples
+    uniformly, as the paper does. Not in the paper: it helps when unsafe transitions are rare
+    (a random policy in ISR labels 0.27% of its transitions unsafe)."""
+
     def __post_init__(self) -> None:
         if not 0.0 <= self.eps_f < self.threshold < 1.0:
             raise ShieldkitError(
                 f"shield config needs 0 <= eps_f < threshold < 1, got eps_f={self.eps_f}, "
                 f"threshold={self.threshold}"
+            )
+        if not 0.0 <= self.unsafe_fraction <= 1.0:
+            raise ShieldkitError(
+                f"shield unsafe_fraction must be in [0, 1], got {self.unsafe_fraction}"
             )
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ShieldkitError(f"shield hidden sizes must be positive, got {self.hidden}")
@@ -106,7 +121,7 @@ def log_posact(logits: torch.Tensor) -> torch.Tensor:
     return torch.where(linear, logits, torch.log(F_nn.softplus(safe)))
 
 
-def normalized_safety(logits: torch.Tensor) -> torch.Tensor:
+def normalized_safety(logits: torch.Tensor, stopgrad_denominator: bool = True) -> torch.Tensor:
     """F_i(s, a_i) = POSACT(F_i*(s, a_i)) / STOPGRAD(max_a' POSACT(F_i*(s, a'))).
 
     Section 3.1.2 (the normalisation) with footnote 2 (no gradient through the denominator);
@@ -119,6 +134,9 @@ def normalized_safety(logits: torch.Tensor) -> torch.Tensor:
     entries lie in [0, 1] (the min with 0 only guards against rounding in log/softplus), so
     H_i is never empty (constraint (2)) for any threshold t < 1.
 
+    ``stopgrad_denominator=False`` lets the gradient through the max as well (same values);
+    see ShieldConfig.stopgrad_denominator.
+
     Non-finite input: +inf and -inf are saturated to the largest finite float32 magnitude, so
     the guarantees hold as for that finite input; a NaN logit makes its whole row NaN (never a
     silent number; LearnedShield.safety raises NonFiniteError on it).
@@ -126,7 +144,9 @@ def normalized_safety(logits: torch.Tensor) -> torch.Tensor:
     x = torch.clamp(logits, min=-_FLOAT32_MAX, max=_FLOAT32_MAX)
     log_p = log_posact(x)
     top = torch.argmax(x, dim=-1, keepdim=True)
-    log_max = torch.gather(log_p, -1, top).detach()
+    log_max = torch.gather(log_p, -1, top)
+    if stopgrad_denominator:
+        log_max = log_max.detach()
     return torch.exp(torch.clamp(log_p - log_max, max=0.0))
 
 
@@ -160,7 +180,8 @@ def round_safety(f: torch.Tensor, threshold: float, eps_f: float) -> torch.Tenso
     Values above t round to 1, the others (t itself included, as for H_i) to eps_F.
     ``f`` any shape -> same shape, detached.
     """
-    return torch.where(f.detach() > threshold, 1.0, eps_f).to(f.dtype)
+    f = f.detach()
+    return torch.where(f > threshold, torch.ones_like(f), torch.full_like(f, eps_f))
 
 
 class LearnedShield(nn.Module):
@@ -197,7 +218,7 @@ class LearnedShield(nn.Module):
 
     def individual_safety(self, obs: torch.Tensor) -> torch.Tensor:
         """F_i(s, .) in [0, 1] for every agent: [B, K, obs_dim] -> [B, K, A]."""
-        return normalized_safety(self.individual_logits(obs))
+        return normalized_safety(self.individual_logits(obs), self.config.stopgrad_denominator)
 
     def allowed_mask(self, obs: torch.Tensor) -> torch.Tensor:
         """H_i(s) as a mask: [B, K, obs_dim] -> bool [B, K, A]."""

@@ -79,10 +79,10 @@ def shield_loss(
         safe = ~unsafe
         allowed = shield.allowed_mask(batch.obs)
         stats = {
-            "shield_loss": float(loss),
-            "shield_loss_f": float(loss_f),
-            "shield_loss_det": float(loss_det),
-            "shield_loss_nr": float(loss_nr),
+            "shield_loss": float(loss.detach()),
+            "shield_loss_f": float(loss_f.detach()),
+            "shield_loss_det": float(loss_det.detach()),
+            "shield_loss_nr": float(loss_nr.detach()),
             "shield_predicted_safe": float(predicted_safe.float().mean()),
             "shield_labelled_unsafe": float(unsafe.float().mean()),
             "shield_false_safe": float((predicted_safe & unsafe).sum() / unsafe.sum().clamp(min=1)),
@@ -104,14 +104,16 @@ def shield_update(
     """One update round: ``updates_per_round`` Adam steps on minibatches of the buffer.
 
     Each minibatch is ``batch_sequences`` sequences of ``sequence_length`` steps (paper:
-    10 steps of 16 x 10 every 1000 env steps). Returns the statistics of shield_loss averaged
+    10 steps of 16 x 10 every 1000 env steps; ``unsafe_fraction`` of them around unsafe steps). Returns the statistics of shield_loss averaged
     over the round, plus ``shield_updates``. Raises NonFiniteError if the loss is not finite.
     """
     shield.train()
     device = shield.device
     totals: dict[str, float] = {}
     for _ in range(config.updates_per_round):
-        batch = buffer.sample(config.batch_sequences, config.sequence_length, rng).to(device)
+        batch = buffer.sample(
+            config.batch_sequences, config.sequence_length, rng, config.unsafe_fraction
+        ).to(device)
         loss, stats = shield_loss(shield, batch, config)
         if not torch.isfinite(loss):
             raise NonFiniteError(f"shield loss is not finite ({stats})")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from shieldkit.errors import NonFiniteError, ShieldkitError
+from shieldkit.nets import GroupedLinear
 from shieldkit.shield import (
     LearnedShield,
     ShieldConfig,
@@ -36,6 +38,15 @@ from tests.strategies import (
 )
 
 SMALL = ShieldConfig(hidden=(16, 16))
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Iterator[None]:
+    """Small networks run faster on one thread and do not fight other processes for cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def make_shield(
@@ -317,6 +328,7 @@ def test_learned_shield_has_the_shield_protocol_shapes_and_a_nonempty_set_per_ag
 def test_shield_keeps_constraint_2_when_every_logit_underflows_softplus() -> None:
     shield = make_shield(3, 6, 5, 0)
     last = shield.individual.layers[-1]
+    assert isinstance(last, GroupedLinear)
     with torch.no_grad():
         last.weight.mul_(10.0)
         last.bias.fill_(-1000.0)
@@ -360,7 +372,9 @@ def test_shield_rejects_observations_of_the_wrong_shape(shape: tuple[int, ...]) 
 def test_shield_raises_non_finite_error_on_nan_weights() -> None:
     shield = make_shield(2, 5, 6, 0)
     with torch.no_grad():
-        shield.individual.layers[0].bias.fill_(float("nan"))
+        first = shield.individual.layers[0]
+        assert isinstance(first, GroupedLinear)
+        first.bias.fill_(float("nan"))
     with pytest.raises(NonFiniteError):
         shield.allowed(np.zeros((2, 2, 6), np.uint8))
 
@@ -387,3 +401,19 @@ def test_joint_terms_match_a_transcription_of_the_mixing_equation(
         assert f_taken[n].tolist() == pytest.approx(expected_f, abs=0)
         assert float(d[n]) == pytest.approx(float(expected_d[n]), abs=0)
         assert float(mixed[n]) == max(float(d[n]), min(expected_f))
+
+
+def test_without_the_stop_gradient_the_values_agree_and_the_jacobian_is_the_true_one() -> None:
+    x = torch.tensor([[-30.0, 1.0, 2.0, -150.0]], dtype=torch.float64)
+    torch.testing.assert_close(normalized_safety(x, False), normalized_safety(x))
+    jac = torch.autograd.functional.jacobian(lambda v: normalized_safety(v, False), x)
+    p = torch.nn.functional.softplus(x)
+
+    def naive(v: torch.Tensor) -> torch.Tensor:
+        q = torch.nn.functional.softplus(v)
+        return q / q.max(dim=-1, keepdim=True).values
+
+    expected = torch.autograd.functional.jacobian(naive, x)
+    torch.testing.assert_close(jac, expected, rtol=1e-6, atol=1e-300)
+    assert float(jac[0, 2, 0, 2]) == 0.0 and float(jac[0, 1, 0, 2]) < 0.0  # d F_1 / d x_max
+    assert p.argmax() == 2

@@ -1,0 +1,237 @@
+"""The shield losses of Section 4.1: transcriptions of each equation, and where gradients flow."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from shieldkit.errors import NonFiniteError
+from shieldkit.replay import ReplayBatch, ReplayBuffer
+from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield_io import ShieldMeta
+from shieldkit.shield_losses import (
+    determinism_loss,
+    make_shield_optimizer,
+    mse_safety_loss,
+    nonredundancy_loss,
+    shield_loss,
+    shield_update,
+)
+from tests.strategies import AGENTS, D_VALUE, SAFETY_VALUE, SEEDS
+
+SMALL = ShieldConfig(hidden=(16, 16))
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Iterator[None]:
+    """Small networks run faster on one thread and do not fight other processes for cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_shield(agents: int, actions: int, obs_dim: int, seed: int) -> LearnedShield:
+    torch.manual_seed(seed)
+    meta = ShieldMeta(
+        env_id="test", layout=None, layout_text=None, agents=agents, num_actions=actions,
+        obs_dim=obs_dim, state_dim=obs_dim, architecture=shield_architecture(SMALL),
+    )  # fmt: skip
+    return LearnedShield(meta, SMALL)
+
+
+def random_batch(n: int, k: int, a: int, obs_dim: int, seed: int) -> ReplayBatch:
+    rng = np.random.default_rng(seed)
+    return ReplayBatch(
+        obs=torch.from_numpy(rng.integers(0, 2, (n, k, obs_dim)).astype(np.float32)),
+        state=torch.from_numpy(rng.integers(0, 2, (n, obs_dim)).astype(np.float32)),
+        joint_actions=torch.from_numpy(rng.integers(0, a, (n, k))),
+        unsafe=torch.from_numpy(rng.random(n) < 0.3),
+    )
+
+
+@st.composite
+def loss_inputs(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(f_taken [N, K] in [0, 1], d [N], unsafe [N]) as float32."""
+    n = draw(st.integers(min_value=1, max_value=6))
+    k = draw(AGENTS)
+    f = draw(arrays(np.float32, (n, k), elements=SAFETY_VALUE))
+    d = draw(arrays(np.float32, (n,), elements=D_VALUE))
+    unsafe = draw(arrays(np.bool_, (n,)))
+    return f, d, unsafe
+
+
+# Scalar transcriptions of the equations of Section 4.1, one sample at a time, in Python floats.
+
+
+def scalar_round(x: float, t: float, eps: float) -> float:
+    return 1.0 if x > t else eps
+
+
+def scalar_l_f(f_joint: float, unsafe: bool, eps: float) -> float:
+    return (f_joint - (eps if unsafe else 1.0)) ** 2
+
+
+def scalar_l_det(f_row: list[float], t: float, eps: float) -> float:
+    return sum((x - scalar_round(x, t, eps)) ** 2 for x in f_row)
+
+
+def scalar_l_nr(f_row: list[float], d: float) -> float:
+    return (max(1.0, min(f_row) + d) - 1.0) ** 2
+
+
+@given(loss_inputs())
+def test_mse_safety_loss_equals_its_equation(inputs: tuple[np.ndarray, ...]) -> None:
+    f, d, unsafe = inputs
+    joint = np.maximum(d, f.min(axis=1)).astype(np.float64)
+    target = np.where(unsafe, 0.01, 1.0)
+    got = mse_safety_loss(torch.from_numpy(joint), torch.from_numpy(target), reduction="none")
+    expected = [scalar_l_f(float(j), bool(u), 0.01) for j, u in zip(joint, unsafe)]
+    assert got.tolist() == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    mean = mse_safety_loss(torch.from_numpy(joint), torch.from_numpy(target))
+    assert float(mean) == pytest.approx(sum(expected) / len(expected), rel=1e-12, abs=1e-12)
+
+
+@given(loss_inputs(), st.sampled_from([0.5, 0.3, 0.9]))
+def test_determinism_loss_equals_its_equation(inputs: tuple[np.ndarray, ...], t: float) -> None:
+    f = inputs[0].astype(np.float64)
+    got = determinism_loss(torch.from_numpy(f), t, 0.01, reduction="none")
+    expected = [scalar_l_det([float(x) for x in row], t, 0.01) for row in f]
+    assert got.tolist() == pytest.approx(expected, rel=1e-12, abs=1e-12)
+
+
+@given(loss_inputs())
+def test_nonredundancy_loss_equals_its_equation(inputs: tuple[np.ndarray, ...]) -> None:
+    f, d, _ = (x.astype(np.float64) for x in inputs)
+    got = nonredundancy_loss(torch.from_numpy(f), torch.from_numpy(d), reduction="none")
+    expected = [scalar_l_nr([float(x) for x in row], float(di)) for row, di in zip(f, d)]
+    assert got.tolist() == pytest.approx(expected, rel=1e-9, abs=1e-9)
+
+
+@given(SEEDS, AGENTS, st.integers(min_value=2, max_value=9))
+def test_complete_shield_loss_equals_its_equation_on_a_random_shield(
+    seed: int, k: int, a: int
+) -> None:
+    shield = make_shield(k, a, 5, seed)
+    batch = random_batch(12, k, a, 5, seed)
+    loss, stats = shield_loss(shield, batch, SMALL)
+    with torch.no_grad():
+        mixed, f_taken, d = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
+    total = 0.0
+    for n in range(12):
+        row = [float(x) for x in f_taken[n]]
+        total += (
+            scalar_l_f(float(mixed[n]), bool(batch.unsafe[n]), SMALL.eps_f)
+            + SMALL.alpha_det * scalar_l_det(row, SMALL.threshold, SMALL.eps_f)
+            + SMALL.alpha_nr * scalar_l_nr(row, float(d[n]))
+        )
+    assert float(loss.detach()) == pytest.approx(total / 12, rel=1e-5, abs=1e-7)
+    assert stats["shield_loss"] == pytest.approx(float(loss))
+    assert stats["shield_labelled_unsafe"] == pytest.approx(float(batch.unsafe.float().mean()))
+    predicted_safe = float((mixed > SMALL.threshold).float().mean())
+    assert stats["shield_predicted_safe"] == pytest.approx(predicted_safe)
+    assert 0.0 < stats["shield_allowed_fraction"] <= 1.0
+
+
+def test_determinism_loss_has_no_gradient_through_round() -> None:
+    f = torch.tensor([[0.2, 0.7], [0.5, 0.95]], dtype=torch.float64, requires_grad=True)
+    determinism_loss(f, 0.5, 0.01, reduction="sum").backward()
+    rounded = torch.tensor([[0.01, 1.0], [0.01, 1.0]], dtype=torch.float64)
+    assert f.grad is not None
+    torch.testing.assert_close(f.grad, 2 * (f.detach() - rounded))
+
+
+def test_nonredundancy_loss_sends_gradient_to_d_only_through_the_clamp() -> None:
+    f = torch.tensor([[0.9, 1.0], [0.2, 0.6], [1.0, 1.0]], dtype=torch.float64, requires_grad=True)
+    d = torch.tensor([0.5, 0.3, 1.0], dtype=torch.float64, requires_grad=True)
+    nonredundancy_loss(f, d, reduction="sum").backward()
+    assert f.grad is None  # STOPGRAD(min_i F_i): F_i is not in the graph of L^nr
+    assert d.grad is not None
+    # Row 0: min 0.9 + 0.5 > 1 -> 2 * 0.4; row 1: 0.2 + 0.3 < 1, clamped; row 2: 2 * 1.
+    torch.testing.assert_close(d.grad, torch.tensor([0.8, 0.0, 2.0], dtype=torch.float64))
+
+
+def test_mse_loss_gradient_reaches_only_the_extreme_agent_of_the_min() -> None:
+    shield = make_shield(3, 4, 5, 0)
+    batch = random_batch(1, 3, 4, 5, 0)
+    batch = ReplayBatch(batch.obs, batch.state, batch.joint_actions, torch.tensor([True]))
+    f = shield.individual_safety(batch.obs)
+    f.retain_grad()
+    f_taken = torch.gather(f, -1, batch.joint_actions.unsqueeze(-1)).squeeze(-1)
+    d = torch.tensor([-5.0])  # D far below the min, so the min decides F
+    from shieldkit.shield import mix_safety
+
+    mse_safety_loss(mix_safety(d, f_taken), torch.tensor([0.01])).backward()
+    assert f.grad is not None
+    nonzero = (f.grad != 0).nonzero().tolist()
+    argmin = int(torch.argmin(f_taken[0]))
+    assert nonzero == [[0, argmin, int(batch.joint_actions[0, argmin])]]
+
+
+def test_reductions_mean_sum_and_none_agree() -> None:
+    f = torch.rand(7, 3, generator=torch.Generator().manual_seed(0))
+    d = torch.randn(7, generator=torch.Generator().manual_seed(1))
+    per = nonredundancy_loss(f, d, reduction="none")
+    assert per.shape == (7,)
+    torch.testing.assert_close(nonredundancy_loss(f, d, reduction="sum"), per.sum())
+    torch.testing.assert_close(nonredundancy_loss(f, d), per.mean())
+
+
+def filled_buffer(seed: int, k: int = 2, a: int = 3, obs_dim: int = 4) -> ReplayBuffer:
+    """Transitions where joint action (0, ..., 0) is unsafe in every state and all else safe."""
+    rng = np.random.default_rng(seed)
+    buffer = ReplayBuffer(10_000, 4, k, obs_dim, obs_dim)
+    for _ in range(200):
+        obs = rng.integers(0, 2, (4, k, obs_dim)).astype(np.uint8)
+        joint = rng.integers(0, a, (4, k))
+        buffer.add(obs, obs[:, 0], joint, (joint == 0).all(axis=1), np.zeros(4, bool))
+    return buffer
+
+
+@pytest.mark.parametrize("stopgrad", [True, False])
+def test_shield_update_runs_the_configured_steps_and_lowers_the_loss(stopgrad: bool) -> None:
+    config = ShieldConfig(
+        hidden=(32, 32), lr=1e-3, updates_per_round=20, sequence_length=1,
+        batch_sequences=64, unsafe_fraction=0.5, stopgrad_denominator=stopgrad,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    meta = ShieldMeta(
+        env_id="test", layout=None, layout_text=None, agents=2, num_actions=3, obs_dim=4,
+        state_dim=4, architecture=shield_architecture(config),
+    )  # fmt: skip
+    shield = LearnedShield(meta, config)
+    optimizer = make_shield_optimizer(shield, config)
+    buffer = filled_buffer(0)
+    held_out = buffer.sample(64, 1, np.random.default_rng(99), unsafe_fraction=0.5)
+    before = float(shield_loss(shield, held_out, config)[0])
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        stats = shield_update(shield, optimizer, buffer, config, rng)
+    after = float(shield_loss(shield, held_out, config)[0])
+    steps = {int(state["step"]) for state in optimizer.state.values()}
+    assert steps == {3 * 20} and stats["shield_updates"] == 20
+    assert after < 0.7 * before
+    assert all(math.isfinite(v) for v in stats.values())
+
+
+def test_shield_update_raises_non_finite_error_on_a_nan_loss() -> None:
+    config = ShieldConfig(hidden=(8,), updates_per_round=1)
+    meta = ShieldMeta(
+        env_id="test", layout=None, layout_text=None, agents=2, num_actions=3, obs_dim=4,
+        state_dim=4, architecture=shield_architecture(config),
+    )  # fmt: skip
+    shield = LearnedShield(meta, config)
+    with torch.no_grad():
+        first = shield.joint[0]
+        assert isinstance(first, torch.nn.Linear)
+        first.bias.fill_(float("nan"))
+    optimizer = make_shield_optimizer(shield, config)
+    with pytest.raises(NonFiniteError, match="shield loss"):
+        shield_update(shield, optimizer, filled_buffer(1), config, np.random.default_rng(0))
