@@ -133,7 +133,7 @@ def test_complete_shield_loss_equals_its_equation_on_a_random_shield(
             + SMALL.alpha_nr * scalar_l_nr(row, float(d[n]))
         )
     assert float(loss.detach()) == pytest.approx(total / 12, rel=1e-5, abs=1e-7)
-    assert stats["shield_loss"] == pytest.approx(float(loss))
+    assert stats["shield_loss"] == pytest.approx(float(loss.detach()))
     assert stats["shield_labelled_unsafe"] == pytest.approx(float(batch.unsafe.float().mean()))
     predicted_safe = float((mixed > SMALL.threshold).float().mean())
     assert stats["shield_predicted_safe"] == pytest.approx(predicted_safe)
