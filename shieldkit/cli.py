@@ -126,12 +126,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.add_argument("--address", default=None, help="Ray cluster address")
     p.add_argument("--workers", type=int, default=None, help="local processes")
-    p.add_argument("--domains", default=None,
-                   help="comma-separated subset of isr,cramped_room,coordination_ring")
-    p.add_argument("--methods", default=None,
-                   help="comma-separated subset of shielded,unshielded,reward-aug")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override passed to every trial (repeatable)")
+    p.add_argument(
+        "--domains",
+        default=None,
+        help="comma-separated subset of isr,cramped_room,coordination_ring",
+    )
+    p.add_argument(
+        "--methods", default=None, help="comma-separated subset of shielded,unshielded,reward-aug"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override passed to every trial (repeatable)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True)
 

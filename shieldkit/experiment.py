@@ -225,7 +225,10 @@ def run_ray(
     started = not ray.is_initialized()
     if started:
         ray.init(
-            address=address, include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False
+            address=address,
+            include_dashboard=False,
+            logging_level=logging.ERROR,
+            log_to_driver=False,
         )
     try:
         task = ray.remote(num_cpus=1)(run_trial)
