@@ -210,7 +210,7 @@ def test_shield_update_runs_the_configured_steps_and_lowers_the_loss(stopgrad: b
     optimizer = make_shield_optimizer(shield, config)
     buffer = filled_buffer(0)
     held_out = buffer.sample(64, 1, np.random.default_rng(99), unsafe_fraction=0.5)
-    before = float(shield_loss(shield, held_out, config)[0])
+    before = float(shield_loss(shield, held_out, config)[0].detach())
     rng = np.random.default_rng(0)
     for _ in range(3):
         stats = shield_update(shield, optimizer, buffer, config, rng)
