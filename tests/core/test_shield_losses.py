@@ -214,7 +214,7 @@ def test_shield_update_runs_the_configured_steps_and_lowers_the_loss(stopgrad: b
     rng = np.random.default_rng(0)
     for _ in range(3):
         stats = shield_update(shield, optimizer, buffer, config, rng)
-    after = float(shield_loss(shield, held_out, config)[0])
+    after = float(shield_loss(shield, held_out, config)[0].detach())
     steps = {int(state["step"]) for state in optimizer.state.values()}
     assert steps == {3 * 20} and stats["shield_updates"] == 20
     assert after < 0.7 * before
