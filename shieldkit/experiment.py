@@ -294,6 +294,20 @@ def mean_se(xs: Sequence[float]) -> tuple[float, float]:
     return float(arr.mean()), se
 
 
+def across_trials(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard error over trials of smoothed curves ``[trials, points]``.
+
+    NaN points (no episode in the window) are left out; the mean is NaN where every trial is
+    NaN, the standard error 0 where fewer than two trials have a value.
+    """
+    finite = np.isfinite(curves)
+    n = finite.sum(axis=0)
+    mean = np.where(n > 0, np.where(finite, curves, 0.0).sum(axis=0) / np.maximum(n, 1), np.nan)
+    dev = np.where(finite, curves - mean, 0.0)
+    var = np.where(n > 1, (dev**2).sum(axis=0) / np.maximum(n - 1, 1), 0.0)
+    return mean, np.sqrt(var / np.maximum(n, 1))
+
+
 def aggregate(specs: Sequence[TrialSpec], results: Sequence[TrialResult]) -> dict[str, Any]:
     """Per domain and method: smoothed curves (mean, SE) and final values across trials."""
     by_name = {r.name: r for r in results}
@@ -313,17 +327,7 @@ def aggregate(specs: Sequence[TrialSpec], results: Sequence[TrialResult]) -> dic
             }
             for key, col in (("unsafe", "unsafe_actions"), ("return", "return")):
                 curves = np.array([smoothed_curve(r["env_steps"], r[col], grid) for r in runs])
-                with np.errstate(invalid="ignore"):
-                    n = np.sum(np.isfinite(curves), axis=0)
-                    mean = (
-                        np.nanmean(np.where(np.isfinite(curves), curves, np.nan), axis=0)
-                        if np.isfinite(curves).any()
-                        else np.full(grid.shape, np.nan)
-                    )
-                    std = (
-                        np.nanstd(curves, axis=0, ddof=1) if len(runs) > 1 else np.zeros_like(grid)
-                    )
-                se = np.where(n > 1, std / np.sqrt(np.maximum(n, 1)), 0.0)
+                mean, se = across_trials(curves)
                 finals = [final_value(r["env_steps"], r[col], total) for r in runs]
                 fm, fse = mean_se(finals)
                 entry[key] = {

@@ -163,3 +163,13 @@ def test_specs_cover_every_domain_method_and_trial(tmp_path: Path) -> None:
     assert len(specs) == 27
     assert len({s.run_dir for s in specs}) == 27
     assert aggregate([], []) == {}
+
+
+def test_curves_average_across_trials_ignoring_empty_windows() -> None:
+    from shieldkit.experiment import across_trials
+
+    curves = np.array([[1.0, np.nan, np.nan], [3.0, 4.0, np.nan]])
+    mean, se = across_trials(curves)
+    assert mean[0] == pytest.approx(2.0) and se[0] == pytest.approx(1.0)
+    assert mean[1] == pytest.approx(4.0) and se[1] == 0.0
+    assert np.isnan(mean[2]) and se[2] == 0.0
