@@ -40,7 +40,7 @@ from shieldkit.envs.gridworld import (
 )
 from shieldkit.replay import ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta
+from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.shield_losses import make_shield_optimizer, shield_update
 
 
@@ -71,6 +71,9 @@ class Audit:
 
     margin: float
     """Smallest |F_i - t| over every state, agent and action."""
+
+    violations: tuple[tuple[tuple[tuple[int, int], ...], tuple[int, int], tuple[int, int]], ...]
+    """Up to 10 permitted unsafe cases: (positions, agent pair (i, j), actions (a_i, a_j))."""
 
 
 def collect_random_transitions(
@@ -151,7 +154,17 @@ def audit_shield(shield: LearnedShield, layout: str, agents: int) -> Audit:
         safe_joint_allowed = float((both[:, 0, 1] & safe_joint).sum() / safe_joint.sum())
     else:
         safe_joint_allowed = float("nan")
+    found = np.argwhere(permitted)[:10]
+    violations = tuple(
+        (
+            tuple((int(r), int(c)) for r, c in positions[n]),
+            (int(i), int(j)),
+            (int(a_i), int(a_j)),
+        )
+        for n, i, j, a_i, a_j in found
+    )
     return Audit(
+        violations=violations,
         states=len(positions),
         unsafe_joint_permitted=int(permitted.sum()),
         states_with_violation=int(permitted.any(axis=(1, 2, 3, 4)).sum()),
@@ -178,9 +191,15 @@ def main() -> None:
     parser.add_argument("--sequence-length", type=int, default=1)
     parser.add_argument("--unsafe-fraction", type=float, default=0.5)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    parser.add_argument(
+        "--no-stopgrad",
+        action="store_true",
+        help="train with the true gradient of the normalisation (ShieldConfig.stopgrad_denominator)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--audit-every", type=int, default=0, help="rounds between audits")
     parser.add_argument("--markdown", type=Path, default=None)
+    parser.add_argument("--save", type=Path, default=None, help="write the trained shield file")
     args = parser.parse_args()
 
     if args.threads:
@@ -192,6 +211,7 @@ def main() -> None:
         batch_sequences=args.batch_sequences,
         sequence_length=args.sequence_length,
         unsafe_fraction=args.unsafe_fraction,
+        stopgrad_denominator=not args.no_stopgrad,
     )
     start = time.perf_counter()
     buffer, meta, unsafe_fraction = collect_random_transitions(
@@ -221,7 +241,11 @@ def main() -> None:
             flush=True,
         )
 
-    train_shield(buffer, meta, config, args.rounds, args.seed, on_round)
+    shield = train_shield(buffer, meta, config, args.rounds, args.seed, on_round)
+    if args.save is not None:
+        save_shield(shield, args.save)
+    if checkpoints and checkpoints[-1][3].violations:
+        print(f"permitted unsafe (positions, agents, actions): {checkpoints[-1][3].violations}")
     if args.markdown is not None:
         write_markdown(args, config, len(buffer), unsafe_fraction, collected, checkpoints)
 
@@ -253,7 +277,7 @@ def write_markdown(
         f"--updates-per-round {args.updates_per_round} --hidden {' '.join(map(str, args.hidden))} "
         f"--lr {args.lr} --batch-sequences {args.batch_sequences} "
         f"--sequence-length {args.sequence_length} --unsafe-fraction {args.unsafe_fraction} "
-        f"--seed {args.seed} "
+        f"--seed {args.seed}{' --no-stopgrad' if args.no_stopgrad else ''} "
         f"--audit-every {args.audit_every}"
     )
     text = "\n".join(
@@ -273,7 +297,12 @@ def write_markdown(
             f"{config.unsafe_fraction:.0%} of the sequences drawn around unsafe transitions, "
             f"{config.updates_per_round} "
             "steps per round, paper loss coefficients (alpha_det = alpha_nr = 0.01, eps_F = 0.01, "
-            "t = 0.5).",
+            "t = 0.5), "
+            + (
+                "stop-gradient on the normalisation's denominator (paper)."
+                if config.stopgrad_denominator
+                else "true gradient of the normalisation (no stop-gradient)."
+            ),
             "",
             "Audit: every state of the layout enumerated (`enumerate_states`), the shield's "
             "allowed sets compared with the ground truth (`pair_unsafe_tables`). *Safe "
@@ -282,6 +311,9 @@ def write_markdown(
             "safe joint actions.",
             "",
             *rows,
+            "",
+            "Permitted unsafe cases at the end (positions, agent pair, actions; actions 0 stay, "
+            f"1 up, 2 down, 3 left, 4 right): {list(checkpoints[-1][3].violations) or 'none'}.",
             "",
         ]
     )
