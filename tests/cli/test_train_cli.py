@@ -68,6 +68,7 @@ def test_a_diverging_run_exits_nonzero_with_one_line_naming_the_nonfinite_value(
     assert "became" in err and "last good checkpoint" in err
 
 
+@pytest.mark.slow
 def test_a_killed_training_process_resumes_to_the_same_metrics(tmp_path: Path) -> None:
     base = [sys.executable, "-m", "shieldkit.cli", "train", "gridworld", "--preset", "ci",
             "--steps", "2000", "--no-progress"]  # fmt: skip
