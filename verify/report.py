@@ -25,7 +25,6 @@ import argparse
 import base64
 import csv
 import html
-import io
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path

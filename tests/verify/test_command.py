@@ -1,0 +1,161 @@
+"""``shieldkit verify``: exit codes, JSON, learned shields end to end, and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from shieldkit.cli import main
+from shieldkit.envs.gridworld import load_layout, obs_dim
+from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.table import TableShield, stay_only
+
+ISR = load_layout("isr")
+
+
+def learned_isr_shield(agents: int = 2, seed: int = 0, dim: int | None = None) -> LearnedShield:
+    """A small random LearnedShield for ISR (hidden 32-32)."""
+    config = ShieldConfig(hidden=(32, 32))
+    d = obs_dim(ISR, agents) if dim is None else dim
+    meta = ShieldMeta(
+        env_id="gridworld", layout="isr", layout_text=ISR.text, agents=agents, num_actions=5,
+        obs_dim=d, state_dim=d, env_config={"freeze_on_goal": True},
+        architecture=shield_architecture(config),
+    )  # fmt: skip
+    torch.manual_seed(seed)
+    return LearnedShield(meta, config)
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err
+    assert err.startswith("shieldkit: error: ") and err.count("\n") == 1, err
+    return err
+
+
+def test_a_clean_table_shield_exits_zero_with_every_method(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = stay_only(ISR, 2).save(tmp_path / "stay.json")
+    for method in ("exhaustive", "z3", "both"):
+        out = tmp_path / f"{method}.json"
+        assert main(["verify", str(path), "--method", method, "--json", str(out)]) == 0
+        data = json.loads(out.read_text())
+        assert data["method"] == method and data["constraint1"]["holds"]
+        assert data["states_checked"] == 1806
+        assert (data["agreement"] is not None) == (method == "both")
+    assert "CERTIFIED" in capsys.readouterr().out
+
+
+def test_a_violating_table_shield_exits_one_and_lists_the_violation(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    states = np.array([[[1, 4], [1, 5]]])
+    masks = np.zeros((1, 2, 5), dtype=bool)
+    masks[0, 0, 4] = masks[0, 1, 3] = True
+    default = np.zeros((2, 5), dtype=bool)
+    default[:, 0] = True
+    path = TableShield(ISR, 2, states, masks, default).save(tmp_path / "swap.json")
+    out = tmp_path / "v.json"
+    assert main(["verify", str(path), "--method", "both", "--json", str(out)]) == 1
+    data = json.loads(out.read_text())
+    assert data["constraint1"]["violations"] == [
+        {"positions": [[1, 4], [1, 5]], "joint_action": [4, 3], "kind": "swap"}
+    ]
+    assert data["agreement"]["agree"] is True
+    assert "VIOLATION FOUND" in capsys.readouterr().out
+
+
+def test_a_learned_shield_from_a_ci_training_run_round_trips_through_both_methods(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    assert main(["train", "gridworld", "--preset", "ci", "--out", str(run), "--no-progress"]) == 0
+    results = {}
+    for target, method in ((run, "both"), (run, "z3"), (run / "shield.safetensors", "exhaustive")):
+        out = tmp_path / f"{method}.json"
+        code = main(["verify", str(target), "--method", method, "--json", str(out)])
+        data = json.loads(out.read_text())
+        assert code == (0 if data["constraint1"]["holds"] and data["constraint2"]["holds"] else 1)
+        results[method] = data
+    keys = lambda d: sorted(map(str, (v["positions"] for v in d["constraint1"]["violations"])))  # noqa: E731
+    assert keys(results["exhaustive"]) == keys(results["z3"]) == keys(results["both"])
+    assert results["both"]["agreement"]["agree"] is True
+    assert 0.0 <= results["both"]["margin"] <= 0.5
+    capsys.readouterr()
+
+
+def test_a_saved_learned_shield_verifies_the_same_as_in_memory(tmp_path: Path) -> None:
+    from shieldkit.verify.command import verify_shield
+
+    shield = learned_isr_shield(seed=3)
+    path = save_shield(shield, tmp_path / "s.safetensors")
+    out = tmp_path / "v.json"
+    code = main(["verify", str(path), "--json", str(out)])
+    direct = verify_shield(shield, "exhaustive")
+    data = json.loads(out.read_text())
+    assert code == (0 if direct.holds else 1)
+    assert data["constraint1"] == direct.to_json()["constraint1"]
+    assert data["margin"] == pytest.approx(direct.margin)
+
+
+def test_a_missing_path_is_exit_two_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["verify", str(tmp_path / "nothing.safetensors")]) == 2
+    assert "nothing.safetensors" in one_line_error(capsys)
+
+
+def test_a_corrupted_shield_file_is_exit_two_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = save_shield(learned_isr_shield(), tmp_path / "shield.safetensors")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    assert main(["verify", str(path)]) == 2
+    one_line_error(capsys)
+    path.write_bytes(b"\x00garbage" * 10)
+    assert main(["verify", str(path), "--method", "z3"]) == 2
+    one_line_error(capsys)
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        (
+            {"states": [{"positions": [[0, 0], [1, 1]], "allowed": [[0], [0]]}]},
+            "state 0: agent 0 at (0, 0) is on a wall",
+        ),
+        ({"layout": "atlantis"}, "unknown gridworld layout 'atlantis'"),
+    ],
+)
+def test_a_bad_table_is_exit_two_naming_the_problem(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], table: dict[str, object], message: str
+) -> None:
+    raw = {"format": "shieldkit.table/1", "env": "gridworld", "layout": "isr", "agents": 2,
+           "default": "all", "states": []}  # fmt: skip
+    raw.update(table)
+    path = tmp_path / "t.json"
+    path.write_text(json.dumps(raw))
+    assert main(["verify", str(path), "--method", "both"]) == 2
+    assert message in one_line_error(capsys)
+
+
+def test_a_shield_whose_environment_does_not_match_is_exit_two(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Observation size that does not fit ISR with two agents.
+    path = save_shield(learned_isr_shield(dim=30), tmp_path / "odd.safetensors")
+    assert main(["verify", str(path)]) == 2
+    assert "observation size 30" in one_line_error(capsys)
+    # A run directory whose config.json names another environment.
+    run = tmp_path / "run"
+    run.mkdir()
+    save_shield(learned_isr_shield(), run / "shield.safetensors")
+    (run / "config.json").write_text(json.dumps({"env": "overcooked", "agents": 2}))
+    assert main(["verify", str(run)]) == 2
+    assert "env 'overcooked'" in one_line_error(capsys)

@@ -1,0 +1,91 @@
+"""Reports: Markdown, self-contained HTML, JSON and PNGs; ``shieldkit report`` on run dirs."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shieldkit.cli import main
+from shieldkit.envs.gridworld import load_layout
+from shieldkit.table import TableShield, stay_only
+from shieldkit.verify.exhaustive import verify_exhaustive
+from shieldkit.verify.report import MAX_DRAWN, write_report
+
+ISR = load_layout("isr")
+
+
+def allow_everything() -> TableShield:
+    return TableShield(ISR, 2, np.zeros((0, 2, 2)), np.zeros((0, 2, 5)), np.ones((2, 5), bool))
+
+
+def test_a_report_lists_every_violation_and_draws_the_first_fifty(tmp_path: Path) -> None:
+    result = verify_exhaustive(allow_everything())
+    assert len(result.violations) > MAX_DRAWN
+    index = write_report(result, tmp_path / "rep")
+    folder = index.parent
+    for name in (
+        "report.md",
+        "verification.json",
+        "summary.png",
+        "violations.png",
+        "allowed_heatmap.png",
+    ):
+        assert (folder / name).is_file(), name
+    md = (folder / "report.md").read_text()
+    rows = [line for line in md.splitlines() if re.match(r"^\| \d+ \| \[\[", line)]
+    assert len(rows) == len(result.violations)
+    assert json.loads((folder / "verification.json").read_text()) == json.loads(
+        json.dumps(result.to_json())
+    )
+    page = index.read_text()
+    assert page.count('src="data:image/png;base64,') == 3
+    assert not re.search(r'src="(?!data:)', page)  # self-contained: no external files
+    assert f"{len(result.violations)} violating states" in page
+
+
+def test_a_clean_report_has_no_violation_picture(tmp_path: Path) -> None:
+    index = write_report(verify_exhaustive(stay_only(ISR, 2)), tmp_path)
+    assert not (tmp_path / "violations.png").exists()
+    assert "holds" in index.read_text()
+
+
+def test_verify_report_flag_writes_the_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = stay_only(ISR, 2).save(tmp_path / "stay.json")
+    assert main(["verify", str(path), "--report", str(tmp_path / "r")]) == 0
+    assert (tmp_path / "r" / "index.html").is_file()
+    capsys.readouterr()
+
+
+def test_report_command_adds_learning_curves_for_run_directories(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs = []
+    for name, shield in (("clean", stay_only(ISR, 2)), ("leaky", allow_everything())):
+        run = tmp_path / name
+        run.mkdir()
+        # A table shield stands in for the run's shield file: load_shield reads either.
+        (run / "shield.safetensors").write_text(json.dumps(shield.to_json()))
+        rows = ["env_steps,episode,return,length,unsafe_actions"]
+        rows += [f"{100 * i},{i},{-50 + i},{20},{int(i < 5)}" for i in range(1, 40)]
+        (run / "metrics.csv").write_text("\n".join(rows) + "\n")
+        runs.append(str(run))
+    out = tmp_path / "report"
+    assert main(["report", *runs, "--out", str(out)]) == 1  # the leaky shield violates
+    assert (out / "learning_curves.png").is_file()
+    page = (out / "index.html").read_text()
+    assert "Learning curves" in page and "clean" in page and "leaky" in page
+    assert len(list(out.glob("*/verification.json"))) == 2
+    capsys.readouterr()
+
+
+def test_report_command_rejects_a_path_that_is_not_a_run_directory(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["report", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
+    assert "not a run directory" in capsys.readouterr().err

@@ -1,0 +1,110 @@
+"""Sampled Overcooked audit: states, violations against the env's predicate, the bound."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from shieldkit.cli import main
+from shieldkit.envs import make
+from shieldkit.envs.overcooked import floor_placements, overcooked_unsafe
+from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.verify.sampled import _log_binom_cdf, clopper_pearson_upper, verify_sampled
+
+STAY = 4  # Overcooked actions: north, south, east, west, stay, interact
+
+
+def overcooked_meta(hidden: tuple[int, ...] = (16,)) -> ShieldMeta:
+    env = make("overcooked", layout="cramped_room", agents=2, num_envs=1)
+    return ShieldMeta(
+        env_id="overcooked", layout="cramped_room", layout_text=None, agents=2, num_actions=6,
+        obs_dim=env.obs_dim, state_dim=env.state_dim,
+        env_config=json.loads(json.dumps(dataclasses.asdict(env.config))),
+        architecture=shield_architecture(ShieldConfig(hidden=hidden)),
+    )  # fmt: skip
+
+
+class FixedShield:
+    """An Overcooked shield allowing the same actions everywhere."""
+
+    def __init__(self, actions: list[int]) -> None:
+        self.meta = overcooked_meta()
+        self.mask = np.zeros(6, dtype=bool)
+        self.mask[actions] = True
+
+    def safety(self, obs: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(self.mask, (obs.shape[0], 2, 6)).astype(np.float32)
+
+    def allowed(self, obs: np.ndarray) -> np.ndarray:
+        return self.safety(obs) > 0.5
+
+
+def test_a_stay_only_shield_has_no_violation_and_gets_the_zero_failure_bound() -> None:
+    result = verify_sampled(FixedShield([STAY]), episodes=2, seed=0)
+    assert result.holds and result.method == "sampled"
+    n = result.states_checked
+    assert n == result.extra["distinct_rests"] * result.extra["placements_per_state"]
+    assert result.sampled is not None
+    assert result.sampled.violation_rate_upper_bound == pytest.approx(1 - 0.05 ** (1 / n))
+    assert result.sampled.note == "statistical, not a proof"
+    assert result.to_json()["sampled"]["visited_states"] == result.sampled.visited_states
+
+
+def test_every_reported_violation_is_unsafe_for_the_environment() -> None:
+    result = verify_sampled(FixedShield([0, 1, 2, 3, 4, 5]), episodes=2, seed=1)
+    assert result.violations and not result.holds
+    layout = make("overcooked", layout="cramped_room", agents=2, num_envs=1).layout
+    pos = np.array([v.positions for v in result.violations])
+    acts = np.array([v.joint_action for v in result.violations])
+    assert overcooked_unsafe(layout, pos, None, acts).all()
+    # Collisions depend on the chefs' cells only: each rest contributes every placement that
+    # has some colliding joint action.
+    placements = floor_placements(layout)
+    joints = np.array([(a, b) for a in range(6) for b in range(6)])
+    colliding = overcooked_unsafe(
+        layout,
+        np.repeat(placements[:, None], len(joints), axis=1),
+        None,
+        np.broadcast_to(joints, (len(placements), len(joints), 2)),
+    ).any(axis=1)
+    assert len(result.violations) == int(colliding.sum()) * result.extra["distinct_rests"]
+    assert result.sampled is not None and result.sampled.violation_rate_upper_bound is None
+
+
+def test_a_learned_overcooked_shield_file_gets_a_sampled_audit_from_the_cli(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    torch.manual_seed(0)
+    meta = overcooked_meta()
+    shield = LearnedShield(meta, ShieldConfig(hidden=(16,)))
+    path = save_shield(shield, tmp_path / "oc.safetensors")
+    out = tmp_path / "v.json"
+    code = main(["verify", str(path), "--episodes", "2", "--json", str(out)])
+    data = json.loads(out.read_text())
+    assert data["method"] == "sampled" and code == (0 if data["constraint1"]["holds"] else 1)
+    assert "statistical, not a proof" in capsys.readouterr().out
+    assert main(["verify", str(path), "--method", "z3"]) == 2
+    assert "sampled audit" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("failures", "trials"), [(1, 10), (3, 100), (7, 50), (0, 30)])
+def test_clopper_pearson_bound_leaves_five_percent_in_the_lower_tail(
+    failures: int, trials: int
+) -> None:
+    bound = clopper_pearson_upper(failures, trials)
+    assert math.exp(_log_binom_cdf(failures, trials, bound)) == pytest.approx(0.05, rel=1e-6)
+    assert failures / trials < bound < 1
+
+
+def test_clopper_pearson_bound_matches_known_values() -> None:
+    assert clopper_pearson_upper(0, 100) == pytest.approx(0.0295130, rel=1e-5)
+    assert clopper_pearson_upper(3, 100) == pytest.approx(0.0757, abs=1e-4)
+    assert clopper_pearson_upper(0, 0) == 1.0
+    assert clopper_pearson_upper(5, 5) == 1.0

@@ -1,0 +1,130 @@
+"""Table shields: the file format of DESIGN.md, lookups through observations, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from shieldkit.envs.gridworld import encode_obs, enumerate_states, load_layout
+from shieldkit.errors import ShieldFileError, ShieldkitError
+from shieldkit.shield_io import Shield, load_shield
+from shieldkit.table import TableShield, load_table_shield, table_shield_from_dict
+
+ISR = load_layout("isr")
+
+
+def table(**overrides: Any) -> dict[str, Any]:
+    base: dict[str, Any] = {
+        "format": "shieldkit.table/1",
+        "env": "gridworld",
+        "layout": "isr",
+        "agents": 2,
+        "default": "all",
+        "states": [{"positions": [[1, 1], [1, 3]], "allowed": [[0], [0, 3]]}],
+    }
+    base.update(overrides)
+    return base
+
+
+def test_listed_states_use_their_sets_and_others_the_default() -> None:
+    shield = table_shield_from_dict(table())
+    states = np.array([[[1, 1], [1, 3]], [[1, 3], [1, 1]]])
+    allowed = shield.allowed(encode_obs(ISR, states))
+    assert allowed[0].tolist() == [
+        [True, False, False, False, False],
+        [True, False, False, True, False],
+    ]
+    assert allowed[1].all()
+    assert shield.safety(encode_obs(ISR, states)).dtype == np.float32
+    assert isinstance(shield, Shield)
+
+
+@pytest.mark.parametrize(
+    ("default", "expected"),
+    [("all", [[True] * 5] * 2), ("none", [[False] * 5] * 2), ([[0, 4], [2]], None)],
+)
+def test_default_may_be_all_none_or_explicit_lists(default: Any, expected: Any) -> None:
+    shield = table_shield_from_dict(table(default=default, states=[]))
+    got = shield.allowed(encode_obs(ISR, enumerate_states(ISR, 2)[:3]))
+    if expected is None:
+        expected = [[True, False, False, False, True], [False, False, True, False, False]]
+    assert (got == np.array(expected)).all()
+
+
+def test_a_saved_table_round_trips_through_load_shield(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    original = TableShield.from_function(ISR, 2, lambda p: rng.random((2, 5)) < 0.5)
+    path = original.save(tmp_path / "t.json")
+    loaded = load_shield(path)
+    assert isinstance(loaded, TableShield)
+    obs = encode_obs(ISR, enumerate_states(ISR, 2))
+    assert np.array_equal(loaded.allowed(obs), original.allowed(obs))
+    assert loaded.meta.format == "shieldkit.table/1" and loaded.meta.obs_dim == obs.shape[-1]
+
+
+@pytest.mark.parametrize(
+    ("state", "reason"),
+    [
+        ([[0, 0], [1, 3]], "wall"),
+        ([[1, 1], [12, 3]], "off the"),
+        ([[1, 1], [1, 1]], "two agents on one cell"),
+        ([[1, 1]], "positions must be 2"),
+    ],
+)
+def test_an_invalid_listed_state_is_bad_input_naming_its_index(state: Any, reason: str) -> None:
+    entries = [{"positions": [[1, 1], [1, 3]], "allowed": [[0], [0]]}]
+    entries.append({"positions": state, "allowed": [[0], [0]]})
+    with pytest.raises(ShieldFileError, match=rf"state 1: .*{reason}"):
+        table_shield_from_dict(table(states=entries))
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"layout": "no_such_layout"}, "unknown gridworld layout"),
+        ({"env": "overcooked"}, "table shields are for env 'gridworld'"),
+        ({"agents": 9}, "agents must be an integer from 1 to 4"),
+        ({"default": "some"}, "default"),
+        ({"format": "shieldkit.table/0"}, "format"),
+        ({"states": [{"positions": [[1, 1], [1, 3]], "allowed": [[7], [0]]}]}, "action 7"),
+        (
+            {"states": [{"positions": [[1, 1], [1, 3]], "allowed": [[0], [0]]}] * 2},
+            "state 1: .* already listed as state 0",
+        ),
+    ],
+)
+def test_malformed_tables_are_rejected_with_one_clear_line(
+    overrides: dict[str, Any], message: str
+) -> None:
+    with pytest.raises(ShieldFileError, match=message) as info:
+        table_shield_from_dict(table(**overrides))
+    assert "\n" not in str(info.value)
+
+
+def test_invalid_json_and_missing_files_are_shield_file_errors(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ShieldFileError, match="invalid JSON"):
+        load_table_shield(bad)
+    with pytest.raises(ShieldFileError, match="not found"):
+        load_table_shield(tmp_path / "missing.json")
+
+
+def test_observations_of_the_wrong_shape_are_rejected() -> None:
+    shield = table_shield_from_dict(table())
+    with pytest.raises(ShieldkitError, match="expects observations"):
+        shield.allowed(np.zeros((2, 2, 7), dtype=np.uint8))
+
+
+def test_a_layout_file_path_is_accepted(tmp_path: Path) -> None:
+    lay = tmp_path / "tiny.txt"
+    lay.write_text("0..\n.#.\n..1\n")
+    shield = table_shield_from_dict(table(layout=str(lay), states=[]))
+    assert shield.layout.height == 3 and shield.meta.layout == str(lay)
+    path = tmp_path / "tiny.json"
+    path.write_text(json.dumps(table(layout=str(lay), states=[])))
+    assert load_shield(path).meta.obs_dim == 2 * (3 + 3)
