@@ -80,8 +80,10 @@ def run_demo_command(args: argparse.Namespace) -> int:
         f"constraint (2)        {'holds' if c2['holds'] else 'VIOLATED'} "
         f"({len(c2['empty'])} empty allowed sets)"
     )
-    if ver.get("agreement") is not None:
-        print(f"exhaustive vs z3      {ver['agreement']}")
+    agreement = ver.get("agreement")
+    if isinstance(agreement, dict):
+        verdict = "agree" if agreement.get("agree") else "DISAGREE"
+        print(f"exhaustive vs z3      {verdict} on {agreement.get('states_compared', 0):,} states")
     cons = ver.get("conservativeness") or {}
     if "fraction" in cons:
         print(f"safe joint actions blocked  {cons['fraction']:.1%}")
