@@ -171,7 +171,7 @@ PAPER = TrainConfig(preset="paper")
 
 QUICK = TrainConfig(
     preset="quick",
-    total_steps=500_000,
+    total_steps=300_000,
     num_envs=16,
     checkpoint_every=50_000,
     mappo=MappoConfig(hidden=(128, 128), lr=5e-4),
@@ -180,7 +180,7 @@ QUICK = TrainConfig(
     ),
 )
 """A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, lr 5e-4 (both),
-5e5 steps; every shield minibatch sequence placed around an unsafe transition
+3e5 steps; every shield minibatch sequence placed around an unsafe transition
 (``shield.unsafe_fraction`` 1: uniform sequences hold about one unsafe step per minibatch once
 the agents collide rarely); and the true gradient through the max of the F_i normalisation
 (``shield.stopgrad_denominator`` False: with the paper's stop-gradient the F_i* logits drift
