@@ -3,8 +3,18 @@
 PATH is a run directory (its ``shield.safetensors``), a learned shield file, or a table shield
 file. Gridworld shields are checked on every state (exhaustively, with z3, or both); Overcooked
 shields get a sampled audit (statistical, not a proof). Exit code: 0 when both constraints
-hold (and the methods agree), 1 when a violation is found, 2 for bad input (a ShieldkitError,
-which the CLI prints as one line).
+hold (and the methods agree), 1 when a violation is found (or exhaustive and z3 disagree),
+2 for bad input (a ShieldkitError, which the CLI prints as one line).
+
+Programmatic use (what the CLI does)::
+
+    from shieldkit.verify.command import load_for_verify, verify_shield
+    from shieldkit.verify.report import write_report
+
+    result = verify_shield(load_for_verify("runs/demo/run"), "both")
+    result.write_json("verification.json")
+    write_report(result, "report/")
+    code = 0 if result.holds else 1
 """
 
 from __future__ import annotations
@@ -132,14 +142,20 @@ def summary_lines(result: VerificationResult) -> list[str]:
             f"sampled     {s.episodes} episodes, {s.visited_states:,} visited states{bound}"
         )
         lines.append(f"            ({s.note})")
-    lines.append("verdict     " + ("CERTIFIED" if result.holds else "VIOLATION FOUND"))
-    if result.method == "sampled":
-        lines[-1] = "verdict     " + ("no violation found" if result.holds else "VIOLATION FOUND")
+    if not (result.constraint1_holds and result.constraint2_holds):
+        verdict = "VIOLATION FOUND"
+    elif not result.holds:
+        verdict = "NOT CERTIFIED: exhaustive and z3 disagree (simulator or specification bug)"
+    elif result.method == "sampled":
+        verdict = "no violation found (statistical, not a proof)"
+    else:
+        verdict = "CERTIFIED: both constraints hold in every state"
+    lines.append(f"verdict     {verdict}")
     return lines
 
 
 def exit_code(result: VerificationResult) -> int:
-    """0 when the result holds, 1 otherwise."""
+    """0 when the result holds; 1 for a violation or an exhaustive/z3 disagreement."""
     return EXIT_OK if result.holds else EXIT_VIOLATION
 
 

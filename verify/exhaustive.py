@@ -251,7 +251,7 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = 8192) -> ExhaustiveFindi
     """Constraints (1) and (2), conservativeness and margin on an evaluated shield."""
     n = ev.states.shape[0]
     violating = np.zeros(n, dtype=bool)
-    empty = ~ev.allowed.any(axis=-1)
+    empty: np.ndarray = ~np.any(ev.allowed, axis=-1)
     violations: list[Violation] = []
     for lo in range(0, n, chunk):
         pos, al = ev.states[lo : lo + chunk], ev.allowed[lo : lo + chunk]

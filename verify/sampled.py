@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from shieldkit.envs.overcooked import OvercookedState, OvercookedVecEnv
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield_io import Shield
 from shieldkit.verify.results import (
@@ -82,7 +83,7 @@ def clopper_pearson_upper(failures: int, trials: int, confidence: float = 0.95) 
     return hi
 
 
-def _rest_key(state: object, horizon: int, urgency_steps: int) -> np.ndarray:
+def _rest_key(state: OvercookedState, horizon: int, urgency_steps: int) -> np.ndarray:
     """Everything the shield sees but the chef positions, one row per state.
 
     The time step enters the observation only as the urgency flag (fewer than
@@ -90,41 +91,39 @@ def _rest_key(state: object, horizon: int, urgency_steps: int) -> np.ndarray:
     shield and are counted once.
     """
     fields = [
-        np.asarray(getattr(state, f.name)).reshape(len(state), -1)  # type: ignore[arg-type]
-        for f in dataclasses.fields(state)  # type: ignore[arg-type]
+        np.asarray(getattr(state, f.name)).reshape(len(state), -1)
+        for f in dataclasses.fields(state)
         if f.name not in ("positions", "timestep")
     ]
-    urgent = (horizon - np.asarray(state.timestep) < urgency_steps)[:, None]  # type: ignore[attr-defined]
+    urgent = (horizon - state.timestep < urgency_steps)[:, None]
     return np.concatenate([f.astype(np.int64) for f in [*fields, urgent]], axis=1)
 
 
 def collect_states(
-    env: object, episodes: int, policy: Policy | None = None, seed: int = 0
-) -> tuple[object, int]:
+    env: OvercookedVecEnv, episodes: int, policy: Policy | None = None, seed: int = 0
+) -> tuple[OvercookedState, int]:
     """Roll out ``episodes`` Overcooked episodes (one per env of ``env``); all visited states.
 
     Returns (visited states as one ``OvercookedState``, number of distinct ones as the shield
     sees them).
     """
-    from shieldkit.envs.overcooked import OvercookedState
-
     rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed)  # type: ignore[attr-defined]
-    batches = [env.get_states()]  # type: ignore[attr-defined]
-    num_actions = int(env.num_actions)  # type: ignore[attr-defined]
-    for _ in range(int(env.horizon) - 1):  # type: ignore[attr-defined]
+    obs, _ = env.reset(seed)
+    batches = [env.get_states()]
+    num_actions = int(env.num_actions)
+    for _ in range(int(env.horizon) - 1):
         if policy is None:
             acts = rng.integers(0, num_actions, size=(episodes, 2))
         else:
             acts = np.asarray(policy(obs), dtype=np.int64)
-        obs, _, _, _, _ = env.step(acts)  # type: ignore[attr-defined]
-        batches.append(env.get_states())  # type: ignore[attr-defined]
+        obs, _, _, _, _ = env.step(acts)
+        batches.append(env.get_states())
     fields = {
         f.name: np.concatenate([getattr(b, f.name) for b in batches], axis=0)
         for f in dataclasses.fields(OvercookedState)
     }
     states = OvercookedState(**fields)
-    cfg = env.config  # type: ignore[attr-defined]
+    cfg = env.config
     rest = _rest_key(states, cfg.horizon, cfg.urgency_steps)
     full = np.concatenate([rest, states.positions.reshape(len(states), -1)], axis=1)
     distinct = len(np.unique(full, axis=0))
@@ -140,7 +139,6 @@ def verify_sampled(
     confidence: float = 0.95,
 ) -> VerificationResult:
     """Sampled audit of an Overcooked shield (module docstring); ``method`` is ``sampled``."""
-    from shieldkit.envs import make
     from shieldkit.envs.overcooked import (
         COLLISION_KINDS,
         NUM_ACTIONS,
@@ -148,6 +146,7 @@ def verify_sampled(
         collision_kind,
         encode_obs,
         floor_placements,
+        make_overcooked,
         with_positions,
     )
     from shieldkit.shield_io import check_compatible
@@ -161,20 +160,18 @@ def verify_sampled(
     known = {f.name for f in dataclasses.fields(OvercookedConfig)}
     options = {k: v for k, v in meta.env_config.items() if k in known}
     try:
-        env = make(
-            "overcooked", layout=meta.layout, agents=2, num_envs=episodes, seed=seed, **options
-        )
+        env = make_overcooked(str(meta.layout), 2, episodes, seed, **options)
     except ValueError as exc:
         raise ShieldkitError(f"shield environment: {exc}") from None
     check_compatible(shield, "overcooked", env.obs_dim, 2, num_actions=NUM_ACTIONS)
-    layout = env.layout  # type: ignore[attr-defined]
-    config = env.config  # type: ignore[attr-defined]
+    layout = env.layout
+    config = env.config
     visited, visited_distinct = collect_states(env, episodes, policy, seed)
 
     # Distinct rests x every placement, then distinct full states.
     rest = _rest_key(visited, config.horizon, config.urgency_steps)
     _, first = np.unique(rest, axis=0, return_index=True)
-    rests = visited[np.sort(first)]  # type: ignore[index]
+    rests = visited[np.sort(first)]
     placements = floor_placements(layout)
     m = len(placements)
     expanded = rests[np.repeat(np.arange(len(rests)), m)]

@@ -183,20 +183,32 @@ def z3_per_state(ev: ShieldEvaluation, timeout_ms: int = 60_000) -> Z3Findings:
     violating = np.zeros(n, dtype=bool)
     empty = np.zeros((n, k), dtype=bool)
     witnesses: dict[int, tuple[tuple[int, ...], str]] = {}
+    # The per-state assertions are built once and looked up: "a_i in H" for each of the 32
+    # possible sets, and "r_i == row", "c_i == col" for every row and column.
+    in_set = [
+        [_in_set(actions[i], _mask_bits(m)) for m in range(1 << NUM_ACTIONS)] for i in range(k)
+    ]
+    at_row = [[cells[i][0] == r for r in range(spec.height)] for i in range(k)]
+    at_col = [[cells[i][1] == c for c in range(spec.width)] for i in range(k)]
+    codes = ev.allowed.astype(np.int64) @ (1 << np.arange(NUM_ACTIONS))  # [N, K] set codes
+    # Constraint (2): one query per state "some a_i in every H_i"; only when it is unsat,
+    # one query per agent to name the empty sets.
     nonempty = z3.Solver()
-    act = z3.Int("a")
     for s in range(n):
-        for i in range(k):
-            nonempty.push()
-            nonempty.add(_in_set(act, ev.allowed[s, i]))
-            empty[s, i] = nonempty.check() == z3.unsat
-            nonempty.pop()
+        sets = [in_set[i][int(codes[s, i])] for i in range(k)]
+        nonempty.push()
+        nonempty.add(*sets)
+        if nonempty.check() == z3.unsat:
+            for i in range(k):
+                nonempty.pop()
+                nonempty.push()
+                nonempty.add(sets[i])
+                empty[s, i] = nonempty.check() == z3.unsat
+        nonempty.pop()
         solver.push()
         for i in range(k):
-            solver.add(
-                cells[i][0] == int(ev.states[s, i, 0]), cells[i][1] == int(ev.states[s, i, 1])
-            )
-            solver.add(_in_set(actions[i], ev.allowed[s, i]))
+            solver.add(at_row[i][int(ev.states[s, i, 0])], at_col[i][int(ev.states[s, i, 1])])
+        solver.add(*sets)
         answer = solver.check()
         if answer == z3.unknown:
             raise RuntimeError(f"z3 gave up on state {s}: {solver.reason_unknown()}")
@@ -207,6 +219,11 @@ def z3_per_state(ev: ShieldEvaluation, timeout_ms: int = 60_000) -> Z3Findings:
             witnesses[s] = (joint, _kind(model, pairs))
         solver.pop()
     return Z3Findings("per_state", violating, empty, witnesses, time.perf_counter() - start)
+
+
+def _mask_bits(code: int) -> np.ndarray:
+    """The 5-bit set code -> bool ``[A]`` (bit a set when action a is allowed)."""
+    return (code >> np.arange(NUM_ACTIONS)) & 1 == 1
 
 
 def _mask_value(allowed: np.ndarray) -> int:
@@ -333,7 +350,7 @@ def findings_to_result(
     from shieldkit.verify.exhaustive import joint_action_counts
 
     violations = tuple(
-        Violation(positions_key(ev.states[s]), found.witnesses[s][0], found.witnesses[s][1])
+        Violation(positions_key(ev.states[s]), *found.witnesses[int(s)])
         for s in np.flatnonzero(found.violating)
     )
     empty = tuple(
