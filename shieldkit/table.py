@@ -18,7 +18,7 @@ and 0.0 for blocked actions (so every decision is 0.5 away from the threshold t 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,7 @@ from shieldkit.envs.gridworld import (
     NUM_ACTIONS,
     Layout,
     decode_positions,
+    enumerate_states,
     load_layout,
     obs_dim,
 )
@@ -218,20 +219,11 @@ class TableShield:
         ``fn`` returns a bool ``[K, A]`` mask or K lists of actions; unlisted states get
         ``default`` (``"all"``, ``"none"`` or a bool ``[K, A]`` mask).
         """
-        from shieldkit.envs.gridworld import enumerate_states
-
         lay = load_layout(layout) if isinstance(layout, str) else layout
         listed = enumerate_states(lay, agents) if states is None else np.asarray(states)
-        masks = (
-            np.stack(
-                [
-                    _coerce_mask(fn(s), agents, f"allowed sets of state {i}")
-                    for i, s in enumerate(listed)
-                ]
-            )
-            if len(listed)
-            else np.zeros((0, agents, NUM_ACTIONS), dtype=bool)
-        )
+        masks = np.zeros((len(listed), agents, NUM_ACTIONS), dtype=bool)
+        for i, s in enumerate(listed):
+            masks[i] = _coerce_mask(fn(s), agents, f"allowed sets of state {i}")
         return cls(lay, agents, listed, masks, _default_mask(default, agents, "default"))
 
 
@@ -323,8 +315,3 @@ def stay_only(layout: Layout | str, agents: int) -> TableShield:
     return TableShield(
         lay, agents, np.zeros((0, agents, 2)), np.zeros((0, agents, NUM_ACTIONS)), default
     )
-
-
-def masks_from_lists(lists: Sequence[Sequence[int]], agents: int) -> np.ndarray:
-    """K lists of actions -> bool ``[K, A]`` (a convenience for tests and examples)."""
-    return _mask_from_lists([list(map(int, a)) for a in lists], agents, "allowed sets")
