@@ -8,7 +8,7 @@ The learned shields have random weights (saved to and loaded from a temporary fi
 ``shieldkit verify`` does); the z3 rows also use the table shield that allows every action
 (217 violating states, so the whole-space query enumerates many models). Prints a table.
 
-Run: ``.venv/bin/python benchmarks/bench_verify.py [--skip-k3]``
+Run: ``.venv/bin/python benchmarks/bench_verify.py [--skip-k3] [--z3-k3]``
 """
 
 from __future__ import annotations
@@ -56,6 +56,11 @@ def timed_exhaustive(path: Path) -> tuple[float, int, int]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-k3", action="store_true", help="skip the K = 3 row")
+    parser.add_argument(
+        "--z3-k3",
+        action="store_true",
+        help="also z3 per-state on all 74,046 K = 3 states (minutes)",
+    )
     args = parser.parse_args()
     rows: list[tuple[str, str, float, str]] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -93,6 +98,18 @@ def main() -> int:
                 (
                     name,
                     f"table 'all', {len(result.violations)} viol.",
+                    time.perf_counter() - start,
+                    "",
+                )
+            )
+        if args.z3_k3:
+            k3 = load_shield(paper_shield_file(3, folder))
+            start = time.perf_counter()
+            result = verify_z3(k3, query="per_state")
+            rows.append(
+                (
+                    "z3 per-state K=3",
+                    f"learned, {len(result.violations)} viol.",
                     time.perf_counter() - start,
                     "",
                 )

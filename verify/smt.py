@@ -29,6 +29,7 @@ disagreement means the simulator or this specification is wrong.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -232,7 +233,12 @@ def _mask_value(allowed: np.ndarray) -> int:
 
 
 def z3_whole_space(ev: ShieldEvaluation, timeout_ms: int = 120_000) -> Z3Findings:
-    """One query over the whole state space, repeated with blocking clauses (module docstring)."""
+    """One query over the whole state space, repeated with blocking clauses (module docstring).
+
+    ``ev`` must cover every state of the layout (the positions are symbolic over all of them).
+    """
+    if not _covers_all_states(ev):
+        raise ValueError("the whole-space z3 query needs the shield evaluated on every state")
     start = time.perf_counter()
     spec = GridworldSpec(ev.layout, ev.agents, ev.freeze_on_goal)
     cells, actions = spec.variables()
@@ -299,10 +305,17 @@ def z3_whole_space(ev: ShieldEvaluation, timeout_ms: int = 120_000) -> Z3Finding
     return Z3Findings("whole", violating, empty, witnesses, time.perf_counter() - start)
 
 
+def _covers_all_states(ev: ShieldEvaluation) -> bool:
+    """Whether ``ev`` holds as many states as the layout has: floor!/(floor - K)!."""
+    floor = int((~ev.layout.walls).sum())
+    return len(ev.states) == math.perm(floor, ev.agents)
+
+
 def choose_query(ev: ShieldEvaluation, query: str = "auto") -> str:
     """``whole`` for small state spaces (ISR K = 2), ``per_state`` beyond, unless given."""
     if query == "auto":
-        return "whole" if ev.states.shape[0] * ev.agents <= WHOLE_SPACE_MAX_ENTRIES else "per_state"
+        small = ev.states.shape[0] * ev.agents <= WHOLE_SPACE_MAX_ENTRIES
+        return "whole" if small and _covers_all_states(ev) else "per_state"
     if query not in QUERIES:
         raise ValueError(f"unknown z3 query {query!r}: use auto, per_state or whole")
     return query

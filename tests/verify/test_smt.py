@@ -128,3 +128,12 @@ def test_a_disagreement_is_reported_and_fails_the_verification() -> None:
     assert not agreement.agree
     assert len(agreement.disagreements) == len(ev.states)
     assert {d.check for d in agreement.disagreements} == {"constraint1"}
+
+
+def test_the_whole_space_query_refuses_an_evaluation_of_only_some_states() -> None:
+    from shieldkit.verify.smt import z3_whole_space
+
+    ev = evaluate_shield(stay_only(SMALL, 2), states=enumerate_states(SMALL, 2)[:10])
+    assert choose_query(ev) == "per_state"
+    with pytest.raises(ValueError, match="every state"):
+        z3_whole_space(ev)
