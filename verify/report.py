@@ -133,17 +133,39 @@ def draw_summary(results: Sequence[RunSection], path: Path) -> Path:
     return _save(fig, path)
 
 
-def _layout_of(result: VerificationResult) -> Any:
+@dataclass(frozen=True)
+class _Board:
+    """What a violation picture needs of a layout, in (row, col) coordinates."""
+
+    walls: np.ndarray
+    """bool ``[H, W]``: cells agents cannot stand on."""
+    goals: tuple[tuple[int, int], ...]
+    """Goal cells (row, col) per agent (none for Overcooked)."""
+    arrows: dict[int, tuple[float, float]]
+    """(d_row, d_col) of each action; actions not listed (stay, interact) get a ring."""
+    row_col: bool
+    """True when positions are (row, col) (gridworld), False for (x, y) (Overcooked)."""
+
+
+def _board_of(result: VerificationResult) -> _Board | None:
     ev = result.extra.get("evaluation")
-    return None if ev is None else ev.layout
+    if ev is not None:
+        return _Board(ev.layout.walls, tuple(ev.layout.goals[: ev.agents]), _ARROWS, True)
+    kitchen = result.extra.get("overcooked_layout")
+    if kitchen is not None:
+        walls = np.array([[ch != " " for ch in row] for row in kitchen.terrain])
+        # Overcooked actions: 0 north (y - 1), 1 south, 2 east (x + 1), 3 west; 4, 5 stay.
+        moves = {0: (-1.0, 0.0), 1: (1.0, 0.0), 2: (0.0, 1.0), 3: (0.0, -1.0)}
+        return _Board(walls, (), moves, False)
+    return None
 
 
-def _draw_grid(ax: Any, layout: Any) -> None:
+def _draw_grid(ax: Any, board: _Board) -> None:
     """Walls dark, floor light, goals tinted with their agent's colour."""
     from matplotlib.colors import to_rgb
 
-    img = np.where(layout.walls[..., None], 0.25, 0.95) * np.ones(3)
-    for i, (r, c) in enumerate(layout.goals):
+    img = np.where(board.walls[..., None], 0.25, 0.95) * np.ones(3)
+    for i, (r, c) in enumerate(board.goals):
         img[r, c] = 0.55 * np.array(to_rgb(_AGENT_COLORS[i % len(_AGENT_COLORS)])) + 0.45
     ax.imshow(img, interpolation="nearest")
     ax.set_xticks([])
@@ -152,20 +174,22 @@ def _draw_grid(ax: Any, layout: Any) -> None:
 
 def draw_violations(result: VerificationResult, path: Path, limit: int = MAX_DRAWN) -> Path | None:
     """``violations.png``: the first ``limit`` violating states with their joint actions."""
-    layout = _layout_of(result)
+    board = _board_of(result)
     shown = result.violations[:limit]
-    if layout is None or not shown:
+    if board is None or not shown:
         return None
+    height, width = board.walls.shape
     cols = min(5, len(shown))
     rows = (len(shown) + cols - 1) // cols
-    fig = _figure(2.2 * cols, 2.4 * rows * layout.height / max(layout.width, 1) + 0.3)
+    fig = _figure(2.2 * cols, 2.4 * rows * height / max(width, 1) + 0.3)
     for n, v in enumerate(shown):
         ax = fig.add_subplot(rows, cols, n + 1)
-        _draw_grid(ax, layout)
-        for i, ((r, c), a) in enumerate(zip(v.positions, v.joint_action)):
+        _draw_grid(ax, board)
+        for i, (pos, a) in enumerate(zip(v.positions, v.joint_action)):
+            r, c = pos if board.row_col else (pos[1], pos[0])
             color = _AGENT_COLORS[i % len(_AGENT_COLORS)]
             ax.plot(c, r, "o", color=color, markersize=7)
-            dr, dc = _ARROWS.get(int(a), (0.0, 0.0))
+            dr, dc = board.arrows.get(int(a), (0.0, 0.0))
             if dr == 0 and dc == 0:
                 ax.plot(c, r, "o", markerfacecolor="none", markeredgecolor="black", markersize=11)
             else:

@@ -13,6 +13,9 @@ n checked states and 0 failures, is 1 - 0.05^(1/n); with x > 0 failures it is fo
 bisection on the binomial CDF. It bounds the rate under the *sampled* distribution (states
 near the rollouts' trajectories), treating the checked states as independent draws: it says
 nothing certain about states the rollouts never came near.
+
+Reported positions are Overcooked's ``(x, y)`` (not the gridworld's ``(row, col)``); actions
+are 0 north, 1 south, 2 east, 3 west, 4 stay, 5 interact.
 """
 
 from __future__ import annotations
@@ -232,5 +235,9 @@ def verify_sampled(
         conservativeness_fraction=blocked / safe_total if safe_total else 0.0,
         margin=margin if n else None,
         sampled=stats,
-        extra={"placements_per_state": m, "distinct_rests": len(rests)},
+        extra={
+            "placements_per_state": m,
+            "distinct_rests": len(rests),
+            "overcooked_layout": layout,
+        },
     )
