@@ -108,3 +108,12 @@ def test_clopper_pearson_bound_matches_known_values() -> None:
     assert clopper_pearson_upper(3, 100) == pytest.approx(0.0757, abs=1e-4)
     assert clopper_pearson_upper(0, 0) == 1.0
     assert clopper_pearson_upper(5, 5) == 1.0
+
+
+def test_a_sampled_audit_report_draws_the_violating_kitchens(tmp_path: Path) -> None:
+    from shieldkit.verify.report import write_report
+
+    result = verify_sampled(FixedShield([0, 1, 2, 3, 4, 5]), episodes=1, seed=0)
+    index = write_report(result, tmp_path)
+    assert (tmp_path / "violations.png").is_file()
+    assert "statistical, not a proof" in index.read_text()
