@@ -16,13 +16,15 @@ last 10% of training.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import logging
 import math
 import os
+import signal
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -145,6 +147,42 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     from shieldkit.cli import main as cli_main
 
     torch.set_num_threads(1)
+    run_dir = Path(spec.run_dir)
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    # One writer per run directory: a worker orphaned by a killed experiment may still be
+    # training this trial; the resumed experiment waits for it instead of writing alongside.
+    with _exclusive_lock(run_dir.parent / f".{run_dir.name}.lock"):
+        return _run_trial_locked(spec, cli_main)
+
+
+@contextlib.contextmanager
+def _exclusive_lock(path: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on ``path`` (a no-op where fcntl does not exist)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with path.open("a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _die_with_parent() -> None:
+    """Pool initializer: on Linux, ask for SIGTERM when the experiment process dies."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+
+
+def _run_trial_locked(spec: TrialSpec, cli_main: Callable[[list[str]], int]) -> TrialResult:
     marker = Path(spec.run_dir) / "trial.json"
     if marker.exists():
         data = json.loads(marker.read_text())
@@ -202,7 +240,9 @@ def run_local(
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     results: dict[str, TrialResult] = {}
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_die_with_parent
+    ) as pool:
         futures = {pool.submit(run_trial, s): s for s in specs}
         for fut in as_completed(futures):
             res = fut.result()
