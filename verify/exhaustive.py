@@ -193,18 +193,33 @@ def pair_violations(
     return (same | swap) & both & upper
 
 
-def _witness(
+def _witnesses(
     layout: Layout, pos: np.ndarray, allowed: np.ndarray, pairs: np.ndarray, freeze: bool
-) -> Violation:
-    """The reported joint action of one violating state: the first unsafe allowed pair, the
-    other agents completed with their first allowed action; its kind from ``unsafe``."""
-    i, j, a_i, a_j = (int(x) for x in np.argwhere(pairs)[0])
+) -> list[Violation]:
+    """The reported joint actions of violating states, all at once.
+
+    ``pos`` int ``[M, K, 2]``, ``allowed`` bool ``[M, K, A]``, ``pairs`` bool
+    ``[M, K, K, A, A]`` (from ``pair_violations``, each with some True entry). The joint action
+    is the first unsafe allowed pair (row-major over i, j, a_i, a_j), the other agents
+    completed with their first allowed action; its kind is what ``unsafe`` says of it.
+    """
+    m = pos.shape[0]
+    first = pairs.reshape(m, -1).argmax(axis=1)
+    i, j, a_i, a_j = np.unravel_index(first, pairs.shape[1:])
     joint = allowed.argmax(axis=-1).astype(np.int64)
-    joint[i], joint[j] = a_i, a_j
-    res = unsafe(layout, pos[None], joint[None], freeze)
-    if not res.unsafe[0]:
-        raise AssertionError(f"pairwise check and unsafe() disagree at {pos.tolist()}, {joint}")
-    return Violation(positions_key(pos), tuple(int(a) for a in joint), UNSAFE_KINDS[res.kind[0]])
+    rows = np.arange(m)
+    joint[rows, i] = a_i
+    joint[rows, j] = a_j
+    res = unsafe(layout, pos, joint, freeze)
+    if not res.unsafe.all():
+        bad = int(np.flatnonzero(~res.unsafe)[0])
+        raise AssertionError(
+            f"pairwise check and unsafe() disagree at {pos[bad].tolist()}, {joint[bad].tolist()}"
+        )
+    return [
+        Violation(positions_key(p), tuple(int(a) for a in ja), UNSAFE_KINDS[int(kd)])
+        for p, ja, kd in zip(pos, joint, res.kind)
+    ]
 
 
 def joint_action_counts(
@@ -258,8 +273,8 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = 8192) -> ExhaustiveFindi
         pairs = pair_violations(ev.layout, pos, al, ev.freeze_on_goal)
         hit = pairs.reshape(len(pos), -1).any(axis=1) & ~empty[lo : lo + chunk].any(axis=1)
         violating[lo : lo + chunk] = hit
-        for m in np.flatnonzero(hit):
-            violations.append(_witness(ev.layout, pos[m], al[m], pairs[m], ev.freeze_on_goal))
+        if hit.any():
+            violations += _witnesses(ev.layout, pos[hit], al[hit], pairs[hit], ev.freeze_on_goal)
     empty_sets = tuple(EmptySet(positions_key(ev.states[s]), int(a)) for s, a in np.argwhere(empty))
     safe_total, blocked, _ = joint_action_counts(
         ev.layout, ev.states, ev.allowed, ev.freeze_on_goal
