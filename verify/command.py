@@ -168,6 +168,7 @@ def run_verify_command(args: argparse.Namespace) -> int:
         method,
         episodes=int(getattr(args, "episodes", 20)),
         seed=int(getattr(args, "seed", 0)),
+        z3_query=str(getattr(args, "z3_query", None) or "auto"),
     )
     print("\n".join(summary_lines(result)))
     json_path: Any = getattr(args, "json", None)

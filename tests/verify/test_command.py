@@ -159,3 +159,24 @@ def test_a_shield_whose_environment_does_not_match_is_exit_two(
     (run / "config.json").write_text(json.dumps({"env": "overcooked", "agents": 2}))
     assert main(["verify", str(run)]) == 2
     assert "env 'overcooked'" in one_line_error(capsys)
+
+
+def test_the_handler_accepts_a_z3_query_choice(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import argparse
+
+    from shieldkit.verify.command import run_verify_command
+
+    path = stay_only(ISR, 2).save(tmp_path / "stay.json")
+    out = tmp_path / "v.json"
+    args = argparse.Namespace(
+        path=str(path), method="z3", json=str(out), report=None, episodes=1, seed=0,
+        z3_query="per_state",
+    )  # fmt: skip
+    assert run_verify_command(args) == 0
+    assert json.loads(out.read_text())["method"] == "z3"
+    args.z3_query = "sideways"
+    with pytest.raises(ValueError, match="unknown z3 query"):
+        run_verify_command(args)
+    capsys.readouterr()
