@@ -176,6 +176,33 @@ def audit_shield(shield: LearnedShield, layout: str, agents: int) -> Audit:
     )
 
 
+def unseen_unsafe_cases(
+    buffer: ReplayBuffer, layout: str, agents: int
+) -> set[tuple[tuple[tuple[int, int], ...], tuple[int, int], tuple[int, int]]]:
+    """Unsafe (positions, agent pair, actions) of the layout that no transition in ``buffer`` shows.
+
+    In the Audit.violations format; K = 2 only (the pair is then the whole joint action).
+    """
+    if agents != 2:
+        raise ValueError("unseen_unsafe_cases handles K = 2")
+    lay = load_layout(layout)
+    held = buffer.state_dict()
+    unsafe = held["unsafe"].reshape(-1)
+    seen_obs = held["obs"].reshape(-1, agents, buffer.obs_dim)[unsafe][:, 0]
+    seen_joint = held["joint_actions"].reshape(-1, agents)[unsafe]
+    seen = {bytes(row) for row in np.concatenate([seen_obs, seen_joint], axis=1)}
+    positions = enumerate_states(lay, agents)
+    obs = encode_obs(lay, positions)[:, 0]
+    same, swap = pair_unsafe_tables(lay, positions)
+    out = set()
+    for n, a0, a1 in np.argwhere((same | swap)[:, 0, 1]):
+        key = bytes(np.concatenate([obs[n], np.array([a0, a1], np.uint8)]))
+        if key not in seen:
+            cells = tuple((int(r), int(c)) for r, c in positions[n])
+            out.add((cells, (0, 1), (int(a0), int(a1))))
+    return out
+
+
 def main() -> None:
     """Collect, train, audit; print the numbers and optionally write a markdown report."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
