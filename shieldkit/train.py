@@ -420,7 +420,8 @@ class Trainer:
         done = terminated | truncated
         train_reward = reward.astype(np.float32)
         if cfg.method == "reward-aug":
-            train_reward = train_reward + np.float32(cfg.reward_aug_penalty) * unsafe
+            penalty = np.float32(cfg.reward_aug_penalty) * unsafe
+            train_reward = (train_reward + penalty).astype(np.float32)
         if self.shielded:
             self.buffer.add(self.obs, self.state, actions, unsafe, done)
 
