@@ -18,23 +18,26 @@ What is proved, and in which arithmetic:
   (softplus) abstracted as any function onto the finite non-negative floats (+0.0 included;
   z3 has no logarithm), has a counterexample: every p_k = +0.0 gives 0/0 = NaN.
   The implementation (``shieldkit.shield.normalized_safety``) computes the same function in
-  log space: F_k = exp(l_k - max_j l_j) with l_k = log POSACT(x_k) (``log_posact``, finite for
-  every finite input). The n-ary claim "some F_k > t and every F_k is in [0, 1]" times out in
-  float32 beyond A = 3, so it is split into two-variable lemmas:
-  (M) fpMax(a, b) is a or b and >= both (so the left fold max_j l_j is some l_j and >= all,
-  by induction on A); (Z) fl(a - a) = +0.0 for finite a; (N) fl(b - a) <= 0 for finite
-  b <= a; and the facts (E) about exp, which z3 cannot model and which are *assumed* (and
-  tested against torch.exp in tests/verify/test_prove.py): exp(+-0) = 1 exactly and
-  0 <= exp(x) <= 1 for x <= 0. A linear query checks that (M), (Z), (N), (E) imply the claim
-  for A = 2..10, and the formula is also checked end to end in float32 for A = 2.
+  log space: F_k = exp(min(l_k - l_top, 0)) with l_k = log POSACT(x_k) (``log_posact``,
+  finite for every finite input) and ``top`` the index of the largest logit. The n-ary claim
+  "some F_k > t and every F_k is in [0, 1]" is slow in float32 beyond A = 2 or 3, so it is
+  split into lemmas on one or two floats: (Z) fl(a - a) = +0.0 for finite a;
+  (D) fl(b - a) is not NaN for finite a, b; (C) min(d, 0) <= 0 for non-NaN d, and a zero
+  when d is a zero; and the facts (E) about exp, which z3 cannot model and which are *assumed*
+  (and tested against torch.exp in tests/verify/test_prove.py): exp(+-0) = 1 exactly and
+  0 <= exp(x) <= 1 for x <= 0. A linear query checks that (Z), (D), (C), (E) imply the claim
+  for A = 2..10 (with ``top`` any index), and the formula is also checked end to end in
+  float32 for A = 2 and A = 5 (the gridworld's actions; A = 6 times out).
 
-NaN semantics: z3's ``fpMax`` is IEEE maxNum (fpMax(NaN, x) = x), ``torch.amax`` propagates
-NaN. The proofs assume finite inputs (the implementation saturates +-inf to the largest finite
-float32 first), where the two agree.
+NaN semantics: z3's ``fpMax``/``fpMin`` are IEEE maxNum/minNum (fpMin(NaN, 0) = 0), torch's
+``clamp`` and ``amax`` propagate NaN. The proofs assume finite logits (the implementation
+saturates +-inf to the largest finite float32 first), where no NaN arises (lemma (D)) and the
+two agree; fpMin(+0, -0) is unspecified, which is why (C) and (E) cover both zeros.
 
 The test ``tests/verify/test_prove.py`` ties the proof to the implementation: it evaluates
-:func:`log_space_differences` (the exact z3 term proved here) on ``log_posact`` of concrete
-float32 logits, applies ``torch.exp``, and compares bit for bit with ``normalized_safety``.
+:func:`clamped_log_space_differences` (the exact z3 term proved here) on ``log_posact`` of
+concrete float32 logits and their argmax, applies ``torch.exp``, and compares bit for bit
+with ``normalized_safety``.
 """
 
 from __future__ import annotations
@@ -196,30 +199,39 @@ def _finite(x: z3.FPRef) -> z3.BoolRef:
     return z3.And(z3.Not(z3.fpIsNaN(x)), z3.Not(z3.fpIsInf(x)))
 
 
-def log_space_differences(log_p: Sequence[z3.FPRef]) -> list[z3.FPRef]:
-    """The implemented normalisation before its exp: d_k = fl(l_k - max_j l_j), in float32.
+def clamped_log_space_differences(
+    log_p: Sequence[z3.FPRef], top: int | z3.ArithRef
+) -> list[z3.FPRef]:
+    """The implemented normalisation before its exp, in float32: c_k = min(fl(l_k - l_top), 0).
 
-    ``log_p`` are l_k = log POSACT(x_k) (``shieldkit.shield.log_posact``); the implementation
-    returns F_k = exp(d_k) (``shieldkit.shield.normalized_safety``).
+    ``log_p`` are l_k = log POSACT(x_k) (``shieldkit.shield.log_posact``), ``top`` the index of
+    the largest logit (``torch.argmax``; symbolic in the proofs, so any index is covered).
+    The implementation returns F_k = exp(c_k) (``shieldkit.shield.normalized_safety``).
     """
-    m = _fp_max_fold(log_p)
-    return [z3.fpSub(_RNE, lk, m) for lk in log_p]
+    if isinstance(top, int):
+        m = log_p[top]
+    else:
+        m = log_p[-1]
+        for j in range(len(log_p) - 2, -1, -1):
+            m = z3.If(top == j, log_p[j], m)
+    return [z3.fpMin(z3.fpSub(_RNE, lk, m), _fp(0.0)) for lk in log_p]
 
 
-def evaluate_log_space_differences(log_p: np.ndarray) -> np.ndarray:
-    """Evaluate :func:`log_space_differences` with z3 on concrete float32 values.
+def evaluate_clamped_differences(log_p: np.ndarray, top: int) -> np.ndarray:
+    """Evaluate :func:`clamped_log_space_differences` with z3 on concrete float32 values.
 
-    ``log_p`` float32 [A] -> float32 [A]. The test that ties this proof to the implementation
-    applies ``torch.exp`` to the result and compares it bit for bit with ``normalized_safety``.
+    ``log_p`` float32 [A], ``top`` the argmax of the logits -> float32 [A]. The test that ties
+    this proof to the implementation applies ``torch.exp`` to the result and compares it bit
+    for bit with ``normalized_safety``.
     """
-    terms = log_space_differences([_fp(float(v)) for v in np.asarray(log_p, np.float32)])
-    values = []
-    for term in terms:
+    values = [_fp(float(v)) for v in np.asarray(log_p, np.float32)]
+    out = []
+    for term in clamped_log_space_differences(values, int(top)):
         simplified = z3.simplify(term)
         if not isinstance(simplified, z3.FPNumRef):
             raise TypeError(f"z3 did not reduce {term} to a constant")
-        values.append(_fp_to_float(simplified))
-    return np.asarray(values, dtype=np.float32)
+        out.append(_fp_to_float(simplified))
+    return np.asarray(out, dtype=np.float32)
 
 
 def _fp_to_float(value: z3.FPNumRef) -> float:
@@ -234,18 +246,6 @@ def _fp_to_float(value: z3.FPNumRef) -> float:
     return float(np.array([bits], dtype=np.uint32).view(np.float32)[0])
 
 
-def lemma_max_selects_argument() -> ProofResult:
-    """(M) For finite float32 a, b: fpMax(a, b) is a or b (bit for bit), and >= both."""
-
-    def build(s: z3.Solver) -> None:
-        a, b = z3.FP("a", _F32), z3.FP("b", _F32)
-        m = z3.fpMax(a, b)
-        s.add(_finite(a), _finite(b))
-        s.add(z3.Not(z3.And(z3.Or(m == a, m == b), z3.fpGEQ(m, a), z3.fpGEQ(m, b))))
-
-    return _prove("float32 (M): max(a, b) is a or b and >= both, finite a, b", build)
-
-
 def lemma_self_difference() -> ProofResult:
     """(Z) fl(a - a) = +0.0 for every finite float32 a (round to nearest even)."""
 
@@ -257,46 +257,55 @@ def lemma_self_difference() -> ProofResult:
     return _prove("float32 (Z): a - a == +0.0 for finite a", build)
 
 
-def lemma_difference_nonpositive() -> ProofResult:
-    """(N) fl(b - a) <= 0 (so not NaN) for finite float32 b <= a."""
+def lemma_difference_not_nan() -> ProofResult:
+    """(D) fl(b - a) is not NaN for finite float32 a, b (it may round to +-inf)."""
 
     def build(s: z3.Solver) -> None:
         a, b = z3.FP("a", _F32), z3.FP("b", _F32)
-        s.add(_finite(a), _finite(b), z3.fpLEQ(b, a))
-        s.add(z3.Not(z3.fpLEQ(z3.fpSub(_RNE, b, a), _fp(0.0))))
+        s.add(_finite(a), _finite(b), z3.fpIsNaN(z3.fpSub(_RNE, b, a)))
 
-    return _prove("float32 (N): b - a <= 0 for finite b <= a", build)
+    return _prove("float32 (D): b - a is not NaN for finite a, b", build)
+
+
+def lemma_clamp_nonpositive() -> ProofResult:
+    """(C) For non-NaN float32 d: min(d, 0) <= 0, and min(d, 0) is a zero when d is a zero."""
+
+    def build(s: z3.Solver) -> None:
+        d = z3.FP("d", _F32)
+        c = z3.fpMin(d, _fp(0.0))
+        s.add(z3.Not(z3.fpIsNaN(d)))
+        holds = z3.And(z3.fpLEQ(c, _fp(0.0)), z3.Implies(z3.fpEQ(d, _fp(0.0)), z3.fpIsZero(c)))
+        s.add(z3.Not(holds))
+
+    return _prove("float32 (C): min(d, 0) <= 0, and a zero for d = 0", build)
 
 
 def prove_lemma_composition(actions: int) -> ProofResult:
-    """The n-ary claim follows from (M), (Z), (N) and the exp facts (E), for ``actions``.
+    """The n-ary claim follows from (Z), (D), (C) and the exp facts (E), for ``actions``.
 
     Checked over the values of the float32 quantities (an ordered field abstracts the float
-    order on finite values, and each fact is a fresh variable so no congruence is assumed):
-    l_k finite; the fold m_1 = l_0, m_k in {m_{k-1}, l_k} and >= both (M); d_k = 0 when
-    l_k = m (Z); d_k <= 0 when l_k <= m (N); e_k = exp(d_k) with e_k = 1 when d_k = 0 and
-    0 <= e_k <= 1 when d_k <= 0 (E). Claim: every t in (0, 1) has some e_k > t, and every
+    order on non-NaN values; every quantity is a fresh variable, so no congruence is assumed):
+    l_k finite, ``top`` any index, m = l_top; d_top = 0 (Z); d_k not NaN (D), so
+    c_k = min(d_k, 0) <= 0 and c_top = 0 (C); e_k = exp(c_k) with e_k = 1 when c_k = 0 and
+    0 <= e_k <= 1 when c_k <= 0 (E). Claim: every t in (0, 1) has some e_k > t, and every
     e_k is in [0, 1].
     """
 
     def build(s: z3.Solver) -> None:
-        lv = [z3.Real(f"l_{k}") for k in range(actions)]
-        m = lv[0]
-        for k in range(1, actions):
-            nxt = z3.Real(f"m_{k}")
-            s.add(z3.Or(nxt == m, nxt == lv[k]), nxt >= m, nxt >= lv[k])
-            m = nxt
-        t = z3.Real("t")
-        s.add(t > 0, t < 1)
+        top, t = z3.Int("top"), z3.Real("t")
+        s.add(top >= 0, top < actions, t > 0, t < 1)
         e = []
         for k in range(actions):
-            d, ek = z3.Real(f"d_{k}"), z3.Real(f"e_{k}")
-            s.add(z3.Implies(lv[k] == m, d == 0), z3.Implies(lv[k] <= m, d <= 0))
-            s.add(z3.Implies(d == 0, ek == 1), z3.Implies(d <= 0, z3.And(ek >= 0, ek <= 1)))
+            c, ek = z3.Real(f"c_{k}"), z3.Real(f"e_{k}")
+            s.add(c <= 0, z3.Implies(top == k, c == 0))
+            s.add(z3.Implies(c == 0, ek == 1), z3.Implies(c <= 0, z3.And(ek >= 0, ek <= 1)))
             e.append(ek)
-        s.add(z3.Not(z3.And(z3.Or(*[ek > t for ek in e]), *[z3.And(ek >= 0, ek <= 1) for ek in e])))
+        in_range = z3.And(*[z3.And(ek >= 0, ek <= 1) for ek in e])
+        s.add(z3.Not(z3.And(z3.Or(*[ek > t for ek in e]), in_range)))
 
-    return _prove(f"float32: (M),(Z),(N),(E) => exp(l - max l) keeps (2), A={actions}", build)
+    return _prove(
+        f"float32: (Z),(D),(C),(E) => exp(min(l - l_top, 0)) keeps (2), A={actions}", build
+    )
 
 
 def _no_action_allowed(f: Sequence[z3.FPRef], threshold: float) -> z3.BoolRef:
@@ -331,45 +340,47 @@ def naive_normalisation_counterexample(
 
 
 def prove_log_space_normalisation(actions: int, threshold: float = THRESHOLD) -> ProofResult:
-    """The implemented formula end to end in float32, for small A (A = 3 takes ~30 s).
+    """The implemented formula end to end in float32, for small A (A = 5: ~10 s; 6 times out).
 
-    l_k any finite float32, F_k = EXP(fl(l_k - max_j l_j)) with EXP uninterpreted but for (E):
-    EXP(+-0) = 1 and 0 <= EXP(x) <= 1 for x <= 0. Claim: some F_k > t and every F_k in [0, 1].
+    l_k any finite float32, ``top`` any index, F_k = EXP(min(fl(l_k - l_top), 0)) with EXP
+    uninterpreted but for (E): EXP(+-0) = 1 and 0 <= EXP(x) <= 1 for x <= 0. Claim: some
+    F_k > t and every F_k in [0, 1].
     """
     exp = z3.Function("EXP", _F32, _F32)
 
     def build(s: z3.Solver) -> None:
         lv = [z3.FP(f"l_{k}", _F32) for k in range(actions)]
-        d = log_space_differences(lv)
-        s.add(*[_finite(lk) for lk in lv])
-        for dk in d:
-            s.add(z3.Implies(z3.fpIsZero(dk), exp(dk) == _fp(1.0)))
-            bounded = z3.And(z3.fpGEQ(exp(dk), _fp(0.0)), z3.fpLEQ(exp(dk), _fp(1.0)))
-            s.add(z3.Implies(z3.And(z3.Not(z3.fpIsNaN(dk)), z3.fpLEQ(dk, _fp(0.0))), bounded))
-        f = [exp(dk) for dk in d]
+        top = z3.Int("top")
+        c = clamped_log_space_differences(lv, top)
+        s.add(top >= 0, top < actions, *[_finite(lk) for lk in lv])
+        for ck in c:
+            s.add(z3.Implies(z3.fpIsZero(ck), exp(ck) == _fp(1.0)))
+            bounded = z3.And(z3.fpGEQ(exp(ck), _fp(0.0)), z3.fpLEQ(exp(ck), _fp(1.0)))
+            s.add(z3.Implies(z3.And(z3.Not(z3.fpIsNaN(ck)), z3.fpLEQ(ck, _fp(0.0))), bounded))
+        f = [exp(ck) for ck in c]
         in_range = z3.And(*[z3.And(z3.fpGEQ(fk, _fp(0.0)), z3.fpLEQ(fk, _fp(1.0))) for fk in f])
         s.add(z3.Or(_no_action_allowed(f, threshold), z3.Not(in_range)))
 
-    return _prove(f"float32: exp(l - max l) keeps constraint (2) end to end, A={actions}", build)
+    return _prove(f"float32: exp(min(l - l_top, 0)) keeps (2) end to end, A={actions}", build)
 
 
 def run_all_proofs(
-    naive_actions: int = 5, direct_actions: Sequence[int] = (2,)
+    naive_actions: int = 5, direct_actions: Sequence[int] = (2, 5)
 ) -> list[ProofResult]:
     """Every statement of ``shieldkit prove``, in table order.
 
     ``naive_actions`` sizes the naive counterexample query (A = 5: a few seconds);
-    ``direct_actions`` the end-to-end float32 checks of the implemented formula (A = 2: a few
-    seconds, A = 3: about 30 s, A = 5 does not finish in minutes, hence the lemma split).
+    ``direct_actions`` the end-to-end float32 checks of the implemented formula (A = 5, the
+    gridworld's actions: about 10 s on 2 cores; A = 6 times out at 60 s, hence the lemmas).
     """
     results = [prove_theorem2(k) for k in range(1, 9)]
     results += [prove_theorem1(k) for k in range(1, 9)]
     results += [prove_normalisation_reals(a) for a in range(2, 11)]
     results += [
         naive_normalisation_counterexample(naive_actions),
-        lemma_max_selects_argument(),
         lemma_self_difference(),
-        lemma_difference_nonpositive(),
+        lemma_difference_not_nan(),
+        lemma_clamp_nonpositive(),
     ]
     results += [prove_lemma_composition(a) for a in range(2, 11)]
     results += [prove_log_space_normalisation(a) for a in direct_actions]

@@ -68,8 +68,9 @@ def test_normalized_safety_is_exp_of_the_proven_log_space_differences(logits: np
     x = torch.from_numpy(logits)
     log_p = log_posact(x)
     assert torch.isfinite(log_p).all()  # the proof assumes finite l_k
-    differences = prove.evaluate_log_space_differences(log_p.numpy())
-    expected = torch.exp(torch.from_numpy(differences))
+    top = int(torch.argmax(x))
+    clamped = prove.evaluate_clamped_differences(log_p.numpy(), top)
+    expected = torch.exp(torch.from_numpy(clamped))
     got = normalized_safety(x)
     assert torch.equal(got.view(torch.int32), expected.view(torch.int32))
     assert (got == 1.0).any() and bool(((got >= 0) & (got <= 1)).all())
