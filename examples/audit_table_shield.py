@@ -34,6 +34,8 @@ def priority_shield(buggy: bool) -> dict[str, object]:
         allowed0 = np.flatnonzero(~into_1)
         reach0 = {tuple(succ[n, 0, a]) for a in allowed0}
         allowed1 = [a for a in range(5) if tuple(succ[n, 1, a]) not in reach0]
+        if buggy and np.array_equal(pos[1], goal1):
+            allowed1 = list(range(5))  # a frozen agent's actions are ignored anyway
         entries.append({"positions": pos.tolist(), "allowed": [allowed0.tolist(), allowed1]})
     return {
         "format": "shieldkit.table/1",

@@ -110,6 +110,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes", type=int, default=20, help="rollout episodes for sampled audits (Overcooked)"
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--z3-query",
+        choices=["auto", "whole", "per_state"],
+        default="auto",
+        help="z3 encoding: one query over the whole state space, or one query per state",
+    )
 
     p = add("prove", _cmd_prove, "z3 proofs of the architecture's guarantees")
     p.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")

@@ -74,7 +74,7 @@ def run_demo_command(args: argparse.Namespace) -> int:
     print(f"states checked        {ver['states_checked']:,}")
     print(
         f"constraint (1)        {'holds' if c1['holds'] else 'VIOLATED'} "
-        f"({len(c1['violations'])} unsafe joint actions allowed)"
+        f"(an unsafe joint action is allowed in {len(c1['violations'])} states)"
     )
     print(
         f"constraint (2)        {'holds' if c2['holds'] else 'VIOLATED'} "
