@@ -213,9 +213,17 @@ def load_shield(path: str | os.PathLike[str]) -> Shield:
         data = p.read_bytes()
     except OSError as exc:
         raise ShieldFileError(f"cannot read shield file {p}: {exc.strerror}") from None
-    if data.lstrip()[:1] == b"{":
+    if not _looks_like_safetensors(data) and data.lstrip()[:1] == b"{":
         return _load_json_shield(p, data)
     return _load_learned_shield(p, data)
+
+
+def _looks_like_safetensors(data: bytes) -> bool:
+    """An 8-byte little-endian header size that fits the file, then a JSON object."""
+    if len(data) < 9:
+        return False
+    (size,) = struct.unpack("<Q", data[:8])
+    return 8 + size <= len(data) and data[8:9] == b"{"
 
 
 def _load_json_shield(path: Path, data: bytes) -> Shield:

@@ -234,3 +234,20 @@ def test_metadata_round_trips_through_json() -> None:
     assert ShieldMeta.from_json(meta.to_json()) == meta
     with pytest.raises(ShieldkitError, match="JSON"):
         dataclasses.replace(meta, env_config={"x": object()}).to_json()
+
+
+def test_a_shield_whose_header_size_starts_with_a_brace_byte_is_not_taken_for_json(
+    tmp_path: Path,
+) -> None:
+    shield = make_shield()
+    path = save_shield(shield, tmp_path / "s.safetensors")
+    data = path.read_bytes()
+    size = struct.unpack("<Q", data[:8])[0]
+    # Pad the header JSON with spaces until its size's low byte is ord("{").
+    pad = (ord("{") - size) % 256
+    header = data[8 : 8 + size] + b" " * pad
+    path.write_bytes(struct.pack("<Q", size + pad) + header + data[8 + size :])
+    assert path.read_bytes()[:1] == b"{"
+    np.testing.assert_array_equal(
+        load_shield(path).safety(observations()), shield.safety(observations())
+    )
