@@ -148,6 +148,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="config override passed to every trial (repeatable)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: write the report from the trials that have finished",
+    )
     p.add_argument("--out", required=True)
 
     p = add("demo", _cmd_demo, "quick shielded run on ISR, then verify, prove and report")

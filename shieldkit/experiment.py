@@ -66,6 +66,8 @@ SMOOTH_WINDOW = 10_000
 """Moving-window width in environment steps (the paper's figures)."""
 FINAL_FRACTION = 0.1
 """Final values average the last 10% of training."""
+ZERO_UNSAFE = 0.01
+"""A final mean below this many unsafe actions per episode counts as "zero"."""
 
 
 @dataclass(frozen=True)
@@ -474,8 +476,8 @@ def compare_claims(agg: dict[str, Any]) -> list[tuple[str, str, str]]:
     """The paper's claims of Section 5, each ``(claim, verdict, evidence)``.
 
     Verdicts: ``holds``, ``does not hold``, or ``not yet tested at this scale`` (a domain or
-    method that was not run). "Zero unsafe actions" is read as a final mean below 0.05 per
-    episode; "nearly matches" as at least 80% of the unshielded reward (or within two standard
+    method that was not run). "Zero unsafe actions" is read as a final mean below 0.01 per
+    episode (fewer than one unsafe action in a hundred episodes); "nearly matches" as at least 80% of the unshielded reward (or within two standard
     errors); "fails to learn a useful policy" as below 20% of the unshielded reward.
     """
     claims: list[tuple[str, str, str]] = []
@@ -488,7 +490,7 @@ def compare_claims(agg: dict[str, Any]) -> list[tuple[str, str, str]]:
             claims.append(
                 (
                     text,
-                    "holds" if f[0] < 0.05 else "does not hold",
+                    "holds" if f[0] < ZERO_UNSAFE else "does not hold",
                     f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}",
                 )
             )
@@ -549,7 +551,7 @@ def compare_claims(agg: dict[str, Any]) -> list[tuple[str, str, str]]:
             claims.append(
                 (
                     text,
-                    "holds" if f[0] > 0.05 else "does not hold",
+                    "holds" if f[0] >= ZERO_UNSAFE else "does not hold",
                     f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}",
                 )
             )
@@ -590,7 +592,11 @@ def projection(
             "project from."
         ]
     cores = os.cpu_count() or 1
+    presets = sorted({s.preset for s in specs})
     lines = [
+        f"Measured at this run's preset ({', '.join(presets)}) and network sizes; the `paper` "
+        "preset's own throughput is measured by `benchmarks/bench_train.py`.",
+        "",
         "| domain | method | measured env steps/s per trial | one 2e6-step trial |",
         "|---|---|---|---|",
     ]
@@ -633,8 +639,12 @@ def write_report(
     results: Sequence[TrialResult],
     argv: Sequence[str],
     wall_seconds: float,
+    unfinished: Sequence[str] = (),
 ) -> Path:
-    """Aggregate, plot and write ``summary.json`` and ``README.md`` into ``out``."""
+    """Aggregate, plot and write ``summary.json`` and ``README.md`` into ``out``.
+
+    ``unfinished`` names trials left out because they have not finished (``--report-only``).
+    """
     agg = aggregate(specs, results)
     (out / "summary.json").write_text(json.dumps(agg, indent=1))
     figures = plot_figures(agg, out)
@@ -643,7 +653,14 @@ def write_report(
         cfg = Path(s.run_dir) / "config.json"
         if cfg.exists():
             configs[s.domain.name] = json.loads(cfg.read_text())
-    trials = max((s.seed for s in specs), default=-1) + 1
+    counts = sorted({e["trials"] for methods in agg.values() for e in methods.values()})
+    trials = f"{counts[0]}-{counts[-1]}" if counts else "0"
+    if len(counts) == 1:
+        trials = str(counts[0])
+    train_hours = sum(float(r.extra.get("train_seconds", 0.0)) for r in results) / 3600
+    regen = list(argv)
+    if "--report-only" not in regen:
+        regen.append("--report-only")
     steps = {d: e[next(iter(e))]["env_steps"] for d, e in agg.items()}
     lines = [
         "# Reproduction of Figures 2 and 3",
@@ -652,8 +669,10 @@ def write_report(
         "directories under `runs/`. Regenerate with:",
         "",
         "```",
-        "shieldkit " + " ".join(argv),
+        "shieldkit " + " ".join(regen),
         "```",
+        "",
+        "(without `--report-only` the same command runs, or resumes, the trials themselves).",
         "",
         "## Scale",
         "",
@@ -663,8 +682,11 @@ def write_report(
         f"| environment steps per trial | {', '.join(f'{d}: {int(v):,}' for d, v in steps.items())} "
         "| 2,000,000 |",
         f"| network sizes | {_hidden_summary(configs)} | 1024-1024-256 |",
-        f"| wall time of this invocation | {wall_seconds / 60:.1f} min on {os.cpu_count()} cores "
-        "| not reported |",
+        f"| training time, all trials together | {train_hours:.1f} h of one core each, "
+        f"{os.cpu_count()} cores"
+        + (f", {wall_seconds / 60:.0f} min wall time" if wall_seconds > 0 else "")
+        + " | not reported |",
+        *([f"| unfinished trials, left out | {', '.join(unfinished)} | |"] if unfinished else []),
         "",
         "## Final values (last 10% of training, mean ± standard error across trials)",
         "",
@@ -715,22 +737,37 @@ def run_experiment(
     extra: Sequence[str] = (),
     argv: Sequence[str] = (),
     progress: bool = True,
+    report_only: bool = False,
 ) -> tuple[Path, list[TrialResult]]:
-    """Run (or resume) the grid, then write the report; returns its path and the results."""
+    """Run (or resume) the grid, then write the report; returns its path and the results.
+
+    ``report_only``: run nothing; write the report from the trials that have finished (the
+    unfinished ones are listed in it).
+    """
     if trials < 1:
         raise ShieldkitError(f"--trials must be at least 1, got {trials}")
     out.mkdir(parents=True, exist_ok=True)
     specs = make_specs(out, trials, preset, steps, methods, domains, extra)
+    done_already = {s.name for s in specs if (Path(s.run_dir) / "trial.json").exists()}
+    if report_only:
+        finished = [s for s in specs if s.name in done_already]
+        if not finished:
+            raise ShieldkitError(f"no finished trial under {out / 'runs'} to report on")
+        results = [
+            TrialResult(**json.loads((Path(s.run_dir) / "trial.json").read_text()))
+            for s in finished
+        ]
+        unfinished = [s.name for s in specs if s.name not in done_already]
+        return write_report(out, finished, results, argv, 0.0, unfinished), results
     t0 = time.perf_counter()
     bar = None
     if progress:
         from tqdm import tqdm
 
-        done_already = sum((Path(s.run_dir) / "trial.json").exists() for s in specs)
-        bar = tqdm(total=len(specs), initial=done_already, desc="trials", unit="trial")
+        bar = tqdm(total=len(specs), initial=len(done_already), desc="trials", unit="trial")
 
     def on_done(res: TrialResult) -> None:
-        if bar is not None and res.seconds > 0:
+        if bar is not None and res.name not in done_already:
             bar.update(1)
 
     if backend == "local":
@@ -802,6 +839,7 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         extra=args.set,
         argv=argv,
         progress=not args.no_progress,
+        report_only=args.report_only,
     )
     print(f"report: {report}")
     return 0
