@@ -101,6 +101,20 @@ def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(tmp_path: Path) -
     )
     assert (out / "runs" / "isr-shielded-s0" / "metrics.csv").stat().st_mtime_ns == stamp
     assert _table(out) == first
+    (out / "runs" / "isr-unshielded-s1" / "trial.json").unlink()
+    report, _ = run_experiment(
+        out,
+        trials=2,
+        preset="ci",
+        steps=int(TINY[1]),
+        backend="local",
+        methods=("shielded", "unshielded"),
+        domains=ISR_ONLY,
+        progress=False,
+        report_only=True,
+    )
+    assert "| unfinished trials, left out | isr-unshielded-s1 |" in report.read_text()
+    assert "| isr | unshielded | 1 |" in report.read_text()
 
 
 def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
