@@ -15,7 +15,7 @@ Issue 4's speed benchmark. In one run it measures:
 The mix of work changes over a trial (early gridworld episodes are short, so MAPPO rounds
 come often); the projection assumes the early mix measured here.
 
-Run: ``.venv/bin/python benchmarks/bench_train.py [--steps 6000] [--threads 2]``
+Run: ``.venv/bin/python benchmarks/bench_train.py [--steps 6000] [--threads 2] [--num-envs 16]``
 """
 
 from __future__ import annotations
@@ -76,13 +76,14 @@ def loop_flops(trainer: Trainer) -> dict[str, float]:
     return {"rollout": rollout, "shield": shield, "mappo": mappo}
 
 
-def bench_env(env: str, layout: str, steps: int, threads: int) -> dict[str, float]:
+def bench_env(env: str, layout: str, steps: int, threads: int, num_envs: int) -> dict[str, float]:
     """Run ``steps`` shielded paper-preset steps; returns rates, shares and FLOPs."""
     config: TrainConfig = dataclasses.replace(
         PAPER,
         env=env,
         layout=layout,
         total_steps=steps,
+        num_envs=num_envs,
         checkpoint_every=10 * steps,
         torch_threads=threads,
         progress=False,
@@ -118,9 +119,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=6000, help="environment steps per env")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--num-envs", type=int, default=16, help="parallel environments B")
+    parser.add_argument("--envs", default="gridworld/isr,overcooked/cramped_room")
     args = parser.parse_args()
     peak = matmul_peak(args.threads)
-    print(f"torch {torch.__version__}, {args.threads} threads, paper preset (1024-1024-256), B=16")
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, paper preset (1024-1024-256), "
+        f"B={args.num_envs}, {args.steps} steps per environment"
+    )
     for name, value in peak.items():
         print(f"matmul peak {name:>14}: {value / 1e9:8.1f} GFLOP/s")
     ref = max(peak.values())
@@ -129,8 +135,9 @@ def main() -> None:
         f"{'2e6 steps':>10} {'GFLOP':>8} {'GFLOP/s':>8} {'of peak':>8} {'mappo of peak':>13}"
     )
     print(header)
-    for env, layout in (("gridworld", "isr"), ("overcooked", "cramped_room")):
-        r = bench_env(env, layout, args.steps, args.threads)
+    for item in args.envs.split(","):
+        env, layout = item.split("/")
+        r = bench_env(env, layout, args.steps, args.threads, args.num_envs)
         rate = r["flops"] / r["wall"]
         hours = 2e6 / r["steps_per_s"] / 3600
         print(

@@ -95,8 +95,14 @@ def summarize(run: Path) -> dict[str, object]:
     config = json.loads((run / "config.json").read_text())
     total = config["total_steps"]
     last = data["steps"] > 0.9 * total
+    finished = (
+        (run / "checkpoint.pt").exists()
+        and bool(len(data["steps"]))
+        and (int(data["steps"].max()) + 500 * int(config["num_envs"]) >= total)
+    )
     return {
-        "run": run.name,
+        "run": run.name if finished else f"{run.name} (unfinished)",
+        "finished": finished,
         "steps": int(data["steps"].max()) if len(data["steps"]) else 0,
         "episodes": len(data["steps"]),
         "unsafe_last10": float(data["unsafe"][last].mean()) if last.any() else float("nan"),
@@ -121,14 +127,16 @@ def domain_report(domain: Path, out: Path) -> list[str]:
     by_method: dict[str, list[dict[str, object]]] = {}
     for run in runs:
         s = summarize(run)
-        by_method.setdefault(run.name.rsplit("-seed", 1)[0], []).append(s)
+        if s["finished"]:
+            by_method.setdefault(run.name.rsplit("-seed", 1)[0], []).append(s)
         pcs = s["permitted_collision_states"]
         lines.append(
             f"| {s['run']} | {s['steps']} | {s['episodes']} | {s['unsafe_last10']:.3f} | "
             f"{s['unsafe_total_last10']} | {s['return_last10']:.1f} | {s['length_last10']:.0f} | "
             f"{s['allowed_last10']:.2f} | {'-' if pcs is None else pcs} |"
         )
-    lines += ["", "| method | runs | zero unsafe in last 10% | unsafe/episode (mean ± se) | "
+    lines += ["", "Aggregates over finished runs only.", "",
+              "| method | runs | zero unsafe in last 10% | unsafe/episode (mean ± se) | "
               "return (mean ± se) |", "|---|---|---|---|---|"]  # fmt: skip
     for method in METHODS:
         rows = by_method.get(method, [])
