@@ -163,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``shieldkit`` script; returns the exit code."""
+    from shieldkit.errors import NonFiniteError
+
     args = build_parser().parse_args(argv)
     try:
         code: int = args.func(args)
@@ -174,6 +176,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             else f"{exc.strerror}: {exc.filename}"
         )
         sys.stderr.write(f"shieldkit: error: {msg}\n")
+        return EXIT_BAD_INPUT
+    except NonFiniteError as exc:
+        # Training stopped on a NaN/inf; the last good checkpoint is kept.
+        sys.stderr.write(f"shieldkit: error: {exc}\n")
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         sys.stderr.write("shieldkit: interrupted\n")

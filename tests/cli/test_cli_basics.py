@@ -63,3 +63,18 @@ def test_the_installed_script_runs_without_a_traceback() -> None:
     )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "gridworld, overcooked" in proc.stderr
+
+
+def test_a_non_finite_value_from_any_command_is_one_line_and_exit_2(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shieldkit.envs
+    from shieldkit.errors import NonFiniteError
+
+    def boom() -> str:
+        raise NonFiniteError("policy logits went NaN at env step 1200")
+
+    monkeypatch.setattr(shieldkit.envs, "describe_envs", boom)
+    assert main(["envs"]) == 2
+    err = capsys.readouterr().err
+    assert err == "shieldkit: error: policy logits went NaN at env step 1200\n"
