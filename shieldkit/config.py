@@ -174,18 +174,20 @@ QUICK = TrainConfig(
     total_steps=300_000,
     num_envs=16,
     checkpoint_every=50_000,
-    mappo=MappoConfig(hidden=(128, 128), lr=5e-4),
+    mappo=MappoConfig(hidden=(128, 128)),
     shield=ShieldConfig(
         hidden=(128, 128), lr=5e-4, unsafe_fraction=1.0, stopgrad_denominator=False
     ),
 )
-"""A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, lr 5e-4 (both),
+"""A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, shield lr 5e-4,
 3e5 steps; every shield minibatch sequence placed around an unsafe transition
 (``shield.unsafe_fraction`` 1: uniform sequences hold about one unsafe step per minibatch once
 the agents collide rarely); and the true gradient through the max of the F_i normalisation
 (``shield.stopgrad_denominator`` False: with the paper's stop-gradient the F_i* logits drift
 upwards without bound and the shield stops learning, see reports/training/README.md). The
-schedule and every loss coefficient are the paper's."""
+schedule, the policy's lr 1e-4 and every loss coefficient are the paper's. (A policy lr of
+5e-4 made every ISR seed collapse into a deadlock before 3e5 steps; with the paper's 1e-4,
+four of four ISR runs were still improving at 3e5 steps: reports/paper/README.md.)"""
 
 
 CI = TrainConfig(
