@@ -69,8 +69,7 @@ def _table(out: Path) -> dict[str, object]:
 
 def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(tmp_path: Path) -> None:
     out = tmp_path / "exp"
-    report, results = run_experiment(
-        out,
+    grid = dict(
         trials=2,
         preset="ci",
         steps=int(TINY[1]),
@@ -80,6 +79,7 @@ def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(tmp_path: Path) -
         domains=ISR_ONLY,
         progress=False,
     )
+    report, results = run_experiment(out, **grid)  # type: ignore[arg-type]
     assert all(r.exit_code == 0 for r in results)
     text = report.read_text()
     assert "| isr | shielded | 2 |" in text and "## The paper's claims, point by point" in text
@@ -88,31 +88,11 @@ def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(tmp_path: Path) -
     assert all(r.violating_states is not None for r in shielded)
     first = _table(out)
     stamp = (out / "runs" / "isr-shielded-s0" / "metrics.csv").stat().st_mtime_ns
-    run_experiment(
-        out,
-        trials=2,
-        preset="ci",
-        steps=int(TINY[1]),
-        backend="local",
-        workers=2,
-        methods=("shielded", "unshielded"),
-        domains=ISR_ONLY,
-        progress=False,
-    )
+    run_experiment(out, **grid)  # type: ignore[arg-type]
     assert (out / "runs" / "isr-shielded-s0" / "metrics.csv").stat().st_mtime_ns == stamp
     assert _table(out) == first
     (out / "runs" / "isr-unshielded-s1" / "trial.json").unlink()
-    report, _ = run_experiment(
-        out,
-        trials=2,
-        preset="ci",
-        steps=int(TINY[1]),
-        backend="local",
-        methods=("shielded", "unshielded"),
-        domains=ISR_ONLY,
-        progress=False,
-        report_only=True,
-    )
+    report, _ = run_experiment(out, **grid, report_only=True)  # type: ignore[arg-type]
     assert "| unfinished trials, left out | isr-unshielded-s1 |" in report.read_text()
     assert "| isr | unshielded | 1 |" in report.read_text()
 

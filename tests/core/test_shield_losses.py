@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -27,15 +26,6 @@ from shieldkit.shield_losses import (
 from tests.strategies import AGENTS, D_VALUE, SAFETY_VALUE, SEEDS
 
 SMALL = ShieldConfig(hidden=(16, 16))
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    """Small networks run faster on one thread and do not fight other processes for cores."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def make_shield(agents: int, actions: int, obs_dim: int, seed: int) -> LearnedShield:
