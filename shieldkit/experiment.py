@@ -661,7 +661,11 @@ def write_report(
     regen = list(argv)
     if "--report-only" not in regen:
         regen.append("--report-only")
-    steps = {d: e[next(iter(e))]["env_steps"] for d, e in agg.items()}
+    # Steps trained (the config's total); the last finished episode ends a little earlier.
+    steps = {
+        d: configs.get(d, {}).get("total_steps", e[next(iter(e))]["env_steps"])
+        for d, e in agg.items()
+    }
     lines = [
         "# Reproduction of Figures 2 and 3",
         "",
