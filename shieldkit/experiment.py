@@ -604,7 +604,9 @@ def projection(
     for (dom, method), rs in sorted(rates.items()):
         rate = float(np.median(rs))
         trial_hours[(dom, method)] = PAPER_STEPS / rate / 3600
-        lines.append(f"| {dom} | {method} | {rate:,.0f} | {trial_hours[(dom, method)]:.1f} h |")
+        lines.append(
+            f"| {dom} | {method} | {rate:,.0f} | {_duration(trial_hours[(dom, method)])} |"
+        )
     missing = len(DOMAINS) * len(METHODS) - len(trial_hours)
     mean_h = float(np.mean(list(trial_hours.values())))
     total_h = sum(trial_hours.values()) * PAPER_TRIALS + missing * PAPER_TRIALS * mean_h
@@ -614,7 +616,7 @@ def projection(
         "",
         "| where | trials at once | projected wall time |",
         "|---|---|---|",
-        f"| this machine ({cores} cores, local pool) | {cores} | {total_h / cores:.0f} h "
+        f"| this machine ({cores} cores, local pool) | {cores} | {_duration(total_h / cores)} "
         f"({total_h / cores / 24:.1f} days) |",
     ]
     longest = max(trial_hours.values())
@@ -623,7 +625,7 @@ def projection(
         wall = max(total_h / cpus, longest) if waves > 1 else longest
         lines.append(
             f"| Ray cluster, {cpus} CPUs (`--backend ray --address ...`) | {min(cpus, 90)} "
-            f"| {wall:.0f} h |"
+            f"| {_duration(wall)} |"
         )
     lines += [
         "",
@@ -631,6 +633,11 @@ def projection(
         "cluster's per-core speed may differ.",
     ]
     return lines
+
+
+def _duration(hours: float) -> str:
+    """``42 min`` below two hours, ``3.4 h`` above."""
+    return f"{hours * 60:.0f} min" if hours < 2 else f"{hours:.1f} h"
 
 
 def write_report(
