@@ -594,8 +594,13 @@ def projection(
     cores = os.cpu_count() or 1
     presets = sorted({s.preset for s in specs})
     lines = [
-        f"Measured at this run's preset ({', '.join(presets)}) and network sizes; the `paper` "
-        "preset's own throughput is measured by `benchmarks/bench_train.py`.",
+        f"Measured at this run's preset ({', '.join(presets)}) and network sizes"
+        + (
+            "."
+            if presets == ["paper"]
+            else "; for the `paper` preset's own throughput see "
+            "`benchmarks/bench_train.py` or run the grid with `--preset paper`."
+        ),
         "",
         "| domain | method | measured env steps/s per trial | one 2e6-step trial |",
         "|---|---|---|---|",
