@@ -542,6 +542,8 @@ class Trainer:
             unit="step",
             unit_scale=True,
             dynamic_ncols=True,
+            # A log file gets a line every 30 s, not every redraw.
+            mininterval=0.1 if sys.stderr.isatty() else 30.0,
             disable=not self.config.progress,
             file=sys.stderr,
             desc=f"{self.config.method} {self.config.env}/{self.config.resolved_layout}",
