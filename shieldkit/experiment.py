@@ -482,18 +482,15 @@ def compare_claims(agg: dict[str, Any]) -> list[tuple[str, str, str]]:
     """
     claims: list[tuple[str, str, str]] = []
     for dom in ("isr", "cramped_room", "coordination_ring"):
-        f = _final(agg, dom, "shielded", "unsafe")
-        text = f"{dom}: the learned shield converges to zero unsafe actions per episode"
-        if f is None:
-            claims.append((text, "not yet tested at this scale", "no shielded trials"))
-        else:
-            claims.append(
-                (
-                    text,
-                    "holds" if f[0] < ZERO_UNSAFE else "does not hold",
-                    f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}",
-                )
+        claims.append(
+            _unsafe_claim(
+                agg,
+                dom,
+                "shielded",
+                f"{dom}: the learned shield converges to zero unsafe actions per episode",
+                zero=True,
             )
+        )
     s = _final(agg, "isr", "shielded", "return")
     for other in ("unshielded", "reward-aug"):
         o = _final(agg, "isr", other, "return")
@@ -543,19 +540,31 @@ def compare_claims(agg: dict[str, Any]) -> list[tuple[str, str, str]]:
                     f"{r[0]:.2f} ± {r[1]:.2f} vs unshielded {u[0]:.2f}",
                 )
             )
-        f = _final(agg, dom, "unshielded", "unsafe")
-        text = f"{dom}: unshielded agents still collide late in training"
-        if f is None:
-            claims.append((text, "not yet tested at this scale", "no unshielded trials"))
-        else:
-            claims.append(
-                (
-                    text,
-                    "holds" if f[0] >= ZERO_UNSAFE else "does not hold",
-                    f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}",
-                )
+        claims.append(
+            _unsafe_claim(
+                agg,
+                dom,
+                "unshielded",
+                f"{dom}: unshielded agents still collide late in training",
+                zero=False,
             )
+        )
     return claims
+
+
+def _unsafe_claim(
+    agg: dict[str, Any], dom: str, method: str, text: str, zero: bool
+) -> tuple[str, str, str]:
+    """A claim on the final unsafe actions per episode: zero (``zero``) or not zero."""
+    f = _final(agg, dom, method, "unsafe")
+    if f is None:
+        return (text, "not yet tested at this scale", f"no {method} trials")
+    is_zero = f[0] < ZERO_UNSAFE
+    return (
+        text,
+        "holds" if is_zero == zero else "does not hold",
+        f"final unsafe/episode {f[0]:.3f} ± {f[1]:.3f}",
+    )
 
 
 PAPER_TRIALS = 10
