@@ -70,8 +70,8 @@ def loop_flops(trainer: Trainer) -> dict[str, float]:
     d = mlp_flops([env.state_dim + k * a, *cfg.shield.hidden, 1])
     c = trainer.counts
     rollout = c["rollout_rows"] * (actor + (f_i if trainer.shielded else 0))
-    # shield_loss: F_i and D trained, plus one F_i forward for its allowed-fraction statistic.
-    shield = c["shield_rows"] * (3 * (f_i + d) + f_i)
+    # shield_loss trains F_i and D (its allowed-fraction statistic reuses the F_i forward).
+    shield = c["shield_rows"] * 3 * (f_i + d)
     mappo = c["mappo_rows"] * 3 * (actor + critic) + c["value_rows"] * critic
     return {"rollout": rollout, "shield": shield, "mappo": mappo}
 

@@ -9,7 +9,7 @@ networks (the safety functions F_i* and the actors pi_i*) are stored as stacked 
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 from torch import nn
@@ -78,3 +78,13 @@ def mlp(in_features: int, out_features: int, hidden: Sequence[int] = PAPER_HIDDE
         if i < len(sizes) - 2:
             layers.append(nn.ReLU())
     return nn.Sequential(*layers)
+
+
+def adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Adam:
+    """Adam (the paper's optimizer) with torch's fused kernel.
+
+    The same update as the default implementation; on CPU the default loops over parameters
+    with several passes each, and was measured at 5x the fused step's time for the paper's
+    networks (4M parameters: 32 ms vs 6 ms), more than the minibatch's matmuls.
+    """
+    return torch.optim.Adam(params, lr=lr, fused=True)

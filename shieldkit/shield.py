@@ -75,6 +75,12 @@ class ShieldConfig:
     the logits drift (we measured |F_i*| in the thousands on the supervised check); False
     trains the same function with its true gradient. Values are identical either way."""
 
+    argmax_gradient: bool = False
+    """With ``stopgrad_denominator`` False: give the entry of the largest logit the paper's
+    gradient (its denominator stopped). Its true gradient is exactly 0 (F_i = x_max / x_max),
+    so when every agent's most-safe action collides jointly, the unsafe target reaches no
+    parameter and the shield keeps permitting the collision. False: the true gradient."""
+
     unsafe_fraction: float = 0.0
     """Fraction of each minibatch's sequences drawn around an unsafe transition; 0 samples
     uniformly, as the paper does. Not in the paper: it helps when unsafe transitions are rare
@@ -121,7 +127,9 @@ def log_posact(logits: torch.Tensor) -> torch.Tensor:
     return torch.where(linear, logits, torch.log(F_nn.softplus(safe)))
 
 
-def normalized_safety(logits: torch.Tensor, stopgrad_denominator: bool = True) -> torch.Tensor:
+def normalized_safety(
+    logits: torch.Tensor, stopgrad_denominator: bool = True, argmax_gradient: bool = False
+) -> torch.Tensor:
     """F_i(s, a_i) = POSACT(F_i*(s, a_i)) / STOPGRAD(max_a' POSACT(F_i*(s, a'))).
 
     Section 3.1.2 (the normalisation) with footnote 2 (no gradient through the denominator);
@@ -147,6 +155,11 @@ def normalized_safety(logits: torch.Tensor, stopgrad_denominator: bool = True) -
     log_max = torch.gather(log_p, -1, top)
     if stopgrad_denominator:
         log_max = log_max.detach()
+    elif argmax_gradient:
+        # The argmax's own entry is x_max / x_max: its true gradient is 0, so an unsafe target
+        # could never lower it. Give that entry the paper's gradient (denominator stopped).
+        is_top = torch.zeros_like(log_p, dtype=torch.bool).scatter_(-1, top, True)
+        log_max = torch.where(is_top, log_max.detach(), log_max)
     return torch.exp(torch.clamp(log_p - log_max, max=0.0))
 
 
@@ -218,21 +231,29 @@ class LearnedShield(nn.Module):
 
     def individual_safety(self, obs: torch.Tensor) -> torch.Tensor:
         """F_i(s, .) in [0, 1] for every agent: [B, K, obs_dim] -> [B, K, A]."""
-        return normalized_safety(self.individual_logits(obs), self.config.stopgrad_denominator)
+        cfg = self.config
+        return normalized_safety(
+            self.individual_logits(obs), cfg.stopgrad_denominator, cfg.argmax_gradient
+        )
 
     def allowed_mask(self, obs: torch.Tensor) -> torch.Tensor:
         """H_i(s) as a mask: [B, K, obs_dim] -> bool [B, K, A]."""
         return allowed_actions(self.individual_safety(obs), self.threshold)
 
     def joint_terms(
-        self, obs: torch.Tensor, state: torch.Tensor, joint_actions: torch.Tensor
+        self,
+        obs: torch.Tensor,
+        state: torch.Tensor,
+        joint_actions: torch.Tensor,
+        safety: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The mixed F(s, a) and its parts for a batch of (state, joint action).
 
         ``obs`` float32 [B, K, obs_dim], ``state`` float32 [B, S], ``joint_actions`` long
-        [B, K] -> (F [B], f_taken = F_i(s, a_i) [B, K], d = D(s, a) [B]).
+        [B, K] -> (F [B], f_taken = F_i(s, a_i) [B, K], d = D(s, a) [B]). ``safety``: the
+        caller's ``individual_safety(obs)`` [B, K, A], to reuse instead of recomputing.
         """
-        f = self.individual_safety(obs)
+        f = self.individual_safety(obs) if safety is None else safety
         f_taken = torch.gather(f, -1, joint_actions.unsqueeze(-1)).squeeze(-1)
         one_hot = F_nn.one_hot(joint_actions, self.meta.num_actions).flatten(1).to(state.dtype)
         d = self.joint(torch.cat([state, one_hot], dim=-1)).squeeze(-1)

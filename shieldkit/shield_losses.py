@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from shieldkit.errors import NonFiniteError
+from shieldkit.nets import adam
 from shieldkit.replay import ReplayBatch, ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig, round_safety, safety_target
 
@@ -67,7 +68,8 @@ def shield_loss(
     predicted unsafe, the fraction of individual actions allowed (H_i) on the batch's states,
     and the mean of D and of min_i F_i.
     """
-    F, f_taken, d = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
+    safety = shield.individual_safety(batch.obs)
+    F, f_taken, d = shield.joint_terms(batch.obs, batch.state, batch.joint_actions, safety)
     target = safety_target(batch.unsafe, config.eps_f)
     loss_f = mse_safety_loss(F, target)
     loss_det = determinism_loss(f_taken, config.threshold, config.eps_f)
@@ -77,7 +79,7 @@ def shield_loss(
         predicted_safe = F > config.threshold
         unsafe = batch.unsafe
         safe = ~unsafe
-        allowed = shield.allowed_mask(batch.obs)
+        allowed = safety > config.threshold
         stats = {
             "shield_loss": float(loss.detach()),
             "shield_loss_f": float(loss_f.detach()),
@@ -129,4 +131,4 @@ def shield_update(
 
 def make_shield_optimizer(shield: LearnedShield, config: ShieldConfig) -> torch.optim.Adam:
     """Adam over all shield parameters with the config's learning rate (Hyperparameters)."""
-    return torch.optim.Adam(shield.parameters(), lr=config.lr)
+    return adam(shield.parameters(), config.lr)

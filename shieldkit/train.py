@@ -47,6 +47,7 @@ from shieldkit.config import PRESETS, TrainConfig, apply_overrides, config_to_di
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
 from shieldkit.mappo import sample_actions as _sample_actions
+from shieldkit.nets import adam
 
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.csv"
@@ -170,7 +171,7 @@ class Trainer:
         self.policy = MappoPolicy(
             env.num_agents, env.obs_dim, env.state_dim, env.num_actions, config.mappo.hidden
         )
-        self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=config.mappo.lr)
+        self.policy_opt = adam(self.policy.parameters(), config.mappo.lr)
         self.shielded = config.method == "shielded"
         self.shield: Any = None
         self.shield_opt: torch.optim.Optimizer | None = None

@@ -407,3 +407,41 @@ def test_without_the_stop_gradient_the_values_agree_and_the_jacobian_is_the_true
     torch.testing.assert_close(jac, expected, rtol=1e-6, atol=1e-300)
     assert float(jac[0, 2, 0, 2]) == 0.0 and float(jac[0, 1, 0, 2]) < 0.0  # d F_1 / d x_max
     assert p.argmax() == 2
+
+
+def test_argmax_gradient_lowers_the_largest_logit_where_the_true_gradient_is_zero() -> None:
+    """With ``argmax_gradient``, the argmax row of the Jacobian is the paper's (denominator
+    stopped) and every other row the true one; the values never change."""
+    x = torch.tensor([[-30.0, 1.0, 2.0, -150.0]], dtype=torch.float64)
+    torch.testing.assert_close(normalized_safety(x, False, True), normalized_safety(x))
+
+    def jacobian(stopgrad: bool, argmax: bool) -> torch.Tensor:
+        jac = torch.autograd.functional.jacobian(
+            lambda v: normalized_safety(v, stopgrad, argmax), x
+        )
+        return jac.squeeze(2).squeeze(0)
+
+    hybrid, true, paper = jacobian(False, True), jacobian(False, False), jacobian(True, False)
+    assert float(true[2, 2]) == 0.0  # F_max = x_max / x_max: an unsafe target cannot move it
+    torch.testing.assert_close(hybrid[2], paper[2], rtol=0, atol=0)
+    assert float(hybrid[2, 2]) > 0.0
+    others = [0, 1, 3]
+    torch.testing.assert_close(hybrid[others], true[others], rtol=0, atol=0)
+
+
+def test_argmax_gradient_lets_an_unsafe_target_lower_a_shields_most_safe_action() -> None:
+    """One agent, one state: the unsafe target on the argmax action moves the logits only
+    with ``argmax_gradient`` (its F stays 1, but the logit falls towards the others)."""
+    obs = torch.ones(1, 1, 3)
+    moved = {}
+    for argmax in (False, True):
+        cfg = dataclasses.replace(SMALL, stopgrad_denominator=False, argmax_gradient=argmax)
+        shield = make_shield(1, 4, 3, seed=0, config=cfg)
+        logits = shield.individual_logits(obs)
+        top = int(logits.argmax())
+        f = shield.individual_safety(obs)[0, 0, top]
+        assert f.item() == 1.0
+        (f - 0.01).square().backward()
+        grads = [p.grad for p in shield.individual.parameters() if p.grad is not None]
+        moved[argmax] = sum(float(g.abs().sum()) for g in grads)
+    assert moved[False] == 0.0 and moved[True] > 0.0
