@@ -176,18 +176,24 @@ QUICK = TrainConfig(
     checkpoint_every=50_000,
     mappo=MappoConfig(hidden=(128, 128)),
     shield=ShieldConfig(
-        hidden=(128, 128), lr=5e-4, unsafe_fraction=1.0, stopgrad_denominator=False
+        hidden=(128, 128),
+        lr=5e-4,
+        updates_per_round=50,
+        unsafe_fraction=0.5,
+        stopgrad_denominator=False,
+        argmax_gradient=True,
     ),
 )
-"""A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, shield lr 5e-4,
-3e5 steps; every shield minibatch sequence placed around an unsafe transition
-(``shield.unsafe_fraction`` 1: uniform sequences hold about one unsafe step per minibatch once
-the agents collide rarely); and the true gradient through the max of the F_i normalisation
-(``shield.stopgrad_denominator`` False: with the paper's stop-gradient the F_i* logits drift
-upwards without bound and the shield stops learning, see reports/training/README.md). The
-schedule, the policy's lr 1e-4 and every loss coefficient are the paper's. (A policy lr of
-5e-4 made every ISR seed collapse into a deadlock before 3e5 steps; with the paper's 1e-4,
-four of four ISR runs were still improving at 3e5 steps: reports/paper/README.md.)"""
+"""A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, 3e5 steps, and
+the shield's training (measured reasons in reports/training/README.md and
+reports/training_v3/README.md): lr 5e-4 and 50 updates per round instead of 10 (the shield
+sees in 3e5 steps as many minibatches as the paper's does in 1.5e6); half of every shield
+minibatch's sequences placed around an unsafe transition (``shield.unsafe_fraction``: uniform
+sequences hold about one unsafe step per minibatch once the agents collide rarely); the true
+gradient through the max of the F_i normalisation (``shield.stopgrad_denominator`` False: with
+the paper's stop-gradient the F_i* logits drift upwards without bound and the shield stops
+learning), with the paper's gradient kept at the argmax entry (``shield.argmax_gradient``).
+The schedule, the policy's lr 1e-4 and every loss coefficient are the paper's."""
 
 
 CI = TrainConfig(
