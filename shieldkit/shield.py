@@ -143,7 +143,9 @@ def normalized_safety(
     H_i is never empty (constraint (2)) for any threshold t < 1.
 
     ``stopgrad_denominator=False`` lets the gradient through the max as well (same values);
-    see ShieldConfig.stopgrad_denominator.
+    see ShieldConfig.stopgrad_denominator. ``argmax_gradient`` (only with it False) keeps the
+    stopped denominator for the argmax's own entry, the one entry whose true gradient is 0;
+    see ShieldConfig.argmax_gradient.
 
     Non-finite input: +inf and -inf are saturated to the largest finite float32 magnitude, so
     the guarantees hold as for that finite input; a NaN logit makes its whole row NaN (never a
