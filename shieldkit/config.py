@@ -21,6 +21,9 @@ from shieldkit.shield import ShieldConfig
 METHODS = ("shielded", "unshielded", "reward-aug")
 """Training methods: the learned shield pre-posed, plain MAPPO, MAPPO with a penalty."""
 
+ADVANTAGE_SCOPES = ("segment", "minibatch")
+"""Where MAPPO standardises the advantages (``MappoConfig.advantage_scope``)."""
+
 DEFAULT_LAYOUTS = {"gridworld": "isr", "overcooked": "cramped_room"}
 """The layout used when none is given."""
 
@@ -69,7 +72,14 @@ class MappoConfig:
     """Length of each sampled sequence (paper: 10)."""
 
     normalize_advantages: bool = True
-    """Standardise advantages per minibatch (MAPPO's default; the paper does not say)."""
+    """Standardise the advantages (MAPPO does; the paper does not say)."""
+
+    advantage_scope: str = "minibatch"
+    """Where they are standardised: ``minibatch``, within each minibatch of 320 (every run
+    committed under reports/ used this); or ``segment``, over all steps collected since the
+    previous round, before the minibatches are drawn, as MAPPO's implementation does. On ISR
+    at the quick preset the two gave the same learning curves up to 3e5 steps, and both runs
+    past 4e5 steps collapsed into truncated episodes (reports/training_v3/README.md)."""
 
     max_grad_norm: float | None = None
     """Clip the global gradient norm to this (None: no clipping; the paper mentions none)."""
@@ -84,6 +94,11 @@ class MappoConfig:
             raise ShieldkitError("mappo.gae_lambda and mappo.gamma must lie in [0, 1]")
         if self.delta <= 0:
             raise ShieldkitError(f"mappo.delta must be positive, got {self.delta}")
+        if self.advantage_scope not in ADVANTAGE_SCOPES:
+            raise ShieldkitError(
+                f"mappo.advantage_scope must be one of {', '.join(ADVANTAGE_SCOPES)}, "
+                f"got {self.advantage_scope!r}"
+            )
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ coefficients of the Hyperparameters appendix (``MappoConfig`` in ``shieldkit.con
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -265,6 +266,14 @@ def check_finite(name: str, value: torch.Tensor) -> None:
         raise NonFiniteError(f"{name} became {kind}")
 
 
+def standardize(advantages: torch.Tensor) -> torch.Tensor:
+    """(A - mean A) / (std A + 1e-8) over all of ``advantages`` ([N]); one sample is returned
+    unchanged."""
+    if advantages.numel() <= 1:
+        return advantages
+    return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+
+
 def mappo_loss(
     policy: MappoPolicy, batch: PolicyBatch, config: MappoConfig, normalize: bool
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -272,13 +281,12 @@ def mappo_loss(
     mean L^{PPO-Delta} - c_ent * entropy + c_v * value loss + c_us * L^US.
 
     Returns (scalar loss, detached terms by name). ``normalize`` standardises the advantages
-    within the minibatch (as MAPPO does).
+    within the minibatch (``mappo_update`` standardises them over the segment instead when
+    ``advantage_scope`` is "segment").
     """
     logits = policy.actors(batch.obs)
     check_finite("policy logits", logits)
-    adv = batch.advantages
-    if normalize and adv.numel() > 1:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    adv = standardize(batch.advantages) if normalize else batch.advantages
     ppo = ppo_delta_loss(
         logits, batch.mask, batch.actions, batch.logp_old, adv, config.clip, config.delta
     ).mean()
@@ -322,14 +330,20 @@ def mappo_update(
 ) -> dict[str, float]:
     """``config.updates`` Adam steps, each on ``config.batch_sequences`` sequences of
     ``config.seq_len`` steps drawn from the on-policy segment ``batch`` (N = steps * envs rows,
-    ordered t * envs + b). Returns the mean of every loss term over the steps."""
+    ordered t * envs + b). Returns the mean of every loss term over the steps.
+
+    With ``config.normalize_advantages``, the advantages are standardised over the whole
+    segment here (``advantage_scope`` "segment") or within each minibatch ("minibatch")."""
+    per_minibatch = config.normalize_advantages and config.advantage_scope == "minibatch"
+    if config.normalize_advantages and not per_minibatch:
+        batch = dataclasses.replace(batch, advantages=standardize(batch.advantages))
     sums: dict[str, torch.Tensor] = {}
     params = [p for p in policy.parameters() if p.requires_grad]
     for _ in range(config.updates):
         index = torch.from_numpy(
             sequence_index(rng, steps, envs, config.batch_sequences, config.seq_len)
         )
-        loss, terms = mappo_loss(policy, batch.take(index), config, config.normalize_advantages)
+        loss, terms = mappo_loss(policy, batch.take(index), config, per_minibatch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         limit = config.max_grad_norm if config.max_grad_norm is not None else float("inf")

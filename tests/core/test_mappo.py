@@ -9,15 +9,21 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from shieldkit import mappo
+from shieldkit.config import MappoConfig
+from shieldkit.errors import ShieldkitError
 from shieldkit.mappo import (
     MappoPolicy,
+    PolicyBatch,
     gae,
+    mappo_update,
     masked_entropy,
     masked_log_probs,
     masked_logits,
     ppo_clip_loss,
     ppo_delta_loss,
     sample_actions,
+    standardize,
     unsafe_logit_loss,
 )
 
@@ -281,3 +287,62 @@ def test_each_agent_has_its_own_actor_and_the_critic_reads_the_global_state() ->
     assert logits.shape == (2, 3, 5)
     assert not torch.allclose(logits[:, 0], logits[:, 1])
     assert policy.critic(torch.rand(6, 4)).shape == (6,)
+
+
+# -- advantage standardisation ----------------------------------------------------------------
+
+
+def _segment(steps: int, envs: int, advantages: torch.Tensor) -> tuple[MappoPolicy, PolicyBatch]:
+    torch.manual_seed(0)
+    policy = MappoPolicy(agents=2, obs_dim=3, state_dim=4, num_actions=5, hidden=(8,))
+    n = steps * envs
+    batch = PolicyBatch(
+        obs=torch.zeros(n, 2, 3, dtype=torch.uint8),
+        state=torch.zeros(n, 4, dtype=torch.uint8),
+        actions=torch.zeros(n, 2, dtype=torch.long),
+        mask=torch.ones(n, 2, 5, dtype=torch.bool),
+        logp_old=torch.full((n, 2), -float(np.log(5))),
+        advantages=advantages,
+        returns=torch.zeros(n),
+    )
+    return policy, batch
+
+
+@pytest.mark.parametrize("scope", ["segment", "minibatch"])
+def test_advantages_are_standardised_over_the_scope_the_config_names(
+    scope: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A segment whose env 0 has advantage ~ +1 and env 1 ~ -1, with tiny noise: over the
+    segment they standardise to about +-1; within a one-sequence minibatch only the noise is
+    left, scaled up to unit variance."""
+    steps, envs = 10, 2
+    noise = 1e-6 * torch.randn(steps, envs, generator=torch.Generator().manual_seed(0))
+    raw = (torch.tensor([1.0, -1.0]).expand(steps, envs) + noise).reshape(-1)
+    policy, batch = _segment(steps, envs, raw)
+    seen: list[tuple[torch.Tensor, bool]] = []
+
+    def spy(
+        policy: MappoPolicy, mb: PolicyBatch, config: MappoConfig, normalize: bool
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        seen.append((mb.advantages.clone(), normalize))
+        return real(policy, mb, config, normalize)
+
+    real = mappo.mappo_loss
+    monkeypatch.setattr(mappo, "mappo_loss", spy)
+    config = MappoConfig(hidden=(8,), updates=3, batch_sequences=1, advantage_scope=scope)
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    mappo_update(policy, opt, batch, steps, envs, config, np.random.default_rng(0))
+    assert len(seen) == 3
+    for adv, normalize in seen:
+        if scope == "segment":
+            assert not normalize
+            expected = float(standardize(raw).abs().max())  # 1 / sqrt(20 / 19), unbiased std
+            assert torch.allclose(adv.abs(), torch.full_like(adv, expected), atol=1e-4)
+        else:
+            assert normalize
+            assert float(adv.std()) < 1e-5
+
+
+def test_mappo_config_rejects_an_unknown_advantage_scope() -> None:
+    with pytest.raises(ShieldkitError, match="advantage_scope"):
+        MappoConfig(advantage_scope="episode")
