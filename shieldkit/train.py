@@ -581,9 +581,12 @@ class Trainer:
                 if self.recent and now - last_postfix > 0.5:
                     last_postfix = now
                     recent = list(self.recent)[-16:]
+                    # refresh=False: the bar redraws on its own schedule (mininterval), so a
+                    # log file still gets one line every 30 s.
                     bar.set_postfix(
                         ret=f"{np.mean([r for r, _ in recent]):.1f}",
                         unsafe=f"{np.mean([u for _, u in recent]):.2f}",
+                        refresh=False,
                     )
                 if self.env_steps >= self.next_checkpoint_at:
                     while self.next_checkpoint_at <= self.env_steps:

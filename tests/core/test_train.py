@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 import json
+import types
 from pathlib import Path
 
 import numpy as np
@@ -184,3 +186,20 @@ def test_every_preset_is_a_valid_config() -> None:
     for name, cfg in PRESETS.items():
         assert isinstance(cfg, TrainConfig) and cfg.preset == name
         assert isinstance(cfg.mappo, MappoConfig)
+
+
+def test_progress_bar_writes_a_handful_of_redraws_when_stderr_is_a_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A log file gets a line every 30 s (plus the first and the last), not one per step:
+    with a clock that makes every step last a second, the return/unsafe postfix is updated
+    at every step, and it must not force a redraw each time."""
+    clock = itertools.count(0.0, 1.0)
+    monkeypatch.setattr(
+        "shieldkit.train.time", types.SimpleNamespace(perf_counter=lambda: next(clock))
+    )
+    config = dataclasses.replace(SMALL, progress=True)
+    train(config, tmp_path / "run")
+    err = capsys.readouterr().err
+    assert "shielded gridworld/isr" in err
+    assert err.count("\r") <= 4
