@@ -56,6 +56,10 @@ class MappoConfig:
     us_coef: float = 0.01
     """Coefficient of L^US, the unsafe-logit loss (paper: every other loss 0.01)."""
 
+    center_coef: float = 0.0
+    """Coefficient of ``logit_center_loss`` (not in the paper: 0), which holds the level of the
+    raw logits that softmax ignores; see shieldkit.mappo.logit_center_loss."""
+
     delta: float = 20.0
     """Delta of L^{PPO-Delta}: the largest logit gap the PPO term still widens (paper: 20)."""
 
@@ -92,6 +96,8 @@ class MappoConfig:
             raise ShieldkitError(f"mappo.clip must lie in (0, 1), got {self.clip}")
         if not 0.0 <= self.gae_lambda <= 1.0 or not 0.0 <= self.gamma <= 1.0:
             raise ShieldkitError("mappo.gae_lambda and mappo.gamma must lie in [0, 1]")
+        if self.center_coef < 0:
+            raise ShieldkitError(f"mappo.center_coef must be >= 0, got {self.center_coef}")
         if self.delta <= 0:
             raise ShieldkitError(f"mappo.delta must be positive, got {self.delta}")
         if self.advantage_scope not in ADVANTAGE_SCOPES:
@@ -189,7 +195,7 @@ QUICK = TrainConfig(
     total_steps=300_000,
     num_envs=16,
     checkpoint_every=50_000,
-    mappo=MappoConfig(hidden=(128, 128)),
+    mappo=MappoConfig(hidden=(128, 128), center_coef=0.01),
     shield=ShieldConfig(
         hidden=(128, 128),
         lr=5e-4,
@@ -208,7 +214,10 @@ sequences hold about one unsafe step per minibatch once the agents collide rarel
 gradient through the max of the F_i normalisation (``shield.stopgrad_denominator`` False: with
 the paper's stop-gradient the F_i* logits drift upwards without bound and the shield stops
 learning), with the paper's gradient kept at the argmax entry (``shield.argmax_gradient``).
-The schedule, the policy's lr 1e-4 and every loss coefficient are the paper's."""
+The policy adds ``mappo.center_coef`` 0.01 (``logit_center_loss``, not in the paper: without
+it the logits' level drifted down exponentially and every ISR run past about 4e5 steps
+collapsed; reports/training_v4/README.md). The schedule, the policy's lr 1e-4 and every loss
+coefficient of the paper are the paper's."""
 
 
 CI = TrainConfig(

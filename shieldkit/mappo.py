@@ -190,6 +190,18 @@ def unsafe_logit_loss(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return gap.square().sum(dim=(-1, -2))
 
 
+def logit_center_loss(logits: torch.Tensor) -> torch.Tensor:
+    """Not in the paper: sum_i (mean_a pi_i*(a|s))^2, pinning the level of the raw logits.
+
+    ``logits`` [N, K, A] -> [N]. The softmax ignores a common shift of a row, so no loss of
+    the paper holds the level, and L^US (which pulls unsafe logits towards a stop-gradient
+    target) was measured to drag it down exponentially: the mean logit went from -0.2 at
+    1.5e5 steps to -2,500 at 3.75e5 on ISR, and each run collapsed around there. This loss
+    has the same gradient for every action of a row, so it changes no probability.
+    """
+    return logits.mean(dim=-1).square().sum(dim=-1)
+
+
 def value_loss(values: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
     """Critic regression (V(s) - R)^2 per sample, [N] -> [N] (coefficient 0.01 in the paper)."""
     return (values - returns).square()
@@ -295,6 +307,9 @@ def mappo_loss(
     v_loss = value_loss(values, batch.returns).mean()
     us = unsafe_logit_loss(logits, batch.mask).mean()
     total = ppo - config.entropy_coef * entropy + config.value_coef * v_loss + config.us_coef * us
+    if config.center_coef:
+        center = logit_center_loss(logits).mean()
+        total = total + config.center_coef * center
     terms = {
         "loss_policy": total.detach(),
         "loss_ppo": ppo.detach(),

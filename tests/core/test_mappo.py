@@ -16,6 +16,7 @@ from shieldkit.mappo import (
     MappoPolicy,
     PolicyBatch,
     gae,
+    logit_center_loss,
     mappo_update,
     masked_entropy,
     masked_log_probs,
@@ -346,3 +347,41 @@ def test_advantages_are_standardised_over_the_scope_the_config_names(
 def test_mappo_config_rejects_an_unknown_advantage_scope() -> None:
     with pytest.raises(ShieldkitError, match="advantage_scope"):
         MappoConfig(advantage_scope="episode")
+
+
+# -- logit centring (not in the paper) --------------------------------------------------------
+
+
+@given(arrays(np.float32, (3, 2, 5), elements=st.floats(-50, 50, width=32)))
+def test_logit_center_loss_moves_every_logit_of_a_row_alike_so_no_probability_changes(
+    logits: np.ndarray,
+) -> None:
+    x = torch.from_numpy(logits.astype(np.float64)).requires_grad_(True)
+    loss = logit_center_loss(x)
+    expected = (x.detach().mean(dim=-1) ** 2).sum(dim=-1)
+    torch.testing.assert_close(loss.detach(), expected)
+    loss.sum().backward()
+    assert x.grad is not None
+    grad = x.grad
+    torch.testing.assert_close(grad, grad[..., :1].expand_as(grad))
+    stepped = x.detach() - 0.1 * grad
+    torch.testing.assert_close(torch.softmax(stepped, -1), torch.softmax(x.detach(), -1))
+
+
+def test_the_papers_losses_leave_the_logit_level_free_and_only_l_us_moves_it() -> None:
+    """PPO and entropy gradients sum to zero over a row (softmax ignores shifts); L^US's do
+    not, which is why the level can drift without ``center_coef``."""
+    logits = torch.tensor([[[2.0, 0.5, -1.0, 0.0, 1.0]]], requires_grad=True)
+    mask = torch.tensor([[[False, True, True, True, True]]])
+    actions, logp_old = torch.tensor([[1]]), torch.tensor([[-1.5]])
+    ppo = ppo_delta_loss(logits, mask, actions, logp_old, torch.tensor([1.0]), 0.1, 20.0).sum()
+    entropy = masked_entropy(logits, mask).sum()
+    us = unsafe_logit_loss(logits, mask).sum()
+    row_sums = [float(torch.autograd.grad(loss, logits)[0].sum()) for loss in (ppo, entropy, us)]
+    assert abs(row_sums[0]) < 1e-6 and abs(row_sums[1]) < 1e-6
+    assert row_sums[2] == pytest.approx(2 * (2.0 - -1.0))
+
+
+def test_mappo_config_rejects_a_negative_centring_coefficient() -> None:
+    with pytest.raises(ShieldkitError, match="center_coef"):
+        MappoConfig(center_coef=-0.1)
