@@ -193,11 +193,12 @@ def unsafe_logit_loss(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def logit_center_loss(logits: torch.Tensor) -> torch.Tensor:
     """Not in the paper: sum_i (mean_a pi_i*(a|s))^2, pinning the level of the raw logits.
 
-    ``logits`` [N, K, A] -> [N]. The softmax ignores a common shift of a row, so no loss of
-    the paper holds the level, and L^US (which pulls unsafe logits towards a stop-gradient
-    target) was measured to drag it down exponentially: the mean logit went from -0.2 at
-    1.5e5 steps to -2,500 at 3.75e5 on ISR, and each run collapsed around there. This loss
-    has the same gradient for every action of a row, so it changes no probability.
+    ``logits`` [N, K, A] -> [N]. The softmax ignores a common shift of a row, so PPO and the
+    entropy have gradients that sum to zero over each row and never hold the level; L^US is
+    the one policy loss whose gradient does not (it pulls unsafe logits towards a
+    stop-gradient target). On ISR the mean logit was measured drifting down exponentially,
+    from -0.2 at 1.5e5 steps to -2,500 at 3.75e5, and every run collapsed around there. This
+    loss has the same gradient for every action of a row, so it changes no probability.
     """
     return logits.mean(dim=-1).square().sum(dim=-1)
 
