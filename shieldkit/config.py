@@ -82,8 +82,8 @@ class MappoConfig:
     """Where they are standardised: ``minibatch``, within each minibatch of 320 (every run
     committed under reports/ used this); or ``segment``, over all steps collected since the
     previous round, before the minibatches are drawn, as MAPPO's implementation does. On ISR
-    at the quick preset the two gave the same learning curves up to 3e5 steps, and both runs
-    past 4e5 steps collapsed into truncated episodes (reports/training_v3/README.md)."""
+    at the quick preset the two gave the same learning curves up to 3e5 steps, and without
+    ``center_coef`` runs past 4e5 steps collapsed with either (reports/training_v3/README.md)."""
 
     max_grad_norm: float | None = None
     """Clip the global gradient norm to this (None: no clipping; the paper mentions none)."""

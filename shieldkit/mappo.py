@@ -308,8 +308,8 @@ def mappo_loss(
     v_loss = value_loss(values, batch.returns).mean()
     us = unsafe_logit_loss(logits, batch.mask).mean()
     total = ppo - config.entropy_coef * entropy + config.value_coef * v_loss + config.us_coef * us
-    if config.center_coef:
-        center = logit_center_loss(logits).mean()
+    center = logit_center_loss(logits).mean() if config.center_coef else None
+    if center is not None:
         total = total + config.center_coef * center
     terms = {
         "loss_policy": total.detach(),
@@ -318,6 +318,8 @@ def mappo_loss(
         "loss_value": v_loss.detach(),
         "loss_us": us.detach(),
     }
+    if center is not None:
+        terms["loss_center"] = center.detach()
     for name, value in terms.items():
         check_finite(name, value)
     return total, terms

@@ -385,3 +385,15 @@ def test_the_papers_losses_leave_the_logit_level_free_and_only_l_us_moves_it() -
 def test_mappo_config_rejects_a_negative_centring_coefficient() -> None:
     with pytest.raises(ShieldkitError, match="center_coef"):
         MappoConfig(center_coef=-0.1)
+
+
+def test_mappo_loss_adds_the_centring_term_with_its_coefficient() -> None:
+    policy, batch = _segment(4, 2, torch.linspace(-1.0, 1.0, 8))
+    plain, plain_terms = mappo.mappo_loss(policy, batch, MappoConfig(hidden=(8,)), True)
+    centred, terms = mappo.mappo_loss(
+        policy, batch, MappoConfig(hidden=(8,), center_coef=0.5), True
+    )
+    assert "loss_center" not in plain_terms
+    expected = logit_center_loss(policy.actors(batch.obs)).mean()
+    torch.testing.assert_close(terms["loss_center"], expected.detach())
+    torch.testing.assert_close(centred.detach(), (plain + 0.5 * expected).detach())
