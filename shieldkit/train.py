@@ -654,14 +654,11 @@ def default_run_dir(config: TrainConfig) -> Path:
 
 
 def run_train_command(args: argparse.Namespace) -> int:
-    """``shieldkit train``: returns the exit code (NonFiniteError: one line, exit 2)."""
+    """``shieldkit train``: returns the exit code. A NonFiniteError propagates to
+    ``shieldkit.cli.main``, which prints it as one line and exits 2, as for every command."""
     config = config_from_args(args)
     out = Path(args.out) if args.out is not None else default_run_dir(config)
-    try:
-        result = train(config, out)
-    except NonFiniteError as exc:
-        sys.stderr.write(f"shieldkit: error: {exc}\n")
-        return 2
+    result = train(config, out)
     state = "finished" if result.finished else "stopped"
     resumed = f", resumed from {result.resumed_from}" if result.resumed_from is not None else ""
     print(
