@@ -352,9 +352,9 @@ def mappo_update(
 
     With ``config.normalize_advantages``, the advantages are standardised over the whole
     segment here (``advantage_scope`` "segment") or within each minibatch ("minibatch")."""
-    per_minibatch = config.normalize_advantages and config.advantage_scope == "minibatch"
-    if config.normalize_advantages and not per_minibatch:
+    if config.normalize_advantages and config.advantage_scope == "segment":
         batch = dataclasses.replace(batch, advantages=standardize(batch.advantages))
+    per_minibatch = config.normalize_advantages and config.advantage_scope == "minibatch"
     sums: dict[str, torch.Tensor] = {}
     params = [p for p in policy.parameters() if p.requires_grad]
     for _ in range(config.updates):
