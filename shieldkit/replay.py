@@ -69,6 +69,16 @@ def _as_uint8(name: str, array: np.ndarray) -> np.ndarray:
     return converted
 
 
+def _probabilities(weights: np.ndarray, size: int) -> np.ndarray:
+    """Sampling probabilities from non-negative ``weights`` [size] (float64, summing to 1)."""
+    w = np.asarray(weights, np.float64)
+    if w.shape != (size,) or not np.all(np.isfinite(w)) or w.min() < 0 or w.sum() <= 0:
+        raise ShieldkitError(
+            f"replay buffer: unsafe_weights must be {size} finite non-negative numbers, not all 0"
+        )
+    return w / w.sum()
+
+
 class ReplayBuffer:
     """Every transition (obs, state, joint action, unsafe, done) of B environments.
 
@@ -205,6 +215,7 @@ class ReplayBuffer:
         sequence_length: int,
         rng: np.random.Generator,
         unsafe_fraction: float = 0.0,
+        unsafe_weights: np.ndarray | None = None,
     ) -> ReplayBatch:
         """``num_sequences`` runs of ``sequence_length`` consecutive steps of one environment.
 
@@ -212,7 +223,8 @@ class ReplayBuffer:
         a sequence never wraps from the newest step to the oldest. With ``unsafe_fraction`` > 0,
         that fraction of the sequences (rounded) is instead placed around an unsafe transition
         drawn uniformly from those held (none if there are none), at a uniform position in the
-        sequence. While fewer than ``sequence_length`` steps are held per environment the
+        sequence; ``unsafe_weights`` [U] (aligned with ``unsafe_steps()``, non-negative, not
+        all 0) draws them with probability proportional to it instead. While fewer than ``sequence_length`` steps are held per environment the
         sequences are as long as the steps held. Returns N = sequences x length rows,
         sequence-major.
         """
@@ -230,20 +242,37 @@ class ReplayBuffer:
         if wanted:
             unsafe_envs, unsafe_steps = self.unsafe_steps()
             if unsafe_envs.size:
-                pick = rng.integers(0, unsafe_envs.size, size=wanted)
+                if unsafe_weights is None:
+                    pick = rng.integers(0, unsafe_envs.size, size=wanted)
+                else:
+                    p = _probabilities(unsafe_weights, unsafe_envs.size)
+                    pick = rng.choice(unsafe_envs.size, size=wanted, p=p)
                 position = rng.integers(0, length, size=wanted)
                 envs[:wanted] = unsafe_envs[pick]
                 starts[:wanted] = np.clip(unsafe_steps[pick] - position, 0, held - length)
         logical = starts[:, None] + np.arange(length)[None, :]
-        slots = ((self._start + logical) % self.steps_per_env).reshape(-1)
-        env_rows = np.repeat(envs, length)
+        return self.gather(np.repeat(envs, length), logical.reshape(-1))
+
+    def gather(self, envs: np.ndarray, steps: np.ndarray) -> ReplayBatch:
+        """The transitions at (``envs[n]``, ``steps[n]``), steps counted from the oldest held.
+
+        ``envs``, ``steps`` int [N] -> a ReplayBatch of N rows (e.g. ``unsafe_steps()``'s).
+        """
+        held = self.steps_held
+        if envs.shape != steps.shape or envs.ndim != 1:
+            raise ShieldkitError("replay buffer: gather needs two index arrays of one shape [N]")
+        if envs.size and (
+            envs.min() < 0 or envs.max() >= self.num_envs or steps.min() < 0 or steps.max() >= held
+        ):
+            raise ShieldkitError("replay buffer: gather index out of the held range")
+        slots = (self._start + steps) % self.steps_per_env
         return ReplayBatch(
-            obs=torch.from_numpy(self._gather("obs", env_rows, slots).astype(np.float32)),
-            state=torch.from_numpy(self._gather("state", env_rows, slots).astype(np.float32)),
+            obs=torch.from_numpy(self._gather("obs", envs, slots).astype(np.float32)),
+            state=torch.from_numpy(self._gather("state", envs, slots).astype(np.float32)),
             joint_actions=torch.from_numpy(
-                self._gather("joint_actions", env_rows, slots).astype(np.int64)
+                self._gather("joint_actions", envs, slots).astype(np.int64)
             ),
-            unsafe=torch.from_numpy(self._gather("unsafe", env_rows, slots)),
+            unsafe=torch.from_numpy(self._gather("unsafe", envs, slots)),
         )
 
     def state_dict(self) -> dict[str, np.ndarray]:

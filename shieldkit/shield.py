@@ -86,6 +86,14 @@ class ShieldConfig:
     uniformly, as the paper does. Not in the paper: it helps when unsafe transitions are rare
     (a random policy in ISR labels 0.27% of its transitions unsafe)."""
 
+    unsafe_priority: float = 0.0
+    """Exponent alpha of prioritised sampling of the sequences placed around unsafe
+    transitions (``unsafe_fraction``): each is drawn with probability proportional to
+    (L^F(s, a) + 1e-3)^alpha, its current loss, evaluated once per update round, as in
+    prioritised experience replay (Schaul et al., 2016). 0 draws them uniformly. Not in the
+    paper: a collision the shield still permits is one of hundreds of held unsafe transitions,
+    most of them learned long ago, so uniform draws revisit it about once per round."""
+
     def __post_init__(self) -> None:
         if not 0.0 <= self.eps_f < self.threshold < 1.0:
             raise ShieldkitError(
@@ -96,6 +104,8 @@ class ShieldConfig:
             raise ShieldkitError(
                 f"shield unsafe_fraction must be in [0, 1], got {self.unsafe_fraction}"
             )
+        if self.unsafe_priority < 0.0:
+            raise ShieldkitError(f"shield unsafe_priority must be >= 0, got {self.unsafe_priority}")
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ShieldkitError(f"shield hidden sizes must be positive, got {self.hidden}")
         for name in (

@@ -96,6 +96,33 @@ def shield_loss(
     return loss, stats
 
 
+PRIORITY_FLOOR = 1e-3
+"""Added to every unsafe transition's loss before prioritising, so that none has weight 0."""
+
+
+def unsafe_priorities(
+    shield: LearnedShield, buffer: ReplayBuffer, config: ShieldConfig, chunk: int = 8192
+) -> np.ndarray | None:
+    """(L^F(s, a) + PRIORITY_FLOOR)^alpha of every held unsafe transition [U], in the order of
+    ``buffer.unsafe_steps()``; None when the sampling is uniform or nothing is unsafe.
+    """
+    if config.unsafe_priority == 0.0 or config.unsafe_fraction == 0.0:
+        return None
+    envs, steps = buffer.unsafe_steps()
+    if envs.size == 0:
+        return None
+    losses = np.empty(envs.size, np.float64)
+    with torch.no_grad():
+        for start in range(0, envs.size, chunk):
+            rows = slice(start, start + chunk)
+            batch = buffer.gather(envs[rows], steps[rows]).to(shield.device)
+            F, _, _ = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
+            target = safety_target(batch.unsafe, config.eps_f)
+            losses[rows] = mse_safety_loss(F, target, "none").double().cpu().numpy()
+    weights: np.ndarray = (losses + PRIORITY_FLOOR) ** config.unsafe_priority
+    return weights
+
+
 def shield_update(
     shield: LearnedShield,
     optimizer: torch.optim.Optimizer,
@@ -106,15 +133,17 @@ def shield_update(
     """One update round: ``updates_per_round`` Adam steps on minibatches of the buffer.
 
     Each minibatch is ``batch_sequences`` sequences of ``sequence_length`` steps (paper:
-    10 steps of 16 x 10 every 1000 env steps; ``unsafe_fraction`` of them around unsafe steps). Returns the statistics of shield_loss averaged
-    over the round, plus ``shield_updates``. Raises NonFiniteError if the loss is not finite.
+    10 steps of 16 x 10 every 1000 env steps; ``unsafe_fraction`` of them around unsafe steps,
+    drawn by ``unsafe_priorities`` evaluated once at the start of the round). Returns the
+    statistics of shield_loss averaged over the round, plus ``shield_updates``. Raises NonFiniteError if the loss is not finite.
     """
     shield.train()
     device = shield.device
     totals: dict[str, float] = {}
+    weights = unsafe_priorities(shield, buffer, config)
     for _ in range(config.updates_per_round):
         batch = buffer.sample(
-            config.batch_sequences, config.sequence_length, rng, config.unsafe_fraction
+            config.batch_sequences, config.sequence_length, rng, config.unsafe_fraction, weights
         ).to(device)
         loss, stats = shield_loss(shield, batch, config)
         if not torch.isfinite(loss):

@@ -173,3 +173,42 @@ def test_unsafe_steps_follow_the_ring_when_the_buffer_is_full() -> None:
         assert step_arrays(int(500 - 64 + t))[3][env]
     batch = buffer.sample(30, 1, np.random.default_rng(1), unsafe_fraction=1.0)
     assert batch.unsafe.all()
+
+
+def test_gather_returns_the_transitions_at_the_given_environment_and_step() -> None:
+    buffer = filled(500, capacity=3 * 64)
+    envs, steps = np.array([0, 2, 1]), np.array([0, 63, 17])
+    batch = buffer.gather(envs, steps)
+    for n, (env, t) in enumerate(zip(envs, steps)):
+        obs, state, joint, unsafe, _ = step_arrays(500 - 64 + int(t))
+        assert torch.equal(batch.obs[n], torch.from_numpy(obs[env].astype(np.float32)))
+        assert torch.equal(batch.state[n], torch.from_numpy(state[env].astype(np.float32)))
+        assert torch.equal(batch.joint_actions[n], torch.from_numpy(joint[env].astype(np.int64)))
+        assert bool(batch.unsafe[n]) == bool(unsafe[env])
+
+
+def test_gather_rejects_indices_outside_the_held_steps() -> None:
+    buffer = filled(10)
+    with pytest.raises(ShieldkitError, match="held range"):
+        buffer.gather(np.array([0]), np.array([10]))
+    with pytest.raises(ShieldkitError, match="one shape"):
+        buffer.gather(np.array([0, 1]), np.array([0]))
+
+
+def test_unsafe_weights_draw_only_unsafe_transitions_of_positive_weight() -> None:
+    buffer = filled(300)
+    envs, steps = buffer.unsafe_steps()
+    weights = np.zeros(envs.size)
+    weights[3] = 1.0
+    batch = buffer.sample(12, 1, np.random.default_rng(2), 1.0, weights)
+    expected = buffer.gather(envs[3:4], steps[3:4])
+    assert torch.equal(batch.obs, expected.obs.expand(12, -1, -1))
+
+
+def test_unsafe_weights_of_the_wrong_size_or_all_zero_are_an_error() -> None:
+    buffer = filled(300)
+    size = buffer.unsafe_steps()[0].size
+    rng = np.random.default_rng(0)
+    for weights in (np.ones(size + 1), np.zeros(size), np.full(size, np.nan), -np.ones(size)):
+        with pytest.raises(ShieldkitError, match="unsafe_weights"):
+            buffer.sample(4, 2, rng, 0.5, weights)

@@ -281,7 +281,15 @@ def test_shield_config_defaults_are_the_paper_hyperparameters() -> None:
 
 
 @pytest.mark.parametrize(
-    "overrides", [{"threshold": 0.005}, {"threshold": 1.0}, {"hidden": ()}, {"update_every": 0}]
+    "overrides",
+    [
+        {"threshold": 0.005},
+        {"threshold": 1.0},
+        {"hidden": ()},
+        {"update_every": 0},
+        {"unsafe_fraction": 1.5},
+        {"unsafe_priority": -1.0},
+    ],
 )
 def test_shield_config_rejects_invalid_values(overrides: dict[str, object]) -> None:
     with pytest.raises(ShieldkitError):

@@ -16,12 +16,14 @@ from shieldkit.replay import ReplayBatch, ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta
 from shieldkit.shield_losses import (
+    PRIORITY_FLOOR,
     determinism_loss,
     make_shield_optimizer,
     mse_safety_loss,
     nonredundancy_loss,
     shield_loss,
     shield_update,
+    unsafe_priorities,
 )
 from tests.strategies import AGENTS, D_VALUE, SAFETY_VALUE, SEEDS
 
@@ -225,3 +227,23 @@ def test_shield_update_raises_non_finite_error_on_a_nan_loss() -> None:
     optimizer = make_shield_optimizer(shield, config)
     with pytest.raises(NonFiniteError, match="shield loss"):
         shield_update(shield, optimizer, filled_buffer(1), config, np.random.default_rng(0))
+
+
+def test_unsafe_priorities_are_each_held_unsafe_transitions_loss_plus_floor_to_alpha() -> None:
+    config = ShieldConfig(hidden=(16, 16), unsafe_fraction=0.5, unsafe_priority=0.6)
+    shield = make_shield(2, 3, 4, seed=0)
+    buffer = filled_buffer(2)
+    weights = unsafe_priorities(shield, buffer, config, chunk=7)
+    envs, steps = buffer.unsafe_steps()
+    batch = buffer.gather(envs, steps)
+    F, _, _ = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
+    expected = ((F.detach().double() - config.eps_f) ** 2 + PRIORITY_FLOOR) ** 0.6
+    assert weights is not None and weights.shape == (envs.size,)
+    np.testing.assert_allclose(weights, expected.numpy(), rtol=1e-6)
+
+
+def test_unsafe_priorities_are_none_when_sampling_is_uniform() -> None:
+    shield = make_shield(2, 3, 4, seed=0)
+    buffer = filled_buffer(2)
+    assert unsafe_priorities(shield, buffer, ShieldConfig(unsafe_fraction=0.5)) is None
+    assert unsafe_priorities(shield, buffer, ShieldConfig(unsafe_priority=1.0)) is None
