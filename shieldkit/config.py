@@ -201,6 +201,7 @@ QUICK = TrainConfig(
         lr=5e-4,
         updates_per_round=50,
         unsafe_fraction=0.5,
+        unsafe_priority=2.0,
         stopgrad_denominator=False,
         argmax_gradient=True,
     ),
@@ -210,7 +211,10 @@ the shield's training (measured reasons in reports/training/README.md and
 reports/training_v3/README.md): lr 5e-4 and 50 updates per round instead of 10 (the shield
 sees in 3e5 steps as many minibatches as the paper's does in 1.5e6); half of every shield
 minibatch's sequences placed around an unsafe transition (``shield.unsafe_fraction``: uniform
-sequences hold about one unsafe step per minibatch once the agents collide rarely); the true
+sequences hold about one unsafe step per minibatch once the agents collide rarely), drawn
+with priority (L^F + 1e-3)^2 (``shield.unsafe_priority``: uniform draws revisit a collision
+the shield still permits about once per round; reports/training_v5/README.md), and on
+Overcooked all of them (``DOMAIN_OVERRIDES``, which ``shieldkit train`` applies); the true
 gradient through the max of the F_i normalisation (``shield.stopgrad_denominator`` False: with
 the paper's stop-gradient the F_i* logits drift upwards without bound and the shield stops
 learning), with the paper's gradient kept at the argmax entry (``shield.argmax_gradient``).
@@ -233,6 +237,25 @@ CI = TrainConfig(
 
 PRESETS: dict[str, TrainConfig] = {"paper": PAPER, "quick": QUICK, "ci": CI}
 """Named presets selectable with ``--preset``."""
+
+DOMAIN_OVERRIDES: dict[tuple[str, str], tuple[str, ...]] = {
+    ("quick", "overcooked"): ("shield.unsafe_fraction=1.0",),
+}
+"""``--set`` items that a preset applies in one domain, keyed by (preset, env). quick on
+Overcooked draws every shield sequence around an unsafe transition: in a cramped kitchen the
+chefs meet all the time, so unsafe transitions are plentiful and uniform sequences are mostly
+chefs far apart, while on ISR the uniform half is what keeps the free corridors allowed (all
+sequences around collisions there blocked the agents in, return below -700; the measurements
+are in reports/training_v5/README.md)."""
+
+
+def preset_config(name: str, env: str) -> TrainConfig:
+    """Preset ``name`` for domain ``env``: PRESETS[name] with ``env`` set, then the preset's
+    DOMAIN_OVERRIDES for that domain. ShieldkitError for an unknown preset."""
+    if name not in PRESETS:
+        raise ShieldkitError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    config = dataclasses.replace(PRESETS[name], env=env)
+    return apply_overrides(config, list(DOMAIN_OVERRIDES.get((name, env), ())))
 
 
 # -- --set KEY=VALUE ------------------------------------------------------------------------

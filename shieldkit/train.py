@@ -43,7 +43,7 @@ from shieldkit.checkpoint import (
     restore_env_state,
     save_checkpoint,
 )
-from shieldkit.config import PRESETS, TrainConfig, apply_overrides, config_to_dict
+from shieldkit.config import TrainConfig, apply_overrides, config_to_dict, preset_config
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
 from shieldkit.mappo import sample_actions as _sample_actions
@@ -625,10 +625,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The resolved ``TrainConfig`` of ``shieldkit train`` flags: preset, then the explicit
-    flags, then every ``--set KEY=VALUE`` in order."""
-    config = PRESETS[args.preset]
-    changes: dict[str, Any] = {"env": args.env, "method": args.method, "seed": args.seed}
+    """The resolved ``TrainConfig`` of ``shieldkit train`` flags: the preset for the domain
+    (``preset_config``), then the explicit flags, then every ``--set KEY=VALUE`` in order."""
+    config = preset_config(args.preset, args.env)
+    changes: dict[str, Any] = {"method": args.method, "seed": args.seed}
     if args.layout is not None:
         changes["layout"] = args.layout
     if args.agents is not None:

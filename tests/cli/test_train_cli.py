@@ -95,3 +95,17 @@ def test_a_killed_training_process_resumes_to_the_same_metrics(tmp_path: Path) -
     assert "finished: 2000 steps" in resumed.stdout
     # checkpoint_every only changes when checkpoints are written, not what is trained.
     assert (tmp_path / "full" / "metrics.csv").read_bytes() == (cut / "metrics.csv").read_bytes()
+
+
+@pytest.mark.parametrize(
+    ("extra", "expected"), [([], 1.0), (["--set", "shield.unsafe_fraction=0.25"], 0.25)]
+)
+def test_the_quick_preset_on_overcooked_records_its_domain_override_unless_set(
+    tmp_path: Path, extra: list[str], expected: float
+) -> None:
+    out = tmp_path / "run"
+    args = ["train", "overcooked", "--layout", "cramped_room", "--preset", "quick", "--steps",
+            "32", "--out", str(out), "--no-progress", *extra]  # fmt: skip
+    assert main(args) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["shield"]["unsafe_fraction"] == expected

@@ -14,7 +14,17 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from shieldkit.config import CI, PAPER, PRESETS, MappoConfig, TrainConfig, apply_overrides
+from shieldkit.config import (
+    CI,
+    DOMAIN_OVERRIDES,
+    PAPER,
+    PRESETS,
+    QUICK,
+    MappoConfig,
+    TrainConfig,
+    apply_overrides,
+    preset_config,
+)
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.shield_io import load_shield
 from shieldkit.train import Trainer, metric_columns, train
@@ -186,6 +196,20 @@ def test_every_preset_is_a_valid_config() -> None:
     for name, cfg in PRESETS.items():
         assert isinstance(cfg, TrainConfig) and cfg.preset == name
         assert isinstance(cfg.mappo, MappoConfig)
+
+
+def test_a_preset_applies_its_domain_overrides_and_nothing_else() -> None:
+    for (name, env), items in DOMAIN_OVERRIDES.items():
+        expected = apply_overrides(dataclasses.replace(PRESETS[name], env=env), list(items))
+        assert preset_config(name, env) == expected != dataclasses.replace(PRESETS[name], env=env)
+    assert preset_config("quick", "overcooked").shield.unsafe_fraction == 1.0
+    assert preset_config("quick", "gridworld") == dataclasses.replace(QUICK, env="gridworld")
+    assert preset_config("paper", "overcooked") == dataclasses.replace(PAPER, env="overcooked")
+
+
+def test_an_unknown_preset_is_a_clear_error() -> None:
+    with pytest.raises(ShieldkitError, match="unknown preset 'fast'"):
+        preset_config("fast", "gridworld")
 
 
 def test_progress_bar_writes_a_handful_of_redraws_when_stderr_is_a_file(
