@@ -224,9 +224,9 @@ class ReplayBuffer:
         that fraction of the sequences (rounded) is instead placed around an unsafe transition
         drawn uniformly from those held (none if there are none), at a uniform position in the
         sequence; ``unsafe_weights`` [U] (aligned with ``unsafe_steps()``, non-negative, not
-        all 0) draws them with probability proportional to it instead. While fewer than ``sequence_length`` steps are held per environment the
-        sequences are as long as the steps held. Returns N = sequences x length rows,
-        sequence-major.
+        all 0) draws them with probability proportional to it instead. While fewer than
+        ``sequence_length`` steps are held per environment the sequences are as long as the
+        steps held. Returns N = sequences x length rows, sequence-major.
         """
         held = self.steps_held
         if held == 0:

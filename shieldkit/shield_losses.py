@@ -135,7 +135,8 @@ def shield_update(
     Each minibatch is ``batch_sequences`` sequences of ``sequence_length`` steps (paper:
     10 steps of 16 x 10 every 1000 env steps; ``unsafe_fraction`` of them around unsafe steps,
     drawn by ``unsafe_priorities`` evaluated once at the start of the round). Returns the
-    statistics of shield_loss averaged over the round, plus ``shield_updates``. Raises NonFiniteError if the loss is not finite.
+    statistics of shield_loss averaged over the round, plus ``shield_updates``. Raises
+    NonFiniteError if the loss is not finite.
     """
     shield.train()
     device = shield.device

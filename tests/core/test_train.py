@@ -111,11 +111,17 @@ def test_the_same_seed_gives_an_identical_metrics_file(tmp_path: Path) -> None:
     assert other.episodes > 0 and a != (tmp_path / "c" / "metrics.csv").read_bytes()
 
 
-@pytest.mark.parametrize("method", ["shielded", "unshielded"])
+@pytest.mark.parametrize(
+    ("method", "priority"), [("shielded", 0.0), ("shielded", 2.0), ("unshielded", 0.0)]
+)
 def test_a_killed_and_resumed_run_writes_the_same_metrics_as_an_uninterrupted_run(
-    tmp_path: Path, method: str
+    tmp_path: Path, method: str, priority: float
 ) -> None:
     cfg = dataclasses.replace(SMALL, method=method)
+    if priority:
+        cfg = apply_overrides(
+            cfg, ["shield.unsafe_fraction=0.5", f"shield.unsafe_priority={priority}"]
+        )
     train(cfg, tmp_path / "full")
     # Stop (as if killed) 200 steps after the checkpoint at 800 steps; then resume.
     stopped = train(dataclasses.replace(cfg, stop_at_steps=1_000), tmp_path / "cut")
