@@ -15,6 +15,7 @@ Writes a Markdown table to OUT.md.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -23,13 +24,21 @@ from shieldkit.checkpoint import load_checkpoint
 from shieldkit.shield_io import load_shield
 
 
-def classify(run: Path) -> dict[str, int]:
-    """Counts of the last 10%'s unsafe transitions of one run (see the module docstring)."""
-    buffer = load_checkpoint(run / "checkpoint.pt")["buffer"]
-    unsafe, obs, joint = buffer["unsafe"], buffer["obs"], buffer["joint_actions"]
+def count_late(
+    unsafe: np.ndarray,
+    obs: np.ndarray,
+    joint: np.ndarray,
+    allowed: Callable[[np.ndarray], np.ndarray],
+) -> dict[str, int]:
+    """Counts of the last 10%'s unsafe transitions of a buffer (see the module docstring).
+
+    ``unsafe`` bool [B, T], ``obs`` uint8 [B, T, K, obs_dim], ``joint`` [B, T, K] (as in a
+    checkpoint's buffer, oldest step first); ``allowed`` maps observations [N, K, obs_dim] to
+    the final shield's H_i as bool [N, K, A].
+    """
     steps = unsafe.shape[1]
     env, t = np.nonzero(unsafe)
-    order = np.lexsort((env, t))
+    order = np.lexsort((env, t))  # time order, then environment order
     env, t = env[order], t[order]
     keys = [obs[e, s, 0].tobytes() + joint[e, s].tobytes() for e, s in zip(env, t)]
     late = t >= int(0.9 * steps)
@@ -38,12 +47,10 @@ def classify(run: Path) -> dict[str, int]:
     for n, key in enumerate(keys):
         first[n] = key not in seen
         seen.add(key)
-    shield = load_shield(run)
-    late_obs = obs[env[late], t[late]]
     late_joint = joint[env[late], t[late]].astype(np.int64)
-    allowed = shield.allowed(late_obs)
-    agents = np.arange(late_joint.shape[1])
-    permitted = allowed[np.arange(len(late_joint))[:, None], agents, late_joint].all(axis=1)
+    mask = allowed(obs[env[late], t[late]])
+    rows = np.arange(len(late_joint))[:, None]
+    permitted = mask[rows, np.arange(late_joint.shape[1]), late_joint].all(axis=1)
     return {
         "late": int(late.sum()),
         "first": int(first[late].sum()),
@@ -52,6 +59,13 @@ def classify(run: Path) -> dict[str, int]:
         "all": len(keys),
         "distinct": len(seen),
     }
+
+
+def classify(run: Path) -> dict[str, int]:
+    """``count_late`` of a run directory's checkpointed buffer and final shield."""
+    buffer = load_checkpoint(run / "checkpoint.pt")["buffer"]
+    shield = load_shield(run)
+    return count_late(buffer["unsafe"], buffer["obs"], buffer["joint_actions"], shield.allowed)
 
 
 def main(argv: list[str]) -> int:

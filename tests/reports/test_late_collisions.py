@@ -9,9 +9,7 @@ from types import ModuleType
 
 import numpy as np
 
-from shieldkit.checkpoint import load_checkpoint
 from shieldkit.config import CI
-from shieldkit.shield_io import load_shield
 from shieldkit.train import train
 
 SCRIPT = Path(__file__).resolve().parents[2] / "reports" / "training" / "late_collisions.py"
@@ -25,35 +23,32 @@ def load_script() -> ModuleType:
     return module
 
 
-def test_counts_match_a_plain_recount_from_the_buffer_and_the_final_shield(tmp_path: Path) -> None:
-    run = tmp_path / "run"
-    train(dataclasses.replace(CI, total_steps=2_000, progress=False), run)
-    counts = load_script().classify(run)
-    buffer = load_checkpoint(run / "checkpoint.pt")["buffer"]
-    unsafe, obs, joint = buffer["unsafe"], buffer["obs"], buffer["joint_actions"]
-    steps = unsafe.shape[1]
-    shield = load_shield(run)
-    late = first = permitted = 0
-    seen: list[tuple[bytes, bytes]] = []
-    for t in range(steps):  # time order, then environment order
-        for e in np.nonzero(unsafe[:, t])[0]:
-            key = (obs[e, t, 0].tobytes(), joint[e, t].tobytes())
-            if t >= int(0.9 * steps):
-                late += 1
-                first += key not in seen
-                allowed = shield.allowed(obs[e, t][None])[0]
-                permitted += bool(allowed[np.arange(2), joint[e, t].astype(int)].all())
-            seen.append(key)
-    assert unsafe.sum() > 0
+def test_late_unsafe_transitions_are_classed_as_first_or_repeated_and_by_the_shield() -> None:
+    """Two envs, 10 steps: step 9 is the last 10%. Env 0 repeats at step 9 the collision of
+    step 2; env 1 collides at step 9 for the first time (same state as env 0, other action).
+    The 'shield' allows only action 0 of agent 1, so only env 0's late collision is allowed."""
+    unsafe = np.zeros((2, 10), bool)
+    obs = np.zeros((2, 10, 2, 3), np.uint8)
+    joint = np.zeros((2, 10, 2), np.uint8)
+    obs[:, :, :, 0] = np.arange(10)[None, :, None]
+    obs[0, 9], obs[1, 9] = obs[0, 2], obs[0, 2]
+    unsafe[0, 2] = unsafe[0, 9] = unsafe[1, 9] = True
+    joint[1, 9] = [0, 1]
+
+    def allowed(o: np.ndarray) -> np.ndarray:
+        mask = np.ones((o.shape[0], 2, 2), bool)
+        mask[:, 1, 1] = False
+        return mask
+
+    counts = load_script().count_late(unsafe, obs, joint, allowed)
     assert counts == {
-        "late": late, "first": first, "repeat": late - first, "permitted": permitted,
-        "all": int(unsafe.sum()), "distinct": len(set(seen)),
+        "late": 2, "first": 1, "repeat": 1, "permitted": 1, "all": 3, "distinct": 2
     }  # fmt: skip
 
 
 def test_the_script_writes_a_table_with_one_row_per_run(tmp_path: Path) -> None:
     run = tmp_path / "isr" / "shielded-seed0"
-    train(dataclasses.replace(CI, total_steps=1_000, progress=False), run)
+    train(dataclasses.replace(CI, total_steps=2_000, progress=False), run)
     out = tmp_path / "late.md"
     assert load_script().main([str(out), str(run)]) == 0
     lines = out.read_text().splitlines()
