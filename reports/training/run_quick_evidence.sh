@@ -1,11 +1,15 @@
 #!/usr/bin/env bash
 # Issue 4's training evidence at the quick preset as the code has it: ISR K=2, 5 seeds x 3
-# methods, and cramped_room (shielded and unshielded, seeds 0-2); 2 runs at a time (one torch
-# thread each). Re-running it resumes unfinished runs and skips finished ones. Then the report.
-# Usage (from the repository root): reports/training/run_quick_evidence.sh RUNS_ROOT REPORT_DIR
+# methods, and cramped_room (shielded and unshielded, for each of CRAMPED_SEEDS, default
+# 0 1 2); 2 runs at a time (one torch thread each). Re-running it resumes unfinished runs and
+# skips finished ones. Then the report.
+# Usage (from the repository root):
+#   reports/training/run_quick_evidence.sh RUNS_ROOT REPORT_DIR [CRAMPED_SEEDS...]
 set -u
 ROOT=$1
 OUT=$2
+shift 2
+CRAMPED_SEEDS=${*:-0 1 2}
 mkdir -p "$ROOT/isr" "$ROOT/cramped_room"
 {
   echo "overcooked --layout cramped_room --method shielded --seed 0 --out $ROOT/cramped_room/shielded-seed0"
@@ -15,7 +19,8 @@ mkdir -p "$ROOT/isr" "$ROOT/cramped_room"
     done
   done
   echo "overcooked --layout cramped_room --method unshielded --seed 0 --out $ROOT/cramped_room/unshielded-seed0"
-  for seed in 1 2; do
+  for seed in $CRAMPED_SEEDS; do
+    [ "$seed" = 0 ] && continue
     for method in shielded unshielded; do
       echo "overcooked --layout cramped_room --method $method --seed $seed --out $ROOT/cramped_room/$method-seed$seed"
     done
