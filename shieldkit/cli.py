@@ -109,6 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--episodes", type=int, default=20, help="rollout episodes for sampled audits (Overcooked)"
     )
+    p.add_argument(
+        "--policy",
+        default=None,
+        metavar="PATH",
+        help="sampled audits: roll out this trained policy (policy.safetensors or its run "
+        "directory) under the shield instead of random actions",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--z3-query",

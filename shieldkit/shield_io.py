@@ -242,28 +242,33 @@ def _load_json_shield(path: Path, data: bytes) -> Shield:
     return shield
 
 
-def _read_safetensors_header(path: Path, data: bytes) -> dict[str, Any]:
+def read_safetensors_header(path: Path, data: bytes, what: str = "shield") -> dict[str, Any]:
+    """The JSON header of the safetensors bytes ``data`` read from ``path``, after checking
+    that the tensors it lists fill the file exactly; ShieldFileError (naming ``what`` kind of
+    file was expected) for a file that is too short, truncated, has trailing bytes or a
+    corrupted header."""
     if len(data) < 8:
-        raise ShieldFileError(f"{path}: not a shield file (too short for safetensors)")
+        raise ShieldFileError(f"{path}: not a {what} file (too short for safetensors)")
     (size,) = struct.unpack("<Q", data[:8])
     if size > _MAX_HEADER_BYTES or 8 + size > len(data):
-        raise ShieldFileError(f"{path}: not a shield file (truncated or not safetensors)")
+        raise ShieldFileError(f"{path}: not a {what} file (truncated or not safetensors)")
+    corrupted = f"{path}: not a {what} file (corrupted safetensors header)"
     try:
         header = json.loads(data[8 : 8 + size])
     except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ShieldFileError(f"{path}: not a shield file (corrupted safetensors header)") from None
+        raise ShieldFileError(corrupted) from None
     if not isinstance(header, dict):
-        raise ShieldFileError(f"{path}: not a shield file (corrupted safetensors header)")
+        raise ShieldFileError(corrupted)
     try:
         end = max(
             (int(v["data_offsets"][1]) for k, v in header.items() if k != "__metadata__"),
             default=0,
         )
     except (TypeError, KeyError, IndexError, ValueError):
-        raise ShieldFileError(f"{path}: not a shield file (corrupted safetensors header)") from None
+        raise ShieldFileError(corrupted) from None
     if 8 + size + end != len(data):
         state = "truncated" if 8 + size + end > len(data) else "has trailing bytes"
-        raise ShieldFileError(f"{path}: corrupted shield file ({state})")
+        raise ShieldFileError(f"{path}: corrupted {what} file ({state})")
     return header
 
 
@@ -273,7 +278,7 @@ def _load_learned_shield(path: Path, data: bytes) -> LearnedShield:
 
     from shieldkit.shield import LearnedShield, config_from_meta
 
-    header = _read_safetensors_header(path, data)
+    header = read_safetensors_header(path, data)
     metadata = header.get("__metadata__")
     if not isinstance(metadata, dict) or _METADATA_KEY not in metadata:
         raise ShieldFileError(f"{path}: a safetensors file without shieldkit metadata")

@@ -69,6 +69,27 @@ def load_for_verify(path: str | Path) -> Shield:
     return shield
 
 
+def _rollout_policy(path: str | Path, shield: Shield, seed: int) -> Any:
+    """The policy at ``path`` under ``shield``, after checking that it fits the shield."""
+    from shieldkit.policy_io import load_policy, shielded_sampler
+
+    policy, meta = load_policy(path)
+    smeta = shield.meta
+    mismatch = [
+        f"{name} {mine!r} vs the shield's {theirs!r}"
+        for name, mine, theirs in (
+            ("env", meta.get("env_id"), smeta.env_id),
+            ("agents", policy.agents, smeta.agents),
+            ("obs_dim", policy.obs_dim, smeta.obs_dim),
+            ("actions", policy.num_actions, smeta.num_actions),
+        )
+        if mine != theirs
+    ]
+    if mismatch:
+        raise ShieldkitError(f"policy {path} does not fit the shield: {', '.join(mismatch)}")
+    return shielded_sampler(policy, shield, seed)
+
+
 def verify_shield(
     shield: Shield,
     method: str = "exhaustive",
@@ -76,8 +97,13 @@ def verify_shield(
     episodes: int = 20,
     seed: int = 0,
     z3_query: str = "auto",
+    policy: str | Path | None = None,
 ) -> VerificationResult:
-    """Verify any shield: gridworld -> exhaustive / z3 / both, Overcooked -> sampled audit."""
+    """Verify any shield: gridworld -> exhaustive / z3 / both, Overcooked -> sampled audit.
+
+    ``policy``: a trained policy file or run directory whose actor, restricted to the
+    shield's allowed sets, chooses the sampled audit's rollout actions (None: random actions);
+    a gridworld check enumerates every state and takes no policy."""
     if method not in METHODS:
         raise ShieldkitError(f"unknown method {method!r}: use exhaustive, z3 or both")
     env = shield.meta.env_id
@@ -89,9 +115,22 @@ def verify_shield(
             )
         from shieldkit.verify.sampled import verify_sampled
 
-        return verify_sampled(shield, episodes=episodes, seed=seed)
+        if policy is None:
+            return verify_sampled(shield, episodes=episodes, seed=seed)
+        return verify_sampled(
+            shield,
+            episodes=episodes,
+            seed=seed,
+            policy=_rollout_policy(policy, shield, seed),
+            policy_name=str(policy),
+        )
     if env != "gridworld":
         raise ShieldkitError(f"cannot verify a shield for environment {env!r}")
+    if policy is not None:
+        raise ShieldkitError(
+            "--policy is for the sampled audit of Overcooked shields; a gridworld check "
+            "enumerates every state and needs no rollouts"
+        )
     from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
 
     evaluation = evaluate_shield(shield)
@@ -141,6 +180,7 @@ def summary_lines(result: VerificationResult) -> list[str]:
         lines.append(
             f"sampled     {s.episodes} episodes, {s.visited_states:,} visited states{bound}"
         )
+        lines.append(f"rollouts    {s.rollout_policy}")
         lines.append(f"            ({s.note})")
     if not (result.constraint1_holds and result.constraint2_holds):
         verdict = "VIOLATION FOUND"
@@ -169,6 +209,7 @@ def run_verify_command(args: argparse.Namespace) -> int:
         episodes=int(getattr(args, "episodes", 20)),
         seed=int(getattr(args, "seed", 0)),
         z3_query=str(getattr(args, "z3_query", None) or "auto"),
+        policy=getattr(args, "policy", None),
     )
     print("\n".join(summary_lines(result)))
     json_path: Any = getattr(args, "json", None)

@@ -104,6 +104,7 @@ def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
         s = result.sampled
         bound = s.violation_rate_upper_bound
         rows.append(("sampled episodes / visited states", f"{s.episodes} / {s.visited_states:,}"))
+        rows.append(("rollout policy", s.rollout_policy))
         rows.append(
             (
                 f"{s.confidence:.0%} upper bound on violation rate",

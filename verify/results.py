@@ -117,6 +117,9 @@ class SampledStats:
     when no violation was found (None otherwise)."""
     confidence: float = 0.95
     """Confidence level of the bound."""
+    rollout_policy: str = "uniformly random actions"
+    """What chose the rollouts' actions: random actions, or a trained policy file (its path)
+    restricted to the shield's allowed sets."""
     note: str = "statistical, not a proof"
     """What the numbers mean."""
 
@@ -127,6 +130,7 @@ class SampledStats:
             "visited_states": self.visited_states,
             "violation_rate_upper_bound": self.violation_rate_upper_bound,
             "confidence": self.confidence,
+            "rollout_policy": self.rollout_policy,
             "note": self.note,
         }
 

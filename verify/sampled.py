@@ -140,8 +140,12 @@ def verify_sampled(
     policy: Policy | None = None,
     batch_size: int = 4096,
     confidence: float = 0.95,
+    policy_name: str | None = None,
 ) -> VerificationResult:
-    """Sampled audit of an Overcooked shield (module docstring); ``method`` is ``sampled``."""
+    """Sampled audit of an Overcooked shield (module docstring); ``method`` is ``sampled``.
+
+    ``policy`` chooses the rollouts' actions (None: uniformly random); ``policy_name`` is what
+    the result records for it."""
     from shieldkit.envs.overcooked import (
         COLLISION_KINDS,
         NUM_ACTIONS,
@@ -220,6 +224,9 @@ def verify_sampled(
         visited_states=visited_distinct,
         violation_rate_upper_bound=bound,
         confidence=confidence,
+        rollout_policy=(policy_name or "a given policy")
+        if policy is not None
+        else "uniformly random actions",
     )
     return VerificationResult(
         env="overcooked",

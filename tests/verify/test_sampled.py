@@ -117,3 +117,88 @@ def test_a_sampled_audit_report_draws_the_violating_kitchens(tmp_path: Path) -> 
     index = write_report(result, tmp_path)
     assert (tmp_path / "violations.png").is_file()
     assert "statistical, not a proof" in index.read_text()
+
+
+@pytest.fixture(scope="module")
+def overcooked_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished ci-preset shielded cramped_room run (a few seconds)."""
+    out = tmp_path_factory.mktemp("oc") / "run"
+    args = ["train", "overcooked", "--preset", "ci", "--steps", "800", "--out", str(out),
+            "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    return out
+
+
+def test_a_shielded_policy_only_ever_takes_actions_the_shield_allows(overcooked_run: Path) -> None:
+    from shieldkit.policy_io import load_policy, shielded_sampler
+    from shieldkit.shield_io import load_shield
+
+    policy, meta = load_policy(overcooked_run)
+    assert meta["env_id"] == "overcooked" and meta["format"] == "shieldkit.policy/1"
+    shield = FixedShield([1, STAY])
+    act = shielded_sampler(policy, shield, seed=0)
+    env = make("overcooked", layout="cramped_room", agents=2, num_envs=8)
+    obs, _ = env.reset(seed=0)
+    seen = set()
+    for _ in range(30):
+        actions = act(obs)
+        assert actions.shape == (8, 2) and np.isin(actions, [1, STAY]).all()
+        seen.update(actions.ravel().tolist())
+        obs, *_ = env.step(actions)
+    assert seen == {1, STAY}
+    learned = load_shield(overcooked_run)
+    allowed = learned.allowed(obs)
+    actions = shielded_sampler(policy, learned, seed=1)(obs)
+    assert np.take_along_axis(allowed, actions[..., None], axis=-1).all()
+
+
+def test_the_cli_audits_an_overcooked_shield_on_its_own_policys_rollouts(
+    overcooked_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "v.json"
+    args = ["verify", str(overcooked_run), "--episodes", "2", "--json", str(out)]
+    code = main([*args, "--policy", str(overcooked_run)])
+    data = json.loads(out.read_text())
+    assert code == (0 if data["constraint1"]["holds"] and data["constraint2"]["holds"] else 1)
+    assert data["sampled"]["rollout_policy"] == str(overcooked_run)
+    assert f"rollouts    {overcooked_run}" in capsys.readouterr().out
+    assert main(args) in (0, 1)
+    assert json.loads(out.read_text())["sampled"]["rollout_policy"] == "uniformly random actions"
+
+
+@pytest.mark.parametrize(
+    "which", ["missing", "truncated", "shield file", "gridworld policy", "gridworld"]
+)
+def test_a_policy_that_cannot_drive_the_audit_exits_2_with_one_line(
+    overcooked_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], which: str
+) -> None:
+    target, policy = str(overcooked_run), str(overcooked_run)
+    if which == "missing":
+        policy = str(tmp_path / "nope.safetensors")
+    elif which == "truncated":
+        data = (overcooked_run / "policy.safetensors").read_bytes()
+        (tmp_path / "half.safetensors").write_bytes(data[: len(data) // 2])
+        policy = str(tmp_path / "half.safetensors")
+    elif which == "shield file":
+        policy = str(overcooked_run / "shield.safetensors")
+    else:
+        grid = tmp_path / "grid"
+        assert main(["train", "gridworld", "--preset", "ci", "--steps", "200", "--out",
+                     str(grid), "--no-progress"]) == 0  # fmt: skip
+        capsys.readouterr()
+        if which == "gridworld policy":
+            policy = str(grid)
+        else:
+            target = str(grid)
+    code = main(["verify", target, "--episodes", "1", "--policy", policy])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("shieldkit: error: ") and err.count("\n") == 1
+    expected = {
+        "missing": "policy file not found",
+        "truncated": "corrupted policy file (truncated)",
+        "shield file": "not a shieldkit policy file",
+        "gridworld policy": "does not fit the shield",
+        "gridworld": "--policy is for the sampled audit",
+    }[which]
+    assert expected in err

@@ -1,0 +1,103 @@
+"""Loading a trained MAPPO policy (``policy.safetensors``) and running it under a shield.
+
+A policy file holds the actor and critic weights and JSON metadata (``shieldkit.policy/1``:
+env, layout, agents, obs_dim, state_dim, num_actions, hidden, method, env_steps), written by
+``shieldkit train``. Loading never runs code. ``shielded_sampler`` turns a policy and a
+shield into the rollout function the sampled audit uses: the deployed system, the policy's
+actions restricted to H_i(s).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from shieldkit.errors import ShieldFileError
+from shieldkit.mappo import MappoPolicy, sample_actions
+from shieldkit.shield_io import Shield, read_safetensors_header
+
+POLICY_FORMAT = "shieldkit.policy/1"
+"""The ``format`` entry of a policy file's metadata."""
+
+POLICY_FILENAME = "policy.safetensors"
+"""The policy file inside a run directory."""
+
+_METADATA_KEY = "shieldkit"
+
+
+def load_policy(path: str | os.PathLike[str]) -> tuple[MappoPolicy, dict[str, Any]]:
+    """The policy at ``path`` (a policy file or a run directory) and its metadata.
+
+    Raises ShieldFileError with one clear line for a missing, truncated, corrupted or foreign
+    file, or weights that do not fit the metadata.
+    """
+    from safetensors.torch import load
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / POLICY_FILENAME
+        if not p.is_file():
+            raise ShieldFileError(f"run directory {path} has no {POLICY_FILENAME}")
+    if not p.is_file():
+        raise ShieldFileError(f"policy file not found: {p}")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ShieldFileError(f"cannot read policy file {p}: {exc.strerror}") from None
+    header = read_safetensors_header(p, data, what="policy")
+    metadata = header.get("__metadata__")
+    raw = metadata.get(_METADATA_KEY) if isinstance(metadata, dict) else None
+    try:
+        meta = json.loads(raw) if isinstance(raw, str) else None
+    except json.JSONDecodeError:
+        meta = None
+    if not isinstance(meta, dict) or meta.get("format") != POLICY_FORMAT:
+        raise ShieldFileError(f"{p}: not a shieldkit policy file (no {POLICY_FORMAT} metadata)")
+    try:
+        agents, obs_dim, state_dim, actions = (
+            int(meta[k]) for k in ("agents", "obs_dim", "state_dim", "num_actions")
+        )
+        hidden = [int(h) for h in meta["hidden"]]
+        with torch.device("meta"):
+            policy = MappoPolicy(agents, obs_dim, state_dim, actions, hidden)
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ShieldFileError(f"{p}: invalid policy metadata ({exc})") from None
+    try:
+        tensors = load(data)
+    except Exception as exc:  # safetensors raises its own (Rust) error types.
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ShieldFileError(f"{p}: corrupted policy weights ({reason})") from None
+    expected = {name: tuple(t.shape) for name, t in policy.state_dict().items()}
+    found = {name: tuple(t.shape) for name, t in tensors.items()}
+    if expected != found:
+        raise ShieldFileError(f"{p}: weights do not match the policy metadata")
+    for name, tensor in tensors.items():
+        if not np.isfinite(tensor.detach().float().numpy()).all():
+            raise ShieldFileError(f"{p}: weight {name} has non-finite values")
+    policy.load_state_dict(tensors, assign=True)
+    policy.eval()
+    return policy, meta
+
+
+def shielded_sampler(
+    policy: MappoPolicy, shield: Shield, seed: int = 0
+) -> Callable[[np.ndarray], np.ndarray]:
+    """``obs [B, K, obs_dim] -> actions int64 [B, K]``: each agent samples from its actor,
+    restricted to H_i(s) of ``shield`` (pre-posed shielding, as in training)."""
+    generator = torch.Generator().manual_seed(seed)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            logits = policy.actors(torch.from_numpy(np.asarray(obs)).float())
+            mask = torch.from_numpy(np.asarray(shield.allowed(obs), dtype=bool))
+            actions, _ = sample_actions(logits, mask, generator)
+        out: np.ndarray = actions.numpy()
+        return out
+
+    return act
