@@ -12,10 +12,15 @@ Issue 4's speed benchmark. In one run it measures:
   phase processed (forward 2 * in * out per layer and row; a training row costs forward +
   backward = 3 x forward), and the achieved fraction of the matmul peak.
 
-The mix of work changes over a trial (early gridworld episodes are short, so MAPPO rounds
-come often); the projection assumes the early mix measured here.
+The mix of work changes over a trial: a MAPPO round comes every 16 finished episodes, so
+once the agents reach their goals quickly (ISR episodes fall from about 56 steps to about 20)
+MAPPO rounds come about three times as often per environment step, and the buffer the shield
+samples from grows. From scratch the projection assumes the early mix. ``--from-run DIR``
+measures the later mix instead: it continues a copy of a paper-preset run's checkpoint for
+``--steps`` steps (the run directory itself is not touched).
 
-Run: ``.venv/bin/python benchmarks/bench_train.py [--steps 6000] [--threads 2] [--num-envs 16]``
+Run: ``.venv/bin/python benchmarks/bench_train.py [--steps 6000] [--threads 2] [--num-envs 16]
+[--from-run runs/paper_preset/isr/shielded-seed0]``
 """
 
 from __future__ import annotations
@@ -23,9 +28,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import json
+import shutil
 import tempfile
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 
@@ -76,8 +84,11 @@ def loop_flops(trainer: Trainer) -> dict[str, float]:
     return {"rollout": rollout, "shield": shield, "mappo": mappo}
 
 
-def bench_env(env: str, layout: str, steps: int, threads: int, num_envs: int) -> dict[str, float]:
-    """Run ``steps`` shielded paper-preset steps; returns rates, shares and FLOPs."""
+def bench_env(
+    env: str, layout: str, steps: int, threads: int, num_envs: int, from_run: Path | None = None
+) -> dict[str, float]:
+    """Run ``steps`` shielded paper-preset steps (from scratch, or continuing a copy of
+    ``from_run``'s checkpoint); returns rates, shares and FLOPs."""
     config: TrainConfig = dataclasses.replace(
         PAPER,
         env=env,
@@ -89,7 +100,25 @@ def bench_env(env: str, layout: str, steps: int, threads: int, num_envs: int) ->
         progress=False,
     )
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(config, tmp)
+        run_dir = Path(tmp) / "run"
+        if from_run is not None:
+            shutil.copytree(from_run, run_dir)
+            saved = json.loads((run_dir / "config.json").read_text())
+            # Resuming needs the saved config (thread count included); the threads of this
+            # benchmark are set after construction, they do not change what is computed.
+            config = dataclasses.replace(
+                config,
+                seed=saved["seed"],
+                num_envs=saved["num_envs"],
+                torch_threads=saved["torch_threads"],
+                checkpoint_every=saved["checkpoint_every"],
+                total_steps=saved["total_steps"],
+            )
+        trainer = Trainer(config, run_dir)
+        torch.set_num_threads(threads)
+        first, first_episodes = trainer.env_steps, trainer.episodes
+        # stop_at_steps stops as if killed: no final checkpoint enters the timing.
+        trainer.config = dataclasses.replace(trainer.config, stop_at_steps=first + steps)
         start = time.perf_counter()
         trainer.run()
         wall = time.perf_counter() - start
@@ -99,10 +128,11 @@ def bench_env(env: str, layout: str, steps: int, threads: int, num_envs: int) ->
     rollout = t["rollout"]
     flops = loop_flops(trainer)
     return {
-        "steps": trainer.env_steps,
-        "episodes": trainer.episodes,
+        "first": first,
+        "steps": trainer.env_steps - first,
+        "episodes": trainer.episodes - first_episodes,
         "wall": loop,
-        "steps_per_s": trainer.env_steps / loop,
+        "steps_per_s": (trainer.env_steps - first) / loop,
         "share_rollout": rollout / loop,
         "share_shield": t["shield"] / loop,
         "share_mappo": t["mappo"] / loop,
@@ -117,15 +147,31 @@ def bench_env(env: str, layout: str, steps: int, threads: int, num_envs: int) ->
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=6000, help="environment steps per env")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=6000,
+        help="environment steps to measure, summed over the B environments",
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--num-envs", type=int, default=16, help="parallel environments B")
     parser.add_argument("--envs", default="gridworld/isr,overcooked/cramped_room")
+    parser.add_argument(
+        "--from-run",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="continue a copy of this paper-preset run's checkpoint (one env: the run's)",
+    )
     args = parser.parse_args()
+    if args.from_run is not None:
+        saved = json.loads((args.from_run / "config.json").read_text())
+        args.envs = f"{saved['env']}/{saved['layout']}"
     peak = matmul_peak(args.threads)
     print(
         f"torch {torch.__version__}, {args.threads} threads, paper preset (1024-1024-256), "
         f"B={args.num_envs}, {args.steps} steps per environment"
+        + (f", continuing {args.from_run}" if args.from_run is not None else ", from scratch")
     )
     for name, value in peak.items():
         print(f"matmul peak {name:>14}: {value / 1e9:8.1f} GFLOP/s")
@@ -137,7 +183,7 @@ def main() -> None:
     print(header)
     for item in args.envs.split(","):
         env, layout = item.split("/")
-        r = bench_env(env, layout, args.steps, args.threads, args.num_envs)
+        r = bench_env(env, layout, args.steps, args.threads, args.num_envs, args.from_run)
         rate = r["flops"] / r["wall"]
         hours = 2e6 / r["steps_per_s"] / 3600
         print(
@@ -147,7 +193,7 @@ def main() -> None:
             f"{r['mappo_rate'] / ref:13.0%}"
         )
         print(
-            f"{'':<22} episodes {r['episodes']:.0f}, FLOPs rollout/shield/mappo = "
+            f"{'':<22} from step {r['first']:.0f}, episodes {r['episodes']:.0f}, FLOPs rollout/shield/mappo = "
             f"{r['flops_rollout'] / 1e9:.0f}/{r['flops_shield'] / 1e9:.0f}/"
             f"{r['flops_mappo'] / 1e9:.0f} G, rollout at {r['rollout_rate'] / ref:.0%} of peak"
         )

@@ -94,7 +94,19 @@ class ShieldConfig:
     paper: a collision the shield still permits is one of hundreds of held unsafe transitions,
     most of them learned long ago, so uniform draws revisit it about once per round."""
 
+    d_leak: float = 0.0
+    """Coefficient of ``shield_losses.d_leak_loss`` (not in the paper: 0). On the safe
+    transitions where D(s, a) < min_i F_i(s, a_i), it gives D the gradient that the max sends
+    only to min_i F_i, so that D can rise above a low min_i F_i and fit the safe target there,
+    instead of that target pulling the F_i back up: D then does the paper's job of letting the
+    F_i block an action that is unsafe with some partner actions. Without it D falls below
+    min_i F_i on every sample early in training and never receives a gradient again, like a
+    dead ReLU. Too large a coefficient blocks the agents in (measured in
+    reports/training_v6/README.md)."""
+
     def __post_init__(self) -> None:
+        if self.d_leak < 0.0:
+            raise ShieldkitError(f"shield d_leak must be >= 0, got {self.d_leak}")
         if not 0.0 <= self.eps_f < self.threshold < 1.0:
             raise ShieldkitError(
                 f"shield config needs 0 <= eps_f < threshold < 1, got eps_f={self.eps_f}, "

@@ -58,10 +58,32 @@ def nonredundancy_loss(
     return _reduce(per_sample, reduction)
 
 
+def d_leak_loss(
+    F: torch.Tensor,
+    f_taken: torch.Tensor,
+    d: torch.Tensor,
+    unsafe: torch.Tensor,
+    reduction: Reduction = "mean",
+) -> torch.Tensor:
+    """Not in the paper: on safe transitions where D(s, a) < min_i F_i(s, a_i), L^F(s, a) as if
+    D were the max, (D - STOPGRAD(D) + STOPGRAD(F) - 1)^2; 0 elsewhere.
+
+    Its value is that transition's L^F and its gradient 2 (F - 1) reaches D only (the max of
+    F = max(D, min_i F_i) gives it to min_i F_i alone), so D is pulled up where the F_i block a
+    joint action that was safe. ``F``, ``d``, ``unsafe`` [N], ``f_taken`` [N, K].
+    """
+    least = torch.min(f_taken, dim=-1).values.detach()
+    below = (~unsafe) & (d < least)
+    leak = d - d.detach() + F.detach() - 1.0
+    per_sample = torch.where(below, leak**2, torch.zeros_like(leak))
+    return _reduce(per_sample, reduction)
+
+
 def shield_loss(
     shield: LearnedShield, batch: ReplayBatch, config: ShieldConfig
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """L^{F-complete} = E_B[L^F + alpha_det L^{F-det} + alpha_nr L^{F-nr}], Section 4.1.
+    """L^{F-complete} = E_B[L^F + alpha_det L^{F-det} + alpha_nr L^{F-nr}], Section 4.1, plus
+    ``config.d_leak`` times ``d_leak_loss`` when it is not 0 (not in the paper).
 
     Returns the scalar loss and statistics: each term, the fraction of transitions predicted
     safe (F > t) and labelled unsafe, the unsafe transitions predicted safe, the safe ones
@@ -75,6 +97,8 @@ def shield_loss(
     loss_det = determinism_loss(f_taken, config.threshold, config.eps_f)
     loss_nr = nonredundancy_loss(f_taken, d)
     loss = loss_f + config.alpha_det * loss_det + config.alpha_nr * loss_nr
+    if config.d_leak:
+        loss = loss + config.d_leak * d_leak_loss(F, f_taken, d, batch.unsafe)
     with torch.no_grad():
         predicted_safe = F > config.threshold
         unsafe = batch.unsafe

@@ -11,12 +11,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from shieldkit.errors import NonFiniteError
+from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.replay import ReplayBatch, ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta
 from shieldkit.shield_losses import (
     PRIORITY_FLOOR,
+    d_leak_loss,
     determinism_loss,
     make_shield_optimizer,
     mse_safety_loss,
@@ -130,6 +131,46 @@ def test_complete_shield_loss_equals_its_equation_on_a_random_shield(
     predicted_safe = float((mixed > SMALL.threshold).float().mean())
     assert stats["shield_predicted_safe"] == pytest.approx(predicted_safe)
     assert 0.0 < stats["shield_allowed_fraction"] <= 1.0
+
+
+@given(loss_inputs())
+def test_d_leak_loss_is_the_safe_samples_l_f_where_d_is_below_the_min_and_its_gradient_goes_to_d(
+    inputs: tuple[np.ndarray, ...],
+) -> None:
+    f_np, d_np = (x.astype(np.float64) for x in inputs[:2])
+    unsafe_np = inputs[2]
+    f = torch.from_numpy(f_np).requires_grad_(True)
+    d = torch.from_numpy(d_np).requires_grad_(True)
+    unsafe = torch.from_numpy(unsafe_np)
+    mixed = torch.maximum(d, f.min(dim=-1).values)
+    got = d_leak_loss(mixed, f, d, unsafe, reduction="none")
+    least = f_np.min(axis=1)
+    leaking = ~unsafe_np & (d_np < least)
+    expected = np.where(leaking, (np.maximum(d_np, least) - 1.0) ** 2, 0.0)
+    assert got.tolist() == pytest.approx(expected.tolist(), rel=1e-9, abs=1e-9)
+    got.sum().backward()
+    assert f.grad is None or f.grad.abs().sum() == 0.0
+    assert d.grad is not None
+    expected_grad = np.where(leaking, 2.0 * (least - 1.0), 0.0)
+    assert d.grad.tolist() == pytest.approx(expected_grad.tolist(), rel=1e-9, abs=1e-9)
+
+
+def test_a_zero_d_leak_leaves_the_complete_loss_as_the_paper_writes_it() -> None:
+    shield = make_shield(2, 5, 5, 0)
+    batch = random_batch(12, 2, 5, 5, 0)
+    paper, _ = shield_loss(shield, batch, SMALL)
+    leaky, _ = shield_loss(shield, batch, ShieldConfig(hidden=(16, 16), d_leak=0.5))
+    with torch.no_grad():
+        mixed, f_taken, d = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
+        extra = d_leak_loss(mixed, f_taken, d, batch.unsafe)
+    assert float(leaky.detach()) == pytest.approx(
+        float(paper.detach()) + 0.5 * float(extra), rel=1e-6
+    )
+
+
+def test_shield_config_rejects_a_negative_d_leak() -> None:
+    with pytest.raises(ShieldkitError, match="d_leak"):
+        ShieldConfig(d_leak=-0.1)
 
 
 def test_determinism_loss_has_no_gradient_through_round() -> None:
