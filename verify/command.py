@@ -22,11 +22,14 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.shield_io import Shield, load_shield
 from shieldkit.verify.results import VerificationResult
+
+if TYPE_CHECKING:
+    from shieldkit.verify.sampled import Policy
 
 EXIT_OK = 0
 EXIT_VIOLATION = 1
@@ -69,7 +72,7 @@ def load_for_verify(path: str | Path) -> Shield:
     return shield
 
 
-def _rollout_policy(path: str | Path, shield: Shield, seed: int) -> Any:
+def _rollout_policy(path: str | Path, shield: Shield, seed: int) -> Policy:
     """The policy at ``path`` under ``shield``, after checking that it fits the shield."""
     from shieldkit.policy_io import load_policy, shielded_sampler
 
@@ -79,6 +82,7 @@ def _rollout_policy(path: str | Path, shield: Shield, seed: int) -> Any:
         f"{name} {mine!r} vs the shield's {theirs!r}"
         for name, mine, theirs in (
             ("env", meta.get("env_id"), smeta.env_id),
+            ("layout", meta.get("layout"), smeta.layout),
             ("agents", policy.agents, smeta.agents),
             ("obs_dim", policy.obs_dim, smeta.obs_dim),
             ("actions", policy.num_actions, smeta.num_actions),
@@ -115,14 +119,10 @@ def verify_shield(
             )
         from shieldkit.verify.sampled import verify_sampled
 
-        if policy is None:
-            return verify_sampled(shield, episodes=episodes, seed=seed)
+        rollout = None if policy is None else _rollout_policy(policy, shield, seed)
+        name = None if policy is None else str(policy)
         return verify_sampled(
-            shield,
-            episodes=episodes,
-            seed=seed,
-            policy=_rollout_policy(policy, shield, seed),
-            policy_name=str(policy),
+            shield, episodes=episodes, seed=seed, policy=rollout, policy_name=name
         )
     if env != "gridworld":
         raise ShieldkitError(f"cannot verify a shield for environment {env!r}")
