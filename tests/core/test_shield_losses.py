@@ -155,7 +155,7 @@ def test_d_leak_loss_is_the_safe_samples_l_f_where_d_is_below_the_min_and_its_gr
     assert d.grad.tolist() == pytest.approx(expected_grad.tolist(), rel=1e-9, abs=1e-9)
 
 
-def test_a_zero_d_leak_leaves_the_complete_loss_as_the_paper_writes_it() -> None:
+def test_d_leak_adds_its_coefficient_times_d_leak_loss_to_the_papers_complete_loss() -> None:
     shield = make_shield(2, 5, 5, 0)
     batch = random_batch(12, 2, 5, 5, 0)
     paper, _ = shield_loss(shield, batch, SMALL)
