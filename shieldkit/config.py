@@ -217,8 +217,8 @@ with priority (L^F + 1e-3)^2 (``shield.unsafe_priority``: uniform draws revisit 
 the shield still permits about once per round; reports/training_v5/README.md), and on
 Overcooked all of them (``DOMAIN_OVERRIDES``, which ``shieldkit train`` applies); D given the
 gradient of the safe transitions it lies below (``shield.d_leak`` 0.02: otherwise D is dead
-from early on and the F_i can never block an action that is safe with some partners and
-unsafe with others; reports/training_v6/README.md); the true
+from early on and the F_i cannot keep an action blocked that is unsafe with only some partner
+actions; 8x fewer cramped_room collisions, reports/training_v6/README.md); the true
 gradient through the max of the F_i normalisation (``shield.stopgrad_denominator`` False: with
 the paper's stop-gradient the F_i* logits drift upwards without bound and the shield stops
 learning), with the paper's gradient kept at the argmax entry (``shield.argmax_gradient``).
