@@ -13,9 +13,9 @@ Issue 4's speed benchmark. In one run it measures:
   backward = 3 x forward), and the achieved fraction of the matmul peak.
 
 The mix of work changes over a trial: a MAPPO round comes every 16 finished episodes, so
-once the agents reach their goals quickly (ISR episodes fall from about 56 steps to about 20)
-MAPPO rounds come about three times as often per environment step, and the buffer the shield
-samples from grows. From scratch the projection assumes the early mix. ``--from-run DIR``
+once the agents reach their goals quickly MAPPO rounds come far more often per environment
+step (ISR: 36 episodes in the first 8,000 steps, 363 in 8,000 steps from step 2e5), and the
+buffer the shield samples from grows. From scratch the projection assumes the early mix. ``--from-run DIR``
 measures the later mix instead: it continues a copy of a paper-preset run's checkpoint for
 ``--steps`` steps (the run directory itself is not touched).
 
