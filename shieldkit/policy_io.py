@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,7 +19,13 @@ import torch
 
 from shieldkit.errors import ShieldFileError
 from shieldkit.mappo import MappoPolicy, sample_actions
-from shieldkit.shield_io import Shield, read_safetensors_header
+from shieldkit.shield_io import (
+    Shield,
+    assign_weights,
+    load_weights,
+    read_file,
+    read_safetensors_header,
+)
 
 POLICY_FORMAT = "shieldkit.policy/1"
 """The ``format`` entry of a policy file's metadata."""
@@ -37,19 +42,7 @@ def load_policy(path: str | os.PathLike[str]) -> tuple[MappoPolicy, dict[str, An
     Raises ShieldFileError with one clear line for a missing, truncated, corrupted or foreign
     file, or weights that do not fit the metadata.
     """
-    from safetensors.torch import load
-
-    p = Path(path)
-    if p.is_dir():
-        p = p / POLICY_FILENAME
-        if not p.is_file():
-            raise ShieldFileError(f"run directory {path} has no {POLICY_FILENAME}")
-    if not p.is_file():
-        raise ShieldFileError(f"policy file not found: {p}")
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise ShieldFileError(f"cannot read policy file {p}: {exc.strerror}") from None
+    p, data = read_file(path, POLICY_FILENAME, "policy")
     header = read_safetensors_header(p, data, what="policy")
     metadata = header.get("__metadata__")
     raw = metadata.get(_METADATA_KEY) if isinstance(metadata, dict) else None
@@ -68,20 +61,7 @@ def load_policy(path: str | os.PathLike[str]) -> tuple[MappoPolicy, dict[str, An
             policy = MappoPolicy(agents, obs_dim, state_dim, actions, hidden)
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise ShieldFileError(f"{p}: invalid policy metadata ({exc})") from None
-    try:
-        tensors = load(data)
-    except Exception as exc:  # safetensors raises its own (Rust) error types.
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ShieldFileError(f"{p}: corrupted policy weights ({reason})") from None
-    expected = {name: tuple(t.shape) for name, t in policy.state_dict().items()}
-    found = {name: tuple(t.shape) for name, t in tensors.items()}
-    if expected != found:
-        raise ShieldFileError(f"{p}: weights do not match the policy metadata")
-    for name, tensor in tensors.items():
-        if not np.isfinite(tensor.detach().float().numpy()).all():
-            raise ShieldFileError(f"{p}: weight {name} has non-finite values")
-    policy.load_state_dict(tensors, assign=True)
-    policy.eval()
+    assign_weights(policy, load_weights(data, p, "policy"), p)
     return policy, meta
 
 

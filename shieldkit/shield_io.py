@@ -22,6 +22,8 @@ import numpy as np
 from shieldkit.errors import ShieldFileError, ShieldkitError
 
 if TYPE_CHECKING:
+    import torch
+
     from shieldkit.shield import LearnedShield
 
 SHIELD_FORMAT = "shieldkit.shield/1"
@@ -195,6 +197,22 @@ def save_shield(shield: LearnedShield, path: str | os.PathLike[str]) -> Path:
     return target
 
 
+def read_file(path: str | os.PathLike[str], filename: str, what: str) -> tuple[Path, bytes]:
+    """The bytes of the ``what`` file at ``path``, or of ``filename`` inside ``path`` when it is
+    a run directory; ShieldFileError with one clear line when it is missing or unreadable."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / filename
+        if not p.is_file():
+            raise ShieldFileError(f"run directory {path} has no {filename}")
+    if not p.is_file():
+        raise ShieldFileError(f"{what} file not found: {p}")
+    try:
+        return p, p.read_bytes()
+    except OSError as exc:
+        raise ShieldFileError(f"cannot read {what} file {p}: {exc.strerror}") from None
+
+
 def load_shield(path: str | os.PathLike[str]) -> Shield:
     """Rebuild a shield from a file, without any other input and without unpickling.
 
@@ -202,17 +220,7 @@ def load_shield(path: str | os.PathLike[str]) -> Shield:
     a run directory holding ``shield.safetensors``. Raises ShieldFileError with one clear line
     for a missing, truncated, corrupted or foreign file, or weights that do not fit the metadata.
     """
-    p = Path(path)
-    if p.is_dir():
-        p = p / SHIELD_FILENAME
-        if not p.is_file():
-            raise ShieldFileError(f"run directory {path} has no {SHIELD_FILENAME}")
-    if not p.is_file():
-        raise ShieldFileError(f"shield file not found: {p}")
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise ShieldFileError(f"cannot read shield file {p}: {exc.strerror}") from None
+    p, data = read_file(path, SHIELD_FILENAME, "shield")
     if not _looks_like_safetensors(data) and data.lstrip()[:1] == b"{":
         return _load_json_shield(p, data)
     return _load_learned_shield(p, data)
@@ -274,7 +282,6 @@ def read_safetensors_header(path: Path, data: bytes, what: str = "shield") -> di
 
 def _load_learned_shield(path: Path, data: bytes) -> LearnedShield:
     import torch
-    from safetensors.torch import load
 
     from shieldkit.shield import LearnedShield, config_from_meta
 
@@ -283,18 +290,34 @@ def _load_learned_shield(path: Path, data: bytes) -> LearnedShield:
     if not isinstance(metadata, dict) or _METADATA_KEY not in metadata:
         raise ShieldFileError(f"{path}: a safetensors file without shieldkit metadata")
     meta = ShieldMeta.from_json(metadata[_METADATA_KEY], source=str(path))
-    try:
-        tensors = load(data)
-    except Exception as exc:  # safetensors raises its own (Rust) error types.
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ShieldFileError(f"{path}: corrupted shield weights ({reason})") from None
+    tensors = load_weights(data, path, "shield")
     try:
         # Built on the meta device: no random initialisation that the file would overwrite.
         with torch.device("meta"):
             shield = LearnedShield(meta, config_from_meta(meta))
     except ShieldkitError as exc:
         raise ShieldFileError(f"{path}: {exc}") from None
-    expected = {name: tuple(t.shape) for name, t in shield.state_dict().items()}
+    assign_weights(shield, tensors, path)
+    return shield
+
+
+def load_weights(data: bytes, path: Path, what: str) -> dict[str, torch.Tensor]:
+    """The tensors of the safetensors bytes ``data`` (read from ``path``, a ``what`` file);
+    ShieldFileError when they cannot be decoded."""
+    from safetensors.torch import load
+
+    try:
+        return load(data)
+    except Exception as exc:  # safetensors raises its own (Rust) error types.
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ShieldFileError(f"{path}: corrupted {what} weights ({reason})") from None
+
+
+def assign_weights(module: torch.nn.Module, tensors: dict[str, torch.Tensor], path: Path) -> None:
+    """Load ``tensors`` (read from ``path``) into ``module``, built on the meta device from the
+    file's metadata, and put it in eval mode; ShieldFileError unless they are exactly its
+    parameters, by name and shape, floating point and finite."""
+    expected = {name: tuple(t.shape) for name, t in module.state_dict().items()}
     found = {name: tuple(t.shape) for name, t in tensors.items()}
     if expected.keys() != found.keys():
         missing = sorted(expected.keys() - found.keys())
@@ -314,9 +337,8 @@ def _load_learned_shield(path: Path, data: bytes) -> LearnedShield:
         # numpy's isfinite is ~300x faster than torch's on the CPU for these sizes.
         if not np.isfinite(tensor.detach().float().numpy()).all():
             raise ShieldFileError(f"{path}: weight {name} has non-finite values")
-    shield.load_state_dict(tensors, assign=True)
-    shield.eval()
-    return shield
+    module.load_state_dict(tensors, assign=True)
+    module.eval()
 
 
 def check_compatible(

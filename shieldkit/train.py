@@ -48,11 +48,11 @@ from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
 from shieldkit.mappo import sample_actions as _sample_actions
 from shieldkit.nets import adam
+from shieldkit.policy_io import POLICY_FILENAME, POLICY_FORMAT
 
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.json"
-POLICY_FILE = "policy.safetensors"
 SHIELD_FILE = "shield.safetensors"
 
 POLICY_COLUMNS = ("loss_policy", "loss_ppo", "entropy", "loss_value", "loss_us")
@@ -317,7 +317,7 @@ class Trainer:
         """Write the checkpoint, then the policy and shield files (all atomic)."""
         start = time.perf_counter()
         save_checkpoint(self.out_dir / CHECKPOINT_FILE, self._payload())
-        self.save_policy(self.out_dir / POLICY_FILE)
+        self.save_policy(self.out_dir / POLICY_FILENAME)
         if self.shielded:
             from shieldkit.shield_io import save_shield
 
@@ -332,7 +332,7 @@ class Trainer:
         meta = {
             "shieldkit": json.dumps(
                 {
-                    "format": "shieldkit.policy/1",
+                    "format": POLICY_FORMAT,
                     "env_id": self.config.env,
                     "layout": self.config.resolved_layout,
                     "agents": self.policy.agents,
