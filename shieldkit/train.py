@@ -49,11 +49,11 @@ from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_u
 from shieldkit.mappo import sample_actions as _sample_actions
 from shieldkit.nets import adam
 from shieldkit.policy_io import POLICY_FILENAME, POLICY_FORMAT
+from shieldkit.shield_io import SHIELD_FILENAME
 
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.json"
-SHIELD_FILE = "shield.safetensors"
 
 POLICY_COLUMNS = ("loss_policy", "loss_ppo", "entropy", "loss_value", "loss_us")
 """MAPPO terms logged with every episode (values of the last update round)."""
@@ -132,6 +132,21 @@ def _env_config_dict(env: Any) -> dict[str, Any]:
     return {}
 
 
+def _config_additions(
+    saved: dict[str, Any], resolved: dict[str, Any], prefix: str = ""
+) -> list[str]:
+    """``dotted.key=value`` (value as JSON) of every field of ``resolved`` that ``saved`` lacks:
+    fields added to the code since the run was saved, which a resume fills with today's value."""
+    out: list[str] = []
+    for key, new in resolved.items():
+        name = prefix + key
+        if key not in saved:
+            out.append(f"{name}={json.dumps(new)}")
+        elif isinstance(new, dict) and isinstance(saved[key], dict):
+            out.extend(_config_additions(saved[key], new, name + "."))
+    return sorted(out)
+
+
 def _config_changes(saved: dict[str, Any], resolved: dict[str, Any], prefix: str = "") -> list[str]:
     """Dotted keys whose values differ; fields that ``saved`` lacks (added to the code since)
     and ``RESUMABLE_CHANGES`` are not differences."""
@@ -202,6 +217,9 @@ class Trainer:
         self.counts = {"rollout_rows": 0, "shield_rows": 0, "mappo_rows": 0, "value_rows": 0}
         self._metrics: TextIO | None = None
         self._tb: Any = None
+        self.added_fields: tuple[str, ...] = ()
+        """``key=value`` of the config fields the resumed run's config.json lacked (fields
+        added to shieldkit since it was saved), filled with this config's values."""
         self._prepare_dir(resume)
 
     # -- construction ------------------------------------------------------------------------
@@ -263,12 +281,14 @@ class Trainer:
     def _check_resumable(self, config_path: Path, resolved: dict[str, Any]) -> None:
         if not config_path.exists():
             return
-        changed = _config_changes(json.loads(config_path.read_text()), resolved)
+        saved = json.loads(config_path.read_text())
+        changed = _config_changes(saved, resolved)
         if changed:
             raise ShieldkitError(
                 f"{config_path.parent} was trained with another config ({', '.join(changed)} "
                 f"differ); resume with the same settings or choose another --out"
             )
+        self.added_fields = tuple(_config_additions(saved, resolved))
 
     # -- checkpoints -------------------------------------------------------------------------
 
@@ -321,7 +341,7 @@ class Trainer:
         if self.shielded:
             from shieldkit.shield_io import save_shield
 
-            save_shield(self.shield, self.out_dir / SHIELD_FILE)
+            save_shield(self.shield, self.out_dir / SHIELD_FILENAME)
         self.timings["checkpoint"] += time.perf_counter() - start
 
     def save_policy(self, path: Path) -> None:
@@ -658,7 +678,14 @@ def run_train_command(args: argparse.Namespace) -> int:
     ``shieldkit.cli.main``, which prints it as one line and exits 2, as for every command."""
     config = config_from_args(args)
     out = Path(args.out) if args.out is not None else default_run_dir(config)
-    result = train(config, out)
+    trainer = Trainer(config, out)
+    if trainer.added_fields:
+        print(
+            f"note: {out / CONFIG_FILE} predates the fields {', '.join(trainer.added_fields)}; "
+            "the run continues with these values (--set chooses others)",
+            file=sys.stderr,
+        )
+    result = trainer.run()
     state = "finished" if result.finished else "stopped"
     resumed = f", resumed from {result.resumed_from}" if result.resumed_from is not None else ""
     print(

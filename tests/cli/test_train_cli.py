@@ -46,6 +46,28 @@ def test_running_the_same_command_again_resumes_or_restarts_a_stopped_run(
     assert "finished: 3000 steps" in out
 
 
+def test_resuming_a_run_saved_before_a_field_existed_names_the_field_and_the_value_used(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["train", "gridworld", "--preset", "ci", "--out", str(tmp_path), "--no-progress",
+            "--set", "stop_at_steps=1200"]  # fmt: skip
+    assert main(args) == 0
+    config_path = tmp_path / "config.json"
+    saved = json.loads(config_path.read_text())
+    del saved["shield"]["d_leak"], saved["mappo"]["center_coef"]
+    config_path.write_text(json.dumps(saved))
+    capsys.readouterr()
+    assert main(args[:-2]) == 0
+    captured = capsys.readouterr()
+    assert "resumed from 1000" in captured.out
+    assert captured.err.count("\n") == 1 and captured.err.startswith("note: ")
+    assert "mappo.center_coef=0.0, shield.d_leak=0.0" in captured.err
+    restored = json.loads(config_path.read_text())
+    assert restored["shield"]["d_leak"] == 0.0 and restored["mappo"]["center_coef"] == 0.0
+    assert main(args[:-2]) == 0
+    assert capsys.readouterr().err == ""
+
+
 @pytest.mark.parametrize(
     "item", ["mappo.lrr=1", "unknown=3", "num_envs=many", "mappo.hidden=a,b", "justakey"]
 )
