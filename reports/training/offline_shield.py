@@ -17,8 +17,8 @@ all 1,806 ISR states (``generalization.py``'s kinds):
 
 ``--variant`` takes space-separated ``--set`` items of ``shield.*`` fields (applied to the
 quick preset), plus two keys of this script: ``shield_seed=N`` (the fresh shield's torch and
-sampling seed, default 0) and ``yield=W`` (an experiment, not in shieldkit: W times
-(F_1(s, a_1) - eps_F)^2 on unsafe transitions, so that agent 1 is the one that yields).
+sampling seed, default 0), and ``yield=W`` and ``blame_all=W``, the extra loss terms of
+``unsafe_terms.py`` (not in shieldkit) with weight W.
 
 Usage (from the repository root):
     .venv/bin/python reports/training/offline_shield.py OUT.md RUN_DIR --variant "" \\
@@ -31,7 +31,6 @@ import argparse
 import contextlib
 import dataclasses
 import time
-from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -39,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 from generalization import pair_kinds
+from unsafe_terms import KINDS, with_unsafe_term
 
 import shieldkit.shield_losses as shield_losses
 from shieldkit.checkpoint import load_checkpoint
@@ -52,30 +52,10 @@ from shieldkit.envs.gridworld import (
 )
 from shieldkit.policy_io import load_policy
 from shieldkit.replay import ReplayBuffer
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, shield_architecture
 from shieldkit.shield_io import load_shield
 
 FIELDS = ("obs", "state", "joint_actions", "unsafe", "done")
-
-
-@contextlib.contextmanager
-def with_yield_term(weight: float) -> Iterator[None]:
-    """While open, add ``weight * mean over unsafe transitions of (F_1(s, a_1) - eps_F)^2``
-    to the loss that ``shield_update`` calls."""
-    paper_loss = shield_losses.shield_loss
-
-    def loss(shield: LearnedShield, batch: Any, config: ShieldConfig) -> Any:
-        value, stats = paper_loss(shield, batch, config)
-        f = shield.individual_safety(batch.obs)
-        first = torch.gather(f[:, 0], -1, batch.joint_actions[:, :1]).squeeze(-1)
-        term = torch.where(batch.unsafe, (first - config.eps_f) ** 2, torch.zeros_like(first))
-        return value + weight * term.mean(), stats
-
-    shield_losses.shield_loss = loss  # type: ignore[assignment]
-    try:
-        yield
-    finally:
-        shield_losses.shield_loss = paper_loss  # type: ignore[assignment]
 
 
 def retrain(run: Path, variant: str) -> LearnedShield:
@@ -87,7 +67,7 @@ def retrain(run: Path, variant: str) -> LearnedShield:
     )
     cfg = config.shield
     seed = int(extra.pop("shield_seed", "0"))
-    weight = float(extra.pop("yield", "0"))
+    terms = [(kind, float(extra.pop(kind))) for kind in KINDS if kind in extra]
     if extra:
         raise SystemExit(f"unknown variant keys: {', '.join(extra)}")
     stored = load_checkpoint(run / "checkpoint.pt")["buffer"]
@@ -101,7 +81,9 @@ def retrain(run: Path, variant: str) -> LearnedShield:
     rng = np.random.default_rng(seed)
     buffer = ReplayBuffer(capacity, envs, agents, obs_dim, state_dim)
     env_steps, next_round = 0, cfg.update_every
-    with with_yield_term(weight) if weight else contextlib.nullcontext():
+    with contextlib.ExitStack() as stack:
+        for kind, weight in terms:
+            stack.enter_context(with_unsafe_term(kind, weight))
         for t in range(int(stored["added"])):
             buffer.add(*(stored[name][:, t] for name in FIELDS))
             env_steps += envs
