@@ -106,6 +106,7 @@ class ReplayBuffer:
         self._blocks: list[dict[str, np.ndarray]] = []
         self._added = 0  # steps added per environment since creation
         self._start = 0  # ring slot of each stream's oldest step
+        self._unsafe_cache: tuple[int, np.ndarray, np.ndarray] | None = None
 
     def _specs(self) -> dict[str, tuple[tuple[int, ...], type[np.generic]]]:
         """Per-step shape and dtype of every stored field."""
@@ -196,7 +197,20 @@ class ReplayBuffer:
         return out
 
     def unsafe_steps(self) -> tuple[np.ndarray, np.ndarray]:
-        """Where the held unsafe transitions are: (env [U], step [U], 0 = oldest held step)."""
+        """Where the held unsafe transitions are: (env [U], step [U], 0 = oldest held step).
+
+        Read-only arrays, computed once per buffer content: a shield update round samples
+        dozens of minibatches between two ``add`` calls, and the scan of every held step
+        was about half the cost of each ``sample``.
+        """
+        if self._unsafe_cache is None or self._unsafe_cache[0] != self._added:
+            envs, steps = self._scan_unsafe()
+            envs.flags.writeable = False
+            steps.flags.writeable = False
+            self._unsafe_cache = (self._added, envs, steps)
+        return self._unsafe_cache[1], self._unsafe_cache[2]
+
+    def _scan_unsafe(self) -> tuple[np.ndarray, np.ndarray]:
         held = self.steps_held
         envs, steps = [], []
         for index, block in enumerate(self._blocks):
@@ -315,6 +329,7 @@ class ReplayBuffer:
                 )
         self._blocks = []
         self._start = 0
+        self._unsafe_cache = None
         for step in range(0, held, self._block_steps):
             block = self._new_block()
             stop = min(step + self._block_steps, held)

@@ -175,6 +175,31 @@ def test_unsafe_steps_follow_the_ring_when_the_buffer_is_full() -> None:
     assert batch.unsafe.all()
 
 
+def scanned_unsafe(buffer: ReplayBuffer) -> set[tuple[int, int]]:
+    """The held unsafe (env, step) pairs, read from the stored transitions themselves."""
+    held = buffer.steps_held
+    envs, steps = np.repeat(np.arange(B), held), np.tile(np.arange(held), B)
+    unsafe = buffer.gather(envs, steps).unsafe.numpy()
+    return {(int(e), int(t)) for e, t, u in zip(envs, steps, unsafe) if u}
+
+
+def test_unsafe_steps_see_every_added_step_and_a_loaded_state_and_cannot_be_modified() -> None:
+    buffer = ReplayBuffer(3 * 64, B, K, OBS, S)
+    for t in range(200):
+        buffer.add(*step_arrays(t))
+        if t % 23 == 0 or t > 190:
+            envs, steps = buffer.unsafe_steps()
+            assert set(zip(envs.tolist(), steps.tolist())) == scanned_unsafe(buffer)
+    other = ReplayBuffer(3 * 64, B, K, OBS, S)
+    for t in range(200):  # as many steps, other contents: the cache must not match on size
+        other.add(*step_arrays(t + 1))
+    buffer.load_state_dict(other.state_dict())
+    envs, steps = buffer.unsafe_steps()
+    assert set(zip(envs.tolist(), steps.tolist())) == scanned_unsafe(buffer)
+    with pytest.raises(ValueError, match="read-only"):
+        envs[0] = 1
+
+
 def test_gather_returns_the_transitions_at_the_given_environment_and_step() -> None:
     buffer = filled(500, capacity=3 * 64)
     envs, steps = np.array([0, 2, 1]), np.array([0, 63, 17])
