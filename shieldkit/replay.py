@@ -201,7 +201,7 @@ class ReplayBuffer:
 
         Read-only arrays, computed once per buffer content: a shield update round samples
         dozens of minibatches between two ``add`` calls, and the scan of every held step
-        was about half the cost of each ``sample``.
+        was most of the cost of each ``sample``.
         """
         if self._unsafe_cache is None or self._unsafe_cache[0] != self._added:
             envs, steps = self._scan_unsafe()
