@@ -16,7 +16,7 @@ all 1,806 ISR states (``generalization.py``'s kinds):
   mass its less-served agent keeps, and the expected number of collisions.
 
 ``--variant`` takes space-separated ``--set`` items of ``shield.*`` fields (applied to the
-quick preset), plus two keys of this script: ``shield_seed=N`` (the fresh shield's torch and
+quick preset), plus keys of this script: ``shield_seed=N`` (the fresh shield's torch and
 sampling seed, default 0), and ``yield=W`` and ``blame_all=W``, the extra loss terms of
 ``unsafe_terms.py`` (not in shieldkit) with weight W.
 
