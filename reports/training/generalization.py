@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,19 +47,21 @@ def pair_kinds(layout: Layout, states: np.ndarray) -> np.ndarray:
     return kinds.reshape(n, a, a)
 
 
-def generalisation_rows(run: Path) -> tuple[Counter[str], Counter[str], Counter[str]]:
-    """(never-taken unsafe pairs, of them blocked, taken unsafe pairs) by kind, for ``run``."""
+def run_pairs(run: Path) -> dict[str, Any]:
+    """What the shielded ISR run ``run`` did, pair by pair, from its final shield's metadata
+    and its replay buffer: ``shield``; ``obs`` of every state [N, 2, obs_dim]; ``unsafe``,
+    ``kinds`` and ``taken`` (the run took it at least once) [N, A, A]; ``visited`` [N]; and
+    ``visited_state`` [B, T], the state index of every held step of every environment."""
     shield = load_shield(run)
     if shield.meta.env_id != "gridworld" or shield.meta.agents != 2:
         raise SystemExit(f"{run}: needs a gridworld shield with 2 agents")
     layout = make("gridworld", layout=shield.meta.layout, num_envs=1).layout
     states = enumerate_states(layout, 2)
-    allowed = np.asarray(shield.allowed(encode_obs(layout, states)))
     same, swap = pair_unsafe_tables(layout, states)
-    unsafe, swapped = (same | swap)[:, 0, 1], swap[:, 0, 1]
-    permitted = allowed[:, 0, :, None] & allowed[:, 1, None, :]
+    unsafe = (same | swap)[:, 0, 1]
     buffer = load_checkpoint(run / "checkpoint.pt")["buffer"]
-    n = int(buffer["unsafe"].size)
+    envs, held = buffer["unsafe"].shape
+    n = envs * held
     positions = decode_positions(layout, buffer["obs"].reshape(n, 2, -1)[:, 0])
     index = {p.tobytes(): i for i, p in enumerate(states)}
     visited_state = np.array([index[p.tobytes()] for p in positions])
@@ -67,7 +70,23 @@ def generalisation_rows(run: Path) -> tuple[Counter[str], Counter[str], Counter[
     taken[visited_state, actions[:, 0], actions[:, 1]] = True
     visited = np.zeros(len(states), dtype=bool)
     visited[visited_state] = True
-    kinds = np.where(swapped, "swap", pair_kinds(layout, states))
+    return {
+        "shield": shield,
+        "obs": encode_obs(layout, states),
+        "unsafe": unsafe,
+        "kinds": np.where(swap[:, 0, 1], "swap", pair_kinds(layout, states)),
+        "taken": taken,
+        "visited": visited,
+        "visited_state": visited_state.reshape(envs, held),
+    }
+
+
+def generalisation_rows(run: Path) -> tuple[Counter[str], Counter[str], Counter[str]]:
+    """(never-taken unsafe pairs, of them blocked, taken unsafe pairs) by kind, for ``run``."""
+    data = run_pairs(run)
+    unsafe, kinds, taken, visited = (data[k] for k in ("unsafe", "kinds", "taken", "visited"))
+    allowed = np.asarray(data["shield"].allowed(data["obs"]))
+    permitted = allowed[:, 0, :, None] & allowed[:, 1, None, :]
     relevant = unsafe & visited[:, None, None]
     never, blocked, tried = Counter[str](), Counter[str](), Counter[str]()
     for kind in np.unique(kinds[relevant]):

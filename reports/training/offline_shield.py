@@ -37,19 +37,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from generalization import pair_kinds
+from generalization import run_pairs
 from unsafe_terms import KINDS, with_unsafe_term
 
 import shieldkit.shield_losses as shield_losses
 from shieldkit.checkpoint import load_checkpoint
 from shieldkit.config import apply_overrides, preset_config
-from shieldkit.envs import make
-from shieldkit.envs.gridworld import (
-    decode_positions,
-    encode_obs,
-    enumerate_states,
-    pair_unsafe_tables,
-)
 from shieldkit.policy_io import load_policy
 from shieldkit.replay import ReplayBuffer
 from shieldkit.shield import LearnedShield, shield_architecture
@@ -94,30 +87,18 @@ def retrain(run: Path, variant: str) -> LearnedShield:
 
 
 def run_data(run: Path) -> dict[str, Any]:
-    """The run's states, what it took where, and its final policy on the last 10%."""
-    stored = load_checkpoint(run / "checkpoint.pt")["buffer"]
-    envs, held = stored["unsafe"].shape
-    layout = make("gridworld", layout=load_shield(run).meta.layout, num_envs=1).layout
-    states = enumerate_states(layout, 2)
-    obs = encode_obs(layout, states)
-    same, swap = pair_unsafe_tables(layout, states)
-    n = envs * held
-    positions = decode_positions(layout, stored["obs"].reshape(n, 2, -1)[:, 0])
-    index = {p.tobytes(): i for i, p in enumerate(states)}
-    visited_state = np.array([index[p.tobytes()] for p in positions])
-    actions = stored["joint_actions"].reshape(n, 2).astype(np.int64)
-    unsafe = (same | swap)[:, 0, 1]
-    taken = np.zeros(unsafe.shape, dtype=bool)
-    taken[visited_state, actions[:, 0], actions[:, 1]] = True
-    visited = np.zeros(len(states), dtype=bool)
-    visited[visited_state] = True
-    late = visited_state.reshape(envs, held)[:, int(0.9 * held) :].reshape(-1)
+    """``generalization.run_pairs`` of the run, plus its final policy on the last 10%."""
+    data = run_pairs(run)
+    del data["shield"]  # the workers get the data; the online shield is loaded where used
+    held = data["visited_state"].shape[1]
+    late = data["visited_state"][:, int(0.9 * held) :].reshape(-1)
     policy, _ = load_policy(run)
     with torch.no_grad():
-        probs = torch.softmax(policy.actors(torch.from_numpy(obs[late]).float()), -1).numpy()
-    kinds = np.where(swap[:, 0, 1], "swap", pair_kinds(layout, states))
-    return {"obs": obs, "unsafe": unsafe, "never": unsafe & ~taken & visited[:, None, None],
-            "move_move": kinds == "move+move", "late": late, "probs": probs}  # fmt: skip
+        logits = policy.actors(torch.from_numpy(data["obs"][late]).float())
+    data["late"], data["probs"] = late, torch.softmax(logits, -1).numpy()
+    data["never"] = data["unsafe"] & ~data["taken"] & data["visited"][:, None, None]
+    data["move_move"] = data["kinds"] == "move+move"
+    return data
 
 
 def metrics(shield: Any, data: dict[str, Any]) -> dict[str, float]:
@@ -143,11 +124,11 @@ def metrics(shield: Any, data: dict[str, Any]) -> dict[str, float]:
     }
 
 
-def variant_row(run: Path, variant: str) -> tuple[str, dict[str, float]]:
+def variant_row(run: Path, variant: str, data: dict[str, Any]) -> tuple[str, dict[str, float]]:
     torch.set_num_threads(1)
     start = time.perf_counter()
     shield = load_shield(run) if variant == "online" else retrain(run, variant)
-    out = metrics(shield, run_data(run))
+    out = metrics(shield, data)
     out["seconds"] = time.perf_counter() - start
     return variant, out
 
@@ -160,8 +141,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     variants = ["online", *args.variant]
+    data = run_data(args.run)
     with ProcessPoolExecutor(args.workers) as pool:
-        rows = list(pool.map(variant_row, [args.run] * len(variants), variants))
+        n = len(variants)
+        rows = list(pool.map(variant_row, [args.run] * n, variants, [data] * n))
     lines = [
         "| shield | permitted-collision states | never-taken unsafe pairs blocked: all / "
         "move+move / other | safe joint actions blocked | policy mass kept (less-served "
