@@ -69,12 +69,12 @@ def describe_envs() -> str:
             )
         )
     rows.append(("gridworld", "<file.txt>", "1-#goals", "any layout file ('#', '.', digits)"))
-    try:
-        from shieldkit.envs.overcooked import BUILTIN_LAYOUTS as OC_LAYOUTS
-    except ImportError:
-        OC_LAYOUTS = ("cramped_room", "coordination_ring")
-    for name in OC_LAYOUTS:
-        rows.append(("overcooked", name, "2", "onion soup, horizon 500"))
+    from shieldkit.envs import overcooked_layout as oc
+
+    for name in oc.BUILTIN_LAYOUTS:
+        rows.append(("overcooked", name, "2", oc.layout_summary(oc.load_overcooked_layout(name))))
+    for name, why in oc.UNSUPPORTED_REFERENCE_LAYOUTS.items():
+        rows.append(("overcooked", name, "-", f"not supported: {why}"))
     rows.append(("overcooked", "<file.layout>", "2", "any reference .layout file"))
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)

@@ -66,12 +66,21 @@ from shieldkit.envs.overcooked_layout import (
     BUILTIN_LAYOUTS,
     COUNTER,
     DIRECTIONS,
+    DISH,
     DISH_DISPENSER,
     FLOOR,
+    MAX_COOK_TIME,
+    NOTHING,
+    NUM_RECIPE_INDICES,
+    ONION,
     ONION_DISPENSER,
     POT,
+    RECIPES,
     SERVING,
+    SOUP_BASE,
+    TOMATO,
     TOMATO_DISPENSER,
+    UNSUPPORTED_REFERENCE_LAYOUTS,
     OvercookedLayout,
     load_overcooked_layout,
     parse_layout,
@@ -84,14 +93,13 @@ STAY, INTERACT = 4, 5
 NUM_PLANES = 26
 """Planes of the lossless encoding."""
 
-NOTHING, ONION, TOMATO, DISH = 0, 1, 2, 3
-SOUP_BASE = 4
-"""Object codes: 0 nothing, 1 onion, 2 tomato, 3 dish, ``4 + onions + 4 * tomatoes`` a soup."""
-NUM_OBJECT_CODES = SOUP_BASE + 16
+NUM_OBJECT_CODES = SOUP_BASE + NUM_RECIPE_INDICES
+"""Object codes (``overcooked_layout``): 0 nothing, 1 onion, 2 tomato, 3 dish, ``4 + onions +
+4 * tomatoes`` a soup."""
 
 _VALID_CODES = np.zeros(256, bool)
 _VALID_CODES[[NOTHING, ONION, TOMATO, DISH]] = True
-_VALID_CODES[[SOUP_BASE + o + 4 * t for o in range(4) for t in range(4) if 1 <= o + t <= 3]] = True
+_VALID_CODES[[SOUP_BASE + o + 4 * t for o, t in RECIPES]] = True
 
 COLLISION_NONE, COLLISION_SAME_CELL, COLLISION_SWAP = 0, 1, 2
 COLLISION_KINDS = ("none", "same_cell", "swap")
@@ -107,8 +115,10 @@ class OvercookedConfig:
 
     horizon: int = 500
     """Episode length; reaching it truncates (Section 5: horizon 500)."""
-    cook_time: int = 20
-    """Ticks a soup cooks before it is ready (reference recipe time 20)."""
+    cook_time: int | None = None
+    """Ticks every soup cooks before it is ready (the reference's ``cook_time`` key). None: each
+    recipe cooks for the layout's time (the reference's rule; 20 unless the layout sets times,
+    see ``overcooked_layout``)."""
     auto_cook: bool = True
     """True: cooking starts when the third ingredient goes in (the 2019 dynamics, DESIGN.md
     default). False: the reference 1.1.0 rule, interact with empty hands to cook 1-3 items."""
@@ -118,8 +128,10 @@ class OvercookedConfig:
     """Shaped reward for taking a useful dish from the dispenser (DISH_PICKUP_REWARD)."""
     soup_pickup_reward: float = 5.0
     """Shaped reward for plating a ready soup (SOUP_PICKUP_REWARD)."""
-    delivery_reward: float = 20.0
-    """Sparse reward for serving a soup that matches an order (reference recipe value 20)."""
+    delivery_reward: float | None = None
+    """Sparse reward for serving any soup that matches an order (the reference's
+    ``delivery_reward`` key). None: each recipe's value from the layout (the reference's rule;
+    20 unless the layout sets values)."""
     order_bonus: float = 2.0
     """Factor on the delivery reward for a bonus order (reference ``order_bonus``)."""
     shaped_reward_coef: float = 1.0
@@ -130,8 +142,10 @@ class OvercookedConfig:
     def __post_init__(self) -> None:
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
-        if not 1 <= self.cook_time <= 200:
-            raise ValueError(f"cook_time must be in [1, 200], got {self.cook_time}")
+        if self.cook_time is not None and not 1 <= self.cook_time <= MAX_COOK_TIME:
+            raise ValueError(
+                f"cook_time must be None or in [1, {MAX_COOK_TIME}], got {self.cook_time}"
+            )
 
 
 @dataclass
@@ -149,7 +163,7 @@ class OvercookedState:
     pot_tomatoes: np.ndarray
     """int64 ``[N, P]``: tomatoes in each pot."""
     pot_ticks: np.ndarray
-    """int64 ``[N, P]``: cooking tick, -1 while idle (ready when ``>= cook_time``)."""
+    """int64 ``[N, P]``: cooking tick, -1 while idle (ready at the soup's cook time)."""
     counters: np.ndarray
     """uint8 ``[N, C]``: object code on each counter (``layout`` ``X`` tiles)."""
     timestep: np.ndarray
@@ -197,11 +211,20 @@ class _Tables:
             self.move[:, o] = np.where(ok, tgt, np.arange(self.cells))
         self.move_flat = self.move.ravel()
         self.face_flat = self.face.ravel()
-        # Value of delivering each object code.
+        # Cook time of each recipe index o + 4 t, and the value of delivering each object code.
+        self.cook_time = np.array(layout.recipe_times, np.intp)
+        if config.cook_time is not None:
+            self.cook_time[self.cook_time > 0] = config.cook_time
         self.value = np.zeros(NUM_OBJECT_CODES, np.float64)
         for onions, tomatoes in layout.orders:
+            k = onions + 4 * tomatoes
+            base = (
+                layout.recipe_values[k]
+                if config.delivery_reward is None
+                else config.delivery_reward
+            )
             bonus = config.order_bonus if (onions, tomatoes) in layout.bonus_orders else 1.0
-            self.value[SOUP_BASE + onions + 4 * tomatoes] = config.delivery_reward * bonus
+            self.value[SOUP_BASE + k] = base * bonus
         # Planes 16..24 of a cell that holds an object (held, or on a counter).
         self.obj_planes = np.zeros((NUM_OBJECT_CODES, 9), np.uint8)
         self.obj_planes[ONION, 23 - 16] = 1
@@ -213,21 +236,26 @@ class _Tables:
                 self.obj_planes[code, 18 - 16] = onions
                 self.obj_planes[code, 19 - 16] = tomatoes
                 self.obj_planes[code, 21 - 16] = 1 if onions + tomatoes else 0
-        # Planes 16..24 of a pot: index onions + 4 * tomatoes + 16 * (tick + 1).
-        ct = config.cook_time
-        self.pot_planes = np.zeros((16 * (ct + 2), 9), np.uint8)
-        for tick in range(-1, ct + 1):
-            for onions in range(4):
-                for tomatoes in range(4):
-                    row = self.pot_planes[onions + 4 * tomatoes + 16 * (tick + 1)]
-                    if onions + tomatoes == 0:
-                        continue
-                    if tick < 0:
-                        row[0], row[1] = onions, tomatoes
-                    else:
-                        row[2], row[3] = onions, tomatoes
-                        row[4] = ct - tick
-                        row[5] = 1 if tick >= ct else 0
+        # Pot code onions + 4 * tomatoes + 16 * (tick + 1): its planes 16..24, whether it
+        # cooks on (a started soup short of its recipe's time) and whether it is ready.
+        self.max_cook_time = int(self.cook_time.max())
+        codes = 16 * (self.max_cook_time + 2)
+        self.pot_planes = np.zeros((codes, 9), np.uint8)
+        self.pot_cooks = np.zeros(codes, bool)
+        self.pot_ready = np.zeros(codes, bool)
+        for onions, tomatoes in RECIPES:
+            ct = int(self.cook_time[onions + 4 * tomatoes])
+            for tick in range(-1, ct + 1):
+                code = onions + 4 * tomatoes + 16 * (tick + 1)
+                row = self.pot_planes[code]
+                if tick < 0:
+                    row[0], row[1] = onions, tomatoes
+                else:
+                    row[2], row[3] = onions, tomatoes
+                    row[4] = ct - tick
+                    row[5] = 1 if tick >= ct else 0
+                    self.pot_cooks[code] = tick < ct
+                    self.pot_ready[code] = tick >= ct
         # Planes 0..24 of a floor cell with a chef: [own?, orientation, held object].
         self.chef_planes = np.zeros((2, 4, NUM_OBJECT_CODES, 25), np.uint8)
         for own in range(2):
@@ -367,17 +395,24 @@ def floor_placements(layout: OvercookedLayout) -> np.ndarray:
 
 
 def start_states(layout: OvercookedLayout, n: int) -> OvercookedState:
-    """``n`` copies of the standard start state (start cells, facing north, empty kitchen)."""
+    """``n`` copies of the standard start state: the start cells, facing north, an empty
+    kitchen, or what the layout's ``start_state`` sets."""
     p = len(layout.cells_of("P"))
     c = len(layout.cells_of("X"))
+    pots = np.array(layout.start_pots or [(0, 0, -1)] * p, np.int64).reshape(p, 3)
+    counters = np.array(layout.start_counters or [NOTHING] * c, np.uint8).reshape(c)
+
+    def rep(row: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(row, (n, *row.shape)).copy()
+
     return OvercookedState(
-        positions=np.broadcast_to(np.array(layout.start_positions, np.int64), (n, 2, 2)).copy(),
-        orientations=np.zeros((n, 2), np.int64),
-        held=np.zeros((n, 2), np.uint8),
-        pot_onions=np.zeros((n, p), np.int64),
-        pot_tomatoes=np.zeros((n, p), np.int64),
-        pot_ticks=np.full((n, p), -1, np.int64),
-        counters=np.zeros((n, c), np.uint8),
+        positions=rep(np.array(layout.start_positions, np.int64)),
+        orientations=rep(np.array(layout.start_orientations, np.int64)),
+        held=rep(np.array(layout.start_held, np.uint8)),
+        pot_onions=rep(pots[:, 0]),
+        pot_tomatoes=rep(pots[:, 1]),
+        pot_ticks=rep(pots[:, 2]),
+        counters=rep(counters),
         timestep=np.zeros(n, np.int64),
     )
 
@@ -411,7 +446,7 @@ def encode_obs(
 ) -> np.ndarray:
     """uint8 ``[N, 2, W * H * 26]``: both players' lossless encodings (see module docstring).
 
-    ``horizon`` sets the urgency plane; ``config`` (for ``cook_time``) defaults to the default.
+    ``horizon`` sets the urgency plane; ``config`` (for cook times) defaults to the default.
     """
     cfg = config or OvercookedConfig(horizon=horizon)
     tab = _tables(layout, cfg)
@@ -420,14 +455,13 @@ def encode_obs(
     if np.any(cells[:, 0] == cells[:, 1]) or not np.all(tab.floor_mask[cells]):
         raise ValueError("chefs must stand on distinct floor cells")
     size = state.pot_onions + state.pot_tomatoes
-    if (
-        np.any(state.pot_ticks > cfg.cook_time)
-        or np.any(state.pot_ticks < -1)
-        or np.any((size > 3) | (size < 0) | (state.pot_onions < 0))
+    if np.any((size > 3) | (state.pot_onions < 0) | (state.pot_tomatoes < 0)) or (
+        np.any(state.pot_ticks < -1)
         or np.any((state.pot_ticks >= 0) & (size == 0))
+        or np.any(state.pot_ticks > tab.cook_time[state.pot_onions + 4 * state.pot_tomatoes])
     ):
         raise ValueError(
-            "pots hold 0-3 items, ticks in [-1, cook_time], and only non-empty pots cook"
+            "pots hold 0-3 items, ticks in [-1, the soup's cook time], and only non-empty pots cook"
         )
     if not (_valid_objects(state.held) and _valid_objects(state.counters)):
         raise ValueError("held and counter objects must be valid object codes (see SOUP_BASE)")
@@ -563,14 +597,15 @@ class OvercookedVecEnv:
         return self._rng
 
     def _reset_envs(self, idx: np.ndarray) -> None:
+        st = self._start
         self._pos[:, idx] = self._start_cells[:, None]
-        self._ori[:, idx] = 0
-        self._held[:, idx] = NOTHING
-        self._counters[idx] = NOTHING
-        self._pot_on[idx] = 0
-        self._pot_to[idx] = 0
-        self._pot_tick[idx] = -1
-        self._pot_code[idx] = 0
+        self._ori[:, idx] = st.orientations[0][:, None]
+        self._held[:, idx] = st.held[0][:, None]
+        self._counters[idx] = st.counters[0]
+        self._pot_on[idx] = st.pot_onions[0]
+        self._pot_to[idx] = st.pot_tomatoes[0]
+        self._pot_tick[idx] = st.pot_ticks[0]
+        self._pot_code[idx] = _pot_codes(st.pot_onions[0], st.pot_tomatoes[0], st.pot_ticks[0])
         self._t[idx] = 0
         self._obs[idx] = self._start_obs
 
@@ -621,9 +656,10 @@ class OvercookedVecEnv:
         # Environment effects: time, then cooking.
         self._t += 1
         if tab.pot_cells.size:
-            cooking = (self._pot_tick >= 0) & (self._pot_tick < cfg.cook_time)
+            before = _pot_codes(self._pot_on, self._pot_to, self._pot_tick)
+            cooking = np.take(tab.pot_cooks, before)
             self._pot_tick += cooking
-            pcodes = _pot_codes(self._pot_on, self._pot_to, self._pot_tick)
+            pcodes = before + 16 * cooking
             kb, kp = np.nonzero(pcodes != self._pot_code)
             if kb.size:
                 rows = self._pbase[:, kb] + tab.pot_cells[kp]
@@ -718,7 +754,7 @@ class OvercookedVecEnv:
             if not cfg.auto_cook:
                 start = (h == NOTHING) & idle & (size > 0)
                 tick = np.where(start, 0, tick)
-            pickup = (h == DISH) & (tick >= cfg.cook_time)
+            pickup = (h == DISH) & np.take(tab.pot_ready, _pot_codes(on, to, tick))
             hp[pickup] = SOUP_BASE + on[pickup] + 4 * to[pickup]
             add = ((h == ONION) | (h == TOMATO)) & idle & (size < 3)
             on = np.where(pickup, 0, on + (add & (h == ONION)))
@@ -768,7 +804,7 @@ def render_state(
     layout: OvercookedLayout, state: OvercookedState, config: OvercookedConfig | None = None
 ) -> np.ndarray:
     """RGB ``[H * 24, W * 24, 3]`` uint8 of the first state in ``state``."""
-    cfg = config or OvercookedConfig()
+    tab = _tables(layout, config)
     tile = 24
     img = np.zeros((layout.height * tile, layout.width * tile, 3), np.uint8)
     codes = layout.terrain_codes
@@ -797,9 +833,10 @@ def render_state(
         for s in range(onions + tomatoes):
             box(x, y, 4 + 6 * s, 8 + 6 * s, _OBJ_COLORS[ONION if s < onions else TOMATO])
         if tick >= 0:
-            frac = min(tick, cfg.cook_time) / cfg.cook_time
+            ct = int(tab.cook_time[onions + 4 * tomatoes])
+            frac = min(tick, ct) / ct
             img[y * tile + 20 : y * tile + 23, x * tile + 2 : x * tile + 2 + int(20 * frac)] = (
-                (60, 220, 60) if tick >= cfg.cook_time else (230, 80, 40)
+                (60, 220, 60) if tick >= ct else (230, 80, 40)
             )
     for i in range(2):
         x, y = (int(v) for v in state.positions[0, i])
@@ -847,6 +884,7 @@ __all__ = [
     "NUM_ACTIONS",
     "NUM_PLANES",
     "SOUP_BASE",
+    "UNSUPPORTED_REFERENCE_LAYOUTS",
     "OvercookedConfig",
     "OvercookedLayout",
     "OvercookedState",

@@ -348,7 +348,8 @@ GOOD = '{"grid": """XXPXX\n O  2O\n X1  X\n XDXSX"""}'
         (GOOD.replace("2O", " O"), "start digit 2"),
         (GOOD.replace("XDXSX", "XDXXX"), "serving window"),
         (GOOD.replace("XXPXX", "XX XX"), "border must not be floor \\(grid line 1, column 3"),
-        (GOOD[:-1] + ', "start_state": {}}', "unsupported keys"),
+        (GOOD[:-1] + ', "onion_value_": 3}', "unsupported keys \\['onion_value_'\\]"),
+        (GOOD[:-1] + ', "start_state": {}}', "start_state: must be a dict with a 'players'"),
         (GOOD[:-1] + ', "start_all_orders": [{"ingredients": ["fish"]}]}', "order"),
     ],
 )
@@ -371,7 +372,8 @@ def test_a_layout_file_with_tomatoes_and_settings_loads_and_cooks(tmp_path: Path
         '"SOUP_DISTANCE_REW": 0}}'
     )
     env = make_overcooked(str(path), 2, 1, 0, delivery_reward=7.0)
-    assert env.config.cook_time == 5 and env.config.placement_in_pot_reward == 1.0
+    assert env.config.cook_time is None and env.layout.recipe_time(2, 1) == 5
+    assert env.config.placement_in_pot_reward == 1.0
     assert env.layout.orders == ((2, 1),)
     env.set_states(craft(positions=[[[2, 1], [3, 2]]], held=[[2, 0]], pot_onions=[[2]]))
     _, reward, _, _, _ = env.step(np.array([[INTERACT, STAY]]))
@@ -398,7 +400,13 @@ def test_set_states_rejects_impossible_states() -> None:
 
 def test_config_is_frozen_with_reference_defaults() -> None:
     cfg = OvercookedConfig()
-    assert (cfg.horizon, cfg.cook_time, cfg.auto_cook) == (500, 20, True)
+    assert (cfg.horizon, cfg.cook_time, cfg.delivery_reward, cfg.auto_cook) == (
+        500,
+        None,
+        None,
+        True,
+    )
+    assert load_overcooked_layout("cramped_room").recipe_time(3, 0) == 20
     assert (cfg.placement_in_pot_reward, cfg.dish_pickup_reward, cfg.soup_pickup_reward) == (
         3.0,
         3.0,

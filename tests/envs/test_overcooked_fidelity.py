@@ -106,7 +106,8 @@ def test_fixtures_cover_deliveries_cooking_counters_and_collisions(replay: dict)
     assert fx["collision"].sum() >= 100
     assert (fx["counters"] != 0).any(), "items parked on counters"
     env = replay["env"]
-    assert (fx["pot_ticks"] >= env.config.cook_time).any(), "soups cooked to ready"
+    ready = fx["pot_ticks"] >= env._tab.cook_time[fx["pot_onions"] + 4 * fx["pot_tomatoes"]]
+    assert ((fx["pot_ticks"] >= 0) & ready).any(), "soups cooked to ready"
     paying = {4 + o + 4 * t for o, t in env.layout.orders}
     soups = np.unique(fx["held"][fx["held"] >= 4])
     if not replay["auto"] or env.layout.name.endswith(".layout"):
