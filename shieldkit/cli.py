@@ -50,7 +50,7 @@ def _cmd_prove(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from shieldkit.verify.report import run_report_command
+    from shieldkit.verify.command import run_report_command
 
     return run_report_command(args)
 
@@ -85,7 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("env", help="environment id: gridworld or overcooked")
     p.add_argument("--layout", default=None, help="layout name or layout file")
     p.add_argument("--agents", type=int, default=None, help="number of agents K")
-    p.add_argument("--method", choices=["shielded", "unshielded", "reward-aug"], default="shielded")
+    p.add_argument(
+        "--method", choices=["shielded", "unshielded", "reward-aug", "cegis"], default="shielded"
+    )
     p.add_argument("--preset", choices=["paper", "quick", "ci"], default="quick")
     p.add_argument("--steps", type=int, default=None, help="total environment steps")
     p.add_argument("--seed", type=int, default=0)
@@ -123,6 +125,18 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="z3 encoding: one query over the whole state space, or one query per state",
     )
+    p.add_argument(
+        "--certificate",
+        default=None,
+        metavar="CERT",
+        help="re-check this certificate.json against the shield (its SHA-256, then its methods)",
+    )
+    p.add_argument(
+        "--certificate-out",
+        default=None,
+        metavar="FILE",
+        help="where a certified shield's certificate goes (default: beside the shield)",
+    )
 
     p = add("prove", _cmd_prove, "z3 proofs of the architecture's guarantees")
     p.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")
@@ -145,7 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated subset of isr,cramped_room,coordination_ring",
     )
     p.add_argument(
-        "--methods", default=None, help="comma-separated subset of shielded,unshielded,reward-aug"
+        "--methods",
+        default=None,
+        help="comma-separated subset of shielded,unshielded,reward-aug,cegis",
     )
     p.add_argument(
         "--set",

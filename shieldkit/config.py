@@ -18,8 +18,13 @@ from shieldkit.errors import ShieldkitError
 from shieldkit.nets import PAPER_HIDDEN
 from shieldkit.shield import ShieldConfig
 
-METHODS = ("shielded", "unshielded", "reward-aug")
-"""Training methods: the learned shield pre-posed, plain MAPPO, MAPPO with a penalty."""
+METHODS = ("shielded", "unshielded", "reward-aug", "cegis")
+"""Training methods: the learned shield pre-posed (the paper's method), plain MAPPO, MAPPO with
+a penalty, and ``cegis``: the shielded method plus counterexample-guided shield training
+(``CounterexampleConfig``, ``shieldkit.counterexamples``; not in the paper)."""
+
+SHIELDED_METHODS = ("shielded", "cegis")
+"""The methods that train a shield and mask the policy with it."""
 
 ADVANTAGE_SCOPES = ("segment", "minibatch")
 """Where MAPPO standardises the advantages (``MappoConfig.advantage_scope``)."""
@@ -108,6 +113,54 @@ class MappoConfig:
 
 
 @dataclass(frozen=True)
+class CounterexampleConfig:
+    """Counterexample-guided shield training, the ``cegis`` method (not in the paper).
+
+    Every ``every`` shield update rounds the current shield is searched for the joint actions
+    it allows that are unsafe (and, on gridworlds, for states it deadlocks); they go, labelled
+    by the environment's own safety predicate, into a bounded store
+    (``shieldkit.counterexamples.CounterexampleStore``) from which ``fraction`` of every
+    shield minibatch is drawn. This assumes what the paper does not: a safety oracle for
+    counterfactual joint actions (the simulator's ``unsafe`` predicate evaluated on joint
+    actions nobody took). Only ``method = "cegis"`` reads these fields.
+    """
+
+    every: int = 10
+    """Shield update rounds between two counterexample searches (the first search comes
+    before the first round); 0 turns the search off, so ``cegis`` trains as ``shielded``."""
+
+    fraction: float = 0.25
+    """Fraction of each shield minibatch's sequences replaced by rows drawn uniformly from
+    the counterexample store (each such sequence is ``shield.sequence_length`` store rows);
+    the rest comes from the replay buffer as in the paper. While the store is empty the
+    minibatch is the replay buffer's alone."""
+
+    capacity: int = 50_000
+    """Rows the store keeps; when full, the rows found longest ago (by the search round that
+    last found them) are dropped first."""
+
+    window: int = 20_000
+    """Overcooked (states that cannot be enumerated): the newest transitions of the replay
+    buffer, over all B environments, whose states are searched (every A^K joint action of
+    each distinct state is labelled with the environment's ``unsafe``). Gridworlds search
+    every state and ignore this."""
+
+    liveness: bool = True
+    """Gridworlds: also add, labelled safe, one progress joint action of every state the
+    shield deadlocks (``shieldkit.verify.liveness``: from it no sequence of allowed safe joint
+    actions reaches every goal, although one exists under all actions)."""
+
+    def __post_init__(self) -> None:
+        if self.every < 0:
+            raise ShieldkitError(f"counterexamples.every must be >= 0, got {self.every}")
+        if not 0.0 <= self.fraction <= 1.0:
+            raise ShieldkitError(
+                f"counterexamples.fraction must lie in [0, 1], got {self.fraction}"
+            )
+        _positive(self, "capacity", "window")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything one training run needs; ``config.json`` records it resolved."""
 
@@ -121,7 +174,8 @@ class TrainConfig:
     """K, the number of agents."""
 
     method: str = "shielded"
-    """``shielded`` (learned shield pre-posed), ``unshielded`` or ``reward-aug``."""
+    """``shielded`` (learned shield pre-posed, the paper's method), ``unshielded``,
+    ``reward-aug`` or ``cegis`` (shielded plus counterexample-guided shield training)."""
 
     seed: int = 0
     """Seed of the environments, the network initialisation and every sampler."""
@@ -143,6 +197,9 @@ class TrainConfig:
 
     shield: ShieldConfig = field(default_factory=ShieldConfig)
     """The learned shield, its losses and its update schedule (``shieldkit.shield``)."""
+
+    counterexamples: CounterexampleConfig = field(default_factory=CounterexampleConfig)
+    """Counterexample-guided shield training (``cegis`` only)."""
 
     checkpoint_every: int = 100_000
     """Environment steps between two checkpoints (also written at the end)."""
@@ -206,6 +263,7 @@ QUICK = TrainConfig(
         stopgrad_denominator=False,
         argmax_gradient=True,
     ),
+    counterexamples=CounterexampleConfig(every=5, fraction=0.25, capacity=50_000, window=5_000),
 )
 """A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, 3e5 steps, and
 the shield's training (measured reasons in reports/training/README.md and
@@ -236,6 +294,7 @@ CI = TrainConfig(
     checkpoint_every=1_000,
     mappo=MappoConfig(hidden=(32, 32), updates=4, batch_sequences=8, episodes_per_update=8),
     shield=ShieldConfig(hidden=(32, 32), updates_per_round=2, batch_sequences=8),
+    counterexamples=CounterexampleConfig(every=1, fraction=0.25, capacity=2_000, window=500),
 )
 """Seconds: tiny networks, few updates, horizon 50, 3,000 steps; for tests and smoke runs."""
 

@@ -31,10 +31,12 @@ from typing import Any
 
 import numpy as np
 
+from shieldkit.config import METHODS
 from shieldkit.errors import ShieldkitError
 
-METHODS = ("shielded", "unshielded", "reward-aug")
-"""The three methods the paper compares."""
+PAPER_METHODS = ("shielded", "unshielded", "reward-aug")
+"""The three methods the paper compares; ``METHODS`` (``shieldkit.config``) adds ``cegis``,
+counterexample-guided shield training, which is not in the paper."""
 
 
 @dataclass(frozen=True)
@@ -77,7 +79,7 @@ class TrialSpec:
     domain: Domain
     """Where to train."""
     method: str
-    """``shielded``, ``unshielded`` or ``reward-aug``."""
+    """``shielded``, ``unshielded``, ``reward-aug`` or ``cegis``."""
     seed: int
     """Training seed (the trial index)."""
     preset: str
@@ -131,7 +133,8 @@ class TrialResult:
     seconds: float
     """Wall time of this invocation (a resumed trial counts only its own part)."""
     verified: bool | None = None
-    """Whether the exhaustive check of the final shield held (gridworld shielded trials)."""
+    """Whether the exhaustive check of the final shield held (gridworld shielded and cegis
+    trials)."""
     violating_states: int | None = None
     """States where the final shield permits an unsafe joint action."""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -427,7 +430,12 @@ def plot_figures(agg: dict[str, Any], out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     titles = {d.name: d.title for d in DOMAINS}
-    colors = {"shielded": "tab:blue", "unshielded": "tab:orange", "reward-aug": "tab:green"}
+    colors = {
+        "shielded": "tab:blue",
+        "unshielded": "tab:orange",
+        "reward-aug": "tab:green",
+        "cegis": "tab:purple",
+    }
     figs = [
         ("figure2.png", [d for d in agg if d == "isr"]),
         ("figure3.png", [d for d in agg if d != "isr"]),
@@ -582,7 +590,8 @@ def projection(
 
     Throughput is env steps per second of training of the trials that ran from scratch in
     this invocation (resumed trials ran only part of their steps here). The full grid is
-    3 domains x 3 methods x 10 trials of 2e6 steps: on this machine with one trial per core, and
+    3 domains x the paper's 3 methods x 10 trials of 2e6 steps (``cegis`` is not part of it):
+    on this machine with one trial per core, and
     on a Ray cluster with one single-CPU task per trial and the given numbers of CPUs.
     """
     by_name = {r.name: r for r in results}
@@ -621,9 +630,12 @@ def projection(
         lines.append(
             f"| {dom} | {method} | {rate:,.0f} | {_duration(trial_hours[(dom, method)])} |"
         )
-    missing = len(DOMAINS) * len(METHODS) - len(trial_hours)
-    mean_h = float(np.mean(list(trial_hours.values())))
-    total_h = sum(trial_hours.values()) * PAPER_TRIALS + missing * PAPER_TRIALS * mean_h
+    # The paper's grid has its three methods only; a cegis trial's rate stands in for the
+    # mean of the unmeasured pairs only when no paper method ran.
+    paper_hours = {key: h for key, h in trial_hours.items() if key[1] in PAPER_METHODS}
+    missing = len(DOMAINS) * len(PAPER_METHODS) - len(paper_hours)
+    mean_h = float(np.mean(list((paper_hours or trial_hours).values())))
+    total_h = sum(paper_hours.values()) * PAPER_TRIALS + missing * PAPER_TRIALS * mean_h
     lines += [
         "",
         f"Full paper grid (90 trials of 2e6 steps){' — unmeasured pairs at the mean' if missing else ''}:",
@@ -633,9 +645,9 @@ def projection(
         f"| this machine ({cores} cores, local pool) | {cores} | {_duration(total_h / cores)} "
         f"({total_h / cores / 24:.1f} days) |",
     ]
-    longest = max(trial_hours.values())
+    longest = max((paper_hours or trial_hours).values())
     for cpus in cluster_cpus:
-        waves = math.ceil(len(DOMAINS) * len(METHODS) * PAPER_TRIALS / cpus)
+        waves = math.ceil(len(DOMAINS) * len(PAPER_METHODS) * PAPER_TRIALS / cpus)
         wall = max(total_h / cpus, longest) if waves > 1 else longest
         lines.append(
             f"| Ray cluster, {cpus} CPUs (`--backend ray --address ...`) | {min(cpus, 90)} "

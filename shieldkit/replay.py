@@ -54,6 +54,16 @@ class ReplayBatch:
     def __len__(self) -> int:
         return int(self.unsafe.shape[0])
 
+    @staticmethod
+    def concat(batches: list[ReplayBatch]) -> ReplayBatch:
+        """The rows of ``batches`` one after the other (at least one batch)."""
+        return ReplayBatch(
+            obs=torch.cat([b.obs for b in batches]),
+            state=torch.cat([b.state for b in batches]),
+            joint_actions=torch.cat([b.joint_actions for b in batches]),
+            unsafe=torch.cat([b.unsafe for b in batches]),
+        )
+
 
 def _as_uint8(name: str, array: np.ndarray) -> np.ndarray:
     """``array`` as uint8, refusing values that uint8 cannot hold exactly."""
@@ -267,11 +277,18 @@ class ReplayBuffer:
         logical = starts[:, None] + np.arange(length)[None, :]
         return self.gather(np.repeat(envs, length), logical.reshape(-1))
 
-    def gather(self, envs: np.ndarray, steps: np.ndarray) -> ReplayBatch:
-        """The transitions at (``envs[n]``, ``steps[n]``), steps counted from the oldest held.
+    def gather_raw(
+        self, envs: np.ndarray, steps: np.ndarray, names: tuple[str, ...]
+    ) -> list[np.ndarray]:
+        """Stored fields (uint8 / bool, as held) of the transitions at (``envs[n]``, ``steps[n]``).
 
-        ``envs``, ``steps`` int [N] -> a ReplayBatch of N rows (e.g. ``unsafe_steps()``'s).
+        ``names`` from obs, state, joint_actions, unsafe, done; ``envs``, ``steps`` int [N]
+        -> one array [N, ...] per name, without the float32 conversion of ``gather``.
         """
+        slots = self._slots(envs, steps)
+        return [self._gather(name, envs, slots) for name in names]
+
+    def _slots(self, envs: np.ndarray, steps: np.ndarray) -> np.ndarray:
         held = self.steps_held
         if envs.shape != steps.shape or envs.ndim != 1:
             raise ShieldkitError("replay buffer: gather needs two index arrays of one shape [N]")
@@ -279,7 +296,15 @@ class ReplayBuffer:
             envs.min() < 0 or envs.max() >= self.num_envs or steps.min() < 0 or steps.max() >= held
         ):
             raise ShieldkitError("replay buffer: gather index out of the held range")
-        slots = (self._start + steps) % self.steps_per_env
+        slots: np.ndarray = (self._start + steps) % self.steps_per_env
+        return slots
+
+    def gather(self, envs: np.ndarray, steps: np.ndarray) -> ReplayBatch:
+        """The transitions at (``envs[n]``, ``steps[n]``), steps counted from the oldest held.
+
+        ``envs``, ``steps`` int [N] -> a ReplayBatch of N rows (e.g. ``unsafe_steps()``'s).
+        """
+        slots = self._slots(envs, steps)
         return ReplayBatch(
             obs=torch.from_numpy(self._gather("obs", envs, slots).astype(np.float32)),
             state=torch.from_numpy(self._gather("state", envs, slots).astype(np.float32)),

@@ -6,7 +6,7 @@ paper's L(s, a)), as TorchRL's losses do. Shapes: N transitions, K agents.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -15,6 +15,9 @@ from shieldkit.errors import NonFiniteError
 from shieldkit.nets import adam
 from shieldkit.replay import ReplayBatch, ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig, round_safety, safety_target
+
+if TYPE_CHECKING:
+    from shieldkit.counterexamples import CounterexampleStore
 
 Reduction = Literal["mean", "sum", "none"]
 
@@ -147,29 +150,65 @@ def unsafe_priorities(
     return weights
 
 
+def store_sequences(config: ShieldConfig, fraction: float) -> int:
+    """Sequences of each shield minibatch drawn from the counterexample store:
+    round(``batch_sequences`` x ``fraction``) (``CounterexampleConfig.fraction``)."""
+    return round(config.batch_sequences * fraction)
+
+
+def sample_minibatch(
+    buffer: ReplayBuffer,
+    config: ShieldConfig,
+    rng: np.random.Generator,
+    weights: np.ndarray | None = None,
+    store: CounterexampleStore | None = None,
+    store_fraction: float = 0.0,
+) -> ReplayBatch:
+    """One shield minibatch: ``batch_sequences`` sequences of ``sequence_length`` steps of the
+    replay buffer (``ReplayBuffer.sample`` with ``unsafe_fraction`` and ``weights``).
+
+    With a nonempty ``store`` (``cegis``), ``store_sequences(config, store_fraction)`` of the
+    sequences are instead ``sequence_length`` rows each drawn uniformly from the store; those
+    rows come after the replay buffer's. Without one, the draws are exactly the paper's.
+    """
+    from_store = store_sequences(config, store_fraction) if store is not None and len(store) else 0
+    from_replay = config.batch_sequences - from_store
+    parts = []
+    if from_replay:
+        parts.append(
+            buffer.sample(from_replay, config.sequence_length, rng, config.unsafe_fraction, weights)
+        )
+    if from_store:
+        assert store is not None
+        parts.append(store.sample(from_store * config.sequence_length, rng))
+    return parts[0] if len(parts) == 1 else ReplayBatch.concat(parts)
+
+
 def shield_update(
     shield: LearnedShield,
     optimizer: torch.optim.Optimizer,
     buffer: ReplayBuffer,
     config: ShieldConfig,
     rng: np.random.Generator,
+    store: CounterexampleStore | None = None,
+    store_fraction: float = 0.0,
 ) -> dict[str, float]:
     """One update round: ``updates_per_round`` Adam steps on minibatches of the buffer.
 
     Each minibatch is ``batch_sequences`` sequences of ``sequence_length`` steps (paper:
     10 steps of 16 x 10 every 1000 env steps; ``unsafe_fraction`` of them around unsafe steps,
-    drawn by ``unsafe_priorities`` evaluated once at the start of the round). Returns the
-    statistics of shield_loss averaged over the round, plus ``shield_updates``. Raises
-    NonFiniteError if the loss is not finite.
+    drawn by ``unsafe_priorities`` evaluated once at the start of the round). ``store`` and
+    ``store_fraction`` (the ``cegis`` method, not in the paper): that fraction of the sequences
+    comes from the counterexample store (``sample_minibatch``). Returns the statistics of
+    shield_loss averaged over the round (over the whole minibatch, store rows included), plus
+    ``shield_updates``. Raises NonFiniteError if the loss is not finite.
     """
     shield.train()
     device = shield.device
     totals: dict[str, float] = {}
     weights = unsafe_priorities(shield, buffer, config)
     for _ in range(config.updates_per_round):
-        batch = buffer.sample(
-            config.batch_sequences, config.sequence_length, rng, config.unsafe_fraction, weights
-        ).to(device)
+        batch = sample_minibatch(buffer, config, rng, weights, store, store_fraction).to(device)
         loss, stats = shield_loss(shield, batch, config)
         if not torch.isfinite(loss):
             raise NonFiniteError(f"shield loss is not finite ({stats})")

@@ -11,10 +11,18 @@ episodes one MAPPO update round on the steps collected since the previous round.
 - ``unshielded``: plain MAPPO (all actions allowed, no shield is trained).
 - ``reward-aug``: unshielded, and ``reward_aug_penalty`` is added to the training reward of
   every unsafe step. ``metrics.csv`` always logs the environment's original reward.
+- ``cegis`` (not in the paper): ``shielded`` plus counterexample-guided shield training
+  (``shieldkit.counterexamples``): before every ``counterexamples.every``-th shield round the
+  current shield is searched for the joint actions it allows that are unsafe (and, on
+  gridworlds, its deadlocked states), the finds go into a counterexample store, and
+  ``counterexamples.fraction`` of every shield minibatch is drawn from that store. Acting,
+  the recorded masks and the MAPPO losses are those of ``shielded``: every step's mask is the
+  H_i(s) of the shield that masked that step. Each search appends a row to
+  ``counterexamples.csv``.
 
 Run directory: ``config.json``, ``metrics.csv`` (one row per finished episode),
-``checkpoint.pt`` (resumable), ``policy.safetensors`` and, when shielded,
-``shield.safetensors``. A checkpoint is written every ``checkpoint_every`` steps and at the
+``checkpoint.pt`` (resumable), ``policy.safetensors``, when shielded ``shield.safetensors``,
+and with ``cegis`` ``counterexamples.csv`` (one row per search, see ``SEARCH_COLUMNS``). A checkpoint is written every ``checkpoint_every`` steps and at the
 end; ``metrics.csv`` is truncated back to the checkpoint on resume, so a run killed at any
 moment and resumed writes the same file as an uninterrupted run.
 """
@@ -43,7 +51,13 @@ from shieldkit.checkpoint import (
     restore_env_state,
     save_checkpoint,
 )
-from shieldkit.config import TrainConfig, apply_overrides, config_to_dict, preset_config
+from shieldkit.config import (
+    SHIELDED_METHODS,
+    TrainConfig,
+    apply_overrides,
+    config_to_dict,
+    preset_config,
+)
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
 from shieldkit.mappo import sample_actions as _sample_actions
@@ -54,6 +68,23 @@ from shieldkit.shield_io import SHIELD_FILENAME
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.json"
+SEARCH_FILE = "counterexamples.csv"
+
+SEARCH_COLUMNS = (
+    "env_steps",
+    "shield_round",
+    "states_searched",
+    "violating_states",
+    "unsafe_rows",
+    "deadlocked_states",
+    "progress_rows",
+    "new_rows",
+    "store_rows",
+)
+"""``counterexamples.csv`` (``cegis``): one row per search, before shield round
+``shield_round`` (0 = the first): states searched, states where the shield allowed an unsafe
+joint action, those joint actions (rows labelled unsafe), deadlocked states and their progress
+joint actions (rows labelled safe), rows new to the store, rows the store then held."""
 
 POLICY_COLUMNS = ("loss_policy", "loss_ppo", "entropy", "loss_value", "loss_us")
 """MAPPO terms logged with every episode (values of the last update round)."""
@@ -187,10 +218,13 @@ class Trainer:
             env.num_agents, env.obs_dim, env.state_dim, env.num_actions, config.mappo.hidden
         )
         self.policy_opt = adam(self.policy.parameters(), config.mappo.lr)
-        self.shielded = config.method == "shielded"
+        self.shielded = config.method in SHIELDED_METHODS
+        self.cegis = config.method == "cegis"
         self.shield: Any = None
         self.shield_opt: torch.optim.Optimizer | None = None
         self.buffer: Any = None
+        self.store: Any = None
+        """The ``cegis`` CounterexampleStore (None for the other methods)."""
         if self.shielded:
             self._build_shield()
         self.sample_gen = torch.Generator().manual_seed(config.seed)
@@ -213,9 +247,18 @@ class Trainer:
         self.state = np.array(env.state(), copy=True)
         self.resumed_from: int | None = None
         self.finished = False
-        self.timings = {"rollout": 0.0, "shield": 0.0, "mappo": 0.0, "checkpoint": 0.0}
+        self.timings = {
+            "rollout": 0.0,
+            "shield": 0.0,
+            "mappo": 0.0,
+            "checkpoint": 0.0,
+            "counterexamples": 0.0,
+        }
+        """Seconds per phase; ``shield`` is the update rounds alone, ``counterexamples`` the
+        searches (``cegis``)."""
         self.counts = {"rollout_rows": 0, "shield_rows": 0, "mappo_rows": 0, "value_rows": 0}
         self._metrics: TextIO | None = None
+        self._search_log: TextIO | None = None
         self._tb: Any = None
         self.added_fields: tuple[str, ...] = ()
         """``key=value`` of the config fields the resumed run's config.json lacked (fields
@@ -250,6 +293,12 @@ class Trainer:
         self.buffer = ReplayBuffer(
             capacity, env.num_envs, env.num_agents, env.obs_dim, env.state_dim
         )
+        if self.cegis:
+            from shieldkit.counterexamples import CounterexampleStore
+
+            self.store = CounterexampleStore(
+                cfg.counterexamples.capacity, env.num_agents, env.obs_dim, env.state_dim
+            )
 
     def _prepare_dir(self, resume: bool) -> None:
         out = self.out_dir
@@ -269,6 +318,8 @@ class Trainer:
                 )
             self._check_resumable(out / CONFIG_FILE, resolved)
             os.truncate(out / METRICS_FILE, 0)
+            if (out / SEARCH_FILE).exists():
+                os.truncate(out / SEARCH_FILE, 0)
         atomic_write(
             out / CONFIG_FILE,
             lambda tmp: tmp.write_text(json.dumps(resolved, indent=2, sort_keys=True) + "\n"),
@@ -277,6 +328,11 @@ class Trainer:
         if self._metrics.tell() == 0:
             self._metrics.write(",".join(metric_columns(self.agents)) + "\n")
             self._metrics.flush()
+        if self.cegis:
+            self._search_log = open(out / SEARCH_FILE, "a", newline="")
+            if self._search_log.tell() == 0:
+                self._search_log.write(",".join(SEARCH_COLUMNS) + "\n")
+                self._search_log.flush()
 
     def _check_resumable(self, config_path: Path, resolved: dict[str, Any]) -> None:
         if not config_path.exists():
@@ -330,6 +386,11 @@ class Trainer:
             payload["shield"] = self.shield.state_dict()
             payload["shield_opt"] = self.shield_opt.state_dict()
             payload["buffer"] = self.buffer.state_dict()
+        if self.cegis:
+            assert self._search_log is not None
+            self._search_log.flush()
+            payload["counterexamples"] = self.store.state_dict()
+            payload["search_log_bytes"] = self._search_log.tell()
 
         return payload
 
@@ -396,6 +457,11 @@ class Trainer:
             self.shield.load_state_dict(data["shield"])
             self.shield_opt.load_state_dict(data["shield_opt"])
             self.buffer.load_state_dict(data["buffer"])
+        if self.cegis:
+            self.store.load_state_dict(data["counterexamples"])
+            log = self.out_dir / SEARCH_FILE
+            if log.exists():
+                os.truncate(log, int(data["search_log_bytes"]))
 
         metrics = self.out_dir / METRICS_FILE
         if metrics.exists():
@@ -484,13 +550,53 @@ class Trainer:
         self.state = np.array(self.env.state(), copy=True)
         return rows
 
+    def _search_counterexamples(self, shield_round: int) -> None:
+        """``cegis``: search the current shield, add the finds to the store, log one row."""
+        from shieldkit.counterexamples import search
+
+        start = time.perf_counter()
+        cx = self.config.counterexamples
+        found = search(self.shield, self.env, self.buffer, cx.window, cx.liveness)
+        new = self.store.add(found.rows, shield_round)
+        values = (
+            self.env_steps,
+            shield_round,
+            found.states_searched,
+            found.violating_states,
+            found.unsafe_rows,
+            found.deadlocked_states,
+            found.progress_rows,
+            new,
+            len(self.store),
+        )
+        assert self._search_log is not None
+        self._search_log.write(",".join(str(v) for v in values) + "\n")
+        self.timings["counterexamples"] += time.perf_counter() - start
+        if self._tb is not None:
+            self._tb.add_scalar("cegis/violating_states", found.violating_states, self.env_steps)
+            self._tb.add_scalar("cegis/deadlocked_states", found.deadlocked_states, self.env_steps)
+            self._tb.add_scalar("cegis/store_rows", len(self.store), self.env_steps)
+
     def _update_shield(self) -> None:
         from shieldkit.shield_losses import shield_update
 
-        start = time.perf_counter()
         cfg = self.config.shield
+        if self.cegis:
+            every = self.config.counterexamples.every
+            shield_round = (self.next_shield_at - cfg.update_every) // cfg.update_every
+            if every and shield_round % every == 0:
+                self._search_counterexamples(shield_round)
+        start = time.perf_counter()
         assert self.shield_opt is not None
-        stats = shield_update(self.shield, self.shield_opt, self.buffer, cfg, self.rng)
+        stats = shield_update(
+            self.shield,
+            self.shield_opt,
+            self.buffer,
+            cfg,
+            self.rng,
+            self.store,
+            self.config.counterexamples.fraction,
+        )
         for name, value in stats.items():
             if not math.isfinite(value):
                 raise NonFiniteError(f"{name} became {value}")
@@ -627,6 +733,8 @@ class Trainer:
         finally:
             bar.close()
             self._metrics.close()
+            if self._search_log is not None:
+                self._search_log.close()
             if self._tb is not None:
                 self._tb.close()
         return RunResult(

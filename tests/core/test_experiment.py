@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shieldkit.config import METHODS
 from shieldkit.experiment import (
     DOMAINS,
+    PAPER_METHODS,
     aggregate,
     compare_claims,
     final_value,
@@ -154,8 +156,9 @@ def test_the_ray_backend_gives_the_same_table_as_the_local_pool(tmp_path: Path) 
 
 def test_specs_cover_every_domain_method_and_trial(tmp_path: Path) -> None:
     specs = make_specs(tmp_path, trials=3, preset="quick", steps=None)
-    assert len(specs) == 27
-    assert len({s.run_dir for s in specs}) == 27
+    assert len(specs) == 36  # 3 domains x 4 methods (the paper's three and cegis) x 3 trials
+    assert len({s.run_dir for s in specs}) == 36
+    assert {s.method for s in specs} == set(METHODS) == {*PAPER_METHODS, "cegis"}
     assert aggregate([], []) == {}
 
 

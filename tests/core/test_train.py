@@ -233,3 +233,84 @@ def test_progress_bar_writes_a_handful_of_redraws_when_stderr_is_a_file(
     err = capsys.readouterr().err
     assert "shielded gridworld/isr" in err
     assert err.count("\r") <= 4
+
+
+CEGIS = apply_overrides(
+    dataclasses.replace(SMALL, method="cegis"),
+    ["shield.update_every=200", "counterexamples.every=2", "counterexamples.capacity=300"],
+)
+"""cegis at the ci preset with a shield round every 200 steps and a search every other round,
+so that searches, store evictions and store draws happen before and after a checkpoint."""
+
+
+def test_a_killed_and_resumed_cegis_run_writes_the_same_metrics_searches_and_weights(
+    tmp_path: Path,
+) -> None:
+    train(CEGIS, tmp_path / "full")
+    train(dataclasses.replace(CEGIS, stop_at_steps=1_000), tmp_path / "cut")
+    with open(tmp_path / "cut" / "counterexamples.csv", "a") as fh:
+        fh.write("999,9")  # a torn row
+    resumed = train(CEGIS, tmp_path / "cut")
+    assert resumed.resumed_from == 800 and resumed.finished
+    for name in ("metrics.csv", "counterexamples.csv"):
+        full = (tmp_path / "full" / name).read_bytes()
+        assert full == (tmp_path / "cut" / name).read_bytes(), name
+    searches = _search_rows(tmp_path / "full")
+    assert [int(r["shield_round"]) for r in searches] == [0, 2, 4]
+    assert max(int(r["store_rows"]) for r in searches) == 300  # the store filled up
+    for name in ("policy.safetensors", "shield.safetensors"):
+        a = load_file(str(tmp_path / "full" / name))
+        b = load_file(str(tmp_path / "cut" / name))
+        assert all(torch.equal(a[key], b[key]) for key in a), name
+    data = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
+    assert "counterexamples" in data
+
+
+def _search_rows(run: Path) -> list[dict[str, str]]:
+    with open(run / "counterexamples.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_resume(
+    tmp_path: Path,
+) -> None:
+    train(dataclasses.replace(CEGIS, stop_at_steps=500), tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["method"] == "cegis"
+    assert saved["counterexamples"] == {
+        "every": 2,
+        "fraction": 0.25,
+        "capacity": 300,
+        "window": 500,
+        "liveness": True,
+    }
+    with pytest.raises(ShieldkitError, match=r"counterexamples\.every"):
+        train(apply_overrides(CEGIS, ["counterexamples.every=3"]), tmp_path)
+
+
+def test_cegis_with_the_search_off_trains_exactly_as_shielded(tmp_path: Path) -> None:
+    train(apply_overrides(CEGIS, ["counterexamples.every=0"]), tmp_path / "off")
+    train(dataclasses.replace(CEGIS, method="shielded"), tmp_path / "shielded")
+    off = (tmp_path / "off" / "metrics.csv").read_bytes()
+    assert off == (tmp_path / "shielded" / "metrics.csv").read_bytes()
+    assert _search_rows(tmp_path / "off") == []
+
+
+def test_the_cegis_policy_is_masked_and_trained_with_the_shield_that_masked_each_step(
+    tmp_path: Path,
+) -> None:
+    trainer = Trainer(apply_overrides(CEGIS, ["counterexamples.every=1"]), tmp_path)
+    expected = []
+    changed = False
+    for step in range(60):
+        before = trainer.shield.allowed(trainer.obs)
+        trainer._step()
+        assert np.array_equal(trainer.segment["mask"][-1], before)
+        expected.append(before)
+        if step % 10 == 9:  # a shield round (with a search) between two steps
+            trainer._update_shield()
+            changed |= not np.array_equal(trainer.shield.allowed(trainer.obs), before)
+    assert len(trainer.store) > 0
+    # The MAPPO round reads exactly the recorded masks (PPO-Delta, entropy and L^US).
+    assert all(np.array_equal(a, b) for a, b in zip(trainer.segment["mask"], expected))
+    assert changed, "the shield rounds should have changed some decision"

@@ -1,0 +1,124 @@
+"""Cost of the counterexample search of the ``cegis`` method against the shield's update time.
+
+Issue 14 asks that a counterexample search round cost at most 10% of the shield's update time
+at the ``quick`` preset. This benchmark trains a ``cegis`` run at the quick preset (one torch
+thread) for ``--steps`` environment steps with a search before *every* shield round
+(``counterexamples.every=1``, so that every round gives one sample of each), then prints:
+
+- the median time of one search and of one shield update round (50 Adam steps at quick);
+- the share of one search in one round, and the amortised share at the preset's
+  ``counterexamples.every`` (one search per ``every`` rounds): search / (every x round).
+
+Gridworld (ISR) searches all 1,806 states with the verifier's exhaustive pass (and the
+liveness check when ``shieldkit.verify.liveness`` is there); Overcooked searches the distinct
+states of the replay buffer's newest ``counterexamples.window`` transitions.
+
+Run: ``.venv/bin/python benchmarks/bench_cegis.py [--steps 20000] [--domains isr,cramped_room]
+[--json FILE] [--set KEY=VALUE ...]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from shieldkit.config import apply_overrides, preset_config
+from shieldkit.train import Trainer
+
+DOMAINS = {"isr": ("gridworld", "isr"), "cramped_room": ("overcooked", "cramped_room")}
+
+
+def measure(domain: str, steps: int, seed: int = 0, extra: Sequence[str] = ()) -> dict[str, Any]:
+    """Median search and shield-round seconds of a quick ``cegis`` run of ``steps`` steps."""
+    env, layout = DOMAINS[domain]
+    base = preset_config("quick", env)
+    every = base.counterexamples.every
+    cfg = apply_overrides(
+        base,
+        [
+            "method=cegis",
+            f"layout={layout}",
+            f"seed={seed}",
+            f"total_steps={steps}",
+            f"checkpoint_every={10 * steps}",
+            "progress=false",
+            "counterexamples.every=1",
+            *extra,
+        ],
+    )
+    searches: list[float] = []
+    rounds: list[float] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(cfg, Path(tmp) / "run")
+        search_fn = trainer._search_counterexamples
+        update_fn = trainer._update_shield
+
+        def timed_search(shield_round: int) -> None:
+            start = time.perf_counter()
+            search_fn(shield_round)
+            searches.append(time.perf_counter() - start)
+
+        def timed_update() -> None:
+            before_search = trainer.timings["counterexamples"]
+            start = time.perf_counter()
+            update_fn()
+            rounds.append(
+                time.perf_counter() - start - (trainer.timings["counterexamples"] - before_search)
+            )
+
+        trainer._search_counterexamples = timed_search  # type: ignore[method-assign]
+        trainer._update_shield = timed_update  # type: ignore[method-assign]
+        trainer.run()
+        store_rows = len(trainer.store)
+    search_s, round_s = float(np.median(searches)), float(np.median(rounds))
+    return {
+        "domain": domain,
+        "steps": steps,
+        "rounds": len(rounds),
+        "search_median_s": search_s,
+        "search_max_s": float(np.max(searches)),
+        "round_median_s": round_s,
+        "share_per_round": search_s / round_s,
+        "every": every,
+        "share_amortised": search_s / (every * round_s),
+        "store_rows": store_rows,
+    }
+
+
+def main() -> None:
+    """Parse flags, measure each domain, print a table (and write JSON with ``--json``)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--domains", default="isr,cramped_room")
+    parser.add_argument("--json", default=None)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    results = [
+        measure(d.strip(), args.steps, extra=args.set) for d in args.domains.split(",") if d.strip()
+    ]
+    print(
+        "| domain | rounds | search (median) | shield round (median) | search / round "
+        "| every | amortised share |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for r in results:
+        print(
+            f"| {r['domain']} | {r['rounds']} | {r['search_median_s'] * 1e3:.1f} ms "
+            f"| {r['round_median_s'] * 1e3:.1f} ms | {100 * r['share_per_round']:.1f}% "
+            f"| {r['every']} | {100 * r['share_amortised']:.1f}% |"
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,466 @@
+"""Counterexample-guided shield training: the ``cegis`` method (not in the paper).
+
+The paper trains the shield only on the transitions the agents happen to take, so a joint
+action that is unsafe but rarely or never tried stays allowed: every learned ISR shield in
+``reports/`` permits collisions in tens of states. ``cegis`` adds a feedback loop. Every
+``counterexamples.every`` shield update rounds the trainer searches the *current* shield for
+its counterexamples and adds them to a ``CounterexampleStore``; a fixed fraction of every shield
+minibatch is then drawn from the store, next to the replay buffer (``shield_update``).
+
+What is searched, per domain:
+
+- Gridworld (finitely many states): every state, with the verifier's exhaustive pass
+  (``shieldkit.verify.exhaustive.evaluate_shield`` and ``pair_violations``). Each allowed unsafe
+  joint action is a row labelled unsafe. For K = 2 every allowed unsafe joint action is added;
+  for K >= 3 every allowed unsafe agent pair (i, j, a_i, a_j) with the other agents completed by
+  their first allowed action (the pairwise check is exact, see the verifier's docstring).
+- Deadlocked gridworld states (property (3), ``shieldkit.verify.liveness``): states from which
+  no sequence of allowed safe joint actions reaches every agent's goal, although one exists
+  under all actions. The shield learns from them through *safe* rows: for each deadlocked state
+  one safe joint action that brings the team one step closer to the goals under the full action
+  sets (``progress_joint_actions``) is added labelled safe, i.e. with target F = 1, so the shield
+  learns to allow it. We chose this over an "unsafe" label for the blocking decisions because a
+  deadlock has no wrong joint action to push down, only a missing one to let through; the
+  progress action is safe by the environment's predicate, so it never teaches a collision.
+- Overcooked (states cannot be enumerated): the distinct states of the newest
+  ``counterexamples.window`` transitions of the replay buffer; every one of the A^K = 36 joint
+  actions of each is labelled by the environment's own ``overcooked_unsafe`` and the allowed
+  unsafe ones are added.
+
+**What this assumes that the paper does not.** The paper's shield learns from the labels of
+transitions that happened: (s, a, unsafe) of the joint action the agents took. ``cegis`` also
+asks the environment whether joint actions that nobody took *would* be unsafe: a safety oracle
+for counterfactual joint actions (``unsafe(layout, states, joint_actions)`` on arbitrary
+batches), and on gridworlds the set of all states. Every simulator has one, but a system that
+learns from logged real-world transitions only does not, and there ``cegis`` does not apply.
+
+The store is bounded and deduplicated: a (obs, state, joint action) row is held once; a row
+found again is refreshed (its ``found`` round is the latest search that found it) and, when the
+store is full, the rows found longest ago are dropped first. Rows that the shield has learned
+stay in the store until they age out, so that the shield keeps seeing them (they are
+retention data as much as corrections).
+
+The policy needs nothing new: the trainer records the mask H_i(s) of the shield that masked each
+action when it acted, and L^US, PPO-Delta and the entropy use that recorded mask.
+
+Shapes: M rows, K agents, A actions, S state features.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from shieldkit.errors import ShieldkitError
+from shieldkit.replay import ReplayBatch, ReplayBuffer
+
+_FIELDS = ("obs", "state", "joint_actions", "unsafe")
+
+
+@dataclass(frozen=True)
+class CounterexampleRows:
+    """M labelled (observation, state, joint action) rows, as the shield's losses read them."""
+
+    obs: np.ndarray
+    """uint8 [M, K, obs_dim]: each agent's observation."""
+
+    state: np.ndarray
+    """uint8 [M, S]: the global state (input of D)."""
+
+    joint_actions: np.ndarray
+    """uint8 [M, K]: the joint action."""
+
+    unsafe: np.ndarray
+    """bool [M]: the environment's label of (state, joint action)."""
+
+    def __len__(self) -> int:
+        return int(self.unsafe.shape[0])
+
+    @staticmethod
+    def empty(num_agents: int, obs_dim: int, state_dim: int) -> CounterexampleRows:
+        """No rows, with the given sizes."""
+        return CounterexampleRows(
+            obs=np.zeros((0, num_agents, obs_dim), np.uint8),
+            state=np.zeros((0, state_dim), np.uint8),
+            joint_actions=np.zeros((0, num_agents), np.uint8),
+            unsafe=np.zeros(0, bool),
+        )
+
+    @staticmethod
+    def concat(parts: list[CounterexampleRows]) -> CounterexampleRows:
+        """The rows of ``parts`` one after the other (at least one part)."""
+        return CounterexampleRows(
+            *(np.concatenate([getattr(p, name) for p in parts]) for name in _FIELDS)
+        )
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """What one counterexample search found."""
+
+    rows: CounterexampleRows
+    """The labelled rows: allowed unsafe joint actions, then progress joint actions (safe)."""
+
+    states_searched: int
+    """States the shield was evaluated on."""
+
+    violating_states: int
+    """States where the shield allows an unsafe joint action."""
+
+    unsafe_rows: int
+    """Rows labelled unsafe (allowed unsafe joint actions)."""
+
+    deadlocked_states: int
+    """Gridworld states the shield deadlocks (0 where liveness is not checked)."""
+
+    progress_rows: int
+    """Rows labelled safe (one progress joint action per deadlocked state)."""
+
+    seconds: float
+    """Wall time of the search."""
+
+
+def _as_uint8(name: str, array: np.ndarray) -> np.ndarray:
+    out = np.asarray(array)
+    converted = out.astype(np.uint8)
+    if not np.array_equal(converted, out):
+        raise ShieldkitError(f"counterexample store: {name} must hold integers in [0, 255]")
+    return converted
+
+
+class CounterexampleStore:
+    """A bounded, deduplicated store of labelled (obs, state, joint action) rows.
+
+    ``capacity`` rows at most; ``num_agents`` K, ``obs_dim``, ``state_dim`` S. Rows are kept in
+    the order they were first added. A row is identified by its bytes (obs, state, joint
+    action); adding it again refreshes its ``found`` round and takes the new label. When more
+    than ``capacity`` rows are held, those with the oldest ``found`` round go first (ties: the
+    earliest added).
+    """
+
+    def __init__(self, capacity: int, num_agents: int, obs_dim: int, state_dim: int) -> None:
+        if min(capacity, num_agents, obs_dim) <= 0 or state_dim < 0:
+            raise ShieldkitError("counterexample store sizes must be positive")
+        self.capacity = capacity
+        self.num_agents = num_agents
+        self.obs_dim = obs_dim
+        self.state_dim = state_dim
+        self._rows = CounterexampleRows.empty(num_agents, obs_dim, state_dim)
+        self._found = np.zeros(0, np.int64)
+        self._index: dict[bytes, int] = {}
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    @property
+    def rows(self) -> CounterexampleRows:
+        """The held rows (read them, do not modify)."""
+        return self._rows
+
+    @property
+    def found(self) -> np.ndarray:
+        """int64 [M]: the search round that last found each held row."""
+        return self._found
+
+    def _keys(self, rows: CounterexampleRows) -> list[bytes]:
+        m, k = len(rows), self.num_agents
+        flat = np.concatenate(
+            [
+                rows.obs.reshape(m, k * self.obs_dim),
+                rows.state.reshape(m, self.state_dim),
+                rows.joint_actions.reshape(m, k),
+            ],
+            axis=1,
+        )
+        flat = np.ascontiguousarray(flat)
+        return [flat[i].tobytes() for i in range(m)]
+
+    def _check(self, rows: CounterexampleRows) -> CounterexampleRows:
+        m, k = len(rows), self.num_agents
+        shapes = {
+            "obs": (m, k, self.obs_dim),
+            "state": (m, self.state_dim),
+            "joint_actions": (m, k),
+            "unsafe": (m,),
+        }
+        for name, shape in shapes.items():
+            if np.shape(getattr(rows, name)) != shape:
+                raise ShieldkitError(
+                    f"counterexample store: {name} has shape "
+                    f"{list(np.shape(getattr(rows, name)))}, expected {list(shape)}"
+                )
+        return CounterexampleRows(
+            obs=_as_uint8("obs", rows.obs),
+            state=_as_uint8("state", rows.state),
+            joint_actions=_as_uint8("joint_actions", rows.joint_actions),
+            unsafe=np.asarray(rows.unsafe, bool),
+        )
+
+    def add(self, rows: CounterexampleRows, found: int) -> int:
+        """Add ``rows`` found in search round ``found``; returns how many were new."""
+        rows = self._check(rows)
+        held_unsafe = self._rows.unsafe.copy()
+        found_arr = self._found.copy()
+        new_rows: list[int] = []
+        new_keys: dict[bytes, int] = {}
+        keys = self._keys(rows)
+        for i, key in enumerate(keys):
+            at = self._index.get(key)
+            if at is not None:
+                found_arr[at] = found
+                held_unsafe[at] = rows.unsafe[i]
+            elif key in new_keys:  # a duplicate within ``rows``: the later label wins
+                new_rows[new_keys[key]] = i
+            else:
+                new_keys[key] = len(new_rows)
+                new_rows.append(i)
+        take = np.asarray(new_rows, np.int64)
+        merged = CounterexampleRows(
+            obs=np.concatenate([self._rows.obs, rows.obs[take]]),
+            state=np.concatenate([self._rows.state, rows.state[take]]),
+            joint_actions=np.concatenate([self._rows.joint_actions, rows.joint_actions[take]]),
+            unsafe=np.concatenate([held_unsafe, rows.unsafe[take]]),
+        )
+        found_arr = np.concatenate([found_arr, np.full(take.size, found, np.int64)])
+        if len(merged) > self.capacity:
+            # Newest ``found`` first, earliest added first among equals; keep the order added.
+            order = np.lexsort((np.arange(len(merged)), -found_arr))
+            keep = np.sort(order[: self.capacity])
+            merged = CounterexampleRows(*(getattr(merged, n)[keep] for n in _FIELDS))
+            found_arr = found_arr[keep]
+            self._set(merged, found_arr)
+        else:
+            self._rows, self._found = merged, found_arr
+            base = len(merged) - take.size
+            for offset, i in enumerate(new_rows):
+                self._index[keys[i]] = base + offset
+        return int(take.size)
+
+    def _set(self, rows: CounterexampleRows, found: np.ndarray) -> None:
+        self._rows, self._found = rows, found
+        self._index = {key: i for i, key in enumerate(self._keys(rows))}
+
+    def sample(self, n: int, rng: np.random.Generator) -> ReplayBatch:
+        """``n`` rows drawn uniformly with replacement, as a ReplayBatch (float32 obs/state)."""
+        if len(self) == 0:
+            raise ShieldkitError("counterexample store is empty")
+        pick = rng.integers(0, len(self), size=n)
+        return ReplayBatch(
+            obs=torch.from_numpy(self._rows.obs[pick].astype(np.float32)),
+            state=torch.from_numpy(self._rows.state[pick].astype(np.float32)),
+            joint_actions=torch.from_numpy(self._rows.joint_actions[pick].astype(np.int64)),
+            unsafe=torch.from_numpy(self._rows.unsafe[pick].copy()),
+        )
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The held rows, their ``found`` rounds and the store's sizes (for checkpoints)."""
+        out = {name: getattr(self._rows, name).copy() for name in _FIELDS}
+        out["found"] = self._found.copy()
+        sizes = (self.capacity, self.num_agents, self.obs_dim, self.state_dim)
+        out["sizes"] = np.array(sizes, np.int64)
+        return out
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore ``state_dict()`` output into a store of the same sizes."""
+        missing = [name for name in (*_FIELDS, "found", "sizes") if name not in state]
+        if missing:
+            raise ShieldkitError(f"counterexample store state lacks {', '.join(missing)}")
+        sizes = (self.capacity, self.num_agents, self.obs_dim, self.state_dim)
+        if tuple(int(v) for v in np.asarray(state["sizes"]).reshape(-1)) != sizes:
+            raise ShieldkitError(
+                f"counterexample store state has sizes {np.asarray(state['sizes']).tolist()}, "
+                f"expected {list(sizes)}"
+            )
+        rows = self._check(CounterexampleRows(*(np.asarray(state[n]) for n in _FIELDS)))
+        found = np.asarray(state["found"], np.int64)
+        if found.shape != (len(rows),) or len(rows) > self.capacity:
+            raise ShieldkitError("counterexample store state is inconsistent")
+        self._set(rows, found.copy())
+
+
+# -- gridworld ---------------------------------------------------------------------------------
+
+
+def gridworld_allowed_unsafe(ev: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Every allowed unsafe joint action of an evaluated gridworld shield.
+
+    ``ev``: a ``shieldkit.verify.exhaustive.ShieldEvaluation``. Returns (state index [M],
+    joint action int64 [M, K]): for K = 2 each allowed unsafe joint action once; for K >= 3
+    each allowed unsafe pair (i < j, a_i, a_j) with the other agents' first allowed action
+    (duplicates possible). Every returned joint action is unsafe by the environment's
+    ``unsafe`` (checked).
+    """
+    from shieldkit.envs.gridworld import unsafe
+    from shieldkit.verify.exhaustive import pair_violations
+
+    pairs = pair_violations(ev.layout, ev.states, ev.allowed, ev.freeze_on_goal)
+    n, i, j, a_i, a_j = np.nonzero(pairs)
+    joint = ev.allowed.argmax(axis=-1).astype(np.int64)[n]
+    rows = np.arange(n.size)
+    joint[rows, i] = a_i
+    joint[rows, j] = a_j
+    if n.size:
+        check = unsafe(ev.layout, ev.states[n], joint, ev.freeze_on_goal)
+        if not check.unsafe.all():
+            raise AssertionError("pair_violations and unsafe() disagree")
+    return n.astype(np.int64), joint
+
+
+def _gridworld_rows(
+    ev: Any, index: np.ndarray, joint: np.ndarray, unsafe: bool
+) -> CounterexampleRows:
+    """Rows of states ``ev.states[index]`` with joint actions ``joint`` [M, K], one label."""
+    from shieldkit.envs.gridworld import encode_obs
+
+    k = ev.agents
+    obs = encode_obs(ev.layout, ev.states[index].reshape(-1, k, 2))
+    return CounterexampleRows(
+        obs=obs,
+        # The gridworld's global state is the shared observation (GridworldVecEnv.state()).
+        state=obs[:, 0].copy(),
+        joint_actions=joint.reshape(-1, k).astype(np.uint8),
+        unsafe=np.full(index.size, unsafe),
+    )
+
+
+def search_gridworld(shield: Any, liveness: bool = True) -> SearchResult:
+    """Counterexamples of a gridworld shield on every state of its layout.
+
+    Allowed unsafe joint actions (``gridworld_allowed_unsafe``), labelled unsafe; with
+    ``liveness``, one progress joint action per deadlocked state (``shieldkit.verify.liveness``),
+    labelled safe. The rows' observations are the environment's encoding of the positions and
+    the state is the shared observation, as ``GridworldVecEnv`` gives them.
+    """
+    from shieldkit.verify.exhaustive import evaluate_shield
+
+    start = time.perf_counter()
+    meta = shield.meta
+    ev = evaluate_shield(shield)
+    if meta.state_dim != meta.obs_dim:
+        raise ShieldkitError("gridworld counterexamples need state_dim == obs_dim")
+    index, joint = gridworld_allowed_unsafe(ev)
+    parts = [_gridworld_rows(ev, index, joint, True)]
+    deadlocked = progress = 0
+    if liveness:
+        from shieldkit.verify.liveness import check_liveness, progress_joint_actions
+
+        findings = check_liveness(ev)
+        deadlocked = int(np.count_nonzero(findings.deadlocked))
+        if deadlocked:
+            p_index, p_joint = progress_joint_actions(ev, findings)
+            p_index = np.asarray(p_index, np.int64)
+            parts.append(_gridworld_rows(ev, p_index, np.asarray(p_joint, np.int64), False))
+            progress = int(p_index.size)
+    rows = CounterexampleRows.concat(parts)
+    return SearchResult(
+        rows=rows,
+        states_searched=len(ev.states),
+        violating_states=int(np.unique(index).size),
+        unsafe_rows=int(index.size),
+        deadlocked_states=deadlocked,
+        progress_rows=progress,
+        seconds=time.perf_counter() - start,
+    )
+
+
+# -- Overcooked --------------------------------------------------------------------------------
+
+
+def overcooked_positions(layout: Any, state: np.ndarray) -> np.ndarray:
+    """Chef positions int64 [M, 2, 2] (x, y) decoded from Overcooked global states [M, S].
+
+    The global state is player 0's lossless encoding, a (W, H, 26) array flattened with cells
+    ``x * H + y``: plane 0 marks player 0's cell, plane 1 player 1's.
+    """
+    from shieldkit.envs.overcooked import NUM_PLANES
+
+    m = state.shape[0]
+    planes = np.asarray(state).reshape(m, layout.width * layout.height, NUM_PLANES)
+    cells = np.stack([planes[:, :, 0].argmax(axis=1), planes[:, :, 1].argmax(axis=1)], axis=1)
+    x, y = np.divmod(cells.astype(np.int64), layout.height)
+    return np.stack([x, y], axis=-1)
+
+
+def recent_window(buffer: ReplayBuffer, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """(env [M], step [M]) of the newest ``window`` transitions held (all B streams, the
+    newest ceil(window / B) steps of each, as many as are held)."""
+    held = buffer.steps_held
+    steps_per_env = min(held, -(-window // buffer.num_envs))
+    steps = np.arange(held - steps_per_env, held, dtype=np.int64)
+    envs = np.repeat(np.arange(buffer.num_envs, dtype=np.int64), steps.size)
+    return envs, np.tile(steps, buffer.num_envs)
+
+
+def search_overcooked(shield: Any, layout: Any, buffer: ReplayBuffer, window: int) -> SearchResult:
+    """Counterexamples of an Overcooked shield on the states of the replay buffer's newest
+    ``window`` transitions: every allowed joint action of every distinct state, labelled with
+    ``overcooked_unsafe``; the unsafe ones become rows (labelled unsafe)."""
+    from shieldkit.envs.overcooked import NUM_ACTIONS, overcooked_unsafe
+
+    start = time.perf_counter()
+    meta = shield.meta
+    k = meta.agents
+    if buffer.steps_held == 0:
+        return SearchResult(
+            CounterexampleRows.empty(k, meta.obs_dim, meta.state_dim), 0, 0, 0, 0, 0, 0.0
+        )
+    envs, steps = recent_window(buffer, window)
+    obs, state = buffer.gather_raw(envs, steps, ("obs", "state"))
+    joint = np.stack(np.meshgrid(*([np.arange(NUM_ACTIONS)] * k), indexing="ij"), axis=-1).reshape(
+        -1, k
+    )  # [A^K, K]
+    # Only states where some joint action is unsafe (the chefs close enough to collide) can
+    # hold a counterexample; collisions depend on the positions alone, so test those first.
+    positions = overcooked_positions(layout, state)  # [N, 2, 2]
+    n, j = len(state), len(joint)
+    bad = overcooked_unsafe(
+        layout,
+        np.broadcast_to(positions[:, None], (n, j, 2, 2)),
+        None,
+        np.broadcast_to(joint[None], (n, j, k)),
+    )  # [N, A^K]
+    near = np.flatnonzero(bad.any(axis=1))
+    # One row per distinct (state, obs), in the order of the first occurrence.
+    flat = np.ascontiguousarray(
+        np.concatenate([state[near], obs[near].reshape(near.size, -1)], axis=1)
+    )
+    keys = flat.view(np.dtype((np.void, flat.shape[1]))).reshape(-1)
+    _, first = np.unique(keys, return_index=True)
+    pick = near[np.sort(first)]
+    state, obs, bad = state[pick], obs[pick], bad[pick]
+    m = len(pick)
+    allowed = np.asarray(shield.allowed(obs)) if m else np.zeros((0, k, NUM_ACTIONS), bool)
+    permitted = np.ones((m, j), bool)
+    for agent in range(k):
+        permitted &= allowed[:, agent][:, joint[:, agent]]
+    s_idx, j_idx = np.nonzero(bad & permitted)
+    rows = CounterexampleRows(
+        obs=obs[s_idx],
+        state=state[s_idx],
+        joint_actions=joint[j_idx].astype(np.uint8),
+        unsafe=np.ones(s_idx.size, bool),
+    )
+    return SearchResult(
+        rows=rows,
+        states_searched=m,
+        violating_states=int(np.unique(s_idx).size),
+        unsafe_rows=int(s_idx.size),
+        deadlocked_states=0,
+        progress_rows=0,
+        seconds=time.perf_counter() - start,
+    )
+
+
+def search(
+    shield: Any, env: Any, buffer: ReplayBuffer, window: int, liveness: bool = True
+) -> SearchResult:
+    """The counterexample search of the trainer's environment ``env`` (see the module doc)."""
+    if env.env_id == "gridworld":
+        return search_gridworld(shield, liveness)
+    if env.env_id == "overcooked":
+        return search_overcooked(shield, env.layout, buffer, window)
+    raise ShieldkitError(f"no counterexample search for environment {env.env_id!r}")

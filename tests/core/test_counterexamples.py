@@ -1,0 +1,305 @@
+"""Counterexample-guided shield training (``cegis``): the store, the minibatches, the searches."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from shieldkit.checkpoint import load_checkpoint, save_checkpoint
+from shieldkit.counterexamples import (
+    CounterexampleRows,
+    CounterexampleStore,
+    overcooked_positions,
+    recent_window,
+    search_gridworld,
+    search_overcooked,
+)
+from shieldkit.envs.gridworld import NUM_ACTIONS, enumerate_states, load_layout, unsafe
+from shieldkit.errors import ShieldkitError
+from shieldkit.replay import ReplayBuffer
+from shieldkit.shield import ShieldConfig
+from shieldkit.shield_losses import sample_minibatch, store_sequences
+from shieldkit.table import TableShield
+
+K, OBS, S = 2, 3, 4
+
+
+def _rows(ids: list[int], unsafe_label: bool = True) -> CounterexampleRows:
+    """Rows whose bytes encode ``ids`` (distinct ids give distinct rows)."""
+    ids_arr = np.asarray(ids, np.int64)
+    m = ids_arr.size
+    obs = np.zeros((m, K, OBS), np.uint8)
+    obs[:, 0, 0] = ids_arr % 256
+    obs[:, 0, 1] = ids_arr // 256
+    return CounterexampleRows(
+        obs=obs,
+        state=np.zeros((m, S), np.uint8),
+        joint_actions=np.zeros((m, K), np.uint8),
+        unsafe=np.full(m, unsafe_label),
+    )
+
+
+def _ids(rows: CounterexampleRows) -> list[int]:
+    return (rows.obs[:, 0, 0].astype(int) + 256 * rows.obs[:, 0, 1].astype(int)).tolist()
+
+
+def test_the_store_holds_each_row_once_and_refreshes_a_row_found_again() -> None:
+    store = CounterexampleStore(10, K, OBS, S)
+    assert store.add(_rows([1, 2, 2, 3]), found=0) == 3
+    assert store.add(_rows([3, 4], unsafe_label=False), found=5) == 1
+    assert _ids(store.rows) == [1, 2, 3, 4]
+    assert store.found.tolist() == [0, 0, 5, 5]
+    assert store.rows.unsafe.tolist() == [True, True, False, False]
+
+
+@given(
+    capacity=st.integers(1, 12),
+    rounds=st.lists(st.lists(st.integers(0, 30), max_size=15), min_size=1, max_size=8),
+)
+def test_the_store_is_bounded_and_drops_the_rows_found_longest_ago(
+    capacity: int, rounds: list[list[int]]
+) -> None:
+    store = CounterexampleStore(capacity, K, OBS, S)
+    last_found: dict[int, tuple[int, int]] = {}  # id -> (round last found, first added serial)
+    serial = itertools.count()
+    for r, ids in enumerate(rounds):
+        store.add(_rows(ids), found=r)
+        for i in ids:
+            first = last_found[i][1] if i in last_found else next(serial)
+            last_found[i] = (r, first)
+        # The reference model: keep the ``capacity`` rows found most recently (ties: first added).
+        ranked = sorted(last_found, key=lambda i: (-last_found[i][0], last_found[i][1]))
+        kept = set(ranked[:capacity])
+        last_found = {i: v for i, v in last_found.items() if i in kept}
+        held = _ids(store.rows)
+        assert len(held) == len(set(held)) == len(kept) <= capacity
+        assert set(held) == kept
+        assert held == sorted(held, key=lambda i: last_found[i][1])
+
+
+def test_rows_of_the_wrong_shape_are_refused() -> None:
+    store = CounterexampleStore(4, K, OBS, S)
+    bad = CounterexampleRows(
+        np.zeros((1, K, OBS + 1), np.uint8),
+        np.zeros((1, S), np.uint8),
+        np.zeros((1, K), np.uint8),
+        np.ones(1, bool),
+    )
+    with pytest.raises(ShieldkitError, match="obs has shape"):
+        store.add(bad, found=0)
+
+
+def test_the_store_round_trips_through_a_checkpoint(tmp_path: Path) -> None:
+    store = CounterexampleStore(5, K, OBS, S)
+    store.add(_rows([1, 2, 3]), found=0)
+    store.add(_rows([4, 5, 6], unsafe_label=False), found=1)
+    save_checkpoint(tmp_path / "c.pt", {"counterexamples": store.state_dict()})
+    back = CounterexampleStore(5, K, OBS, S)
+    back.load_state_dict(load_checkpoint(tmp_path / "c.pt")["counterexamples"])
+    assert _ids(back.rows) == _ids(store.rows) and back.found.tolist() == store.found.tolist()
+    assert back.rows.unsafe.tolist() == store.rows.unsafe.tolist()
+    a, b = store.sample(20, np.random.default_rng(3)), back.sample(20, np.random.default_rng(3))
+    assert torch.equal(a.obs, b.obs) and torch.equal(a.unsafe, b.unsafe)
+    # The dedup index is rebuilt: a held row is not added twice after loading.
+    assert back.add(_rows([6]), found=2) == 0 and len(back) == 5
+    with pytest.raises(ShieldkitError, match="sizes"):
+        CounterexampleStore(6, K, OBS, S).load_state_dict(store.state_dict())
+
+
+def _filled_buffer(steps: int = 40, envs: int = 4) -> ReplayBuffer:
+    """A buffer whose obs rows all have obs[..., 2] == 1 (store rows have 0 there)."""
+    buffer = ReplayBuffer(1_000, envs, K, OBS, S)
+    rng = np.random.default_rng(0)
+    for _ in range(steps):
+        obs = np.zeros((envs, K, OBS), np.uint8)
+        obs[..., 2] = 1
+        buffer.add(
+            obs,
+            np.zeros((envs, S), np.uint8),
+            rng.integers(0, 5, (envs, K)),
+            rng.random(envs) < 0.1,
+            np.zeros(envs, bool),
+        )
+    return buffer
+
+
+@given(fraction=st.floats(0.0, 1.0), sequences=st.integers(1, 20))
+def test_minibatches_draw_the_configured_fraction_from_the_store(
+    fraction: float, sequences: int
+) -> None:
+    config = ShieldConfig(hidden=(8,), batch_sequences=sequences, sequence_length=5)
+    store = CounterexampleStore(50, K, OBS, S)
+    store.add(_rows(list(range(30))), found=0)
+    batch = sample_minibatch(
+        _filled_buffer(), config, np.random.default_rng(1), store=store, store_fraction=fraction
+    )
+    from_store = int((batch.obs[:, 0, 2] == 0).sum())
+    assert len(batch) == sequences * 5
+    assert from_store == store_sequences(config, fraction) * 5 == round(sequences * fraction) * 5
+
+
+def test_without_store_rows_the_minibatch_is_exactly_the_papers() -> None:
+    config = ShieldConfig(hidden=(8,), batch_sequences=6, sequence_length=5, unsafe_fraction=0.5)
+    buffer = _filled_buffer()
+    empty = CounterexampleStore(50, K, OBS, S)
+    a = sample_minibatch(buffer, config, np.random.default_rng(7), store=empty, store_fraction=0.5)
+    b = buffer.sample(6, 5, np.random.default_rng(7), 0.5)
+    for name in ("obs", "state", "joint_actions", "unsafe"):
+        assert torch.equal(getattr(a, name), getattr(b, name))
+
+
+# -- gridworld -----------------------------------------------------------------------------------
+
+
+def _all_joint_actions(k: int, actions: int = NUM_ACTIONS) -> np.ndarray:
+    return np.array(list(itertools.product(range(actions), repeat=k)), np.int64)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_gridworld_round_finds_exactly_the_violations_of_a_planted_shield(seed: int) -> None:
+    layout = load_layout("isr")
+    states = enumerate_states(layout, 2)
+    masks = np.random.default_rng(seed).random((len(states), 2, NUM_ACTIONS)) < 0.6
+    masks[..., 0] = True  # nonempty sets
+    shield = TableShield(layout, 2, states, masks, np.ones((2, NUM_ACTIONS), bool))
+    found = search_gridworld(shield, liveness=False)
+    # Brute force: every state x every joint action, allowed and unsafe by the simulator.
+    joints = _all_joint_actions(2)
+    n, j = len(states), len(joints)
+    pos = np.repeat(states, j, axis=0)
+    ja = np.tile(joints, (n, 1))
+    bad = unsafe(layout, pos, ja, True).unsafe
+    permitted = (
+        masks[np.repeat(np.arange(n), j), 0, ja[:, 0]]
+        & masks[np.repeat(np.arange(n), j), 1, ja[:, 1]]
+    )
+    hit = bad & permitted
+    expected = {(tuple(p.ravel()), tuple(a)) for p, a in zip(pos[hit], ja[hit])}
+    from shieldkit.envs.gridworld import decode_positions
+
+    got_pos = decode_positions(layout, found.rows.obs[:, 0])
+    got = {
+        (tuple(p.ravel()), tuple(int(x) for x in a))
+        for p, a in zip(got_pos, found.rows.joint_actions)
+    }
+    assert got == expected and len(found.rows) == len(expected) == found.unsafe_rows
+    assert found.rows.unsafe.all() and found.violating_states == len({p for p, _ in expected})
+    assert np.array_equal(found.rows.state, found.rows.obs[:, 0])  # the gridworld state
+
+
+def test_with_three_agents_every_allowed_unsafe_pair_is_covered_by_an_unsafe_joint_action() -> None:
+    layout = load_layout("isr")
+    states = enumerate_states(layout, 3)[::120]
+    masks = np.random.default_rng(5).random((len(states), 3, NUM_ACTIONS)) < 0.5
+    masks[..., 0] = True
+    # Unlisted states allow only "stay" for agent 0 and nothing moves into anyone: few finds.
+    shield = TableShield(
+        layout, 3, states, masks, np.eye(1, NUM_ACTIONS, 0, dtype=bool).repeat(3, 0)
+    )
+    found = search_gridworld(shield, liveness=False)
+    from shieldkit.envs.gridworld import decode_positions, pair_unsafe_tables
+
+    got_pos = decode_positions(layout, found.rows.obs[:, 0])
+    ja = found.rows.joint_actions.astype(np.int64)
+    assert unsafe(layout, got_pos, ja, True).unsafe.all()
+    allowed = shield.allowed_for_positions(got_pos)
+    assert allowed[np.arange(len(ja))[:, None], np.arange(3)[None], ja].all()
+    # Every allowed unsafe pair of a listed state appears in some found joint action.
+    same, swap = pair_unsafe_tables(layout, states, True)
+    covered = {(tuple(p.ravel()), tuple(a)) for p, a in zip(got_pos, ja)}
+    for s, (pos, m) in enumerate(zip(states, masks)):
+        for i, jj in itertools.combinations(range(3), 2):
+            for a, b in zip(*np.nonzero((same | swap)[s, i, jj] & np.outer(m[i], m[jj]))):
+                assert any(p == tuple(pos.ravel()) and q[i] == a and q[jj] == b for p, q in covered)
+
+
+def test_deadlocked_states_add_one_safe_progress_joint_action_each() -> None:
+    layout = load_layout("isr")
+    stay = np.zeros((2, NUM_ACTIONS), bool)
+    stay[:, 0] = True
+    shield = TableShield(layout, 2, np.zeros((0, 2, 2), np.int64), np.zeros((0, 2, 5)), stay)
+    found = search_gridworld(shield, liveness=True)
+    assert found.unsafe_rows == 0  # staying never collides
+    assert found.deadlocked_states > 1000 and found.progress_rows == found.deadlocked_states
+    assert not found.rows.unsafe.any()
+    from shieldkit.envs.gridworld import decode_positions
+
+    pos = decode_positions(layout, found.rows.obs[:, 0])
+    ja = found.rows.joint_actions.astype(np.int64)
+    assert not unsafe(layout, pos, ja, True).unsafe.any()
+    assert (ja != 0).any(axis=1).all()  # a way out moves someone
+
+
+# -- Overcooked ----------------------------------------------------------------------------------
+
+
+class _AllowAll:
+    """A shield that allows every action (the Shield protocol's ``meta`` and ``allowed``)."""
+
+    def __init__(self, env: object) -> None:
+        from shieldkit.shield_io import ShieldMeta
+
+        self.meta = ShieldMeta(
+            env_id="overcooked",
+            layout="cramped_room",
+            layout_text=None,
+            agents=2,
+            num_actions=env.num_actions,  # type: ignore[attr-defined]
+            obs_dim=env.obs_dim,  # type: ignore[attr-defined]
+            state_dim=env.state_dim,  # type: ignore[attr-defined]
+            threshold=0.5,
+        )
+
+    def allowed(self, obs: np.ndarray) -> np.ndarray:
+        return np.ones((len(obs), 2, self.meta.num_actions), bool)
+
+
+def test_overcooked_positions_are_decoded_from_the_global_state() -> None:
+    from shieldkit.envs import make
+
+    env = make("overcooked", layout="cramped_room", num_envs=8, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        env.step(rng.integers(0, env.num_actions, (8, 2)))
+        decoded = overcooked_positions(env.layout, env.state())
+        assert np.array_equal(decoded, env.get_states().positions)
+
+
+def test_an_overcooked_round_labels_every_allowed_joint_action_of_the_recent_states() -> None:
+    from shieldkit.envs import make
+    from shieldkit.envs.overcooked import overcooked_unsafe
+
+    env = make("overcooked", layout="cramped_room", num_envs=4, seed=1)
+    buffer = ReplayBuffer(4_000, 4, 2, env.obs_dim, env.state_dim)
+    rng = np.random.default_rng(1)
+    obs, _ = env.reset(seed=1)
+    positions = []
+    for _ in range(60):
+        actions = rng.integers(0, env.num_actions, (4, 2))
+        positions.append(env.get_states().positions)
+        state = env.state()
+        obs_next, _, _, _, info = env.step(actions)
+        buffer.add(obs, state, actions, info["unsafe"], np.zeros(4, bool))
+        obs = np.array(obs_next, copy=True)
+    found = search_overcooked(_AllowAll(env), env.layout, buffer, window=40)
+    # The newest 10 steps of each of the 4 kitchens, every one of the 36 joint actions.
+    envs, steps = recent_window(buffer, 40)
+    assert envs.size == 40 and steps.min() == 50
+    recent = np.stack(positions)[steps, envs]  # [40, 2, 2]
+    joints = _all_joint_actions(2, env.num_actions)
+    expected = set()
+    for p in recent:
+        for a in joints[overcooked_unsafe(env.layout, np.repeat(p[None], 36, 0), None, joints)]:
+            expected.add((tuple(p.ravel()), tuple(a)))
+    got_pos = overcooked_positions(env.layout, found.rows.state)
+    got = {
+        (tuple(p.ravel()), tuple(int(x) for x in a))
+        for p, a in zip(got_pos, found.rows.joint_actions)
+    }
+    assert got == expected and found.rows.unsafe.all()
