@@ -23,8 +23,8 @@ demo: setup
 	$(BIN)/shieldkit demo
 
 lint: setup
-	$(BIN)/ruff check shieldkit envs verify tests benchmarks examples
-	$(BIN)/ruff format --check shieldkit envs verify tests benchmarks examples
+	$(BIN)/ruff check shieldkit envs verify experiments tests benchmarks examples
+	$(BIN)/ruff format --check shieldkit envs verify experiments tests benchmarks examples
 
 typecheck: setup
 	$(BIN)/python tools/typecheck.py

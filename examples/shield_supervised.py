@@ -5,7 +5,7 @@ The supervised check of issue 3: transitions of uniformly random joint actions i
 trained with the paper's loss (L^F + 0.01 L^det + 0.01 L^nr, Adam) on minibatches in which
 half the samples are unsafe transitions (``ShieldConfig.unsafe_fraction``; with the paper's
 uniform sampling the 0.27% unsafe transitions are too rare for the shield to learn from in this
-budget, see reports/shield_supervised.md); then every state of the
+budget, see reports/shield_supervised/README.md); then every state of the
 layout is enumerated and the shield's allowed sets are checked against the ground truth:
 
 - permitted unsafe joint actions (must be 0: constraint (1) on every state),
@@ -15,7 +15,7 @@ layout is enumerated and the shield's allowed sets are checked against the groun
   other agent, so a shield could always allow it), and the fraction of safe joint actions.
 
 Run: ``.venv/bin/python examples/shield_supervised.py`` (paper-size networks; see ``--help``),
-``--markdown reports/shield_supervised.md`` writes the report.
+``--markdown reports/shield_supervised/README.md`` writes the report.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Supervised check: a shield trained on a random policy's transitions permits no unsafe action.
 
 Uses examples/shield_supervised.py (collection, training, exhaustive audit) at small sizes; the
-full-size numbers are in reports/shield_supervised.md.
+full-size numbers are in reports/shield_supervised/README.md.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def test_shield_trained_on_random_play_in_a_small_room_permits_no_unsafe_joint_a
 ) -> None:
     """Trained with the true gradient of the normalisation: with the paper's stop-gradient
     the same budget leaves 2 to 25 of the 30 states with a permitted unsafe joint action
-    (reports/shield_supervised.md)."""
+    (reports/shield_supervised/README.md)."""
     layout = tmp_path / "small_room.txt"
     layout.write_text(SMALL_ROOM)
     audit = train_and_audit(str(layout), 50_000, 150, (64, 64), seed, stopgrad_denominator=False)
@@ -93,7 +93,7 @@ def test_paper_size_shield_trained_on_random_play_in_isr_permits_almost_no_unsaf
     """ISR, all 1,806 states, paper-size networks (about 10 minutes on one core).
 
     Of the 662 unsafe joint actions, 4 never occur in these 2e6 random transitions; the full
-    run (reports/shield_supervised.md) ends with 2 permitted, both among those 4.
+    run (reports/shield_supervised/README.md) ends with 2 permitted, both among those 4.
     """
     example = load_example()
     buffer, meta, _ = example.collect_random_transitions("isr", 2, 2_000_000, 64, 0)
