@@ -1,10 +1,12 @@
 """``shieldkit verify PATH [--method exhaustive|z3|both] [--json FILE] [--report DIR]``.
 
 PATH is a run directory (its ``shield.safetensors``), a learned shield file, or a table shield
-file. Gridworld shields are checked on every state (exhaustively, with z3, or both); Overcooked
-shields get a sampled audit (statistical, not a proof). Exit code: 0 when both constraints
-hold (and the methods agree), 1 when a violation is found (or exhaustive and z3 disagree),
-2 for bad input (a ShieldkitError, which the CLI prints as one line).
+file. Gridworld shields are checked on every state (exhaustively, with z3, or both) for
+(1) no allowed unsafe joint action, (2) nonempty allowed sets and (3) liveness; Overcooked
+shields get a sampled audit (statistical, not a proof). Exit code: 0 when every property
+holds (and the methods agree), 1 when one fails (or exhaustive and z3 disagree), 2 for bad
+input (a ShieldkitError, which the CLI prints as one line). A certified gridworld shield gets
+a ``certificate.json`` beside it; ``--certificate CERT`` re-checks one.
 
 Programmatic use (what the CLI does)::
 
@@ -21,12 +23,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.shield_io import Shield, load_shield
-from shieldkit.verify.results import VerificationResult
+from shieldkit.verify.results import (
+    VerificationResult,
+    by_state,
+    describe_joint_action,
+    verdict,
+)
 
 if TYPE_CHECKING:
     from shieldkit.verify.sampled import Policy
@@ -143,30 +151,78 @@ def verify_shield(
     return smt.verify_both(shield, evaluation=evaluation, query=z3_query)
 
 
+def _violation_lines(result: VerificationResult, limit: int = 10) -> list[str]:
+    """One line per violating state (its first violation), with the count of the others."""
+    groups = by_state(result.violations)
+    lines = []
+    for positions, items in list(groups.items())[:limit]:
+        v = items[0]
+        more = f" (+{len(items) - 1} more here)" if len(items) > 1 else ""
+        lines.append(
+            f"    {list(map(list, positions))}: {describe_joint_action(result.env, v.joint_action)}"
+            f" -> {v.kind}{more}"
+        )
+    if len(groups) > limit:
+        lines.append(f"    ... and {len(groups) - limit:,} more states (see --json / --report)")
+    return lines
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n:,} {word}" if n == 1 else f"{n:,} {word}s"
+
+
 def summary_lines(result: VerificationResult) -> list[str]:
     """A short human-readable summary of a result (what ``shieldkit verify`` prints)."""
+    coords = "(x, y)" if result.env == "overcooked" else "(row, col)"
     lines = [
         f"shield      {result.env} / {result.layout} / K={result.agents}, method {result.method}",
         f"states      {result.states_checked:,} checked, {result.joint_actions_checked:,} joint "
         f"actions classified, {result.seconds:.2f} s",
     ]
-    c1 = "holds" if result.constraint1_holds else f"VIOLATED in {len(result.violations)} states"
-    c2 = "holds" if result.constraint2_holds else f"VIOLATED: {len(result.empty)} empty sets"
-    lines.append(f"constraint (1) no allowed unsafe joint action: {c1}")
-    for v in result.violations[:10]:
-        lines.append(
-            f"    {list(map(list, v.positions))} joint action {list(v.joint_action)} ({v.kind})"
+    if result.constraint1_holds:
+        c1 = "holds"
+    else:
+        what = "joint action" if result.agents == 2 else "agent pair"
+        c1 = (
+            f"VIOLATED: {_plural(len(result.violations), 'allowed unsafe ' + what)} in "
+            f"{_plural(result.violating_states, 'state')}"
         )
-    if len(result.violations) > 10:
-        lines.append(f"    ... and {len(result.violations) - 10} more (see --json / --report)")
-    lines.append(f"constraint (2) every allowed set nonempty:     {c2}")
+    lines.append(f"(1) no allowed unsafe joint action:      {c1}")
+    if not result.constraint1_holds:
+        lines.append(f"    positions {coords} of agent 0, 1, ...: the allowed joint action -> kind")
+        lines += _violation_lines(result)
+    c2 = (
+        "holds"
+        if result.constraint2_holds
+        else f"VIOLATED: {_plural(len(result.empty), 'empty set')}"
+    )
+    lines.append(f"(2) every allowed set nonempty:          {c2}")
+    if result.liveness is not None:
+        live = result.liveness
+        if live.holds:
+            c3 = f"holds (the goal is reachable from {live.live_states:,} states)"
+        else:
+            c3 = f"VIOLATED: {_plural(len(live.deadlocked), 'state')} deadlocked by the shield"
+        if live.map_deadlocked:
+            c3 += f"; {len(live.map_deadlocked):,} deadlocked by the map itself (not counted)"
+        lines.append(f"(3) the goal stays reachable (liveness): {c3}")
+        for positions in live.deadlocked[:5]:
+            lines.append(f"    {list(map(list, positions))} cannot reach the goal")
+        if len(live.deadlocked) > 5:
+            lines.append(f"    ... and {len(live.deadlocked) - 5:,} more (see --json / --report)")
     if result.agreement is not None:
         a = result.agreement
-        word = "agree" if a.agree else f"DISAGREE on {len(a.disagreements)} states"
+        word = "agree" if a.agree else f"DISAGREE on {_plural(len(a.disagreements), 'state')}"
         lines.append(f"exhaustive vs z3: {word} ({a.states_compared:,} states compared)")
+    bound = ""
+    if result.most_permissive_count is not None:
+        bound = (
+            f"; the most permissive certified decentralized shield must block "
+            f"{result.most_permissive_count:,} ({result.most_permissive_fraction:.1%})"
+        )
     lines.append(
-        f"conservativeness {result.conservativeness_count:,} safe joint actions blocked "
-        f"({result.conservativeness_fraction:.1%})"
+        f"blocked     {result.conservativeness_count:,} safe joint actions "
+        f"({result.conservativeness_fraction:.1%}){bound}"
     )
     if result.margin is not None:
         lines.append(f"margin      min |F_i - t| = {result.margin:.3g}")
@@ -182,25 +238,45 @@ def summary_lines(result: VerificationResult) -> list[str]:
         )
         lines.append(f"rollouts    {s.rollout_policy}")
         lines.append(f"            ({s.note})")
-    if not (result.constraint1_holds and result.constraint2_holds):
-        verdict = "VIOLATION FOUND"
-    elif not result.holds:
-        verdict = "NOT CERTIFIED: exhaustive and z3 disagree (simulator or specification bug)"
-    elif result.method == "sampled":
-        verdict = "no violation found (statistical, not a proof)"
-    else:
-        verdict = "CERTIFIED: both constraints hold in every state"
-    lines.append(f"verdict     {verdict}")
+    lines.append(f"verdict     {verdict(result)}")
     return lines
 
 
 def exit_code(result: VerificationResult) -> int:
-    """0 when the result holds; 1 for a violation or an exhaustive/z3 disagreement."""
+    """0 when the result holds; 1 for a violation, a deadlock or an exhaustive/z3 disagreement."""
     return EXIT_OK if result.holds else EXIT_VIOLATION
+
+
+def _recheck_certificate(args: argparse.Namespace) -> int:
+    """``verify SHIELD --certificate CERT``: the hash first, then the certificate's methods."""
+    from shieldkit.verify import certificate as cert_mod
+
+    cert = cert_mod.load_certificate(args.certificate)
+    shield = load_for_verify(args.path)
+    mismatch = cert_mod.hash_mismatch(cert, args.path)
+    if mismatch:
+        sys.stderr.write(f"shieldkit: {mismatch}\n")
+        return EXIT_VIOLATION
+    result = verify_shield(
+        shield,
+        cert_mod.certificate_method(cert),
+        z3_query=str(getattr(args, "z3_query", None) or "auto"),
+    )
+    print("\n".join(summary_lines(result)))
+    problems = cert_mod.recheck_problems(cert, shield, result)
+    if problems:
+        sys.stderr.write(
+            f"shieldkit: certificate {args.certificate} does not hold: {problems[0]}\n"
+        )
+        return EXIT_VIOLATION
+    print(f"certificate {args.certificate} re-checked: matches the shield and holds")
+    return EXIT_OK
 
 
 def run_verify_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit verify``."""
+    if getattr(args, "certificate", None):
+        return _recheck_certificate(args)
     method = getattr(args, "method", "exhaustive")
     shield = load_for_verify(args.path)
     result = verify_shield(
@@ -221,4 +297,39 @@ def run_verify_command(args: argparse.Namespace) -> int:
 
         index = write_report(result, report_dir)
         print(f"report      {index}")
+    if result.certified:
+        from shieldkit.verify import certificate as cert_mod
+
+        target = getattr(args, "certificate_out", None) or cert_mod.default_certificate_path(
+            args.path
+        )
+        written = cert_mod.write_certificate(
+            cert_mod.build_certificate(result, shield, args.path), target
+        )
+        print(f"certificate {written}")
     return exit_code(result)
+
+
+def run_report_command(args: argparse.Namespace) -> int:
+    """``shieldkit report RUN_DIR... --out DIR``: verify each run, add its learning curves.
+
+    Exit 0 when every run's shield is certified, 1 when any verification found a violation or
+    a deadlock (the report is written either way).
+    """
+    from shieldkit.verify.report import RunSection, read_metrics, write_sections
+
+    sections = []
+    for run in args.runs:
+        path = Path(run)
+        if not path.is_dir():
+            raise ShieldkitError(f"not a run directory: {path}")
+        shield = load_for_verify(path)
+        result = verify_shield(shield, "exhaustive")
+        metrics_file = path / "metrics.csv"
+        metrics = read_metrics(metrics_file) if metrics_file.is_file() else None
+        sections.append(RunSection(path.name or str(path), result, metrics))
+    index = write_sections(sections, args.out, "shieldkit training and verification report")
+    held = sum(s.result.holds for s in sections)
+    print(f"report written to {index}")
+    print(f"verdict: {held} of {len(sections)} shields pass (1), (2) and (3)")
+    return EXIT_OK if held == len(sections) else EXIT_VIOLATION

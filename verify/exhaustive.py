@@ -28,14 +28,15 @@ hardware or batch sizes, so a small margin is worth knowing.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from shieldkit.envs.gridworld import (
     NUM_ACTIONS,
-    UNSAFE_KINDS,
     Layout,
     check_agents,
     encode_obs,
@@ -47,6 +48,8 @@ from shieldkit.envs.gridworld import (
 )
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield_io import Shield
+from shieldkit.verify.liveness import LivenessFindings, check_liveness, liveness_summary
+from shieldkit.verify.permissive import most_permissive_blocked
 from shieldkit.verify.results import EmptySet, VerificationResult, Violation, positions_key
 
 
@@ -83,7 +86,7 @@ class ExhaustiveFindings:
     empty: np.ndarray
     """bool ``[N, K]``: H_k(s_n) is empty."""
     violations: tuple[Violation, ...]
-    """One witness per violating state."""
+    """Every allowed unsafe joint action (K = 2) or agent pair (K >= 3)."""
     empty_sets: tuple[EmptySet, ...]
     """Every (state, agent) with an empty allowed set."""
     blocked_safe: int
@@ -92,6 +95,10 @@ class ExhaustiveFindings:
     """Safe joint actions, over all states."""
     margin: float | None
     """min |F - t| (None without states)."""
+    liveness: LivenessFindings | None = None
+    """Property (3), when every state was evaluated."""
+    most_permissive: int | None = None
+    """Safe joint actions the most permissive shield satisfying (1) and (2) blocks (K = 2)."""
 
 
 def shield_layout(shield: Shield) -> Layout:
@@ -193,32 +200,47 @@ def pair_violations(
     return (same | swap) & both & upper
 
 
-def _witnesses(
-    layout: Layout, pos: np.ndarray, allowed: np.ndarray, pairs: np.ndarray, freeze: bool
+def all_violations(
+    layout: Layout, pos: np.ndarray, allowed: np.ndarray, freeze: bool
 ) -> list[Violation]:
-    """The reported joint actions of violating states, all at once.
+    """Every allowed unsafe pair of the states ``pos`` int ``[M, K, 2]`` (allowed bool
+    ``[M, K, A]``), in order of state, i, j, a_i, a_j.
 
-    ``pos`` int ``[M, K, 2]``, ``allowed`` bool ``[M, K, A]``, ``pairs`` bool
-    ``[M, K, K, A, A]`` (from ``pair_violations``, each with some True entry). The joint action
-    is the first unsafe allowed pair (row-major over i, j, a_i, a_j), the other agents
-    completed with their first allowed action; its kind is what ``unsafe`` says of it.
+    K = 2: one Violation per allowed unsafe joint action. K >= 3: one per allowed unsafe agent
+    pair and pair of actions, the other agents completed with their first allowed action
+    (states with an empty set are skipped: their product is empty). The kind is the pair's;
+    every completed joint action is re-checked with the simulator's ``unsafe``.
     """
-    m = pos.shape[0]
-    first = pairs.reshape(m, -1).argmax(axis=1)
-    i, j, a_i, a_j = np.unravel_index(first, pairs.shape[1:])
-    joint = allowed.argmax(axis=-1).astype(np.int64)
-    rows = np.arange(m)
+    if not len(pos):
+        return []
+    same, swap = pair_unsafe_tables(layout, pos, freeze)
+    k = pos.shape[1]
+    both = allowed[:, :, None, :, None] & allowed[:, None, :, None, :]
+    upper = np.triu(np.ones((k, k), dtype=bool), 1)[None, :, :, None, None]
+    nonempty: np.ndarray = np.asarray(allowed.any(axis=-1).all(axis=-1))[:, None, None, None, None]
+    hits = (same | swap) & both & upper & nonempty
+    s, i, j, a_i, a_j = np.nonzero(hits)
+    joint = allowed[s].argmax(axis=-1).astype(np.int64)
+    rows = np.arange(len(s))
     joint[rows, i] = a_i
     joint[rows, j] = a_j
-    res = unsafe(layout, pos, joint, freeze)
+    res = unsafe(layout, pos[s], joint, freeze)
     if not res.unsafe.all():
         bad = int(np.flatnonzero(~res.unsafe)[0])
         raise AssertionError(
-            f"pairwise check and unsafe() disagree at {pos[bad].tolist()}, {joint[bad].tolist()}"
+            f"pairwise check and unsafe() disagree at {pos[s[bad]].tolist()}, {joint[bad].tolist()}"
         )
+    kinds = np.where(swap[s, i, j, a_i, a_j], "swap", "same_cell")
+    keys = [positions_key(p) for p in pos]
     return [
-        Violation(positions_key(p), tuple(int(a) for a in ja), UNSAFE_KINDS[int(kd)])
-        for p, ja, kd in zip(pos, joint, res.kind)
+        Violation(
+            keys[int(n)],
+            tuple(int(a) for a in ja),
+            str(kd),
+            (int(ii), int(jj)),
+            (int(ai), int(aj)),
+        )
+        for n, ja, kd, ii, jj, ai, aj in zip(s, joint, kinds, i, j, a_i, a_j)
     ]
 
 
@@ -263,7 +285,11 @@ def joint_action_counts(
 
 
 def check_evaluation(ev: ShieldEvaluation, chunk: int = 8192) -> ExhaustiveFindings:
-    """Constraints (1) and (2), conservativeness and margin on an evaluated shield."""
+    """Constraints (1) and (2), liveness (3), conservativeness and margin of an evaluation.
+
+    Liveness and the most permissive bound need every state of the layout; on a subset of the
+    states (``evaluate_shield(..., states=...)``) they are None.
+    """
     n = ev.states.shape[0]
     violating = np.zeros(n, dtype=bool)
     empty: np.ndarray = ~np.any(ev.allowed, axis=-1)
@@ -274,12 +300,17 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = 8192) -> ExhaustiveFindi
         hit = pairs.reshape(len(pos), -1).any(axis=1) & ~empty[lo : lo + chunk].any(axis=1)
         violating[lo : lo + chunk] = hit
         if hit.any():
-            violations += _witnesses(ev.layout, pos[hit], al[hit], pairs[hit], ev.freeze_on_goal)
+            violations += all_violations(ev.layout, pos[hit], al[hit], ev.freeze_on_goal)
     empty_sets = tuple(EmptySet(positions_key(ev.states[s]), int(a)) for s, a in np.argwhere(empty))
     safe_total, blocked, _ = joint_action_counts(
         ev.layout, ev.states, ev.allowed, ev.freeze_on_goal
     )
     margin = float(np.abs(ev.safety.astype(np.float64) - ev.threshold).min()) if n else None
+    complete = covers_all_states(ev)
+    liveness = check_liveness(ev) if complete else None
+    permissive = None
+    if complete and ev.agents == 2:
+        permissive, _ = most_permissive_blocked(ev.layout, ev.states, ev.freeze_on_goal)
     return ExhaustiveFindings(
         violating=violating,
         empty=empty,
@@ -288,15 +319,35 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = 8192) -> ExhaustiveFindi
         blocked_safe=blocked,
         safe_total=safe_total,
         margin=margin,
+        liveness=liveness,
+        most_permissive=permissive,
     )
 
 
-def result_from_findings(
-    ev: ShieldEvaluation, findings: ExhaustiveFindings, method: str, seconds: float
+def covers_all_states(ev: ShieldEvaluation) -> bool:
+    """Whether ``ev`` holds every state of its layout: floor! / (floor - K)! of them."""
+    floor = int((~ev.layout.walls).sum())
+    return len(ev.states) == math.perm(floor, ev.agents)
+
+
+def build_result(
+    ev: ShieldEvaluation,
+    findings: ExhaustiveFindings,
+    method: str,
+    seconds: float,
+    *,
+    violations: tuple[Violation, ...] | None = None,
+    empty: tuple[EmptySet, ...] | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> VerificationResult:
-    """The VerificationResult of an exhaustive (or exhaustive-backed) check."""
+    """The VerificationResult of a check of every state (exhaustive, z3 or both).
+
+    ``violations`` / ``empty`` replace the exhaustive check's own (z3's, for ``method="z3"``);
+    liveness, conservativeness and margin always come from the evaluation itself.
+    """
     n = len(ev.states)
     frac = findings.blocked_safe / findings.safe_total if findings.safe_total else 0.0
+    live = None if findings.liveness is None else liveness_summary(ev, findings.liveness)
     return VerificationResult(
         env="gridworld",
         layout=ev.layout.name,
@@ -305,12 +356,20 @@ def result_from_findings(
         states_checked=n,
         joint_actions_checked=n * NUM_ACTIONS**ev.agents,
         seconds=seconds,
-        violations=findings.violations,
-        empty=findings.empty_sets,
+        violations=findings.violations if violations is None else violations,
+        empty=findings.empty_sets if empty is None else empty,
         conservativeness_count=findings.blocked_safe,
         conservativeness_fraction=frac,
         margin=findings.margin,
-        extra={"evaluation": ev, "findings": findings, "evaluation_seconds": ev.seconds},
+        liveness=live,
+        most_permissive_count=findings.most_permissive,
+        safe_joint_actions=findings.safe_total,
+        extra={
+            "evaluation": ev,
+            "findings": findings,
+            "evaluation_seconds": ev.seconds,
+            **(extra or {}),
+        },
     )
 
 
@@ -334,4 +393,4 @@ def verify_exhaustive(
         else evaluate_shield(shield, layout, batch_size=batch_size)
     )
     findings = check_evaluation(ev)
-    return result_from_findings(ev, findings, "exhaustive", time.perf_counter() - start)
+    return build_result(ev, findings, "exhaustive", time.perf_counter() - start)

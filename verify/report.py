@@ -5,14 +5,16 @@
 - ``verification.json``: the DESIGN.md JSON,
 - ``summary.png``: the summary table (states, joint actions, violations, empty sets,
   conservativeness, margin, time),
-- ``violations.png``: the first 50 violating states drawn on the grid, agents and the
-  offending joint action (arrows; a ring for "stay"); every violation is listed in the text,
+- ``violations.png``: the first 50 violating states drawn on the grid, agents and an
+  offending joint action (arrows; a ring for "stay"), numbered like the table's rows; every
+  violation is listed in the text, one row per state,
+- ``deadlocks.png``: the first 20 states the shield deadlocks (property (3)), listed too,
 - ``allowed_heatmap.png``: per agent and cell, the mean number of actions the shield allows
   that agent when it stands there,
 - ``report.md`` and ``index.html`` (PNGs embedded as base64, so the page is one file).
 
-``shieldkit report RUN_DIR... --out DIR`` (:func:`run_report_command`) verifies each run's
-shield, adds learning curves from ``metrics.csv`` (return and unsafe actions per episode
+``shieldkit report RUN_DIR... --out DIR`` (``verify.command.run_report_command``) verifies
+each run's shield, adds learning curves from ``metrics.csv`` (return and unsafe actions per episode
 against environment steps), and writes one page with a section per run.
 
 Pictures are drawn with matplotlib's Agg canvas on explicit ``Figure`` objects (no pyplot,
@@ -21,7 +23,6 @@ no global backend switch).
 
 from __future__ import annotations
 
-import argparse
 import base64
 import csv
 import html
@@ -32,7 +33,14 @@ from typing import Any
 
 import numpy as np
 
-from shieldkit.verify.results import VerificationResult
+from shieldkit.verify.results import (
+    Positions,
+    VerificationResult,
+    action_names,
+    by_state,
+    describe_joint_action,
+    verdict,
+)
 
 MAX_DRAWN = 50
 """Violating states drawn in ``violations.png`` (all are listed in the text)."""
@@ -70,49 +78,68 @@ def _save(fig: Any, path: Path) -> Path:
 
 def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
     """The summary table of one result as (quantity, value) rows."""
+    what = "joint actions" if result.agents == 2 else "agent pairs"
     rows = [
         ("shield", f"{result.env} / {result.layout} / K={result.agents}"),
         ("method", result.method),
         ("states checked", f"{result.states_checked:,}"),
         ("joint actions classified", f"{result.joint_actions_checked:,}"),
         (
-            "constraint (1) violations",
-            "none" if result.constraint1_holds else f"{len(result.violations):,} states",
+            "(1) allowed unsafe joint actions",
+            "none"
+            if result.constraint1_holds
+            else f"{len(result.violations):,} {what} in {result.violating_states:,} states",
         ),
         (
-            "constraint (2) empty sets",
+            "(2) empty allowed sets",
             "none" if result.constraint2_holds else f"{len(result.empty):,}",
         ),
-        (
-            "conservativeness",
-            f"{result.conservativeness_count:,} safe joint actions blocked "
-            f"({result.conservativeness_fraction:.1%})",
-        ),
-        ("margin min |F_i - t|", "n/a" if result.margin is None else f"{result.margin:.3g}"),
-        ("time", f"{result.seconds:.2f} s"),
     ]
+    if result.liveness is not None:
+        live = result.liveness
+        value = "none" if live.holds else f"{len(live.deadlocked):,} states"
+        if live.map_deadlocked:
+            value += f" (and {len(live.map_deadlocked):,} deadlocked by the map, not counted)"
+        rows.append(("(3) states the shield deadlocks", value))
     if result.agreement is not None:
         a = result.agreement
-        rows.insert(
-            6,
+        rows.append(
             (
                 "exhaustive vs z3",
                 "agree" if a.agree else f"DISAGREE on {len(a.disagreements)} states",
-            ),
-        )
-    if result.sampled is not None:
-        s = result.sampled
-        bound = s.violation_rate_upper_bound
-        rows.append(("sampled episodes / visited states", f"{s.episodes} / {s.visited_states:,}"))
-        rows.append(("rollout policy", s.rollout_policy))
-        rows.append(
-            (
-                f"{s.confidence:.0%} upper bound on violation rate",
-                "n/a (violations found)" if bound is None else f"{bound:.3g} ({s.note})",
             )
         )
-    verdict = "holds" if result.holds else "VIOLATION FOUND"
-    rows.append(("verdict", verdict))
+    rows.append(
+        (
+            "safe joint actions blocked",
+            f"{result.conservativeness_count:,} ({result.conservativeness_fraction:.1%})",
+        )
+    )
+    if result.most_permissive_count is not None:
+        rows.append(
+            (
+                "the most permissive certified shield blocks",
+                f"{result.most_permissive_count:,} ({result.most_permissive_fraction:.1%})",
+            )
+        )
+    rows += [
+        ("margin min |F_i - t|", "n/a" if result.margin is None else f"{result.margin:.3g}"),
+        ("time", f"{result.seconds:.2f} s"),
+    ]
+    if result.sampled is not None:
+        smp = result.sampled
+        bound = smp.violation_rate_upper_bound
+        rows.append(
+            ("sampled episodes / visited states", f"{smp.episodes} / {smp.visited_states:,}")
+        )
+        rows.append(("rollout policy", smp.rollout_policy))
+        rows.append(
+            (
+                f"{smp.confidence:.0%} upper bound on violation rate",
+                "n/a (violations found)" if bound is None else f"{bound:.3g} ({smp.note})",
+            )
+        )
+    rows.append(("verdict", verdict(result)))
     return rows
 
 
@@ -173,39 +200,109 @@ def _draw_grid(ax: Any, board: _Board) -> None:
     ax.set_yticks([])
 
 
-def draw_violations(result: VerificationResult, path: Path, limit: int = MAX_DRAWN) -> Path | None:
-    """``violations.png``: the first ``limit`` violating states with their joint actions."""
+def _legend(fig: Any, board: _Board, agents: int, arrows: bool) -> None:
+    """Which colour is which agent, and what the marks mean."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles: list[Any] = [
+        Line2D([], [], marker="o", ls="", color=_AGENT_COLORS[i % len(_AGENT_COLORS)],
+               label=f"agent {i}")
+        for i in range(agents)
+    ]  # fmt: skip
+    if board.goals:
+        handles.append(Patch(color="#cfcfcf", label="tinted cell: that agent's goal"))
+    if arrows:
+        handles.append(Line2D([], [], marker=r"$\rightarrow$", ls="", color="black",
+                              label="arrow: the agent's move in the joint action"))  # fmt: skip
+        handles.append(Line2D([], [], marker="o", ls="", markerfacecolor="none",
+                              markeredgecolor="black", label="ring: the agent stays"))  # fmt: skip
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles)), fontsize=9)
+
+
+def draw_states(
+    result: VerificationResult,
+    path: Path,
+    panels: Sequence[tuple[str, Positions, tuple[int, ...] | None]],
+    title: str,
+) -> Path | None:
+    """A picture of states, one numbered panel each: ``(label, positions, joint action or
+    None)``; a joint action is drawn as arrows (a ring for stay)."""
     board = _board_of(result)
-    shown = result.violations[:limit]
-    if board is None or not shown:
+    if board is None or not panels:
         return None
     height, width = board.walls.shape
-    cols = min(5, len(shown))
-    rows = (len(shown) + cols - 1) // cols
-    fig = _figure(2.2 * cols, 2.4 * rows * height / max(width, 1) + 0.3)
-    for n, v in enumerate(shown):
+    cols = min(5, len(panels))
+    rows = (len(panels) + cols - 1) // cols
+    fig = _figure(2.6 * cols, 2.7 * rows * height / max(width, 1) + 1.2)
+    with_arrows = False
+    for n, (label, positions, joint) in enumerate(panels):
         ax = fig.add_subplot(rows, cols, n + 1)
         _draw_grid(ax, board)
-        for i, (pos, a) in enumerate(zip(v.positions, v.joint_action)):
+        for i, pos in enumerate(positions):
             r, c = pos if board.row_col else (pos[1], pos[0])
-            color = _AGENT_COLORS[i % len(_AGENT_COLORS)]
-            ax.plot(c, r, "o", color=color, markersize=7)
-            dr, dc = board.arrows.get(int(a), (0.0, 0.0))
+            ax.plot(c, r, "o", color=_AGENT_COLORS[i % len(_AGENT_COLORS)], markersize=8)
+            if joint is None:
+                continue
+            with_arrows = True
+            dr, dc = board.arrows.get(int(joint[i]), (0.0, 0.0))
             if dr == 0 and dc == 0:
-                ax.plot(c, r, "o", markerfacecolor="none", markeredgecolor="black", markersize=11)
+                ax.plot(c, r, "o", markerfacecolor="none", markeredgecolor="black", markersize=13)
             else:
                 ax.annotate(
                     "",
                     xy=(c + 0.8 * dc, r + 0.8 * dr),
                     xytext=(c, r),
-                    arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.4},
+                    arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.5},
                 )
-        ax.set_title(f"{v.kind} {list(v.joint_action)}", fontsize=7)
-    fig.suptitle(
-        f"{len(shown)} of {len(result.violations)} violating states (arrows: offending joint action)",
-        fontsize=9,
-    )
+        ax.set_title(label, fontsize=10)
+    fig.suptitle(title, fontsize=12)
+    _legend(fig, board, result.agents, with_arrows)
     return _save(fig, path)
+
+
+def violation_panels(
+    result: VerificationResult, limit: int = MAX_DRAWN
+) -> list[tuple[str, Positions, tuple[int, ...] | None]]:
+    """Panels of the first ``limit`` violating states (each with its first violation),
+    numbered like the rows of the report's table."""
+    names = action_names(result.env)
+    out: list[tuple[str, Positions, tuple[int, ...] | None]] = []
+    for n, (positions, items) in enumerate(list(by_state(result.violations).items())[:limit]):
+        v = items[0]
+        acts = "/".join(names[int(a)] for a in v.joint_action)
+        more = f" +{len(items) - 1}" if len(items) > 1 else ""
+        out.append((f"#{n + 1} {acts}{more}", positions, v.joint_action))
+    return out
+
+
+def draw_violations(result: VerificationResult, path: Path, limit: int = MAX_DRAWN) -> Path | None:
+    """``violations.png``: the first ``limit`` violating states with a joint action each."""
+    panels = violation_panels(result, limit)
+    total = result.violating_states
+    return draw_states(
+        result,
+        path,
+        panels,
+        f"{len(panels)} of {total} violating states: #n is the row of the table; +m: m more "
+        "allowed unsafe joint actions in that state",
+    )
+
+
+def draw_deadlocks(result: VerificationResult, path: Path, limit: int = 20) -> Path | None:
+    """``deadlocks.png``: the first ``limit`` states the shield deadlocks (property 3)."""
+    if result.liveness is None or not result.liveness.deadlocked:
+        return None
+    dead = result.liveness.deadlocked
+    panels: list[tuple[str, Positions, tuple[int, ...] | None]] = [
+        (f"#{n + 1}", positions, None) for n, positions in enumerate(dead[:limit])
+    ]
+    return draw_states(
+        result,
+        path,
+        panels,
+        f"{len(panels)} of {len(dead)} deadlocked states: no allowed safe path to the goals",
+    )
 
 
 def draw_allowed_heatmap(result: VerificationResult, path: Path) -> Path | None:
@@ -282,13 +379,22 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def _violation_lines(result: VerificationResult) -> list[str]:
-    lines = []
-    for n, v in enumerate(result.violations):
-        lines.append(
-            f"| {n} | {[list(p) for p in v.positions]} | {list(v.joint_action)} | {v.kind} |"
-        )
-    return lines
+def violation_rows(result: VerificationResult) -> list[tuple[str, str, str, str]]:
+    """One row per violating state: number, positions, every allowed unsafe joint action
+    (named), and their kinds."""
+    rows = []
+    for n, (positions, items) in enumerate(by_state(result.violations).items()):
+        joints = "; ".join(describe_joint_action(result.env, v.joint_action) for v in items)
+        kinds = ", ".join(sorted({v.kind for v in items}))
+        rows.append((str(n + 1), str([list(p) for p in positions]), joints, kinds))
+    return rows
+
+
+def legend_line(result: VerificationResult) -> str:
+    """How to read positions and actions."""
+    names = ", ".join(f"{i} {name}" for i, name in enumerate(action_names(result.env)))
+    coords = "(x, y)" if result.env == "overcooked" else "(row, col)"
+    return f"Positions are {coords} of agent 0, 1, ...; actions: {names}."
 
 
 def _md_section(section: RunSection, images: dict[str, Path], base: Path) -> list[str]:
@@ -302,11 +408,25 @@ def _md_section(section: RunSection, images: dict[str, Path], base: Path) -> lis
         out += [f"![{title}]({img.relative_to(base).as_posix()})", ""]
     if r.violations:
         out += [
-            f"### Constraint (1): {len(r.violations)} violating states",
+            f"### Constraint (1): {len(r.violations)} allowed unsafe joint actions in "
+            f"{r.violating_states} states",
             "",
-            "| # | positions | joint action | kind |",
+            legend_line(r),
+            "",
+            "| # | positions | allowed unsafe joint actions | kind |",
             "|---|---|---|---|",
-            *_violation_lines(r),
+            *[f"| {' | '.join(row)} |" for row in violation_rows(r)],
+            "",
+        ]
+    if r.liveness is not None and r.liveness.deadlocked:
+        out += [
+            f"### Property (3): {len(r.liveness.deadlocked)} deadlocked states",
+            "",
+            "From these states no sequence of allowed, safe joint actions reaches the goals.",
+            "",
+            "| # | positions |",
+            "|---|---|",
+            *[f"| {n + 1} | {[list(p) for p in d]} |" for n, d in enumerate(r.liveness.deadlocked)],
             "",
         ]
     if r.empty:
@@ -360,14 +480,28 @@ def _html_section(section: RunSection, images: dict[str, Path]) -> str:
         parts.append("<p><em>Sampled audit: statistical, not a proof.</em></p>")
     parts += [f"<h3>{html.escape(t)}</h3>{_img_tag(p)}" for t, p in images.items()]
     if r.violations:
-        parts.append(f"<h3>Constraint (1): {len(r.violations)} violating states</h3>")
+        parts.append(
+            f"<h3>Constraint (1): {len(r.violations)} allowed unsafe joint actions in "
+            f"{r.violating_states} states</h3><p>{html.escape(legend_line(r))}</p>"
+        )
+        parts.append(
+            _html_table(
+                violation_rows(r), ("#", "positions", "allowed unsafe joint actions", "kind")
+            )
+        )
+    if r.liveness is not None and r.liveness.deadlocked:
+        parts.append(
+            f"<h3>Property (3): {len(r.liveness.deadlocked)} deadlocked states</h3>"
+            "<p>From these states no sequence of allowed, safe joint actions reaches the "
+            "goals.</p>"
+        )
         parts.append(
             _html_table(
                 [
-                    (str(n), str([list(p) for p in v.positions]), str(list(v.joint_action)), v.kind)
-                    for n, v in enumerate(r.violations)
+                    (str(n + 1), str([list(p) for p in d]))
+                    for n, d in enumerate(r.liveness.deadlocked)
                 ],
-                ("#", "positions", "joint action", "kind"),
+                ("#", "positions"),
             )
         )
     if r.empty:
@@ -414,6 +548,9 @@ def write_sections(sections: Sequence[RunSection], out: str | Path, title: str) 
         drawn = draw_violations(s.result, folder / "violations.png")
         if drawn is not None:
             images["Violating states"] = drawn
+        dead = draw_deadlocks(s.result, folder / "deadlocks.png")
+        if dead is not None:
+            images["Deadlocked states"] = dead
         heat = draw_allowed_heatmap(s.result, folder / "allowed_heatmap.png")
         if heat is not None:
             images["Allowed actions per cell"] = heat
@@ -446,26 +583,3 @@ def write_report(result: VerificationResult, out: str | Path, name: str | None =
     """``shieldkit verify --report DIR``: the report of one verification; returns index.html."""
     label = name or f"{result.env} {result.layout} K={result.agents}"
     return write_sections([RunSection(label, result)], out, "shieldkit verification report")
-
-
-def run_report_command(args: argparse.Namespace) -> int:
-    """``shieldkit report RUN_DIR... --out DIR``: verify each run, add its learning curves.
-
-    Exit 0 when every run's shield holds, 1 when any verification found a violation.
-    """
-    from shieldkit.errors import ShieldkitError
-    from shieldkit.verify.command import load_for_verify, verify_shield
-
-    sections = []
-    for run in args.runs:
-        path = Path(run)
-        if not path.is_dir():
-            raise ShieldkitError(f"not a run directory: {path}")
-        shield = load_for_verify(path)
-        result = verify_shield(shield, "exhaustive")
-        metrics_file = path / "metrics.csv"
-        metrics = read_metrics(metrics_file) if metrics_file.is_file() else None
-        sections.append(RunSection(path.name or str(path), result, metrics))
-    index = write_sections(sections, args.out, "shieldkit training and verification report")
-    print(f"report written to {index}")
-    return 0 if all(s.result.holds for s in sections) else 1

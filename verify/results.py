@@ -3,7 +3,18 @@
 JSON fields, exactly: ``env``, ``layout``, ``agents``, ``method``, ``states_checked``,
 ``joint_actions_checked``, ``seconds``, ``constraint1: {holds, violations: [{positions,
 joint_action, kind}]}``, ``constraint2: {holds, empty: [{positions, agent}]}``, ``agreement``,
-``conservativeness: {count, fraction}``, ``margin``.
+``conservativeness: {count, fraction, most_permissive}``, ``margin``, ``liveness: {holds,
+deadlocked: [{positions}], map_deadlocked: [{positions}], live_states, goal}``.
+
+``constraint1.violations`` lists every allowed unsafe joint action for K = 2 and every allowed
+unsafe *agent pair* for K >= 3 (``agents: [i, j]``, ``actions: [a_i, a_j]``, plus one completed
+``joint_action``), never one witness per state. ``conservativeness.most_permissive`` is the
+fewest safe joint actions that any decentralized shield satisfying (1) and (2) must block
+(``{count, fraction}``, K = 2; ``null`` where it is not computed). ``liveness`` is property (3):
+from every state some sequence of allowed, safe joint actions reaches every agent on its goal;
+``deadlocked`` are the states where the shield breaks it, ``map_deadlocked`` those from which
+no safe joint actions at all reach the goal (the map's fault, not the shield's; they do not fail
+the shield). It is ``null`` for sampled audits and for checks of a subset of the states.
 
 ``agreement`` is ``null`` unless both the exhaustive and the z3 check ran; then it is
 ``{agree, states_compared, disagreements: [{positions, check, exhaustive, z3}]}``, where
@@ -15,6 +26,7 @@ Sampled audits (Overcooked) add nothing to these fields; their statistical state
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,23 +37,34 @@ Positions = tuple[tuple[int, int], ...]
 
 @dataclass(frozen=True)
 class Violation:
-    """A state where the shield allows an unsafe joint action (constraint (1) fails)."""
+    """An allowed unsafe joint action (K = 2) or agent pair (K >= 3): constraint (1) fails.
+
+    A state with several allowed unsafe pairs has one Violation for each.
+    """
 
     positions: Positions
     """The state."""
     joint_action: tuple[int, ...]
-    """An allowed joint action that is unsafe (one per state: the first offending pair, the
-    other agents completed with their first allowed action)."""
+    """An allowed joint action that is unsafe: the pair's two actions, the other agents (K >= 3)
+    completed with their first allowed action."""
     kind: str
-    """``same_cell`` or ``swap``."""
+    """``same_cell`` or ``swap`` (of ``agents``' pair)."""
+    agents: tuple[int, int] | None = None
+    """The offending agent pair (i, j), i < j (None where the audit names no pair)."""
+    actions: tuple[int, int] | None = None
+    """The pair's actions (a_i, a_j)."""
 
     def to_json(self) -> dict[str, Any]:
         """The DESIGN.md form."""
-        return {
+        out: dict[str, Any] = {
             "positions": [list(p) for p in self.positions],
             "joint_action": list(self.joint_action),
             "kind": self.kind,
         }
+        if self.agents is not None and self.actions is not None:
+            out["agents"] = list(self.agents)
+            out["actions"] = list(self.actions)
+        return out
 
 
 @dataclass(frozen=True)
@@ -136,6 +159,42 @@ class SampledStats:
 
 
 @dataclass(frozen=True)
+class Liveness:
+    """Property (3): from every state the agents can still all reach their goals.
+
+    The graph has the enumerated states as nodes and an edge s -> s' for every joint action
+    in H_1(s) x ... x H_K(s) that is safe and leads to s' (a collision ends the episode, so an
+    unsafe joint action is no edge). A state is live when the goal configuration (every agent
+    on its goal) is reachable from it. Computed by a backward search from the goal.
+    """
+
+    holds: bool
+    """No state is deadlocked by the shield."""
+    deadlocked: tuple[Positions, ...]
+    """States from which the safe joint actions reach the goal, but the allowed ones do not."""
+    map_deadlocked: tuple[Positions, ...] = ()
+    """States from which no sequence of safe joint actions reaches the goal at all (a property
+    of the map, e.g. a goal in a dead end that another agent's goal blocks); not the shield's
+    fault and not counted against it."""
+    live_states: int = 0
+    """States from which the allowed safe joint actions reach the goal."""
+    goal: Positions = ()
+    """The goal configuration (agent i on goal i)."""
+    seconds: float = 0.0
+    """Time of the backward searches."""
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON form."""
+        return {
+            "holds": self.holds,
+            "deadlocked": [{"positions": [list(p) for p in s]} for s in self.deadlocked],
+            "map_deadlocked": [{"positions": [list(p) for p in s]} for s in self.map_deadlocked],
+            "live_states": self.live_states,
+            "goal": [list(p) for p in self.goal],
+        }
+
+
+@dataclass(frozen=True)
 class VerificationResult:
     """Everything ``shieldkit verify`` reports about one shield."""
 
@@ -155,7 +214,7 @@ class VerificationResult:
     seconds: float
     """Wall-clock time of the check, shield evaluation included."""
     violations: tuple[Violation, ...]
-    """Constraint (1) failures, one per violating state."""
+    """Constraint (1) failures: every allowed unsafe joint action (K = 2) or agent pair."""
     empty: tuple[EmptySet, ...]
     """Constraint (2) failures, one per (state, agent)."""
     conservativeness_count: int
@@ -166,6 +225,13 @@ class VerificationResult:
     """Smallest |F_i(s, a_i) - t| over all states, agents and actions (None: no states)."""
     agreement: Agreement | None = None
     """Exhaustive vs z3, when both ran."""
+    liveness: Liveness | None = None
+    """Property (3), when every state was enumerated (None for sampled audits)."""
+    most_permissive_count: int | None = None
+    """The fewest safe joint actions any decentralized shield satisfying (1) and (2) must
+    block (per state, the largest H_1 x H_2 without an unsafe pair; K = 2 only, else None)."""
+    safe_joint_actions: int = 0
+    """Safe joint actions over all checked states (the denominator of the fractions)."""
     sampled: SampledStats | None = None
     """The statistical statement of a sampled audit."""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -182,10 +248,34 @@ class VerificationResult:
         return not self.empty
 
     @property
+    def liveness_holds(self) -> bool:
+        """Property (3) holds, or was not checked (sampled audits)."""
+        return self.liveness is None or self.liveness.holds
+
+    @property
+    def violating_states(self) -> int:
+        """Distinct states with at least one allowed unsafe joint action."""
+        return len({v.positions for v in self.violations})
+
+    @property
     def holds(self) -> bool:
-        """Both constraints hold and, when both methods ran, they agree."""
+        """(1), (2) and, where checked, (3) hold and, when both methods ran, they agree."""
         agreed = self.agreement is None or self.agreement.agree
-        return self.constraint1_holds and self.constraint2_holds and agreed
+        return self.constraint1_holds and self.constraint2_holds and self.liveness_holds and agreed
+
+    @property
+    def certified(self) -> bool:
+        """Every state enumerated, and (1), (2), (3) hold (the condition for a certificate)."""
+        return self.holds and self.liveness is not None and self.method != "sampled"
+
+    @property
+    def most_permissive_fraction(self) -> float | None:
+        """``most_permissive_count`` over all safe joint actions (None where not computed)."""
+        if self.most_permissive_count is None:
+            return None
+        if not self.safe_joint_actions:
+            return 0.0
+        return self.most_permissive_count / self.safe_joint_actions
 
     def to_json(self) -> dict[str, Any]:
         """The verification JSON of DESIGN.md."""
@@ -209,8 +299,15 @@ class VerificationResult:
             "conservativeness": {
                 "count": self.conservativeness_count,
                 "fraction": self.conservativeness_fraction,
+                "most_permissive": None
+                if self.most_permissive_count is None
+                else {
+                    "count": self.most_permissive_count,
+                    "fraction": self.most_permissive_fraction,
+                },
             },
             "margin": self.margin,
+            "liveness": None if self.liveness is None else self.liveness.to_json(),
         }
         if self.sampled is not None:
             out["sampled"] = self.sampled.to_json()
@@ -222,6 +319,50 @@ class VerificationResult:
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(json.dumps(self.to_json(), indent=2) + "\n")
         return target
+
+
+GRIDWORLD_ACTIONS = ("stay", "up", "down", "left", "right")
+"""Gridworld action names (0..4); positions are (row, col)."""
+
+OVERCOOKED_ACTIONS = ("north", "south", "east", "west", "stay", "interact")
+"""Overcooked action names (0..5); positions are (x, y)."""
+
+
+def action_names(env: str) -> tuple[str, ...]:
+    """The action names of an environment, by action index."""
+    return OVERCOOKED_ACTIONS if env == "overcooked" else GRIDWORLD_ACTIONS
+
+
+def describe_joint_action(env: str, joint_action: Any) -> str:
+    """``agent 0 stay, agent 1 up`` for the gridworld joint action (0, 1)."""
+    names = action_names(env)
+    return ", ".join(
+        f"agent {i} {names[int(a)] if 0 <= int(a) < len(names) else int(a)}"
+        for i, a in enumerate(joint_action)
+    )
+
+
+def verdict(result: VerificationResult) -> str:
+    """One phrase: certified, or the first reason it is not."""
+    if not (result.constraint1_holds and result.constraint2_holds):
+        return "VIOLATION FOUND"
+    if not result.liveness_holds:
+        return "NOT CERTIFIED: the shield deadlocks some states (property 3)"
+    if not result.holds:
+        return "NOT CERTIFIED: exhaustive and z3 disagree (simulator or specification bug)"
+    if result.method == "sampled":
+        return "no violation found (statistical, not a proof)"
+    if result.liveness is None:
+        return "(1) and (2) hold on the states checked (not every state: no certificate)"
+    return "CERTIFIED: (1), (2) and (3) hold in every state"
+
+
+def by_state(violations: Sequence[Violation]) -> dict[Positions, list[Violation]]:
+    """Violations grouped by state, in order of first appearance."""
+    out: dict[Positions, list[Violation]] = {}
+    for v in violations:
+        out.setdefault(v.positions, []).append(v)
+    return out
 
 
 def positions_key(positions: Any) -> Positions:

@@ -29,9 +29,8 @@ disagreement means the simulator or this specification is wrong.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,11 +38,19 @@ import z3
 
 from shieldkit.envs.gridworld import Layout
 from shieldkit.shield_io import Shield
-from shieldkit.verify.exhaustive import ShieldEvaluation, evaluate_shield
+from shieldkit.verify.exhaustive import (
+    ExhaustiveFindings,
+    ShieldEvaluation,
+    build_result,
+    check_evaluation,
+    covers_all_states,
+    evaluate_shield,
+)
 from shieldkit.verify.results import (
     Agreement,
     Disagreement,
     EmptySet,
+    Positions,
     VerificationResult,
     Violation,
     positions_key,
@@ -63,6 +70,9 @@ per-state queries: the table's ground facts make the whole-space query slow beyo
 
 
 Cell = tuple[z3.ArithRef, z3.ArithRef]
+
+PairViolation = tuple[int, int, int, int, str]
+"""An allowed unsafe pair: agents i < j, their actions a_i, a_j, and the kind."""
 
 
 class GridworldSpec:
@@ -149,20 +159,44 @@ class Z3Findings:
     """bool ``[N]``: z3 found an allowed unsafe joint action in state n."""
     empty: np.ndarray
     """bool ``[N, K]``: z3 found H_k(s_n) empty."""
-    witnesses: dict[int, tuple[tuple[int, ...], str]]
-    """State index -> (an allowed unsafe joint action, its kind), from z3's models."""
+    pairs: dict[int, list[PairViolation]]
+    """State index -> every allowed unsafe (i, j, a_i, a_j, kind) z3 enumerated there."""
     seconds: float
     """Time of the z3 part."""
 
 
-def _kind(model: z3.ModelRef, pairs: list[tuple[int, int, z3.BoolRef, z3.BoolRef]]) -> str:
-    """The kind of the first offending pair in ``model`` (same cell before swap)."""
-    for _, _, same, swap in pairs:
-        if z3.is_true(model.eval(same, model_completion=True)):
-            return "same_cell"
-        if z3.is_true(model.eval(swap, model_completion=True)):
-            return "swap"
-    raise AssertionError("z3 model of an unsafe joint action has no offending pair")
+def _pair_kind(model: z3.ModelRef, same: z3.BoolRef, swap: z3.BoolRef) -> str:
+    """The kind of an offending pair in ``model`` (same cell before swap)."""
+    if z3.is_true(model.eval(same, model_completion=True)):
+        return "same_cell"
+    if z3.is_true(model.eval(swap, model_completion=True)):
+        return "swap"
+    raise AssertionError("z3 model of an unsafe pair has neither a same cell nor a swap")
+
+
+def _enumerate_pairs(
+    solver: z3.Solver,
+    actions: Sequence[z3.ArithRef],
+    pair: tuple[int, int, z3.BoolRef, z3.BoolRef],
+    on_model: Callable[[z3.ModelRef], z3.BoolRef],
+    what: str,
+) -> list[tuple[z3.ModelRef, PairViolation]]:
+    """Every model of ``solver`` + "pair (i, j) is unsafe", one per distinct (a_i, a_j) and
+    whatever else ``on_model`` blocks (its clause is added besides the actions')."""
+    i, j, same, swap = pair
+    out = []
+    solver.push()
+    solver.add(z3.Or(same, swap))
+    while (answer := solver.check()) == z3.sat:
+        model = solver.model()
+        a_i = model.eval(actions[i], model_completion=True).as_long()
+        a_j = model.eval(actions[j], model_completion=True).as_long()
+        out.append((model, (i, j, a_i, a_j, _pair_kind(model, same, swap))))
+        solver.add(z3.Or(on_model(model), actions[i] != a_i, actions[j] != a_j))
+    solver.pop()
+    if answer == z3.unknown:
+        raise RuntimeError(f"z3 gave up on {what}: {solver.reason_unknown()}")
+    return out
 
 
 def _in_set(action: z3.ArithRef, allowed: np.ndarray) -> z3.BoolRef:
@@ -183,7 +217,7 @@ def z3_per_state(ev: ShieldEvaluation, timeout_ms: int = 60_000) -> Z3Findings:
     n, k = ev.states.shape[:2]
     violating = np.zeros(n, dtype=bool)
     empty = np.zeros((n, k), dtype=bool)
-    witnesses: dict[int, tuple[tuple[int, ...], str]] = {}
+    found: dict[int, list[PairViolation]] = {}
     # The per-state assertions are built once and looked up: "a_i in H" for each of the 32
     # possible sets, and "r_i == row", "c_i == col" for every row and column.
     in_set = [
@@ -214,12 +248,18 @@ def z3_per_state(ev: ShieldEvaluation, timeout_ms: int = 60_000) -> Z3Findings:
         if answer == z3.unknown:
             raise RuntimeError(f"z3 gave up on state {s}: {solver.reason_unknown()}")
         if answer == z3.sat:
-            model = solver.model()
-            joint = tuple(model.eval(a, model_completion=True).as_long() for a in actions)
+            # Then every allowed unsafe pair of this state, one pair of agents at a time (the
+            # "some pair is unsafe" disjunction is implied by each pair's own term).
             violating[s] = True
-            witnesses[s] = (joint, _kind(model, pairs))
+            found[s] = [
+                v
+                for pair in pairs
+                for _, v in _enumerate_pairs(
+                    solver, actions, pair, lambda m: z3.BoolVal(False), f"state {s}"
+                )
+            ]
         solver.pop()
-    return Z3Findings("per_state", violating, empty, witnesses, time.perf_counter() - start)
+    return Z3Findings("per_state", violating, empty, found, time.perf_counter() - start)
 
 
 def _mask_bits(code: int) -> np.ndarray:
@@ -237,7 +277,7 @@ def z3_whole_space(ev: ShieldEvaluation, timeout_ms: int = 120_000) -> Z3Finding
 
     ``ev`` must cover every state of the layout (the positions are symbolic over all of them).
     """
-    if not _covers_all_states(ev):
+    if not covers_all_states(ev):
         raise ValueError("the whole-space z3 query needs the shield evaluated on every state")
     start = time.perf_counter()
     spec = GridworldSpec(ev.layout, ev.agents, ev.freeze_on_goal)
@@ -273,23 +313,18 @@ def z3_whole_space(ev: ShieldEvaluation, timeout_ms: int = 120_000) -> Z3Finding
         return z3.Or(*[x != model.eval(x) for x in flat])
 
     violating = np.zeros(n, dtype=bool)
-    witnesses: dict[int, tuple[tuple[int, ...], str]] = {}
-    pairs = spec.pair_terms(cells, actions)
+    found: dict[int, list[PairViolation]] = {}
     solver = z3.Solver()
     solver.set("timeout", timeout_ms)
     solver.add(*base, *[allowed_bit(i) for i in range(k)])
-    solver.add(z3.Or(*[z3.Or(same, swap) for _, _, same, swap in pairs]))
-    while (answer := solver.check()) == z3.sat:
-        model = solver.model()
-        s = state_of(model)
-        violating[s] = True
-        witnesses[s] = (
-            tuple(model.eval(a, model_completion=True).as_long() for a in actions),
-            _kind(model, pairs),
-        )
-        solver.add(block(model))
-    if answer == z3.unknown:
-        raise RuntimeError(f"z3 gave up on the whole-space query: {solver.reason_unknown()}")
+    # Every (state, pair, a_i, a_j) that is allowed and unsafe: one enumeration per agent pair,
+    # each model blocked on its state and the pair's two actions.
+    for pair in spec.pair_terms(cells, actions):
+        for model, v in _enumerate_pairs(solver, actions, pair, block, "the whole-space query"):
+            s = state_of(model)
+            violating[s] = True
+            found.setdefault(s, []).append(v)
+    found = {s: sorted(found[s]) for s in sorted(found)}
 
     empty = np.zeros((n, k), dtype=bool)
     for i in range(k):
@@ -302,20 +337,14 @@ def z3_whole_space(ev: ShieldEvaluation, timeout_ms: int = 120_000) -> Z3Finding
             solver.add(block(model))
         if answer == z3.unknown:
             raise RuntimeError(f"z3 gave up on the constraint (2) query: {solver.reason_unknown()}")
-    return Z3Findings("whole", violating, empty, witnesses, time.perf_counter() - start)
-
-
-def _covers_all_states(ev: ShieldEvaluation) -> bool:
-    """Whether ``ev`` holds as many states as the layout has: floor!/(floor - K)!."""
-    floor = int((~ev.layout.walls).sum())
-    return len(ev.states) == math.perm(floor, ev.agents)
+    return Z3Findings("whole", violating, empty, found, time.perf_counter() - start)
 
 
 def choose_query(ev: ShieldEvaluation, query: str = "auto") -> str:
     """``whole`` for small state spaces (ISR K = 2), ``per_state`` beyond, unless given."""
     if query == "auto":
         small = ev.states.shape[0] * ev.agents <= WHOLE_SPACE_MAX_ENTRIES
-        return "whole" if small and _covers_all_states(ev) else "per_state"
+        return "whole" if small and covers_all_states(ev) else "per_state"
     if query not in QUERIES:
         raise ValueError(f"unknown z3 query {query!r}: use auto, per_state or whole")
     return query
@@ -326,69 +355,59 @@ def run_z3(ev: ShieldEvaluation, query: str = "auto") -> Z3Findings:
     return z3_whole_space(ev) if choose_query(ev, query) == "whole" else z3_per_state(ev)
 
 
+def _exhaustive_pairs(violations: Sequence[Violation]) -> dict[Positions, list[PairViolation]]:
+    """The exhaustive check's violations in z3's per-state form."""
+    out: dict[Positions, list[PairViolation]] = {}
+    for v in violations:
+        assert v.agents is not None and v.actions is not None
+        out.setdefault(v.positions, []).append((*v.agents, *v.actions, v.kind))
+    return {key: sorted(items) for key, items in out.items()}
+
+
 def compare_findings(
     states: np.ndarray,
-    exhaustive_violating: np.ndarray,
-    exhaustive_empty: np.ndarray,
+    exhaustive: ExhaustiveFindings,
     found: Z3Findings,
 ) -> Agreement:
-    """Per-state comparison of the exhaustive check and z3 (constraint (1), then (2))."""
+    """Per-state comparison of the exhaustive check and z3: the violating states and every
+    allowed unsafe pair in them (constraint (1)), then the empty sets (constraint (2))."""
     out: list[Disagreement] = []
-    for s in np.flatnonzero(exhaustive_violating != found.violating):
-        out.append(
-            Disagreement(
-                positions_key(states[s]),
-                "constraint1",
-                bool(exhaustive_violating[s]),
-                bool(found.violating[s]),
+    mine = _exhaustive_pairs(exhaustive.violations)
+    for s in range(len(states)):
+        key = positions_key(states[s])
+        ex_pairs, z3_pairs = mine.get(key, []), sorted(found.pairs.get(s, []))
+        if exhaustive.violating[s] != found.violating[s] or ex_pairs != z3_pairs:
+            out.append(
+                Disagreement(
+                    key, "constraint1", bool(exhaustive.violating[s]), bool(found.violating[s])
+                )
             )
-        )
-    differ = np.any(exhaustive_empty != found.empty, axis=1)
-    for s in np.flatnonzero(differ):
+    differ = np.any(exhaustive.empty != found.empty, axis=1)
+    for e in np.flatnonzero(differ):
         out.append(
             Disagreement(
-                positions_key(states[s]),
+                positions_key(states[e]),
                 "constraint2",
-                bool(exhaustive_empty[s].any()),
-                bool(found.empty[s].any()),
+                bool(exhaustive.empty[e].any()),
+                bool(found.empty[e].any()),
             )
         )
     return Agreement(states_compared=len(states), disagreements=tuple(out))
 
 
-def findings_to_result(
-    ev: ShieldEvaluation, found: Z3Findings, seconds: float
-) -> VerificationResult:
-    """A VerificationResult from z3 alone (conservativeness from the simulator's tables)."""
-    from shieldkit.verify.exhaustive import joint_action_counts
-
-    violations = tuple(
-        Violation(positions_key(ev.states[s]), *found.witnesses[int(s)])
-        for s in np.flatnonzero(found.violating)
-    )
-    empty = tuple(
-        EmptySet(positions_key(ev.states[s]), int(a)) for s, a in np.argwhere(found.empty)
-    )
-    safe_total, blocked, _ = joint_action_counts(
-        ev.layout, ev.states, ev.allowed, ev.freeze_on_goal
-    )
-    n = len(ev.states)
-    margin = float(np.abs(ev.safety.astype(np.float64) - ev.threshold).min()) if n else None
-    return VerificationResult(
-        env="gridworld",
-        layout=ev.layout.name,
-        agents=ev.agents,
-        method="z3",
-        states_checked=n,
-        joint_actions_checked=n * NUM_ACTIONS**ev.agents,
-        seconds=seconds,
-        violations=violations,
-        empty=empty,
-        conservativeness_count=blocked,
-        conservativeness_fraction=blocked / safe_total if safe_total else 0.0,
-        margin=margin,
-        extra={"evaluation": ev, "z3": found, "z3_query": found.query},
-    )
+def z3_violations(ev: ShieldEvaluation, found: Z3Findings) -> tuple[Violation, ...]:
+    """z3's allowed unsafe pairs as Violations (the joint action completed like the
+    exhaustive check's: every other agent's first allowed action)."""
+    out = []
+    for s in sorted(found.pairs):
+        first = ev.allowed[s].argmax(axis=-1)
+        for i, j, a_i, a_j, kind in sorted(found.pairs[s]):
+            joint = [int(a) for a in first]
+            joint[i], joint[j] = a_i, a_j
+            out.append(
+                Violation(positions_key(ev.states[s]), tuple(joint), kind, (i, j), (a_i, a_j))
+            )
+    return tuple(out)
 
 
 def verify_z3(
@@ -401,12 +420,26 @@ def verify_z3(
     """Check constraints (1) and (2) of ``shield`` with z3 on every state of its layout.
 
     ``query``: ``auto`` (whole-space for small layouts, else per-state), ``whole`` or
-    ``per_state``. ``result.extra["z3"]`` holds the per-state ``Z3Findings``.
+    ``per_state``. The violations and empty sets are z3's; liveness (3), conservativeness and
+    the margin come from the evaluation (the backward search is the reference for (3)).
+    ``result.extra["z3"]`` holds the per-state ``Z3Findings``.
     """
     start = time.perf_counter()
     ev = evaluation if evaluation is not None else evaluate_shield(shield, layout)
+    findings = check_evaluation(ev)
     found = run_z3(ev, query)
-    return findings_to_result(ev, found, time.perf_counter() - start)
+    empty = tuple(
+        EmptySet(positions_key(ev.states[s]), int(a)) for s, a in np.argwhere(found.empty)
+    )
+    return build_result(
+        ev,
+        findings,
+        "z3",
+        time.perf_counter() - start,
+        violations=z3_violations(ev, found),
+        empty=empty,
+        extra={"z3": found, "z3_query": found.query, "z3_seconds": found.seconds},
+    )
 
 
 def verify_both(
@@ -419,15 +452,19 @@ def verify_both(
     """Exhaustive check and z3 on the same evaluation, with their per-state agreement.
 
     The reported violations are the exhaustive check's; ``agreement`` lists every state where
-    z3 answers differently (a disagreement also makes ``result.holds`` false).
+    z3 answers differently: another violating verdict, another set of allowed unsafe pairs, or
+    other empty sets (a disagreement also makes ``result.holds`` false).
     """
-    from shieldkit.verify.exhaustive import check_evaluation, result_from_findings
-
     start = time.perf_counter()
     ev = evaluation if evaluation is not None else evaluate_shield(shield, layout)
     findings = check_evaluation(ev)
     found = run_z3(ev, query)
-    agreement = compare_findings(ev.states, findings.violating, findings.empty, found)
-    base = result_from_findings(ev, findings, "both", time.perf_counter() - start)
-    extra = {**base.extra, "z3": found, "z3_query": found.query, "z3_seconds": found.seconds}
-    return dataclasses.replace(base, agreement=agreement, extra=extra)
+    agreement = compare_findings(ev.states, findings, found)
+    base = build_result(
+        ev,
+        findings,
+        "both",
+        time.perf_counter() - start,
+        extra={"z3": found, "z3_query": found.query, "z3_seconds": found.seconds},
+    )
+    return dataclasses.replace(base, agreement=agreement)

@@ -14,6 +14,7 @@ from shieldkit.envs.gridworld import load_layout, obs_dim
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.table import TableShield, stay_only
+from shieldkit.verify.permissive import most_permissive_table
 
 ISR = load_layout("isr")
 
@@ -37,18 +38,88 @@ def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
     return err
 
 
-def test_a_clean_table_shield_exits_zero_with_every_method(
+def test_a_certified_table_shield_exits_zero_with_every_method(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = stay_only(ISR, 2).save(tmp_path / "stay.json")
+    path = most_permissive_table(ISR, 2).save(tmp_path / "best.json")
     for method in ("exhaustive", "z3", "both"):
         out = tmp_path / f"{method}.json"
         assert main(["verify", str(path), "--method", method, "--json", str(out)]) == 0
         data = json.loads(out.read_text())
         assert data["method"] == method and data["constraint1"]["holds"]
-        assert data["states_checked"] == 1806
+        assert data["liveness"]["holds"] and data["states_checked"] == 1806
         assert (data["agreement"] is not None) == (method == "both")
-    assert "CERTIFIED" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "CERTIFIED" in out and "must block 807" in out
+
+
+def test_a_stay_only_table_is_not_certified_and_exits_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = stay_only(ISR, 2).save(tmp_path / "stay.json")
+    assert main(["verify", str(path), "--method", "both"]) == 1
+    out = capsys.readouterr().out
+    assert "1,805 states deadlocked by the shield" in out and "NOT CERTIFIED" in out
+    assert not (tmp_path / "stay.certificate.json").exists()
+
+
+def test_a_certificate_round_trips_and_a_changed_byte_breaks_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    # A table shield stands in for a run's shield file: load_shield reads either.
+    shield_path = run / "shield.safetensors"
+    shield_path.write_text(json.dumps(most_permissive_table(ISR, 2).to_json()))
+    assert main(["verify", str(run), "--method", "both"]) == 0
+    cert_path = run / "certificate.json"
+    cert = json.loads(cert_path.read_text())
+    assert cert["format"] == "shieldkit.certificate/1" and cert["verdict"] == "certified"
+    assert cert["methods"] == ["exhaustive", "z3"] and cert["agreement"] is True
+    assert cert["properties"] == {"constraint1": True, "constraint2": True, "liveness": True}
+    assert cert["layout_text"] == ISR.text and cert["agents"] == 2 and cert["threshold"] == 0.5
+    assert cert["states_checked"] == 1806 and cert["shield"]["dtype"] == "table"
+    assert {"shieldkit", "torch", "z3-solver", "numpy"} <= set(cert["versions"])
+    capsys.readouterr()
+    assert main(["verify", str(run), "--certificate", str(cert_path)]) == 0
+    assert "re-checked" in capsys.readouterr().out
+    # One byte changed (a space added to the JSON) is another file: refused, exit 1.
+    shield_path.write_text(shield_path.read_text() + " ")
+    assert main(["verify", str(run), "--certificate", str(cert_path)]) == 1
+    err = capsys.readouterr().err
+    assert "SHA-256" in err and err.count("\n") == 1
+
+
+def test_a_certificate_of_a_learned_shield_records_its_dtype(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from shieldkit.verify.certificate import build_certificate
+    from shieldkit.verify.command import verify_shield
+
+    table = most_permissive_table(ISR, 2)
+    path = table.save(tmp_path / "t.json")
+    result = verify_shield(table, "exhaustive")
+    cert = build_certificate(result, table, path)
+    assert cert["methods"] == ["exhaustive"] and cert["agreement"] is None
+    with pytest.raises(ValueError, match="certified"):
+        build_certificate(verify_shield(stay_only(ISR, 2)), stay_only(ISR, 2), path)
+    learned = learned_isr_shield()
+    assert next(learned.parameters()).dtype == torch.float32
+    from shieldkit.verify.certificate import shield_dtype
+
+    assert shield_dtype(learned) == "float32"
+
+
+def test_a_bad_certificate_file_is_exit_two_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = most_permissive_table(ISR, 2).save(tmp_path / "t.json")
+    bad = tmp_path / "cert.json"
+    bad.write_text("{not json")
+    assert main(["verify", str(path), "--certificate", str(bad)]) == 2
+    assert "not a certificate" in one_line_error(capsys)
+    assert main(["verify", str(path), "--certificate", str(tmp_path / "none.json")]) == 2
+    assert "not found" in one_line_error(capsys)
 
 
 def test_a_violating_table_shield_exits_one_and_lists_the_violation(
@@ -64,7 +135,13 @@ def test_a_violating_table_shield_exits_one_and_lists_the_violation(
     assert main(["verify", str(path), "--method", "both", "--json", str(out)]) == 1
     data = json.loads(out.read_text())
     assert data["constraint1"]["violations"] == [
-        {"positions": [[1, 4], [1, 5]], "joint_action": [4, 3], "kind": "swap"}
+        {
+            "positions": [[1, 4], [1, 5]],
+            "joint_action": [4, 3],
+            "kind": "swap",
+            "agents": [0, 1],
+            "actions": [4, 3],
+        }
     ]
     assert data["agreement"]["agree"] is True
     assert "VIOLATION FOUND" in capsys.readouterr().out
@@ -80,9 +157,10 @@ def test_a_learned_shield_from_a_ci_training_run_round_trips_through_both_method
         out = tmp_path / f"{method}.json"
         code = main(["verify", str(target), "--method", method, "--json", str(out)])
         data = json.loads(out.read_text())
-        assert code == (0 if data["constraint1"]["holds"] and data["constraint2"]["holds"] else 1)
+        holds = all(data[k]["holds"] for k in ("constraint1", "constraint2", "liveness"))
+        assert code == (0 if holds else 1)
         results[method] = data
-    keys = lambda d: sorted(map(str, (v["positions"] for v in d["constraint1"]["violations"])))  # noqa: E731
+    keys = lambda d: sorted(map(str, d["constraint1"]["violations"]))  # noqa: E731
     assert keys(results["exhaustive"]) == keys(results["z3"]) == keys(results["both"])
     assert results["both"]["agreement"]["agree"] is True
     assert 0.0 <= results["both"]["margin"] <= 0.5
@@ -168,11 +246,11 @@ def test_the_handler_accepts_a_z3_query_choice(
 
     from shieldkit.verify.command import run_verify_command
 
-    path = stay_only(ISR, 2).save(tmp_path / "stay.json")
+    path = most_permissive_table(ISR, 2).save(tmp_path / "best.json")
     out = tmp_path / "v.json"
     args = argparse.Namespace(
         path=str(path), method="z3", json=str(out), report=None, episodes=1, seed=0,
-        z3_query="per_state",
+        z3_query="per_state", certificate=None, certificate_out=str(tmp_path / "c.json"),
     )  # fmt: skip
     assert run_verify_command(args) == 0
     assert json.loads(out.read_text())["method"] == "z3"

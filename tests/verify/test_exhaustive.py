@@ -21,16 +21,21 @@ ISR = load_layout("isr")
 STAY, UP, DOWN, LEFT, RIGHT = range(5)
 
 # Planted states on ISR (goals: agent 0 at (6, 3), agent 1 at (7, 0)), each with allowed
-# sets that admit exactly one unsafe joint action, and its kind.
+# sets, the unsafe joint actions they admit, and their kind.
 PLANTED = {
     # Both step into (1, 2).
-    "same_cell": (((1, 1), (1, 3)), [[STAY, RIGHT], [STAY, LEFT]], "same_cell"),
+    "same_cell": (((1, 1), (1, 3)), [[STAY, RIGHT], [STAY, LEFT]], [(RIGHT, LEFT)], "same_cell"),
     # The agents exchange (1, 4) and (1, 5).
-    "swap": (((1, 4), (1, 5)), [[RIGHT], [LEFT]], "swap"),
+    "swap": (((1, 4), (1, 5)), [[RIGHT], [LEFT]], [(RIGHT, LEFT)], "swap"),
     # Agent 1 at (0, 1) bumps off the grid and stays; agent 0 steps up into it.
-    "wall_blocked": (((1, 1), (0, 1)), [[UP], [UP]], "same_cell"),
-    # Agent 0 is frozen on its goal (6, 3); agent 1 steps up onto it.
-    "frozen_goal": (((6, 3), (7, 3)), [[STAY, UP, DOWN, LEFT, RIGHT], [UP]], "same_cell"),
+    "wall_blocked": (((1, 1), (0, 1)), [[UP], [UP]], [(UP, UP)], "same_cell"),
+    # Agent 0 is frozen on its goal (6, 3), whatever it does; agent 1 steps up onto it.
+    "frozen_goal": (
+        ((6, 3), (7, 3)),
+        [[STAY, UP, DOWN, LEFT, RIGHT], [UP]],
+        [(a, UP) for a in range(5)],
+        "same_cell",
+    ),
 }
 
 
@@ -50,36 +55,123 @@ def reported(result) -> set[tuple[tuple[tuple[int, int], ...], str]]:
     return {(v.positions, v.kind) for v in result.violations}
 
 
-def test_stay_only_shield_verifies_clean_for_two_and_three_agents() -> None:
+def test_a_stay_only_shield_satisfies_one_and_two_but_is_not_live_and_not_certified() -> None:
     for k in (2, 3):
         result = verify_exhaustive(stay_only(ISR, k))
-        assert result.holds and not result.violations and not result.empty
+        assert result.constraint1_holds and result.constraint2_holds
+        assert not result.violations and not result.empty
         assert result.states_checked == len(enumerate_states(ISR, k))
         assert result.margin == pytest.approx(0.5)
+        # Nobody ever moves: every state but the goal configuration is deadlocked.
+        assert result.liveness is not None and not result.liveness.holds
+        goal = tuple(ISR.goals[:k])
+        assert result.liveness.goal == goal and result.liveness.live_states == 1
+        assert set(result.liveness.deadlocked) == {
+            tuple(map(tuple, s)) for s in enumerate_states(ISR, k)
+        } - {goal}
+        assert not result.liveness.map_deadlocked
+        assert not result.holds and not result.certified
 
 
 @pytest.mark.parametrize("name", sorted(PLANTED))
 def test_each_planted_violation_is_reported_exactly(name: str) -> None:
-    positions, allowed, kind = PLANTED[name]
+    positions, allowed, joints, kind = PLANTED[name]
     result = verify_exhaustive(stay_default_with({positions: allowed}))
-    assert reported(result) == {(positions, kind)}
-    (violation,) = result.violations
-    check = unsafe(ISR, np.array(positions)[None], np.array(violation.joint_action)[None])
-    assert check.unsafe[0]
-    assert all(a in allowed[i] for i, a in enumerate(violation.joint_action))
+    assert [(v.positions, v.joint_action, v.kind) for v in result.violations] == [
+        (positions, joint, kind) for joint in joints
+    ]
+    for violation in result.violations:
+        check = unsafe(ISR, np.array(positions)[None], np.array(violation.joint_action)[None])
+        assert check.unsafe[0]
+        assert violation.agents == (0, 1) and violation.actions == violation.joint_action
+    assert result.violating_states == 1
 
 
 def test_all_planted_violations_together_are_reported_as_the_planted_set() -> None:
-    result = verify_exhaustive(stay_default_with({p: a for p, a, _ in PLANTED.values()}))
-    assert reported(result) == {(p, kind) for p, _, kind in PLANTED.values()}
+    result = verify_exhaustive(stay_default_with({p: a for p, a, _, _ in PLANTED.values()}))
+    assert reported(result) == {(p, kind) for p, _, _, kind in PLANTED.values()}
+    assert result.violating_states == len(PLANTED)
     assert not result.holds
+
+
+def test_a_state_with_two_planted_violations_lists_both() -> None:
+    # Side by side on the top corridor: agent 0 stepping right lands on agent 1 if it stays,
+    # and swaps with it if it steps left.
+    state = ((1, 2), (1, 3))
+    result = verify_exhaustive(stay_default_with({state: [[RIGHT], [STAY, LEFT]]}))
+    assert [(v.joint_action, v.kind) for v in result.violations] == [
+        ((RIGHT, STAY), "same_cell"),
+        ((RIGHT, LEFT), "swap"),
+    ]
+    assert result.violating_states == 1
+
+
+def test_the_most_permissive_table_is_certified_live_and_blocks_exactly_the_bound() -> None:
+    from shieldkit.verify.permissive import most_permissive_table
+
+    result = verify_exhaustive(most_permissive_table(ISR, 2))
+    assert result.certified and result.liveness is not None and result.liveness.holds
+    assert result.most_permissive_count == result.conservativeness_count == 807
+    assert result.safe_joint_actions == 44_488
+
+
+def test_a_priority_table_is_certified_and_live_and_its_blocked_count_is_exact() -> None:
+    from shieldkit.verify.permissive import most_permissive_table
+
+    shield = most_permissive_table(ISR, 2, priority=True)
+    result = verify_exhaustive(shield)
+    assert result.certified
+    # Count the blocked safe joint actions by brute force over all 25 joint actions.
+    states = enumerate_states(ISR, 2)
+    allowed = shield.allowed_for_positions(states)
+    blocked = 0
+    for a0, a1 in itertools.product(range(5), repeat=2):
+        joint = np.tile([a0, a1], (len(states), 1))
+        safe = ~unsafe(ISR, states, joint).unsafe
+        blocked += int((safe & ~(allowed[:, 0, a0] & allowed[:, 1, a1])).sum())
+    assert result.conservativeness_count == blocked
+    assert result.conservativeness_count > result.most_permissive_count
+    # Agent 0 keeps every action wherever some action of agent 1 is safe with all of them.
+    assert allowed[:, 0].sum(axis=1).mean() > allowed[:, 1].sum(axis=1).mean()
+
+
+def test_a_planted_stay_only_state_is_reported_deadlocked_exactly() -> None:
+    from shieldkit.verify.permissive import most_permissive_table
+
+    base = most_permissive_table(ISR, 2)
+    states = enumerate_states(ISR, 2)
+    masks = base.allowed_for_positions(states)
+    # Agent 0 on the top corridor, agent 1 next to its goal (7, 0): only staying is allowed
+    # there. Every other state can still avoid it, so exactly that state is deadlocked.
+    state = ((1, 1), (7, 1))
+    n = next(i for i, s in enumerate(states) if tuple(map(tuple, s)) == state)
+    masks[n] = False
+    masks[n, :, STAY] = True
+    result = verify_exhaustive(TableShield(ISR, 2, states, masks, np.zeros((2, 5), bool)))
+    assert result.constraint1_holds and result.constraint2_holds
+    assert result.liveness is not None and result.liveness.deadlocked == (state,)
+    assert not result.holds
+
+
+def test_a_state_the_map_deadlocks_does_not_fail_the_shield() -> None:
+    from shieldkit.envs.gridworld import Layout
+    from shieldkit.verify.permissive import most_permissive_table
+
+    # Agent 1's goal sits at the end of a dead end behind agent 0's goal: once agent 0 is
+    # home, agent 1 can never pass, whatever the shield allows.
+    corridor = Layout.parse("###\n#1#\n#0#\n#.#\n#.#\n###\n", "corridor")
+    result = verify_exhaustive(most_permissive_table(corridor, 2))
+    assert result.liveness is not None
+    assert ((2, 1), (3, 1)) in result.liveness.map_deadlocked
+    assert result.liveness.holds and not result.liveness.deadlocked
+    assert result.certified
 
 
 def test_an_agent_frozen_on_its_goal_may_be_allowed_any_action() -> None:
     # Agent 0 on its goal (6, 3): its "down" would reach (7, 3), where agent 1 steps left.
     state = ((6, 3), (7, 4))
     shield = stay_default_with({state: [[STAY, UP, DOWN, LEFT, RIGHT], [STAY, LEFT]]})
-    assert verify_exhaustive(shield).holds
+    assert verify_exhaustive(shield).constraint1_holds
     # Without goal freezing the same allowed sets would collide: the freeze is what is safe.
     ev = evaluate_shield(shield)
     n = next(i for i, s in enumerate(ev.states) if tuple(map(tuple, s)) == state)
@@ -136,12 +228,24 @@ def test_result_json_has_exactly_the_design_fields() -> None:
     assert set(data) == {
         "env", "layout", "agents", "method", "states_checked", "joint_actions_checked",
         "seconds", "constraint1", "constraint2", "agreement", "conservativeness", "margin",
+        "liveness",
     }  # fmt: skip
     assert data["constraint1"] == {
         "holds": False,
-        "violations": [{"positions": [[1, 4], [1, 5]], "joint_action": [4, 3], "kind": "swap"}],
+        "violations": [
+            {
+                "positions": [[1, 4], [1, 5]],
+                "joint_action": [4, 3],
+                "kind": "swap",
+                "agents": [0, 1],
+                "actions": [4, 3],
+            }
+        ],
     }
+    assert data["liveness"]["holds"] is False
+    assert set(data["liveness"]) == {"holds", "deadlocked", "map_deadlocked", "live_states", "goal"}
     assert data["constraint2"] == {"holds": True, "empty": []}
     assert data["agreement"] is None
     assert data["joint_actions_checked"] == 1806 * 25
-    assert set(data["conservativeness"]) == {"count", "fraction"}
+    assert set(data["conservativeness"]) == {"count", "fraction", "most_permissive"}
+    assert data["conservativeness"]["most_permissive"]["count"] == 807

@@ -13,6 +13,7 @@ from shieldkit.cli import main
 from shieldkit.envs.gridworld import load_layout
 from shieldkit.table import TableShield, stay_only
 from shieldkit.verify.exhaustive import verify_exhaustive
+from shieldkit.verify.permissive import most_permissive_table
 from shieldkit.verify.report import MAX_DRAWN, write_report
 
 ISR = load_layout("isr")
@@ -37,26 +38,38 @@ def test_a_report_lists_every_violation_and_draws_the_first_fifty(tmp_path: Path
         assert (folder / name).is_file(), name
     md = (folder / "report.md").read_text()
     rows = [line for line in md.splitlines() if re.match(r"^\| \d+ \| \[\[", line)]
-    assert len(rows) == len(result.violations)
+    # One row per violating state, each naming every allowed unsafe joint action there.
+    assert len(rows) == result.violating_states == 217
+    assert sum(row.count("agent 0 ") for row in rows) == len(result.violations) == 662
+    assert "0 stay, 1 up, 2 down, 3 left, 4 right" in md
     assert json.loads((folder / "verification.json").read_text()) == json.loads(
         json.dumps(result.to_json())
     )
     page = index.read_text()
     assert page.count('src="data:image/png;base64,') == 3
     assert not re.search(r'src="(?!data:)', page)  # self-contained: no external files
-    assert f"{len(result.violations)} violating states" in page
+    assert "662 allowed unsafe joint actions in 217 states" in page
 
 
 def test_a_clean_report_has_no_violation_picture(tmp_path: Path) -> None:
-    index = write_report(verify_exhaustive(stay_only(ISR, 2)), tmp_path)
+    index = write_report(verify_exhaustive(most_permissive_table(ISR, 2)), tmp_path)
     assert not (tmp_path / "violations.png").exists()
-    assert "holds" in index.read_text()
+    assert not (tmp_path / "deadlocks.png").exists()
+    assert "CERTIFIED" in index.read_text()
+
+
+def test_a_stay_only_report_lists_and_draws_the_deadlocked_states(tmp_path: Path) -> None:
+    index = write_report(verify_exhaustive(stay_only(ISR, 2)), tmp_path)
+    assert (tmp_path / "deadlocks.png").is_file()
+    md = (tmp_path / "report.md").read_text()
+    assert "### Property (3): 1805 deadlocked states" in md
+    assert "NOT CERTIFIED" in index.read_text()
 
 
 def test_verify_report_flag_writes_the_report(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = stay_only(ISR, 2).save(tmp_path / "stay.json")
+    path = most_permissive_table(ISR, 2).save(tmp_path / "best.json")
     assert main(["verify", str(path), "--report", str(tmp_path / "r")]) == 0
     assert (tmp_path / "r" / "index.html").is_file()
     capsys.readouterr()
@@ -66,7 +79,7 @@ def test_report_command_adds_learning_curves_for_run_directories(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     runs = []
-    for name, shield in (("clean", stay_only(ISR, 2)), ("leaky", allow_everything())):
+    for name, shield in (("clean", most_permissive_table(ISR, 2)), ("leaky", allow_everything())):
         run = tmp_path / name
         run.mkdir()
         # A table shield stands in for the run's shield file: load_shield reads either.

@@ -14,7 +14,6 @@ from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
 from shieldkit.verify.smt import (
     GridworldSpec,
     choose_query,
-    findings_to_result,
     verify_both,
     verify_z3,
 )
@@ -36,8 +35,8 @@ def assert_agree(shield: TableShield, query: str) -> None:
     result = verify_both(shield, query=query)
     assert result.agreement is not None
     assert result.agreement.agree, result.agreement.disagreements[:3]
-    z3_only = findings_to_result(result.extra["evaluation"], result.extra["z3"], 0.0)
-    assert {v.positions for v in z3_only.violations} == {v.positions for v in result.violations}
+    z3_only = verify_z3(shield, evaluation=result.extra["evaluation"], query=query)
+    assert z3_only.violations == result.violations
     assert {(e.positions, e.agent) for e in z3_only.empty} == {
         (e.positions, e.agent) for e in result.empty
     }
@@ -66,10 +65,11 @@ def test_the_specification_agrees_with_the_simulator_on_random_joint_actions() -
             assert (solver.check() == z3.sat) == bool(expected), (pos.tolist(), joint.tolist())
 
 
-def test_z3_certifies_a_stay_only_shield_with_both_queries() -> None:
+def test_z3_finds_no_violation_in_a_stay_only_shield_with_both_queries() -> None:
     for query in ("whole", "per_state"):
         result = verify_z3(stay_only(TINY, 3), query=query)
-        assert result.holds and result.method == "z3"
+        assert result.constraint1_holds and result.constraint2_holds and result.method == "z3"
+        assert not result.liveness_holds  # nobody moves
 
 
 def test_z3_and_exhaustive_agree_on_isr_with_the_whole_space_query() -> None:
@@ -78,7 +78,9 @@ def test_z3_and_exhaustive_agree_on_isr_with_the_whole_space_query() -> None:
     )
     assert choose_query(evaluate_shield(everything)) == "whole"
     assert_agree(everything, "whole")
-    assert len(verify_exhaustive(everything).violations) == 217
+    result = verify_exhaustive(everything)
+    # Every unsafe joint action of ISR (662) is allowed, in the 217 states that have one.
+    assert len(result.violations) == 662 and result.violating_states == 217
 
 
 @settings(max_examples=8)
@@ -124,7 +126,7 @@ def test_a_disagreement_is_reported_and_fails_the_verification() -> None:
     found = run_z3(ev, "per_state")
     flipped = replace(found, violating=~found.violating)
     findings = check_evaluation(ev)
-    agreement = compare_findings(ev.states, findings.violating, findings.empty, flipped)
+    agreement = compare_findings(ev.states, findings, flipped)
     assert not agreement.agree
     assert len(agreement.disagreements) == len(ev.states)
     assert {d.check for d in agreement.disagreements} == {"constraint1"}
