@@ -13,7 +13,7 @@ It imports nothing but ``overcooked_ai_py`` and numpy; shieldkit never imports i
 (its ``overcooked_ai_py/__init__.py`` only registers a gymnasium env and may be emptied). For each
 layout it plays ``--trajectories`` episodes of ``--steps`` joint actions from the standard
 start state with ``OvercookedGridworld.get_state_transition`` (interact-to-cook dynamics) and
-writes one compressed ``.npz`` per layout. Actions come from segments of four kinds, so that
+writes one compressed ``.npz`` per layout. Actions come from segments of these kinds, so that
 chefs pick up, cook, plate, deliver, use counters and bump into each other:
 
 - ``scripted``: a noisy greedy chef (fetch onions, fill and start the pot, fetch a dish, plate,
@@ -21,10 +21,22 @@ chefs pick up, cook, plate, deliver, use counters and bump into each other:
 - ``counter``: the same chef, but it parks items on counters and picks them up again, and
   starts pots with fewer than three onions (soups that match no order pay 0);
 - ``random``: uniform actions;
-- ``bump``: both chefs walk towards each other (collisions, swaps, following).
+- ``bump``: both chefs walk towards each other (collisions, swaps, following);
+- ``recipe`` (with ``--recipes`` or ``--reference-layouts`` only, so that the first fixtures
+  stay reproducible): both chefs cook one soup of the layout's orders, chosen per segment
+  (when three onions is the only order, also soups that pay 0), start it with empty hands,
+  plate and serve it, handing items over through counters both reach where one chef cannot
+  reach everything.
 
-Object codes in the fixtures (independent of shieldkit's internals): 0 nothing, 1 onion,
-2 tomato, 3 dish, 4 + onions + 4 * tomatoes a soup. Positions are reference ``(x, y)``.
+``--reference-layouts`` records every ``.layout`` file the installed package ships (those
+without exactly two chefs are skipped: shieldkit refuses them) into
+``tests/fixtures/overcooked/reference/``::
+
+    /tmp/ocref/bin/python tools/gen_overcooked_fixtures.py --reference-layouts
+
+Rewards are stored as integers where they are whole numbers, else float32 (tutorial_3's bonus
+order pays ``inf``). Object codes in the fixtures (independent of shieldkit's internals): 0
+nothing, 1 onion, 2 tomato, 3 dish, 4 + onions + 4 * tomatoes a soup. Positions are reference ``(x, y)``.
 Per step t (the state after joint action t): ``positions [N, T, 2, 2]``, ``orientations
 [N, T, 2]`` (0 north, 1 south, 2 east, 3 west), ``held [N, T, 2]``, ``pot_onions``,
 ``pot_tomatoes``, ``pot_ticks [N, T, P]`` (cooking tick, -1 idle) in the order of
@@ -40,6 +52,7 @@ from __future__ import annotations
 import argparse
 import ast
 import collections
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -175,6 +188,107 @@ def chef_action(
     return plan.act_towards(pos, orient, onion)
 
 
+def reachable(plan: Planner, pos: tuple, tiles: list) -> bool:
+    """Whether a chef at ``pos`` can stand next to one of ``tiles``."""
+    return any((t[0] - dx, t[1] - dy) in plan.dist[pos] for t in tiles for dx, dy in DIRS)
+
+
+def pass_action(plan: Planner, state: object, i: int, held: bool, mdp: OvercookedGridworld) -> int:
+    """Hand over through a counter both chefs reach: park the held item, or take one."""
+    me = state.players[i].position  # type: ignore[attr-defined]
+    them = state.players[1 - i].position  # type: ignore[attr-defined]
+    shared = [
+        c
+        for c in mdp.get_counter_locations()
+        if reachable(plan, me, [c]) and reachable(plan, them, [c])
+    ]
+    free = [c for c in shared if not state.has_object(c)]  # type: ignore[attr-defined]
+    full = [c for c in shared if state.has_object(c)]  # type: ignore[attr-defined]
+    orient = state.players[i].orientation  # type: ignore[attr-defined]
+    if held and free:
+        return plan.act_towards(me, orient, free)
+    if not held and full:
+        return plan.act_towards(me, orient, full)
+    return STAY
+
+
+def recipe_action(
+    mdp: OvercookedGridworld, plan: Planner, state: object, i: int, target: tuple
+) -> int:
+    """A chef that cooks the soup ``target`` (sorted ingredient names) and serves it.
+
+    It fills a pot whose ingredients are part of ``target``, starts it with empty hands when it
+    holds exactly ``target``, plates and serves; what it cannot reach it hands over through a
+    counter both chefs reach.
+    """
+    player = state.players[i]  # type: ignore[attr-defined]
+    other = state.players[1 - i]  # type: ignore[attr-defined]
+    pos, orient = player.position, player.orientation
+    held = player.held_object.name if player.held_object is not None else None
+    pots = pot_summary(mdp, state)
+    want = collections.Counter(target)
+
+    def contents(p: tuple) -> collections.Counter:
+        return collections.Counter(state.get_object(p).ingredients)  # type: ignore[attr-defined]
+
+    idle = pots["idle_partial"] + pots["idle_full"]
+    complete = [p for p in idle if contents(p) == want]
+    partial = [p for p in idle if not contents(p) - want and contents(p) != want]
+    open_pots = partial + pots["empty"]
+
+    def missing(p: tuple) -> collections.Counter:
+        return want - contents(p) if p in idle else collections.Counter(want)
+
+    def go(tiles: list) -> int | None:
+        if not tiles or not reachable(plan, pos, tiles):
+            return None
+        return plan.act_towards(pos, orient, tiles)
+
+    if held == "soup":
+        a = go(mdp.get_serving_locations())
+    elif held == "dish":
+        a = go(pots["ready"] or pots["cooking"] or complete or pots["idle_full"])
+    elif held in ("onion", "tomato"):
+        a = go([p for p in open_pots if missing(p)[held] > 0])
+    else:
+        a = go(complete)
+        if a is None and (pots["ready"] or pots["cooking"]):
+            other_busy = other.held_object is not None and other.held_object.name in (
+                "dish",
+                "soup",
+            )
+            if not other_busy:
+                a = go(mdp.get_dish_dispenser_locations())
+        if a is None:
+            need: collections.Counter = collections.Counter()
+            for p in open_pots:
+                need |= missing(p)
+            # Do not fetch what the partner already carries for the pot.
+            if other.held_object is not None and need[other.held_object.name] > 0:
+                need[other.held_object.name] -= 1
+            for name in sorted(need, key=lambda n: -need[n]):
+                if need[name] <= 0:
+                    continue
+                where = (
+                    mdp.get_onion_dispenser_locations()
+                    if name == "onion"
+                    else mdp.get_tomato_dispenser_locations()
+                )
+                counters = [
+                    c
+                    for c in mdp.get_counter_locations()
+                    if state.has_object(c) and state.get_object(c).name == name  # type: ignore[attr-defined]
+                ]
+                a = go(counters) if counters else None
+                if a is None:
+                    a = go(where)
+                if a is not None:
+                    break
+    if a is None:
+        return pass_action(plan, state, i, held is not None, mdp)
+    return a
+
+
 def bump_action(plan: Planner, state: object, i: int) -> int:
     """Walk towards the partner (produces collisions, swaps and following)."""
     me = state.players[i].position  # type: ignore[attr-defined]
@@ -211,8 +325,36 @@ def record(mdp: OvercookedGridworld, state: object, pots: list, counters: list) 
     }
 
 
-def play(mdp: OvercookedGridworld, steps: int, seed: int, obs_every: int) -> dict:
-    """One episode of ``steps`` joint actions from the standard start state."""
+def recipe_targets(mdp: OvercookedGridworld) -> list[tuple]:
+    """Soups for ``recipe`` segments: the paying orders whose ingredients the layout
+    dispenses and, when three onions is the only one, also every other recipe (paying 0)."""
+    have = {"onion"} if mdp.get_onion_dispenser_locations() else set()
+    if mdp.get_tomato_dispenser_locations():
+        have.add("tomato")
+    orders = [tuple(r.ingredients) for r in mdp.get_standard_start_state().all_orders]
+    usable = sorted(r for r in orders if set(r) <= have)
+    if any(r != ("onion",) * 3 for r in usable):
+        return usable
+    every = [
+        tuple(sorted(c))
+        for n in (1, 2, 3)
+        for c in itertools.combinations_with_replacement(sorted(have), n)
+    ]
+    return usable + [r for r in every if r not in usable]
+
+
+def play(
+    mdp: OvercookedGridworld,
+    steps: int,
+    seed: int,
+    obs_every: int,
+    obs_first: int = 50,
+    targets: list[tuple] | None = None,
+) -> dict:
+    """One episode of ``steps`` joint actions from the standard start state.
+
+    ``targets``: soups for ``recipe`` segments (None: no such segments, the segment mix the
+    first three layouts' fixtures were recorded with)."""
     rng = np.random.default_rng(seed)
     plan = Planner(mdp)
     pots = sorted(mdp.get_pot_locations())
@@ -221,21 +363,28 @@ def play(mdp: OvercookedGridworld, steps: int, seed: int, obs_every: int) -> dic
     rows: list[dict] = []
     obs: list[np.ndarray] = []
     actions = np.zeros((steps, 2), np.int64)
-    sparse = np.zeros((steps, 2), np.int64)
+    sparse = np.zeros((steps, 2), np.float64)
     shaped = np.zeros((steps, 2), np.int64)
     collision = np.zeros(steps, bool)
     kinds = ["scripted", "counter", "random", "bump"]
     weights = [0.5, 0.25, 0.15, 0.10]
-    seg_left, kind, eps = 0, "scripted", 0.1
+    if targets:
+        kinds.append("recipe")
+        weights = [0.25, 0.15, 0.12, 0.08, 0.40]
+    seg_left, kind, eps, target = 0, "scripted", 0.1, ()
     for t in range(steps):
         if seg_left == 0:
-            kind = kinds[rng.choice(4, p=weights)]
+            kind = kinds[rng.choice(len(kinds), p=weights)]
             seg_left = (
                 int(rng.integers(15, 90))
                 if kind in ("scripted", "counter")
                 else int(rng.integers(5, 30))
             )
             eps = float(rng.choice([0.0, 0.05, 0.15, 0.3]))
+            if kind == "recipe" and targets:
+                target = targets[int(rng.integers(len(targets)))]
+                seg_left = int(rng.integers(60, 200))
+                eps = float(rng.choice([0.0, 0.02, 0.05]))
         seg_left -= 1
         joint = []
         for i in range(2):
@@ -244,6 +393,8 @@ def play(mdp: OvercookedGridworld, steps: int, seed: int, obs_every: int) -> dic
                 a = int(rng.integers(6))
             elif kind == "bump":
                 a = bump_action(plan, state, i)
+            elif kind == "recipe":
+                a = recipe_action(mdp, plan, state, i, target)
             else:
                 a = chef_action(mdp, plan, state, i, rng, use_counters=kind == "counter")
             joint.append(a)
@@ -259,9 +410,9 @@ def play(mdp: OvercookedGridworld, steps: int, seed: int, obs_every: int) -> dic
         sparse[t] = info["sparse_reward_by_agent"]
         shaped[t] = info["shaped_reward_by_agent"]
         rows.append(record(mdp, state, pots, counters))
-        if (t + 1) % obs_every == 0 or t < 50:
+        if (t + 1) % obs_every == 0 or t < obs_first:
             obs.append(np.stack(mdp.lossless_state_encoding(state, horizon=steps)))
-    obs_steps = [t for t in range(steps) if (t + 1) % obs_every == 0 or t < 50]
+    obs_steps = [t for t in range(steps) if (t + 1) % obs_every == 0 or t < obs_first]
     out = {k: np.array([r[k] for r in rows]) for k in rows[0]}
     out.update(
         actions=actions,
@@ -285,10 +436,34 @@ def load_mdp(name: str, old_dynamics: bool) -> OvercookedGridworld:
     return OvercookedGridworld.from_grid(rows, params)
 
 
+def reference_layouts() -> list[str]:
+    """Names of every ``.layout`` file the installed reference package ships."""
+    import overcooked_ai_py
+
+    folder = Path(overcooked_ai_py.__file__).parent / "data" / "layouts"
+    return sorted(p.stem for p in folder.glob("*.layout"))
+
+
+def compact(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Smallest exact dtypes: int8 / int16 for integers (and integral rewards), float32 else."""
+    out = {}
+    for k, v in data.items():
+        if v.dtype.kind == "f" and v.size and np.isfinite(v).all() and (v == np.round(v)).all():
+            v = v.astype(np.int64)
+        if v.dtype.kind == "i" and v.size and np.abs(v).max() < 127:
+            v = v.astype(np.int8)
+        elif v.dtype.kind == "i" and v.size and np.abs(v).max() < 32767:
+            v = v.astype(np.int16)
+        elif v.dtype.kind == "f":
+            v = v.astype(np.float32)
+        out[k] = v
+    return out
+
+
 def main() -> None:
     """Write ``<out>/<layout>.npz`` for every layout given."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("tests/fixtures/overcooked"))
+    ap.add_argument("--out", type=Path, default=None)
     ap.add_argument(
         "--layouts",
         nargs="+",
@@ -299,9 +474,20 @@ def main() -> None:
         ],
         help="reference layout names or .layout files",
     )
-    ap.add_argument("--trajectories", type=int, default=24)
-    ap.add_argument("--steps", type=int, default=500)
-    ap.add_argument("--obs-every", type=int, default=1)
+    ap.add_argument(
+        "--reference-layouts",
+        action="store_true",
+        help="every layout file the reference package ships, with recipe segments; defaults "
+        "--out tests/fixtures/overcooked/reference --trajectories 12 --steps 500 "
+        "--obs-every 10 --obs-first 20; layouts without exactly two chefs are skipped",
+    )
+    ap.add_argument(
+        "--recipes", action="store_true", help="add recipe segments (soups other than ooo)"
+    )
+    ap.add_argument("--trajectories", type=int, default=None, help="default 24")
+    ap.add_argument("--steps", type=int, default=None, help="default 500")
+    ap.add_argument("--obs-every", type=int, default=None, help="default 1")
+    ap.add_argument("--obs-first", type=int, default=None, help="default 50")
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument(
         "--old-dynamics",
@@ -310,12 +496,31 @@ def main() -> None:
         "which has OvercookedGridworld(old_dynamics=True)); writes <layout>_auto_cook.npz",
     )
     args = ap.parse_args()
+    ref = args.reference_layouts
+    defaults = (12, 500, 10, 20) if ref else (24, 500, 1, 50)
+    for key, value in zip(("trajectories", "steps", "obs_every", "obs_first"), defaults):
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.out is None:
+        args.out = Path("tests/fixtures/overcooked") / ("reference" if ref else "")
+    layouts = reference_layouts() if ref else args.layouts
     args.out.mkdir(parents=True, exist_ok=True)
-    for li, name in enumerate(args.layouts):
+    for li, name in enumerate(layouts):
         mdp = load_mdp(name, args.old_dynamics)
         name = Path(name).stem + ("_auto_cook" if args.old_dynamics else "")
+        if mdp.num_players != 2:
+            print(f"{name}: skipped ({mdp.num_players} chefs)")
+            continue
+        targets = recipe_targets(mdp) if ref or args.recipes else None
         eps = [
-            play(mdp, args.steps, args.seed + 1000 * li + n, args.obs_every)
+            play(
+                mdp,
+                args.steps,
+                args.seed + 1000 * li + n,
+                args.obs_every,
+                args.obs_first,
+                targets,
+            )
             for n in range(args.trajectories)
         ]
         data = {k: np.stack([e[k] for e in eps]) for k in eps[0] if k != "obs_steps"}
@@ -326,18 +531,16 @@ def main() -> None:
         data["pot_positions"] = np.array(sorted(mdp.get_pot_locations()))
         data["counter_positions"] = np.array(sorted(mdp.get_counter_locations()))
         data["start_positions"] = np.array(mdp.start_player_positions)
-        compact = {
-            k: (
-                v.astype(np.int8) if v.dtype.kind == "i" and v.size and np.abs(v).max() < 127 else v
-            )
-            for k, v in data.items()
-        }
-        compact["timestep"] = data["timestep"].astype(np.int16)
+        out = compact(data)
+        out["timestep"] = data["timestep"].astype(np.int16)
         path = args.out / f"{name}.npz"
-        np.savez_compressed(path, **compact)
-        deliveries = int((data["sparse"] > 0).sum())
+        np.savez_compressed(path, **out)
+        held = data["held"]
+        served = (held[:, :-1] >= 4) & (held[:, 1:] == 0) & (data["sparse"][:, 1:] != 0)
+        soups = sorted({int(c) for c in held[:, :-1][served]})
         print(
-            f"{name}: {args.trajectories} x {args.steps} steps, paid deliveries {deliveries}, "
+            f"{name}: {args.trajectories} x {args.steps} steps, paid deliveries "
+            f"{int((data['sparse'] != 0).sum())} (soup codes {soups}), "
             f"soup pickups {int((data['shaped'] == 5).sum())}, "
             f"collisions {int(data['collision'].sum())}, -> {path} "
             f"({path.stat().st_size / 1e3:.0f} kB)"
