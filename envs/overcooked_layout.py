@@ -378,7 +378,7 @@ def _recipe_tables(
         if t != int(t) or not 1 <= t <= MAX_COOK_TIME:
             raise ValueError(
                 f"layout {name}: the cook time of a soup of {onions} onion(s) and {tomatoes} "
-                f"tomato(es) is {t}; supported: whole numbers 1-{MAX_COOK_TIME}"
+                f"tomato(es) is {t:g}; supported: whole numbers 1-{MAX_COOK_TIME}"
             )
         times[onions + 4 * tomatoes] = int(t)
         values[onions + 4 * tomatoes] = float(rule(onions, tomatoes, "value"))

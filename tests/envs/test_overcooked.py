@@ -462,3 +462,185 @@ def test_from_any_valid_state_steps_keep_obs_lossless_and_flags_ground_truth(
         assert np.array_equal(info["unsafe"], unsafe(env.layout, before, acts))
         assert np.array_equal(obs, env.encode(env.get_states()))
         assert np.array_equal(info["final_obs"][~trunc], obs[~trunc])
+
+
+def layout_text(**keys: object) -> str:
+    """A cramped_room-like layout file with a tomato dispenser and ``keys`` added."""
+    extra = "".join(f", {k!r}: {v}" for k, v in keys.items())
+    return '{"grid": """XXPXX\n O  2T\n X1  X\n XDXSX"""' + extra.replace("'", '"') + "}"
+
+
+ORDERS = '[{"ingredients": ["onion", "tomato"]}, {"ingredients": ["tomato", "tomato", "tomato"]}]'
+
+
+@pytest.mark.parametrize(
+    "keys, times, values",
+    [
+        ({}, {(1, 1): 20, (0, 3): 20, (3, 0): 20}, {(1, 1): 20.0, (3, 0): 20.0}),
+        (
+            {"onion_time": 15, "tomato_time": 7, "onion_value": 21, "tomato_value": 13},
+            {(1, 1): 22, (0, 3): 21, (3, 0): 45, (1, 2): 29},
+            {(1, 1): 34.0, (0, 3): 39.0, (2, 1): 55.0},
+        ),
+        (
+            {"start_all_orders": ORDERS, "recipe_times": "[5, 9]", "recipe_values": "[10, 30]"},
+            {(1, 1): 5, (0, 3): 9, (3, 0): 20, (1, 0): 20},
+            {(1, 1): 10.0, (0, 3): 30.0},
+        ),
+        ({"cook_time": 12, "delivery_reward": 7}, {(1, 1): 12, (3, 0): 12}, {(0, 3): 7.0}),
+        # A zero counts as absent (the reference tests truthiness): the next rule applies.
+        (
+            {"cook_time": 0, "delivery_reward": 0, "start_all_orders": ORDERS},
+            {(1, 1): 20},
+            {(1, 1): 20.0},
+        ),
+        (
+            {"onion_time": 0, "tomato_time": 7, "onion_value": 3, "tomato_value": 0},
+            {(1, 1): 20},
+            {(1, 1): 20.0},
+        ),
+    ],
+)
+def test_recipe_cook_times_and_values_follow_the_reference_rule(
+    tmp_path: Path, keys: dict, times: dict, values: dict
+) -> None:
+    path = tmp_path / "recipes.layout"
+    path.write_text(layout_text(**keys))
+    lay = load_overcooked_layout(str(path))
+    assert {r: lay.recipe_time(*r) for r in times} == times
+    assert {r: lay.recipe_values[r[0] + 4 * r[1]] for r in values} == values
+
+
+@pytest.mark.parametrize(
+    "keys, match",
+    [
+        ({"onion_time": 3}, "'onion_time' and 'tomato_time' go together"),
+        ({"cook_time": 3, "onion_time": 3, "tomato_time": 3}, "'cook_time' and 'onion_time'"),
+        ({"delivery_reward": 3, "recipe_values": "[1]"}, "'delivery_reward' and 'recipe_values'"),
+        ({"recipe_times": "[1]"}, "'recipe_times' needs a non-empty 'start_all_orders'"),
+        ({"start_all_orders": ORDERS, "recipe_values": "[1]"}, "one number per entry"),
+        ({"onion_time": 100, "tomato_time": 1}, "cook time .* is 300; supported: whole"),
+        ({"start_all_orders": ORDERS[:-1] + ", " + ORDERS[1:]}, "an order is listed twice"),
+        (
+            {"start_all_orders": ORDERS, "start_bonus_orders": '[{"ingredients": ["onion"]}]'},
+            "subset",
+        ),
+        ({"max_num_ingredients": 4}, "only max_num_ingredients = 3"),
+        ({"order_bonus": "True"}, "order_bonus: must be a number"),
+    ],
+)
+def test_recipe_settings_the_reference_refuses_are_refused(
+    tmp_path: Path, keys: dict, match: str
+) -> None:
+    path = tmp_path / "bad.layout"
+    path.write_text(layout_text(**keys))
+    with pytest.raises(ValueError, match=match):
+        load_overcooked_layout(str(path))
+
+
+def test_each_recipe_cooks_for_its_own_time_and_pays_its_own_value(tmp_path: Path) -> None:
+    path = tmp_path / "recipes.layout"
+    path.write_text(
+        layout_text(
+            onion_time=4,
+            tomato_time=2,
+            onion_value=5,
+            tomato_value=3,
+            order_bonus=3,
+            start_all_orders=ORDERS,
+            start_bonus_orders='[{"ingredients": ["tomato", "tomato", "tomato"]}]',
+        )
+    )
+    env = oc(str(path), auto_cook=False)
+    # An idle pot with an onion and a tomato starts cooking: ready 4 + 2 = 6 ticks later.
+    env.set_states(craft(positions=[[[2, 1], [3, 2]]], pot_onions=[[1]], pot_tomatoes=[[1]]))
+    for tick in range(1, 8):
+        env.step(np.array([[INTERACT if tick == 1 else STAY, STAY]]))
+        assert env.get_states().pot_ticks[0, 0] == min(tick, 6)
+    obs = env.state().reshape(5, 4, 26)
+    assert obs[2, 0, 20] == 0 and obs[2, 0, 21] == 1
+    # Three tomatoes cook 6 ticks too (per-ingredient sum) and are a bonus order: 3 x 9.
+    for soup, paid in ((4 + 1 + 4, 8.0), (4 + 12, 27.0), (4 + 3, 0.0)):
+        env.set_states(craft(positions=[[[3, 2], [1, 1]]], orientations=[[1, 0]], held=[[soup, 0]]))
+        info = env.step(np.array([[INTERACT, STAY]]))[4]
+        assert info["sparse_reward"][0] == paid
+    # One number from the config replaces the layout's per-recipe times and values.
+    env = oc(str(path), auto_cook=False, cook_time=3, delivery_reward=1.0)
+    env.set_states(craft(positions=[[[3, 2], [1, 1]]], orientations=[[1, 0]], held=[[4 + 12, 0]]))
+    assert env.step(np.array([[INTERACT, STAY]]))[4]["sparse_reward"][0] == 3.0
+    assert env._tab.cook_time[1 + 4] == 3
+
+
+def test_layout_files_with_another_number_of_chefs_are_refused_naming_it(tmp_path: Path) -> None:
+    path = tmp_path / "four.layout"
+    path.write_text('{"grid": """XXPXX\n O3 2O\n X1 4X\n XDXSX"""}')
+    with pytest.raises(ValueError, match=r"4 chefs .*more than two chefs is not supported"):
+        load_overcooked_layout(str(path))
+    path.write_text('{"grid": """XXPXX\n O   O\n X1  X\n XDXSX"""}')
+    with pytest.raises(ValueError, match=r"start digit 2 .*exactly 2 chefs"):
+        load_overcooked_layout(str(path))
+
+
+def test_float_calls_are_the_only_code_a_layout_file_may_hold(tmp_path: Path) -> None:
+    path = tmp_path / "inf.layout"
+    path.write_text(layout_text(order_bonus='float("inf")'))
+    assert load_overcooked_layout(str(path)).config_defaults["order_bonus"] == float("inf")
+    for call in ('float(__import__("os").getpid())', 'int("3")', 'float("x")'):
+        path.write_text(layout_text(order_bonus=call))
+        with pytest.raises(ValueError, match="not a Python dict literal"):
+            load_overcooked_layout(str(path))
+
+
+def test_a_start_state_sets_positions_orientations_pots_counters_and_orders() -> None:
+    lay = load_overcooked_layout("tutorial_1")
+    assert lay.start_positions == ((4, 3), (4, 1)) and lay.start_orientations == (3, 0)
+    assert lay.start_pots == ((0, 0, -1), (2, 0, -1)) and set(lay.orders) == {(1, 1), (1, 2)}
+    env = oc("tutorial_1")
+    st = env.get_states()
+    assert st.pot_onions.tolist() == [[0, 2]] and st.orientations.tolist() == [[3, 0]]
+    env.step(np.array([[STAY, STAY]]))
+    env.reset()
+    assert env.get_states().pot_onions.tolist() == [[0, 2]], "reset returns to the start state"
+
+
+@pytest.mark.parametrize(
+    "state, match",
+    [
+        ('{"players": []}', "0 players"),
+        ('{"players": [{"position": [1, 2], "orientation": [0, -1]}], "timestep": 3}', "1 players"),
+        (
+            '{"players": [{"position": [1, 2], "orientation": [0, -1]},'
+            ' {"position": [3, 1], "orientation": [0, -1]}], "timestep": 3}',
+            "only timestep 0",
+        ),
+        (
+            '{"players": [{"position": [0, 0], "orientation": [0, -1]},'
+            ' {"position": [3, 1], "orientation": [0, -1]}]}',
+            "not floor",
+        ),
+        (
+            '{"players": [{"position": [1, 2], "orientation": [1, 1]},'
+            ' {"position": [3, 1], "orientation": [0, -1]}]}',
+            "orientation must be",
+        ),
+        (
+            '{"players": [{"position": [1, 2], "orientation": [0, -1]},'
+            ' {"position": [3, 1], "orientation": [0, -1]}],'
+            ' "objects": [{"name": "onion", "position": [2, 0]}]}',
+            "only soups in pots",
+        ),
+        (
+            '{"players": [{"position": [1, 2], "orientation": [0, -1],'
+            ' "held_object": {"name": "soup", "_ingredients": [{"name": "onion"}]}},'
+            ' {"position": [3, 1], "orientation": [0, -1]}]}',
+            "a held soup must be cooked",
+        ),
+    ],
+)
+def test_start_states_shieldkit_cannot_play_are_refused(
+    tmp_path: Path, state: str, match: str
+) -> None:
+    path = tmp_path / "start.layout"
+    path.write_text(layout_text(start_state=state))
+    with pytest.raises(ValueError, match=match):
+        load_overcooked_layout(str(path))
