@@ -11,14 +11,23 @@ proven step for step against ``overcooked-ai==1.1.0`` by ``tests/envs/test_overc
    Pot: add a held ingredient unless the pot is cooking or holds 3 (``placement_in_pot_reward``);
    take a ready soup with a dish (``soup_pickup_reward``); with empty hands start cooking 1-3
    idle ingredients (only when ``auto_cook=False``, the reference 1.1.0 rule; with the default
-   ``auto_cook=True`` cooking starts when the third ingredient goes in). Serving window: a soup
-   that matches an order pays ``delivery_reward`` (sparse), any soup is consumed.
+   ``auto_cook=True``, the reference's old dynamics, a pot starts in the step its third
+   ingredient goes in). Serving window: a soup that matches an order pays its recipe's value
+   (times ``order_bonus`` for a bonus order; sparse), any soup is consumed.
 2. Movement: a move into a non-floor cell leaves the chef in place but turns it; stay and
    interact keep the orientation. If the two wall-blocked intended cells are equal or the chefs
    would swap, both keep their cells (orientations still turn). That test is the ground-truth
    safety predicate ``overcooked_unsafe``; the episode goes on.
-3. ``timestep += 1``, then each cooking pot ticks; a soup started in step t is ready 19 steps
-   later (cook time 20). ``horizon`` steps truncate; nothing terminates.
+3. ``timestep += 1``, then each cooking pot ticks; a soup started in step t is ready
+   ``cook time - 1`` steps later. Cook time and value are per recipe, by the reference's rule
+   from the layout file (``overcooked_layout``: 20 and 20 for every soup unless the layout sets
+   them), or one number for all soups from ``cook_time`` / ``delivery_reward``. ``horizon``
+   steps truncate; nothing terminates.
+
+A layout with an order of fewer than three ingredients (or none listed: every recipe pays) is
+played with ``auto_cook=False`` by default, and ``auto_cook=True`` is refused for it: cooking at
+three ingredients could never make those soups, and the reference refuses such layouts under
+its old dynamics.
 
 Team reward per step: ``sparse + shaped_reward_coef * shaped``, summed over both chefs.
 
@@ -236,15 +245,20 @@ class _Tables:
                 self.obj_planes[code, 18 - 16] = onions
                 self.obj_planes[code, 19 - 16] = tomatoes
                 self.obj_planes[code, 21 - 16] = 1 if onions + tomatoes else 0
-        # Pot code onions + 4 * tomatoes + 16 * (tick + 1): its planes 16..24, whether it
-        # cooks on (a started soup short of its recipe's time) and whether it is ready.
+        # Pot code onions + 4 * tomatoes + 16 * (tick + 1): its planes 16..24, how far its
+        # tick advances in the environment effects (1 for a started soup short of its recipe's
+        # time, 2 for an idle full pot with auto_cook: start, then the first tick) and whether
+        # it is ready.
         self.max_cook_time = int(self.cook_time.max())
         codes = 16 * (self.max_cook_time + 2)
         self.pot_planes = np.zeros((codes, 9), np.uint8)
-        self.pot_cooks = np.zeros(codes, bool)
+        self.pot_advance = np.zeros(codes, np.intp)
         self.pot_ready = np.zeros(codes, bool)
         for onions, tomatoes in RECIPES:
             ct = int(self.cook_time[onions + 4 * tomatoes])
+            if config.auto_cook and onions + tomatoes == 3:
+                # An idle full pot starts and cooks its first tick in the same step.
+                self.pot_advance[onions + 4 * tomatoes] = 2
             for tick in range(-1, ct + 1):
                 code = onions + 4 * tomatoes + 16 * (tick + 1)
                 row = self.pot_planes[code]
@@ -254,7 +268,7 @@ class _Tables:
                     row[2], row[3] = onions, tomatoes
                     row[4] = ct - tick
                     row[5] = 1 if tick >= ct else 0
-                    self.pot_cooks[code] = tick < ct
+                    self.pot_advance[code] = tick < ct
                     self.pot_ready[code] = tick >= ct
         # Planes 0..24 of a floor cell with a chef: [own?, orientation, held object].
         self.chef_planes = np.zeros((2, 4, NUM_OBJECT_CODES, 25), np.uint8)
@@ -511,7 +525,13 @@ class OvercookedVecEnv:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.layout = layout
         self.layout_name = layout.name
-        self.config = config or OvercookedConfig()
+        self.config = config or OvercookedConfig(**layout.config_defaults)
+        if self.config.auto_cook and not layout.auto_cook_ok:
+            raise ValueError(
+                f"layout {layout.name}: it has orders of fewer than 3 ingredients (or every "
+                "recipe pays), which cooking at three ingredients (auto_cook=True) cannot make "
+                "and the reference refuses under its old dynamics; use auto_cook=False"
+            )
         self.num_envs = num_envs
         self.horizon = self.config.horizon
         self._tab = _tables(layout, self.config)
@@ -657,9 +677,9 @@ class OvercookedVecEnv:
         self._t += 1
         if tab.pot_cells.size:
             before = _pot_codes(self._pot_on, self._pot_to, self._pot_tick)
-            cooking = np.take(tab.pot_cooks, before)
-            self._pot_tick += cooking
-            pcodes = before + 16 * cooking
+            advance = np.take(tab.pot_advance, before)
+            self._pot_tick += advance
+            pcodes = before + 16 * advance
             kb, kp = np.nonzero(pcodes != self._pot_code)
             if kb.size:
                 rows = self._pbase[:, kb] + tab.pot_cells[kp]
@@ -760,8 +780,6 @@ class OvercookedVecEnv:
             on = np.where(pickup, 0, on + (add & (h == ONION)))
             to = np.where(pickup, 0, to + (add & (h == TOMATO)))
             tick = np.where(pickup, -1, tick)
-            if cfg.auto_cook:
-                tick = np.where(add & (on + to == 3), 0, tick)
             hp[add] = NOTHING
             shaped[i, j] += (
                 np.float32(cfg.soup_pickup_reward) * pickup

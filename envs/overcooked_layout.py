@@ -191,7 +191,8 @@ class OvercookedLayout:
     start_counters: tuple[int, ...] | None = None
     """Object code on each counter (``cells_of("X")`` order) at the start; None: all empty."""
     config_defaults: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
-    """``OvercookedConfig`` values the file sets (rewards, order bonus); overrides win."""
+    """``OvercookedConfig`` values the file sets (rewards, order bonus, ``auto_cook=False``
+    for orders of fewer than 3 ingredients); overrides win."""
 
     @property
     def floor_cells(self) -> np.ndarray:
@@ -231,6 +232,13 @@ class OvercookedLayout:
                 out[x * self.height + y] = TILE_CODES[self.tile(x, y)]
         return out
 
+    @property
+    def auto_cook_ok(self) -> bool:
+        """Whether every order has 3 ingredients, so that cooking at the third one
+        (``auto_cook=True``, the reference's old dynamics) can make it; else the layout is
+        played with ``auto_cook=False`` (its default), as the reference requires."""
+        return all(o + t == 3 for o, t in self.orders)
+
     def recipe_time(self, onions: int, tomatoes: int) -> int:
         """Cook time of the soup of ``onions`` and ``tomatoes`` (the layout's rule)."""
         return self.recipe_times[onions + 4 * tomatoes]
@@ -252,6 +260,8 @@ def layout_summary(layout: OvercookedLayout) -> str:
     bonus = layout.config_defaults.get("order_bonus", 2.0)
     if layout.bonus_orders and bonus != 2.0:
         orders += f" (* pays x{bonus:g})"
+    if not layout.auto_cook_ok:
+        cook += ", interact to cook"
     start = "; own start state" if layout.start_pots or layout.start_orientations != (0, 0) else ""
     return (
         f"{layout.width}x{layout.height}, {pots} pot{'s' if pots > 1 else ''}; "
@@ -623,6 +633,8 @@ def parse_layout(text: str, name: str) -> OvercookedLayout:
         fields.update(_start_state(spec["start_state"], name, terrain, times, len(rows)))
     if not set(fields["bonus_orders"]) <= set(fields["orders"]):
         raise ValueError(f"layout {name}: bonus orders must be a subset of the orders")
+    if not all(o + t == 3 for o, t in fields["orders"]):
+        defaults["auto_cook"] = False
     return OvercookedLayout(
         name=name,
         grid=tuple(rows),

@@ -33,6 +33,13 @@ without exactly two chefs are skipped: shieldkit refuses them) into
 ``tests/fixtures/overcooked/reference/``::
 
     /tmp/ocref/bin/python tools/gen_overcooked_fixtures.py --reference-layouts
+    PYTHONPATH=<dev checkout>/src /tmp/ocref/bin/python tools/gen_overcooked_fixtures.py \
+        --reference-layouts --old-dynamics --layouts forced_coordination_tomato \
+        marshmallow_experiment marshmallow_experiment_coordination simple_o simple_o_t \
+        simple_tomato tutorial_0
+
+(the second: the layouts whose orders all have three ingredients, which the old dynamics
+require, and whose cook times or values are not the default 20).
 
 Rewards are stored as integers where they are whole numbers, else float32 (tutorial_3's bonus
 order pays ``inf``). Object codes in the fixtures (independent of shieldkit's internals): 0
@@ -251,7 +258,14 @@ def recipe_action(
     elif held in ("onion", "tomato"):
         a = go([p for p in open_pots if missing(p)[held] > 0])
     else:
-        a = go(complete)
+        soups = [
+            c
+            for c in mdp.get_counter_locations()
+            if state.has_object(c) and state.get_object(c).name == "soup"  # type: ignore[attr-defined]
+        ]
+        a = go(soups)  # a soup handed over comes first
+        if a is None:
+            a = go(complete)
         if a is None and (pots["ready"] or pots["cooking"]):
             other_busy = other.held_object is not None and other.held_object.name in (
                 "dish",
@@ -325,9 +339,10 @@ def record(mdp: OvercookedGridworld, state: object, pots: list, counters: list) 
     }
 
 
-def recipe_targets(mdp: OvercookedGridworld) -> list[tuple]:
+def recipe_targets(mdp: OvercookedGridworld, three_only: bool = False) -> list[tuple]:
     """Soups for ``recipe`` segments: the paying orders whose ingredients the layout
-    dispenses and, when three onions is the only one, also every other recipe (paying 0)."""
+    dispenses and, when three onions is the only one, also every other recipe (paying 0);
+    ``three_only`` (old dynamics: only three-ingredient soups cook) keeps 3-item soups."""
     have = {"onion"} if mdp.get_onion_dispenser_locations() else set()
     if mdp.get_tomato_dispenser_locations():
         have.add("tomato")
@@ -340,7 +355,8 @@ def recipe_targets(mdp: OvercookedGridworld) -> list[tuple]:
         for n in (1, 2, 3)
         for c in itertools.combinations_with_replacement(sorted(have), n)
     ]
-    return usable + [r for r in every if r not in usable]
+    extra = [r for r in every if r not in usable and (len(r) == 3 or not three_only)]
+    return usable + extra
 
 
 def play(
@@ -467,12 +483,10 @@ def main() -> None:
     ap.add_argument(
         "--layouts",
         nargs="+",
-        default=[
-            "cramped_room",
-            "coordination_ring",
-            "tests/fixtures/overcooked/tomato_room.layout",
-        ],
-        help="reference layout names or .layout files",
+        default=None,
+        help="reference layout names or .layout files (default: cramped_room, "
+        "coordination_ring, tests/fixtures/overcooked/tomato_room.layout; with "
+        "--reference-layouts: only these of the package's layouts)",
     )
     ap.add_argument(
         "--reference-layouts",
@@ -503,15 +517,22 @@ def main() -> None:
             setattr(args, key, value)
     if args.out is None:
         args.out = Path("tests/fixtures/overcooked") / ("reference" if ref else "")
-    layouts = reference_layouts() if ref else args.layouts
+    first = ["cramped_room", "coordination_ring", "tests/fixtures/overcooked/tomato_room.layout"]
+    layouts = args.layouts or first
+    if ref:
+        layouts = [n for n in reference_layouts() if args.layouts is None or n in args.layouts]
     args.out.mkdir(parents=True, exist_ok=True)
     for li, name in enumerate(layouts):
-        mdp = load_mdp(name, args.old_dynamics)
+        try:
+            mdp = load_mdp(name, args.old_dynamics)
+        except AssertionError as exc:  # the old dynamics refuse orders of 1-2 items
+            print(f"{name}: skipped ({exc})")
+            continue
         name = Path(name).stem + ("_auto_cook" if args.old_dynamics else "")
         if mdp.num_players != 2:
             print(f"{name}: skipped ({mdp.num_players} chefs)")
             continue
-        targets = recipe_targets(mdp) if ref or args.recipes else None
+        targets = recipe_targets(mdp, args.old_dynamics) if ref or args.recipes else None
         eps = [
             play(
                 mdp,

@@ -644,3 +644,22 @@ def test_start_states_shieldkit_cannot_play_are_refused(
     path.write_text(layout_text(start_state=state))
     with pytest.raises(ValueError, match=match):
         load_overcooked_layout(str(path))
+
+
+def test_layouts_with_smaller_orders_cook_on_interact_and_refuse_auto_cook() -> None:
+    assert oc("counter_circuit").config.auto_cook is False
+    assert oc("cramped_room").config.auto_cook is True
+    assert oc("simple_tomato").config.auto_cook is True
+    with pytest.raises(ValueError, match=r"fewer than 3 ingredients .*use auto_cook=False"):
+        oc("counter_circuit", auto_cook=True)
+
+
+def test_auto_cook_starts_an_idle_full_pot_in_the_next_step() -> None:
+    env = oc()
+    env.set_states(craft(pot_onions=[[3]]))
+    env.step(np.array([[STAY, STAY]]))
+    assert env.get_states().pot_ticks.tolist() == [[1]]
+    env = oc(auto_cook=False)
+    env.set_states(craft(pot_onions=[[3]]))
+    env.step(np.array([[STAY, STAY]]))
+    assert env.get_states().pot_ticks.tolist() == [[-1]]

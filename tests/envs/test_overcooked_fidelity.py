@@ -13,7 +13,10 @@ players' lossless encodings after every step, for many trajectories per layout:
   ``overcooked-ai==1.1.0`` ships that two chefs can play (43, the built-in layouts), 12 x 500
   steps with ``overcooked-ai==1.1.0``, observations in the first 20 steps and every 10th,
   with segments that cook and serve soups other than three onions (each recipe's own cook
-  time and value). The two reference layouts with another number of chefs are refused.
+  time and value); ``reference/<layout>_auto_cook.npz``: the 7 of them whose orders all have
+  three ingredients and whose cook times or values are not the default 20, recorded with the
+  development version's old dynamics. The two reference layouts with another number of chefs
+  are refused.
 """
 
 from __future__ import annotations
@@ -35,11 +38,19 @@ from shieldkit.envs.overcooked_layout import SERVING
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures" / "overcooked"
 LAYOUTS = ("cramped_room", "coordination_ring", "tomato_room")
-REFERENCE = tuple(sorted(p.stem for p in (FIXTURES / "reference").glob("*.npz")))
+REFERENCE = tuple(
+    sorted(p.stem for p in (FIXTURES / "reference").glob("*.npz") if "_auto" not in p.stem)
+)
 """Layouts of the ``reference/`` fixtures (every built-in layout)."""
-CASES = [(layout, auto) for auto in (False, True) for layout in LAYOUTS] + [
-    (f"reference/{layout}", False) for layout in REFERENCE
-]
+REFERENCE_AUTO = tuple(
+    sorted(p.stem[: -len("_auto_cook")] for p in (FIXTURES / "reference").glob("*_auto_cook.npz"))
+)
+"""Reference layouts also recorded with the old dynamics (their own cook times and values)."""
+CASES = (
+    [(layout, auto) for auto in (False, True) for layout in LAYOUTS]
+    + [(f"reference/{layout}", False) for layout in REFERENCE]
+    + [(f"reference/{layout}", True) for layout in REFERENCE_AUTO]
+)
 """``tomato_room`` is a layout file of the fixtures (two pots, tomatoes, two orders, a bonus
 order, cook time 12, delivery reward 15, custom reward shaping): it checks that reference
 ``.layout`` files load with the reference's meaning."""
@@ -64,7 +75,7 @@ def load(name: str) -> dict[str, np.ndarray]:
 def case_id(case: tuple[str, bool]) -> str:
     layout, auto = case
     if layout.startswith("reference/"):
-        return layout.removeprefix("reference/")
+        return layout.removeprefix("reference/") + ("-auto" if auto else "")
     return f"{layout}-{'auto' if auto else 'interact'}"
 
 
@@ -195,13 +206,16 @@ def test_fixtures_cover_deliveries_cooking_counters_and_collisions(replay: dict)
     }
     if makeable - {THREE_ONIONS}:
         assert paid - {THREE_ONIONS}, "a paid soup other than three onions"
-    else:
+    elif not replay["auto"]:  # (the old dynamics cook three ingredients only)
         assert unpaid - {THREE_ONIONS}, "a soup other than three onions, served for 0"
     assert paid <= makeable
 
 
 def test_every_builtin_layout_has_a_reference_fixture() -> None:
     assert REFERENCE == tuple(sorted(BUILTIN_LAYOUTS)) and len(REFERENCE) == 43
+    assert len(REFERENCE_AUTO) == 7 and set(REFERENCE_AUTO) <= set(REFERENCE)
+    for name in REFERENCE_AUTO:
+        assert load_overcooked_layout(name).auto_cook_ok
 
 
 def test_shieldkit_envs_lists_every_layout_and_names_what_the_refused_ones_need() -> None:
