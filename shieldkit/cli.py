@@ -43,6 +43,12 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return run_verify_command(args)
 
 
+def _cmd_repair(args: argparse.Namespace) -> int:
+    from shieldkit.repair import run_repair_command
+
+    return run_repair_command(args)
+
+
 def _cmd_prove(args: argparse.Namespace) -> int:
     from shieldkit.verify.prove import run_prove_command
 
@@ -137,6 +143,23 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="where a certified shield's certificate goes (default: beside the shield)",
     )
+
+    p = add(
+        "repair",
+        _cmd_repair,
+        "turn a gridworld shield that fails verification into a certified one",
+    )
+    p.add_argument("path", help="run directory, learned shield file, or table shield file")
+    p.add_argument("--out", required=True, metavar="FILE", help="where the repaired shield goes")
+    p.add_argument("--json", default=None, metavar="FILE", help="write the before/after JSON")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=5,
+        help="fine-tuning rounds before the exception table (0: exception table only)",
+    )
+    p.add_argument("--steps", type=int, default=100, help="Adam steps per fine-tuning round")
+    p.add_argument("--seed", type=int, default=0)
 
     p = add("prove", _cmd_prove, "z3 proofs of the architecture's guarantees")
     p.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")

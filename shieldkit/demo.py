@@ -1,94 +1,164 @@
 """``shieldkit demo``: the main job, end to end on the embedded default (ISR, two agents).
 
-1. ``shieldkit train gridworld --layout isr --method shielded --preset quick`` (minutes on 2
-   CPU cores; resumes if the run directory already holds a checkpoint),
-2. ``shieldkit verify RUN --method both`` (every one of the 1,806 states, exhaustively and
-   with z3),
-3. ``shieldkit prove`` (z3 proofs of the architecture's guarantees),
-4. ``shieldkit report RUN --out OUT/report`` (learning curves, shield statistics, verification).
+1. train a shielded MAPPO run with the paper's method at the ``quick`` preset (minutes on 2
+   CPU cores; resumes if the run directory already holds a checkpoint), the library call
+   behind ``shieldkit train gridworld --preset quick --out OUT/run``;
+2. verify its shield on every one of the 1,806 states, exhaustively and with z3
+   (``shieldkit verify OUT/run --method both``): the paper's method alone leaves a few
+   states where a collision is still allowed;
+3. repair it (``shieldkit repair OUT/run --out OUT/repaired.safetensors``): fine-tune the
+   networks on the counterexamples, then an exception table where that is not enough, and
+   verify the result again, exhaustively and with z3, writing its ``certificate.json``;
+4. prove the architecture's guarantees with z3 (``shieldkit prove``);
+5. write one report with the learned shield and the repaired one side by side.
 
-Every step goes through the public CLI, so the demo is also a recipe to copy. The exit code is
-that of the verification: 0 when the learned shield is certified, 1 when it permits a
-violation (the report then lists every such state).
+The exit code is 0 when the repaired shield is certified ((1), (2) and (3) hold, exhaustive and
+z3 agree) and every proof holds, 1 otherwise.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
+from dataclasses import asdict
 from pathlib import Path
 
+from shieldkit.config import preset_config
 from shieldkit.errors import ShieldkitError
+
+DEMO_PRESET = "quick"
+"""The preset the demo trains with (3e5 steps: about 2.5 minutes here)."""
+
+
+def _say(text: str) -> None:
+    print(text, flush=True)
 
 
 def run_demo_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit demo``."""
-    from shieldkit.cli import main as cli_main
+    from shieldkit.repair import repair
+    from shieldkit.repair import summary_lines as repair_lines
+    from shieldkit.shield_io import load_shield, save_shield
+    from shieldkit.train import train
+    from shieldkit.verify import certificate as cert_mod
+    from shieldkit.verify.command import summary_lines, verify_shield
+    from shieldkit.verify.prove import format_table, run_all_proofs
+    from shieldkit.verify.report import RunSection, read_metrics, write_sections
 
     out = Path(args.out)
     run = out / "run"
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    train = [
-        "train",
-        "gridworld",
-        "--layout",
-        "isr",
-        "--agents",
-        "2",
-        "--method",
-        "shielded",
-        "--preset",
-        "quick",
-        "--seed",
-        "0",
-        "--out",
-        str(run),
-    ]
+    config = preset_config(DEMO_PRESET, "gridworld")
+    config = dataclasses.replace(config, layout="isr", agents=2, method="shielded", seed=0)
     if args.steps is not None:
-        train += ["--steps", str(args.steps)]
-    print(f"[1/4] training a shielded MAPPO run on ISR -> {run}", flush=True)
-    code = cli_main(train)
-    if code != 0:
-        raise ShieldkitError(f"training failed (exit {code})")
+        config = dataclasses.replace(config, total_steps=args.steps)
+    _say(f"[1/5] training a shielded MAPPO run on ISR (the paper's method) -> {run}")
+    trained = train(config, run)
+    _say(
+        f"      {trained.env_steps:,} steps, {trained.episodes:,} episodes in "
+        f"{trained.seconds:.0f} s"
+    )
 
-    vjson = out / "verification.json"
-    print("[2/4] verifying the learned shield on every state (exhaustive + z3)", flush=True)
-    vcode = cli_main(["verify", str(run), "--method", "both", "--json", str(vjson)])
-    if vcode not in (0, 1):
-        raise ShieldkitError(f"verification failed to run (exit {vcode})")
+    _say("[2/5] verifying the learned shield on every state (exhaustive + z3)")
+    learned = load_shield(run)
+    before = verify_shield(learned, "both")
+    before.write_json(out / "verification.json")
+    _say("\n".join("      " + line for line in summary_lines(before)))
 
-    print("[3/4] proving the architecture's guarantees with z3", flush=True)
-    pcode = cli_main(["prove", "--json", str(out / "prove.json")])
+    repaired_path = out / "repaired.safetensors"
+    _say(f"[3/5] repairing it from the verifier's counterexamples -> {repaired_path}")
+    outcome = repair(learned)
+    if not outcome.certified:
+        raise ShieldkitError("repair did not certify the demo shield (see the lines above)")
+    save_shield(outcome.shield, repaired_path)
+    repaired = load_shield(repaired_path)
+    after = verify_shield(repaired, "both")
+    after.write_json(out / "repaired-verification.json")
+    cert = None
+    if after.certified:
+        cert = cert_mod.write_certificate(
+            cert_mod.build_certificate(after, repaired, repaired_path),
+            cert_mod.default_certificate_path(repaired_path),
+        )
+    _say("\n".join("      " + line for line in repair_lines(outcome, repaired_path)))
+    (out / "repair.json").write_text(json.dumps(outcome.to_json(), indent=2) + "\n")
+
+    _say("[4/5] proving the architecture's guarantees with z3")
+    proofs = run_all_proofs()
+    (out / "prove.json").write_text(json.dumps([asdict(r) for r in proofs], indent=2) + "\n")
+    proved = all(r.holds for r in proofs)
+    _say(f"      {sum(r.holds for r in proofs)}/{len(proofs)} statements hold")
 
     report = out / "report"
-    print(f"[4/4] writing the report -> {report}", flush=True)
-    rcode = cli_main(["report", str(run), "--out", str(report)])
-    if rcode not in (0, 1):
-        raise ShieldkitError(f"report failed (exit {rcode})")
+    _say(f"[5/5] writing the report -> {report}")
+    metrics = read_metrics(run / "metrics.csv") if (run / "metrics.csv").is_file() else None
+    index = write_sections(
+        [
+            RunSection("learned (paper method)", before, metrics),
+            RunSection("repaired", after),
+        ],
+        report,
+        "shieldkit demo: a learned shield, its audit and its repair",
+        notes=[
+            f"Proofs of the architecture's guarantees: {sum(r.holds for r in proofs)} of "
+            f"{len(proofs)} statements hold (prove.json).",
+            f"Repair: {outcome.exception_states} states in the exception table, "
+            f"{outcome.rounds} fine-tuning rounds, {outcome.seconds:.1f} s (repair.json).",
+        ],
+        appendix=format_table(proofs),
+    )
 
-    ver = json.loads(vjson.read_text())
-    c1, c2 = ver["constraint1"], ver["constraint2"]
-    print()
-    print(f"states checked        {ver['states_checked']:,}")
-    print(
-        f"constraint (1)        {'holds' if c1['holds'] else 'VIOLATED'} "
-        f"(an unsafe joint action is allowed in {len(c1['violations'])} states)"
-    )
-    print(
-        f"constraint (2)        {'holds' if c2['holds'] else 'VIOLATED'} "
-        f"({len(c2['empty'])} empty allowed sets)"
-    )
-    agreement = ver.get("agreement")
-    if isinstance(agreement, dict):
-        verdict = "agree" if agreement.get("agree") else "DISAGREE"
-        print(f"exhaustive vs z3      {verdict} on {agreement.get('states_compared', 0):,} states")
-    cons = ver.get("conservativeness") or {}
-    if "fraction" in cons:
-        print(f"safe joint actions blocked  {cons['fraction']:.1%}")
-    print(f"proofs                {'all hold' if pcode == 0 else 'SOME FAILED'}")
-    print(f"took                  {time.perf_counter() - t0:.0f} s")
-    index = report / "index.html"
-    print(f"report                {index if index.exists() else report}")
-    return 0 if vcode == 0 and pcode == 0 else 1
+    _say("")
+    _say(_final_table(before, after, proved, time.perf_counter() - t0, index, cert))
+    return 0 if after.certified and proved else 1
+
+
+def _final_table(
+    before: object, after: object, proved: bool, seconds: float, index: Path, cert: Path | None
+) -> str:
+    """The demo's last lines: the paper method's shield next to the repaired one."""
+    from shieldkit.verify.results import VerificationResult, verdict
+
+    assert isinstance(before, VerificationResult) and isinstance(after, VerificationResult)
+
+    def dead(r: VerificationResult) -> str:
+        return "n/a" if r.liveness is None else f"{len(r.liveness.deadlocked):,}"
+
+    def agree(r: VerificationResult) -> str:
+        return "n/a" if r.agreement is None else ("agree" if r.agreement.agree else "DISAGREE")
+
+    rows = [
+        ("", "learned", "repaired"),
+        ("states checked", f"{before.states_checked:,}", f"{after.states_checked:,}"),
+        (
+            "(1) allowed unsafe joint actions",
+            f"{len(before.violations):,} in {before.violating_states:,} states",
+            f"{len(after.violations):,}",
+        ),
+        ("(2) empty allowed sets", f"{len(before.empty):,}", f"{len(after.empty):,}"),
+        ("(3) deadlocked states", dead(before), dead(after)),
+        ("exhaustive vs z3", agree(before), agree(after)),
+        (
+            "safe joint actions blocked",
+            f"{before.conservativeness_count:,}",
+            f"{after.conservativeness_count:,}",
+        ),
+        (
+            "  most permissive possible",
+            f"{before.most_permissive_count:,}",
+            f"{after.most_permissive_count:,}",
+        ),
+    ]
+    lines = [f"{a:<34}{b:>22}{c:>14}" for a, b, c in rows]
+    lines += [
+        f"{'verdict, learned':<34}{verdict(before)}",
+        f"{'verdict, repaired':<34}{verdict(after)}",
+        f"{'proofs':<34}{'all hold' if proved else 'SOME FAILED'}",
+        f"{'took':<34}{seconds:.0f} s",
+        f"{'certificate':<34}{cert if cert is not None else 'none (not certified)'}",
+        f"{'report':<34}{index}",
+    ]
+    return "\n".join(lines)

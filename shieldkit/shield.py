@@ -20,7 +20,7 @@ from torch.nn import functional as F_nn
 
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.nets import PAPER_HIDDEN, GroupedMLP, mlp
-from shieldkit.shield_io import ShieldMeta
+from shieldkit.shield_meta import ShieldMeta
 
 POSACT = "softplus"
 """The positive activation of the normalisation (Section 3.1.2: softplus works well)."""

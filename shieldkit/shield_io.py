@@ -8,193 +8,76 @@ header and the raw tensors and never unpickles anything. A table shield is a JSO
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import struct
-import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
+from shieldkit.exceptions import METADATA_KEY as EXCEPTIONS_KEY
+from shieldkit.exceptions import ExceptionShield, split_exception_tensors
+from shieldkit.fileio import atomic_write_bytes
+from shieldkit.shield_meta import (
+    SHIELD_FILENAME,
+    SHIELD_FORMAT,
+    TABLE_FORMAT,
+    Shield,
+    ShieldMeta,
+)
+
+__all__ = [
+    "SHIELD_FILENAME",
+    "SHIELD_FORMAT",
+    "TABLE_FORMAT",
+    "Shield",
+    "ShieldMeta",
+    "assign_weights",
+    "check_compatible",
+    "load_shield",
+    "load_weights",
+    "read_file",
+    "read_safetensors_header",
+    "save_shield",
+]
 
 if TYPE_CHECKING:
     import torch
 
     from shieldkit.shield import LearnedShield
 
-SHIELD_FORMAT = "shieldkit.shield/1"
-"""Format version of learned shield files (``ShieldMeta.format``)."""
-
-TABLE_FORMAT = "shieldkit.table/1"
-"""Format version of table shield files (DESIGN.md)."""
-
-SHIELD_FILENAME = "shield.safetensors"
-"""The learned shield's file name inside a run directory."""
-
 _METADATA_KEY = "shieldkit"
 _MAX_HEADER_BYTES = 100_000_000
 
 
-@dataclass(frozen=True)
-class ShieldMeta:
-    """What a shield file says about the shield, so it can be rebuilt with no other input."""
-
-    env_id: str
-    """Environment id the shield was trained on (``gridworld``, ``overcooked``)."""
-
-    layout: str | None
-    """Layout as given to the environment: a name (``isr``) or a path."""
-
-    layout_text: str | None
-    """The layout's grid text, so that the file is self-describing (None if not recorded)."""
-
-    agents: int
-    """K, the number of agents."""
-
-    num_actions: int
-    """A, the actions of each agent."""
-
-    obs_dim: int
-    """Length of each agent's flat observation."""
-
-    state_dim: int
-    """Length of the global state fed to D."""
-
-    threshold: float = 0.5
-    """t of H_i(s) = {a_i : F_i(s, a_i) > t}."""
-
-    env_config: dict[str, Any] = field(default_factory=dict)
-    """The environment's resolved config (JSON values), e.g. the gridworld rewards and horizon."""
-
-    architecture: dict[str, Any] = field(
-        default_factory=lambda: {"hidden": [1024, 1024, 256], "posact": "softplus"}
-    )
-    """Network description: ``hidden`` layer sizes and ``posact`` (softplus)."""
-
-    format: str = SHIELD_FORMAT
-    """File format version."""
-
-    def to_json(self) -> str:
-        """The metadata as one JSON object (ShieldkitError if a field is not JSON)."""
-        try:
-            return json.dumps(dataclasses.asdict(self), sort_keys=True)
-        except (TypeError, ValueError) as exc:
-            raise ShieldkitError(f"shield metadata is not JSON-serialisable: {exc}") from None
-
-    @classmethod
-    def from_json(cls, text: str, source: str = "shield metadata") -> ShieldMeta:
-        """Parse and validate metadata written by ``to_json`` (ShieldFileError if invalid)."""
-        try:
-            raw = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ShieldFileError(f"{source}: metadata is not valid JSON ({exc})") from None
-        if not isinstance(raw, dict):
-            raise ShieldFileError(f"{source}: metadata is not a JSON object")
-        return cls.from_dict(raw, source)
-
-    @classmethod
-    def from_dict(cls, raw: dict[str, Any], source: str = "shield metadata") -> ShieldMeta:
-        """Validate a metadata dict (ShieldFileError naming the bad field)."""
-        fmt = raw.get("format")
-        if fmt != SHIELD_FORMAT:
-            raise ShieldFileError(
-                f"{source}: unsupported shield format {fmt!r} (this version reads {SHIELD_FORMAT})"
-            )
-        names = {f.name for f in dataclasses.fields(cls)}
-        missing = sorted(names - raw.keys())
-        if missing:
-            raise ShieldFileError(f"{source}: metadata lacks {', '.join(missing)}")
-        checks: dict[str, tuple[type, ...]] = {
-            "env_id": (str,),
-            "layout": (str, type(None)),
-            "layout_text": (str, type(None)),
-            "agents": (int,),
-            "num_actions": (int,),
-            "obs_dim": (int,),
-            "state_dim": (int,),
-            "threshold": (float, int),
-            "env_config": (dict,),
-            "architecture": (dict,),
-        }
-        for name, types in checks.items():
-            value = raw[name]
-            if not isinstance(value, types) or isinstance(value, bool):
-                raise ShieldFileError(f"{source}: metadata field {name} has a wrong type")
-        for name in ("agents", "num_actions", "obs_dim"):
-            if raw[name] <= 0:
-                raise ShieldFileError(f"{source}: metadata field {name} must be positive")
-        if raw["state_dim"] < 0 or not 0.0 < raw["threshold"] < 1.0:
-            raise ShieldFileError(f"{source}: metadata state_dim or threshold out of range")
-        hidden = raw["architecture"].get("hidden")
-        if (
-            not isinstance(hidden, list)
-            or not hidden
-            or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)
-        ):
-            raise ShieldFileError(f"{source}: metadata architecture.hidden must list layer sizes")
-        if raw["architecture"].get("posact") != "softplus":
-            raise ShieldFileError(
-                f"{source}: unsupported posact {raw['architecture'].get('posact')!r}"
-            )
-        values = {name: raw[name] for name in names}
-        values["threshold"] = float(values["threshold"])
-        return cls(**values)
-
-
-@runtime_checkable
-class Shield(Protocol):
-    """A decentralized shield, as the trainer and the verifier use it.
-
-    ``safety(obs [B, K, obs_dim]) -> float32 [B, K, A]`` in [0, 1] and
-    ``allowed(obs) -> bool [B, K, A]`` (H_i(s) of every agent); ``meta`` describes it.
-    """
-
-    @property
-    def meta(self) -> ShieldMeta:
-        """The environment and network description."""
-        ...
-
-    def safety(self, obs: np.ndarray) -> np.ndarray:
-        """F_i(s, a_i) for every state, agent and action."""
-        ...
-
-    def allowed(self, obs: np.ndarray) -> np.ndarray:
-        """H_i(s) as a boolean mask for every state and agent."""
-        ...
-
-
-def save_shield(shield: LearnedShield, path: str | os.PathLike[str]) -> Path:
+def save_shield(shield: LearnedShield | ExceptionShield, path: str | os.PathLike[str]) -> Path:
     """Write ``shield`` as safetensors weights plus JSON metadata, atomically; returns the path.
 
-    The file is written to a temporary file in the same directory and moved into place with
-    os.replace, so a reader never sees a half-written shield.
+    A repaired shield (``ExceptionShield`` over a LearnedShield) is written as its networks
+    plus its exception table in the same file. The file is written to a temporary file in the
+    same directory and moved into place (``shieldkit.fileio``), so a reader never sees a
+    half-written shield.
     """
+    import torch
     from safetensors.torch import save
 
     target = Path(path)
+    network = shield.base if isinstance(shield, ExceptionShield) else shield
     tensors = {
         name: t.detach().to("cpu", copy=True).contiguous()
-        for name, t in shield.state_dict().items()
+        for name, t in network.state_dict().items()
     }
-    data = save(tensors, metadata={_METADATA_KEY: shield.meta.to_json()})
+    metadata = {_METADATA_KEY: shield.meta.to_json()}
+    if isinstance(shield, ExceptionShield):
+        tensors.update({k: torch.from_numpy(v) for k, v in shield.tensors().items()})
+        metadata[EXCEPTIONS_KEY] = shield.metadata()
+    data = save(tensors, metadata=metadata)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        return atomic_write_bytes(target, data)
     except OSError as exc:
         raise ShieldFileError(f"cannot write shield file {target}: {exc.strerror}") from None
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise ShieldFileError(f"cannot write shield file {target}: {exc.strerror}") from None
-    return target
 
 
 def read_file(path: str | os.PathLike[str], filename: str, what: str) -> tuple[Path, bytes]:
@@ -280,7 +163,7 @@ def read_safetensors_header(path: Path, data: bytes, what: str = "shield") -> di
     return header
 
 
-def _load_learned_shield(path: Path, data: bytes) -> LearnedShield:
+def _load_learned_shield(path: Path, data: bytes) -> LearnedShield | ExceptionShield:
     import torch
 
     from shieldkit.shield import LearnedShield, config_from_meta
@@ -290,7 +173,9 @@ def _load_learned_shield(path: Path, data: bytes) -> LearnedShield:
     if not isinstance(metadata, dict) or _METADATA_KEY not in metadata:
         raise ShieldFileError(f"{path}: a safetensors file without shieldkit metadata")
     meta = ShieldMeta.from_json(metadata[_METADATA_KEY], source=str(path))
-    tensors = load_weights(data, path, "shield")
+    tensors, table = split_exception_tensors(
+        load_weights(data, path, "shield"), metadata, str(path)
+    )
     try:
         # Built on the meta device: no random initialisation that the file would overwrite.
         with torch.device("meta"):
@@ -298,7 +183,19 @@ def _load_learned_shield(path: Path, data: bytes) -> LearnedShield:
     except ShieldkitError as exc:
         raise ShieldFileError(f"{path}: {exc}") from None
     assign_weights(shield, tensors, path)
-    return shield
+    if table is None:
+        return shield
+    from shieldkit.envs.gridworld import Layout, load_layout
+
+    try:
+        layout = (
+            Layout.parse(meta.layout_text, meta.layout or "<recorded>")
+            if meta.layout_text
+            else load_layout(meta.layout or "")
+        )
+        return ExceptionShield(shield, layout, *table)
+    except (ValueError, ShieldkitError) as exc:
+        raise ShieldFileError(f"{path}: exception table: {exc}") from None
 
 
 def load_weights(data: bytes, path: Path, what: str) -> dict[str, torch.Tensor]:

@@ -33,7 +33,7 @@ from shieldkit.envs.gridworld import (
     obs_dim,
 )
 from shieldkit.errors import ShieldFileError, ShieldkitError
-from shieldkit.shield_io import TABLE_FORMAT, ShieldMeta
+from shieldkit.shield_meta import TABLE_FORMAT, ShieldMeta
 
 AllowedFn = Callable[[np.ndarray], Any]
 """``positions int [K, 2] -> allowed``: a bool ``[K, A]`` mask or K lists of actions."""

@@ -3,8 +3,6 @@
 ``write_report(result, DIR)`` (``shieldkit verify --report DIR``) writes
 
 - ``verification.json``: the DESIGN.md JSON,
-- ``summary.png``: the summary table (states, joint actions, violations, empty sets,
-  conservativeness, margin, time),
 - ``violations.png``: the first 50 violating states drawn on the grid, agents and an
   offending joint action (arrows; a ring for "stay"), numbered like the table's rows; every
   violation is listed in the text, one row per state,
@@ -141,24 +139,6 @@ def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
         )
     rows.append(("verdict", verdict(result)))
     return rows
-
-
-def draw_summary(results: Sequence[RunSection], path: Path) -> Path:
-    """``summary.png``: the summary table (one column per run)."""
-    names = [s.name for s in results]
-    rows = [summary_rows(s.result) for s in results]
-    labels = [label for label, _ in rows[0]]
-    cells = [[dict(r).get(label, "") for r in rows] for label in labels]
-    fig = _figure(3.2 + 3.6 * len(results), 0.36 * (len(labels) + 1) + 0.3)
-    ax = fig.add_subplot(111)
-    ax.axis("off")
-    table = ax.table(
-        cellText=cells, rowLabels=labels, colLabels=names, loc="center", cellLoc="left"
-    )
-    table.auto_set_font_size(False)
-    table.set_fontsize(9)
-    table.scale(1.0, 1.3)
-    return _save(fig, path)
 
 
 @dataclass(frozen=True)
@@ -533,8 +513,18 @@ _CSS = (
 )
 
 
-def write_sections(sections: Sequence[RunSection], out: str | Path, title: str) -> Path:
-    """Write the report of ``sections`` into ``out``; returns the path of ``index.html``."""
+def write_sections(
+    sections: Sequence[RunSection],
+    out: str | Path,
+    title: str,
+    *,
+    notes: Sequence[str] = (),
+    appendix: str | None = None,
+) -> Path:
+    """Write the report of ``sections`` into ``out``; returns the path of ``index.html``.
+
+    ``notes``: paragraphs shown under the title; ``appendix``: preformatted text at the end
+    (e.g. the table of ``shieldkit prove``)."""
     base = Path(out)
     base.mkdir(parents=True, exist_ok=True)
     multi = len(sections) > 1
@@ -544,7 +534,6 @@ def write_sections(sections: Sequence[RunSection], out: str | Path, title: str) 
         folder.mkdir(parents=True, exist_ok=True)
         s.result.write_json(folder / "verification.json")
         images: dict[str, Path] = {}
-        images["Summary"] = draw_summary([s], folder / "summary.png")
         drawn = draw_violations(s.result, folder / "violations.png")
         if drawn is not None:
             images["Violating states"] = drawn
@@ -561,12 +550,18 @@ def write_sections(sections: Sequence[RunSection], out: str | Path, title: str) 
         f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
         f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>"
     ]
+    for note in notes:
+        md += [note, ""]
+        page.append(f"<p>{html.escape(note)}</p>")
     if curves is not None:
         md += ["## Learning curves", "", f"![learning curves]({curves.name})", ""]
         page.append(f"<h2>Learning curves</h2>{_img_tag(curves)}")
     for s, images in zip(sections, images_of):
         md += _md_section(s, images, base)
         page.append(_html_section(s, images))
+    if appendix:
+        md += ["## Proofs", "", "```", appendix, "```", ""]
+        page.append(f"<h2>Proofs</h2><pre>{html.escape(appendix)}</pre>")
     page.append("</body></html>")
     (base / "report.md").write_text("\n".join(md) + "\n")
     index = base / "index.html"

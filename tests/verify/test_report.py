@@ -31,7 +31,6 @@ def test_a_report_lists_every_violation_and_draws_the_first_fifty(tmp_path: Path
     for name in (
         "report.md",
         "verification.json",
-        "summary.png",
         "violations.png",
         "allowed_heatmap.png",
     ):
@@ -46,7 +45,7 @@ def test_a_report_lists_every_violation_and_draws_the_first_fifty(tmp_path: Path
         json.dumps(result.to_json())
     )
     page = index.read_text()
-    assert page.count('src="data:image/png;base64,') == 3
+    assert page.count('src="data:image/png;base64,') == 2
     assert not re.search(r'src="(?!data:)', page)  # self-contained: no external files
     assert "662 allowed unsafe joint actions in 217 states" in page
 

@@ -1,0 +1,399 @@
+"""``shieldkit repair``: turn a gridworld shield that fails verification into one that passes.
+
+The paper learns the shield from interaction only, so a shield can permit a collision in a
+state the agents never tried it in. Verification finds every such state; repair uses them:
+
+1. **Targets.** From the shield's allowed sets on every state, the nearest certified sets:
+   in each state that violates (1) or (2), the largest safe box inside the shield's own sets
+   (only actions are removed, the fewest allowed joint actions are lost: exact, by trying
+   every box, ``verify.permissive.best_boxes``); then, while some state is deadlocked
+   (property (3)), the largest safe box that keeps a joint action leading towards the goal
+   (``verify.liveness.progress_joint_actions``). Every other state keeps its sets.
+2. **Fine-tuning** (learned shields): the F_i networks are trained towards the targets on
+   every state at once, the violations as unsafe targets and every other decision as a
+   retention target, with a margin around the threshold (a squared hinge), then verified;
+   repeated up to ``rounds`` times until the networks alone are certified.
+3. **Exception table.** Where the fine-tuned networks still differ from the targets, those
+   states get a per-state override stored in the same shield file
+   (``shieldkit.exceptions``); by construction the result satisfies (1), (2) and (3), and
+   ``load_shield`` serves it through the ``Shield`` protocol.
+
+The output is verified again (exhaustively and with z3) before it is written; a repair that
+does not certify exits 1 and writes nothing, and the input file is never modified. Overcooked
+shields cannot be repaired this way: their states cannot be enumerated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shieldkit.envs.gridworld import (
+    NUM_ACTIONS,
+    Layout,
+    encode_obs,
+    pair_unsafe_tables,
+)
+from shieldkit.errors import ShieldkitError
+from shieldkit.exceptions import ExceptionShield
+from shieldkit.shield_meta import Shield
+from shieldkit.table import TableShield
+
+EXIT_CERTIFIED = 0
+EXIT_NOT_CERTIFIED = 1
+
+
+@dataclass(frozen=True)
+class RepairConfig:
+    """How ``repair`` fine-tunes a learned shield before it falls back to exceptions."""
+
+    rounds: int = 5
+    """Fine-tuning rounds, each followed by an exhaustive verification (0: no fine-tuning,
+    straight to the exception table)."""
+    steps_per_round: int = 100
+    """Full-batch Adam steps per round (every state of the layout in each step)."""
+    lr: float = 3e-4
+    """Adam learning rate of the fine-tuning."""
+    margin: float = 0.1
+    """Targets sit this far from the threshold: F_i >= t + margin for an allowed action,
+    F_i <= t - margin for a blocked one (decisions on the threshold can flip elsewhere)."""
+    seed: int = 0
+    """Seed of torch during fine-tuning."""
+
+    def __post_init__(self) -> None:
+        if self.rounds < 0 or self.steps_per_round <= 0 or self.lr <= 0:
+            raise ShieldkitError("repair needs rounds >= 0, steps per round > 0 and lr > 0")
+        if not 0.0 <= self.margin < 0.5:
+            raise ShieldkitError("repair margin must be in [0, 0.5)")
+
+
+@dataclass(frozen=True)
+class _Sets:
+    """Allowed sets on every state, in the form the liveness search reads."""
+
+    layout: Layout
+    agents: int
+    states: np.ndarray
+    allowed: np.ndarray
+    freeze_on_goal: bool
+
+
+def _boxes(
+    bad: np.ndarray,
+    within: np.ndarray | None = None,
+    contain: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``verify.permissive.best_boxes`` in chunks that bound its memory."""
+    from shieldkit.verify.permissive import MAX_BOXES_PER_CHUNK, SUBSETS, best_boxes
+
+    n, k = bad.shape[:2]
+    step = max(1, MAX_BOXES_PER_CHUNK // len(SUBSETS) ** k)
+    masks = np.zeros((n, k, NUM_ACTIONS), dtype=bool)
+    size = np.zeros(n, dtype=np.int64)
+    for lo in range(0, n, step):
+        sl = slice(lo, lo + step)
+        masks[sl], size[sl] = best_boxes(
+            bad[sl],
+            None if within is None else within[sl],
+            None if contain is None else contain[sl],
+        )
+    return masks, size
+
+
+def certified_targets(
+    layout: Layout, states: np.ndarray, allowed: np.ndarray, freeze_on_goal: bool = True
+) -> np.ndarray:
+    """The nearest allowed sets that satisfy (1), (2) and (3): bool ``[N, K, A]``.
+
+    ``states`` int ``[N, K, 2]`` (every state of the layout), ``allowed`` bool ``[N, K, A]``
+    (the shield's sets). See the module docstring for the rule.
+    """
+    from shieldkit.verify.liveness import check_liveness, progress_joint_actions
+
+    n, k = states.shape[:2]
+    same, swap = pair_unsafe_tables(layout, states, freeze_on_goal)
+    bad = same | swap
+    target = allowed.copy()
+    empty = np.logical_not(np.any(allowed, axis=-1))  # [N, K]
+    both = allowed[:, :, None, :, None] & allowed[:, None, :, None, :]
+    violating = (bad & both).reshape(n, -1).any(axis=1) & ~empty.any(axis=1)
+    fix = np.flatnonzero(violating | empty.any(axis=1))
+    if len(fix):
+        # Inside the shield's own sets (an empty set may take any action).
+        within = np.where(empty[fix][:, :, None], True, allowed[fix])
+        masks, size = _boxes(bad[fix], within=within)
+        fallback = size == 0
+        if fallback.any():
+            masks[fallback], _ = _boxes(bad[fix][fallback])
+        target[fix] = masks
+    for _ in range(n):
+        sets = _Sets(layout, k, states, target, freeze_on_goal)
+        found = check_liveness(sets)
+        dead, joint = progress_joint_actions(sets, found)
+        if not len(dead):
+            break
+        target[dead], _ = _boxes(bad[dead], contain=joint)
+    return target
+
+
+@dataclass(frozen=True)
+class RepairOutcome:
+    """What ``repair`` did, before and after."""
+
+    shield: Any
+    """The repaired shield (an ExceptionShield, or the fine-tuned networks alone, or a
+    TableShield for a table input)."""
+    before: Any
+    """VerificationResult of the input."""
+    after: Any
+    """VerificationResult of the repaired shield (exhaustive and z3)."""
+    rounds: int
+    """Fine-tuning rounds run."""
+    finetune_certified: bool
+    """Whether the fine-tuned networks alone were certified (no exception table needed)."""
+    weight_change: float | None
+    """||theta' - theta|| / ||theta|| of the F_i networks (None: not fine-tuned)."""
+    exception_states: int
+    """States the exception table overrides."""
+    seconds: float
+    """Wall-clock time of the repair, verification included."""
+
+    @property
+    def certified(self) -> bool:
+        """The repaired shield is certified."""
+        return bool(self.after.certified)
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``--json`` form: before/after numbers and what changed."""
+
+        def numbers(r: Any) -> dict[str, Any]:
+            live = r.liveness
+            return {
+                "certified": r.certified,
+                "violations": len(r.violations),
+                "violating_states": r.violating_states,
+                "empty_sets": len(r.empty),
+                "deadlocked_states": None if live is None else len(live.deadlocked),
+                "safe_joint_actions_blocked": r.conservativeness_count,
+                "most_permissive_blocked": r.most_permissive_count,
+                "safe_joint_actions": r.safe_joint_actions,
+                "agreement": None if r.agreement is None else r.agreement.agree,
+            }
+
+        return {
+            "certified": self.certified,
+            "before": numbers(self.before),
+            "after": numbers(self.after),
+            "finetune_rounds": self.rounds,
+            "finetune_certified": self.finetune_certified,
+            "weight_change": self.weight_change,
+            "exception_states": self.exception_states,
+            "seconds": round(self.seconds, 3),
+        }
+
+
+def _individual_params(shield: Any) -> list[Any]:
+    return [p for p in shield.individual.parameters()]
+
+
+def finetune(
+    shield: Any,
+    layout: Layout,
+    states: np.ndarray,
+    targets: np.ndarray,
+    config: RepairConfig,
+    steps: int,
+) -> None:
+    """Train ``shield``'s F_i networks in place towards ``targets`` bool ``[N, K, A]`` on every
+    state (full batch): (max(0, F - (t - m)))^2 on blocked and (max(0, (t + m) - F))^2 on
+    allowed actions, so the loss is zero exactly when every decision has the margin m."""
+    import torch
+
+    torch.manual_seed(config.seed)
+    obs = torch.from_numpy(encode_obs(layout, states).astype(np.float32))
+    want = torch.from_numpy(targets)
+    t, m = shield.threshold, config.margin
+    params = _individual_params(shield)
+    optim = torch.optim.Adam(params, lr=config.lr)
+    shield.train()
+    for _ in range(steps):
+        f = shield.individual_safety(obs)
+        over = torch.relu(f - (t - m)) * ~want
+        under = torch.relu((t + m) - f) * want
+        loss = (over.square() + under.square()).sum() / len(states)
+        if float(loss.detach()) == 0.0:
+            break
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+    shield.eval()
+
+
+def _weight_change(before: list[Any], after: list[Any]) -> float:
+    import torch
+
+    num = sum(float((b - a).square().sum()) for b, a in zip(before, after))
+    den = sum(float(b.square().sum()) for b in before)
+    return float(torch.tensor(num / den).sqrt()) if den else 0.0
+
+
+def repair(shield: Shield, config: RepairConfig | None = None) -> RepairOutcome:
+    """Repair a gridworld shield (see the module docstring); the input is not modified."""
+    from shieldkit.verify.command import verify_shield
+    from shieldkit.verify.exhaustive import evaluate_shield, shield_layout
+
+    cfg = config or RepairConfig()
+    start = time.perf_counter()
+    if shield.meta.env_id != "gridworld":
+        raise ShieldkitError(
+            f"shieldkit repair needs a finite gridworld shield; this one is for "
+            f"{shield.meta.env_id!r}, whose states cannot be enumerated to repair exhaustively"
+        )
+    layout = shield_layout(shield)
+    before = verify_shield(shield, "exhaustive")
+    ev = before.extra["evaluation"]
+    targets = certified_targets(layout, ev.states, ev.allowed, ev.freeze_on_goal)
+    candidate: Any = shield
+    rounds, tuned_ok, change = 0, False, None
+    learned = hasattr(shield, "individual") and hasattr(shield, "individual_safety")
+    if learned and not before.certified and cfg.rounds > 0:
+        tuned = copy.deepcopy(shield)
+        start_params = [p.detach().clone() for p in _individual_params(tuned)]
+        while rounds < cfg.rounds and not tuned_ok:
+            rounds += 1
+            finetune(tuned, layout, ev.states, targets, cfg, cfg.steps_per_round)
+            tuned_ok = verify_shield(tuned, "exhaustive").certified
+        change = _weight_change(start_params, [p.detach() for p in _individual_params(tuned)])
+        # Keep the fine-tuned networks only if they need no larger a table than the input.
+        tuned_sets = evaluate_shield(tuned).allowed
+        if tuned_ok or _differs(tuned_sets, targets) <= _differs(ev.allowed, targets):
+            candidate = tuned
+        else:
+            change = None
+    exceptions = 0
+    if isinstance(shield, TableShield):
+        candidate = TableShield(
+            layout, shield.agents, ev.states, targets, shield.default, layout_ref=shield.meta.layout
+        )
+    elif not tuned_ok and not before.certified:
+        now = evaluate_shield(candidate)
+        rows = np.flatnonzero((now.allowed != targets).any(axis=(1, 2)))
+        exceptions = len(rows)
+        if exceptions:
+            base = candidate.base if isinstance(candidate, ExceptionShield) else candidate
+            candidate = ExceptionShield(base, layout, ev.states[rows], targets[rows])
+    after = verify_shield(candidate, "both")
+    return RepairOutcome(
+        shield=candidate,
+        before=before,
+        after=after,
+        rounds=rounds,
+        finetune_certified=tuned_ok,
+        weight_change=change,
+        exception_states=exceptions,
+        seconds=time.perf_counter() - start,
+    )
+
+
+def _differs(allowed: np.ndarray, targets: np.ndarray) -> int:
+    """States whose sets differ from the targets."""
+    return int((allowed != targets).any(axis=(1, 2)).sum())
+
+
+def summary_lines(outcome: RepairOutcome, out: Path | None) -> list[str]:
+    """What ``shieldkit repair`` prints: before and after, what changed, the verdict."""
+
+    def row(label: str, before: Any, after: Any) -> str:
+        return f"{label:<34}{before!s:>12}{after!s:>12}"
+
+    b, a = outcome.before, outcome.after
+
+    def dead(r: Any) -> str:
+        return "n/a" if r.liveness is None else f"{len(r.liveness.deadlocked):,}"
+
+    lines = [
+        row("", "before", "after"),
+        row("(1) allowed unsafe joint actions", f"{len(b.violations):,}", f"{len(a.violations):,}"),
+        row("    in states", f"{b.violating_states:,}", f"{a.violating_states:,}"),
+        row("(2) empty allowed sets", f"{len(b.empty):,}", f"{len(a.empty):,}"),
+        row("(3) deadlocked states", dead(b), dead(a)),
+        row(
+            "safe joint actions blocked",
+            f"{b.conservativeness_count:,}",
+            f"{a.conservativeness_count:,}",
+        ),
+    ]
+    if a.most_permissive_count is not None:
+        lines.append(
+            row(
+                "  most permissive possible",
+                f"{b.most_permissive_count:,}",
+                f"{a.most_permissive_count:,}",
+            )
+        )
+    agree = "n/a" if a.agreement is None else ("agree" if a.agreement.agree else "DISAGREE")
+    lines.append(f"exhaustive vs z3 (after)          {agree}")
+    if outcome.weight_change is not None:
+        lines.append(
+            f"fine-tuning                       {outcome.rounds} round(s), weight change "
+            f"{outcome.weight_change:.2%}, networks alone "
+            f"{'certified' if outcome.finetune_certified else 'not certified'}"
+        )
+    lines.append(f"exception table                   {outcome.exception_states:,} states")
+    lines.append(f"took                              {outcome.seconds:.1f} s")
+    if outcome.certified:
+        lines.append(f"verdict     CERTIFIED: (1), (2) and (3) hold in every state -> {out}")
+    else:
+        lines.append("verdict     NOT CERTIFIED: nothing written (see the after column)")
+    return lines
+
+
+def run_repair_command(args: argparse.Namespace) -> int:
+    """CLI handler of ``shieldkit repair``."""
+    from shieldkit.shield_io import save_shield
+    from shieldkit.verify import certificate as cert_mod
+    from shieldkit.verify.command import load_for_verify, verify_shield
+
+    source = Path(args.path)
+    out = Path(args.out)
+    shield = load_for_verify(source)
+    if out.resolve() == cert_mod.shield_file(source).resolve():
+        raise ShieldkitError(f"--out {out} is the input shield: write the repair elsewhere")
+    if out.is_dir():
+        raise ShieldkitError(f"--out {out} is a directory: give a file name")
+    cfg = RepairConfig(rounds=args.rounds, steps_per_round=args.steps, seed=args.seed)
+    outcome = repair(shield, cfg)
+    written = None
+    if outcome.certified:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(outcome.shield, TableShield):
+            outcome.shield.save(out)
+        else:
+            save_shield(outcome.shield, out)
+        # The certificate is of the file as written and read back, verified once more.
+        reloaded = load_for_verify(out)
+        final = verify_shield(reloaded, "both")
+        if not final.certified:
+            out.unlink()
+            raise ShieldkitError(f"the repaired shield read back from {out} does not verify")
+        written = out
+        cert = cert_mod.build_certificate(final, reloaded, out)
+        cert_path = cert_mod.write_certificate(cert, cert_mod.default_certificate_path(out))
+    print("\n".join(summary_lines(outcome, written)))
+    if written is not None:
+        print(f"certificate {cert_path}")
+    if args.json:
+        data = outcome.to_json() | {
+            "input": str(source),
+            "output": str(written) if written else None,
+        }
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(data, indent=2) + "\n")
+    return EXIT_CERTIFIED if outcome.certified else EXIT_NOT_CERTIFIED
