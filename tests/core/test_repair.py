@@ -60,7 +60,8 @@ def test_a_repaired_learned_shield_is_certified_and_round_trips_through_its_file
     shield = learned(SMALL)
     assert not verify_exhaustive(shield).certified
     outcome = repair(shield, RepairConfig(rounds=1, steps_per_round=20))
-    assert outcome.certified and outcome.weight_change is None or outcome.weight_change >= 0
+    assert outcome.certified
+    assert outcome.weight_change is None or outcome.weight_change >= 0
     path = save_shield(outcome.shield, tmp_path / "repaired.safetensors")
     loaded = load_shield(path)
     if outcome.exception_states:
