@@ -150,6 +150,22 @@ class CounterexampleConfig:
     shield deadlocks (``shieldkit.verify.liveness``: from it no sequence of allowed safe joint
     actions reaches every goal, although one exists under all actions)."""
 
+    permissive: int = 500
+    """Gridworlds: also add, labelled safe, up to this many blocked actions per search that
+    the shield could allow without a violation (an action of agent i unsafe with no allowed
+    action of another agent: ``counterexamples.gridworld_overblocked``), against the
+    conservativeness that the unsafe rows spread; 0 adds none. Measured on ISR seed 0 at the
+    quick preset: without them the final shield was certified but blocked 37.9% of the safe
+    joint actions (the unsafe rows' push on the F_i generalises to states far from any
+    collision); with 500, 2.4% (the most permissive certified shield blocks 1.8%)."""
+
+    final_rounds: int = 20
+    """After the last environment step, up to this many more search + shield update rounds,
+    stopping at the first search that finds nothing, so that the final shield is one the
+    search has checked (on a gridworld: no allowed unsafe joint action, no deadlocked state).
+    Their store draws are the unsafe rows alone. 0: the run ends on its last regular round,
+    as ``shielded`` does."""
+
     def __post_init__(self) -> None:
         if self.every < 0:
             raise ShieldkitError(f"counterexamples.every must be >= 0, got {self.every}")
@@ -158,6 +174,12 @@ class CounterexampleConfig:
                 f"counterexamples.fraction must lie in [0, 1], got {self.fraction}"
             )
         _positive(self, "capacity", "window")
+        if self.permissive < 0:
+            raise ShieldkitError(f"counterexamples.permissive must be >= 0, got {self.permissive}")
+        if self.final_rounds < 0:
+            raise ShieldkitError(
+                f"counterexamples.final_rounds must be >= 0, got {self.final_rounds}"
+            )
 
 
 @dataclass(frozen=True)
@@ -263,7 +285,9 @@ QUICK = TrainConfig(
         stopgrad_denominator=False,
         argmax_gradient=True,
     ),
-    counterexamples=CounterexampleConfig(every=5, fraction=0.25, capacity=50_000, window=5_000),
+    counterexamples=CounterexampleConfig(
+        every=5, fraction=0.25, capacity=50_000, window=5_000, permissive=500, final_rounds=20
+    ),
 )
 """A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, 3e5 steps, and
 the shield's training (measured reasons in reports/training/README.md and
@@ -294,7 +318,9 @@ CI = TrainConfig(
     checkpoint_every=1_000,
     mappo=MappoConfig(hidden=(32, 32), updates=4, batch_sequences=8, episodes_per_update=8),
     shield=ShieldConfig(hidden=(32, 32), updates_per_round=2, batch_sequences=8),
-    counterexamples=CounterexampleConfig(every=1, fraction=0.25, capacity=2_000, window=500),
+    counterexamples=CounterexampleConfig(
+        every=1, fraction=0.25, capacity=2_000, window=500, permissive=100, final_rounds=2
+    ),
 )
 """Seconds: tiny networks, few updates, horizon 50, 3,000 steps; for tests and smoke runs."""
 

@@ -123,6 +123,10 @@ class SearchResult:
     seconds: float
     """Wall time of the search."""
 
+    overblocked_rows: int = 0
+    """Rows labelled safe for blocked actions that could be allowed without a violation
+    (``gridworld_overblocked``; 0 unless ``permissive``)."""
+
 
 def _as_uint8(name: str, array: np.ndarray) -> np.ndarray:
     out = np.asarray(array)
@@ -244,16 +248,27 @@ class CounterexampleStore:
         self._rows, self._found = rows, found
         self._index = {key: i for i, key in enumerate(self._keys(rows))}
 
-    def sample(self, n: int, rng: np.random.Generator) -> ReplayBatch:
-        """``n`` rows drawn uniformly with replacement, as a ReplayBatch (float32 obs/state)."""
+    def sample(self, n: int, rng: np.random.Generator, unsafe_only: bool = False) -> ReplayBatch:
+        """``n`` rows drawn uniformly with replacement, as a ReplayBatch (float32 obs/state);
+        ``unsafe_only``: from the rows labelled unsafe alone (all rows if there are none).
+
+        ``allow`` is set on the safe rows (progress and over-blocked joint actions): their
+        target goes to the allowed decision min_i F_i, see ``shield_losses.shield_loss``.
+        """
         if len(self) == 0:
             raise ShieldkitError("counterexample store is empty")
-        pick = rng.integers(0, len(self), size=n)
+        unsafe_rows = np.flatnonzero(self._rows.unsafe) if unsafe_only else np.zeros(0)
+        if unsafe_rows.size:
+            pick = unsafe_rows[rng.integers(0, unsafe_rows.size, size=n)]
+        else:
+            pick = rng.integers(0, len(self), size=n)
+        unsafe = self._rows.unsafe[pick].copy()
         return ReplayBatch(
             obs=torch.from_numpy(self._rows.obs[pick].astype(np.float32)),
             state=torch.from_numpy(self._rows.state[pick].astype(np.float32)),
             joint_actions=torch.from_numpy(self._rows.joint_actions[pick].astype(np.int64)),
-            unsafe=torch.from_numpy(self._rows.unsafe[pick].copy()),
+            unsafe=torch.from_numpy(unsafe),
+            allow=torch.from_numpy(~unsafe),
         )
 
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -310,6 +325,34 @@ def gridworld_allowed_unsafe(ev: Any) -> tuple[np.ndarray, np.ndarray]:
     return n.astype(np.int64), joint
 
 
+def gridworld_overblocked(ev: Any, limit: int) -> tuple[np.ndarray, np.ndarray]:
+    """Blocked actions the shield could allow without a violation, as safe joint actions.
+
+    An action a of agent i that is outside H_i(s) but unsafe with no allowed action of any
+    other agent (by the pair tables) could be added to H_i(s) keeping constraint (1) in s: the
+    shield is not locally maximal there. Each such (s, i, a) gives the joint action with a for
+    agent i and the other agents' first allowed action (kept only if safe, which for K = 2 it
+    always is). Returns (state index [M], joint action int64 [M, K]), at most ``limit`` of
+    them, evenly spaced over all found (state order), so that the choice is deterministic.
+    """
+    from shieldkit.envs.gridworld import pair_unsafe_tables, unsafe
+
+    same, swap = pair_unsafe_tables(ev.layout, ev.states, ev.freeze_on_goal)
+    bad = same | swap  # [N, K, K, A, A]
+    allowed = ev.allowed  # [N, K, A]
+    conflict = (bad & allowed[:, None, :, None, :]).any(axis=(2, 4))  # [N, K(i), A(a_i)]
+    n, i, a = np.nonzero(~allowed & ~conflict & allowed.any(axis=-1, keepdims=True))
+    if n.size > limit:
+        keep = np.unique(np.linspace(0, n.size - 1, limit).round().astype(np.int64))
+        n, i, a = n[keep], i[keep], a[keep]
+    joint = allowed.argmax(axis=-1).astype(np.int64)[n]
+    joint[np.arange(n.size), i] = a
+    if n.size:
+        ok = ~unsafe(ev.layout, ev.states[n], joint, ev.freeze_on_goal).unsafe
+        n, joint = n[ok], joint[ok]
+    return n.astype(np.int64), joint
+
+
 def _gridworld_rows(
     ev: Any, index: np.ndarray, joint: np.ndarray, unsafe: bool
 ) -> CounterexampleRows:
@@ -327,12 +370,13 @@ def _gridworld_rows(
     )
 
 
-def search_gridworld(shield: Any, liveness: bool = True) -> SearchResult:
+def search_gridworld(shield: Any, liveness: bool = True, permissive: int = 0) -> SearchResult:
     """Counterexamples of a gridworld shield on every state of its layout.
 
     Allowed unsafe joint actions (``gridworld_allowed_unsafe``), labelled unsafe; with
     ``liveness``, one progress joint action per deadlocked state (``shieldkit.verify.liveness``),
-    labelled safe. The rows' observations are the environment's encoding of the positions and
+    labelled safe; with ``permissive`` > 0, up to that many blocked actions that could be
+    allowed without a violation (``gridworld_overblocked``), labelled safe. The rows' observations are the environment's encoding of the positions and
     the state is the shared observation, as ``GridworldVecEnv`` gives them.
     """
     from shieldkit.verify.exhaustive import evaluate_shield
@@ -355,6 +399,11 @@ def search_gridworld(shield: Any, liveness: bool = True) -> SearchResult:
             p_index = np.asarray(p_index, np.int64)
             parts.append(_gridworld_rows(ev, p_index, np.asarray(p_joint, np.int64), False))
             progress = int(p_index.size)
+    overblocked = 0
+    if permissive:
+        o_index, o_joint = gridworld_overblocked(ev, permissive)
+        parts.append(_gridworld_rows(ev, o_index, o_joint, False))
+        overblocked = int(o_index.size)
     rows = CounterexampleRows.concat(parts)
     return SearchResult(
         rows=rows,
@@ -364,6 +413,7 @@ def search_gridworld(shield: Any, liveness: bool = True) -> SearchResult:
         deadlocked_states=deadlocked,
         progress_rows=progress,
         seconds=time.perf_counter() - start,
+        overblocked_rows=overblocked,
     )
 
 
@@ -456,11 +506,16 @@ def search_overcooked(shield: Any, layout: Any, buffer: ReplayBuffer, window: in
 
 
 def search(
-    shield: Any, env: Any, buffer: ReplayBuffer, window: int, liveness: bool = True
+    shield: Any,
+    env: Any,
+    buffer: ReplayBuffer,
+    window: int,
+    liveness: bool = True,
+    permissive: int = 0,
 ) -> SearchResult:
     """The counterexample search of the trainer's environment ``env`` (see the module doc)."""
     if env.env_id == "gridworld":
-        return search_gridworld(shield, liveness)
+        return search_gridworld(shield, liveness, permissive)
     if env.env_id == "overcooked":
         return search_overcooked(shield, env.layout, buffer, window)
     raise ShieldkitError(f"no counterexample search for environment {env.env_id!r}")

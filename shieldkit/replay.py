@@ -42,6 +42,12 @@ class ReplayBatch:
     unsafe: torch.Tensor
     """bool [N]: the environment's unsafe label of (state, joint action)."""
 
+    allow: torch.Tensor | None = None
+    """bool [N] or None (every transition of the replay buffer): rows whose safe target is
+    put on the allowed decision min_i F_i(s, a_i) itself rather than on F(s, a), so that the
+    shield learns to *allow* that joint action (the ``cegis`` progress rows of deadlocked
+    states; ``shield_losses.shield_loss``)."""
+
     def to(self, device: torch.device | str) -> ReplayBatch:
         """The same batch on ``device``."""
         return ReplayBatch(
@@ -49,6 +55,7 @@ class ReplayBatch:
             state=self.state.to(device),
             joint_actions=self.joint_actions.to(device),
             unsafe=self.unsafe.to(device),
+            allow=None if self.allow is None else self.allow.to(device),
         )
 
     def __len__(self) -> int:
@@ -56,12 +63,22 @@ class ReplayBatch:
 
     @staticmethod
     def concat(batches: list[ReplayBatch]) -> ReplayBatch:
-        """The rows of ``batches`` one after the other (at least one batch)."""
+        """The rows of ``batches`` one after the other (at least one batch); ``allow`` is
+        None when no batch has one, else False for the rows of the batches without."""
+        allow = None
+        if any(b.allow is not None for b in batches):
+            allow = torch.cat(
+                [
+                    b.allow if b.allow is not None else torch.zeros(len(b), dtype=torch.bool)
+                    for b in batches
+                ]
+            )
         return ReplayBatch(
             obs=torch.cat([b.obs for b in batches]),
             state=torch.cat([b.state for b in batches]),
             joint_actions=torch.cat([b.joint_actions for b in batches]),
             unsafe=torch.cat([b.unsafe for b in batches]),
+            allow=allow,
         )
 
 

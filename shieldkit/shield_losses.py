@@ -88,6 +88,11 @@ def shield_loss(
     """L^{F-complete} = E_B[L^F + alpha_det L^{F-det} + alpha_nr L^{F-nr}], Section 4.1, plus
     ``config.d_leak`` times ``d_leak_loss`` when it is not 0 (not in the paper).
 
+    Rows with ``batch.allow`` set (``cegis`` progress rows, not in the paper) take L^F on
+    min_i F_i(s, a_i) instead of F(s, a): their safe target must open every agent's allowed
+    set H_i for that joint action, which a high D(s, a) in F = max(D, min_i F_i) would fit
+    without allowing anything. They are left out of ``d_leak_loss`` for the same reason.
+
     Returns the scalar loss and statistics: each term, the fraction of transitions predicted
     safe (F > t) and labelled unsafe, the unsafe transitions predicted safe, the safe ones
     predicted unsafe, the fraction of individual actions allowed (H_i) on the batch's states,
@@ -96,12 +101,17 @@ def shield_loss(
     safety = shield.individual_safety(batch.obs)
     F, f_taken, d = shield.joint_terms(batch.obs, batch.state, batch.joint_actions, safety)
     target = safety_target(batch.unsafe, config.eps_f)
-    loss_f = mse_safety_loss(F, target)
+    fitted = F
+    leak_excluded = batch.unsafe
+    if batch.allow is not None:
+        fitted = torch.where(batch.allow, torch.min(f_taken, dim=-1).values, F)
+        leak_excluded = batch.unsafe | batch.allow
+    loss_f = mse_safety_loss(fitted, target)
     loss_det = determinism_loss(f_taken, config.threshold, config.eps_f)
     loss_nr = nonredundancy_loss(f_taken, d)
     loss = loss_f + config.alpha_det * loss_det + config.alpha_nr * loss_nr
     if config.d_leak:
-        loss = loss + config.d_leak * d_leak_loss(F, f_taken, d, batch.unsafe)
+        loss = loss + config.d_leak * d_leak_loss(F, f_taken, d, leak_excluded)
     with torch.no_grad():
         predicted_safe = F > config.threshold
         unsafe = batch.unsafe
@@ -163,13 +173,15 @@ def sample_minibatch(
     weights: np.ndarray | None = None,
     store: CounterexampleStore | None = None,
     store_fraction: float = 0.0,
+    store_unsafe_only: bool = False,
 ) -> ReplayBatch:
     """One shield minibatch: ``batch_sequences`` sequences of ``sequence_length`` steps of the
     replay buffer (``ReplayBuffer.sample`` with ``unsafe_fraction`` and ``weights``).
 
     With a nonempty ``store`` (``cegis``), ``store_sequences(config, store_fraction)`` of the
     sequences are instead ``sequence_length`` rows each drawn uniformly from the store; those
-    rows come after the replay buffer's. Without one, the draws are exactly the paper's.
+    rows come after the replay buffer's (``store_unsafe_only``: from its unsafe rows alone).
+    Without a store, the draws are exactly the paper's.
     """
     from_store = store_sequences(config, store_fraction) if store is not None and len(store) else 0
     from_replay = config.batch_sequences - from_store
@@ -180,7 +192,7 @@ def sample_minibatch(
         )
     if from_store:
         assert store is not None
-        parts.append(store.sample(from_store * config.sequence_length, rng))
+        parts.append(store.sample(from_store * config.sequence_length, rng, store_unsafe_only))
     return parts[0] if len(parts) == 1 else ReplayBatch.concat(parts)
 
 
@@ -192,6 +204,7 @@ def shield_update(
     rng: np.random.Generator,
     store: CounterexampleStore | None = None,
     store_fraction: float = 0.0,
+    store_unsafe_only: bool = False,
 ) -> dict[str, float]:
     """One update round: ``updates_per_round`` Adam steps on minibatches of the buffer.
 
@@ -199,7 +212,8 @@ def shield_update(
     10 steps of 16 x 10 every 1000 env steps; ``unsafe_fraction`` of them around unsafe steps,
     drawn by ``unsafe_priorities`` evaluated once at the start of the round). ``store`` and
     ``store_fraction`` (the ``cegis`` method, not in the paper): that fraction of the sequences
-    comes from the counterexample store (``sample_minibatch``). Returns the statistics of
+    comes from the counterexample store (``sample_minibatch``; ``store_unsafe_only`` draws its
+    unsafe rows alone). Returns the statistics of
     shield_loss averaged over the round (over the whole minibatch, store rows included), plus
     ``shield_updates``. Raises NonFiniteError if the loss is not finite.
     """
@@ -208,7 +222,9 @@ def shield_update(
     totals: dict[str, float] = {}
     weights = unsafe_priorities(shield, buffer, config)
     for _ in range(config.updates_per_round):
-        batch = sample_minibatch(buffer, config, rng, weights, store, store_fraction).to(device)
+        batch = sample_minibatch(
+            buffer, config, rng, weights, store, store_fraction, store_unsafe_only
+        ).to(device)
         loss, stats = shield_loss(shield, batch, config)
         if not torch.isfinite(loss):
             raise NonFiniteError(f"shield loss is not finite ({stats})")

@@ -72,19 +72,24 @@ SEARCH_FILE = "counterexamples.csv"
 
 SEARCH_COLUMNS = (
     "env_steps",
+    "phase",
     "shield_round",
     "states_searched",
     "violating_states",
     "unsafe_rows",
     "deadlocked_states",
     "progress_rows",
+    "overblocked_rows",
     "new_rows",
     "store_rows",
 )
 """``counterexamples.csv`` (``cegis``): one row per search, before shield round
-``shield_round`` (0 = the first): states searched, states where the shield allowed an unsafe
+``shield_round`` (0 = the first); ``phase`` is ``train``, or ``final`` for the rounds after the
+last environment step (``counterexamples.final_rounds``); states searched, states where the shield allowed an unsafe
 joint action, those joint actions (rows labelled unsafe), deadlocked states and their progress
-joint actions (rows labelled safe), rows new to the store, rows the store then held."""
+joint actions (rows labelled safe), blocked actions that could be allowed without a violation
+(rows labelled safe, ``counterexamples.permissive``), rows new to the store, rows the store
+then held."""
 
 POLICY_COLUMNS = ("loss_policy", "loss_ppo", "entropy", "loss_value", "loss_us")
 """MAPPO terms logged with every episode (values of the last update round)."""
@@ -550,22 +555,25 @@ class Trainer:
         self.state = np.array(self.env.state(), copy=True)
         return rows
 
-    def _search_counterexamples(self, shield_round: int) -> None:
-        """``cegis``: search the current shield, add the finds to the store, log one row."""
+    def _search_counterexamples(self, shield_round: int, phase: str = "train") -> Any:
+        """``cegis``: search the current shield, add the finds to the store, log one row;
+        returns the ``counterexamples.SearchResult``."""
         from shieldkit.counterexamples import search
 
         start = time.perf_counter()
         cx = self.config.counterexamples
-        found = search(self.shield, self.env, self.buffer, cx.window, cx.liveness)
+        found = search(self.shield, self.env, self.buffer, cx.window, cx.liveness, cx.permissive)
         new = self.store.add(found.rows, shield_round)
         values = (
             self.env_steps,
+            phase,
             shield_round,
             found.states_searched,
             found.violating_states,
             found.unsafe_rows,
             found.deadlocked_states,
             found.progress_rows,
+            found.overblocked_rows,
             new,
             len(self.store),
         )
@@ -576,12 +584,28 @@ class Trainer:
             self._tb.add_scalar("cegis/violating_states", found.violating_states, self.env_steps)
             self._tb.add_scalar("cegis/deadlocked_states", found.deadlocked_states, self.env_steps)
             self._tb.add_scalar("cegis/store_rows", len(self.store), self.env_steps)
+        return found
 
-    def _update_shield(self) -> None:
+    def _final_rounds(self) -> None:
+        """``cegis``, after the last environment step: up to ``counterexamples.final_rounds``
+        times, search the shield and stop when nothing is found, else run one more shield
+        update round, whose store draws are the unsafe rows alone (the safe rows, which pull
+        decisions open, stay out of these last corrections). The shield then ends on a search
+        that found nothing when it can: on a gridworld that search is the exhaustive check of
+        (1) and of liveness (3)."""
+        cfg = self.config.shield
+        done = (self.next_shield_at - cfg.update_every) // cfg.update_every
+        for extra in range(self.config.counterexamples.final_rounds):
+            found = self._search_counterexamples(done + extra, "final")
+            if found.unsafe_rows == 0 and found.progress_rows == 0:  # (1) and (3) hold
+                break
+            self._update_shield(final=True)
+
+    def _update_shield(self, final: bool = False) -> None:
         from shieldkit.shield_losses import shield_update
 
         cfg = self.config.shield
-        if self.cegis:
+        if self.cegis and not final:
             every = self.config.counterexamples.every
             shield_round = (self.next_shield_at - cfg.update_every) // cfg.update_every
             if every and shield_round % every == 0:
@@ -596,6 +620,7 @@ class Trainer:
             self.rng,
             self.store,
             self.config.counterexamples.fraction,
+            store_unsafe_only=final,
         )
         for name, value in stats.items():
             if not math.isfinite(value):
@@ -723,6 +748,8 @@ class Trainer:
                     stopped = True
                     break
             if not stopped:
+                if self.cegis and not self.finished:  # not again when resuming a finished run
+                    self._final_rounds()
                 self.finished = True
                 self.save()
         except NonFiniteError as exc:

@@ -303,3 +303,39 @@ def test_an_overcooked_round_labels_every_allowed_joint_action_of_the_recent_sta
         for p, a in zip(got_pos, found.rows.joint_actions)
     }
     assert got == expected and found.rows.unsafe.all()
+
+
+def test_overblocked_rows_are_blocked_actions_that_could_be_allowed_without_a_violation() -> None:
+    from shieldkit.counterexamples import gridworld_overblocked
+    from shieldkit.envs.gridworld import pair_unsafe_tables
+    from shieldkit.verify.exhaustive import evaluate_shield
+
+    layout = load_layout("isr")
+    states = enumerate_states(layout, 2)
+    masks = np.random.default_rng(4).random((len(states), 2, NUM_ACTIONS)) < 0.4
+    masks[..., 0] = True
+    shield = TableShield(layout, 2, states, masks, np.ones((2, NUM_ACTIONS), bool))
+    ev = evaluate_shield(shield)
+    index, joint = gridworld_overblocked(ev, limit=10**9)
+    same, swap = pair_unsafe_tables(layout, states, True)
+    bad = same | swap
+    found = set()
+    for n, ja in zip(index, joint):
+        # Exactly one agent's action is blocked, and it conflicts with no allowed partner action.
+        blocked = [i for i in range(2) if not masks[n, i, ja[i]]]
+        assert len(blocked) == 1
+        i = blocked[0]
+        assert not (bad[n, i, 1 - i, ja[i]] & masks[n, 1 - i]).any()
+        found.add((int(n), i, int(ja[i])))
+    expected = {
+        (n, i, a)
+        for n in range(len(states))
+        for i in range(2)
+        for a in range(NUM_ACTIONS)
+        if not masks[n, i, a] and not (bad[n, i, 1 - i, a] & masks[n, 1 - i]).any()
+    }
+    assert found == expected
+    few, _ = gridworld_overblocked(ev, limit=7)
+    assert len(few) == 7
+    result = search_gridworld(shield, liveness=False, permissive=7)
+    assert result.overblocked_rows == 7 and int((~result.rows.unsafe).sum()) == 7

@@ -256,7 +256,10 @@ def test_a_killed_and_resumed_cegis_run_writes_the_same_metrics_searches_and_wei
         full = (tmp_path / "full" / name).read_bytes()
         assert full == (tmp_path / "cut" / name).read_bytes(), name
     searches = _search_rows(tmp_path / "full")
-    assert [int(r["shield_round"]) for r in searches] == [0, 2, 4]
+    train_rounds = [int(r["shield_round"]) for r in searches if r["phase"] == "train"]
+    assert train_rounds == [0, 2, 4]
+    final = [r for r in searches if r["phase"] == "final"]
+    assert 1 <= len(final) <= 2 and all(int(r["shield_round"]) >= 6 for r in final)
     assert max(int(r["store_rows"]) for r in searches) == 300  # the store filled up
     for name in ("policy.safetensors", "shield.safetensors"):
         a = load_file(str(tmp_path / "full" / name))
@@ -283,13 +286,16 @@ def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_re
         "capacity": 300,
         "window": 500,
         "liveness": True,
+        "permissive": 100,
+        "final_rounds": 2,
     }
     with pytest.raises(ShieldkitError, match=r"counterexamples\.every"):
         train(apply_overrides(CEGIS, ["counterexamples.every=3"]), tmp_path)
 
 
 def test_cegis_with_the_search_off_trains_exactly_as_shielded(tmp_path: Path) -> None:
-    train(apply_overrides(CEGIS, ["counterexamples.every=0"]), tmp_path / "off")
+    off_items = ["counterexamples.every=0", "counterexamples.final_rounds=0"]
+    train(apply_overrides(CEGIS, off_items), tmp_path / "off")
     train(dataclasses.replace(CEGIS, method="shielded"), tmp_path / "shielded")
     off = (tmp_path / "off" / "metrics.csv").read_bytes()
     assert off == (tmp_path / "shielded" / "metrics.csv").read_bytes()
@@ -314,3 +320,31 @@ def test_the_cegis_policy_is_masked_and_trained_with_the_shield_that_masked_each
     # The MAPPO round reads exactly the recorded masks (PPO-Delta, entropy and L^US).
     assert all(np.array_equal(a, b) for a, b in zip(trainer.segment["mask"], expected))
     assert changed, "the shield rounds should have changed some decision"
+
+
+def test_the_final_rounds_stop_at_the_first_search_that_finds_nothing(tmp_path: Path) -> None:
+    cfg = apply_overrides(CEGIS, ["counterexamples.final_rounds=30"])
+    result = train(cfg, tmp_path)
+    final = [r for r in _search_rows(tmp_path) if r["phase"] == "final"]
+    assert result.finished and final and all(int(r["env_steps"]) == 1_200 for r in final)
+    clean = [int(r["unsafe_rows"]) + int(r["progress_rows"]) == 0 for r in final]
+    # Every search but a last clean one found something; 30 rounds or the clean one ends it.
+    assert not any(clean[:-1]) and (clean[-1] or len(final) == 30)
+    # Resuming the finished run adds no searches.
+    before = (tmp_path / "counterexamples.csv").read_bytes()
+    train(cfg, tmp_path)
+    assert (tmp_path / "counterexamples.csv").read_bytes() == before
+
+
+def test_an_overcooked_cegis_run_searches_its_replay_window_and_resumes_identically(
+    tmp_path: Path,
+) -> None:
+    cfg = dataclasses.replace(CEGIS, env="overcooked", total_steps=800, checkpoint_every=400)
+    train(cfg, tmp_path / "full")
+    train(dataclasses.replace(cfg, stop_at_steps=600), tmp_path / "cut")
+    assert train(cfg, tmp_path / "cut").resumed_from == 400
+    for name in ("metrics.csv", "counterexamples.csv"):
+        assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "cut" / name).read_bytes()
+    searches = _search_rows(tmp_path / "full")
+    assert searches and all(int(r["states_searched"]) <= 500 for r in searches)
+    assert all(int(r["deadlocked_states"]) == 0 for r in searches)  # no liveness search
