@@ -3,6 +3,9 @@
 - ISR K = 2, a paper-size learned shield (1024-1024-256), exhaustive, loading included: < 1 s.
 - ISR K = 3 (74,046 states), paper-size learned shield, exhaustive, loading included: < 30 s.
 - z3 whole-space check, ISR K = 2: < 60 s.
+- Liveness, property (3), adds < 1 s to ISR K = 2 and < 10 s to K = 3; the most permissive
+  bound adds < 2 s to K = 2 (the rows time those parts alone, on the shield evaluation the
+  exhaustive check already made, median of 5 for K = 2).
 
 The learned shields have random weights (saved to and loaded from a temporary file, as
 ``shieldkit verify`` does); the z3 rows also use the table shield that allows every action
@@ -16,6 +19,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +31,28 @@ from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, load_shield, save_shield
 from shieldkit.table import TableShield
 from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
+from shieldkit.verify.liveness import check_liveness
+from shieldkit.verify.permissive import most_permissive_blocked
 from shieldkit.verify.smt import verify_z3
 
-TARGETS = {"exhaustive K=2": 1.0, "exhaustive K=3": 30.0, "z3 whole K=2": 60.0}
+TARGETS = {
+    "exhaustive K=2": 1.0,
+    "exhaustive K=3": 30.0,
+    "z3 whole K=2": 60.0,
+    "liveness K=2": 1.0,
+    "liveness K=3": 10.0,
+    "bound K=2": 2.0,
+}
+
+
+def timed(fn: Callable[[], object], repeats: int = 1) -> float:
+    """Median seconds of ``repeats`` calls of ``fn``."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
 
 
 def paper_shield_file(agents: int, folder: Path) -> Path:
@@ -50,7 +73,7 @@ def timed_exhaustive(path: Path) -> tuple[float, int, int]:
     """Seconds to load and verify exhaustively; states and violating states."""
     start = time.perf_counter()
     result = verify_exhaustive(load_shield(path))
-    return time.perf_counter() - start, result.states_checked, len(result.violations)
+    return time.perf_counter() - start, result.states_checked, result.violating_states
 
 
 def main() -> int:
@@ -68,12 +91,28 @@ def main() -> int:
         k2 = paper_shield_file(2, folder)
         timed_exhaustive(k2)  # warm-up: torch's first call pays for thread pools
         sec, n, v = timed_exhaustive(k2)
-        rows.append(("exhaustive K=2", f"learned 1024-1024-256, {n:,} states, {v} viol.", sec, ""))
+        rows.append(
+            ("exhaustive K=2", f"learned 1024-1024-256, {n:,} states, {v} viol. states", sec, "")
+        )
+        ev2 = evaluate_shield(load_shield(k2))
+        sec = timed(lambda: check_liveness(ev2), 5)
+        rows.append(("liveness K=2", "learned, backward search of both graphs", sec, ""))
+        sec = timed(lambda: most_permissive_blocked(ev2.layout, ev2.states), 5)
+        rows.append(("bound K=2", "largest safe box per state, 961 boxes", sec, ""))
         if not args.skip_k3:
-            sec, n, v = timed_exhaustive(paper_shield_file(3, folder))
+            k3_file = paper_shield_file(3, folder)
+            sec, n, v = timed_exhaustive(k3_file)
             rows.append(
-                ("exhaustive K=3", f"learned 1024-1024-256, {n:,} states, {v} viol.", sec, "")
+                (
+                    "exhaustive K=3",
+                    f"learned 1024-1024-256, {n:,} states, {v} viol. states",
+                    sec,
+                    "",
+                )
             )
+            ev3 = evaluate_shield(load_shield(k3_file))
+            sec = timed(lambda: check_liveness(ev3))
+            rows.append(("liveness K=3", "learned, backward search of both graphs", sec, ""))
         learned = load_shield(k2)
         start = time.perf_counter()
         result = verify_z3(learned, query="whole")
