@@ -51,6 +51,7 @@ def measure(domain: str, steps: int, seed: int = 0, extra: Sequence[str] = ()) -
             f"checkpoint_every={10 * steps}",
             "progress=false",
             "counterexamples.every=1",
+            "counterexamples.final_rounds=0",
             *extra,
         ],
     )
@@ -61,15 +62,16 @@ def measure(domain: str, steps: int, seed: int = 0, extra: Sequence[str] = ()) -
         search_fn = trainer._search_counterexamples
         update_fn = trainer._update_shield
 
-        def timed_search(shield_round: int) -> None:
+        def timed_search(shield_round: int, phase: str = "train") -> Any:
             start = time.perf_counter()
-            search_fn(shield_round)
+            found = search_fn(shield_round, phase)
             searches.append(time.perf_counter() - start)
+            return found
 
-        def timed_update() -> None:
+        def timed_update(final: bool = False) -> None:
             before_search = trainer.timings["counterexamples"]
             start = time.perf_counter()
-            update_fn()
+            update_fn(final)
             rounds.append(
                 time.perf_counter() - start - (trainer.timings["counterexamples"] - before_search)
             )
