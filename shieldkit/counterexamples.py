@@ -22,6 +22,11 @@ What is searched, per domain:
   learns to allow it. We chose this over an "unsafe" label for the blocking decisions because a
   deadlock has no wrong joint action to push down, only a missing one to let through; the
   progress action is safe by the environment's predicate, so it never teaches a collision.
+- Over-blocked gridworld decisions (``counterexamples.permissive`` per search, not a property
+  violation but the conservativeness the unsafe rows spread through the networks): a blocked
+  action of agent i that is unsafe with no allowed action of any other agent could be allowed
+  without a violation; the joint action with it (the others on their first allowed action) is
+  added labelled safe, with the same min_i F_i target (``gridworld_overblocked``).
 - Overcooked (states cannot be enumerated): the distinct states of the newest
   ``counterexamples.window`` transitions of the replay buffer; every one of the A^K = 36 joint
   actions of each is labelled by the environment's own ``overcooked_unsafe`` and the allowed
@@ -33,6 +38,12 @@ asks the environment whether joint actions that nobody took *would* be unsafe: a
 for counterfactual joint actions (``unsafe(layout, states, joint_actions)`` on arbitrary
 batches), and on gridworlds the set of all states. Every simulator has one, but a system that
 learns from logged real-world transitions only does not, and there ``cegis`` does not apply.
+
+Safe rows (progress and over-blocked) carry ``ReplayBatch.allow``: their L^F target 1 is put
+on min_i F_i(s, a_i), the allowed decision, instead of on F(s, a) = max(D, min_i F_i), which a
+high D would fit while H_i stayed closed (measured: with the target on F, 1,134 of 1,806 ISR
+states ended deadlocked). After the last environment step the trainer runs up to
+``counterexamples.final_rounds`` more search + update rounds (``Trainer._final_rounds``).
 
 The store is bounded and deduplicated: a (obs, state, joint action) row is held once; a row
 found again is refreshed (its ``found`` round is the latest search that found it) and, when the
