@@ -2,14 +2,15 @@
 
 Usage (from the repository root)::
 
-    .venv/bin/python -m experiments.repair_runs OUT_DIR RUN_DIR [RUN_DIR ...]
+    .venv/bin/python -m experiments.repair_runs OUT_DIR RUN_DIR [RUN_DIR ...] [--shields DIR]
     .venv/bin/python -m experiments.repair_runs --summary OUT_DIR/summary.json OUT_DIR
 
 The first form runs ``shieldkit.repair.repair`` (default settings, the same as ``shieldkit
 repair``) on each run directory's ``shield.safetensors``, writes each repaired shield and its
-``repair.json`` under ``OUT_DIR/shields/<name>/`` (raw data: keep it out of git) and the
-table rows in ``OUT_DIR/summary.json``; both forms then write ``OUT_DIR/repair_table.md`` from
-the summary alone, so a committed summary regenerates the table without the runs.
+``repair.json`` under ``DIR/<name>/`` (default ``runs/repaired``: raw data, kept out of git)
+and the table rows in ``OUT_DIR/summary.json``; both forms then write
+``OUT_DIR/repair_table.md`` from the summary alone, so a committed summary regenerates the
+table without the runs.
 """
 
 from __future__ import annotations
@@ -39,10 +40,13 @@ def repair_row(run: Path, out: Path) -> dict[str, Any]:
     """Repair one run's shield; returns its summary row (the repaired file goes to ``out``)."""
     from shieldkit.repair import repair
     from shieldkit.shield_io import load_shield, save_shield
+    from shieldkit.table import TableShield
 
     outcome = repair(load_shield(run))
     out.mkdir(parents=True, exist_ok=True)
-    if outcome.certified:
+    if outcome.certified and isinstance(outcome.shield, TableShield):
+        outcome.shield.save(out / "shield.json")
+    elif outcome.certified:
         save_shield(outcome.shield, out / "shield.safetensors")
     data = outcome.to_json()
     (out / "repair.json").write_text(json.dumps(data, indent=2) + "\n")
@@ -95,14 +99,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("out", type=Path)
     parser.add_argument("runs", nargs="*", type=Path)
     parser.add_argument("--summary", type=Path, default=None)
+    parser.add_argument("--shields", type=Path, default=Path("runs/repaired"))
     args = parser.parse_args(argv)
     if args.summary is not None:
         rows = json.loads(args.summary.read_text())["rows"]
     else:
         rows = []
         for run in args.runs:
-            name = run.name if run.is_dir() else run.stem
-            rows.append(repair_row(run, args.out / "shields" / name))
+            name = f"{run.parent.name}-{run.name}" if run.is_dir() else run.stem
+            rows.append(repair_row(run, args.shields / name))
             print(f"{name}: certified {rows[-1]['certified']} in {rows[-1]['seconds']:.1f} s")
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "summary.json").write_text(json.dumps({"rows": rows}, indent=2) + "\n")
