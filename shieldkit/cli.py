@@ -1,4 +1,4 @@
-"""The ``shieldkit`` command line (contract in DESIGN.md).
+"""The ``shieldkit`` command line (contract in docs/design.md).
 
 Exit codes: 0 success / property holds, 1 verification found a violation, 2 bad input or
 usage. Errors are one line on stderr, never a traceback. Each subcommand's work lives in its
@@ -14,6 +14,30 @@ from collections.abc import Callable, Sequence
 EXIT_OK = 0
 EXIT_VIOLATION = 1
 EXIT_BAD_INPUT = 2
+
+
+DESCRIPTION = (
+    "Learn decentralized safety shields for multi-agent RL, train MAPPO under them, and "
+    "verify them."
+)
+"""The top-level ``--help`` text (plain text: argparse prints it as is)."""
+
+EPILOG = (
+    "Exit codes: 0 success (every checked property holds), 1 a verification found a violation, "
+    "2 bad input or usage. Run 'shieldkit COMMAND --help' for a command's flags and defaults; "
+    "README.md lists every command, docs/design.md the file formats."
+)
+"""Printed after the top-level command list."""
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends ``(default: X)`` to an option's help, unless the default is None, False or []."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        default = action.default
+        if default is None or default is False or default == [] or default is argparse.SUPPRESS:
+            return action.help
+        return super()._get_help_string(action)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -75,13 +99,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand; each sets ``func`` to its handler."""
-    parser = _Parser(prog="shieldkit", description=__doc__.splitlines()[0])
+    from shieldkit import __version__
+
+    parser = _Parser(prog="shieldkit", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument("--version", action="version", version=f"shieldkit {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def add(
         name: str, func: Callable[[argparse.Namespace], int], help: str
     ) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help, description=help)
+        p = sub.add_parser(name, help=help, description=help, formatter_class=_HelpFormatter)
         p.set_defaults(func=func)
         return p
 
@@ -89,15 +116,33 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("train", _cmd_train, "train MAPPO with a learned shield (or a baseline)")
     p.add_argument("env", help="environment id: gridworld or overcooked")
-    p.add_argument("--layout", default=None, help="layout name or layout file")
-    p.add_argument("--agents", type=int, default=None, help="number of agents K")
     p.add_argument(
-        "--method", choices=["shielded", "unshielded", "reward-aug", "cegis"], default="shielded"
+        "--layout",
+        default=None,
+        help="layout name or layout file (default: isr for gridworld, cramped_room for overcooked)",
     )
-    p.add_argument("--preset", choices=["paper", "quick", "ci"], default="quick")
-    p.add_argument("--steps", type=int, default=None, help="total environment steps")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--num-envs", type=int, default=None, help="parallel environments B")
+    p.add_argument("--agents", type=int, default=None, help="number of agents K (default: 2)")
+    p.add_argument(
+        "--method",
+        choices=["shielded", "unshielded", "reward-aug", "cegis"],
+        default="shielded",
+        help="shielded: the paper's learned shield; cegis: plus the verifier's counterexamples "
+        "as training data; unshielded / reward-aug: the paper's baselines",
+    )
+    p.add_argument(
+        "--preset",
+        choices=["paper", "quick", "ci"],
+        default="quick",
+        help="hyperparameters: paper (the paper's sizes, 2e6 steps, hours per run), quick "
+        "(smaller networks, 3e5 steps, minutes per run), ci (3,000 steps, for tests)",
+    )
+    p.add_argument(
+        "--steps", type=int, default=None, help="total environment steps (default: the preset's)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument(
+        "--num-envs", type=int, default=None, help="parallel environments B (default: 16)"
+    )
     p.add_argument("--out", default=None, help="run directory (resumes if it holds a checkpoint)")
     p.add_argument(
         "--set",
@@ -111,7 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("verify", _cmd_verify, "check a shield exhaustively and/or with z3")
     p.add_argument("path", help="run directory, learned shield file, or table shield file")
-    p.add_argument("--method", choices=["exhaustive", "z3", "both"], default="exhaustive")
+    p.add_argument(
+        "--method",
+        choices=["exhaustive", "z3", "both"],
+        default="exhaustive",
+        help="gridworld: enumerate every state, ask z3, or both and compare (Overcooked "
+        "shields always get a sampled audit)",
+    )
     p.add_argument("--json", default=None, metavar="FILE", help="write the verification JSON")
     p.add_argument("--report", default=None, metavar="DIR", help="write a report directory")
     p.add_argument(
@@ -124,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="sampled audits: roll out this trained policy (policy.safetensors or its run "
         "directory) under the shield instead of random actions",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the sampled audit")
     p.add_argument(
         "--z3-query",
         choices=["auto", "whole", "per_state"],
@@ -159,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="fine-tuning rounds before the exception table (0: exception table only)",
     )
     p.add_argument("--steps", type=int, default=100, help="Adam steps per fine-tuning round")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the fine-tuning")
 
     p = add("prove", _cmd_prove, "z3 proofs of the architecture's guarantees")
     p.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")
@@ -169,13 +220,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="report directory")
 
     p = add("experiment", _cmd_experiment, "reproduce the paper's experiments")
-    p.add_argument("name", choices=["paper"])
-    p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--preset", choices=["paper", "quick", "ci"], default="paper")
-    p.add_argument("--steps", type=int, default=None)
-    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("name", choices=["paper"], help="the experiment: the paper's grid")
+    p.add_argument("--trials", type=int, default=10, help="trials per method and domain")
+    p.add_argument(
+        "--preset",
+        choices=["paper", "quick", "ci"],
+        default="paper",
+        help="hyperparameters of every trial; the paper's grid at the paper preset takes "
+        "hours per trial, quick minutes (train defaults to quick)",
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="environment steps per trial (default: the preset's)",
+    )
+    p.add_argument(
+        "--backend", choices=["local", "ray"], default="local", help="process pool or Ray"
+    )
     p.add_argument("--address", default=None, help="Ray cluster address")
-    p.add_argument("--workers", type=int, default=None, help="local processes")
+    p.add_argument(
+        "--workers", type=int, default=None, help="local processes (default: one per core)"
+    )
     p.add_argument(
         "--domains",
         default=None,
@@ -199,11 +265,20 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run nothing: write the report from the trials that have finished",
     )
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="experiment directory (resumes its trials)")
 
-    p = add("demo", _cmd_demo, "quick shielded run on ISR, then verify, prove and report")
-    p.add_argument("--out", default="runs/demo")
-    p.add_argument("--steps", type=int, default=None)
+    p = add(
+        "demo",
+        _cmd_demo,
+        "the main job on ISR: train a shielded run, then verify, repair, prove and report",
+    )
+    p.add_argument("--out", default="runs/demo", help="where the run, shields and report go")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="training steps (default: the quick preset's 300,000; fewer for a faster look)",
+    )
     return parser
 
 
