@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -153,7 +155,7 @@ class RepairOutcome:
     before: Any
     """VerificationResult of the input."""
     after: Any
-    """VerificationResult of the repaired shield (exhaustive and z3)."""
+    """VerificationResult of the repaired shield (``after_method``)."""
     rounds: int
     """Fine-tuning rounds run."""
     finetune_certified: bool
@@ -244,18 +246,46 @@ def _weight_change(before: list[Any], after: list[Any]) -> float:
     return float(torch.tensor(num / den).sqrt()) if den else 0.0
 
 
-def repair(shield: Shield, config: RepairConfig | None = None) -> RepairOutcome:
-    """Repair a gridworld shield (see the module docstring); the input is not modified."""
-    from shieldkit.verify.command import verify_shield
-    from shieldkit.verify.exhaustive import evaluate_shield, shield_layout
-
-    cfg = config or RepairConfig()
-    start = time.perf_counter()
+def check_repairable(shield: Shield) -> None:
+    """ShieldkitError (one line) unless the shield is a gridworld shield."""
     if shield.meta.env_id != "gridworld":
         raise ShieldkitError(
             f"shieldkit repair needs a finite gridworld shield; this one is for "
             f"{shield.meta.env_id!r}, whose states cannot be enumerated to repair exhaustively"
         )
+
+
+def after_method(shield: Shield, method: str = "auto") -> str:
+    """How a repaired shield is verified: ``auto`` is ``both`` (exhaustive and z3) where z3's
+    whole-space query applies (ISR K = 2: seconds), else ``exhaustive`` (z3's per-state
+    queries take about 2 ms a state: over 6 minutes for ISR K = 3)."""
+    if method != "auto":
+        return method
+    from shieldkit.verify.smt import WHOLE_SPACE_MAX_ENTRIES
+
+    entries = math.perm(shield_states(shield), shield.meta.agents) * shield.meta.agents
+    return "both" if entries <= WHOLE_SPACE_MAX_ENTRIES else "exhaustive"
+
+
+def shield_states(shield: Shield) -> int:
+    """Floor cells of a gridworld shield's layout."""
+    from shieldkit.verify.exhaustive import shield_layout
+
+    return int((~shield_layout(shield).walls).sum())
+
+
+def repair(
+    shield: Shield, config: RepairConfig | None = None, method: str = "auto"
+) -> RepairOutcome:
+    """Repair a gridworld shield (see the module docstring); the input is not modified.
+
+    ``method``: how the result is verified (``after_method``)."""
+    from shieldkit.verify.command import verify_shield
+    from shieldkit.verify.exhaustive import evaluate_shield, shield_layout
+
+    cfg = config or RepairConfig()
+    start = time.perf_counter()
+    check_repairable(shield)
     layout = shield_layout(shield)
     before = verify_shield(shield, "exhaustive")
     ev = before.extra["evaluation"]
@@ -289,7 +319,7 @@ def repair(shield: Shield, config: RepairConfig | None = None) -> RepairOutcome:
         if exceptions:
             base = candidate.base if isinstance(candidate, ExceptionShield) else candidate
             candidate = ExceptionShield(base, layout, ev.states[rows], targets[rows])
-    after = verify_shield(candidate, "both")
+    after = verify_shield(candidate, after_method(shield, method))
     return RepairOutcome(
         shield=candidate,
         before=before,
@@ -369,7 +399,9 @@ def run_repair_command(args: argparse.Namespace) -> int:
     if out.is_dir():
         raise ShieldkitError(f"--out {out} is a directory: give a file name")
     cfg = RepairConfig(rounds=args.rounds, steps_per_round=args.steps, seed=args.seed)
-    outcome = repair(shield, cfg)
+    check_repairable(shield)
+    method = after_method(shield, args.method)
+    outcome = repair(shield, cfg, method="exhaustive")
     written = None
     if outcome.certified:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -379,7 +411,8 @@ def run_repair_command(args: argparse.Namespace) -> int:
             save_shield(outcome.shield, out)
         # The certificate is of the file as written and read back, verified once more.
         reloaded = load_for_verify(out)
-        final = verify_shield(reloaded, "both")
+        final = verify_shield(reloaded, method)
+        outcome = dataclasses.replace(outcome, after=final)
         if not final.certified:
             out.unlink()
             raise ShieldkitError(f"the repaired shield read back from {out} does not verify")

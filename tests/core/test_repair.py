@@ -130,8 +130,8 @@ def test_a_repair_that_does_not_certify_exits_one_and_writes_nothing(
 
     real = repair_mod.repair
 
-    def failing(shield, config=None):  # type: ignore[no-untyped-def]
-        outcome = real(shield, config)
+    def failing(shield, config=None, method="auto"):  # type: ignore[no-untyped-def]
+        outcome = real(shield, config, method)
         return dataclasses.replace(outcome, after=outcome.before)
 
     monkeypatch.setattr(repair_mod, "repair", failing)
