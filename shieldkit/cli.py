@@ -210,6 +210,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="fine-tuning rounds before the exception table (0: exception table only)",
     )
     p.add_argument("--steps", type=int, default=100, help="Adam steps per fine-tuning round")
+    p.add_argument(
+        "--method",
+        choices=["auto", "exhaustive", "both"],
+        default="auto",
+        help="how the repaired file is verified: auto is both (exhaustive and z3) where z3's "
+        "whole-space query applies (ISR K=2), else exhaustive",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of the fine-tuning")
 
     p = add("prove", _cmd_prove, "z3 proofs of the architecture's guarantees")
