@@ -124,7 +124,7 @@ def build_certificate(
         "agreement": None if result.agreement is None else result.agreement.agree,
         "states_checked": result.states_checked,
         "joint_actions_checked": result.joint_actions_checked,
-        "map_deadlocked_states": 0 if live is None else len(live.map_deadlocked),
+        "map_deadlocked_states": 0 if live is None else live.map_deadlocked_total,
         "conservativeness": result.to_json()["conservativeness"],
         "margin": result.margin,
         "versions": _versions(),

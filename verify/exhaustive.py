@@ -200,21 +200,25 @@ def pair_violations(
     return (same | swap) & both & upper
 
 
-def all_violations(
+def violation_arrays(
     layout: Layout, pos: np.ndarray, allowed: np.ndarray, freeze: bool
-) -> list[Violation]:
+) -> dict[str, np.ndarray]:
     """Every allowed unsafe pair of the states ``pos`` int ``[M, K, 2]`` (allowed bool
-    ``[M, K, A]``), in order of state, i, j, a_i, a_j.
+    ``[M, K, A]``) as arrays, in order of state, i, j, a_i, a_j: ``state`` [V] (row of
+    ``pos``), ``i``, ``j``, ``a_i``, ``a_j`` [V], ``joint`` [V, K] (the pair's actions, the
+    other agents on their first allowed action), ``kind`` [V] (0 same_cell, 1 swap).
 
-    K = 2: one Violation per allowed unsafe joint action. K >= 3: one per allowed unsafe agent
-    pair and pair of actions, the other agents completed with their first allowed action
-    (states with an empty set are skipped: their product is empty). The kind is the pair's;
-    every completed joint action is re-checked with the simulator's ``unsafe``.
+    States with an empty set are skipped (their product is empty); every completed joint
+    action is re-checked with the simulator's ``unsafe``.
     """
+    k = pos.shape[1] if pos.ndim == 3 else 0
     if not len(pos):
-        return []
+        z = np.zeros(0, dtype=np.int64)
+        return {
+            "state": z, "i": z, "j": z, "a_i": z, "a_j": z,
+            "joint": np.zeros((0, k), dtype=np.int64), "kind": z,
+        }  # fmt: skip
     same, swap = pair_unsafe_tables(layout, pos, freeze)
-    k = pos.shape[1]
     both = allowed[:, :, None, :, None] & allowed[:, None, :, None, :]
     upper = np.triu(np.ones((k, k), dtype=bool), 1)[None, :, :, None, None]
     nonempty: np.ndarray = np.asarray(allowed.any(axis=-1).all(axis=-1))[:, None, None, None, None]
@@ -230,17 +234,37 @@ def all_violations(
         raise AssertionError(
             f"pairwise check and unsafe() disagree at {pos[s[bad]].tolist()}, {joint[bad].tolist()}"
         )
-    kinds = np.where(swap[s, i, j, a_i, a_j], "swap", "same_cell")
+    kind = swap[s, i, j, a_i, a_j].astype(np.int64)
+    return {"state": s, "i": i, "j": j, "a_i": a_i, "a_j": a_j, "joint": joint, "kind": kind}
+
+
+def all_violations(
+    layout: Layout, pos: np.ndarray, allowed: np.ndarray, freeze: bool
+) -> list[Violation]:
+    """Every allowed unsafe pair of the states ``pos`` int ``[M, K, 2]`` (allowed bool
+    ``[M, K, A]``), in order of state, i, j, a_i, a_j.
+
+    K = 2: one Violation per allowed unsafe joint action. K >= 3: one per allowed unsafe agent
+    pair and pair of actions, the other agents completed with their first allowed action
+    (states with an empty set are skipped: their product is empty). The kind is the pair's;
+    every completed joint action is re-checked with the simulator's ``unsafe``.
+    """
+    if not len(pos):
+        return []
+    va = violation_arrays(layout, pos, allowed, freeze)
     keys = [positions_key(p) for p in pos]
+    names = ("same_cell", "swap")
     return [
         Violation(
             keys[int(n)],
             tuple(int(a) for a in ja),
-            str(kd),
+            names[int(kd)],
             (int(ii), int(jj)),
             (int(ai), int(aj)),
         )
-        for n, ja, kd, ii, jj, ai, aj in zip(s, joint, kinds, i, j, a_i, a_j)
+        for n, ja, kd, ii, jj, ai, aj in zip(
+            va["state"], va["joint"], va["kind"], va["i"], va["j"], va["a_i"], va["a_j"]
+        )
     ]
 
 

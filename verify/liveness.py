@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, pair_unsafe_tables, successor_table
 from shieldkit.verify.results import Liveness, positions_key
+from shieldkit.verify.statespace import PairTables, StateSpace
 
 MAX_EDGES = 60_000_000
 """Above this many (state, joint action) entries the search runs as a chunked fixpoint."""
@@ -312,3 +313,197 @@ def progress_joint_actions(
     best = score.argmin(axis=1)
     joint = np.stack(np.unravel_index(best, (NUM_ACTIONS,) * k), axis=1).astype(np.int64)
     return dead, joint
+
+
+# -- the implicit graph: bounded memory for K = 4 and large maps ------------------------------
+
+FRONTIER_BLOCK = 65_536
+"""Frontier states expanded at a time by ``implicit_goal_distances``."""
+
+
+class DenseKeys:
+    """States as dense keys sum_i c_i F^i over floor-cell indices, with per-key tables.
+
+    The candidate predecessors of a state are sums of one digit per agent, so a block of them
+    is one broadcast addition. F^K is close to the state count (F! / (F - K)!: 86% for ISR
+    with K = 4, 92% for a 74-cell map), so tables over the keys cost little more than tables
+    over the states and need no ranking in the search's inner loop.
+    """
+
+    def __init__(self, space: StateSpace, tables: PairTables) -> None:
+        self.space = space
+        k, f = space.agents, space.num_floor
+        self.base = f
+        self.size = f**k
+        self.dtype = np.int32 if self.size < 2**31 else np.int64
+        self.weights = (f ** np.arange(k, dtype=np.int64)).astype(self.dtype)
+        counts = np.diff(tables.pred_ptr, axis=1)  # [K, F]
+        self.counts = counts
+        width = int(counts.max())
+        pred = np.zeros((k, f, width), dtype=np.int64)
+        for i in range(k):
+            for c in range(f):
+                lo, hi = tables.pred_ptr[i, c], tables.pred_ptr[i, c + 1]
+                pred[i, c, : hi - lo] = tables.pred_cells[i, lo:hi]
+        self.pred = pred
+        """int64 ``[K, F, W]``: the slot-th cell from which agent i reaches cell c."""
+        self.pred_moves = np.take_along_axis(
+            tables.moves.transpose(0, 2, 1), pred, axis=2
+        )  # [K, F(target), W]: actions of agent i from that cell to c
+        self.pred_digit = (pred * self.weights[:, None, None].astype(np.int64)).astype(self.dtype)
+        self.radix = int(width + 1)
+
+    def keys(self, cells: np.ndarray) -> np.ndarray:
+        """Dense keys of floor-cell indices ``[n, K]``."""
+        c = np.asarray(cells, dtype=np.int64)
+        return (c * self.weights.astype(np.int64)).sum(axis=1).astype(self.dtype)
+
+    def cells(self, keys: np.ndarray) -> np.ndarray:
+        """Floor-cell indices ``[n, K]`` of dense keys ``[n]``."""
+        k = np.asarray(keys, dtype=self.dtype)
+        out = np.empty((len(k), self.space.agents), dtype=self.dtype)
+        for i in range(self.space.agents):
+            k, out[:, i] = np.divmod(k, self.dtype(self.base))
+        return out
+
+    def nbytes(self, with_codes: bool) -> int:
+        """Bytes of one search's tables: int32 distances and the unvisited flags over the
+        keys, and the packed allowed masks (uint32 per key) when the shield's sets count."""
+        return self.size * (4 + 1 + (4 if with_codes else 0))
+
+    def valid_flags(self, chunk: int = 1 << 20) -> np.ndarray:
+        """bool ``[F^K]``: True on the keys of states (distinct cells)."""
+        flags = np.zeros(self.size, dtype=bool)
+        for lo in range(0, self.space.count, chunk):
+            hi = min(self.space.count, lo + chunk)
+            flags[self.keys(self.space.unrank_range(lo, hi))] = True
+        return flags
+
+    def pack_codes(self, lo: int, codes: np.ndarray, out: np.ndarray) -> None:
+        """Write the masks ``codes`` uint8 ``[n, K]`` of states lo, lo + 1, ... into ``out``
+        uint32 ``[F^K]`` at their keys (5 bits per agent)."""
+        packed = np.zeros(len(codes), dtype=np.uint32)
+        for i in range(codes.shape[1]):
+            packed |= codes[:, i].astype(np.uint32) << np.uint32(5 * i)
+        out[self.keys(self.space.unrank_range(lo, lo + len(codes)))] = packed
+
+    def by_rank(self, values: np.ndarray, chunk: int = 1 << 20) -> np.ndarray:
+        """``values`` ``[F^K]`` over the keys -> ``[N]`` in state index order."""
+        out = np.empty(self.space.count, dtype=values.dtype)
+        for lo in range(0, self.space.count, chunk):
+            hi = min(self.space.count, lo + chunk)
+            out[lo:hi] = values[self.keys(self.space.unrank_range(lo, hi))]
+        return out
+
+
+def _predecessors(
+    keys: DenseKeys,
+    tables: PairTables,
+    targets: np.ndarray,
+    unvisited: np.ndarray,
+    packed: np.ndarray | None,
+) -> np.ndarray:
+    """Keys of the states not reached yet with an allowed safe joint action into one of
+    ``targets`` (floor cells int ``[m, K]``), possibly repeated.
+
+    Per agent, the cells from which one of its actions reaches its target cell (the
+    simulator's successor table, goal freezing included); the candidates are their products
+    (the frontier grouped by how many each agent has, so no slot is wasted), filtered by
+    ``unvisited`` (bool over the keys: a state not reached yet). Whether a transition p -> s'
+    is safe depends on p and s' only (s' has distinct cells, so only a swap can make it
+    unsafe), and it is allowed when every agent i has an action in H_i(p) that takes p_i to
+    s'_i. ``packed`` uint32 over the keys: the H_i as 5-bit masks (None: every action).
+    """
+    k = keys.space.agents
+    cnt = keys.counts[np.arange(k)[None, :], targets]  # [m, K]
+    sig = (cnt * keys.radix ** np.arange(k)).sum(axis=1)
+    order = np.argsort(sig, kind="stable")
+    bounds = np.flatnonzero(np.diff(sig[order])) + 1
+    out = []
+    for group in np.split(order, bounds):
+        tg = targets[group]
+        widths = [int(w) for w in cnt[group[0]]]
+        cand = np.zeros((len(group),) + (1,) * k, dtype=keys.dtype)
+        preds = []
+        for i in range(k):
+            shape = [len(group)] + [1] * k
+            shape[1 + i] = widths[i]
+            cand = cand + keys.pred_digit[i, tg[:, i], : widths[i]].reshape(shape)
+            preds.append(keys.pred[i, tg[:, i], : widths[i]])  # [m_g, w_i]
+        hit = np.nonzero(unvisited[cand])
+        if not len(hit[0]):
+            continue
+        row = hit[0]
+        ok = np.ones(len(row), dtype=bool)
+        # A swap of i and j: p_i = s'_j and p_j = s'_i, one slot pair per target row.
+        for i in range(k):
+            for j in range(i + 1, k):
+                eq_i = preds[i] == tg[:, j][:, None]
+                eq_j = preds[j] == tg[:, i][:, None]
+                both = eq_i.any(axis=1) & eq_j.any(axis=1)
+                if not both.any():
+                    continue
+                ex_i = np.where(both, eq_i.argmax(axis=1), -1)
+                ex_j = np.where(both, eq_j.argmax(axis=1), -1)
+                ok &= ~((hit[1 + i] == ex_i[row]) & (hit[1 + j] == ex_j[row]))
+        key = cand[hit]
+        if packed is not None:
+            codes = packed[key]
+            for i in range(k):
+                mine = (codes >> np.uint32(5 * i)).astype(np.uint8)
+                moves = keys.pred_moves[i, tg[:, i], : widths[i]]
+                ok &= (mine & moves[row, hit[1 + i]]) != 0
+        out.append(key[ok])
+    if not out:
+        return np.zeros(0, dtype=keys.dtype)
+    return np.concatenate(out)
+
+
+def implicit_goal_distances(
+    space: StateSpace,
+    tables: PairTables,
+    packed: np.ndarray | None,
+    *,
+    keys: DenseKeys | None = None,
+    valid: np.ndarray | None = None,
+    block: int = FRONTIER_BLOCK,
+    progress: Any = None,
+) -> np.ndarray:
+    """``goal_distances`` without the edge list: int32 ``[F^K]`` over the dense keys (-1
+    where the goal is not reachable or the key is no state; ``DenseKeys.by_rank`` gives the
+    ``[N]`` in state order), by a backward BFS that computes each frontier state's
+    predecessors from the per-agent tables. Memory: ``DenseKeys.nbytes`` and one block.
+
+    ``packed`` uint32 over the keys (``DenseKeys.pack_codes``: H_i as masks) or None for
+    every action; ``keys``/``valid``: a ``DenseKeys`` and its ``valid_flags()`` to share
+    between searches; ``progress``: an object with ``update(n)`` (a tqdm bar), told the
+    number of states reached.
+    """
+    dk = keys if keys is not None else DenseKeys(space, tables)
+    unvisited = (valid if valid is not None else dk.valid_flags()).copy()
+    dist = np.full(dk.size, -1, dtype=np.int32)
+    frontier = space.goal_cells()[None].astype(np.int64)
+    goal = dk.keys(frontier)
+    dist[goal] = 0
+    unvisited[goal] = False
+    if progress is not None:
+        progress.update(1)
+    level = 0
+    while len(frontier):
+        level += 1
+        reached = []
+        for lo in range(0, len(frontier), block):
+            key = _predecessors(dk, tables, frontier[lo : lo + block], unvisited, packed)
+            if not len(key):
+                continue
+            # One representative per key: each writes its position, the last write wins.
+            marker = -2 - np.arange(len(key), dtype=np.int32)
+            dist[key] = marker
+            key = key[dist[key] == marker]
+            dist[key] = level
+            unvisited[key] = False
+            reached.append(dk.cells(key))
+            if progress is not None:
+                progress.update(len(key))
+        frontier = np.concatenate(reached) if reached else np.zeros((0, space.agents), np.int64)
+    return dist

@@ -182,16 +182,41 @@ class Liveness:
     """The goal configuration (agent i on goal i)."""
     seconds: float = 0.0
     """Time of the backward searches."""
+    deadlocked_count: int | None = None
+    """Exact number of states the shield deadlocks, when ``deadlocked`` lists only the first
+    ones (None: ``deadlocked`` is complete)."""
+    map_deadlocked_count: int | None = None
+    """Exact number of states the map deadlocks, when ``map_deadlocked`` is cut short."""
+    memory_bytes: int | None = None
+    """Memory of the search's graph tables (the streaming check's implicit graph)."""
+
+    @property
+    def deadlocked_total(self) -> int:
+        """States the shield deadlocks (exact, also when the list is cut short)."""
+        return len(self.deadlocked) if self.deadlocked_count is None else self.deadlocked_count
+
+    @property
+    def map_deadlocked_total(self) -> int:
+        """States the map deadlocks (exact)."""
+        if self.map_deadlocked_count is None:
+            return len(self.map_deadlocked)
+        return self.map_deadlocked_count
 
     def to_json(self) -> dict[str, Any]:
-        """JSON form."""
-        return {
+        """JSON form (``deadlocked_count`` / ``map_deadlocked_count`` only where a list is
+        cut short by ``--max-violations``)."""
+        out: dict[str, Any] = {
             "holds": self.holds,
             "deadlocked": [{"positions": [list(p) for p in s]} for s in self.deadlocked],
             "map_deadlocked": [{"positions": [list(p) for p in s]} for s in self.map_deadlocked],
             "live_states": self.live_states,
             "goal": [list(p) for p in self.goal],
         }
+        if self.deadlocked_total > len(self.deadlocked):
+            out["deadlocked_count"] = self.deadlocked_total
+        if self.map_deadlocked_total > len(self.map_deadlocked):
+            out["map_deadlocked_count"] = self.map_deadlocked_total
+        return out
 
 
 @dataclass(frozen=True)
@@ -234,18 +259,66 @@ class VerificationResult:
     """Safe joint actions over all checked states (the denominator of the fractions)."""
     sampled: SampledStats | None = None
     """The statistical statement of a sampled audit."""
+    violation_count: int | None = None
+    """Exact number of constraint (1) failures when ``violations`` keeps only the first ones
+    (``--max-violations``); None: ``violations`` is complete."""
+    violating_state_count: int | None = None
+    """Exact number of states with a constraint (1) failure (None: count ``violations``)."""
+    violation_kinds: dict[str, int] | None = None
+    """Exact failures per kind (``same_cell``, ``swap``; None: count ``violations``)."""
+    empty_count: int | None = None
+    """Exact number of empty allowed sets when ``empty`` keeps only the first ones."""
+    position_audit: dict[str, Any] | None = None
+    """The JSON of an Overcooked position-complete audit or bound propagation
+    (``verify.positions``), None otherwise."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Timings of the parts and other details (not part of the JSON)."""
 
     @property
+    def violations_total(self) -> int:
+        """Constraint (1) failures, exact (also when ``violations`` is cut short)."""
+        return len(self.violations) if self.violation_count is None else self.violation_count
+
+    @property
+    def empty_total(self) -> int:
+        """Empty allowed sets, exact."""
+        return len(self.empty) if self.empty_count is None else self.empty_count
+
+    @property
+    def kind_counts(self) -> dict[str, int]:
+        """Constraint (1) failures per kind, exact."""
+        if self.violation_kinds is not None:
+            return dict(self.violation_kinds)
+        out = {"same_cell": 0, "swap": 0}
+        for v in self.violations:
+            out[v.kind] = out.get(v.kind, 0) + 1
+        return out
+
+    @property
+    def truncated(self) -> bool:
+        """Whether some list of the result holds only the first of its entries."""
+        live = self.liveness
+        return (
+            self.violations_total > len(self.violations)
+            or self.empty_total > len(self.empty)
+            or (
+                live is not None
+                and (
+                    live.deadlocked_total > len(live.deadlocked)
+                    or live.map_deadlocked_total > len(live.map_deadlocked)
+                )
+            )
+        )
+
+    @property
     def constraint1_holds(self) -> bool:
         """No allowed joint action is unsafe in any checked state."""
-        return not self.violations
+        return self.violations_total == 0
 
     @property
     def constraint2_holds(self) -> bool:
         """Every agent has a nonempty allowed set in every checked state."""
-        return not self.empty
+        return self.empty_total == 0
 
     @property
     def liveness_holds(self) -> bool:
@@ -254,19 +327,27 @@ class VerificationResult:
 
     @property
     def violating_states(self) -> int:
-        """Distinct states with at least one allowed unsafe joint action."""
+        """Distinct states with at least one allowed unsafe joint action (exact)."""
+        if self.violating_state_count is not None:
+            return self.violating_state_count
         return len({v.positions for v in self.violations})
 
     @property
     def holds(self) -> bool:
-        """(1), (2) and, where checked, (3) hold and, when both methods ran, they agree."""
+        """(1), (2) and, where checked, (3) hold and, when both methods ran, they agree (and
+        bound propagation, where it is the method, certified everything)."""
         agreed = self.agreement is None or self.agreement.agree
+        if self.method == "ibp":
+            ibp = (self.position_audit or {}).get("ibp") or {}
+            agreed = agreed and ibp.get("uncertified", 1) == 0
         return self.constraint1_holds and self.constraint2_holds and self.liveness_holds and agreed
 
     @property
     def certified(self) -> bool:
         """Every state enumerated, and (1), (2), (3) hold (the condition for a certificate)."""
-        return self.holds and self.liveness is not None and self.method != "sampled"
+        return (
+            self.holds and self.liveness is not None and self.method in ("exhaustive", "z3", "both")
+        )
 
     @property
     def most_permissive_fraction(self) -> float | None:
@@ -309,16 +390,28 @@ class VerificationResult:
             "margin": self.margin,
             "liveness": None if self.liveness is None else self.liveness.to_json(),
         }
+        if self.violations_total > len(self.violations):
+            out["constraint1"].update(
+                count=self.violations_total,
+                violating_states=self.violating_states,
+                kinds=self.kind_counts,
+                listed=len(self.violations),
+            )
+        if self.empty_total > len(self.empty):
+            out["constraint2"].update(count=self.empty_total, listed=len(self.empty))
         if self.sampled is not None:
             out["sampled"] = self.sampled.to_json()
+        if self.position_audit is not None:
+            out["position_audit"] = self.position_audit
         return out
 
     def write_json(self, path: str | Path) -> Path:
         """Write :meth:`to_json` to ``path`` (parents created); returns the path."""
+        from shieldkit.fileio import atomic_write_text
+
         target = Path(path)
         target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_text(json.dumps(self.to_json(), indent=2) + "\n")
-        return target
+        return atomic_write_text(target, json.dumps(self.to_json(), indent=2) + "\n")
 
 
 GRIDWORLD_ACTIONS = ("stay", "up", "down", "left", "right")
@@ -348,10 +441,27 @@ def verdict(result: VerificationResult) -> str:
         return "VIOLATION FOUND"
     if not result.liveness_holds:
         return "NOT CERTIFIED: the shield deadlocks some states (property 3)"
+    if result.method == "ibp":
+        ibp = (result.position_audit or {}).get("ibp") or {}
+        if ibp.get("uncertified", 1) == 0:
+            return (
+                "CERTIFIED by bound propagation: on every reachable chef placement every "
+                "colliding joint action is blocked for every object configuration"
+            )
+        return (
+            f"NOT CERTIFIED: bound propagation certified {ibp.get('certified', 0):,} of "
+            f"{ibp.get('total', 0):,} (placement, colliding joint action) pairs (sound but "
+            "incomplete: the rest is not shown unsafe either)"
+        )
     if not result.holds:
         return "NOT CERTIFIED: exhaustive and z3 disagree (simulator or specification bug)"
     if result.method == "sampled":
         return "no violation found (statistical, not a proof)"
+    if result.method == "position":
+        return (
+            "no violation found on any chef placement (the object configurations are "
+            "samples: not a proof)"
+        )
     if result.liveness is None:
         return "(1) and (2) hold on the states checked (not every state: no certificate)"
     return "CERTIFIED: (1), (2) and (3) hold in every state"

@@ -1,0 +1,712 @@
+"""Streaming exhaustive verification: every state, in chunks, in bounded memory.
+
+The states of a gridworld are addressed by index (``verify.statespace.StateSpace``), so the
+check walks the index range in chunks of ``chunk_size`` states: compute the chunk's states,
+evaluate the shield on them, classify (constraints (1) and (2), conservativeness, margin,
+per-cell counts for the heat maps), reduce to a ``ChunkResult`` and drop the chunk. Peak
+memory is bounded by the chunk size, not by the number of states. What is kept across chunks
+is exact totals, the first ``max_listed`` violations / empty sets, and the allowed sets as one
+5-bit mask per agent and state (uint8 ``[N, K]``: 110 MB for 27.6 million states with K = 4),
+from which liveness (property (3)) is decided by a backward search over the implicit graph
+(``verify.liveness.implicit_goal_distances``) whose tables are reported in the result.
+
+The classification uses per-pair bit masks of unsafe action pairs (``PairTables``), equal to
+the simulator's ``pair_unsafe_tables`` on every state, and counts the safe joint actions inside
+H_1 x ... x H_K agent by agent (``safe_box_counts``); the listed violations are those of
+``verify.exhaustive.all_violations`` (re-checked with the simulator's ``unsafe``), in the same
+order, so a one-chunk check gives exactly the result of ``check_evaluation``.
+
+Chunks are independent: ``--backend ray`` runs them as Ray tasks (``verify.distributed``) and
+the reduction, in chunk order, is the same, so the result is identical. With a work directory
+every finished chunk is written atomically (``shieldkit.fileio``), and a killed check resumes
+from the chunks it finished. ``--all-violations FILE`` streams every violation to JSON lines.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, encode_obs, obs_dim
+from shieldkit.errors import ShieldkitError
+from shieldkit.fileio import atomic_write_bytes, atomic_write_text
+from shieldkit.shield_io import Shield
+from shieldkit.verify.exhaustive import (
+    ShieldEvaluation,
+    check_shield_fits,
+    shield_layout,
+    violation_arrays,
+)
+from shieldkit.verify.liveness import DenseKeys, implicit_goal_distances
+from shieldkit.verify.permissive import most_permissive_blocked
+from shieldkit.verify.results import (
+    EmptySet,
+    Liveness,
+    VerificationResult,
+    Violation,
+    positions_key,
+)
+from shieldkit.verify.statespace import (
+    ACTION_BITS,
+    ALL_ACTIONS,
+    POPCOUNT,
+    PairTables,
+    StateSpace,
+    bits_to_codes,
+    safe_box_counts,
+)
+
+DEFAULT_CHUNK_SIZE = 131_072
+"""States per chunk unless ``--chunk-size`` says otherwise (about 0.1-0.3 GB per chunk)."""
+
+KEEP_EVALUATION_UP_TO = 131_072
+"""A check of at most this many states also keeps the whole ``ShieldEvaluation`` in
+``result.extra["evaluation"]`` (reports and repair read it), as the one-chunk path did."""
+
+FORMAT = "shieldkit.verify-chunks/1"
+"""Format of a work directory's ``manifest.json``."""
+
+KIND_NAMES = ("same_cell", "swap")
+"""Violation kinds by code."""
+
+
+@dataclass(frozen=True)
+class StreamOptions:
+    """How a streaming check runs (``shieldkit verify`` flags)."""
+
+    chunk_size: int = DEFAULT_CHUNK_SIZE
+    """States per chunk (``--chunk-size``)."""
+    max_listed: int | None = None
+    """Entries kept in each list of the result (violations, empty sets, deadlocked states);
+    the counts stay exact. None keeps everything (``--max-violations``)."""
+    all_violations: Path | None = None
+    """Where to stream every violation as JSON lines (``--all-violations``), or None."""
+    work_dir: Path | None = None
+    """Where finished chunks are kept, to resume a killed check (``--work-dir``), or None."""
+    progress: bool = False
+    """Show progress bars (on stderr) for checks that take more than a few seconds."""
+    backend: str = "local"
+    """``local`` or ``ray`` (``--backend``)."""
+    address: str | None = None
+    """Ray cluster address (``--address``); None starts a local Ray."""
+    shield_sha256: str | None = None
+    """SHA-256 of the shield file, recorded in the work directory's manifest."""
+    liveness: bool = True
+    """Decide property (3) (needs every state)."""
+
+
+@dataclass(frozen=True)
+class ChunkPlan:
+    """What every chunk of one check shares (picklable: it travels to Ray workers)."""
+
+    layout: Layout
+    """The layout."""
+    agents: int
+    """K."""
+    threshold: float
+    """t."""
+    freeze_on_goal: bool
+    """Goal freezing of the shield's env config."""
+    count: int
+    """N, every state."""
+    chunk_size: int
+    """States per chunk."""
+    max_listed: int | None
+    """Entries kept per list and chunk (None: all)."""
+    want_jsonl: bool
+    """Whether chunks format every violation as JSON lines."""
+    keep_evaluation: bool
+    """Whether the (single) chunk keeps its safety values."""
+
+    def ranges(self) -> list[tuple[int, int]]:
+        """The chunks' index ranges, in order."""
+        return [
+            (lo, min(self.count, lo + self.chunk_size))
+            for lo in range(0, self.count, self.chunk_size)
+        ]
+
+
+@dataclass(frozen=True)
+class ChunkResult:
+    """Exact counts and the first entries of one chunk of states [lo, hi)."""
+
+    lo: int
+    """First state index."""
+    hi: int
+    """One past the last state index."""
+    codes: np.ndarray
+    """uint8 ``[n, K]``: H_i of each state as a 5-bit action mask."""
+    counts: dict[str, int]
+    """``violations``, ``same_cell``, ``swap``, ``violating_states``, ``empty``,
+    ``safe_total``, ``blocked``, ``most_permissive`` (-1: not computed)."""
+    margin: float
+    """min |F_i - t| over the chunk (inf when empty)."""
+    violations: dict[str, np.ndarray]
+    """The chunk's first violations as arrays (``violation_arrays`` keys)."""
+    empty: np.ndarray
+    """int ``[m, 2]``: the first (state index, agent) with an empty allowed set."""
+    allowed_sum: np.ndarray
+    """int64 ``[K, F]``: summed |H_i(s)| over the states with agent i on floor cell c."""
+    violating_cells: np.ndarray
+    """int64 ``[K, F]``: violating states with agent i on floor cell c."""
+    jsonl: bytes = b""
+    """Every violation of the chunk as JSON lines (when asked for)."""
+    safety: np.ndarray | None = None
+    """float32 ``[n, K, A]`` (only with ``ChunkPlan.keep_evaluation``)."""
+    seconds: dict[str, float] = field(default_factory=dict)
+    """Time of the chunk's parts (``evaluate``, ``classify``)."""
+
+    def to_bytes(self) -> bytes:
+        """The chunk as an ``.npz`` file's bytes (what the work directory holds)."""
+        arrays: dict[str, np.ndarray] = {
+            "codes": self.codes,
+            "empty": self.empty,
+            "allowed_sum": self.allowed_sum,
+            "violating_cells": self.violating_cells,
+            "jsonl": np.frombuffer(self.jsonl, dtype=np.uint8),
+            "meta": np.frombuffer(
+                json.dumps(
+                    {"lo": self.lo, "hi": self.hi, "counts": self.counts, "margin": self.margin,
+                     "seconds": self.seconds}
+                ).encode(),
+                dtype=np.uint8,
+            ),
+        }  # fmt: skip
+        for key, value in self.violations.items():
+            arrays[f"v_{key}"] = value
+        if self.safety is not None:
+            arrays["safety"] = self.safety
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        return buf.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> ChunkResult:
+        """Inverse of ``to_bytes``."""
+        with np.load(io.BytesIO(data)) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            return cls(
+                lo=int(meta["lo"]),
+                hi=int(meta["hi"]),
+                codes=z["codes"],
+                counts={k: int(v) for k, v in meta["counts"].items()},
+                margin=float(meta["margin"]),
+                violations={k[2:]: z[k] for k in z.files if k.startswith("v_")},
+                empty=z["empty"],
+                allowed_sum=z["allowed_sum"],
+                violating_cells=z["violating_cells"],
+                jsonl=bytes(z["jsonl"]),
+                safety=z["safety"] if "safety" in z.files else None,
+                seconds={k: float(v) for k, v in meta.get("seconds", {}).items()},
+            )
+
+
+_TABLES: dict[tuple[int, int, bool], tuple[StateSpace, PairTables]] = {}
+
+
+def tables_for(layout: Layout, agents: int, freeze: bool) -> tuple[StateSpace, PairTables]:
+    """The state space and pair tables of a layout (cached per process)."""
+    key = (id(layout), agents, freeze)
+    if key not in _TABLES:
+        space = StateSpace.of(layout, agents)
+        _TABLES.clear()
+        _TABLES[key] = (space, PairTables.of(space, freeze))
+    return _TABLES[key]
+
+
+def _jsonl(pos: np.ndarray, va: dict[str, np.ndarray]) -> bytes:
+    """JSON lines of violations, each ``json.dumps(Violation.to_json())``."""
+    lines = []
+    for n, ja, kd, ii, jj, ai, aj in zip(
+        va["state"], va["joint"], va["kind"], va["i"], va["j"], va["a_i"], va["a_j"]
+    ):
+        p = ", ".join(f"[{int(r)}, {int(c)}]" for r, c in pos[int(n)])
+        joint = ", ".join(str(int(a)) for a in ja)
+        lines.append(
+            f'{{"positions": [{p}], "joint_action": [{joint}], "kind": "{KIND_NAMES[int(kd)]}", '
+            f'"agents": [{int(ii)}, {int(jj)}], "actions": [{int(ai)}, {int(aj)}]}}\n'
+        )
+    return "".join(lines).encode()
+
+
+def check_chunk(shield: Shield, plan: ChunkPlan, lo: int, hi: int) -> ChunkResult:
+    """Evaluate and classify the states lo, ..., hi - 1 (see the module docstring)."""
+    t0 = time.perf_counter()
+    space, tables = tables_for(plan.layout, plan.agents, plan.freeze_on_goal)
+    k = plan.agents
+    cells = space.unrank_range(lo, hi)
+    pos = space.positions(cells)
+    n = len(cells)
+    safety = np.asarray(shield.safety(encode_obs(plan.layout, pos)))
+    if safety.shape != (n, k, NUM_ACTIONS):
+        raise ShieldkitError(
+            f"shield.safety returned shape {list(safety.shape)}, expected {[n, k, NUM_ACTIONS]}"
+        )
+    t1 = time.perf_counter()
+    allowed = safety > plan.threshold
+    codes = bits_to_codes(allowed)
+    margin = float(np.abs(safety.astype(np.float64) - plan.threshold).min()) if n else math.inf
+    empty = codes == 0
+    nonempty = ~empty.any(axis=1)
+    same_n = np.zeros(n, dtype=np.int64)
+    swap_n = np.zeros(n, dtype=np.int64)
+    for i in range(k):
+        own = np.where((codes[:, i, None] & ACTION_BITS) != 0, np.uint8(0xFF), np.uint8(0))
+        for j in range(i + 1, k):
+            same, swap = tables.conflicts(i, j, cells)
+            other = codes[:, j, None]
+            same_n += POPCOUNT[same & other & own].sum(axis=1, dtype=np.int64)
+            swap_n += POPCOUNT[swap & other & own].sum(axis=1, dtype=np.int64)
+    same_n *= nonempty
+    swap_n *= nonempty
+    per_state = same_n + swap_n
+    violating = per_state > 0
+    safe_total = safe_box_counts(tables, cells, np.full((n, k), ALL_ACTIONS, dtype=np.uint8))
+    safe_allowed = safe_box_counts(tables, cells, codes)
+    # The first violations: the violating states in order until max_listed are covered.
+    vstates = np.flatnonzero(violating)
+    if plan.max_listed is not None and not plan.want_jsonl:
+        upto = np.searchsorted(np.cumsum(per_state[vstates]), plan.max_listed) + 1
+        vstates = vstates[:upto]
+    va = violation_arrays(plan.layout, pos[vstates], allowed[vstates], plan.freeze_on_goal)
+    va["state"] = vstates[va["state"]]
+    jsonl = _jsonl(pos, va) if plan.want_jsonl else b""
+    if plan.max_listed is not None:
+        va = {key: value[: plan.max_listed] for key, value in va.items()}
+    va["state"] = va["state"] + lo
+    empties = np.argwhere(empty)
+    if plan.max_listed is not None:
+        empties = empties[: plan.max_listed]
+    empties[:, 0] += lo
+    f = space.num_floor
+    allowed_sum = np.stack(
+        [np.bincount(cells[:, i], weights=POPCOUNT[codes[:, i]], minlength=f) for i in range(k)]
+    ).astype(np.int64)
+    violating_cells = np.stack(
+        [np.bincount(cells[violating, i], minlength=f) for i in range(k)]
+    ).astype(np.int64)
+    permissive = -1
+    if k == 2:
+        permissive, _ = most_permissive_blocked(plan.layout, pos, plan.freeze_on_goal)
+    counts = {
+        "violations": int(per_state.sum()),
+        "same_cell": int(same_n.sum()),
+        "swap": int(swap_n.sum()),
+        "violating_states": int(violating.sum()),
+        "empty": int(empty.sum()),
+        "safe_total": int(safe_total.sum()),
+        "blocked": int((safe_total - safe_allowed).sum()),
+        "most_permissive": int(permissive),
+    }
+    return ChunkResult(
+        lo=lo,
+        hi=hi,
+        codes=codes,
+        counts=counts,
+        margin=margin,
+        violations=va,
+        empty=empties.astype(np.int64),
+        allowed_sum=allowed_sum,
+        violating_cells=violating_cells,
+        jsonl=jsonl,
+        safety=safety.astype(np.float32) if plan.keep_evaluation else None,
+        seconds={"evaluate": t1 - t0, "classify": time.perf_counter() - t1},
+    )
+
+
+def check_chunk_bytes(shield: Shield, plan: ChunkPlan, lo: int, hi: int) -> bytes:
+    """``check_chunk`` as ``.npz`` bytes (what a Ray task returns: one buffer, no pickles)."""
+    return check_chunk(shield, plan, lo, hi).to_bytes()
+
+
+# -- bad input --------------------------------------------------------------------------------
+
+
+def available_memory() -> int:
+    """Bytes of memory available to this process (MemAvailable, else the physical memory)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def chunk_bytes(layout: Layout, agents: int, chunk_size: int) -> int:
+    """Estimated peak bytes of one chunk: the observations (uint8 ``[n, K, obs_dim]``, one
+    float32 batch of them), the safety values and the per-state tables of the classification."""
+    dim = obs_dim(layout, agents)
+    per_state = agents * dim + agents * NUM_ACTIONS * 10 + agents * agents * 40 + 400
+    return chunk_size * per_state
+
+
+def check_chunk_size(layout: Layout, agents: int, chunk_size: int) -> None:
+    """ShieldkitError for a chunk size of 0 or less, or one whose chunk cannot fit in memory."""
+    if chunk_size <= 0:
+        raise ShieldkitError(f"--chunk-size must be a positive number of states, got {chunk_size}")
+    need, have = chunk_bytes(layout, agents, chunk_size), available_memory()
+    if need > have // 2:
+        fit = max(1, (have // 2) // max(1, chunk_bytes(layout, agents, 1)))
+        raise ShieldkitError(
+            f"--chunk-size {chunk_size:,} needs about {need / 2**30:.1f} GiB per chunk, more than "
+            f"half of the {have / 2**30:.1f} GiB available; use at most {fit:,}"
+        )
+
+
+# -- the work directory (resume) --------------------------------------------------------------
+
+
+def _manifest(plan: ChunkPlan, options: StreamOptions) -> dict[str, Any]:
+    return {
+        "format": FORMAT,
+        "shield_sha256": options.shield_sha256,
+        "layout_text": plan.layout.text,
+        "agents": plan.agents,
+        "threshold": plan.threshold,
+        "freeze_on_goal": plan.freeze_on_goal,
+        "states": plan.count,
+        "chunk_size": plan.chunk_size,
+        "max_listed": plan.max_listed,
+        "all_violations": plan.want_jsonl,
+    }
+
+
+def open_work_dir(path: Path, plan: ChunkPlan, options: StreamOptions) -> None:
+    """Create ``path`` with its manifest, or check that it holds chunks of this very check."""
+    path.mkdir(parents=True, exist_ok=True)
+    manifest = path / "manifest.json"
+    mine = _manifest(plan, options)
+    if manifest.is_file():
+        try:
+            theirs = json.loads(manifest.read_text())
+        except (OSError, json.JSONDecodeError):
+            raise ShieldkitError(f"{manifest}: not a readable work-directory manifest") from None
+        differ = [k for k in mine if theirs.get(k) != mine[k]]
+        if differ:
+            raise ShieldkitError(
+                f"work directory {path} holds chunks of another check ({differ[0]}: "
+                f"{theirs.get(differ[0])!r} there, {mine[differ[0]]!r} now); use another "
+                "--work-dir or delete it"
+            )
+    else:
+        atomic_write_text(manifest, json.dumps(mine, indent=2) + "\n")
+
+
+def _chunk_path(work: Path, lo: int) -> Path:
+    return work / f"chunk-{lo:012d}.npz"
+
+
+def load_finished(work: Path | None, lo: int) -> ChunkResult | None:
+    """The chunk starting at ``lo`` from the work directory, if it finished there."""
+    if work is None:
+        return None
+    path = _chunk_path(work, lo)
+    if not path.is_file():
+        return None
+    try:
+        return ChunkResult.from_bytes(path.read_bytes())
+    except (OSError, ValueError, KeyError):
+        return None  # a damaged file is recomputed
+
+
+# -- running the chunks -----------------------------------------------------------------------
+
+Runner = Callable[[Shield, ChunkPlan, list[tuple[int, int]]], Iterator[ChunkResult]]
+"""Runs chunks (in any order), yielding each result when it is done."""
+
+
+def run_local(
+    shield: Shield, plan: ChunkPlan, ranges: list[tuple[int, int]]
+) -> Iterator[ChunkResult]:
+    """The chunks one after the other in this process."""
+    for lo, hi in ranges:
+        yield check_chunk(shield, plan, lo, hi)
+
+
+def _bar(options: StreamOptions, total: int, desc: str, unit: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit=unit,
+        unit_scale=True,
+        delay=2.0,
+        disable=not options.progress,
+        leave=False,
+        dynamic_ncols=True,
+    )
+
+
+def verify_streaming(
+    shield: Shield,
+    options: StreamOptions | None = None,
+    layout: Layout | None = None,
+    runner: Runner | None = None,
+) -> VerificationResult:
+    """Check ``shield`` on every state of its layout in chunks (module docstring).
+
+    The result equals ``verify_exhaustive``'s one-pass result (with ``max_listed=None``) and
+    adds exact counts; ``result.extra`` holds the heat-map counts, timings and the liveness
+    search's memory, and for at most ``KEEP_EVALUATION_UP_TO`` states the ShieldEvaluation.
+    """
+    opts = options or StreamOptions()
+    start = time.perf_counter()
+    lay = layout if layout is not None else shield_layout(shield)
+    check_shield_fits(shield, lay)
+    k = shield.meta.agents
+    check_chunk_size(lay, k, opts.chunk_size)
+    if opts.max_listed is not None and opts.max_listed < 0:
+        raise ShieldkitError(f"--max-violations must be 0 or more, got {opts.max_listed}")
+    freeze = bool(shield.meta.env_config.get("freeze_on_goal", True))
+    space, tables = tables_for(lay, k, freeze)
+    keep_ev = space.count <= min(KEEP_EVALUATION_UP_TO, opts.chunk_size)
+    plan = ChunkPlan(
+        layout=lay,
+        agents=k,
+        threshold=float(shield.meta.threshold),
+        freeze_on_goal=freeze,
+        count=space.count,
+        chunk_size=opts.chunk_size,
+        max_listed=opts.max_listed,
+        want_jsonl=opts.all_violations is not None,
+        keep_evaluation=keep_ev,
+    )
+    if opts.work_dir is not None:
+        open_work_dir(Path(opts.work_dir), plan, opts)
+    work = None if opts.work_dir is None else Path(opts.work_dir)
+    ranges = plan.ranges()
+    done: dict[int, ChunkResult] = {}
+    for lo, _ in ranges:
+        found = load_finished(work, lo)
+        if found is not None:
+            done[lo] = found
+    todo = [r for r in ranges if r[0] not in done]
+    resumed = len(done)
+    with _bar(opts, space.count, "verify", "states") as bar:
+        bar.update(sum(c.hi - c.lo for c in done.values()))
+        for res in (runner or run_local)(shield, plan, todo):
+            if work is not None:
+                atomic_write_bytes(_chunk_path(work, res.lo), res.to_bytes())
+            done[res.lo] = res
+            bar.update(res.hi - res.lo)
+    chunks = [done[lo] for lo, _ in ranges]
+    checked = time.perf_counter()
+    result = _reduce(shield, plan, opts, space, tables, chunks, start)
+    extra = dict(result.extra)
+    extra.update(
+        chunks=len(chunks),
+        resumed_chunks=resumed,
+        chunk_size=plan.chunk_size,
+        backend=opts.backend,
+        check_seconds=checked - start,
+        evaluation_seconds=sum(c.seconds.get("evaluate", 0.0) for c in chunks),
+        classify_seconds=sum(c.seconds.get("classify", 0.0) for c in chunks),
+    )
+    return replace(result, seconds=time.perf_counter() - start, extra=extra)
+
+
+def _violations(
+    plan: ChunkPlan, space: StateSpace, chunks: Iterable[ChunkResult]
+) -> list[Violation]:
+    out: list[Violation] = []
+    for c in chunks:
+        if plan.max_listed is not None and len(out) >= plan.max_listed:
+            break
+        va = c.violations
+        if not len(va.get("state", ())):
+            continue
+        pos = space.positions(space.unrank(va["state"]))
+        for p, ja, kd, ii, jj, ai, aj in zip(
+            pos, va["joint"], va["kind"], va["i"], va["j"], va["a_i"], va["a_j"]
+        ):
+            out.append(
+                Violation(
+                    positions_key(p),
+                    tuple(int(a) for a in ja),
+                    KIND_NAMES[int(kd)],
+                    (int(ii), int(jj)),
+                    (int(ai), int(aj)),
+                )
+            )
+    return out if plan.max_listed is None else out[: plan.max_listed]
+
+
+def _empties(plan: ChunkPlan, space: StateSpace, chunks: Iterable[ChunkResult]) -> list[EmptySet]:
+    out: list[EmptySet] = []
+    for c in chunks:
+        if plan.max_listed is not None and len(out) >= plan.max_listed:
+            break
+        if len(c.empty):
+            pos = space.positions(space.unrank(c.empty[:, 0]))
+            out += [EmptySet(positions_key(p), int(a)) for p, a in zip(pos, c.empty[:, 1])]
+    return out if plan.max_listed is None else out[: plan.max_listed]
+
+
+def _first_states(space: StateSpace, mask: np.ndarray, limit: int | None) -> tuple[Any, ...]:
+    idx = np.flatnonzero(mask)
+    if limit is not None:
+        idx = idx[:limit]
+    pos = space.positions(space.unrank(idx))
+    return tuple(positions_key(p) for p in pos)
+
+
+def streaming_liveness(
+    space: StateSpace,
+    tables: PairTables,
+    chunks: list[ChunkResult],
+    max_listed: int | None,
+    progress: bool = False,
+) -> Liveness:
+    """Property (3) from the chunks' allowed masks, over the implicit graph."""
+    start = time.perf_counter()
+    keys = DenseKeys(space, tables)
+    valid = keys.valid_flags()
+    packed = np.zeros(keys.size, dtype=np.uint32)
+    for c in chunks:
+        keys.pack_codes(c.lo, c.codes, packed)
+    opts = StreamOptions(progress=progress)
+    with _bar(opts, space.count, "liveness (shield)", "states") as bar:
+        live_d = implicit_goal_distances(
+            space, tables, packed, keys=keys, valid=valid, progress=bar
+        )
+    live = keys.by_rank(live_d) >= 0
+    del live_d, packed
+    with _bar(opts, space.count, "liveness (map)", "states") as bar:
+        map_d = implicit_goal_distances(space, tables, None, keys=keys, valid=valid, progress=bar)
+    map_live = keys.by_rank(map_d) >= 0
+    del map_d
+    dead = map_live & ~live
+    memory = keys.nbytes(with_codes=True) + valid.nbytes + space.count * 2
+    goal = positions_key(np.asarray(space.layout.goals[: space.agents]))
+    n_dead, n_map = int(dead.sum()), int((~map_live).sum())
+    listed_dead = _first_states(space, dead, max_listed)
+    listed_map = _first_states(space, ~map_live, max_listed)
+    return Liveness(
+        holds=n_dead == 0,
+        deadlocked=listed_dead,
+        map_deadlocked=listed_map,
+        live_states=int(live.sum()),
+        goal=goal,
+        seconds=time.perf_counter() - start,
+        deadlocked_count=n_dead if n_dead > len(listed_dead) else None,
+        map_deadlocked_count=n_map if n_map > len(listed_map) else None,
+        memory_bytes=memory,
+    )
+
+
+def _write_all_violations(path: Path, chunks: list[ChunkResult]) -> None:
+    """Concatenate the chunks' JSON lines into ``path`` atomically (streamed, not in memory)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            for c in chunks:
+                fh.write(c.jsonl)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _reduce(
+    shield: Shield,
+    plan: ChunkPlan,
+    opts: StreamOptions,
+    space: StateSpace,
+    tables: PairTables,
+    chunks: list[ChunkResult],
+    start: float,
+) -> VerificationResult:
+    total = {key: sum(c.counts[key] for c in chunks) for key in chunks[0].counts}
+    violations = _violations(plan, space, chunks)
+    empties = _empties(plan, space, chunks)
+    margins = [c.margin for c in chunks if math.isfinite(c.margin)]
+    margin = min(margins) if margins else None
+    liveness = (
+        streaming_liveness(space, tables, chunks, plan.max_listed, opts.progress)
+        if opts.liveness
+        else None
+    )
+    if opts.all_violations is not None:
+        _write_all_violations(Path(opts.all_violations), chunks)
+    k = plan.agents
+    allowed_sum = np.sum([c.allowed_sum for c in chunks], axis=0)
+    violating_cells = np.sum([c.violating_cells for c in chunks], axis=0)
+    visits = math.perm(space.num_floor - 1, k - 1)
+    extra: dict[str, Any] = {
+        "heatmap": {
+            "floor": space.floor,
+            "allowed_mean": allowed_sum / visits,
+            "violating_states": violating_cells,
+            "layout": plan.layout,
+        },
+    }
+    if plan.keep_evaluation:
+        ev = ShieldEvaluation(
+            layout=plan.layout,
+            agents=k,
+            states=space.positions(space.unrank_range(0, space.count)),
+            safety=np.concatenate([c.safety for c in chunks if c.safety is not None]),
+            allowed=np.concatenate([c.safety for c in chunks if c.safety is not None])
+            > plan.threshold,
+            threshold=plan.threshold,
+            freeze_on_goal=plan.freeze_on_goal,
+            seconds=sum(c.seconds.get("evaluate", 0.0) for c in chunks),
+            env_config=dict(shield.meta.env_config),
+        )
+        extra["evaluation"] = ev
+    n_viol, n_empty = total["violations"], total["empty"]
+    return VerificationResult(
+        env="gridworld",
+        layout=plan.layout.name,
+        agents=k,
+        method="exhaustive",
+        states_checked=space.count,
+        joint_actions_checked=space.count * NUM_ACTIONS**k,
+        seconds=time.perf_counter() - start,
+        violations=tuple(violations),
+        empty=tuple(empties),
+        conservativeness_count=total["blocked"],
+        conservativeness_fraction=total["blocked"] / total["safe_total"]
+        if total["safe_total"]
+        else 0.0,
+        margin=margin,
+        liveness=liveness,
+        most_permissive_count=total["most_permissive"] if k == 2 else None,
+        safe_joint_actions=total["safe_total"],
+        violation_count=n_viol if n_viol > len(violations) else None,
+        violating_state_count=total["violating_states"] if n_viol > len(violations) else None,
+        violation_kinds={"same_cell": total["same_cell"], "swap": total["swap"]}
+        if n_viol > len(violations)
+        else None,
+        empty_count=n_empty if n_empty > len(empties) else None,
+        extra=extra,
+    )
+
+
+def remove_work_dir(path: Path) -> None:
+    """Delete a work directory (its manifest and chunk files only)."""
+    if (path / "manifest.json").is_file():
+        shutil.rmtree(path)
