@@ -120,10 +120,10 @@ def verify_shield(
         raise ShieldkitError(f"unknown method {method!r}: use exhaustive, z3 or both")
     env = shield.meta.env_id
     if env == "overcooked":
-        if method == "z3":
+        if method in ("z3", "both"):
             raise ShieldkitError(
-                "z3 verification needs a finite gridworld; Overcooked shields get a sampled "
-                "audit (use --method exhaustive)"
+                f"--method {method} needs a finite gridworld (z3); Overcooked shields get a "
+                "sampled audit: leave --method out"
             )
         from shieldkit.verify.sampled import verify_sampled
 
