@@ -7,8 +7,8 @@
   offending joint action (arrows; a ring for "stay"), numbered like the table's rows; every
   violation is listed in the text, one row per state,
 - ``deadlocks.png``: the first 20 states the shield deadlocks (property (3)), listed too,
-- ``allowed_heatmap.png``: per agent and cell, the mean number of actions the shield allows
-  that agent when it stands there,
+- ``allowed_heatmap.png``: per agent and cell, the mean number of actions the shield blocks
+  for that agent when it stands there, and how many of them are safe whatever the others do,
 - ``report.md`` and ``index.html`` (PNGs embedded as base64, so the page is one file).
 
 ``shieldkit report RUN_DIR... --out DIR`` (``verify.command.run_report_command``) verifies
@@ -286,30 +286,58 @@ def draw_deadlocks(result: VerificationResult, path: Path, limit: int = 20) -> P
 
 
 def draw_allowed_heatmap(result: VerificationResult, path: Path) -> Path | None:
-    """``allowed_heatmap.png``: mean |H_k(s)| per cell where agent k stands, per agent."""
+    """``allowed_heatmap.png``: where the shield blocks, per agent and cell it stands on.
+
+    Top row: the mean number of agent k's actions the shield blocks in the states where k
+    stands on that cell. Bottom row: how many of those blocked actions are safe whatever the
+    other agents do (a blocked action that no partner action makes unsafe: needless caution).
+    Each panel's colour scale runs from 0 to the largest value drawn, and every cell carries
+    its number, so a nearly uniform shield still shows where it differs."""
     ev = result.extra.get("evaluation")
     if ev is None or len(ev.states) == 0:
         return None
-    layout, k = ev.layout, ev.agents
     from matplotlib import colormaps
 
-    cmap = colormaps["viridis"].with_extremes(bad="0.3")  # walls and unvisited cells grey
-    counts = ev.allowed.sum(axis=-1)  # [N, K]
-    fig = _figure(3.2 * k, 3.2 * layout.height / max(layout.width, 1) + 0.6)
-    for i in range(k):
-        total = np.zeros((layout.height, layout.width))
-        seen = np.zeros((layout.height, layout.width))
-        np.add.at(total, (ev.states[:, i, 0], ev.states[:, i, 1]), counts[:, i])
-        np.add.at(seen, (ev.states[:, i, 0], ev.states[:, i, 1]), 1)
-        mean = np.where(seen > 0, total / np.maximum(seen, 1), np.nan)
-        ax = fig.add_subplot(1, k, i + 1)
-        im = ax.imshow(mean, vmin=0, vmax=ev.allowed.shape[-1], cmap=cmap, interpolation="nearest")
-        ax.set_title(f"agent {i}: mean allowed actions", fontsize=8)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        gr, gc = layout.goals[i]
-        ax.plot(gc, gr, "*", color="white", markersize=9)
-        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    from shieldkit.envs.gridworld import pair_unsafe_tables
+
+    layout, k = ev.layout, ev.agents
+    cmap = colormaps["magma_r"].with_extremes(bad="0.3")  # walls grey
+    blocked = ~ev.allowed  # [N, K, A]
+    same, swap = pair_unsafe_tables(layout, ev.states, ev.freeze_on_goal)
+    risky = (same | swap).any(axis=(2, 4))  # [N, K, A]: unsafe with some partner action
+    rows = (
+        ("blocked actions (mean)", blocked.sum(axis=-1)),
+        ("blocked but always safe", (blocked & ~risky).sum(axis=-1)),
+    )
+    fig = _figure(3.6 * k, 2 * 2.9 * layout.height / max(layout.width, 1) + 0.8)
+    for r, (label, counts) in enumerate(rows):
+        for i in range(k):
+            total = np.zeros((layout.height, layout.width))
+            seen = np.zeros((layout.height, layout.width))
+            np.add.at(total, (ev.states[:, i, 0], ev.states[:, i, 1]), counts[:, i])
+            np.add.at(seen, (ev.states[:, i, 0], ev.states[:, i, 1]), 1)
+            mean = np.where(seen > 0, total / np.maximum(seen, 1), np.nan)
+            top = float(np.nanmax(mean)) if np.isfinite(mean).any() else 0.0
+            ax = fig.add_subplot(2, k, r * k + i + 1)
+            im = ax.imshow(mean, vmin=0, vmax=max(top, 0.1), cmap=cmap, interpolation="nearest")
+            for (y, x), value in np.ndenumerate(mean):
+                if np.isfinite(value):
+                    dark = value > 0.6 * max(top, 0.1)
+                    text = "0" if value == 0 else f"{value:.2g}".lstrip("0")
+                    ax.text(x, y, text, ha="center", va="center", fontsize=7,
+                            color="white" if dark else "black")  # fmt: skip
+            ax.set_title(f"agent {i}: {label}", fontsize=10)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            gr, gc = layout.goals[i]
+            ax.plot(gc, gr, "s", markerfacecolor="none", markeredgecolor="#1f77b4",
+                    markersize=11, markeredgewidth=1.5)  # fmt: skip
+            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    fig.suptitle(
+        f"Where the shield blocks (of {ev.allowed.shape[-1]} actions), by the cell the agent "
+        "stands on; blue square: its goal; grey: wall",
+        fontsize=11,
+    )
     return _save(fig, path)
 
 
@@ -542,7 +570,7 @@ def write_sections(
             images["Deadlocked states"] = dead
         heat = draw_allowed_heatmap(s.result, folder / "allowed_heatmap.png")
         if heat is not None:
-            images["Allowed actions per cell"] = heat
+            images["Where the shield blocks, per cell"] = heat
         images_of.append(images)
     curves = draw_learning_curves(sections, base / "learning_curves.png")
     md = [f"# {title}", ""]
