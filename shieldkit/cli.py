@@ -158,13 +158,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", help="run directory, learned shield file, or table shield file")
     p.add_argument(
         "--method",
-        choices=["exhaustive", "z3", "both"],
-        default="exhaustive",
-        help="gridworld: enumerate every state, ask z3, or both and compare (Overcooked "
-        "shields always get a sampled audit)",
+        choices=["exhaustive", "z3", "both", "sampled", "position", "ibp"],
+        default=None,
+        help="gridworld: enumerate every state (exhaustive, the default), ask z3, or both and "
+        "compare; Overcooked: sampled (rollout states, the default), position (every "
+        "reachable chef placement, with bound propagation) or ibp (bound propagation only)",
     )
     p.add_argument("--json", default=None, metavar="FILE", help="write the verification JSON")
     p.add_argument("--report", default=None, metavar="DIR", help="write a report directory")
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        metavar="N",
+        help="states per chunk of the streaming exhaustive check (default 131072)",
+    )
+    p.add_argument(
+        "--max-violations",
+        type=int,
+        default=1000,
+        metavar="N",
+        help="list the first N entries of each list in the JSON and report (-1: all); the "
+        "counts stay exact",
+    )
+    p.add_argument(
+        "--all-violations",
+        default=None,
+        metavar="FILE",
+        help="stream every violation to FILE as JSON lines",
+    )
+    p.add_argument(
+        "--work-dir",
+        default=None,
+        metavar="DIR",
+        help="keep each finished chunk in DIR; a killed check rerun with it resumes there",
+    )
+    p.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help="run the exhaustive check's chunks here or as Ray tasks",
+    )
+    p.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
+    p.add_argument(
+        "--configurations",
+        type=int,
+        default=64,
+        metavar="M",
+        help="--method position: object configurations per chef placement",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument(
         "--episodes", type=int, default=20, help="rollout episodes for sampled audits (Overcooked)"
     )

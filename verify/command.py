@@ -35,6 +35,7 @@ from shieldkit.verify.results import (
     describe_joint_action,
     verdict,
 )
+from shieldkit.verify.streaming import StreamOptions
 
 if TYPE_CHECKING:
     from shieldkit.verify.sampled import Policy
@@ -43,7 +44,17 @@ EXIT_OK = 0
 EXIT_VIOLATION = 1
 
 METHODS = ("exhaustive", "z3", "both")
-"""Values of ``--method``."""
+"""Methods for gridworld shields (every state)."""
+
+OVERCOOKED_METHODS = ("sampled", "position", "ibp")
+"""Methods for Overcooked shields: the rollout audit, the position-complete audit (every
+reachable chef placement, with bound propagation too), bound propagation alone."""
+
+ALL_METHODS = (*METHODS, *OVERCOOKED_METHODS)
+"""Values of ``--method`` (default: ``exhaustive`` for gridworld, ``sampled`` for Overcooked)."""
+
+DEFAULT_MAX_VIOLATIONS = 1000
+"""``--max-violations`` default: entries listed per list of the JSON and report."""
 
 
 def _check_run_config(run_dir: Path, shield: Shield) -> None:
@@ -104,36 +115,62 @@ def _rollout_policy(path: str | Path, shield: Shield, seed: int) -> Policy:
 
 def verify_shield(
     shield: Shield,
-    method: str = "exhaustive",
+    method: str | None = "exhaustive",
     *,
     episodes: int = 20,
     seed: int = 0,
     z3_query: str = "auto",
     policy: str | Path | None = None,
+    stream: StreamOptions | None = None,
+    configurations: int = 64,
 ) -> VerificationResult:
-    """Verify any shield: gridworld -> exhaustive / z3 / both, Overcooked -> sampled audit.
+    """Verify any shield: gridworld -> exhaustive / z3 / both, Overcooked -> sampled /
+    position / ibp (``method`` None: ``exhaustive`` or ``sampled``, by the shield's env).
 
-    ``policy``: a trained policy file or run directory whose actor, restricted to the
-    shield's allowed sets, chooses the sampled audit's rollout actions (None: random actions);
-    a gridworld check enumerates every state and takes no policy."""
-    if method not in METHODS:
-        raise ShieldkitError(f"unknown method {method!r}: use exhaustive, z3 or both")
+    ``stream``: how the exhaustive check streams over the states (chunk size, listed
+    entries, work directory, backend; ``verify.streaming.StreamOptions``). ``policy``: a
+    trained policy file or run directory whose actor, restricted to the shield's allowed
+    sets, chooses the rollout actions of the Overcooked audits (None: random actions); a
+    gridworld check enumerates every state and takes no policy. ``configurations``: object
+    configurations per chef placement in the position-complete audit."""
     env = shield.meta.env_id
+    if method is None:
+        method = "sampled" if env == "overcooked" else "exhaustive"
+    if method not in ALL_METHODS:
+        raise ShieldkitError(f"unknown method {method!r}: use one of {', '.join(ALL_METHODS)}")
     if env == "overcooked":
-        if method in ("z3", "both"):
+        if method in METHODS:
             raise ShieldkitError(
-                f"--method {method} needs a finite gridworld (z3); Overcooked shields get a "
-                "sampled audit: leave --method out"
+                f"--method {method} needs a finite gridworld (it enumerates every state); "
+                "Overcooked shields get a sampled audit (--method sampled, the default), a "
+                "position-complete audit (--method position) or bound propagation (--method ibp)"
             )
-        from shieldkit.verify.sampled import verify_sampled
-
         rollout = None if policy is None else _rollout_policy(policy, shield, seed)
         name = None if policy is None else str(policy)
-        return verify_sampled(
-            shield, episodes=episodes, seed=seed, policy=rollout, policy_name=name
+        if method == "sampled":
+            from shieldkit.verify.sampled import verify_sampled
+
+            return verify_sampled(
+                shield, episodes=episodes, seed=seed, policy=rollout, policy_name=name
+            )
+        from shieldkit.verify.positions import verify_positions
+
+        return verify_positions(
+            shield,
+            episodes=episodes,
+            configurations=configurations,
+            seed=seed,
+            policy=rollout,
+            policy_name=name,
+            audit=method == "position",
         )
     if env != "gridworld":
         raise ShieldkitError(f"cannot verify a shield for environment {env!r}")
+    if method in OVERCOOKED_METHODS:
+        raise ShieldkitError(
+            f"--method {method} is for Overcooked shields; a gridworld shield is checked on "
+            "every state (use exhaustive, z3 or both)"
+        )
     if policy is not None:
         raise ShieldkitError(
             "--policy is for the sampled audit of Overcooked shields; a gridworld check "
@@ -141,9 +178,15 @@ def verify_shield(
         )
     from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
 
-    evaluation = evaluate_shield(shield)
     if method == "exhaustive":
-        return verify_exhaustive(shield, evaluation=evaluation)
+        opts = stream or StreamOptions()
+        if opts.backend == "ray":
+            from shieldkit.verify.distributed import ray_runner
+            from shieldkit.verify.streaming import verify_streaming
+
+            return verify_streaming(shield, opts, runner=ray_runner(opts.address))
+        return verify_exhaustive(shield, options=opts)
+    evaluation = evaluate_shield(shield)
     from shieldkit.verify import smt
 
     if method == "z3":
@@ -162,8 +205,9 @@ def _violation_lines(result: VerificationResult, limit: int = 10) -> list[str]:
             f"    {list(map(list, positions))}: {describe_joint_action(result.env, v.joint_action)}"
             f" -> {v.kind}{more}"
         )
-    if len(groups) > limit:
-        lines.append(f"    ... and {len(groups) - limit:,} more states (see --json / --report)")
+    more = result.violating_states - min(limit, len(groups))
+    if more > 0:
+        lines.append(f"    ... and {more:,} more states (see --json / --report / --all-violations)")
     return lines
 
 
@@ -184,9 +228,11 @@ def summary_lines(result: VerificationResult) -> list[str]:
     else:
         what = "joint action" if result.agents == 2 else "agent pair"
         c1 = (
-            f"VIOLATED: {_plural(len(result.violations), 'allowed unsafe ' + what)} in "
+            f"VIOLATED: {_plural(result.violations_total, 'allowed unsafe ' + what)} in "
             f"{_plural(result.violating_states, 'state')}"
         )
+        kinds = result.kind_counts
+        c1 += f" ({kinds.get('same_cell', 0):,} same_cell, {kinds.get('swap', 0):,} swap)"
     lines.append(f"(1) no allowed unsafe joint action:      {c1}")
     if not result.constraint1_holds:
         lines.append(f"    positions {coords} of agent 0, 1, ...: the allowed joint action -> kind")
@@ -194,7 +240,7 @@ def summary_lines(result: VerificationResult) -> list[str]:
     c2 = (
         "holds"
         if result.constraint2_holds
-        else f"VIOLATED: {_plural(len(result.empty), 'empty set')}"
+        else f"VIOLATED: {_plural(result.empty_total, 'empty set')}"
     )
     lines.append(f"(2) every allowed set nonempty:          {c2}")
     if result.liveness is not None:
@@ -202,14 +248,19 @@ def summary_lines(result: VerificationResult) -> list[str]:
         if live.holds:
             c3 = f"holds (the goal is reachable from {live.live_states:,} states)"
         else:
-            c3 = f"VIOLATED: {_plural(len(live.deadlocked), 'state')} deadlocked by the shield"
-        if live.map_deadlocked:
-            c3 += f"; {len(live.map_deadlocked):,} deadlocked by the map itself (not counted)"
+            c3 = f"VIOLATED: {_plural(live.deadlocked_total, 'state')} deadlocked by the shield"
+        if live.map_deadlocked_total:
+            c3 += f"; {live.map_deadlocked_total:,} deadlocked by the map itself (not counted)"
         lines.append(f"(3) the goal stays reachable (liveness): {c3}")
         for positions in live.deadlocked[:5]:
             lines.append(f"    {list(map(list, positions))} cannot reach the goal")
-        if len(live.deadlocked) > 5:
-            lines.append(f"    ... and {len(live.deadlocked) - 5:,} more (see --json / --report)")
+        if live.deadlocked_total > 5:
+            lines.append(f"    ... and {live.deadlocked_total - 5:,} more (see --json / --report)")
+        if live.memory_bytes is not None:
+            lines.append(
+                f"    liveness graph: implicit (per-agent tables), {live.memory_bytes / 2**20:,.1f}"
+                f" MiB of distances, flags and allowed masks, {live.seconds:.1f} s"
+            )
     if result.agreement is not None:
         a = result.agreement
         word = "agree" if a.agree else f"DISAGREE on {_plural(len(a.disagreements), 'state')}"
@@ -238,8 +289,71 @@ def summary_lines(result: VerificationResult) -> list[str]:
         )
         lines.append(f"rollouts    {s.rollout_policy}")
         lines.append(f"            ({s.note})")
+    if result.position_audit is not None:
+        lines += position_lines(result.position_audit)
+    if result.truncated:
+        lines.append(
+            "listed      the JSON and report list the first entries of each list "
+            "(--max-violations); the counts above are exact"
+        )
+    chunks = result.extra.get("chunks")
+    if chunks and chunks > 1:
+        lines.append(
+            f"streamed    {chunks:,} chunks of {result.extra.get('chunk_size', 0):,} states "
+            f"({result.extra.get('resumed_chunks', 0):,} resumed), backend "
+            f"{result.extra.get('backend', 'local')}"
+        )
     lines.append(f"verdict     {verdict(result)}")
     return lines
+
+
+def position_lines(audit: dict[str, Any]) -> list[str]:
+    """Summary lines of an Overcooked position-complete audit / bound propagation."""
+    lines = []
+    pos = audit.get("audit")
+    if pos is not None:
+        lines.append(
+            f"placements  {pos['pose_pairs']:,} reachable (positions, orientations) of the two "
+            f"chefs x {pos['configurations']:,} object configurations from visited states"
+        )
+        lines.append(
+            f"            {pos['violating_pose_pairs']:,} placements with an allowed collision; "
+            f"{pos['unvisited_pose_pairs']:,} never visited by the rollouts"
+        )
+    ibp = audit.get("ibp")
+    if ibp is not None:
+        lines.append(
+            f"bounds      {ibp['certified']:,} of {ibp['total']:,} (placement, colliding joint "
+            f"action) certified blocked for every object configuration "
+            f"({ibp['fraction']:.1%}; {ibp['note']})"
+        )
+    return lines
+
+
+def stream_options(args: argparse.Namespace, path: str | Path) -> StreamOptions:
+    """The ``StreamOptions`` of the verify flags."""
+    from shieldkit.verify.certificate import sha256_file, shield_file
+    from shieldkit.verify.streaming import DEFAULT_CHUNK_SIZE
+
+    work = getattr(args, "work_dir", None)
+    sha = None
+    if work:
+        file = shield_file(path)
+        sha = sha256_file(file) if file.is_file() else None
+    limit = getattr(args, "max_violations", DEFAULT_MAX_VIOLATIONS)
+    every = getattr(args, "all_violations", None)
+    return StreamOptions(
+        chunk_size=DEFAULT_CHUNK_SIZE
+        if getattr(args, "chunk_size", None) is None
+        else int(args.chunk_size),
+        max_listed=None if limit is None or limit < 0 else int(limit),
+        all_violations=None if not every else Path(every),
+        work_dir=None if not work else Path(work),
+        progress=not getattr(args, "no_progress", False) and sys.stderr.isatty(),
+        backend=str(getattr(args, "backend", None) or "local"),
+        address=getattr(args, "address", None),
+        shield_sha256=sha,
+    )
 
 
 def exit_code(result: VerificationResult) -> int:
@@ -277,8 +391,23 @@ def run_verify_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit verify``."""
     if getattr(args, "certificate", None):
         return _recheck_certificate(args)
-    method = getattr(args, "method", "exhaustive")
+    method = getattr(args, "method", None)
+    stream = stream_options(args, args.path)
+    if stream.backend not in ("local", "ray"):
+        raise ShieldkitError(f"unknown backend {stream.backend!r}: use local or ray")
+    if stream.address and stream.backend != "ray":
+        raise ShieldkitError("--address is for --backend ray")
+    if stream.chunk_size <= 0:
+        raise ShieldkitError(
+            f"--chunk-size must be a positive number of states, got {stream.chunk_size}"
+        )
     shield = load_for_verify(args.path)
+    if stream.backend == "ray" and (method or "exhaustive") != "exhaustive":
+        raise ShieldkitError("--backend ray shards the exhaustive check (--method exhaustive)")
+    if stream.backend == "ray" and stream.address:
+        from shieldkit.verify.distributed import check_reachable
+
+        check_reachable(stream.address)
     result = verify_shield(
         shield,
         method,
@@ -286,6 +415,8 @@ def run_verify_command(args: argparse.Namespace) -> int:
         seed=int(getattr(args, "seed", 0)),
         z3_query=str(getattr(args, "z3_query", None) or "auto"),
         policy=getattr(args, "policy", None),
+        stream=stream,
+        configurations=int(getattr(args, "configurations", 64)),
     )
     print("\n".join(summary_lines(result)))
     json_path: Any = getattr(args, "json", None)
@@ -297,6 +428,8 @@ def run_verify_command(args: argparse.Namespace) -> int:
 
         index = write_report(result, report_dir)
         print(f"report      {index}")
+    if stream.all_violations is not None and result.env == "gridworld":
+        print(f"violations  every one in {stream.all_violations} (JSON lines)")
     if result.certified:
         from shieldkit.verify import certificate as cert_mod
 
@@ -324,7 +457,7 @@ def run_report_command(args: argparse.Namespace) -> int:
         if not path.is_dir():
             raise ShieldkitError(f"not a run directory: {path}")
         shield = load_for_verify(path)
-        result = verify_shield(shield, "exhaustive")
+        result = verify_shield(shield, None)
         metrics_file = path / "metrics.csv"
         metrics = read_metrics(metrics_file) if metrics_file.is_file() else None
         sections.append(RunSection(path.name or str(path), result, metrics))

@@ -403,18 +403,22 @@ def verify_exhaustive(
     *,
     evaluation: ShieldEvaluation | None = None,
     batch_size: int = 8192,
+    options: Any = None,
 ) -> VerificationResult:
-    """Check constraints (1) and (2) of ``shield`` on every state of its gridworld layout.
+    """Check (1), (2) and (3) of ``shield`` on every state of its gridworld layout.
 
-    ``layout`` defaults to the shield's own (``shield_layout``); pass ``evaluation`` to reuse
-    a shield evaluation (the ``seconds`` then count only the check). ``result.extra`` holds
-    the ``ShieldEvaluation`` and ``ExhaustiveFindings`` for reports.
+    ``layout`` defaults to the shield's own (``shield_layout``). Without ``evaluation`` the
+    check streams over the states in chunks (``verify.streaming``, ``options``: its
+    ``StreamOptions``); for at most one chunk of states ``result.extra["evaluation"]`` holds
+    the ``ShieldEvaluation``, as before. Pass ``evaluation`` to check a materialised
+    evaluation in one pass (the ``seconds`` then count only the check; ``extra`` also holds
+    the ``ExhaustiveFindings``). Both give the same result.
     """
     start = time.perf_counter()
-    ev = (
-        evaluation
-        if evaluation is not None
-        else evaluate_shield(shield, layout, batch_size=batch_size)
-    )
-    findings = check_evaluation(ev)
-    return build_result(ev, findings, "exhaustive", time.perf_counter() - start)
+    if evaluation is None:
+        from shieldkit.verify.streaming import verify_streaming
+
+        return verify_streaming(shield, options, layout)
+    findings = check_evaluation(evaluation)
+    del batch_size
+    return build_result(evaluation, findings, "exhaustive", time.perf_counter() - start)

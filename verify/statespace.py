@@ -62,7 +62,7 @@ class StateSpace:
     @property
     def num_floor(self) -> int:
         """F, the number of floor cells."""
-        return int(len(self.floor))
+        return len(self.floor)
 
     def unrank(self, index: np.ndarray) -> np.ndarray:
         """Floor-cell indices of the states ``index`` int ``[n]`` -> int64 ``[n, K]``."""

@@ -1,0 +1,102 @@
+"""``shieldkit verify ... --backend ray [--address ADDR]``: the streaming check's chunks as Ray tasks.
+
+Each chunk of the state index range is one task (``check_chunk_bytes``, one CPU); the shield
+travels once through Ray's object store, each task returns its chunk's ``.npz`` bytes, and the
+driver reduces the chunks in index order exactly as the local run does, so the result is
+identical (liveness runs on the driver, from the chunks' allowed masks). Ray is imported
+lazily, started locally when no address is given (as ``shieldkit experiment`` does), and an
+address that cannot be reached is refused with one line (exit 2) before Ray tries for minutes.
+
+Point it at a cluster: start one (``ray start --head`` on one machine, ``ray start
+--address HEAD:6379`` on the others, each with shieldkit installed), then ``shieldkit verify
+SHIELD --backend ray --address HEAD:6379``, or ``--address auto`` on a cluster node.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+from collections.abc import Iterator
+from typing import Any
+
+from shieldkit.errors import ShieldkitError
+from shieldkit.shield_io import Shield
+from shieldkit.verify.streaming import ChunkPlan, ChunkResult, check_chunk_bytes
+
+CONNECT_TIMEOUT_S = 5.0
+"""Seconds to wait for a TCP connection to the cluster's address before giving up."""
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` of ``host:port`` or ``ray://host:port`` (None for ``auto``/``local``)."""
+    addr = address.strip()
+    if addr in ("auto", "local", ""):
+        return None
+    if "://" in addr:
+        addr = addr.split("://", 1)[1]
+    host, sep, port = addr.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ShieldkitError(f"--address {address!r}: expected HOST:PORT, ray://HOST:PORT or auto")
+    return host.strip("[]"), int(port)
+
+
+def check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """ShieldkitError (one line) unless a TCP connection to ``address`` opens in ``timeout``."""
+    target = _host_port(address)
+    if target is None:
+        return
+    try:
+        with socket.create_connection(target, timeout=timeout):
+            return
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise ShieldkitError(
+            f"cannot reach the Ray cluster at {address} ({reason}); start it with "
+            "'ray start --head' or check the address"
+        ) from None
+
+
+def ray_runner(address: str | None, num_cpus: int | None = None) -> Any:
+    """A ``verify.streaming.Runner`` that runs the chunks as Ray tasks.
+
+    ``address``: the cluster (None: a local Ray with ``num_cpus`` CPUs, all by default).
+    """
+
+    def run(
+        shield: Shield, plan: ChunkPlan, ranges: list[tuple[int, int]]
+    ) -> Iterator[ChunkResult]:
+        try:
+            import ray
+        except ImportError:
+            raise ShieldkitError(
+                "the ray backend needs Ray: pip install 'shieldkit[ray]'"
+            ) from None
+        if address is not None:
+            check_reachable(address)
+        started = not ray.is_initialized()
+        if started:
+            try:
+                ray.init(
+                    address=address,
+                    num_cpus=num_cpus if address is None else None,
+                    include_dashboard=False,
+                    logging_level=logging.ERROR,
+                    log_to_driver=False,
+                )
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise ShieldkitError(f"cannot connect to Ray at {address}: {first}") from None
+        try:
+            task = ray.remote(num_cpus=1)(check_chunk_bytes)
+            shield_ref = ray.put(shield)
+            pending = {task.remote(shield_ref, plan, lo, hi): lo for lo, hi in ranges}
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    pending.pop(ref)
+                    yield ChunkResult.from_bytes(ray.get(ref))
+        finally:
+            if started:
+                ray.shutdown()
+
+    return run
