@@ -66,12 +66,17 @@ class RepairConfig:
     margin: float = 0.1
     """Targets sit this far from the threshold: F_i >= t + margin for an allowed action,
     F_i <= t - margin for a blocked one (decisions on the threshold can flip elsewhere)."""
+    batch_states: int = 8192
+    """States per fine-tuning step: every state whose sets must change, then a random draw of
+    the others as retention (all of them when the layout has at most this many: ISR K = 2)."""
     seed: int = 0
-    """Seed of torch during fine-tuning."""
+    """Seed of torch and of the retention draws during fine-tuning."""
 
     def __post_init__(self) -> None:
         if self.rounds < 0 or self.steps_per_round <= 0 or self.lr <= 0:
             raise ShieldkitError("repair needs rounds >= 0, steps per round > 0 and lr > 0")
+        if self.batch_states <= 0:
+            raise ShieldkitError("repair needs batch_states > 0")
         if not 0.0 <= self.margin < 0.5:
             raise ShieldkitError("repair margin must be in [0, 0.5)")
 
@@ -213,23 +218,41 @@ def finetune(
     config: RepairConfig,
     steps: int,
 ) -> None:
-    """Train ``shield``'s F_i networks in place towards ``targets`` bool ``[N, K, A]`` on every
-    state (full batch): (max(0, F - (t - m)))^2 on blocked and (max(0, (t + m) - F))^2 on
-    allowed actions, so the loss is zero exactly when every decision has the margin m."""
+    """Train ``shield``'s F_i networks in place towards ``targets`` bool ``[N, K, A]``:
+    (max(0, F - (t - m)))^2 on blocked and (max(0, (t + m) - F))^2 on allowed actions, so the
+    loss is zero exactly when every decision has the margin m. Each step sees every state
+    whose current sets differ from the targets and a random draw of the others (retention),
+    ``config.batch_states`` in all (every state when there are no more)."""
     import torch
 
     torch.manual_seed(config.seed)
-    obs = torch.from_numpy(encode_obs(layout, states).astype(np.float32))
-    want = torch.from_numpy(targets)
+    rng = np.random.default_rng(config.seed)
+    obs_all = torch.from_numpy(encode_obs(layout, states).astype(np.float32))
+    want_all = torch.from_numpy(targets)
     t, m = shield.threshold, config.margin
     params = _individual_params(shield)
     optim = torch.optim.Adam(params, lr=config.lr)
+    full = len(states) <= config.batch_states
+    if not full:
+        with torch.no_grad():
+            now = shield.individual_safety(obs_all) > t
+        changed = np.flatnonzero((now != want_all).any(dim=2).any(dim=1).numpy())
+        others = np.setdiff1d(np.arange(len(states)), changed)
     shield.train()
     for _ in range(steps):
+        if full:
+            obs, want = obs_all, want_all
+        else:
+            fix = changed
+            if len(fix) > config.batch_states // 2:
+                fix = rng.choice(changed, config.batch_states // 2, replace=False)
+            keep = rng.choice(others, min(len(others), config.batch_states - len(fix)), False)
+            rows = torch.from_numpy(np.concatenate([fix, keep]))
+            obs, want = obs_all[rows], want_all[rows]
         f = shield.individual_safety(obs)
         over = torch.relu(f - (t - m)) * ~want
         under = torch.relu((t + m) - f) * want
-        loss = (over.square() + under.square()).sum() / len(states)
+        loss = (over.square() + under.square()).sum() / len(obs)
         if float(loss.detach()) == 0.0:
             break
         optim.zero_grad(set_to_none=True)
