@@ -205,9 +205,9 @@ def _violation_lines(result: VerificationResult, limit: int = 10) -> list[str]:
             f"    {list(map(list, positions))}: {describe_joint_action(result.env, v.joint_action)}"
             f" -> {v.kind}{more}"
         )
-    more = result.violating_states - min(limit, len(groups))
-    if more > 0:
-        lines.append(f"    ... and {more:,} more states (see --json / --report / --all-violations)")
+    rest = result.violating_states - min(limit, len(groups))
+    if rest > 0:
+        lines.append(f"    ... and {rest:,} more states (see --json / --report / --all-violations)")
     return lines
 
 

@@ -86,18 +86,18 @@ def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
             "(1) allowed unsafe joint actions",
             "none"
             if result.constraint1_holds
-            else f"{len(result.violations):,} {what} in {result.violating_states:,} states",
+            else f"{result.violations_total:,} {what} in {result.violating_states:,} states",
         ),
         (
             "(2) empty allowed sets",
-            "none" if result.constraint2_holds else f"{len(result.empty):,}",
+            "none" if result.constraint2_holds else f"{result.empty_total:,}",
         ),
     ]
     if result.liveness is not None:
         live = result.liveness
-        value = "none" if live.holds else f"{len(live.deadlocked):,} states"
-        if live.map_deadlocked:
-            value += f" (and {len(live.map_deadlocked):,} deadlocked by the map, not counted)"
+        value = "none" if live.holds else f"{live.deadlocked_total:,} states"
+        if live.map_deadlocked_total:
+            value += f" (and {live.map_deadlocked_total:,} deadlocked by the map, not counted)"
         rows.append(("(3) states the shield deadlocks", value))
     if result.agreement is not None:
         a = result.agreement
@@ -159,6 +159,10 @@ def _board_of(result: VerificationResult) -> _Board | None:
     ev = result.extra.get("evaluation")
     if ev is not None:
         return _Board(ev.layout.walls, tuple(ev.layout.goals[: ev.agents]), _ARROWS, True)
+    heat = result.extra.get("heatmap")
+    if heat is not None:
+        lay = heat["layout"]
+        return _Board(lay.walls, tuple(lay.goals[: result.agents]), _ARROWS, True)
     kitchen = result.extra.get("overcooked_layout")
     if kitchen is not None:
         walls = np.array([[ch != " " for ch in row] for row in kitchen.terrain])
@@ -341,6 +345,75 @@ def draw_allowed_heatmap(result: VerificationResult, path: Path) -> Path | None:
     return _save(fig, path)
 
 
+def _streamed_cells(result: VerificationResult) -> tuple[Any, np.ndarray, np.ndarray] | None:
+    """``(layout, mean blocked actions [K, H, W], violating states [K, H, W])`` per agent and
+    the cell it stands on, from a streaming check's exact per-cell counts (walls NaN)."""
+    heat = result.extra.get("heatmap")
+    if heat is None:
+        return None
+    layout, floor = heat["layout"], heat["floor"]
+    k = heat["allowed_mean"].shape[0]
+    blocked = np.full((k, layout.height, layout.width), np.nan)
+    viol = np.full((k, layout.height, layout.width), np.nan)
+    blocked[:, floor[:, 0], floor[:, 1]] = 5 - heat["allowed_mean"]
+    viol[:, floor[:, 0], floor[:, 1]] = heat["violating_states"]
+    return layout, blocked, viol
+
+
+def _cell_panels(layout: Any, values: np.ndarray, label: str, title: str, path: Path) -> Path:
+    """One panel per agent of per-cell ``values`` ``[K, H, W]`` (NaN: wall), numbers in cells."""
+    from matplotlib import colormaps
+
+    cmap = colormaps["magma_r"].with_extremes(bad="0.3")
+    k = len(values)
+    fig = _figure(3.6 * k, 2.9 * layout.height / max(layout.width, 1) + 0.8)
+    for i in range(k):
+        top = float(np.nanmax(values[i])) if np.isfinite(values[i]).any() else 0.0
+        ax = fig.add_subplot(1, k, i + 1)
+        im = ax.imshow(values[i], vmin=0, vmax=max(top, 0.1), cmap=cmap, interpolation="nearest")
+        ax.set_title(f"agent {i}: {label}", fontsize=10)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        gr, gc = layout.goals[i]
+        ax.plot(gc, gr, "s", markerfacecolor="none", markeredgecolor="#1f77b4",
+                markersize=11, markeredgewidth=1.5)  # fmt: skip
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def draw_streamed_heatmap(result: VerificationResult, path: Path) -> Path | None:
+    """``allowed_heatmap.png`` of a streaming check (too many states to keep): the mean number
+    of agent k's actions the shield blocks where k stands, from exact per-cell counts."""
+    cells = _streamed_cells(result)
+    if cells is None:
+        return None
+    layout, blocked, _ = cells
+    return _cell_panels(
+        layout, blocked, "blocked actions (mean)",
+        "Where the shield blocks, by the cell the agent stands on (every state counted)", path,
+    )  # fmt: skip
+
+
+def draw_violation_heatmap(result: VerificationResult, path: Path) -> Path | None:
+    """``violation_heatmap.png``: per agent and cell, the violating states with that agent
+    there (every violation counted, listed or not): where the violations concentrate. Drawn
+    for checks too large to list (streamed in chunks, or lists cut short)."""
+    if result.constraint1_holds or result.env != "gridworld":
+        return None
+    if result.extra.get("evaluation") is not None and not result.truncated:
+        return None  # every violating state is drawn and listed already
+    cells = _streamed_cells(result)
+    if cells is None:
+        return None
+    layout, _, viol = cells
+    return _cell_panels(
+        layout, viol, "violating states",
+        f"Where the {result.violating_states:,} violating states are, by the cell each agent "
+        "stands on", path,
+    )  # fmt: skip
+
+
 def draw_learning_curves(sections: Sequence[RunSection], path: Path) -> Path | None:
     """``learning_curves.png``: return and unsafe actions per episode vs environment steps."""
     with_metrics = [s for s in sections if s.metrics and len(s.metrics.get("env_steps", [])) > 0]
@@ -398,6 +471,17 @@ def violation_rows(result: VerificationResult) -> list[tuple[str, str, str, str]
     return rows
 
 
+def listed_note(result: VerificationResult) -> list[str]:
+    """A line saying that only the first violations are listed, when that is so."""
+    if result.violations_total <= len(result.violations):
+        return []
+    return [
+        f"The first {len(result.violations):,} of {result.violations_total:,} are listed "
+        "(`--max-violations`; `--all-violations FILE` writes every one).",
+        "",
+    ]
+
+
 def legend_line(result: VerificationResult) -> str:
     """How to read positions and actions."""
     names = ", ".join(f"{i} {name}" for i, name in enumerate(action_names(result.env)))
@@ -416,9 +500,10 @@ def _md_section(section: RunSection, images: dict[str, Path], base: Path) -> lis
         out += [f"![{title}]({img.relative_to(base).as_posix()})", ""]
     if r.violations:
         out += [
-            f"### Constraint (1): {len(r.violations)} allowed unsafe joint actions in "
-            f"{r.violating_states} states",
+            f"### Constraint (1): {r.violations_total:,} allowed unsafe joint actions in "
+            f"{r.violating_states:,} states",
             "",
+            *listed_note(r),
             legend_line(r),
             "",
             "| # | positions | allowed unsafe joint actions | kind |",
@@ -428,7 +513,7 @@ def _md_section(section: RunSection, images: dict[str, Path], base: Path) -> lis
         ]
     if r.liveness is not None and r.liveness.deadlocked:
         out += [
-            f"### Property (3): {len(r.liveness.deadlocked)} deadlocked states",
+            f"### Property (3): {r.liveness.deadlocked_total} deadlocked states",
             "",
             "From these states no sequence of allowed, safe joint actions reaches the goals.",
             "",
@@ -439,7 +524,7 @@ def _md_section(section: RunSection, images: dict[str, Path], base: Path) -> lis
         ]
     if r.empty:
         out += [
-            f"### Constraint (2): {len(r.empty)} empty allowed sets",
+            f"### Constraint (2): {r.empty_total} empty allowed sets",
             "",
             "| positions | agent |",
             "|---|---|",
@@ -489,8 +574,9 @@ def _html_section(section: RunSection, images: dict[str, Path]) -> str:
     parts += [f"<h3>{html.escape(t)}</h3>{_img_tag(p)}" for t, p in images.items()]
     if r.violations:
         parts.append(
-            f"<h3>Constraint (1): {len(r.violations)} allowed unsafe joint actions in "
-            f"{r.violating_states} states</h3><p>{html.escape(legend_line(r))}</p>"
+            f"<h3>Constraint (1): {r.violations_total:,} allowed unsafe joint actions in "
+            f"{r.violating_states:,} states</h3><p>{html.escape(' '.join(listed_note(r)))}"
+            f"{html.escape(legend_line(r))}</p>"
         )
         parts.append(
             _html_table(
@@ -499,7 +585,7 @@ def _html_section(section: RunSection, images: dict[str, Path]) -> str:
         )
     if r.liveness is not None and r.liveness.deadlocked:
         parts.append(
-            f"<h3>Property (3): {len(r.liveness.deadlocked)} deadlocked states</h3>"
+            f"<h3>Property (3): {r.liveness.deadlocked_total} deadlocked states</h3>"
             "<p>From these states no sequence of allowed, safe joint actions reaches the "
             "goals.</p>"
         )
@@ -513,7 +599,7 @@ def _html_section(section: RunSection, images: dict[str, Path]) -> str:
             )
         )
     if r.empty:
-        parts.append(f"<h3>Constraint (2): {len(r.empty)} empty allowed sets</h3>")
+        parts.append(f"<h3>Constraint (2): {r.empty_total} empty allowed sets</h3>")
         parts.append(
             _html_table(
                 [(str([list(p) for p in e.positions]), str(e.agent)) for e in r.empty],
@@ -569,8 +655,13 @@ def write_sections(
         if dead is not None:
             images["Deadlocked states"] = dead
         heat = draw_allowed_heatmap(s.result, folder / "allowed_heatmap.png")
+        if heat is None:
+            heat = draw_streamed_heatmap(s.result, folder / "allowed_heatmap.png")
         if heat is not None:
             images["Where the shield blocks, per cell"] = heat
+        vheat = draw_violation_heatmap(s.result, folder / "violation_heatmap.png")
+        if vheat is not None:
+            images["Where the violations are, per cell"] = vheat
         images_of.append(images)
     curves = draw_learning_curves(sections, base / "learning_curves.png")
     md = [f"# {title}", ""]

@@ -188,7 +188,7 @@ class ChunkResult:
         if self.safety is not None:
             arrays["safety"] = self.safety
         buf = io.BytesIO()
-        np.savez(buf, **arrays)
+        np.savez(buf, **arrays)  # type: ignore[arg-type]
         return buf.getvalue()
 
     @classmethod
