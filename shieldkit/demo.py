@@ -125,7 +125,7 @@ def _final_table(
     assert isinstance(before, VerificationResult) and isinstance(after, VerificationResult)
 
     def dead(r: VerificationResult) -> str:
-        return "n/a" if r.liveness is None else f"{len(r.liveness.deadlocked):,}"
+        return "n/a" if r.liveness is None else f"{r.liveness.deadlocked_total:,}"
 
     def agree(r: VerificationResult) -> str:
         return "n/a" if r.agreement is None else ("agree" if r.agreement.agree else "DISAGREE")
@@ -135,10 +135,10 @@ def _final_table(
         ("states checked", f"{before.states_checked:,}", f"{after.states_checked:,}"),
         (
             "(1) allowed unsafe joint actions",
-            f"{len(before.violations):,} in {before.violating_states:,} states",
-            f"{len(after.violations):,}",
+            f"{before.violations_total:,} in {before.violating_states:,} states",
+            f"{after.violations_total:,}",
         ),
-        ("(2) empty allowed sets", f"{len(before.empty):,}", f"{len(after.empty):,}"),
+        ("(2) empty allowed sets", f"{before.empty_total:,}", f"{after.empty_total:,}"),
         ("(3) deadlocked states", dead(before), dead(after)),
         ("exhaustive vs z3", agree(before), agree(after)),
         (

@@ -184,10 +184,10 @@ class RepairOutcome:
             live = r.liveness
             return {
                 "certified": r.certified,
-                "violations": len(r.violations),
+                "violations": r.violations_total,
                 "violating_states": r.violating_states,
-                "empty_sets": len(r.empty),
-                "deadlocked_states": None if live is None else len(live.deadlocked),
+                "empty_sets": r.empty_total,
+                "deadlocked_states": None if live is None else live.deadlocked_total,
                 "safe_joint_actions_blocked": r.conservativeness_count,
                 "most_permissive_blocked": r.most_permissive_count,
                 "safe_joint_actions": r.safe_joint_actions,
@@ -369,13 +369,15 @@ def summary_lines(outcome: RepairOutcome, out: Path | None) -> list[str]:
     b, a = outcome.before, outcome.after
 
     def dead(r: Any) -> str:
-        return "n/a" if r.liveness is None else f"{len(r.liveness.deadlocked):,}"
+        return "n/a" if r.liveness is None else f"{r.liveness.deadlocked_total:,}"
 
     lines = [
         row("", "before", "after"),
-        row("(1) allowed unsafe joint actions", f"{len(b.violations):,}", f"{len(a.violations):,}"),
+        row(
+            "(1) allowed unsafe joint actions", f"{b.violations_total:,}", f"{a.violations_total:,}"
+        ),
         row("    in states", f"{b.violating_states:,}", f"{a.violating_states:,}"),
-        row("(2) empty allowed sets", f"{len(b.empty):,}", f"{len(a.empty):,}"),
+        row("(2) empty allowed sets", f"{b.empty_total:,}", f"{a.empty_total:,}"),
         row("(3) deadlocked states", dead(b), dead(a)),
         row(
             "safe joint actions blocked",
