@@ -165,3 +165,18 @@ def test_a_foreign_pettingzoo_env_is_checked_by_shapes_only() -> None:
 
     check_shield_fits_env(stay_only("isr", 2), Foreign())  # type: ignore[arg-type]
     assert shield_meta_for_env(Foreign(), {"hidden": [8]}).env_id == "foreign_v0"  # type: ignore[arg-type]
+
+
+def test_an_overcooked_shield_for_another_kitchen_is_refused_even_when_the_shapes_agree() -> None:
+    env = parallel_env("overcooked", layout="cramped_room")
+    obs_dim = env.observation_space("agent_0").shape[0]
+    meta = dataclasses.replace(
+        stay_only("isr", 2).meta,
+        env_id="overcooked",
+        layout="coordination_ring",
+        layout_text=None,
+        num_actions=6,
+        obs_dim=obs_dim,
+    )
+    with pytest.raises(ShieldFileError, match="layout 'coordination_ring', not this environment"):
+        check_shield_fits_env(CountingShield(stay_only("isr", 2), meta), env)
