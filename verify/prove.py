@@ -65,7 +65,8 @@ class ProofResult:
     holds: bool
     """Whether z3 confirmed the claim (unsat negation, or the expected counterexample)."""
     result: str
-    """``proved``, ``counterexample found`` (expected), or why it failed."""
+    """``proved``, ``holds: z3 found it`` (a statement that a counterexample exists, e.g. to
+    the naive formula, holds when z3 finds one), or why it failed."""
     seconds: float
     """Wall-clock time of the z3 query (or queries)."""
     counterexample: str | None = None
@@ -336,7 +337,7 @@ def naive_normalisation_counterexample(
     model = solver.model()
     values = [_fp_to_float(model.eval(pk, model_completion=True)) for pk in p]
     shown = "p = [" + ", ".join(f"{v:+.1f}" if v == 0 else repr(v) for v in values) + "]"
-    return ProofResult(statement, True, "counterexample found", seconds, shown)
+    return ProofResult(statement, True, "holds: z3 found it", seconds, shown)
 
 
 def prove_log_space_normalisation(actions: int, threshold: float = THRESHOLD) -> ProofResult:

@@ -24,7 +24,7 @@ def test_every_statement_holds_and_the_naive_formula_has_the_all_zero_counterexa
     failed = [r.statement for r in results if not r.holds]
     assert not failed
     naive = next(r for r in results if "naive" in r.statement)
-    assert naive.result == "counterexample found"
+    assert naive.result == "holds: z3 found it"
     assert naive.counterexample == "p = [+0.0, +0.0]"
     covered = " ".join(r.statement for r in results)
     for k in range(1, 9):
@@ -95,6 +95,6 @@ def test_prove_command_exits_zero_and_writes_json(
     out = tmp_path / "prove.json"
     assert main(["prove", "--json", str(out)]) == 0
     table = capsys.readouterr().out
-    assert "statements hold" in table and "counterexample found" in table
+    assert "statements hold" in table and "holds: z3 found it" in table
     rows = json.loads(out.read_text())
     assert all(r["holds"] for r in rows) and {"statement", "result", "seconds"} <= set(rows[0])
