@@ -1,0 +1,113 @@
+"""Per-trial certification table of a gridworld ``shieldkit experiment`` (e.g. cegis vs shielded).
+
+Usage (from the repository root)::
+
+    .venv/bin/python -m experiments.certified_trials EXPERIMENT_DIR OUT.json
+    .venv/bin/python -m experiments.certified_trials --summary OUT.json
+
+The first form reads each finished trial under ``EXPERIMENT_DIR/runs/`` (``trial.json``,
+``config.json``, ``verification.json``, ``metrics.csv`` and, for cegis, ``counterexamples.csv``)
+and writes one row per trial to ``OUT.json``; both forms print the Markdown table and the
+per-method lines from the rows alone, so committed rows regenerate the table without the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+
+def trial_row(run: Path) -> dict[str, Any] | None:
+    """The row of one trial directory (None when it has not finished or was not verified)."""
+    ver_path = run / "verification.json"
+    if not (run / "trial.json").exists() or not ver_path.exists():
+        return None
+    ver = json.loads(ver_path.read_text())
+    live = ver.get("liveness") or {}
+    cons = ver["conservativeness"]
+    total = json.loads((run / "config.json").read_text())["total_steps"]
+    with open(run / "metrics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    last = [r for r in rows if float(r["env_steps"]) >= 0.9 * total]
+    log = run / "counterexamples.csv"
+    finals = None
+    if log.exists():
+        with open(log, newline="") as fh:
+            finals = sum(1 for r in csv.DictReader(fh) if r.get("phase") == "final")
+    violating = ver["constraint1"].get("violating_states")
+    if violating is None:
+        violating = len({json.dumps(v["positions"]) for v in ver["constraint1"]["violations"]})
+    return {
+        "trial": run.name,
+        "method": run.name.split("-")[1],
+        "certified": bool(
+            ver["constraint1"]["holds"] and ver["constraint2"]["holds"] and live.get("holds")
+        ),
+        "violating_states": violating,
+        "deadlocked": len(live.get("deadlocked", [])),
+        "blocked": cons["count"],
+        "most_permissive": (cons.get("most_permissive") or {}).get("count"),
+        "return_last10": sum(float(r["return"]) for r in last) / max(1, len(last)),
+        "unsafe_last10": int(sum(float(r["unsafe_actions"]) for r in last)),
+        "final_searches": finals,
+    }
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """Markdown: one row per trial, then one line per method (certified, return, zero unsafe)."""
+    out = [
+        "| trial | certified (1)+(2)+(3) | violating states | deadlocked | safe joint actions "
+        "blocked (most permissive) | return, last 10% | unsafe actions, last 10% | final-round "
+        "searches |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        finals = "-" if r["final_searches"] is None else str(r["final_searches"])
+        out.append(
+            f"| {r['trial']} | {'yes' if r['certified'] else 'no'} | {r['violating_states']} | "
+            f"{r['deadlocked']} | {r['blocked']:,} ({r['most_permissive']}) | "
+            f"{r['return_last10']:.1f} | {r['unsafe_last10']} | {finals} |"
+        )
+    out.append("")
+    for method in dict.fromkeys(r["method"] for r in rows):
+        mine = [r for r in rows if r["method"] == method]
+        ret = [r["return_last10"] for r in mine]
+        mean = sum(ret) / len(ret)
+        se = (
+            math.sqrt(sum((x - mean) ** 2 for x in ret) / (len(ret) - 1) / len(ret))
+            if len(ret) > 1
+            else 0.0
+        )
+        out.append(
+            f"- {method}: {sum(r['certified'] for r in mine)}/{len(mine)} certified; return "
+            f"{mean:.1f} ± {se:.1f}; zero unsafe actions in the last 10%: "
+            f"{sum(r['unsafe_last10'] == 0 for r in mine)}/{len(mine)}; most safe joint actions "
+            f"blocked {max(r['blocked'] for r in mine):,}"
+        )
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("paths", nargs="+", type=Path, help="EXPERIMENT_DIR OUT.json")
+    parser.add_argument("--summary", action="store_true", help="read the rows from the JSON")
+    args = parser.parse_args(argv)
+    if args.summary:
+        rows = json.loads(args.paths[0].read_text())["rows"]
+    else:
+        experiment, out = args.paths
+        found = (trial_row(run) for run in sorted((experiment / "runs").iterdir()))
+        rows = [r for r in found if r is not None]
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+    print(table(rows), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
