@@ -16,6 +16,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from shieldkit.envs.registry import make
+
 
 class ShieldkitParallelEnv(ParallelEnv):
     """One environment of ``shieldkit.envs.make(env_id, ...)`` with the PettingZoo parallel API."""
@@ -27,8 +29,6 @@ class ShieldkitParallelEnv(ParallelEnv):
     }
 
     def __init__(self, env_id: str, render_mode: str | None = None, **kwargs: Any) -> None:
-        from shieldkit.envs import make
-
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         kwargs.pop("num_envs", None)
