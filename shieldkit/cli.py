@@ -340,13 +340,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         code: int = args.func(args)
         return code
-    except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
-        msg = (
-            str(exc)
-            if not isinstance(exc, OSError) or not exc.filename
-            else f"{exc.strerror}: {exc.filename}"
-        )
-        sys.stderr.write(f"shieldkit: error: {msg}\n")
+    except (ValueError, OSError) as exc:
+        # Every OSError (a full disk, an --out that is a file, ...) is exit 2 naming the path;
+        # exit 1 stays "a property does not hold".
+        if isinstance(exc, OSError):
+            what = exc.strerror or str(exc) or type(exc).__name__
+            msg = f"{what}: {exc.filename}" if exc.filename else what
+        else:
+            msg = str(exc)
+        sys.stderr.write(f"shieldkit: error: {msg.splitlines()[0] if msg else msg}\n")
         return EXIT_BAD_INPUT
     except NonFiniteError as exc:
         # Training stopped on a NaN/inf; the last good checkpoint is kept.

@@ -16,15 +16,15 @@ last 10% of training.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
+import io
 import json
 import logging
 import math
 import os
 import signal
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,6 +33,7 @@ import numpy as np
 
 from shieldkit.config import METHODS
 from shieldkit.errors import ShieldkitError
+from shieldkit.fileio import atomic_write_bytes, atomic_write_text, exclusive_lock
 
 PAPER_METHODS = ("shielded", "unshielded", "reward-aug")
 """The three methods the paper compares; ``METHODS`` (``shieldkit.config``) adds ``cegis``,
@@ -156,24 +157,9 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     # One writer per run directory: a worker orphaned by a killed experiment may still be
     # training this trial; the resumed experiment waits for it instead of writing alongside.
-    with _exclusive_lock(run_dir.parent / f".{run_dir.name}.lock"):
+    # (``shieldkit train`` then takes the run directory's own lock, which never waits.)
+    with exclusive_lock(run_dir.parent / f".{run_dir.name}.lock", wait=True):
         return _run_trial_locked(spec, cli_main)
-
-
-@contextlib.contextmanager
-def _exclusive_lock(path: Path) -> Iterator[None]:
-    """An exclusive ``flock`` on ``path`` (a no-op where fcntl does not exist)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        yield
-        return
-    with path.open("a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _die_with_parent() -> None:
@@ -213,9 +199,7 @@ def _run_trial_locked(spec: TrialSpec, cli_main: Callable[[list[str]], int]) -> 
             extra["conservativeness"] = ver.get("conservativeness")
     result = TrialResult(spec.name, code, time.perf_counter() - t0, verified, violating, extra)
     if code == 0:
-        tmp = marker.with_suffix(".tmp")
-        tmp.write_text(json.dumps(asdict(result), indent=2))
-        os.replace(tmp, marker)
+        atomic_write_text(marker, json.dumps(asdict(result), indent=2))
     return result
 
 
@@ -463,7 +447,9 @@ def plot_figures(agg: dict[str, Any], out: Path) -> list[Path]:
         axes[0][0].legend()
         fig.tight_layout()
         path = out / fname
-        fig.savefig(path, dpi=110)
+        buf = io.BytesIO()
+        fig.savefig(buf, format=path.suffix.lstrip(".") or "png", dpi=110)
+        atomic_write_bytes(path, buf.getvalue())
         plt.close(fig)
         written.append(path)
     return written
@@ -679,7 +665,7 @@ def write_report(
     ``unfinished`` names trials left out because they have not finished (``--report-only``).
     """
     agg = aggregate(specs, results)
-    (out / "summary.json").write_text(json.dumps(agg, indent=1))
+    atomic_write_text(out / "summary.json", json.dumps(agg, indent=1))
     figures = plot_figures(agg, out)
     configs = {}
     for s in specs:
@@ -745,7 +731,7 @@ def write_report(
         "",
     ]
     path = out / "README.md"
-    path.write_text("\n".join(lines))
+    atomic_write_text(path, "\n".join(lines))
     return path
 
 

@@ -6,6 +6,7 @@ paper's L(s, a)), as TorchRL's losses do. Shapes: N transitions, K agents.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -227,7 +228,9 @@ def shield_update(
         ).to(device)
         loss, stats = shield_loss(shield, batch, config)
         if not torch.isfinite(loss):
-            raise NonFiniteError(f"shield loss is not finite ({stats})")
+            bad = [f"{n} = {v}" for n, v in stats.items() if not math.isfinite(v)]
+            where = f" ({', '.join(bad[:2])})" if bad else ""
+            raise NonFiniteError(f"shield loss became {loss.item()}{where}")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

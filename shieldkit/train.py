@@ -30,11 +30,15 @@ moment and resumed writes the same file as an uninterrupted run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import hashlib
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -45,11 +49,18 @@ import numpy as np
 import torch
 
 from shieldkit.checkpoint import (
-    atomic_write,
+    MANIFEST_FILE,
     capture_env_state,
+    check_logs,
+    check_manifest,
+    checkpoint_bytes,
+    checkpoint_record,
     load_checkpoint,
+    log_record,
+    read_manifest,
     restore_env_state,
-    save_checkpoint,
+    sha256_prefix,
+    write_manifest,
 )
 from shieldkit.config import (
     SHIELDED_METHODS,
@@ -59,6 +70,7 @@ from shieldkit.config import (
     preset_config,
 )
 from shieldkit.errors import NonFiniteError, ShieldkitError
+from shieldkit.fileio import atomic_write_bytes, atomic_write_text, run_dir_lock
 from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
 from shieldkit.mappo import sample_actions as _sample_actions
 from shieldkit.nets import adam
@@ -104,6 +116,10 @@ SHIELD_COLUMNS = (
 )
 """Shield terms logged with every episode (values of the last update round)."""
 
+EXIT_SIGNAL_BASE = 128
+"""A run stopped by SIGTERM or SIGINT exits with ``EXIT_SIGNAL_BASE`` + the signal number (143,
+130) after writing a checkpoint, as shells report a process stopped by that signal."""
+
 RESUMABLE_CHANGES = frozenset({"total_steps", "stop_at_steps", "progress", "tensorboard"})
 """Config fields that may differ between a run and its resumption."""
 
@@ -124,6 +140,8 @@ class RunResult:
     """Steps of the checkpoint this run resumed from (None: a fresh run)."""
     seconds: float
     """Wall time of this call."""
+    signal: int | None = None
+    """The signal (SIGTERM, SIGINT) that stopped the run after a checkpoint; None otherwise."""
 
 
 def metric_columns(agents: int) -> list[str]:
@@ -268,7 +286,27 @@ class Trainer:
         self.added_fields: tuple[str, ...] = ()
         """``key=value`` of the config fields the resumed run's config.json lacked (fields
         added to shieldkit since it was saved), filled with this config's values."""
-        self._prepare_dir(resume)
+        self.notes: list[str] = []
+        """One-line notes for the user (e.g. a checkpoint of an older shieldkit, unchecked)."""
+        self.checkpoint_step: int | None = None
+        """Steps of the last checkpoint on disk (None: none yet)."""
+        self._record_now: dict[str, Any] | None = None
+        self._stop_signal: int | None = None
+        # One writer per run directory, held until run() ends (or this object is collected).
+        self._lock = contextlib.ExitStack()
+        self._lock.enter_context(run_dir_lock(self.out_dir))
+        try:
+            self._prepare_dir(resume)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Close the logs and release the run directory's lock (``run()`` does it at its end)."""
+        for log in (self._metrics, self._search_log):
+            if log is not None and not log.closed:
+                log.close()
+        self._lock.close()
 
     # -- construction ------------------------------------------------------------------------
 
@@ -307,14 +345,13 @@ class Trainer:
 
     def _prepare_dir(self, resume: bool) -> None:
         out = self.out_dir
-        out.mkdir(parents=True, exist_ok=True)
         resolved = config_to_dict(self.config)
         ckpt = out / CHECKPOINT_FILE
         if ckpt.exists():
             if not resume:
                 raise ShieldkitError(f"{out} already holds a checkpoint (resume is off)")
             self._check_resumable(out / CONFIG_FILE, resolved)
-            self._load(ckpt)
+            self._load(ckpt, resolved)
         elif (out / METRICS_FILE).exists():
             # Killed before its first checkpoint: start again, if it is the same run.
             if not (out / CONFIG_FILE).exists():
@@ -325,10 +362,7 @@ class Trainer:
             os.truncate(out / METRICS_FILE, 0)
             if (out / SEARCH_FILE).exists():
                 os.truncate(out / SEARCH_FILE, 0)
-        atomic_write(
-            out / CONFIG_FILE,
-            lambda tmp: tmp.write_text(json.dumps(resolved, indent=2, sort_keys=True) + "\n"),
-        )
+        atomic_write_text(out / CONFIG_FILE, json.dumps(resolved, indent=2, sort_keys=True) + "\n")
         self._metrics = open(out / METRICS_FILE, "a", newline="")
         if self._metrics.tell() == 0:
             self._metrics.write(",".join(metric_columns(self.agents)) + "\n")
@@ -339,24 +373,34 @@ class Trainer:
                 self._search_log.write(",".join(SEARCH_COLUMNS) + "\n")
                 self._search_log.flush()
 
-    def _check_resumable(self, config_path: Path, resolved: dict[str, Any]) -> None:
-        if not config_path.exists():
-            return
-        saved = json.loads(config_path.read_text())
+    def _check_resumable(
+        self, config_path: Path, resolved: dict[str, Any], saved: dict[str, Any] | None = None
+    ) -> None:
+        """Refuse a resume whose config differs from ``saved`` (the config stored in the
+        checkpoint) or, when there is none, from ``config_path`` (config.json)."""
+        if saved is None:
+            if not config_path.exists():
+                return
+            saved = json.loads(config_path.read_text())
+            where = str(config_path.parent)
+        else:
+            where = str(config_path.parent / CHECKPOINT_FILE)
         changed = _config_changes(saved, resolved)
         if changed:
             raise ShieldkitError(
-                f"{config_path.parent} was trained with another config ({', '.join(changed)} "
+                f"{where} was trained with another config ({', '.join(changed)} "
                 f"differ); resume with the same settings or choose another --out"
             )
-        self.added_fields = tuple(_config_additions(saved, resolved))
+        added = set(self.added_fields) | set(_config_additions(saved, resolved))
+        self.added_fields = tuple(sorted(added))
 
     # -- checkpoints -------------------------------------------------------------------------
 
     def _payload(self) -> dict[str, Any]:
         assert self._metrics is not None
-        self._metrics.flush()
+        self._write_log(self._metrics, None)
         payload: dict[str, Any] = {
+            "integrity": MANIFEST_FILE,
             "env_steps": self.env_steps,
             "episodes": self.episodes,
             "next_shield_at": self.next_shield_at,
@@ -393,27 +437,51 @@ class Trainer:
             payload["buffer"] = self.buffer.state_dict()
         if self.cegis:
             assert self._search_log is not None
-            self._search_log.flush()
+            self._write_log(self._search_log, None)
             payload["counterexamples"] = self.store.state_dict()
             payload["search_log_bytes"] = self._search_log.tell()
 
         return payload
 
+    def _write_log(self, log: TextIO, text: str | None) -> None:
+        """Append ``text`` to ``log`` (None: flush and fsync it); an OSError names the file."""
+        try:
+            if text is None:
+                log.flush()
+                os.fsync(log.fileno())
+            else:
+                log.write(text)
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror or str(exc), log.name) from None
+
     def save(self) -> None:
-        """Write the checkpoint, then the policy and shield files (all atomic)."""
+        """Write the checkpoint, then the policy and shield files (all atomic), then the
+        manifest. The manifest is first rewritten with the new checkpoint as *pending*, so a
+        kill at any moment leaves a checkpoint the manifest vouches for."""
         start = time.perf_counter()
-        save_checkpoint(self.out_dir / CHECKPOINT_FILE, self._payload())
-        self.save_policy(self.out_dir / POLICY_FILENAME)
+        out = self.out_dir
+        payload = self._payload()
+        logs = {METRICS_FILE: log_record(out / METRICS_FILE, int(payload["metrics_bytes"]))}
+        if self.cegis:
+            logs[SEARCH_FILE] = log_record(out / SEARCH_FILE, int(payload["search_log_bytes"]))
+        data = checkpoint_bytes(payload)
+        record = checkpoint_record(hashlib.sha256(data).hexdigest(), self.env_steps, logs)
+        write_manifest(out, self._record_now, pending=record)
+        atomic_write_bytes(out / CHECKPOINT_FILE, data)
+        self.checkpoint_step = self.env_steps
+        self.save_policy(out / POLICY_FILENAME)
+        files = {POLICY_FILENAME: sha256_prefix(out / POLICY_FILENAME)}
         if self.shielded:
             from shieldkit.shield_io import save_shield
 
-            save_shield(self.shield, self.out_dir / SHIELD_FILENAME)
+            save_shield(self.shield, out / SHIELD_FILENAME)
+            files[SHIELD_FILENAME] = sha256_prefix(out / SHIELD_FILENAME)
+        write_manifest(out, record, files=files)
+        self._record_now = record
         self.timings["checkpoint"] += time.perf_counter() - start
 
     def save_policy(self, path: Path) -> None:
         """``policy.safetensors``: actor and critic weights plus JSON metadata."""
-        from safetensors.torch import save_file
-
         tensors = {n: t.detach().contiguous() for n, t in self.policy.state_dict().items()}
         meta = {
             "shieldkit": json.dumps(
@@ -431,10 +499,34 @@ class Trainer:
                 }
             )
         }
-        atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+        from safetensors.torch import save
 
-    def _load(self, path: Path) -> None:
+        atomic_write_bytes(path, save(tensors, metadata=meta))
+
+    def _load(self, path: Path, resolved: dict[str, Any]) -> None:
+        """Check ``path`` against the manifest, then its config against ``resolved``, then
+        restore everything from it."""
+        out = self.out_dir
+        manifest = read_manifest(out)
+        record = check_manifest(out, path, manifest) if manifest is not None else None
         data = load_checkpoint(path)
+        if record is None:
+            if "integrity" in data:
+                raise ShieldkitError(
+                    f"{out / MANIFEST_FILE} is missing, so {path} cannot be checked; restore it "
+                    "from a backup, or train again into an empty --out"
+                )
+            logs = {METRICS_FILE: {"bytes": int(data["metrics_bytes"])}}
+            if self.cegis and "search_log_bytes" in data:
+                logs[SEARCH_FILE] = {"bytes": int(data["search_log_bytes"])}
+            check_logs(out, logs)
+            self.notes.append(
+                f"{path} was written by an older shieldkit without a manifest; resuming "
+                "unchecked (the next checkpoint writes one)"
+            )
+        if "config" in data:
+            self._check_resumable(out / CONFIG_FILE, resolved, json.loads(data["config"]))
+        self._record_now = record
         self.env_steps = int(data["env_steps"])
         self.episodes = int(data["episodes"])
         self.next_shield_at = int(data["next_shield_at"])
@@ -465,15 +557,15 @@ class Trainer:
         if self.cegis:
             self.store.load_state_dict(data["counterexamples"])
             log = self.out_dir / SEARCH_FILE
-            if log.exists():
-                os.truncate(log, int(data["search_log_bytes"]))
+            if log.exists():  # checked above: never extends the file
+                _cut(log, int(data["search_log_bytes"]))
 
         metrics = self.out_dir / METRICS_FILE
-        if metrics.exists():
-            os.truncate(metrics, int(data["metrics_bytes"]))
         if int(data["metrics_bytes"]) == 0 or not metrics.exists():
             raise ShieldkitError(f"{path}: {METRICS_FILE} is missing; cannot resume")
+        _cut(metrics, int(data["metrics_bytes"]))
         self.resumed_from = self.env_steps
+        self.checkpoint_step = self.env_steps
         if self.finished and self.env_steps < self.config.total_steps:
             self.finished = False
 
@@ -625,6 +717,7 @@ class Trainer:
         for name, value in stats.items():
             if not math.isfinite(value):
                 raise NonFiniteError(f"{name} became {value}")
+        check_training_state("shield", self.shield, self.shield_opt)
         self.last_losses.update(stats)
         rows = cfg.updates_per_round * cfg.batch_sequences * cfg.sequence_length
         self.counts["shield_rows"] += rows
@@ -665,6 +758,7 @@ class Trainer:
             returns=torch.from_numpy(ret.reshape(-1)),
         )
         stats = mappo_update(self.policy, self.policy_opt, batch, steps, envs, cfg, self.rng)
+        check_training_state("policy", self.policy, self.policy_opt)
         self.last_losses.update(stats)
         self.counts["mappo_rows"] += cfg.updates * cfg.batch_sequences * min(cfg.seq_len, steps)
         self.segment = {}
@@ -707,6 +801,7 @@ class Trainer:
         cfg = self.config
         assert self._metrics is not None
         self._open_tensorboard()
+        restore = self._catch_signals()
         bar = self._progress()
         last_postfix = 0.0
         stopped = False
@@ -716,7 +811,7 @@ class Trainer:
                 rows = self._step()
                 self.timings["rollout"] += time.perf_counter() - tick
                 if rows:
-                    self._metrics.write("\n".join(rows) + "\n")
+                    self._write_log(self._metrics, "\n".join(rows) + "\n")
                     if self._tb is not None:
                         ret, unsafe = self.recent[-1]
                         self._tb.add_scalar("episode/return", ret, self.env_steps)
@@ -747,23 +842,32 @@ class Trainer:
                 if cfg.stop_at_steps is not None and self.env_steps >= cfg.stop_at_steps:
                     stopped = True
                     break
+                if self._stop_signal is not None:  # SIGTERM/SIGINT: checkpoint, then stop
+                    if self.env_steps < cfg.total_steps:
+                        self.save()
+                        stopped = True
+                        break
             if not stopped:
                 if self.cegis and not self.finished:  # not again when resuming a finished run
                     self._final_rounds()
                 self.finished = True
                 self.save()
         except NonFiniteError as exc:
+            kept = (
+                f"the last good checkpoint, at step {self.checkpoint_step}, is kept in "
+                f"{self.out_dir}"
+                if self.checkpoint_step is not None
+                else "no checkpoint was written yet"
+            )
             raise NonFiniteError(
-                f"{exc} at {self.env_steps} environment steps; training stopped, the last "
-                f"good checkpoint is kept in {self.out_dir}"
+                f"{exc} at step {self.env_steps}; training stopped, {kept}"
             ) from None
         finally:
+            restore()
             bar.close()
-            self._metrics.close()
-            if self._search_log is not None:
-                self._search_log.close()
             if self._tb is not None:
                 self._tb.close()
+            self.close()
         return RunResult(
             out_dir=self.out_dir,
             env_steps=self.env_steps,
@@ -771,7 +875,64 @@ class Trainer:
             finished=self.finished,
             resumed_from=self.resumed_from,
             seconds=time.perf_counter() - start,
+            signal=self._stop_signal if stopped else None,
         )
+
+    def _catch_signals(self) -> Any:
+        """Make SIGTERM and SIGINT stop the run at the next step boundary after a checkpoint
+        (``run``); returns the function that puts the previous handlers back. Only in the main
+        thread (elsewhere Python cannot install handlers) and only once per signal: a second
+        one while the checkpoint is written is ignored, so it completes."""
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+
+        def handler(signum: int, frame: Any) -> None:
+            if self._stop_signal is None:
+                self._stop_signal = signum
+
+        previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+        def restore() -> None:
+            for sig, old in previous.items():
+                signal.signal(sig, old)
+
+        return restore
+
+
+def _first_nonfinite(tensor: torch.Tensor) -> float:
+    bad = tensor.detach()[~torch.isfinite(tensor.detach())]
+    return float(bad.reshape(-1)[0])
+
+
+def check_training_state(what: str, module: torch.nn.Module, optimizer: Any) -> None:
+    """Raise ``NonFiniteError`` naming the quantity and its value when a parameter, a gradient
+    or a tensor of the optimizer state (Adam's moments) of ``module`` holds a NaN or an inf,
+    e.g. ``shield optimizer state exp_avg_sq of f_star.0.weight became inf``."""
+    names = {id(p): n for n, p in module.named_parameters()}
+    for name, param in module.named_parameters():
+        if not bool(torch.isfinite(param.detach()).all()):
+            value = _first_nonfinite(param)
+            raise NonFiniteError(f"{what} parameter {name} became {value}")
+        grad = param.grad
+        if grad is not None and not bool(torch.isfinite(grad).all()):
+            value = _first_nonfinite(grad)
+            raise NonFiniteError(f"{what} gradient of {name} became {value}")
+    if optimizer is None:
+        return
+    for param, state in optimizer.state.items():
+        for key, tensor in state.items():
+            if isinstance(tensor, torch.Tensor) and not bool(torch.isfinite(tensor).all()):
+                value = _first_nonfinite(tensor)
+                name = names.get(id(param), "a parameter")
+                raise NonFiniteError(f"{what} optimizer state {key} of {name} became {value}")
+
+
+def _cut(path: Path, length: int) -> None:
+    """Drop the rows after the checkpoint's: shorten ``path`` to ``length`` bytes. A file
+    shorter than that is refused (``check_logs``), never padded."""
+    if path.stat().st_size < length:
+        raise ShieldkitError(f"{path} is shorter than its checkpoint records; cannot resume")
+    os.truncate(path, length)
 
 
 def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = True) -> RunResult:
@@ -820,7 +981,17 @@ def run_train_command(args: argparse.Namespace) -> int:
             "the run continues with these values (--set chooses others)",
             file=sys.stderr,
         )
+    for note in trainer.notes:
+        print(f"note: {note}", file=sys.stderr)
     result = trainer.run()
+    if result.signal is not None:
+        name = signal.Signals(result.signal).name
+        print(
+            f"shieldkit: {name} received: checkpoint written at step {result.env_steps} in "
+            f"{out}; run the same command to resume",
+            file=sys.stderr,
+        )
+        return EXIT_SIGNAL_BASE + result.signal
     state = "finished" if result.finished else "stopped"
     resumed = f", resumed from {result.resumed_from}" if result.resumed_from is not None else ""
     print(

@@ -86,8 +86,9 @@ def test_a_diverging_run_exits_nonzero_with_one_line_naming_the_nonfinite_value(
     code = main(["train", "gridworld", "--preset", "ci", "--out", str(tmp_path),
                  "--no-progress", "--set", "mappo.lr=1e30"])  # fmt: skip
     err = capsys.readouterr().err
-    assert code != 0 and err.count("\n") == 1
-    assert "became" in err and "last good checkpoint" in err
+    assert code == 2 and err.count("\n") == 1
+    # It stops before the first checkpoint: it must not claim that one is kept.
+    assert "became" in err and "no checkpoint was written yet" in err and "kept" not in err
 
 
 @pytest.mark.slow
