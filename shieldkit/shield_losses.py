@@ -125,13 +125,34 @@ def shield_loss(
             "shield_loss_nr": float(loss_nr.detach()),
             "shield_predicted_safe": float(predicted_safe.float().mean()),
             "shield_labelled_unsafe": float(unsafe.float().mean()),
-            "shield_false_safe": float((predicted_safe & unsafe).sum() / unsafe.sum().clamp(min=1)),
-            "shield_false_unsafe": float((~predicted_safe & safe).sum() / safe.sum().clamp(min=1)),
+            "shield_false_safe": _ratio(int((predicted_safe & unsafe).sum()), int(unsafe.sum())),
+            "shield_false_unsafe": _ratio(int((~predicted_safe & safe).sum()), int(safe.sum())),
+            "shield_false_safe_rows": float((predicted_safe & unsafe).sum()),
+            "shield_unsafe_rows": float(unsafe.sum()),
+            "shield_false_unsafe_rows": float((~predicted_safe & safe).sum()),
+            "shield_safe_rows": float(safe.sum()),
             "shield_allowed_fraction": float(allowed.float().mean()),
             "shield_d_mean": float(d.mean()),
             "shield_min_fi_mean": float(torch.min(f_taken, dim=-1).values.mean()),
         }
     return loss, stats
+
+
+def _ratio(count: float, total: float) -> float:
+    """``count / total``; NaN when ``total`` is 0 (no rows of that kind: no estimate)."""
+    return count / total if total else math.nan
+
+
+RATIO_STATS = {
+    "shield_false_safe": ("shield_false_safe_rows", "shield_unsafe_rows"),
+    "shield_false_unsafe": ("shield_false_unsafe_rows", "shield_safe_rows"),
+}
+"""Rates of a round computed from the counts summed over all its minibatches (a mean of
+per-minibatch ratios would count a minibatch without unsafe rows as 0 and bias the false-safe
+rate down); NaN when the round saw no row of the kind. The counts are summed, not averaged."""
+
+MAY_BE_NAN = frozenset(RATIO_STATS)
+"""Statistics that are NaN, not an error, when a round has no row to estimate them from."""
 
 
 PRIORITY_FLOOR = 1e-3
@@ -236,8 +257,70 @@ def shield_update(
         optimizer.step()
         for name, value in stats.items():
             totals[name] = totals.get(name, 0.0) + value
-    out = {name: value / config.updates_per_round for name, value in totals.items()}
+    counts = {c for pair in RATIO_STATS.values() for c in pair}
+    out = {
+        name: value if name in counts else value / config.updates_per_round
+        for name, value in totals.items()
+    }
+    for name, (count, total) in RATIO_STATS.items():
+        if count in out:
+            out[name] = _ratio(out[count], out[total])
     out["shield_updates"] = float(config.updates_per_round)
+    return out
+
+
+DIAGNOSTIC_COLUMNS = (
+    "unsafe_held",
+    "false_safe_held",
+    "logit_p01",
+    "logit_p50",
+    "logit_p99",
+    "logit_absmax",
+    "d_max_share",
+)
+"""``shield_diagnostics``: unsafe transitions held; the share of them the shield rates safe
+(F > t, over all of them: unbiased; NaN when none is held); percentiles and the largest |value|
+of the raw logits F_i* on an evenly spaced sample of the held transitions (the paper's
+stop-gradient lets them drift); the share of that sample where D is the max of F."""
+
+
+def shield_diagnostics(
+    shield: LearnedShield,
+    buffer: ReplayBuffer,
+    config: ShieldConfig,
+    sample_rows: int = 4096,
+    chunk: int = 8192,
+) -> dict[str, float]:
+    """The ``DIAGNOSTIC_COLUMNS`` of the shield on ``buffer`` (no gradient, no randomness: the
+    training is unchanged). Cost: one forward pass over the held unsafe transitions and one over
+    ``sample_rows`` evenly spaced held transitions."""
+    envs, steps = buffer.unsafe_steps()
+    false_safe = 0
+    with torch.no_grad():
+        for start in range(0, envs.size, chunk):
+            rows = slice(start, start + chunk)
+            batch = buffer.gather(envs[rows], steps[rows]).to(shield.device)
+            F, _, _ = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
+            false_safe += int((F > config.threshold).sum())
+        held = len(buffer)
+        out = {"unsafe_held": float(envs.size), "false_safe_held": _ratio(false_safe, envs.size)}
+        if held == 0:
+            nan = math.nan
+            out.update(dict.fromkeys(DIAGNOSTIC_COLUMNS[2:], nan))
+            return out
+        index = np.unique(np.linspace(0, held - 1, min(sample_rows, held)).astype(np.int64))
+        sample = buffer.gather(index % buffer.num_envs, index // buffer.num_envs)
+        sample = sample.to(shield.device)
+        logits = shield.individual_logits(sample.obs).double().flatten()
+        _, f_taken, d = shield.joint_terms(sample.obs, sample.state, sample.joint_actions)
+        q = torch.quantile(logits, torch.tensor([0.01, 0.5, 0.99], dtype=torch.float64))
+        out.update(
+            logit_p01=float(q[0]),
+            logit_p50=float(q[1]),
+            logit_p99=float(q[2]),
+            logit_absmax=float(logits.abs().max()),
+            d_max_share=float((d > torch.min(f_taken, dim=-1).values).double().mean()),
+        )
     return out
 
 

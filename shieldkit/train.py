@@ -81,6 +81,12 @@ CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.json"
 SEARCH_FILE = "counterexamples.csv"
+DIAGNOSTICS_FILE = "shield_diagnostics.csv"
+"""Shielded methods: one row every ``DIAGNOSTICS_EVERY`` shield rounds, ``env_steps``,
+``shield_round`` and ``shield_losses.DIAGNOSTIC_COLUMNS`` (the unbiased false-safe rate over every
+held unsafe transition, F_i* logit percentiles, the share where D is the max)."""
+DIAGNOSTICS_EVERY = 10
+"""Shield rounds between two rows of ``shield_diagnostics.csv`` (round 0 is the first)."""
 
 SEARCH_COLUMNS = (
     "env_steps",
@@ -282,6 +288,7 @@ class Trainer:
         self.counts = {"rollout_rows": 0, "shield_rows": 0, "mappo_rows": 0, "value_rows": 0}
         self._metrics: TextIO | None = None
         self._search_log: TextIO | None = None
+        self._diag_log: TextIO | None = None
         self._tb: Any = None
         self.added_fields: tuple[str, ...] = ()
         """``key=value`` of the config fields the resumed run's config.json lacked (fields
@@ -303,7 +310,7 @@ class Trainer:
 
     def close(self) -> None:
         """Close the logs and release the run directory's lock (``run()`` does it at its end)."""
-        for log in (self._metrics, self._search_log):
+        for log in (self._metrics, self._search_log, self._diag_log):
             if log is not None and not log.closed:
                 log.close()
         self._lock.close()
@@ -360,8 +367,9 @@ class Trainer:
                 )
             self._check_resumable(out / CONFIG_FILE, resolved)
             os.truncate(out / METRICS_FILE, 0)
-            if (out / SEARCH_FILE).exists():
-                os.truncate(out / SEARCH_FILE, 0)
+            for name in (SEARCH_FILE, DIAGNOSTICS_FILE):
+                if (out / name).exists():
+                    os.truncate(out / name, 0)
         atomic_write_text(out / CONFIG_FILE, json.dumps(resolved, indent=2, sort_keys=True) + "\n")
         self._metrics = open(out / METRICS_FILE, "a", newline="")
         if self._metrics.tell() == 0:
@@ -372,6 +380,14 @@ class Trainer:
             if self._search_log.tell() == 0:
                 self._search_log.write(",".join(SEARCH_COLUMNS) + "\n")
                 self._search_log.flush()
+        if self.shielded:
+            from shieldkit.shield_losses import DIAGNOSTIC_COLUMNS
+
+            self._diag_log = open(out / DIAGNOSTICS_FILE, "a", newline="")
+            if self._diag_log.tell() == 0:
+                header = ("env_steps", "shield_round", *DIAGNOSTIC_COLUMNS)
+                self._diag_log.write(",".join(header) + "\n")
+                self._diag_log.flush()
 
     def _check_resumable(
         self, config_path: Path, resolved: dict[str, Any], saved: dict[str, Any] | None = None
@@ -435,6 +451,9 @@ class Trainer:
             payload["shield"] = self.shield.state_dict()
             payload["shield_opt"] = self.shield_opt.state_dict()
             payload["buffer"] = self.buffer.state_dict()
+            assert self._diag_log is not None
+            self._write_log(self._diag_log, None)
+            payload["diagnostics_bytes"] = self._diag_log.tell()
         if self.cegis:
             assert self._search_log is not None
             self._write_log(self._search_log, None)
@@ -464,6 +483,9 @@ class Trainer:
         logs = {METRICS_FILE: log_record(out / METRICS_FILE, int(payload["metrics_bytes"]))}
         if self.cegis:
             logs[SEARCH_FILE] = log_record(out / SEARCH_FILE, int(payload["search_log_bytes"]))
+        if self.shielded:
+            nbytes = int(payload["diagnostics_bytes"])
+            logs[DIAGNOSTICS_FILE] = log_record(out / DIAGNOSTICS_FILE, nbytes)
         data = checkpoint_bytes(payload)
         record = checkpoint_record(hashlib.sha256(data).hexdigest(), self.env_steps, logs)
         write_manifest(out, self._record_now, pending=record)
@@ -519,6 +541,8 @@ class Trainer:
             logs = {METRICS_FILE: {"bytes": int(data["metrics_bytes"])}}
             if self.cegis and "search_log_bytes" in data:
                 logs[SEARCH_FILE] = {"bytes": int(data["search_log_bytes"])}
+            if self.shielded and "diagnostics_bytes" in data:
+                logs[DIAGNOSTICS_FILE] = {"bytes": int(data["diagnostics_bytes"])}
             check_logs(out, logs)
             self.notes.append(
                 f"{path} was written by an older shieldkit without a manifest; resuming "
@@ -554,6 +578,9 @@ class Trainer:
             self.shield.load_state_dict(data["shield"])
             self.shield_opt.load_state_dict(data["shield_opt"])
             self.buffer.load_state_dict(data["buffer"])
+            diag = self.out_dir / DIAGNOSTICS_FILE
+            if diag.exists():  # a checkpoint of an older shieldkit has no diagnostics: drop them
+                _cut(diag, int(data.get("diagnostics_bytes", 0)))
         if self.cegis:
             self.store.load_state_dict(data["counterexamples"])
             log = self.out_dir / SEARCH_FILE
@@ -694,12 +721,12 @@ class Trainer:
             self._update_shield(final=True)
 
     def _update_shield(self, final: bool = False) -> None:
-        from shieldkit.shield_losses import shield_update
+        from shieldkit.shield_losses import MAY_BE_NAN, shield_update
 
         cfg = self.config.shield
+        shield_round = (self.next_shield_at - cfg.update_every) // cfg.update_every
         if self.cegis and not final:
             every = self.config.counterexamples.every
-            shield_round = (self.next_shield_at - cfg.update_every) // cfg.update_every
             if every and shield_round % every == 0:
                 self._search_counterexamples(shield_round)
         start = time.perf_counter()
@@ -715,12 +742,29 @@ class Trainer:
             store_unsafe_only=final,
         )
         for name, value in stats.items():
-            if not math.isfinite(value):
+            if name not in MAY_BE_NAN and not math.isfinite(value):
                 raise NonFiniteError(f"{name} became {value}")
         check_training_state("shield", self.shield, self.shield_opt)
         self.last_losses.update(stats)
         rows = cfg.updates_per_round * cfg.batch_sequences * cfg.sequence_length
         self.counts["shield_rows"] += rows
+        self.timings["shield"] += time.perf_counter() - start
+        if not final and shield_round % DIAGNOSTICS_EVERY == 0:
+            self._log_diagnostics(shield_round)
+
+    def _log_diagnostics(self, shield_round: int) -> None:
+        """One row of ``shield_diagnostics.csv`` (and TensorBoard scalars)."""
+        from shieldkit.shield_losses import DIAGNOSTIC_COLUMNS, shield_diagnostics
+
+        start = time.perf_counter()
+        diag = shield_diagnostics(self.shield, self.buffer, self.config.shield)
+        values = [str(self.env_steps), str(shield_round)]
+        values += [_fmt(diag[c]) for c in DIAGNOSTIC_COLUMNS]
+        assert self._diag_log is not None
+        self._write_log(self._diag_log, ",".join(values) + "\n")
+        if self._tb is not None:
+            for name in DIAGNOSTIC_COLUMNS:
+                self._tb.add_scalar(f"shield/{name}", diag[name], self.env_steps)
         self.timings["shield"] += time.perf_counter() - start
 
     def _update_policy(self) -> None:

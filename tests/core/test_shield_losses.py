@@ -288,3 +288,64 @@ def test_unsafe_priorities_are_none_when_sampling_is_uniform() -> None:
     buffer = filled_buffer(2)
     assert unsafe_priorities(shield, buffer, ShieldConfig(unsafe_fraction=0.5)) is None
     assert unsafe_priorities(shield, buffer, ShieldConfig(unsafe_priority=1.0)) is None
+
+
+def _with_unsafe(batch: ReplayBatch, unsafe: list[bool]) -> ReplayBatch:
+    return ReplayBatch(batch.obs, batch.state, batch.joint_actions, torch.tensor(unsafe))
+
+
+def test_the_false_safe_rate_of_a_batch_without_unsafe_rows_is_nan_not_zero() -> None:
+    shield = make_shield(2, 3, 4, seed=0)
+    batch = _with_unsafe(random_batch(6, 2, 3, 4, seed=1), [False] * 6)
+    _, stats = shield_loss(shield, batch, SMALL)
+    assert math.isnan(stats["shield_false_safe"])
+    assert stats["shield_unsafe_rows"] == 0 and stats["shield_false_safe_rows"] == 0
+
+
+def test_the_false_safe_rate_of_a_batch_with_unsafe_rows_is_their_share_rated_safe() -> None:
+    shield = make_shield(2, 3, 4, seed=0)
+    batch = _with_unsafe(random_batch(6, 2, 3, 4, seed=1), [True, True, True, False, False, True])
+    F, _, _ = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
+    rated_safe = int(((F > SMALL.threshold) & batch.unsafe).sum())
+    _, stats = shield_loss(shield, batch, SMALL)
+    assert stats["shield_unsafe_rows"] == 4 and stats["shield_false_safe_rows"] == rated_safe
+    assert stats["shield_false_safe"] == pytest.approx(rated_safe / 4)
+
+
+def test_a_rounds_false_safe_rate_sums_the_counts_instead_of_averaging_minibatch_ratios(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import shieldkit.shield_losses as losses
+
+    cfg = ShieldConfig(hidden=(16, 16), updates_per_round=2, lr=0.0)
+    shield = make_shield(2, 3, 4, seed=0)
+    # A shield that rates everything safe: F = max(D, min F_i) with D huge.
+    with torch.no_grad():
+        last = [m for m in shield.joint.modules() if isinstance(m, torch.nn.Linear)][-1]
+        last.bias.fill_(100.0)
+    base = random_batch(6, 2, 3, 4, seed=1)
+    batches = iter([_with_unsafe(base, [False] * 6), _with_unsafe(base, [True] * 3 + [False] * 3)])
+    monkeypatch.setattr(losses, "sample_minibatch", lambda *a, **k: next(batches))
+    opt = torch.optim.SGD(shield.parameters(), lr=0.0)
+    stats = shield_update(shield, opt, filled_buffer(0), cfg, np.random.default_rng(0))
+    # Every unsafe row of the round was rated safe: 1.0, where the old mean of ratios gave 0.5.
+    assert stats["shield_false_safe"] == 1.0 and stats["shield_unsafe_rows"] == 3
+    batches = iter([_with_unsafe(base, [False] * 6)] * 2)
+    stats = shield_update(shield, opt, filled_buffer(0), cfg, np.random.default_rng(0))
+    assert math.isnan(stats["shield_false_safe"])
+
+
+def test_the_diagnostics_rate_every_held_unsafe_transition_and_report_logit_percentiles() -> None:
+    from shieldkit.shield_losses import DIAGNOSTIC_COLUMNS, shield_diagnostics
+
+    shield = make_shield(2, 3, 4, seed=0)
+    buffer = filled_buffer(0)
+    envs, steps = buffer.unsafe_steps()
+    held = buffer.gather(envs, steps)
+    F, _, _ = shield.joint_terms(held.obs, held.state, held.joint_actions)
+    diag = shield_diagnostics(shield, buffer, SMALL, chunk=3)
+    assert set(diag) == set(DIAGNOSTIC_COLUMNS)
+    assert diag["unsafe_held"] == envs.size > 0
+    assert diag["false_safe_held"] == pytest.approx(float((F > SMALL.threshold).double().mean()))
+    assert diag["logit_p01"] <= diag["logit_p50"] <= diag["logit_p99"] <= diag["logit_absmax"]
+    assert 0.0 <= diag["d_max_share"] <= 1.0
