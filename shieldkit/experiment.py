@@ -381,8 +381,8 @@ def summary_table(agg: dict[str, Any]) -> str:
     """Markdown table of final values (last 10% of training), mean ± SE across trials."""
     lines = [
         "| domain | method | trials | unsafe actions / episode | episode reward "
-        "| states where the final shield permits a violation |",
-        "|---|---|---|---|---|---|",
+        "| states where the final shield permits a violation | certified (1)+(2)+(3) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for dom, methods in agg.items():
         for method, e in methods.items():
@@ -392,9 +392,15 @@ def summary_table(agg: dict[str, Any]) -> str:
                 if any(v is not None for v in viol)
                 else "n/a"
             )
+            certified = e.get("verified", [])
+            ctxt = (
+                ", ".join({True: "yes", False: "no", None: "-"}[v] for v in certified)
+                if any(v is not None for v in certified)
+                else "n/a"
+            )
             lines.append(
                 f"| {dom} | {method} | {e['trials']} | {_pm(e['unsafe'])} | {_pm(e['return'])} "
-                f"| {vtxt} |"
+                f"| {vtxt} | {ctxt} |"
             )
     return "\n".join(lines)
 
@@ -849,7 +855,7 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         argv += ["--methods", args.methods]
     for item in args.set:
         argv += ["--set", item]
-    report, _ = run_experiment(
+    report, results = run_experiment(
         Path(args.out),
         args.trials,
         args.preset,
@@ -865,4 +871,18 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         report_only=args.report_only,
     )
     print(f"report: {report}")
-    return 0
+    return experiment_exit_code(results)
+
+
+def experiment_exit_code(results: Sequence[TrialResult]) -> int:
+    """1 (printing the verdict line) when a verified trial's shield fails (1), (2) or (3), else
+    0; trials that were not verified (not gridworld, not shielded) do not count."""
+    checked = [r for r in results if r.verified is not None]
+    failed = [r for r in checked if r.verified is False]
+    if not failed:
+        return 0
+    print(
+        f"verdict: {len(failed)} of {len(checked)} verified shields fail (1), (2) or (3), e.g. "
+        f"{failed[0].name}; the report is written"
+    )
+    return 1

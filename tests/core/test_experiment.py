@@ -120,7 +120,8 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path)
         "--no-progress",
     ]
     whole = tmp_path / "whole"
-    subprocess.run([*argv, "--out", str(whole)], check=True, capture_output=True)
+    # Exit 1 is the verdict "a verified shield fails", with the report written.
+    assert subprocess.run([*argv, "--out", str(whole)], capture_output=True).returncode in (0, 1)
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
         [*argv, "--out", str(killed)],
@@ -134,7 +135,7 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert list(killed.glob("runs/*/trial.json")), "no trial finished before the kill"
-    subprocess.run([*argv, "--out", str(killed)], check=True, capture_output=True)
+    assert subprocess.run([*argv, "--out", str(killed)], capture_output=True).returncode in (0, 1)
     assert _table(killed) == _table(whole)
 
 
@@ -170,3 +171,35 @@ def test_curves_average_across_trials_ignoring_empty_windows() -> None:
     assert mean[0] == pytest.approx(2.0) and se[0] == pytest.approx(1.0)
     assert mean[1] == pytest.approx(4.0) and se[1] == 0.0
     assert np.isnan(mean[2]) and se[2] == 0.0
+
+
+def test_the_command_exits_1_naming_a_failing_trial_when_a_verified_shield_is_not_certified(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from shieldkit.experiment import TrialResult, experiment_exit_code
+
+    ok = TrialResult("isr-shielded-s0", 0, 1.0, verified=True, violating_states=0)
+    bad = TrialResult("isr-shielded-s1", 0, 1.0, verified=False, violating_states=3)
+    unchecked = TrialResult("cramped_room-shielded-s0", 0, 1.0)
+    assert experiment_exit_code([ok, unchecked]) == 0 and capsys.readouterr().out == ""
+    assert experiment_exit_code([ok, bad, unchecked]) == 1
+    assert capsys.readouterr().out == (
+        "verdict: 1 of 2 verified shields fail (1), (2) or (3), e.g. isr-shielded-s1; "
+        "the report is written\n"
+    )
+
+
+def test_the_summary_table_says_per_gridworld_trial_whether_it_is_certified() -> None:
+    from shieldkit.experiment import summary_table
+
+    stat = {"final_mean": 0.0, "final_se": 0.0}
+    entry = {"trials": 3, "unsafe": stat, "return": stat}
+    agg = {
+        "isr": {"shielded": {**entry, "violating_states": [0, 4, None],
+                             "verified": [True, False, None]}},
+        "cramped_room": {"shielded": {**entry, "violating_states": [None] * 3,
+                                      "verified": [None] * 3}},
+    }  # fmt: skip
+    lines = summary_table(agg).splitlines()
+    assert lines[0].endswith("| certified (1)+(2)+(3) |")
+    assert lines[2].endswith("| 0, 4, - | yes, no, - |") and lines[3].endswith("| n/a | n/a |")
