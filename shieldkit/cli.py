@@ -137,7 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(smaller networks, 3e5 steps, minutes per run), ci (3,000 steps, for tests)",
     )
     p.add_argument(
-        "--steps", type=int, default=None, help="total environment steps (default: the preset's)"
+        "--steps",
+        type=int,
+        default=None,
+        help="total environment steps (default: the preset's), rounded up to whole batches of "
+        "B parallel environments (B = 16: 3000 trains 3,008)",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument(
@@ -327,7 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--steps",
         type=int,
         default=None,
-        help="training steps (default: the quick preset's 300,000; fewer for a faster look)",
+        help="training steps (default: the quick preset's 300,000; fewer for a faster look), "
+        "rounded up to whole batches of B = 16 parallel environments (3000 trains 3,008)",
     )
     return parser
 

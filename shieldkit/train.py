@@ -826,9 +826,11 @@ class Trainer:
     def _progress(self) -> Any:
         from tqdm import tqdm
 
+        # Training stops after the step that reaches total_steps: whole batches of B.
+        total = -(-self.config.total_steps // self.num_envs) * self.num_envs
         return tqdm(
-            total=self.config.total_steps,
-            initial=min(self.env_steps, self.config.total_steps),
+            total=total,
+            initial=min(self.env_steps, total),
             unit="step",
             unit_scale=True,
             dynamic_ncols=True,

@@ -348,3 +348,16 @@ def test_an_overcooked_cegis_run_searches_its_replay_window_and_resumes_identica
     searches = _search_rows(tmp_path / "full")
     assert searches and all(int(r["states_searched"]) <= 500 for r in searches)
     assert all(int(r["deadlocked_states"]) == 0 for r in searches)  # no liveness search
+
+
+def test_the_progress_bar_total_is_the_steps_rounded_up_to_whole_batches(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = dataclasses.replace(SMALL, total_steps=1_001, progress=True)
+    trainer = Trainer(config, tmp_path / "run")
+    bar = trainer._progress()
+    bar.close()
+    trainer.close()
+    batches = -(-1_001 // config.num_envs)
+    assert bar.total == batches * config.num_envs > 1_001
+    assert train(config, tmp_path / "run").env_steps == bar.total
