@@ -45,6 +45,7 @@ from shieldkit.envs.gridworld import (
 )
 from shieldkit.errors import ShieldkitError
 from shieldkit.exceptions import ExceptionShield
+from shieldkit.fileio import run_dir_lock
 from shieldkit.shield_meta import Shield
 from shieldkit.table import TableShield
 
@@ -429,21 +430,22 @@ def run_repair_command(args: argparse.Namespace) -> int:
     outcome = repair(shield, cfg, method="exhaustive")
     written = None
     if outcome.certified:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if isinstance(outcome.shield, TableShield):
-            outcome.shield.save(out)
-        else:
-            save_shield(outcome.shield, out)
-        # The certificate is of the file as written and read back, verified once more.
-        reloaded = load_for_verify(out)
-        final = verify_shield(reloaded, method)
-        outcome = dataclasses.replace(outcome, after=final)
-        if not final.certified:
-            out.unlink()
-            raise ShieldkitError(f"the repaired shield read back from {out} does not verify")
-        written = out
-        cert = cert_mod.build_certificate(final, reloaded, out)
-        cert_path = cert_mod.write_certificate(cert, cert_mod.default_certificate_path(out))
+        # One writer at a time in the output's folder (a run directory, say).
+        with run_dir_lock(out.resolve().parent):
+            if isinstance(outcome.shield, TableShield):
+                outcome.shield.save(out)
+            else:
+                save_shield(outcome.shield, out)
+            # The certificate is of the file as written and read back, verified once more.
+            reloaded = load_for_verify(out)
+            final = verify_shield(reloaded, method)
+            outcome = dataclasses.replace(outcome, after=final)
+            if not final.certified:
+                out.unlink()
+                raise ShieldkitError(f"the repaired shield read back from {out} does not verify")
+            written = out
+            cert = cert_mod.build_certificate(final, reloaded, out)
+            cert_path = cert_mod.write_certificate(cert, cert_mod.default_certificate_path(out))
     print("\n".join(summary_lines(outcome, written)))
     if written is not None:
         print(f"certificate {cert_path}")

@@ -33,6 +33,7 @@ from shieldkit.envs.gridworld import (
     obs_dim,
 )
 from shieldkit.errors import ShieldFileError, ShieldkitError
+from shieldkit.fileio import atomic_write_text
 from shieldkit.shield_meta import TABLE_FORMAT, ShieldMeta
 
 AllowedFn = Callable[[np.ndarray], Any]
@@ -200,10 +201,8 @@ class TableShield:
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write the table file; returns the path."""
-        target = Path(path)
-        target.write_text(json.dumps(self.to_json()) + "\n")
-        return target
+        """Write the table file atomically; returns the path."""
+        return atomic_write_text(path, json.dumps(self.to_json()) + "\n")
 
     @classmethod
     def from_function(
