@@ -31,7 +31,7 @@ import torch
 from shieldkit.errors import NonFiniteError
 from shieldkit.replay import ReplayBatch, ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig
-from shieldkit.shield_losses import shield_loss, unsafe_priorities
+from shieldkit.shield_losses import round_statistics, shield_loss, unsafe_priorities
 
 KINDS = ("yield", "blame_all")
 
@@ -72,7 +72,7 @@ def update_round(
     """One shield update round as ``shieldkit.shield_losses.shield_update`` runs it without a
     counterexample store (``updates_per_round`` Adam steps, minibatches drawn by
     ``unsafe_priorities`` once per round), on ``loss`` instead of the paper's. Returns the
-    statistics averaged over the round, plus ``shield_updates``."""
+    round's statistics as ``shield_update`` does (``round_statistics``)."""
     shield.train()
     totals: dict[str, float] = {}
     weights = unsafe_priorities(shield, buffer, config)
@@ -88,6 +88,4 @@ def update_round(
         optimizer.step()
         for name, stat in stats.items():
             totals[name] = totals.get(name, 0.0) + stat
-    out = {name: total / config.updates_per_round for name, total in totals.items()}
-    out["shield_updates"] = float(config.updates_per_round)
-    return out
+    return round_statistics(totals, config.updates_per_round)

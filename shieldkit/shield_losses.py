@@ -257,15 +257,19 @@ def shield_update(
         optimizer.step()
         for name, value in stats.items():
             totals[name] = totals.get(name, 0.0) + value
+    return round_statistics(totals, config.updates_per_round)
+
+
+def round_statistics(totals: dict[str, float], updates: int) -> dict[str, float]:
+    """A round's statistics from the sums of its ``updates`` minibatches' ``shield_loss``
+    stats: row counts stay sums, the ratios of ``RATIO_STATS`` are taken of the summed counts
+    (NaN without rows), everything else is averaged; plus ``shield_updates``."""
     counts = {c for pair in RATIO_STATS.values() for c in pair}
-    out = {
-        name: value if name in counts else value / config.updates_per_round
-        for name, value in totals.items()
-    }
+    out = {name: value if name in counts else value / updates for name, value in totals.items()}
     for name, (count, total) in RATIO_STATS.items():
         if count in out:
             out[name] = _ratio(out[count], out[total])
-    out["shield_updates"] = float(config.updates_per_round)
+    out["shield_updates"] = float(updates)
     return out
 
 
