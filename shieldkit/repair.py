@@ -271,11 +271,21 @@ def _weight_change(before: list[Any], after: list[Any]) -> float:
 
 
 def check_repairable(shield: Shield) -> None:
-    """ShieldkitError (one line) unless the shield is a gridworld shield."""
+    """ShieldkitError (one line) unless the shield is a gridworld shield whose states fit in
+    memory (repair holds every state's sets; ``verify.streaming.KEEP_EVALUATION_UP_TO``)."""
     if shield.meta.env_id != "gridworld":
         raise ShieldkitError(
             f"shieldkit repair needs a finite gridworld shield; this one is for "
             f"{shield.meta.env_id!r}, whose states cannot be enumerated to repair exhaustively"
+        )
+    from shieldkit.verify.streaming import KEEP_EVALUATION_UP_TO
+
+    states = math.perm(shield_states(shield), shield.meta.agents)
+    if states > KEEP_EVALUATION_UP_TO:
+        raise ShieldkitError(
+            f"shieldkit repair holds every state in memory and supports up to "
+            f"{KEEP_EVALUATION_UP_TO:,} states; this shield's layout has {states:,} with "
+            f"K={shield.meta.agents} (verify it with streaming; a streaming repair is not built)"
         )
 
 

@@ -178,3 +178,12 @@ def test_an_overcooked_shield_cannot_be_repaired_and_says_so(
     assert main(["repair", str(path), "--out", str(tmp_path / "o.safetensors")]) == 2
     err = capsys.readouterr().err
     assert "cannot be enumerated" in err and err.count("\n") == 1
+
+
+def test_a_shield_with_more_states_than_repair_holds_is_refused_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = stay_only(ISR, 4).save(tmp_path / "k4.json")
+    assert main(["repair", str(path), "--out", str(tmp_path / "o.json")]) == 2
+    err = capsys.readouterr().err
+    assert "2,961,840" in err and err.count("\n") == 1
