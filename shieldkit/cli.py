@@ -213,7 +213,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument(
-        "--episodes", type=int, default=20, help="rollout episodes for sampled audits (Overcooked)"
+        "--episodes",
+        type=int,
+        default=None,
+        help="rollout episodes of the Overcooked audits (default: 20; refused on a gridworld "
+        "shield, which is checked on every state)",
     )
     p.add_argument(
         "--policy",

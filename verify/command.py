@@ -113,11 +113,15 @@ def _rollout_policy(path: str | Path, shield: Shield, seed: int) -> Policy:
     return shielded_sampler(policy, shield, seed)
 
 
+DEFAULT_EPISODES = 20
+"""Rollout episodes of an Overcooked audit when ``--episodes`` is not given."""
+
+
 def verify_shield(
     shield: Shield,
     method: str | None = "exhaustive",
     *,
-    episodes: int = 20,
+    episodes: int | None = None,
     seed: int = 0,
     z3_query: str = "auto",
     policy: str | Path | None = None,
@@ -132,7 +136,8 @@ def verify_shield(
     trained policy file or run directory whose actor, restricted to the shield's allowed
     sets, chooses the rollout actions of the Overcooked audits (None: random actions); a
     gridworld check enumerates every state and takes no policy. ``configurations``: object
-    configurations per chef placement in the position-complete audit."""
+    configurations per chef placement in the position-complete audit. ``episodes``: rollout
+    episodes of the Overcooked audits (None: 20); a gridworld check refuses it."""
     env = shield.meta.env_id
     if method is None:
         method = "sampled" if env == "overcooked" else "exhaustive"
@@ -147,6 +152,7 @@ def verify_shield(
             )
         rollout = None if policy is None else _rollout_policy(policy, shield, seed)
         name = None if policy is None else str(policy)
+        episodes = DEFAULT_EPISODES if episodes is None else episodes
         if method == "sampled":
             from shieldkit.verify.sampled import verify_sampled
 
@@ -174,6 +180,11 @@ def verify_shield(
     if policy is not None:
         raise ShieldkitError(
             "--policy is for the sampled audit of Overcooked shields; a gridworld check "
+            "enumerates every state and needs no rollouts"
+        )
+    if episodes is not None:
+        raise ShieldkitError(
+            "--episodes is for the rollout audits of Overcooked shields; a gridworld check "
             "enumerates every state and needs no rollouts"
         )
     from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
@@ -411,7 +422,7 @@ def run_verify_command(args: argparse.Namespace) -> int:
     result = verify_shield(
         shield,
         method,
-        episodes=int(getattr(args, "episodes", 20)),
+        episodes=getattr(args, "episodes", None),
         seed=int(getattr(args, "seed", 0)),
         z3_query=str(getattr(args, "z3_query", None) or "auto"),
         policy=getattr(args, "policy", None),

@@ -74,6 +74,11 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
+def _states(n: int) -> str:
+    """``1 state``, ``2 states``."""
+    return f"{n:,} state" if n == 1 else f"{n:,} states"
+
+
 def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
     """The summary table of one result as (quantity, value) rows."""
     what = "joint actions" if result.agents == 2 else "agent pairs"
@@ -86,7 +91,7 @@ def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
             "(1) allowed unsafe joint actions",
             "none"
             if result.constraint1_holds
-            else f"{result.violations_total:,} {what} in {result.violating_states:,} states",
+            else f"{result.violations_total:,} {what} in {_states(result.violating_states)}",
         ),
         (
             "(2) empty allowed sets",
@@ -95,7 +100,7 @@ def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
     ]
     if result.liveness is not None:
         live = result.liveness
-        value = "none" if live.holds else f"{live.deadlocked_total:,} states"
+        value = "none" if live.holds else _states(live.deadlocked_total)
         if live.map_deadlocked_total:
             value += f" (and {live.map_deadlocked_total:,} deadlocked by the map, not counted)"
         rows.append(("(3) states the shield deadlocks", value))

@@ -249,7 +249,7 @@ def test_the_handler_accepts_a_z3_query_choice(
     path = most_permissive_table(ISR, 2).save(tmp_path / "best.json")
     out = tmp_path / "v.json"
     args = argparse.Namespace(
-        path=str(path), method="z3", json=str(out), report=None, episodes=1, seed=0,
+        path=str(path), method="z3", json=str(out), report=None, episodes=None, seed=0,
         z3_query="per_state", certificate=None, certificate_out=str(tmp_path / "c.json"),
     )  # fmt: skip
     assert run_verify_command(args) == 0
@@ -258,3 +258,11 @@ def test_the_handler_accepts_a_z3_query_choice(
     with pytest.raises(ValueError, match="unknown z3 query"):
         run_verify_command(args)
     capsys.readouterr()
+
+
+def test_episodes_on_a_gridworld_shield_is_refused_with_a_hint(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = most_permissive_table(ISR, 2).save(tmp_path / "best.json")
+    assert main(["verify", str(path), "--episodes", "5"]) == 2
+    assert "enumerates every state" in one_line_error(capsys)
