@@ -753,6 +753,42 @@ def _hidden_summary(configs: dict[str, Any]) -> str:
     return ", ".join(sorted(found)) or "see config.json"
 
 
+def check_trial_matches(spec: TrialSpec) -> None:
+    """ShieldkitError (one line) when ``spec``'s run directory holds a trial trained with
+    another preset, step count, method, seed or domain: an experiment never reuses it."""
+    from shieldkit.config import preset_config
+
+    config_path = Path(spec.run_dir) / "config.json"
+    if not config_path.is_file():
+        return
+    try:
+        saved = json.loads(config_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ShieldkitError(f"{config_path}: not valid JSON") from None
+    steps = spec.steps
+    if steps is None:
+        steps = preset_config(spec.preset, spec.domain.env).total_steps
+    wanted = {
+        "preset": spec.preset,
+        "total_steps": steps,
+        "method": spec.method,
+        "seed": spec.seed,
+        "env": spec.domain.env,
+        "layout": spec.domain.layout,
+        "agents": spec.domain.agents,
+    }
+    differ = [
+        f"{key} {saved.get(key)!r} (this experiment: {value!r})"
+        for key, value in wanted.items()
+        if key in saved and saved[key] != value
+    ]
+    if differ:
+        raise ShieldkitError(
+            f"trial {spec.name} in {spec.run_dir} was trained with {', '.join(differ)}: use "
+            "another --out, the flags it was run with, or delete that trial"
+        )
+
+
 def run_experiment(
     out: Path,
     trials: int,
@@ -777,6 +813,8 @@ def run_experiment(
         raise ShieldkitError(f"--trials must be at least 1, got {trials}")
     out.mkdir(parents=True, exist_ok=True)
     specs = make_specs(out, trials, preset, steps, methods, domains, extra)
+    for spec in specs:
+        check_trial_matches(spec)
     done_already = {s.name for s in specs if (Path(s.run_dir) / "trial.json").exists()}
     if report_only:
         finished = [s for s in specs if s.name in done_already]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from shieldkit.config import METHODS
+from shieldkit.errors import ShieldkitError
 from shieldkit.experiment import (
     DOMAINS,
     PAPER_METHODS,
@@ -97,6 +98,10 @@ def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(tmp_path: Path) -
     report, _ = run_experiment(out, **grid, report_only=True)  # type: ignore[arg-type]
     assert "| unfinished trials, left out | isr-unshielded-s1 |" in report.read_text()
     assert "| isr | unshielded | 1 |" in report.read_text()
+    # Trials trained with another step count or preset are refused, never reused or reported.
+    for change in ({"steps": 700}, {"preset": "quick", "steps": None}):
+        with pytest.raises(ShieldkitError, match="was trained with"):
+            run_experiment(out, **{**grid, **change}, report_only=True)  # type: ignore[arg-type]
 
 
 def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
