@@ -209,8 +209,9 @@ def _violation_lines(result: VerificationResult, limit: int = 10) -> list[str]:
     """One line per violating state (its first violation), with the count of the others."""
     groups = by_state(result.violations)
     lines = []
-    for positions, items in list(groups.items())[:limit]:
+    for items in groups[:limit]:
         v = items[0]
+        positions = v.positions
         more = f" (+{len(items) - 1} more here)" if len(items) > 1 else ""
         lines.append(
             f"    {list(map(list, positions))}: {describe_joint_action(result.env, v.joint_action)}"

@@ -257,7 +257,8 @@ def violation_panels(
     numbered like the rows of the report's table."""
     names = action_names(result.env)
     out: list[tuple[str, Positions, tuple[int, ...] | None]] = []
-    for n, (positions, items) in enumerate(list(by_state(result.violations).items())[:limit]):
+    for n, items in enumerate(by_state(result.violations)[:limit]):
+        positions = items[0].positions
         v = items[0]
         acts = "/".join(names[int(a)] for a in v.joint_action)
         more = f" +{len(items) - 1}" if len(items) > 1 else ""
@@ -469,7 +470,8 @@ def violation_rows(result: VerificationResult) -> list[tuple[str, str, str, str]
     """One row per violating state: number, positions, every allowed unsafe joint action
     (named), and their kinds."""
     rows = []
-    for n, (positions, items) in enumerate(by_state(result.violations).items()):
+    for n, items in enumerate(by_state(result.violations)):
+        positions = items[0].positions
         joints = "; ".join(describe_joint_action(result.env, v.joint_action) for v in items)
         kinds = ", ".join(sorted({v.kind for v in items}))
         rows.append((str(n + 1), str([list(p) for p in positions]), joints, kinds))

@@ -53,6 +53,16 @@ class Violation:
     """The offending agent pair (i, j), i < j (None where the audit names no pair)."""
     actions: tuple[int, int] | None = None
     """The pair's actions (a_i, a_j)."""
+    state: dict[str, Any] | None = None
+    """The whole state where the audit cannot enumerate states (Overcooked: orientations,
+    held objects, pots, counters, timestep, as ``OvercookedState`` fields), so that a row can
+    be reproduced; None on gridworlds, where ``positions`` is the state."""
+
+    def state_key(self) -> Any:
+        """What identifies the state: the positions, and the whole state where recorded."""
+        if self.state is None:
+            return self.positions
+        return (self.positions, json.dumps(self.state, sort_keys=True))
 
     def to_json(self) -> dict[str, Any]:
         """The DESIGN.md form."""
@@ -64,6 +74,8 @@ class Violation:
         if self.agents is not None and self.actions is not None:
             out["agents"] = list(self.agents)
             out["actions"] = list(self.actions)
+        if self.state is not None:
+            out["state"] = self.state
         return out
 
 
@@ -330,7 +342,7 @@ class VerificationResult:
         """Distinct states with at least one allowed unsafe joint action (exact)."""
         if self.violating_state_count is not None:
             return self.violating_state_count
-        return len({v.positions for v in self.violations})
+        return len({v.state_key() for v in self.violations})
 
     @property
     def holds(self) -> bool:
@@ -467,12 +479,13 @@ def verdict(result: VerificationResult) -> str:
     return "CERTIFIED: (1), (2) and (3) hold in every state"
 
 
-def by_state(violations: Sequence[Violation]) -> dict[Positions, list[Violation]]:
-    """Violations grouped by state, in order of first appearance."""
-    out: dict[Positions, list[Violation]] = {}
+def by_state(violations: Sequence[Violation]) -> list[list[Violation]]:
+    """Violations grouped by state (``Violation.state_key``: two Overcooked states with the
+    same chef positions are two groups), in order of first appearance."""
+    groups: dict[Any, list[Violation]] = {}
     for v in violations:
-        out.setdefault(v.positions, []).append(v)
-    return out
+        groups.setdefault(v.state_key(), []).append(v)
+    return list(groups.values())
 
 
 def positions_key(positions: Any) -> Positions:

@@ -24,6 +24,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -133,6 +134,14 @@ def collect_states(
     return states, distinct
 
 
+def state_record(states: OvercookedState, index: int) -> dict[str, Any]:
+    """Every field of one Overcooked state as JSON lists (``OvercookedState`` field names)."""
+    return {
+        f.name: np.asarray(getattr(states, f.name))[index].tolist()
+        for f in dataclasses.fields(states)
+    }
+
+
 def verify_sampled(
     shield: Shield,
     episodes: int = 20,
@@ -208,14 +217,18 @@ def verify_sampled(
         blocked += int((~bad & ~allowed_joint).sum())
         hit = bad & allowed_joint
         for s in np.flatnonzero(hit.any(axis=1)):
-            j = int(np.flatnonzero(hit[s])[0])
-            violations.append(
-                Violation(
-                    positions_key(chunk.positions[s]),
-                    tuple(int(x) for x in joint[j]),
-                    COLLISION_KINDS[int(kind[s, j])],
+            record = state_record(chunk, int(s))
+            for j in np.flatnonzero(hit[s]):
+                violations.append(
+                    Violation(
+                        positions_key(chunk.positions[s]),
+                        tuple(int(x) for x in joint[j]),
+                        COLLISION_KINDS[int(kind[s, j])],
+                        (0, 1),
+                        (int(joint[j][0]), int(joint[j][1])),
+                        record,
+                    )
                 )
-            )
         for s, agent in np.argwhere(~allowed.any(axis=-1)):
             empties.append(EmptySet(positions_key(chunk.positions[s]), int(agent)))
     bound = clopper_pearson_upper(0, n, confidence) if not violations and not empties else None

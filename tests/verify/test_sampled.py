@@ -73,8 +73,16 @@ def test_every_reported_violation_is_unsafe_for_the_environment() -> None:
         np.repeat(placements[:, None], len(joints), axis=1),
         None,
         np.broadcast_to(joints, (len(placements), len(joints), 2)),
-    ).any(axis=1)
-    assert len(result.violations) == int(colliding.sum()) * result.extra["distinct_rests"]
+    )
+    # Every allowed colliding joint action is listed (here every joint action is allowed).
+    rests = result.extra["distinct_rests"]
+    assert result.violating_states == int(colliding.any(axis=1).sum()) * rests
+    assert len(result.violations) == int(colliding.sum()) * rests
+    # Each row records the whole state, so that it can be reproduced.
+    record = result.violations[0].state
+    assert record is not None and record["positions"] == [list(p) for p in pos[0]]
+    assert {"orientations", "held", "pot_onions", "counters", "timestep"} <= set(record)
+    assert result.violations[0].to_json()["state"] == record
     assert result.sampled is not None and result.sampled.violation_rate_upper_bound is None
 
 
