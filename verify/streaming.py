@@ -584,10 +584,17 @@ def streaming_liveness(
         )
     live = keys.by_rank(live_d) >= 0
     del live_d, packed
-    with _bar(opts, space.count, "liveness (map)", "states") as bar:
-        map_d = implicit_goal_distances(space, tables, None, keys=keys, valid=valid, progress=bar)
-    map_live = keys.by_rank(map_d) >= 0
-    del map_d
+    if live.all():
+        # The shield's edges are a subset of the map's: every state is map-live too, and the
+        # second search (half of the liveness time) can be skipped.
+        map_live = live
+    else:
+        with _bar(opts, space.count, "liveness (map)", "states") as bar:
+            map_d = implicit_goal_distances(
+                space, tables, None, keys=keys, valid=valid, progress=bar
+            )
+        map_live = keys.by_rank(map_d) >= 0
+        del map_d
     dead = map_live & ~live
     memory = keys.nbytes(with_codes=True) + valid.nbytes + space.count * 2
     goal = positions_key(np.asarray(space.layout.goals[: space.agents]))
