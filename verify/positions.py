@@ -46,21 +46,10 @@ import torch
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield_io import Shield
 from shieldkit.verify.results import EmptySet, VerificationResult, Violation, positions_key
-from shieldkit.verify.sampled import Policy, _rest_key, collect_states
+from shieldkit.verify.sampled import Policy, _rest_key, collect_states, shield_env
 
 ROUNDING_SLACK = 1e-4
 """Relative widening of the logit bounds for float32 rounding of the deployed forward."""
-
-
-def _env(shield: Shield, num_envs: int, seed: int) -> Any:
-    from shieldkit.envs.overcooked import OvercookedConfig, make_overcooked
-
-    known = {f.name for f in dataclasses.fields(OvercookedConfig)}
-    options = {k: v for k, v in shield.meta.env_config.items() if k in known}
-    try:
-        return make_overcooked(str(shield.meta.layout), 2, num_envs, seed, **options)
-    except ValueError as exc:
-        raise ShieldkitError(f"shield environment: {exc}") from None
 
 
 def reachable_poses(shield: Shield, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -71,7 +60,7 @@ def reachable_poses(shield: Shield, seed: int = 0) -> tuple[np.ndarray, np.ndarr
     """
     from shieldkit.envs.overcooked import NUM_ACTIONS
 
-    env = _env(shield, 1, seed)
+    env = shield_env(shield, 1, seed)
     start = env.get_states()
     joint = np.stack(
         np.meshgrid(np.arange(NUM_ACTIONS), np.arange(NUM_ACTIONS), indexing="ij"), -1
@@ -86,7 +75,7 @@ def reachable_poses(shield: Shield, seed: int = 0) -> tuple[np.ndarray, np.ndarr
         n = len(frontier) * len(joint)
         batch = frontier[np.repeat(np.arange(len(frontier)), len(joint))]
         batch = dataclasses.replace(batch, timestep=np.zeros(n, np.int64))
-        stepper = _env(shield, n, seed)
+        stepper = shield_env(shield, n, seed)
         stepper.set_states(batch)
         stepper.step(np.tile(joint, (len(frontier), 1)))
         nxt = stepper.get_states()
@@ -106,7 +95,7 @@ def observation_box(shield: Shield, positions: np.ndarray, orientations: np.ndar
     ``(lo, hi)`` float64 ``[P, 2, obs_dim]``."""
     from shieldkit.envs import overcooked as oc
 
-    env = _env(shield, 1, 0)
+    env = shield_env(shield, 1, 0)
     layout, config = env.layout, env.config
     p = len(positions)
     empty = oc.start_states(layout, p)
@@ -222,7 +211,7 @@ def verify_positions(
         raise ShieldkitError(f"the position audit is for Overcooked shields, not {meta.env_id!r}")
     if configurations < 1 or episodes < 1:
         raise ShieldkitError("--configurations and --episodes must be at least 1")
-    probe = _env(shield, 1, seed)
+    probe = shield_env(shield, 1, seed)
     check_compatible(shield, "overcooked", probe.obs_dim, 2, num_actions=NUM_ACTIONS)
     layout, config = probe.layout, probe.config
     positions, orientations = reachable_poses(shield, seed)
@@ -276,7 +265,7 @@ def verify_positions(
     n_viol = n_empty = n_viol_states = 0
     kinds = {"same_cell": 0, "swap": 0}
     if audit:
-        env = _env(shield, episodes, seed)
+        env = shield_env(shield, episodes, seed)
         visited, _ = collect_states(env, episodes, policy, seed)
         rest = _rest_key(visited, config.horizon, config.urgency_steps)
         _, first = np.unique(rest, axis=0, return_index=True)

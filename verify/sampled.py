@@ -134,6 +134,19 @@ def collect_states(
     return states, distinct
 
 
+def shield_env(shield: Shield, num_envs: int, seed: int) -> OvercookedVecEnv:
+    """``num_envs`` Overcooked environments of the shield's layout and recorded env config
+    (fields this version does not know are left out); ShieldkitError on a bad layout."""
+    from shieldkit.envs.overcooked import OvercookedConfig, make_overcooked
+
+    known = {f.name for f in dataclasses.fields(OvercookedConfig)}
+    options = {k: v for k, v in shield.meta.env_config.items() if k in known}
+    try:
+        return make_overcooked(str(shield.meta.layout), 2, num_envs, seed, **options)
+    except ValueError as exc:
+        raise ShieldkitError(f"shield environment: {exc}") from None
+
+
 def state_record(states: OvercookedState, index: int) -> dict[str, Any]:
     """Every field of one Overcooked state as JSON lists (``OvercookedState`` field names)."""
     return {
@@ -158,11 +171,9 @@ def verify_sampled(
     from shieldkit.envs.overcooked import (
         COLLISION_KINDS,
         NUM_ACTIONS,
-        OvercookedConfig,
         collision_kind,
         encode_obs,
         floor_placements,
-        make_overcooked,
         with_positions,
     )
     from shieldkit.shield_io import check_compatible
@@ -173,12 +184,7 @@ def verify_sampled(
         raise ShieldkitError(f"the sampled audit is for Overcooked shields, not {meta.env_id!r}")
     if episodes < 1:
         raise ShieldkitError(f"--episodes must be at least 1, got {episodes}")
-    known = {f.name for f in dataclasses.fields(OvercookedConfig)}
-    options = {k: v for k, v in meta.env_config.items() if k in known}
-    try:
-        env = make_overcooked(str(meta.layout), 2, episodes, seed, **options)
-    except ValueError as exc:
-        raise ShieldkitError(f"shield environment: {exc}") from None
+    env = shield_env(shield, episodes, seed)
     check_compatible(shield, "overcooked", env.obs_dim, 2, num_actions=NUM_ACTIONS)
     layout = env.layout
     config = env.config
