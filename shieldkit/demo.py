@@ -38,11 +38,10 @@ def _say(text: str) -> None:
 
 def run_demo_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit demo``."""
-    from shieldkit.repair import repair
+    from shieldkit.repair import repair, save_certified
     from shieldkit.repair import summary_lines as repair_lines
-    from shieldkit.shield_io import load_shield, save_shield
+    from shieldkit.shield_io import load_shield
     from shieldkit.train import train
-    from shieldkit.verify import certificate as cert_mod
     from shieldkit.verify.command import summary_lines, verify_shield
     from shieldkit.verify.prove import format_table, run_all_proofs
     from shieldkit.verify.report import RunSection, read_metrics, write_sections
@@ -70,19 +69,13 @@ def run_demo_command(args: argparse.Namespace) -> int:
 
     repaired_path = out / "repaired.safetensors"
     _say(f"[3/5] repairing it from the verifier's counterexamples -> {repaired_path}")
-    outcome = repair(learned)
+    # Verified exhaustively here; the written file then with both methods, once.
+    outcome = repair(learned, method="exhaustive")
     if not outcome.certified:
         raise ShieldkitError("repair did not certify the demo shield (see the lines above)")
-    save_shield(outcome.shield, repaired_path)
-    repaired = load_shield(repaired_path)
-    after = verify_shield(repaired, "both")
+    outcome, cert = save_certified(outcome, repaired_path, "both")
+    after = outcome.after
     after.write_json(out / "repaired-verification.json")
-    cert = None
-    if after.certified:
-        cert = cert_mod.write_certificate(
-            cert_mod.build_certificate(after, repaired, repaired_path),
-            cert_mod.default_certificate_path(repaired_path),
-        )
     _say("\n".join("      " + line for line in repair_lines(outcome, repaired_path)))
     (out / "repair.json").write_text(json.dumps(outcome.to_json(), indent=2) + "\n")
 

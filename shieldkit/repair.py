@@ -29,7 +29,6 @@ import argparse
 import copy
 import dataclasses
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -280,7 +279,7 @@ def check_repairable(shield: Shield) -> None:
         )
     from shieldkit.verify.streaming import KEEP_EVALUATION_UP_TO
 
-    states = math.perm(shield_states(shield), shield.meta.agents)
+    states = state_count(shield)
     if states > KEEP_EVALUATION_UP_TO:
         raise ShieldkitError(
             f"shieldkit repair holds every state in memory and supports up to "
@@ -297,15 +296,16 @@ def after_method(shield: Shield, method: str = "auto") -> str:
         return method
     from shieldkit.verify.smt import WHOLE_SPACE_MAX_ENTRIES
 
-    entries = math.perm(shield_states(shield), shield.meta.agents) * shield.meta.agents
+    entries = state_count(shield) * shield.meta.agents
     return "both" if entries <= WHOLE_SPACE_MAX_ENTRIES else "exhaustive"
 
 
-def shield_states(shield: Shield) -> int:
-    """Floor cells of a gridworld shield's layout."""
+def state_count(shield: Shield) -> int:
+    """The states of a gridworld shield's layout with its K agents."""
     from shieldkit.verify.exhaustive import shield_layout
+    from shieldkit.verify.statespace import StateSpace
 
-    return int((~shield_layout(shield).walls).sum())
+    return StateSpace.of(shield_layout(shield), shield.meta.agents).count
 
 
 def repair(
@@ -337,7 +337,7 @@ def repair(
         change = _weight_change(start_params, [p.detach() for p in _individual_params(tuned)])
         # Keep the fine-tuned networks only if they need no larger a table than the input.
         tuned_sets = evaluate_shield(tuned).allowed
-        if tuned_ok or _differs(tuned_sets, targets) <= _differs(ev.allowed, targets):
+        if tuned_ok or len(_changed(tuned_sets, targets)) <= len(_changed(ev.allowed, targets)):
             candidate = tuned
         else:
             change = None
@@ -348,7 +348,7 @@ def repair(
         )
     elif not tuned_ok and not before.certified:
         now = evaluate_shield(candidate)
-        rows = np.flatnonzero((now.allowed != targets).any(axis=(1, 2)))
+        rows = _changed(now.allowed, targets)
         exceptions = len(rows)
         if exceptions:
             base = candidate.base if isinstance(candidate, ExceptionShield) else candidate
@@ -366,9 +366,10 @@ def repair(
     )
 
 
-def _differs(allowed: np.ndarray, targets: np.ndarray) -> int:
-    """States whose sets differ from the targets."""
-    return int((allowed != targets).any(axis=(1, 2)).sum())
+def _changed(allowed: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Indices of the states whose sets (bool ``[N, K, A]``) differ from the targets."""
+    out: np.ndarray = np.flatnonzero((allowed != targets).any(axis=(1, 2)))
+    return out
 
 
 def summary_lines(outcome: RepairOutcome, out: Path | None) -> list[str]:
@@ -421,11 +422,37 @@ def summary_lines(outcome: RepairOutcome, out: Path | None) -> list[str]:
     return lines
 
 
-def run_repair_command(args: argparse.Namespace) -> int:
-    """CLI handler of ``shieldkit repair``."""
+def save_certified(
+    outcome: RepairOutcome, out: Path, method: str
+) -> tuple[RepairOutcome, Path | None]:
+    """Write the repaired shield to ``out`` (a table as JSON, else safetensors) under the
+    lock of its folder, read the file back and verify it with ``method``; when that is
+    certified, write its certificate beside it. Returns the outcome with ``after`` the file's
+    verification, and the certificate's path (None: the file does not verify; it is left)."""
     from shieldkit.shield_io import save_shield
     from shieldkit.verify import certificate as cert_mod
     from shieldkit.verify.command import load_for_verify, verify_shield
+
+    # One writer at a time in the output's folder (a run directory, say).
+    with run_dir_lock(out.resolve().parent):
+        if isinstance(outcome.shield, TableShield):
+            outcome.shield.save(out)
+        else:
+            save_shield(outcome.shield, out)
+        # The certificate is of the file as written and read back, verified once more.
+        reloaded = load_for_verify(out)
+        final = verify_shield(reloaded, method)
+        outcome = dataclasses.replace(outcome, after=final)
+        if not final.certified:
+            return outcome, None
+        cert = cert_mod.build_certificate(final, reloaded, out)
+        return outcome, cert_mod.write_certificate(cert, cert_mod.default_certificate_path(out))
+
+
+def run_repair_command(args: argparse.Namespace) -> int:
+    """CLI handler of ``shieldkit repair``."""
+    from shieldkit.verify import certificate as cert_mod
+    from shieldkit.verify.command import load_for_verify
 
     source = Path(args.path)
     out = Path(args.out)
@@ -440,22 +467,11 @@ def run_repair_command(args: argparse.Namespace) -> int:
     outcome = repair(shield, cfg, method="exhaustive")
     written = None
     if outcome.certified:
-        # One writer at a time in the output's folder (a run directory, say).
-        with run_dir_lock(out.resolve().parent):
-            if isinstance(outcome.shield, TableShield):
-                outcome.shield.save(out)
-            else:
-                save_shield(outcome.shield, out)
-            # The certificate is of the file as written and read back, verified once more.
-            reloaded = load_for_verify(out)
-            final = verify_shield(reloaded, method)
-            outcome = dataclasses.replace(outcome, after=final)
-            if not final.certified:
-                out.unlink()
-                raise ShieldkitError(f"the repaired shield read back from {out} does not verify")
-            written = out
-            cert = cert_mod.build_certificate(final, reloaded, out)
-            cert_path = cert_mod.write_certificate(cert, cert_mod.default_certificate_path(out))
+        outcome, cert_path = save_certified(outcome, out, method)
+        if cert_path is None:
+            out.unlink()
+            raise ShieldkitError(f"the repaired shield read back from {out} does not verify")
+        written = out
     print("\n".join(summary_lines(outcome, written)))
     if written is not None:
         print(f"certificate {cert_path}")
