@@ -327,22 +327,8 @@ def draw_allowed_heatmap(result: VerificationResult, path: Path) -> Path | None:
             np.add.at(total, (ev.states[:, i, 0], ev.states[:, i, 1]), counts[:, i])
             np.add.at(seen, (ev.states[:, i, 0], ev.states[:, i, 1]), 1)
             mean = np.where(seen > 0, total / np.maximum(seen, 1), np.nan)
-            top = float(np.nanmax(mean)) if np.isfinite(mean).any() else 0.0
             ax = fig.add_subplot(2, k, r * k + i + 1)
-            im = ax.imshow(mean, vmin=0, vmax=max(top, 0.1), cmap=cmap, interpolation="nearest")
-            for (y, x), value in np.ndenumerate(mean):
-                if np.isfinite(value):
-                    dark = value > 0.6 * max(top, 0.1)
-                    text = "0" if value == 0 else f"{value:.2g}".lstrip("0")
-                    ax.text(x, y, text, ha="center", va="center", fontsize=7,
-                            color="white" if dark else "black")  # fmt: skip
-            ax.set_title(f"agent {i}: {label}", fontsize=10)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            gr, gc = layout.goals[i]
-            ax.plot(gc, gr, "s", markerfacecolor="none", markeredgecolor="#1f77b4",
-                    markersize=11, markeredgewidth=1.5)  # fmt: skip
-            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+            _cell_panel(fig, ax, mean, layout, i, label, cmap, numbers=True)
     fig.suptitle(
         f"Where the shield blocks (of {ev.allowed.shape[-1]} actions), by the cell the agent "
         "stands on; blue square: its goal; grey: wall",
@@ -366,24 +352,45 @@ def _streamed_cells(result: VerificationResult) -> tuple[Any, np.ndarray, np.nda
     return layout, blocked, viol
 
 
+def _cell_panel(
+    fig: Any,
+    ax: Any,
+    values: np.ndarray,
+    layout: Any,
+    agent: int,
+    label: str,
+    cmap: Any,
+    numbers: bool = False,
+) -> None:
+    """One agent's per-cell ``values`` ``[H, W]`` (NaN: wall) on ``ax``: colour from 0 to the
+    largest value, the agent's goal as a blue square, a colour bar; ``numbers``: every cell's
+    value written in it."""
+    top = max(float(np.nanmax(values)) if np.isfinite(values).any() else 0.0, 0.1)
+    im = ax.imshow(values, vmin=0, vmax=top, cmap=cmap, interpolation="nearest")
+    if numbers:
+        for (y, x), value in np.ndenumerate(values):
+            if np.isfinite(value):
+                text = "0" if value == 0 else f"{value:.2g}".lstrip("0")
+                ax.text(x, y, text, ha="center", va="center", fontsize=7,
+                        color="white" if value > 0.6 * top else "black")  # fmt: skip
+    ax.set_title(f"agent {agent}: {label}", fontsize=10)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    gr, gc = layout.goals[agent]
+    ax.plot(gc, gr, "s", markerfacecolor="none", markeredgecolor="#1f77b4",
+            markersize=11, markeredgewidth=1.5)  # fmt: skip
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+
+
 def _cell_panels(layout: Any, values: np.ndarray, label: str, title: str, path: Path) -> Path:
-    """One panel per agent of per-cell ``values`` ``[K, H, W]`` (NaN: wall), numbers in cells."""
+    """One panel per agent of per-cell ``values`` ``[K, H, W]`` (NaN: wall)."""
     from matplotlib import colormaps
 
     cmap = colormaps["magma_r"].with_extremes(bad="0.3")
     k = len(values)
     fig = _figure(3.6 * k, 2.9 * layout.height / max(layout.width, 1) + 0.8)
     for i in range(k):
-        top = float(np.nanmax(values[i])) if np.isfinite(values[i]).any() else 0.0
-        ax = fig.add_subplot(1, k, i + 1)
-        im = ax.imshow(values[i], vmin=0, vmax=max(top, 0.1), cmap=cmap, interpolation="nearest")
-        ax.set_title(f"agent {i}: {label}", fontsize=10)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        gr, gc = layout.goals[i]
-        ax.plot(gc, gr, "s", markerfacecolor="none", markeredgecolor="#1f77b4",
-                markersize=11, markeredgewidth=1.5)  # fmt: skip
-        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+        _cell_panel(fig, fig.add_subplot(1, k, i + 1), values[i], layout, i, label, cmap)
     fig.suptitle(title, fontsize=10)
     return _save(fig, path)
 
