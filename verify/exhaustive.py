@@ -402,7 +402,6 @@ def verify_exhaustive(
     layout: Layout | None = None,
     *,
     evaluation: ShieldEvaluation | None = None,
-    batch_size: int = 8192,
     options: Any = None,
 ) -> VerificationResult:
     """Check (1), (2) and (3) of ``shield`` on every state of its gridworld layout.
@@ -420,5 +419,4 @@ def verify_exhaustive(
 
         return verify_streaming(shield, options, layout)
     findings = check_evaluation(evaluation)
-    del batch_size
     return build_result(evaluation, findings, "exhaustive", time.perf_counter() - start)
