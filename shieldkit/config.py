@@ -3,7 +3,8 @@
 ``TrainConfig`` holds everything a run needs; ``PRESETS`` are named instances (``paper`` is the
 Hyperparameters appendix exactly, ``quick`` a few minutes on 2 CPU cores, ``ci`` seconds).
 ``apply_overrides`` maps ``--set key=value`` strings (dotted for nested fields, e.g.
-``shield.lr=3e-4``) onto a config, with type checking.
+``shield.lr=3e-4``; ``env.FIELD`` for a field of the environment's own config) onto a config,
+with type checking.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Union
 
+from shieldkit.envs.gridworld import GridworldConfig
+from shieldkit.envs.overcooked import OvercookedConfig
 from shieldkit.errors import ShieldkitError
 from shieldkit.nets import PAPER_HIDDEN
 from shieldkit.shield import ShieldConfig
@@ -31,6 +34,9 @@ ADVANTAGE_SCOPES = ("segment", "minibatch")
 
 DEFAULT_LAYOUTS = {"gridworld": "isr", "overcooked": "cramped_room"}
 """The layout used when none is given."""
+
+ENV_CONFIGS: dict[str, type] = {"gridworld": GridworldConfig, "overcooked": OvercookedConfig}
+"""Each domain's environment config dataclass, whose fields ``--set env.FIELD=VALUE`` sets."""
 
 
 @dataclass(frozen=True)
@@ -211,6 +217,11 @@ class TrainConfig:
     horizon: int | None = None
     """Episode length limit passed to the environment; None = its default (500, the paper)."""
 
+    env_config: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the environment's own config (``GridworldConfig`` or ``OvercookedConfig``
+    fields, e.g. ``unsafe_reward``), set with ``--set env.FIELD=VALUE``; empty = its defaults.
+    The episode length is ``horizon`` above, not ``env.horizon``."""
+
     reward_aug_penalty: float = -100.0
     """``reward-aug`` only: added to the training reward of every unsafe step."""
 
@@ -253,6 +264,18 @@ class TrainConfig:
             raise ShieldkitError(f"horizon must be positive, got {self.horizon}")
         if self.torch_threads < 0:
             raise ShieldkitError("torch_threads must be >= 0")
+        env_class = ENV_CONFIGS[self.env]
+        known = {f.name for f in dataclasses.fields(env_class)} - {"horizon"}
+        unknown = sorted(set(self.env_config) - known)
+        if unknown:
+            raise ShieldkitError(
+                f"unknown config key 'env.{unknown[0]}': {env_class.__name__} has "
+                f"{', '.join(sorted(known))} (the episode length is --set horizon=N)"
+            )
+        try:
+            env_class(**self.env_config)
+        except (TypeError, ValueError) as exc:
+            raise ShieldkitError(f"bad environment config: {exc}") from None
 
     @property
     def resolved_layout(self) -> str:
@@ -397,7 +420,27 @@ def _parse_value(text: str, hint: Any) -> Any:
     raise ValueError(f"cannot set a field of type {hint}")
 
 
+def _set_env_field(config: TrainConfig, name: str, text: str, full: str) -> TrainConfig:
+    """``env.FIELD=VALUE``: parse VALUE as that field of the domain's environment config and
+    record it in ``TrainConfig.env_config`` (validated by TrainConfig itself)."""
+    env_class = ENV_CONFIGS[config.env]
+    hints = typing.get_type_hints(env_class)
+    if name not in hints or name == "horizon":
+        known = ", ".join(sorted(set(hints) - {"horizon"}))
+        hint = " (the episode length is --set horizon=N)" if name == "horizon" else ""
+        raise ShieldkitError(f"unknown config key {full!r}: {env_class.__name__} has {known}{hint}")
+    try:
+        value = _parse_value(text, hints[name])
+    except ValueError as exc:
+        raise ShieldkitError(f"bad value for {full}: {exc}") from None
+    return dataclasses.replace(config, env_config={**config.env_config, name: value})
+
+
 def _set_path(config: Any, path: list[str], text: str, full: str) -> Any:
+    if isinstance(config, TrainConfig) and path[0] == "env" and len(path) > 1:
+        if len(path) > 2:
+            raise ShieldkitError(f"unknown config key {full!r}: env.FIELD has no subfields")
+        return _set_env_field(config, path[1], text, full)
     hints = typing.get_type_hints(type(config))
     names = [f.name for f in dataclasses.fields(config)]
     name = path[0]

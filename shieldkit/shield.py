@@ -32,6 +32,10 @@ _FLOAT32_MAX = float(np.finfo(np.float32).max)
 _LOG_SOFTPLUS_LINEAR_BELOW = -20.0
 
 
+SHIELD_UPDATE_UNITS = ("env", "vector")
+"""What ``ShieldConfig.update_every`` counts: summed environment steps or vectorized steps."""
+
+
 @dataclass(frozen=True)
 class ShieldConfig:
     """Hyperparameters of the learned shield (paper defaults, Section 4.1 and Hyperparameters)."""
@@ -55,7 +59,14 @@ class ShieldConfig:
     """Adam learning rate of the shield (Hyperparameters)."""
 
     update_every: int = 1000
-    """Environment steps between two shield update rounds (Hyperparameters)."""
+    """Steps between two shield update rounds, counted in ``update_unit`` (Hyperparameters:
+    "every 1000 steps")."""
+
+    update_unit: str = "env"
+    """What ``update_every`` counts: ``env``, environment steps summed over the B parallel
+    environments (one per transition, our reading of the paper); or ``vector``, batched steps
+    of all B environments at once (every 1000 vectorized steps = 1000 * B transitions, so B
+    times fewer shield rounds per transition). The paper does not say which."""
 
     updates_per_round: int = 10
     """Gradient steps per shield update round (Hyperparameters)."""
@@ -111,6 +122,11 @@ class ShieldConfig:
             raise ShieldkitError(
                 f"shield config needs 0 <= eps_f < threshold < 1, got eps_f={self.eps_f}, "
                 f"threshold={self.threshold}"
+            )
+        if self.update_unit not in SHIELD_UPDATE_UNITS:
+            raise ShieldkitError(
+                f"shield update_unit must be one of {', '.join(SHIELD_UPDATE_UNITS)}, "
+                f"got {self.update_unit!r}"
             )
         if not 0.0 <= self.unsafe_fraction <= 1.0:
             raise ShieldkitError(

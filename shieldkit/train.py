@@ -129,6 +129,10 @@ EXIT_SIGNAL_BASE = 128
 RESUMABLE_CHANGES = frozenset({"total_steps", "stop_at_steps", "progress", "tensorboard"})
 """Config fields that may differ between a run and its resumption."""
 
+WHOLE_VALUE_FIELDS = frozenset({"env_config"})
+"""Dict-valued config fields compared as a whole on resume: a key one side lacks is a change
+(an environment override added or dropped), not a field added to the code since."""
+
 
 @dataclass(frozen=True)
 class RunResult:
@@ -174,7 +178,9 @@ def _fmt(value: float | None) -> str:
 def _make_env(config: TrainConfig) -> Any:
     from shieldkit.envs import make
 
-    options = {} if config.horizon is None else {"horizon": config.horizon}
+    options = dict(config.env_config)
+    if config.horizon is not None:
+        options["horizon"] = config.horizon
     return make(
         config.env,
         layout=config.resolved_layout,
@@ -202,7 +208,11 @@ def _config_additions(
         name = prefix + key
         if key not in saved:
             out.append(f"{name}={json.dumps(new)}")
-        elif isinstance(new, dict) and isinstance(saved[key], dict):
+        elif (
+            isinstance(new, dict)
+            and isinstance(saved[key], dict)
+            and name not in WHOLE_VALUE_FIELDS
+        ):
             out.extend(_config_additions(saved[key], new, name + "."))
     return sorted(out)
 
@@ -218,9 +228,16 @@ def _config_changes(saved: dict[str, Any], resolved: dict[str, Any], prefix: str
                 out.append(name)
             continue
         new = resolved[key]
-        if isinstance(old, dict) and isinstance(new, dict):
+        if name in WHOLE_VALUE_FIELDS:
+            if old != new:
+                out.append(name)
+        elif isinstance(old, dict) and isinstance(new, dict):
             out.extend(_config_changes(old, new, name + "."))
         elif old != new:
+            out.append(name)
+    for name in WHOLE_VALUE_FIELDS:
+        # A run saved before the field existed ran with its empty default.
+        if not prefix and name not in saved and resolved.get(name):
             out.append(name)
     return sorted(out)
 
@@ -261,7 +278,11 @@ class Trainer:
         b, k = self.num_envs, self.agents
         self.env_steps = 0
         self.episodes = 0
-        self.next_shield_at = config.shield.update_every
+        self.shield_interval = config.shield.update_every * (
+            config.num_envs if config.shield.update_unit == "vector" else 1
+        )
+        """Environment steps (summed over the B envs) between two shield update rounds."""
+        self.next_shield_at = self.shield_interval
         self.next_checkpoint_at = config.checkpoint_every
         self.episodes_since_update = 0
         self.ep_return = np.zeros(b, np.float64)
@@ -712,8 +733,7 @@ class Trainer:
         decisions open, stay out of these last corrections). The shield then ends on a search
         that found nothing when it can: on a gridworld that search is the exhaustive check of
         (1) and of liveness (3)."""
-        cfg = self.config.shield
-        done = (self.next_shield_at - cfg.update_every) // cfg.update_every
+        done = (self.next_shield_at - self.shield_interval) // self.shield_interval
         for extra in range(self.config.counterexamples.final_rounds):
             found = self._search_counterexamples(done + extra, "final")
             if found.unsafe_rows == 0 and found.progress_rows == 0:  # (1) and (3) hold
@@ -724,7 +744,7 @@ class Trainer:
         from shieldkit.shield_losses import MAY_BE_NAN, shield_update
 
         cfg = self.config.shield
-        shield_round = (self.next_shield_at - cfg.update_every) // cfg.update_every
+        shield_round = (self.next_shield_at - self.shield_interval) // self.shield_interval
         if self.cegis and not final:
             every = self.config.counterexamples.every
             if every and shield_round % every == 0:
@@ -865,7 +885,7 @@ class Trainer:
                 if self.shielded:
                     while self.env_steps >= self.next_shield_at:
                         self._update_shield()
-                        self.next_shield_at += cfg.shield.update_every
+                        self.next_shield_at += self.shield_interval
                 if self.episodes_since_update >= cfg.mappo.episodes_per_update:
                     self._update_policy()
                 bar.update(self.num_envs)

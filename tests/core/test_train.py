@@ -73,6 +73,11 @@ def test_overrides_set_nested_fields_with_their_types() -> None:
         ("seed", "expects KEY=VALUE"),
         ("method=fast", "unknown method"),
         ("mappo.clip=2", "mappo.clip"),
+        ("env.horizon=3", "the episode length is --set horizon=N"),
+        ("env.cook_time=3", "GridworldConfig has"),
+        ("env.unsafe_reward=loud", "bad value for env.unsafe_reward"),
+        ("env.unsafe_reward.x=1", "no subfields"),
+        ("shield.update_unit=hours", "update_unit must be one of env, vector"),
     ],
 )
 def test_bad_overrides_raise_a_clear_error(item: str, message: str) -> None:
@@ -145,6 +150,53 @@ def test_an_overcooked_run_resumes_to_the_same_metrics(tmp_path: Path) -> None:
     assert train(cfg, tmp_path / "cut").resumed_from == 400
     full = (tmp_path / "full" / "metrics.csv").read_bytes()
     assert full.count(b"\n") > 1 and full == (tmp_path / "cut" / "metrics.csv").read_bytes()
+
+
+def test_env_overrides_parse_as_the_domains_config_fields_and_reach_the_environment(
+    tmp_path: Path,
+) -> None:
+    cfg = apply_overrides(SMALL, ["env.unsafe_reward=-10", "env.terminate_on_unsafe=false"])
+    assert cfg.env_config == {"unsafe_reward": -10.0, "terminate_on_unsafe": False}
+    train(cfg, tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["env_config"] == {"unsafe_reward": -10.0, "terminate_on_unsafe": False}
+    env_config = load_shield(tmp_path).meta.env_config
+    assert env_config["unsafe_reward"] == -10.0 and env_config["terminate_on_unsafe"] is False
+    cooked = apply_overrides(dataclasses.replace(SMALL, env="overcooked"), ["env.cook_time=5"])
+    assert cooked.env_config == {"cook_time": 5}
+    with pytest.raises(ShieldkitError, match="cook_time must be None or in"):
+        apply_overrides(dataclasses.replace(SMALL, env="overcooked"), ["env.cook_time=0"])
+
+
+@pytest.mark.parametrize(
+    ("first", "then"),
+    [
+        (["env.unsafe_reward=-10"], ["env.unsafe_reward=-20"]),
+        (["env.unsafe_reward=-10"], []),
+        ([], ["env.unsafe_reward=-10"]),
+    ],
+)
+def test_resuming_with_another_env_override_is_refused(
+    tmp_path: Path, first: list[str], then: list[str]
+) -> None:
+    train(apply_overrides(dataclasses.replace(SMALL, stop_at_steps=500), first), tmp_path)
+    with pytest.raises(ShieldkitError, match="env_config differ"):
+        train(apply_overrides(SMALL, then), tmp_path)
+
+
+def test_a_run_saved_before_env_overrides_existed_resumes_only_without_them() -> None:
+    from shieldkit.train import _config_changes
+
+    assert _config_changes({"seed": 0}, {"seed": 0, "env_config": {}}) == []
+    with_override = {"seed": 0, "env_config": {"unsafe_reward": -10.0}}
+    assert _config_changes({"seed": 0}, with_override) == ["env_config"]
+
+
+def test_vectorized_shield_units_run_b_times_fewer_shield_rounds(tmp_path: Path) -> None:
+    env_unit = Trainer(SMALL, tmp_path / "env")
+    vector = Trainer(apply_overrides(SMALL, ["shield.update_unit=vector"]), tmp_path / "vector")
+    assert vector.shield_interval == SMALL.num_envs * env_unit.shield_interval
+    assert env_unit.shield_interval == SMALL.shield.update_every
 
 
 def test_resuming_with_another_config_is_refused(tmp_path: Path) -> None:
