@@ -172,7 +172,32 @@ class CounterexampleConfig:
     Their store draws are the unsafe rows alone. 0: the run ends on its last regular round,
     as ``shielded`` does."""
 
+    balanced: bool = False
+    """Draw the store's rows half from those labelled unsafe and half from those labelled safe
+    (progress and over-blocked joint actions) instead of uniformly over all rows. Where one
+    label outnumbers the other (ISR K = 3: tens of thousands of unsafe rows against a few
+    hundred safe ones per search) uniform draws push the shield towards blocking everything."""
+
+    certify_rounds: int = 0
+    """At every search during training that finds something, up to this many extra rounds of
+    the final rounds' procedure (one shield update round whose store draws are the unsafe rows
+    alone, then another search), stopping at the first search that finds nothing; then the
+    regular round. 0: one search, then the regular round."""
+
+    act_with_clean: bool = False
+    """Mask the policy with the last shield a search found clean (no allowed unsafe joint
+    action and, with ``liveness``, no deadlocked state) instead of the shield being trained;
+    until the first clean search, with the shield being trained. On a gridworld every state is
+    searched, so the masking shield is then certified (1)+(2)+(3) and no unsafe action can be
+    taken; on Overcooked clean means clean on the searched replay window only. The run's
+    ``shield.safetensors`` is the masking shield. This is what a deployment does: the shield in
+    service changes only to one that passed the audit."""
+
     def __post_init__(self) -> None:
+        if self.certify_rounds < 0:
+            raise ShieldkitError(
+                f"counterexamples.certify_rounds must be >= 0, got {self.certify_rounds}"
+            )
         if self.every < 0:
             raise ShieldkitError(f"counterexamples.every must be >= 0, got {self.every}")
         if not 0.0 <= self.fraction <= 1.0:

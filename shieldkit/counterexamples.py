@@ -259,9 +259,14 @@ class CounterexampleStore:
         self._rows, self._found = rows, found
         self._index = {key: i for i, key in enumerate(self._keys(rows))}
 
-    def sample(self, n: int, rng: np.random.Generator, unsafe_only: bool = False) -> ReplayBatch:
+    def sample(
+        self, n: int, rng: np.random.Generator, unsafe_only: bool = False, balanced: bool = False
+    ) -> ReplayBatch:
         """``n`` rows drawn uniformly with replacement, as a ReplayBatch (float32 obs/state);
-        ``unsafe_only``: from the rows labelled unsafe alone (all rows if there are none).
+        ``unsafe_only``: from the rows labelled unsafe alone (all rows if there are none);
+        ``balanced``: half of them (rounded up) from the unsafe rows and the rest from the safe
+        rows, each uniformly, when the store holds both (so that neither label swamps the
+        draws when one outnumbers the other a hundredfold).
 
         ``allow`` is set on the safe rows (progress and over-blocked joint actions): their
         target goes to the allowed decision min_i F_i, see ``shield_losses.shield_loss``.
@@ -269,8 +274,18 @@ class CounterexampleStore:
         if len(self) == 0:
             raise ShieldkitError("counterexample store is empty")
         unsafe_rows = np.flatnonzero(self._rows.unsafe) if unsafe_only else np.zeros(0)
+        labels = self._rows.unsafe
         if unsafe_rows.size:
             pick = unsafe_rows[rng.integers(0, unsafe_rows.size, size=n)]
+        elif balanced and not unsafe_only and labels.any() and not labels.all():
+            bad, good = np.flatnonzero(labels), np.flatnonzero(~labels)
+            half = (n + 1) // 2
+            pick = np.concatenate(
+                [
+                    bad[rng.integers(0, bad.size, size=half)],
+                    good[rng.integers(0, good.size, size=n - half)],
+                ]
+            )
         else:
             pick = rng.integers(0, len(self), size=n)
         unsafe = self._rows.unsafe[pick].copy()
@@ -456,10 +471,42 @@ def recent_window(buffer: ReplayBuffer, window: int) -> tuple[np.ndarray, np.nda
     return envs, np.tile(steps, buffer.num_envs)
 
 
-def search_overcooked(shield: Any, layout: Any, buffer: ReplayBuffer, window: int) -> SearchResult:
+def overcooked_overblocked(
+    bad: np.ndarray, allowed: np.ndarray, limit: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Blocked chef actions the shield could allow without a violation, as safe joint actions.
+
+    ``bad`` bool [N, A, A]: joint action (a_0, a_1) unsafe in state n; ``allowed`` bool
+    [N, 2, A]: the shield's H_i. An action a of chef i outside H_i(s) that is unsafe with no
+    allowed action of the other chef could join H_i(s) keeping constraint (1) in s (far from the
+    other chef every blocked action is such). Each gives the joint action with a for chef i and
+    the other chef's first allowed action, which is then safe. Returns (state index [M], joint
+    action int64 [M, 2]), at most ``limit``, evenly spaced over all found (state order).
+    """
+    conflict = np.stack(
+        [
+            (bad & allowed[:, 1, None, :]).any(axis=2),  # chef 0's a against chef 1's H
+            (bad & allowed[:, 0, :, None]).any(axis=1),  # chef 1's b against chef 0's H
+        ],
+        axis=1,
+    )  # [N, 2, A]
+    n, i, a = np.nonzero(~allowed & ~conflict & allowed.any(axis=-1, keepdims=True))
+    if n.size > limit:
+        keep = np.unique(np.linspace(0, n.size - 1, limit).round().astype(np.int64))
+        n, i, a = n[keep], i[keep], a[keep]
+    joint = allowed.argmax(axis=-1).astype(np.int64)[n]
+    joint[np.arange(n.size), i] = a
+    return n.astype(np.int64), joint
+
+
+def search_overcooked(
+    shield: Any, layout: Any, buffer: ReplayBuffer, window: int, permissive: int = 0
+) -> SearchResult:
     """Counterexamples of an Overcooked shield on the states of the replay buffer's newest
     ``window`` transitions: every allowed joint action of every distinct state, labelled with
-    ``overcooked_unsafe``; the unsafe ones become rows (labelled unsafe)."""
+    ``overcooked_unsafe``; the unsafe ones become rows (labelled unsafe). With ``permissive``
+    > 0, also up to that many blocked actions that could be allowed without a violation
+    (``overcooked_overblocked``, over every distinct state of the window), labelled safe."""
     from shieldkit.envs.overcooked import NUM_ACTIONS, overcooked_unsafe
 
     start = time.perf_counter()
@@ -499,20 +546,53 @@ def search_overcooked(shield: Any, layout: Any, buffer: ReplayBuffer, window: in
     for agent in range(k):
         permitted &= allowed[:, agent][:, joint[:, agent]]
     s_idx, j_idx = np.nonzero(bad & permitted)
-    rows = CounterexampleRows(
-        obs=obs[s_idx],
-        state=state[s_idx],
-        joint_actions=joint[j_idx].astype(np.uint8),
-        unsafe=np.ones(s_idx.size, bool),
-    )
+    parts = [
+        CounterexampleRows(
+            obs=obs[s_idx],
+            state=state[s_idx],
+            joint_actions=joint[j_idx].astype(np.uint8),
+            unsafe=np.ones(s_idx.size, bool),
+        )
+    ]
+    searched = m
+    overblocked = 0
+    if permissive:
+        if k != 2:
+            raise ShieldkitError("Overcooked counterexamples need exactly 2 chefs")
+        w_obs, w_state = buffer.gather_raw(envs, steps, ("obs", "state"))
+        flat = np.ascontiguousarray(
+            np.concatenate([w_state, w_obs.reshape(len(w_state), -1)], axis=1)
+        )
+        keys = flat.view(np.dtype((np.void, flat.shape[1]))).reshape(-1)
+        _, first = np.unique(keys, return_index=True)
+        every = np.sort(first)
+        w_obs, w_state = w_obs[every], w_state[every]
+        w_bad = overcooked_unsafe(
+            layout,
+            np.broadcast_to(overcooked_positions(layout, w_state)[:, None], (len(every), j, 2, 2)),
+            None,
+            np.broadcast_to(joint[None], (len(every), j, k)),
+        ).reshape(-1, NUM_ACTIONS, NUM_ACTIONS)
+        w_allowed = np.asarray(shield.allowed(w_obs))
+        o_idx, o_joint = overcooked_overblocked(w_bad, w_allowed, permissive)
+        parts.append(
+            CounterexampleRows(
+                obs=w_obs[o_idx],
+                state=w_state[o_idx],
+                joint_actions=o_joint.astype(np.uint8),
+                unsafe=np.zeros(o_idx.size, bool),
+            )
+        )
+        searched, overblocked = len(every), int(o_idx.size)
     return SearchResult(
-        rows=rows,
-        states_searched=m,
+        rows=CounterexampleRows.concat(parts),
+        states_searched=searched,
         violating_states=int(np.unique(s_idx).size),
         unsafe_rows=int(s_idx.size),
         deadlocked_states=0,
         progress_rows=0,
         seconds=time.perf_counter() - start,
+        overblocked_rows=overblocked,
     )
 
 
@@ -528,5 +608,5 @@ def search(
     if env.env_id == "gridworld":
         return search_gridworld(shield, liveness, permissive)
     if env.env_id == "overcooked":
-        return search_overcooked(shield, env.layout, buffer, window)
+        return search_overcooked(shield, env.layout, buffer, window, permissive)
     raise ShieldkitError(f"no counterexample search for environment {env.env_id!r}")

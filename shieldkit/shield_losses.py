@@ -196,13 +196,15 @@ def sample_minibatch(
     store: CounterexampleStore | None = None,
     store_fraction: float = 0.0,
     store_unsafe_only: bool = False,
+    store_balanced: bool = False,
 ) -> ReplayBatch:
     """One shield minibatch: ``batch_sequences`` sequences of ``sequence_length`` steps of the
     replay buffer (``ReplayBuffer.sample`` with ``unsafe_fraction`` and ``weights``).
 
     With a nonempty ``store`` (``cegis``), ``store_sequences(config, store_fraction)`` of the
     sequences are instead ``sequence_length`` rows each drawn uniformly from the store; those
-    rows come after the replay buffer's (``store_unsafe_only``: from its unsafe rows alone).
+    rows come after the replay buffer's (``store_unsafe_only``: from its unsafe rows alone;
+    ``store_balanced``: half from its unsafe and half from its safe rows).
     Without a store, the draws are exactly the paper's.
     """
     from_store = store_sequences(config, store_fraction) if store is not None and len(store) else 0
@@ -214,7 +216,8 @@ def sample_minibatch(
         )
     if from_store:
         assert store is not None
-        parts.append(store.sample(from_store * config.sequence_length, rng, store_unsafe_only))
+        rows = from_store * config.sequence_length
+        parts.append(store.sample(rows, rng, store_unsafe_only, store_balanced))
     return parts[0] if len(parts) == 1 else ReplayBatch.concat(parts)
 
 
@@ -227,6 +230,7 @@ def shield_update(
     store: CounterexampleStore | None = None,
     store_fraction: float = 0.0,
     store_unsafe_only: bool = False,
+    store_balanced: bool = False,
 ) -> dict[str, float]:
     """One update round: ``updates_per_round`` Adam steps on minibatches of the buffer.
 
@@ -235,7 +239,7 @@ def shield_update(
     drawn by ``unsafe_priorities`` evaluated once at the start of the round). ``store`` and
     ``store_fraction`` (the ``cegis`` method, not in the paper): that fraction of the sequences
     comes from the counterexample store (``sample_minibatch``; ``store_unsafe_only`` draws its
-    unsafe rows alone). Returns the statistics of
+    unsafe rows alone, ``store_balanced`` both labels equally). Returns the statistics of
     shield_loss averaged over the round (over the whole minibatch, store rows included), plus
     ``shield_updates``. Raises NonFiniteError if the loss is not finite.
     """
@@ -245,7 +249,7 @@ def shield_update(
     weights = unsafe_priorities(shield, buffer, config)
     for _ in range(config.updates_per_round):
         batch = sample_minibatch(
-            buffer, config, rng, weights, store, store_fraction, store_unsafe_only
+            buffer, config, rng, weights, store, store_fraction, store_unsafe_only, store_balanced
         ).to(device)
         loss, stats = shield_loss(shield, batch, config)
         if not torch.isfinite(loss):

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import dataclasses
 import hashlib
 import json
@@ -102,7 +103,9 @@ SEARCH_COLUMNS = (
     "store_rows",
 )
 """``counterexamples.csv`` (``cegis``): one row per search, before shield round
-``shield_round`` (0 = the first); ``phase`` is ``train``, or ``final`` for the rounds after the
+``shield_round`` (0 = the first); ``phase`` is ``train``; ``certify`` for the searches after
+the extra update rounds of ``counterexamples.certify_rounds`` (``shield_round`` + 1, + 2, ...
+counts those rounds, which precede the regular round); or ``final`` for the rounds after the
 last environment step (``counterexamples.final_rounds``); states searched, states where the shield allowed an unsafe
 joint action, those joint actions (rows labelled unsafe), deadlocked states and their progress
 joint actions (rows labelled safe), blocked actions that could be allowed without a violation
@@ -271,6 +274,9 @@ class Trainer:
         self.buffer: Any = None
         self.store: Any = None
         """The ``cegis`` CounterexampleStore (None for the other methods)."""
+        self.clean_shield: Any = None
+        """``counterexamples.act_with_clean``: a copy of the last shield a search found clean,
+        which masks the policy (None until the first clean search, or when the option is off)."""
         if self.shielded:
             self._build_shield()
         self.sample_gen = torch.Generator().manual_seed(config.seed)
@@ -479,6 +485,8 @@ class Trainer:
             assert self._search_log is not None
             self._write_log(self._search_log, None)
             payload["counterexamples"] = self.store.state_dict()
+            if self.clean_shield is not None:
+                payload["clean_shield"] = self.clean_shield.state_dict()
             payload["search_log_bytes"] = self._search_log.tell()
 
         return payload
@@ -517,7 +525,7 @@ class Trainer:
         if self.shielded:
             from shieldkit.shield_io import save_shield
 
-            save_shield(self.shield, out / SHIELD_FILENAME)
+            save_shield(self.masking_shield, out / SHIELD_FILENAME)
             files[SHIELD_FILENAME] = sha256_prefix(out / SHIELD_FILENAME)
         write_manifest(out, record, files=files)
         self._record_now = record
@@ -604,6 +612,9 @@ class Trainer:
                 _cut(diag, int(data.get("diagnostics_bytes", 0)))
         if self.cegis:
             self.store.load_state_dict(data["counterexamples"])
+            if "clean_shield" in data:
+                self._keep_clean_shield()
+                self.clean_shield.load_state_dict(data["clean_shield"])
             log = self.out_dir / SEARCH_FILE
             if log.exists():  # checked above: never extends the file
                 _cut(log, int(data["search_log_bytes"]))
@@ -619,6 +630,20 @@ class Trainer:
 
     # -- the loop ----------------------------------------------------------------------------
 
+    @property
+    def masking_shield(self) -> Any:
+        """The shield that masks the policy: the last clean one under
+        ``counterexamples.act_with_clean`` once a search found one, else the shield being
+        trained (None when unshielded)."""
+        return self.clean_shield if self.clean_shield is not None else self.shield
+
+    def _keep_clean_shield(self) -> None:
+        """Make ``clean_shield`` a copy of the shield being trained."""
+        if self.clean_shield is None:
+            self.clean_shield = copy.deepcopy(self.shield)
+        else:
+            self.clean_shield.load_state_dict(self.shield.state_dict())
+
     def _act(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Actions [B, K], their log-probs [B, K] and the masks [B, K, A] for the current obs."""
         obs = torch.from_numpy(self.obs).float()
@@ -626,9 +651,10 @@ class Trainer:
             logits = self.policy.actors(obs)
             check_finite("policy logits", logits)
             if self.shielded:
-                safety = self.shield.individual_safety(obs)
+                shield = self.masking_shield
+                safety = shield.individual_safety(obs)
                 check_finite("shield safety F_i", safety)
-                mask = safety > self.shield.threshold
+                mask = safety > shield.threshold
             else:
                 mask = torch.ones(logits.shape, dtype=torch.bool)
             actions, logp = _sample_actions(logits, mask, self.sample_gen)
@@ -726,19 +752,33 @@ class Trainer:
             self._tb.add_scalar("cegis/store_rows", len(self.store), self.env_steps)
         return found
 
-    def _final_rounds(self) -> None:
-        """``cegis``, after the last environment step: up to ``counterexamples.final_rounds``
-        times, search the shield and stop when nothing is found, else run one more shield
-        update round, whose store draws are the unsafe rows alone (the safe rows, which pull
-        decisions open, stay out of these last corrections). The shield then ends on a search
-        that found nothing when it can: on a gridworld that search is the exhaustive check of
-        (1) and of liveness (3)."""
-        done = (self.next_shield_at - self.shield_interval) // self.shield_interval
-        for extra in range(self.config.counterexamples.final_rounds):
-            found = self._search_counterexamples(done + extra, "final")
-            if found.unsafe_rows == 0 and found.progress_rows == 0:  # (1) and (3) hold
+    def _certify(self, found: Any, searches: int, shield_round: int, phase: str) -> bool:
+        """While the last search ``found`` something and fewer than ``searches`` more searches
+        ran: one shield update round whose store draws are the unsafe rows alone (the safe
+        rows, which pull decisions open, stay out of these corrections), then another search,
+        logged as ``phase`` with ``shield_round`` counting up. True when the last search found
+        nothing; under ``act_with_clean`` that shield then masks the policy."""
+        for extra in range(1, searches + 1):
+            if _clean(found):
                 break
             self._update_shield(final=True)
+            found = self._search_counterexamples(shield_round + extra, phase)
+        clean = _clean(found)
+        if clean and self.config.counterexamples.act_with_clean:
+            self._keep_clean_shield()
+        return clean
+
+    def _final_rounds(self) -> None:
+        """``cegis``, after the last environment step: up to ``counterexamples.final_rounds``
+        searches, with a ``_certify`` update round between two, so that the shield ends on a
+        search that found nothing when it can: on a gridworld that search is the exhaustive
+        check of (1) and of liveness (3). Under ``act_with_clean`` the run's shield is the last
+        clean one either way."""
+        rounds = self.config.counterexamples.final_rounds
+        if rounds:
+            done = (self.next_shield_at - self.shield_interval) // self.shield_interval
+            found = self._search_counterexamples(done, "final")
+            self._certify(found, rounds - 1, done, "final")
 
     def _update_shield(self, final: bool = False) -> None:
         from shieldkit.shield_losses import MAY_BE_NAN, shield_update
@@ -746,9 +786,11 @@ class Trainer:
         cfg = self.config.shield
         shield_round = (self.next_shield_at - self.shield_interval) // self.shield_interval
         if self.cegis and not final:
-            every = self.config.counterexamples.every
-            if every and shield_round % every == 0:
-                self._search_counterexamples(shield_round)
+            cx = self.config.counterexamples
+            if cx.every and shield_round % cx.every == 0:
+                found = self._search_counterexamples(shield_round)
+                self._certify(found, cx.certify_rounds, shield_round, "certify")
+                # _certify's rounds ran under this round's number; the regular round follows.
         start = time.perf_counter()
         assert self.shield_opt is not None
         stats = shield_update(
@@ -760,6 +802,7 @@ class Trainer:
             self.store,
             self.config.counterexamples.fraction,
             store_unsafe_only=final,
+            store_balanced=self.config.counterexamples.balanced,
         )
         for name, value in stats.items():
             if name not in MAY_BE_NAN and not math.isfinite(value):
@@ -963,6 +1006,11 @@ class Trainer:
                 signal.signal(sig, old)
 
         return restore
+
+
+def _clean(found: Any) -> bool:
+    """A counterexample search found no allowed unsafe joint action and no deadlocked state."""
+    return bool(found.unsafe_rows == 0 and found.progress_rows == 0)
 
 
 def _first_nonfinite(tensor: torch.Tensor) -> float:

@@ -83,6 +83,19 @@ def test_the_store_is_bounded_and_drops_the_rows_found_longest_ago(
         assert held == sorted(held, key=lambda i: last_found[i][1])
 
 
+def test_balanced_draws_take_half_their_rows_from_each_label_however_few_one_has() -> None:
+    store = CounterexampleStore(1_000, K, OBS, S)
+    store.add(_rows(list(range(900))), found=0)
+    store.add(_rows([900, 901], unsafe_label=False), found=0)
+    batch = store.sample(101, np.random.default_rng(0), balanced=True)
+    assert int(batch.unsafe.sum()) == 51 and bool((batch.allow == ~batch.unsafe).all())
+    uniform = store.sample(101, np.random.default_rng(0))
+    assert int(uniform.unsafe.sum()) > 90
+    alone = CounterexampleStore(10, K, OBS, S)
+    alone.add(_rows([1, 2]), found=0)  # one label only: uniform over what there is
+    assert bool(alone.sample(8, np.random.default_rng(0), balanced=True).unsafe.all())
+
+
 def test_rows_of_the_wrong_shape_are_refused() -> None:
     store = CounterexampleStore(4, K, OBS, S)
     bad = CounterexampleRows(
@@ -303,6 +316,68 @@ def test_an_overcooked_round_labels_every_allowed_joint_action_of_the_recent_sta
         for p, a in zip(got_pos, found.rows.joint_actions)
     }
     assert got == expected and found.rows.unsafe.all()
+
+
+def test_overcooked_overblocked_rows_are_the_blocked_actions_safe_with_every_partner_action() -> (
+    None
+):
+    from shieldkit.counterexamples import overcooked_overblocked
+
+    rng = np.random.default_rng(7)
+    n, a = 40, 6
+    bad = rng.random((n, a, a)) < 0.15
+    allowed = rng.random((n, 2, a)) < 0.5
+    allowed[:, :, 0] = True
+    index, joint = overcooked_overblocked(bad, allowed, limit=10**9)
+    expected = set()
+    for s_ in range(n):
+        for i in range(2):
+            for act in range(a):
+                if allowed[s_, i, act]:
+                    continue
+                partner = np.flatnonzero(allowed[s_, 1 - i])
+                pairs = [(act, b) if i == 0 else (b, act) for b in partner]
+                if not any(bad[s_, x, y] for x, y in pairs):
+                    expected.add((s_, i, act))
+    got = set()
+    for s_, (x, y) in zip(index, joint):
+        i = 0 if not allowed[s_, 0, x] else 1
+        got.add((int(s_), i, int(x if i == 0 else y)))
+        assert not bad[s_, x, y]  # every row is a safe joint action
+    assert got == expected
+    few, _ = overcooked_overblocked(bad, allowed, limit=5)
+    assert few.size == 5
+
+
+def test_an_overcooked_search_with_permissive_rows_adds_safe_rows_and_keeps_the_unsafe_ones() -> (
+    None
+):
+    from shieldkit.envs import make
+
+    env = make("overcooked", layout="cramped_room", num_envs=4, seed=1)
+    buffer = ReplayBuffer(4_000, 4, 2, env.obs_dim, env.state_dim)
+    rng = np.random.default_rng(1)
+    obs, _ = env.reset(seed=1)
+    for _ in range(60):
+        actions = rng.integers(0, env.num_actions, (4, 2))
+        state = env.state()
+        obs_next, _, _, _, info = env.step(actions)
+        buffer.add(obs, state, actions, info["unsafe"], np.zeros(4, bool))
+        obs = np.array(obs_next, copy=True)
+
+    class _AllowStay:
+        meta = _AllowAll(env).meta
+
+        def allowed(self, o: np.ndarray) -> np.ndarray:
+            out = np.zeros((len(o), 2, env.num_actions), bool)
+            out[..., 4] = True  # stay only: every other action is blocked
+            return out
+
+    plain = search_overcooked(_AllowStay(), env.layout, buffer, window=40)
+    more = search_overcooked(_AllowStay(), env.layout, buffer, window=40, permissive=50)
+    assert more.unsafe_rows == plain.unsafe_rows
+    assert 0 < more.overblocked_rows <= 50
+    assert int((~more.rows.unsafe).sum()) == more.overblocked_rows
 
 
 def test_overblocked_rows_are_blocked_actions_that_could_be_allowed_without_a_violation() -> None:

@@ -321,6 +321,69 @@ def test_a_killed_and_resumed_cegis_run_writes_the_same_metrics_searches_and_wei
     assert "counterexamples" in data
 
 
+def test_a_killed_and_resumed_run_that_acts_with_clean_shields_resumes_identically(
+    tmp_path: Path,
+) -> None:
+    items = ["counterexamples.certify_rounds=3", "counterexamples.act_with_clean=true"]
+    cfg = apply_overrides(CEGIS, items)
+    train(cfg, tmp_path / "full")
+    train(dataclasses.replace(cfg, stop_at_steps=1_000), tmp_path / "cut")
+    assert train(cfg, tmp_path / "cut").resumed_from == 800
+    for name in ("metrics.csv", "counterexamples.csv"):
+        assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "cut" / name).read_bytes()
+    phases = {r["phase"] for r in _search_rows(tmp_path / "full")}
+    assert "certify" in phases
+
+
+def _fake_search(trainer: Trainer, results: list[int]) -> list[dict[str, torch.Tensor]]:
+    """Replace the trainer's search by one that reports ``results`` violations in turn and
+    records the shield's weights at each search."""
+    seen: list[dict[str, torch.Tensor]] = []
+
+    def search(shield_round: int, phase: str = "train") -> types.SimpleNamespace:
+        seen.append({k: v.clone() for k, v in trainer.shield.state_dict().items()})
+        return types.SimpleNamespace(unsafe_rows=results[len(seen) - 1], progress_rows=0)
+
+    trainer._search_counterexamples = search  # type: ignore[method-assign]
+    return seen
+
+
+def test_certify_rounds_update_and_search_again_until_a_search_finds_nothing(
+    tmp_path: Path,
+) -> None:
+    cfg = apply_overrides(CEGIS, ["counterexamples.certify_rounds=5"])
+    trainer = Trainer(cfg, tmp_path)
+    for _ in range(20):
+        trainer._step()
+    seen = _fake_search(trainer, [4, 2, 0, 7])
+    trainer._update_shield()
+    assert len(seen) == 3  # two correction rounds, then the clean search ends it
+    assert trainer.clean_shield is None  # act_with_clean is off: the trained shield masks
+    trainer.close()
+
+
+def test_a_clean_search_puts_that_shield_in_service_and_the_trained_one_moves_on(
+    tmp_path: Path,
+) -> None:
+    items = ["counterexamples.certify_rounds=5", "counterexamples.act_with_clean=true"]
+    trainer = Trainer(apply_overrides(CEGIS, items), tmp_path)
+    for _ in range(20):
+        trainer._step()
+    seen = _fake_search(trainer, [3, 0])
+    trainer._update_shield()
+    clean = trainer.clean_shield
+    assert clean is not None and trainer.masking_shield is clean
+    assert all(torch.equal(clean.state_dict()[k], v) for k, v in seen[-1].items())
+    # The regular round after the clean search changed the trained shield, not the clean one.
+    assert any(
+        not torch.equal(clean.state_dict()[k], v) for k, v in trainer.shield.state_dict().items()
+    )
+    before = clean.allowed(trainer.obs)
+    trainer._step()
+    assert np.array_equal(trainer.segment["mask"][-1], before)
+    trainer.close()
+
+
 def _search_rows(run: Path) -> list[dict[str, str]]:
     with open(run / "counterexamples.csv", newline="") as fh:
         return list(csv.DictReader(fh))
@@ -340,6 +403,9 @@ def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_re
         "liveness": True,
         "permissive": 100,
         "final_rounds": 2,
+        "balanced": False,
+        "certify_rounds": 0,
+        "act_with_clean": False,
     }
     with pytest.raises(ShieldkitError, match=r"counterexamples\.every"):
         train(apply_overrides(CEGIS, ["counterexamples.every=3"]), tmp_path)
