@@ -156,6 +156,13 @@ class CounterexampleConfig:
     shield deadlocks (``shieldkit.verify.liveness``: from it no sequence of allowed safe joint
     actions reaches every goal, although one exists under all actions)."""
 
+    deadlocks: int = 0
+    """Gridworlds with ``liveness``: at most this many progress rows per search, from the
+    deadlocked states nearest the goal (by their distance over every safe joint action); 0:
+    one for every deadlocked state. A shield that blocks the last steps to the goal deadlocks
+    nearly every state at once (ISR K = 3: 72,000 of 74,046), and a row for each would evict
+    the unsafe rows from the store while only those next to the live region can help."""
+
     permissive: int = 500
     """Gridworlds: also add, labelled safe, up to this many blocked actions per search that
     the shield could allow without a violation (an action of agent i unsafe with no allowed
@@ -194,6 +201,8 @@ class CounterexampleConfig:
     service changes only to one that passed the audit."""
 
     def __post_init__(self) -> None:
+        if self.deadlocks < 0:
+            raise ShieldkitError(f"counterexamples.deadlocks must be >= 0, got {self.deadlocks}")
         if self.certify_rounds < 0:
             raise ShieldkitError(
                 f"counterexamples.certify_rounds must be >= 0, got {self.certify_rounds}"

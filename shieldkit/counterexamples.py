@@ -396,13 +396,18 @@ def _gridworld_rows(
     )
 
 
-def search_gridworld(shield: Any, liveness: bool = True, permissive: int = 0) -> SearchResult:
+def search_gridworld(
+    shield: Any, liveness: bool = True, permissive: int = 0, deadlocks: int = 0
+) -> SearchResult:
     """Counterexamples of a gridworld shield on every state of its layout.
 
     Allowed unsafe joint actions (``gridworld_allowed_unsafe``), labelled unsafe; with
     ``liveness``, one progress joint action per deadlocked state (``shieldkit.verify.liveness``),
-    labelled safe; with ``permissive`` > 0, up to that many blocked actions that could be
-    allowed without a violation (``gridworld_overblocked``), labelled safe. The rows' observations are the environment's encoding of the positions and
+    labelled safe (with ``deadlocks`` > 0, of at most that many deadlocked states, those
+    nearest the goal over every safe joint action first: the live region grows outwards from
+    the goal, so those are the ones that can join it next); with ``permissive`` > 0, up to that
+    many blocked actions that could be allowed without a violation (``gridworld_overblocked``),
+    labelled safe. The rows' observations are the environment's encoding of the positions and
     the state is the shared observation, as ``GridworldVecEnv`` gives them.
     """
     from shieldkit.verify.exhaustive import evaluate_shield
@@ -422,8 +427,11 @@ def search_gridworld(shield: Any, liveness: bool = True, permissive: int = 0) ->
         deadlocked = int(np.count_nonzero(findings.deadlocked))
         if deadlocked:
             p_index, p_joint = progress_joint_actions(ev, findings)
-            p_index = np.asarray(p_index, np.int64)
-            parts.append(_gridworld_rows(ev, p_index, np.asarray(p_joint, np.int64), False))
+            p_index, p_joint = np.asarray(p_index, np.int64), np.asarray(p_joint, np.int64)
+            if 0 < deadlocks < p_index.size:
+                nearest = np.argsort(findings.map_distance[p_index], kind="stable")[:deadlocks]
+                p_index, p_joint = p_index[nearest], p_joint[nearest]
+            parts.append(_gridworld_rows(ev, p_index, p_joint, False))
             progress = int(p_index.size)
     overblocked = 0
     if permissive:
@@ -603,10 +611,11 @@ def search(
     window: int,
     liveness: bool = True,
     permissive: int = 0,
+    deadlocks: int = 0,
 ) -> SearchResult:
     """The counterexample search of the trainer's environment ``env`` (see the module doc)."""
     if env.env_id == "gridworld":
-        return search_gridworld(shield, liveness, permissive)
+        return search_gridworld(shield, liveness, permissive, deadlocks)
     if env.env_id == "overcooked":
         return search_overcooked(shield, env.layout, buffer, window, permissive)
     raise ShieldkitError(f"no counterexample search for environment {env.env_id!r}")

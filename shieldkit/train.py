@@ -728,7 +728,9 @@ class Trainer:
 
         start = time.perf_counter()
         cx = self.config.counterexamples
-        found = search(self.shield, self.env, self.buffer, cx.window, cx.liveness, cx.permissive)
+        found = search(
+            self.shield, self.env, self.buffer, cx.window, cx.liveness, cx.permissive, cx.deadlocks
+        )
         new = self.store.add(found.rows, shield_round)
         values = (
             self.env_steps,

@@ -249,6 +249,31 @@ def test_deadlocked_states_add_one_safe_progress_joint_action_each() -> None:
     assert (ja != 0).any(axis=1).all()  # a way out moves someone
 
 
+def test_a_deadlock_limit_keeps_the_progress_rows_of_the_states_nearest_the_goal() -> None:
+    from shieldkit.verify.exhaustive import evaluate_shield
+    from shieldkit.verify.liveness import check_liveness
+
+    layout = load_layout("isr")
+    stay = np.zeros((2, NUM_ACTIONS), bool)
+    stay[:, 0] = True
+    shield = TableShield(layout, 2, np.zeros((0, 2, 2), np.int64), np.zeros((0, 2, 5)), stay)
+    every = search_gridworld(shield, liveness=True)
+    few = search_gridworld(shield, liveness=True, deadlocks=30)
+    assert few.deadlocked_states == every.deadlocked_states and few.progress_rows == 30
+    from shieldkit.envs.gridworld import decode_positions
+    from shieldkit.verify.liveness import StateIndex
+
+    ev = evaluate_shield(shield)
+    distance = check_liveness(ev).map_distance
+    index = StateIndex(layout, ev.states)
+
+    def distances(found: object) -> np.ndarray:
+        pos = decode_positions(layout, found.rows.obs[:, 0])  # type: ignore[attr-defined]
+        return distance[index.lookup(pos)]
+
+    assert distances(few).max() <= np.sort(distances(every))[29]
+
+
 # -- Overcooked ----------------------------------------------------------------------------------
 
 

@@ -401,6 +401,7 @@ def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_re
         "capacity": 300,
         "window": 500,
         "liveness": True,
+        "deadlocks": 0,
         "permissive": 100,
         "final_rounds": 2,
         "balanced": False,
