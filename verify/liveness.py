@@ -16,6 +16,11 @@ agent's goal blocks); those are reported apart and do not fail the shield.
 
 Where the edge list would not fit in memory (``max_edges``), a chunked fixpoint iteration
 gives the same distances in bounded memory, more slowly.
+
+For K = 4 and large maps the search runs over the implicit graph instead
+(``implicit_goal_distances``: each frontier state's predecessors from per-agent tables), and
+the map's search only decides the states the shield's search left unreached
+(``map_live_keys``): the shield's live states are map-live already.
 """
 
 from __future__ import annotations
@@ -430,29 +435,34 @@ def _predecessors(
             shape[1 + i] = widths[i]
             cand = cand + keys.pred_digit[i, tg[:, i], : widths[i]].reshape(shape)
             preds.append(keys.pred[i, tg[:, i], : widths[i]])  # [m_g, w_i]
-        hit = np.nonzero(unvisited[cand])
-        if not len(hit[0]):
-            continue
-        row = hit[0]
-        ok = np.ones(len(row), dtype=bool)
-        # A swap of i and j: p_i = s'_j and p_j = s'_i, one slot pair per target row.
+        free = unvisited[cand]
+        # A swap of i and j (p_i = s'_j and p_j = s'_i) is one slot pair per target row:
+        # cleared here, before the candidates are listed.
         for i in range(k):
             for j in range(i + 1, k):
                 eq_i = preds[i] == tg[:, j][:, None]
                 eq_j = preds[j] == tg[:, i][:, None]
-                both = eq_i.any(axis=1) & eq_j.any(axis=1)
-                if not both.any():
+                rows = np.flatnonzero(eq_i.any(axis=1) & eq_j.any(axis=1))
+                if not len(rows):
                     continue
-                ex_i = np.where(both, eq_i.argmax(axis=1), -1)
-                ex_j = np.where(both, eq_j.argmax(axis=1), -1)
-                ok &= ~((hit[1 + i] == ex_i[row]) & (hit[1 + j] == ex_j[row]))
+                where: list[Any] = [rows] + [slice(None)] * k
+                where[1 + i] = eq_i[rows].argmax(axis=1)
+                where[1 + j] = eq_j[rows].argmax(axis=1)
+                free[tuple(where)] = False
+        hit = np.nonzero(free)
+        if not len(hit[0]):
+            continue
         key = cand[hit]
-        if packed is not None:
-            codes = packed[key]
-            for i in range(k):
-                mine = (codes >> np.uint32(5 * i)).astype(np.uint8)
-                moves = keys.pred_moves[i, tg[:, i], : widths[i]]
-                ok &= (mine & moves[row, hit[1 + i]]) != 0
+        if packed is None:
+            out.append(key)
+            continue
+        codes, row = packed[key], hit[0]
+        ok = np.ones(len(key), dtype=bool)
+        for i in range(k):
+            # The actions of agent i from its predecessor cell to its target cell, shifted
+            # to agent i's 5 bits of the packed masks.
+            need = keys.pred_moves[i, tg[:, i], : widths[i]].astype(np.uint32) << np.uint32(5 * i)
+            ok &= (codes & need[row, hit[1 + i]]) != 0
         out.append(key[ok])
     if not out:
         return np.zeros(0, dtype=keys.dtype)
@@ -488,6 +498,24 @@ def implicit_goal_distances(
     unvisited[goal] = False
     if progress is not None:
         progress.update(1)
+    _search(dk, tables, packed, frontier, unvisited, dist, block, progress)
+    return dist
+
+
+def _search(
+    dk: DenseKeys,
+    tables: PairTables,
+    packed: np.ndarray | None,
+    frontier: np.ndarray,
+    unvisited: np.ndarray,
+    dist: np.ndarray,
+    block: int,
+    progress: Any,
+) -> None:
+    """Backward BFS from ``frontier`` (floor cells ``[m, K]``, at distance 0 in ``dist``)
+    through the keys flagged in ``unvisited`` (bool ``[F^K]``, cleared as they are reached);
+    writes the level of every state reached into ``dist`` int32 ``[F^K]``."""
+    k = dk.space.agents
     level = 0
     while len(frontier):
         level += 1
@@ -505,5 +533,87 @@ def implicit_goal_distances(
             reached.append(dk.cells(key))
             if progress is not None:
                 progress.update(len(key))
-        frontier = np.concatenate(reached) if reached else np.zeros((0, space.agents), np.int64)
-    return dist
+        frontier = np.concatenate(reached) if reached else np.zeros((0, k), np.int64)
+
+
+def _steps_into(
+    dk: DenseKeys, tables: PairTables, sources: np.ndarray, target: np.ndarray
+) -> np.ndarray:
+    """bool ``[m]``: whether some safe joint action takes state ``sources[r]`` (floor cells
+    ``[m, K]``) to a state whose key is flagged in ``target`` (bool ``[F^K]``).
+
+    Each agent's next cells are its successor table's row (repeats are harmless); a next
+    state is one when its cells are distinct (``dk.valid_flags``, folded into ``target``),
+    and the joint action is safe unless two agents swap cells.
+    """
+    m, k = sources.shape
+    a = NUM_ACTIONS
+    src = sources.astype(np.int64)
+    nxt = tables.successor[np.arange(k)[None, :], src]  # [m, K, A]
+    key = np.zeros((m,) + (a,) * k, dtype=np.int64)
+    ok = np.ones((m,) + (a,) * k, dtype=bool)
+    for i in range(k):
+        key = key + (nxt[:, i] * int(dk.weights[i])).reshape(_joint_view(k, (i,)))
+        for j in range(i + 1, k):
+            into_j = (nxt[:, i] == src[:, j, None]).reshape(_joint_view(k, (i,)))
+            into_i = (nxt[:, j] == src[:, i, None]).reshape(_joint_view(k, (j,)))
+            ok &= ~(into_j & into_i)
+    hit = target[key.reshape(m, -1)] & ok.reshape(m, -1)
+    return np.asarray(hit.any(axis=1))
+
+
+MAP_SEARCH_FROM_GOAL_ABOVE = 0.5
+"""Share of the states the shield's search leaves unreached above which the map's search
+starts from the goal (every state expanded once) instead of from the unreached states."""
+
+
+def map_live_keys(
+    space: StateSpace,
+    tables: PairTables,
+    live: np.ndarray,
+    *,
+    keys: DenseKeys | None = None,
+    valid: np.ndarray | None = None,
+    block: int = FRONTIER_BLOCK,
+    progress: Any = None,
+    from_goal_above: float = MAP_SEARCH_FROM_GOAL_ABOVE,
+) -> np.ndarray:
+    """bool ``[F^K]``: the keys of states from which some sequence of safe joint actions
+    reaches the goal, given ``live`` bool ``[F^K]``, the keys of states known to reach it
+    (the shield's live states: its edges are a subset of the map's).
+
+    Only the states outside ``live`` need deciding. A path from one of them to the goal enters
+    ``live`` somewhere, so they are map-live exactly when they reach, through other such
+    states, one with a safe joint action into ``live``: those are found by a forward step from
+    each unreached state, then a backward search from them through the unreached states.
+    That costs what the unreached states cost, not what all states cost; when they are more
+    than ``from_goal_above`` of the states the search from the goal is the cheaper one.
+    """
+    dk = keys if keys is not None else DenseKeys(space, tables)
+    flags = valid if valid is not None else dk.valid_flags()
+    unreached = flags & ~live
+    count = int(np.count_nonzero(unreached))
+    if count == 0:
+        return live.copy()
+    if count > from_goal_above * space.count:
+        dist = implicit_goal_distances(
+            space, tables, None, keys=dk, valid=flags, block=block, progress=progress
+        )
+        return dist >= 0
+    if progress is not None:
+        progress.update(space.count - count)
+    into_live = flags & live
+    seeds = []
+    step = max(1, block // 16)  # a source costs A^K entries
+    todo = np.flatnonzero(unreached).astype(dk.dtype)
+    for lo in range(0, len(todo), step):
+        cells = dk.cells(todo[lo : lo + step])
+        seeds.append(todo[lo : lo + step][_steps_into(dk, tables, cells, into_live)])
+    seed = np.concatenate(seeds) if seeds else np.zeros(0, dk.dtype)
+    dist = np.full(dk.size, -1, dtype=np.int32)
+    dist[seed] = 0
+    unreached[seed] = False
+    if progress is not None:
+        progress.update(len(seed))
+    _search(dk, tables, None, dk.cells(seed), unreached, dist, block, progress)
+    return live | (dist >= 0)

@@ -48,7 +48,7 @@ from shieldkit.verify.exhaustive import (
     shield_layout,
     violation_arrays,
 )
-from shieldkit.verify.liveness import DenseKeys, implicit_goal_distances
+from shieldkit.verify.liveness import DenseKeys, implicit_goal_distances, map_live_keys
 from shieldkit.verify.permissive import most_permissive_blocked
 from shieldkit.verify.results import (
     EmptySet,
@@ -582,19 +582,13 @@ def streaming_liveness(
         live_d = implicit_goal_distances(
             space, tables, packed, keys=keys, valid=valid, progress=bar
         )
-    live = keys.by_rank(live_d) >= 0
+    live_keys = live_d >= 0
     del live_d, packed
-    if live.all():
-        # The shield's edges are a subset of the map's: every state is map-live too, and the
-        # second search (half of the liveness time) can be skipped.
-        map_live = live
-    else:
-        with _bar(opts, space.count, "liveness (map)", "states") as bar:
-            map_d = implicit_goal_distances(
-                space, tables, None, keys=keys, valid=valid, progress=bar
-            )
-        map_live = keys.by_rank(map_d) >= 0
-        del map_d
+    # The map's search starts from the states the shield's leaves unreached (none: nothing).
+    with _bar(opts, space.count, "liveness (map)", "states") as bar:
+        map_keys = map_live_keys(space, tables, live_keys, keys=keys, valid=valid, progress=bar)
+    live, map_live = keys.by_rank(live_keys), keys.by_rank(map_keys)
+    del live_keys, map_keys
     dead = map_live & ~live
     memory = keys.nbytes(with_codes=True) + valid.nbytes + space.count * 2
     goal = positions_key(np.asarray(space.layout.goals[: space.agents]))

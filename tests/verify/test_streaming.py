@@ -109,6 +109,39 @@ def test_the_implicit_backward_search_gives_the_edge_list_searchs_distances(
         assert np.array_equal(implicit, goal_distances(layout, states, allowed))
 
 
+DEAD_END = Layout.parse("01...\n##.#.\n..2..\n", "dead_end")
+"""Agent 0's goal is a dead end behind agent 1's: the map itself deadlocks some states."""
+
+
+@pytest.mark.parametrize(("k", "seed", "p"), [(2, 0, 0.6), (2, 1, 0.8), (3, 0, 0.6), (3, 1, 0.85)])
+def test_the_map_search_from_the_shields_unreached_states_splits_them_like_the_edge_list(
+    k: int, seed: int, p: float
+) -> None:
+    from shieldkit.verify.liveness import DenseKeys, map_live_keys
+
+    shield = random_table(DEAD_END, k, seed, p)
+    states = enumerate_states(DEAD_END, k)
+    masks = evaluate_shield(shield).allowed
+    live = goal_distances(DEAD_END, states, masks) >= 0
+    map_live = goal_distances(DEAD_END, states, None) >= 0
+    assert (~live & map_live).any() and (~map_live).any() and not live.all()
+    result = verify_streaming(shield, StreamOptions(chunk_size=97)).liveness
+    assert result is not None
+    positions = [tuple(map(tuple, s)) for s in states.tolist()]
+    assert list(result.deadlocked) == [positions[n] for n in np.flatnonzero(map_live & ~live)]
+    assert list(result.map_deadlocked) == [positions[n] for n in np.flatnonzero(~map_live)]
+    # Both ways of the map's search (from the unreached states, from the goal) agree.
+    space = StateSpace.of(DEAD_END, k)
+    tables = PairTables.of(space)
+    keys = DenseKeys(space, tables)
+    packed = np.zeros(keys.size, dtype=np.uint32)
+    keys.pack_codes(0, bits_to_codes(masks), packed)
+    shield_live = implicit_goal_distances(space, tables, packed, keys=keys) >= 0
+    for above in (0.0, 1.0):
+        found = map_live_keys(space, tables, shield_live, keys=keys, from_goal_above=above)
+        assert np.array_equal(keys.by_rank(found), map_live)
+
+
 @pytest.mark.parametrize("chunk_size", [1, 97, 1806, 10_000])
 def test_a_streamed_check_equals_the_one_pass_check_for_any_chunk_size(chunk_size: int) -> None:
     shield = random_table(ISR, 2, seed=3)
