@@ -11,9 +11,10 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
+from shieldkit.errors import EXIT_BAD_INPUT, guarded
+
 EXIT_OK = 0
 EXIT_VIOLATION = 1
-EXIT_BAD_INPUT = 2
 
 
 DESCRIPTION = (
@@ -343,29 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``shieldkit`` script; returns the exit code."""
-    from shieldkit.errors import NonFiniteError
-
     args = build_parser().parse_args(argv)
-    try:
-        code: int = args.func(args)
-        return code
-    except (ValueError, OSError) as exc:
-        # Every OSError (a full disk, an --out that is a file, ...) is exit 2 naming the path;
-        # exit 1 stays "a property does not hold".
-        if isinstance(exc, OSError):
-            what = exc.strerror or str(exc) or type(exc).__name__
-            msg = f"{what}: {exc.filename}" if exc.filename else what
-        else:
-            msg = str(exc)
-        sys.stderr.write(f"shieldkit: error: {msg.splitlines()[0] if msg else msg}\n")
-        return EXIT_BAD_INPUT
-    except NonFiniteError as exc:
-        # Training stopped on a NaN/inf; the last good checkpoint is kept.
-        sys.stderr.write(f"shieldkit: error: {exc}\n")
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        sys.stderr.write("shieldkit: interrupted\n")
-        return 130
+    return guarded(lambda: int(args.func(args)))
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
 """``shieldkit experiment paper``: the paper's grid of methods x domains x trials (Section 5).
 
-Each trial is one ``shieldkit train`` run (the public CLI contract, so a trial run by hand and a
-trial run here are the same thing) in ``OUT/runs/<domain>-<method>-s<seed>/``; gridworld trials
-are then verified exhaustively (``verification.json``). Trials run on a local process pool or as
+Each trial trains as ``shieldkit train`` does (``shieldkit.train.run_training``, with the config
+those flags give, so a trial run by hand and a trial run here are the same thing) into
+``OUT/runs/<domain>-<method>-s<seed>/``; gridworld trials are then verified exhaustively as
+``shieldkit verify`` does (``verification.json``, and ``certificate.json`` when certified). Trials run on a local process pool or as
 Ray tasks (``--backend ray``), into the same directory layout. A finished trial leaves
 ``trial.json``; an interrupted experiment, started again with the same arguments, keeps the
 finished trials and resumes the others from their checkpoints.
@@ -17,23 +18,29 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import io
 import json
 import logging
 import math
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from shieldkit.config import METHODS
-from shieldkit.errors import ShieldkitError
+from shieldkit.errors import ShieldkitError, guarded
 from shieldkit.fileio import atomic_write_bytes, atomic_write_text, exclusive_lock
+
+if TYPE_CHECKING:
+    from shieldkit.config import TrainConfig
+    from shieldkit.verify.results import VerificationResult
 
 PAPER_METHODS = ("shielded", "unshielded", "reward-aug")
 """The three methods the paper compares; ``METHODS`` (``shieldkit.config``) adds ``cegis``,
@@ -97,30 +104,22 @@ class TrialSpec:
         """``<domain>-<method>-s<seed>``."""
         return f"{self.domain.name}-{self.method}-s{self.seed}"
 
-    def train_argv(self) -> list[str]:
-        """The ``shieldkit train`` command line of this trial."""
-        argv = [
-            "train",
-            self.domain.env,
-            "--layout",
-            self.domain.layout,
-            "--agents",
-            str(self.domain.agents),
-            "--method",
-            self.method,
-            "--preset",
-            self.preset,
-            "--seed",
-            str(self.seed),
-            "--out",
-            self.run_dir,
-            "--no-progress",
-        ]
+    def train_config(self) -> TrainConfig:
+        """The trial's resolved config: what ``shieldkit train ENV --layout L --agents K
+        --method M --preset P --seed S [--steps N] [--set ...] --no-progress`` trains."""
+        from shieldkit.config import apply_overrides, preset_config
+
+        changes: dict[str, Any] = {
+            "method": self.method,
+            "seed": self.seed,
+            "layout": self.domain.layout,
+            "agents": self.domain.agents,
+            "progress": False,
+        }
         if self.steps is not None:
-            argv += ["--steps", str(self.steps)]
-        for item in self.extra:
-            argv += ["--set", item]
-        return argv
+            changes["total_steps"] = self.steps
+        config = dataclasses.replace(preset_config(self.preset, self.domain.env), **changes)
+        return apply_overrides(config, list(self.extra))
 
 
 @dataclass(frozen=True)
@@ -150,16 +149,14 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     """
     import torch
 
-    from shieldkit.cli import main as cli_main
-
     torch.set_num_threads(1)
     run_dir = Path(spec.run_dir)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     # One writer per run directory: a worker orphaned by a killed experiment may still be
     # training this trial; the resumed experiment waits for it instead of writing alongside.
-    # (``shieldkit train`` then takes the run directory's own lock, which never waits.)
+    # (The trainer then takes the run directory's own lock, which never waits.)
     with exclusive_lock(run_dir.parent / f".{run_dir.name}.lock", wait=True):
-        return _run_trial_locked(spec, cli_main)
+        return _run_trial_locked(spec)
 
 
 def _die_with_parent() -> None:
@@ -173,34 +170,64 @@ def _die_with_parent() -> None:
         pass
 
 
-def _run_trial_locked(spec: TrialSpec, cli_main: Callable[[list[str]], int]) -> TrialResult:
-    marker = Path(spec.run_dir) / "trial.json"
+def _run_trial_locked(spec: TrialSpec) -> TrialResult:
+    from shieldkit.train import run_training
+    from shieldkit.verify.results import positions_key
+
+    run_dir = Path(spec.run_dir)
+    marker = run_dir / "trial.json"
     if marker.exists():
         data = json.loads(marker.read_text())
         return TrialResult(**data)
-    resumed = (Path(spec.run_dir) / "metrics.csv").exists()
+    resumed = (run_dir / "metrics.csv").exists()
     t0 = time.perf_counter()
-    code = cli_main(spec.train_argv())
+    # What ``shieldkit train`` prints and exits with, errors included.
+    code = guarded(lambda: run_training(spec.train_config(), run_dir))
     train_seconds = time.perf_counter() - t0
     verified: bool | None = None
     violating: int | None = None
     extra: dict[str, Any] = {"resumed": resumed, "train_seconds": train_seconds}
-    shield_file = Path(spec.run_dir) / "shield.safetensors"
-    if code == 0 and spec.domain.env == "gridworld" and shield_file.exists():
-        vjson = Path(spec.run_dir) / "verification.json"
-        vcode = cli_main(["verify", spec.run_dir, "--method", "exhaustive", "--json", str(vjson)])
-        if vjson.exists():
-            ver = json.loads(vjson.read_text())
-            verified = vcode == 0
-            violating = len(
-                {tuple(map(tuple, v["positions"])) for v in ver["constraint1"]["violations"]}
-            )
-            extra["empty_sets"] = len(ver["constraint2"]["empty"])
-            extra["conservativeness"] = ver.get("conservativeness")
+    if code == 0 and spec.domain.env == "gridworld" and (run_dir / "shield.safetensors").exists():
+        checked: list[VerificationResult] = []
+        guarded(lambda: _verify_trial(run_dir, checked))
+        if checked:
+            ver = checked[0]
+            verified = ver.holds
+            # Over the listed violations, as verification.json lists them.
+            violating = len({positions_key(v.positions) for v in ver.violations})
+            extra["empty_sets"] = len(ver.empty)
+            extra["conservativeness"] = ver.to_json()["conservativeness"]
     result = TrialResult(spec.name, code, time.perf_counter() - t0, verified, violating, extra)
     if code == 0:
         atomic_write_text(marker, json.dumps(asdict(result), indent=2))
     return result
+
+
+def _verify_trial(run_dir: Path, checked: list[VerificationResult]) -> int:
+    """``shieldkit verify RUN_DIR --method exhaustive --json RUN_DIR/verification.json``:
+    prints its summary, writes the JSON and, when certified, the certificate beside the
+    shield; appends the result to ``checked``."""
+    from shieldkit.verify import certificate as cert_mod
+    from shieldkit.verify.command import (
+        DEFAULT_MAX_VIOLATIONS,
+        exit_code,
+        load_for_verify,
+        summary_lines,
+        verify_shield,
+    )
+    from shieldkit.verify.streaming import StreamOptions
+
+    shield = load_for_verify(run_dir)
+    stream = StreamOptions(max_listed=DEFAULT_MAX_VIOLATIONS, progress=sys.stderr.isatty())
+    result = verify_shield(shield, "exhaustive", stream=stream)
+    print("\n".join(summary_lines(result)))
+    result.write_json(run_dir / "verification.json")
+    checked.append(result)
+    if result.certified:
+        cert = cert_mod.build_certificate(result, shield, run_dir)
+        written = cert_mod.write_certificate(cert, cert_mod.default_certificate_path(run_dir))
+        print(f"certificate {written}")
+    return exit_code(result)
 
 
 def make_specs(

@@ -1089,7 +1089,14 @@ def run_train_command(args: argparse.Namespace) -> int:
     """``shieldkit train``: returns the exit code. A NonFiniteError propagates to
     ``shieldkit.cli.main``, which prints it as one line and exits 2, as for every command."""
     config = config_from_args(args)
-    out = Path(args.out) if args.out is not None else default_run_dir(config)
+    return run_training(config, Path(args.out) if args.out is not None else None)
+
+
+def run_training(config: TrainConfig, out: Path | None = None) -> int:
+    """Train (or resume) into ``out`` (None: ``default_run_dir``) as ``shieldkit train`` does:
+    its notes on stderr, its last line on stdout; returns its exit code (0, or
+    ``EXIT_SIGNAL_BASE`` + the signal that stopped it after a checkpoint)."""
+    out = default_run_dir(config) if out is None else out
     trainer = Trainer(config, out)
     if trainer.added_fields:
         print(

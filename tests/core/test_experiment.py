@@ -208,3 +208,14 @@ def test_the_summary_table_says_per_gridworld_trial_whether_it_is_certified() ->
     lines = summary_table(agg).splitlines()
     assert lines[0].endswith("| certified (1)+(2)+(3) |")
     assert lines[2].endswith("| 0, 4, - | yes, no, - |") and lines[3].endswith("| n/a | n/a |")
+
+
+def test_a_trial_trains_with_the_config_its_shieldkit_train_flags_give(tmp_path: Path) -> None:
+    from shieldkit.cli import build_parser
+    from shieldkit.train import config_from_args
+
+    (spec,) = make_specs(tmp_path, 1, "ci", 600, ("cegis",), ISR_ONLY, ("mappo.lr=0.001",))
+    argv = ["train", "gridworld", "--layout", "isr", "--agents", "2", "--method", "cegis"]
+    argv += ["--preset", "ci", "--seed", "0", "--steps", "600", "--no-progress"]
+    argv += ["--set", "mappo.lr=0.001"]
+    assert spec.train_config() == config_from_args(build_parser().parse_args(argv))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -36,3 +37,11 @@ def test_the_exports_name_the_loader_the_wrapper_and_the_envs() -> None:
 def test_an_unknown_name_is_an_attribute_error() -> None:
     with pytest.raises(AttributeError, match="no attribute 'nothing_here'"):
         _ = shieldkit.nothing_here  # type: ignore[attr-defined]
+
+
+def test_no_import_cycles_cross_modules_imports_inside_functions_included() -> None:
+    script = Path(__file__).resolve().parents[2] / "tools" / "import_cycles.py"
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True).stdout
+    cycles = [line for line in out.splitlines() if " <-> " in line]
+    # verify.exhaustive <-> verify.streaming is being untangled inside verify/ on its own.
+    assert [c for c in cycles if c.count("shieldkit.verify.") != c.count("shieldkit.")] == []
