@@ -1,0 +1,220 @@
+"""The paper-regime ablation (issue 16 §2): one-factor arms of the exact ``paper`` preset on ISR.
+
+Usage (from the repository root)::
+
+    .venv/bin/python -m experiments.paper_regime RUNS_ROOT OUT_DIR
+    .venv/bin/python -m experiments.paper_regime --summary OUT_DIR/summary.json OUT_DIR
+
+RUNS_ROOT is the folder ``experiments/run_paper_regime.sh`` fills: one ``shieldkit experiment``
+directory per arm (``ARMS``), each with its trials under ``runs/``. The first form reads every
+trial, finished or not (``config.json``, ``metrics.csv``, ``shield_diagnostics.csv`` and the
+latest ``shield.safetensors``, which the verifier checks on every state), and writes
+``OUT_DIR/summary.json``; both forms then write ``OUT_DIR/curves.png`` and print the Markdown
+table from the summary alone, so the committed summary regenerates the report without the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from experiments.make_report import load_run, smooth
+from shieldkit.checkpoint import read_manifest
+
+ARMS: dict[str, str] = {
+    "as_is": "the paper preset as is",
+    "penalty10": "collision penalty -10 (env.unsafe_reward=-10)",
+    "vector_steps": "shield rounds every 1000 vectorized steps (shield.update_unit=vector)",
+    "true_gradient": "true gradient through the max (shield.stopgrad_denominator=false)",
+    "combined": "the best two combined",
+}
+"""Arm folder names under RUNS_ROOT and what each changes from ``--preset paper``."""
+
+PAPER_UNSAFE_REWARD = -100.0
+"""The reward of an unsafe step in the paper's gridworld; returns are compared under it."""
+
+CURVE_POINTS = 60
+"""Points per smoothed curve in the summary (from 10K steps to the trial's last episode)."""
+
+DIAG_COLUMNS = ("false_safe_held", "logit_p50", "logit_p99", "logit_absmax", "d_max_share")
+"""Columns of ``shield_diagnostics.csv`` the summary keeps (see shield_losses)."""
+
+
+def _float(text: str) -> float:
+    return float(text) if text not in ("", "nan") else math.nan
+
+
+def read_diagnostics(run: Path) -> dict[str, list[float]]:
+    """``shield_diagnostics.csv`` as columns (env_steps plus ``DIAG_COLUMNS``); empty if none."""
+    path = run / "shield_diagnostics.csv"
+    if not path.exists():
+        return {}
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    out = {"env_steps": [float(r["env_steps"]) for r in rows]}
+    for name in DIAG_COLUMNS:
+        out[name] = [_float(r[name]) for r in rows]
+    return out
+
+
+def violating_states(run: Path) -> int | None:
+    """States where the run's latest shield allows an unsafe joint action (the verifier's
+    exhaustive check); None when there is no shield file yet."""
+    if not (run / "shield.safetensors").exists():
+        return None
+    from shieldkit.shield_io import load_shield
+    from shieldkit.verify.exhaustive import verify_exhaustive
+
+    return int(verify_exhaustive(load_shield(run)).violating_states)
+
+
+def summarize_trial(run: Path) -> dict[str, Any]:
+    """One trial: its steps, last-10% statistics, smoothed curves, diagnostics and verdict."""
+    config = json.loads((run / "config.json").read_text())
+    data = load_run(run)
+    steps = data["steps"]
+    # The shield file and the diagnostics are those of the last checkpoint; a running trial
+    # has episodes past it that its next resume will truncate.
+    manifest = read_manifest(run)
+    checkpoint = manifest["checkpoint"] if manifest else None
+    done = int(checkpoint["env_steps"]) if checkpoint else (int(steps[-1]) if steps.size else 0)
+    keep = steps <= done
+    steps, data = steps[keep], {name: column[keep] for name, column in data.items()}
+    last = steps >= 0.9 * done
+    grid = np.linspace(min(10_000, done), done, CURVE_POINTS) if done else np.zeros(0)
+    diag = read_diagnostics(run)
+    # An unsafe step's reward is env.unsafe_reward instead of the paper's -100 (it replaces the
+    # step's other terms), so the paper's return of an episode is this one's shifted per step.
+    shift = PAPER_UNSAFE_REWARD - float(config.get("env_config", {}).get("unsafe_reward", -100))
+    paper_return = data["return"] + shift * data["unsafe"]
+    return {
+        "trial": run.name,
+        "total_steps": int(config["total_steps"]),
+        "steps_done": done,
+        "finished": (run / "trial.json").exists(),
+        "episodes": int(steps.size),
+        "return_last10": float(data["return"][last].mean()) if steps.size else None,
+        "paper_return_last10": float(paper_return[last].mean()) if steps.size else None,
+        "unsafe_per_episode_last10": float(data["unsafe"][last].mean()) if steps.size else None,
+        "violating_states": violating_states(run),
+        "curves": {
+            "steps": grid.tolist(),
+            "return": smooth(steps, paper_return, grid).tolist(),
+            "unsafe": smooth(steps, data["unsafe"].astype(float), grid).tolist(),
+        },
+        "diagnostics": diag,
+        "last_diagnostics": (
+            {name: diag[name][-1] for name in DIAG_COLUMNS} if diag.get("env_steps") else {}
+        ),
+    }
+
+
+def summarize(root: Path) -> dict[str, Any]:
+    """Every trial of every arm found under ``root``."""
+    arms: dict[str, Any] = {}
+    for arm, meaning in ARMS.items():
+        runs = sorted((root / arm / "runs").glob("isr-shielded-s*"))
+        trials = [summarize_trial(r) for r in runs if (r / "metrics.csv").exists()]
+        if trials:
+            arms[arm] = {"meaning": meaning, "trials": trials}
+    return {"arms": arms}
+
+
+def _cell(value: float | None, digits: int = 1) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{value:,.{digits}f}"
+
+
+def table(summary: dict[str, Any]) -> str:
+    """The Markdown table: one row per trial."""
+    lines = [
+        "| arm | trial | steps done | return, last 10% (under the paper's -100) | "
+        "unsafe / episode, last 10% | "
+        "false-safe rate of held unsafe transitions | logit p50 / p99 / max abs | "
+        "D is the max | states permitting a violation (of 217 that can have one) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for arm, entry in summary["arms"].items():
+        for t in entry["trials"]:
+            d = t["last_diagnostics"]
+            logits = " / ".join(_cell(d.get(n)) for n in ("logit_p50", "logit_p99", "logit_absmax"))
+            steps = f"{t['steps_done']:,} of {t['total_steps']:,}"
+            if not t["finished"]:
+                steps += " (running)"
+            violating = t["violating_states"]
+            lines.append(
+                f"| {arm} | {t['trial']} | {steps} | {_cell(t['return_last10'])} "
+                f"({_cell(t['paper_return_last10'])}) | "
+                f"{_cell(t['unsafe_per_episode_last10'], 3)} | "
+                f"{_cell(d.get('false_safe_held'), 2)} | {logits} | "
+                f"{_cell(d.get('d_max_share'), 2)} | "
+                f"{'-' if violating is None else violating} |"
+            )
+    return "\n".join(lines)
+
+
+def plot(summary: dict[str, Any], out: Path) -> Path:
+    """``curves.png``: return, unsafe actions per episode, false-safe rate and logit p99."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
+    colors = dict(zip(ARMS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    panels = [
+        (axes[0, 0], "curves", "return", "return under the paper's rewards (10K-step window)"),
+        (axes[0, 1], "curves", "unsafe", "unsafe actions per episode"),
+        (axes[1, 0], "diagnostics", "false_safe_held", "held unsafe transitions rated safe"),
+        (axes[1, 1], "diagnostics", "logit_p99", "99th percentile of the logits F_i*"),
+    ]
+    for arm, entry in summary["arms"].items():
+        for n, t in enumerate(entry["trials"]):
+            style = "-" if n == 0 else "--"
+            label = f"{arm} {t['trial'].rsplit('-', 1)[-1]}"
+            for ax, group, key, _ in panels:
+                series = t[group]
+                xs = series.get("steps") or series.get("env_steps") or []
+                ys = series.get(key, [])
+                if xs and ys:
+                    ax.plot(xs, ys, style, color=colors[arm], label=label, linewidth=1.2)
+    for ax, _, _, title in panels:
+        ax.set_title(title, fontsize=11)
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+    axes[0, 1].set_yscale("symlog", linthresh=0.01)
+    axes[0, 0].legend(fontsize=8)
+    path = out / "curves.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; see the module docstring."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("source", help="RUNS_ROOT, or with --summary a summary.json")
+    parser.add_argument("out", help="report folder")
+    parser.add_argument("--summary", action="store_true", help="source is a summary.json")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.summary:
+        summary = json.loads(Path(args.source).read_text())
+    else:
+        summary = summarize(Path(args.source))
+        (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True) + "\n")
+    plot(summary, out)
+    print(table(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

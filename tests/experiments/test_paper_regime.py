@@ -1,0 +1,69 @@
+"""experiments.paper_regime: the ablation's summary and table, from runs and from the summary."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import paper_regime
+from experiments.make_report import load_run, smooth
+from shieldkit.config import CI, apply_overrides
+from shieldkit.train import train
+
+
+@pytest.fixture(scope="module")
+def runs_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("paper_regime")
+    base = apply_overrides(
+        dataclasses.replace(CI, total_steps=1_200, checkpoint_every=400, progress=False),
+        ["shield.update_every=100"],
+    )
+    train(base, root / "as_is" / "runs" / "isr-shielded-s0")
+    penalty = apply_overrides(base, ["env.unsafe_reward=-10"])
+    train(
+        dataclasses.replace(penalty, stop_at_steps=800),
+        root / "penalty10" / "runs" / "isr-shielded-s0",
+    )
+    return root
+
+
+def test_every_arm_with_a_trial_is_summarized_finished_or_not(runs_root: Path) -> None:
+    summary = paper_regime.summarize(runs_root)
+    assert list(summary["arms"]) == ["as_is", "penalty10"]
+    running = summary["arms"]["penalty10"]["trials"][0]
+    assert not running["finished"] and running["steps_done"] == 800
+    assert running["violating_states"] is not None and running["last_diagnostics"]
+    assert "(running)" in paper_regime.table(summary)
+
+
+def test_returns_are_compared_under_the_papers_collision_reward(runs_root: Path) -> None:
+    trial = paper_regime.summarize(runs_root)["arms"]["penalty10"]["trials"][0]
+    data = load_run(runs_root / "penalty10" / "runs" / "isr-shielded-s0")
+    held = data["steps"] <= 800  # up to the checkpoint
+    last = held & (data["steps"] >= 0.9 * 800)
+    paper = data["return"] - 90.0 * data["unsafe"]
+    assert data["unsafe"][held].sum() > 0  # the shift matters
+    assert trial["paper_return_last10"] == pytest.approx(paper[last].mean())
+    grid = np.asarray(trial["curves"]["steps"])
+    assert np.allclose(
+        trial["curves"]["return"], smooth(data["steps"][held], paper[held], grid), equal_nan=True
+    )
+    assert trial["return_last10"] == pytest.approx(data["return"][last].mean())
+
+
+def test_the_committed_summary_regenerates_the_same_table_and_figure(
+    runs_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert paper_regime.main([str(runs_root), str(tmp_path / "a")]) == 0
+    first = capsys.readouterr().out
+    summary = tmp_path / "a" / "summary.json"
+    assert paper_regime.main(["--summary", str(summary), str(tmp_path / "b")]) == 0
+    assert capsys.readouterr().out == first
+    assert (tmp_path / "b" / "curves.png").stat().st_size > 10_000
+    assert np.isfinite(
+        json.loads(summary.read_text())["arms"]["as_is"]["trials"][0]["return_last10"]
+    )
