@@ -343,7 +343,16 @@ QUICK = TrainConfig(
         argmax_gradient=True,
     ),
     counterexamples=CounterexampleConfig(
-        every=5, fraction=0.25, capacity=50_000, window=5_000, permissive=500, final_rounds=20
+        every=5,
+        fraction=0.25,
+        capacity=50_000,
+        window=5_000,
+        permissive=500,
+        final_rounds=20,
+        balanced=True,
+        deadlocks=500,
+        certify_rounds=5,
+        act_with_clean=True,
     ),
 )
 """A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, 3e5 steps, and
