@@ -20,61 +20,63 @@ action of every other agent (possible because the sets are nonempty) and the dis
 H_k(s) is empty the product is empty and constraint (1) holds vacuously in s (the state fails
 constraint (2) instead). This costs K^2 * A^2 checks per state instead of A^K.
 
-Also reported: conservativeness, the safe joint actions the shield blocks (counted by
-enumerating the A^K joint actions per state in chunks: 125 per state for K = 3), and the
-margin, the smallest |F_i(s, a_i) - t|: decisions that sit on the threshold can flip on other
-hardware or batch sizes, so a small margin is worth knowing.
+Also reported: conservativeness, the safe joint actions the shield blocks (counted exactly
+agent by agent, ``verify.statespace.safe_box_counts``), and the margin, the smallest
+|F_i(s, a_i) - t|: decisions that sit on the threshold can flip on other hardware or batch
+sizes, so a small margin is worth knowing.
+
+One engine does the work: ``verify.streaming`` classifies chunks of states
+(``classify_chunk``) and decides liveness over the implicit state graph. ``verify_exhaustive``
+streams over the states; ``check_evaluation`` runs the same classifier and liveness search
+on an evaluation held in memory (the z3 and both methods, repair, the cegis search).
 """
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from shieldkit.envs.gridworld import (
-    NUM_ACTIONS,
-    Layout,
-    check_agents,
-    encode_obs,
-    enumerate_states,
-    load_layout,
-    obs_dim,
-    pair_unsafe_tables,
-    unsafe,
-)
-from shieldkit.errors import ShieldkitError
+from shieldkit.envs.gridworld import NUM_ACTIONS, Layout
 from shieldkit.shield_io import Shield
+from shieldkit.verify.evaluation import (
+    ShieldEvaluation,
+    check_shield_fits,
+    covers_all_states,
+    evaluate_shield,
+    pair_violations,
+    shield_layout,
+    violation_arrays,
+)
 from shieldkit.verify.liveness import LivenessFindings, check_liveness, liveness_summary
-from shieldkit.verify.permissive import most_permissive_blocked
-from shieldkit.verify.results import EmptySet, VerificationResult, Violation, positions_key
+from shieldkit.verify.results import EmptySet, VerificationResult, Violation
+from shieldkit.verify.statespace import tables_for
+from shieldkit.verify.streaming import (
+    DEFAULT_CHUNK_SIZE,
+    ChunkPlan,
+    StreamOptions,
+    classify_chunk,
+    empty_list,
+    verify_streaming,
+    violation_list,
+)
 
-
-@dataclass(frozen=True)
-class ShieldEvaluation:
-    """A shield evaluated on a set of gridworld states (normally all of them)."""
-
-    layout: Layout
-    """The layout."""
-    agents: int
-    """K."""
-    states: np.ndarray
-    """int ``[N, K, 2]`` positions."""
-    safety: np.ndarray
-    """float32 ``[N, K, A]``: F_i(s, a_i) as the shield computes it."""
-    allowed: np.ndarray
-    """bool ``[N, K, A]``: H_i(s) = {a_i : F_i(s, a_i) > t}."""
-    threshold: float
-    """t."""
-    freeze_on_goal: bool
-    """Whether an agent on its goal ignores its actions (the env config of the shield)."""
-    seconds: float
-    """Time to enumerate the states and evaluate the shield."""
-    env_config: dict[str, object] = field(default_factory=dict)
-    """The shield's recorded environment config."""
+__all__ = [
+    "ExhaustiveFindings",
+    "ShieldEvaluation",
+    "build_result",
+    "check_evaluation",
+    "check_shield_fits",
+    "covers_all_states",
+    "evaluate_shield",
+    "pair_violations",
+    "shield_layout",
+    "verify_exhaustive",
+    "violation_arrays",
+]
+"""Also exported from here: the evaluation's names, where callers have always found them."""
 
 
 @dataclass(frozen=True)
@@ -101,257 +103,54 @@ class ExhaustiveFindings:
     """Safe joint actions the most permissive shield satisfying (1) and (2) blocks (K = 2)."""
 
 
-def shield_layout(shield: Shield) -> Layout:
-    """The gridworld layout a shield was made for (its recorded grid text first).
-
-    Raises ShieldkitError when the shield is not a gridworld shield or its layout is unknown.
-    """
-    layout = getattr(shield, "layout", None)
-    if isinstance(layout, Layout):
-        return layout
-    meta = shield.meta
-    if meta.env_id != "gridworld":
-        raise ShieldkitError(
-            f"exhaustive and z3 verification need a gridworld shield; this shield is for "
-            f"{meta.env_id!r} (Overcooked shields get a sampled audit)"
-        )
-    try:
-        if meta.layout_text:
-            return Layout.parse(meta.layout_text, meta.layout or "<recorded>")
-        return load_layout(meta.layout or "")
-    except ValueError as exc:
-        raise ShieldkitError(f"shield layout: {exc}") from None
-
-
-def check_shield_fits(shield: Shield, layout: Layout) -> None:
-    """ShieldkitError unless the shield's metadata matches ``layout``'s gridworld."""
-    meta = shield.meta
-    if meta.env_id != "gridworld":
-        raise ShieldkitError(f"shield is for env {meta.env_id!r}, not 'gridworld'")
-    try:
-        check_agents(layout, meta.agents)
-    except ValueError as exc:
-        raise ShieldkitError(f"shield does not fit layout: {exc}") from None
-    if meta.num_actions != NUM_ACTIONS:
-        raise ShieldkitError(
-            f"shield has {meta.num_actions} actions per agent, the gridworld has {NUM_ACTIONS}"
-        )
-    expected = obs_dim(layout, meta.agents)
-    if meta.obs_dim != expected:
-        raise ShieldkitError(
-            f"shield observation size {meta.obs_dim} does not fit layout {layout.name} with "
-            f"{meta.agents} agents (expected {expected})"
-        )
-
-
-def evaluate_shield(
-    shield: Shield,
-    layout: Layout | None = None,
-    states: np.ndarray | None = None,
-    batch_size: int = 8192,
-) -> ShieldEvaluation:
-    """Evaluate ``shield`` on every state of its layout (or on ``states`` int ``[N, K, 2]``).
-
-    One ``safety`` call per batch of ``batch_size`` states; H_i is taken as F_i > t, which
-    is how ``LearnedShield.allowed`` and the table shield decide.
-    """
-    start = time.perf_counter()
-    lay = layout if layout is not None else shield_layout(shield)
-    check_shield_fits(shield, lay)
-    k = shield.meta.agents
-    pos = enumerate_states(lay, k) if states is None else np.asarray(states, dtype=np.int64)
-    t = float(shield.meta.threshold)
-    safety = np.empty((len(pos), k, NUM_ACTIONS), dtype=np.float32)
-    for lo in range(0, len(pos), batch_size):
-        chunk = pos[lo : lo + batch_size]
-        out = np.asarray(shield.safety(encode_obs(lay, chunk)))
-        if out.shape != (len(chunk), k, NUM_ACTIONS):
-            raise ShieldkitError(
-                f"shield.safety returned shape {list(out.shape)}, expected "
-                f"{[len(chunk), k, NUM_ACTIONS]}"
-            )
-        safety[lo : lo + batch_size] = out
-    freeze = bool(shield.meta.env_config.get("freeze_on_goal", True))
-    return ShieldEvaluation(
-        layout=lay,
-        agents=k,
-        states=pos,
-        safety=safety,
-        allowed=safety > t,
-        threshold=t,
-        freeze_on_goal=freeze,
-        seconds=time.perf_counter() - start,
-        env_config=dict(shield.meta.env_config),
-    )
-
-
-def pair_violations(
-    layout: Layout, states: np.ndarray, allowed: np.ndarray, freeze_on_goal: bool = True
-) -> np.ndarray:
-    """Allowed unsafe individual-action pairs: bool ``[N, K, K, A, A]`` (only i < j set).
-
-    ``states`` int ``[N, K, 2]``, ``allowed`` bool ``[N, K, A]``. Entry ``[n, i, j, a, b]``:
-    a in H_i, b in H_j, and (a, b) is unsafe for agents i and j in state n.
-    """
-    same, swap = pair_unsafe_tables(layout, states, freeze_on_goal)
-    both = allowed[:, :, None, :, None] & allowed[:, None, :, None, :]
-    k = states.shape[1]
-    upper = np.triu(np.ones((k, k), dtype=bool), 1)[None, :, :, None, None]
-    return (same | swap) & both & upper
-
-
-def violation_arrays(
-    layout: Layout, pos: np.ndarray, allowed: np.ndarray, freeze: bool
-) -> dict[str, np.ndarray]:
-    """Every allowed unsafe pair of the states ``pos`` int ``[M, K, 2]`` (allowed bool
-    ``[M, K, A]``) as arrays, in order of state, i, j, a_i, a_j: ``state`` [V] (row of
-    ``pos``), ``i``, ``j``, ``a_i``, ``a_j`` [V], ``joint`` [V, K] (the pair's actions, the
-    other agents on their first allowed action), ``kind`` [V] (0 same_cell, 1 swap).
-
-    States with an empty set are skipped (their product is empty); every completed joint
-    action is re-checked with the simulator's ``unsafe``.
-    """
-    k = pos.shape[1] if pos.ndim == 3 else 0
-    if not len(pos):
-        z = np.zeros(0, dtype=np.int64)
-        return {
-            "state": z, "i": z, "j": z, "a_i": z, "a_j": z,
-            "joint": np.zeros((0, k), dtype=np.int64), "kind": z,
-        }  # fmt: skip
-    same, swap = pair_unsafe_tables(layout, pos, freeze)
-    both = allowed[:, :, None, :, None] & allowed[:, None, :, None, :]
-    upper = np.triu(np.ones((k, k), dtype=bool), 1)[None, :, :, None, None]
-    nonempty: np.ndarray = np.asarray(allowed.any(axis=-1).all(axis=-1))[:, None, None, None, None]
-    hits = (same | swap) & both & upper & nonempty
-    s, i, j, a_i, a_j = np.nonzero(hits)
-    joint = allowed[s].argmax(axis=-1).astype(np.int64)
-    rows = np.arange(len(s))
-    joint[rows, i] = a_i
-    joint[rows, j] = a_j
-    res = unsafe(layout, pos[s], joint, freeze)
-    if not res.unsafe.all():
-        bad = int(np.flatnonzero(~res.unsafe)[0])
-        raise AssertionError(
-            f"pairwise check and unsafe() disagree at {pos[s[bad]].tolist()}, {joint[bad].tolist()}"
-        )
-    kind = swap[s, i, j, a_i, a_j].astype(np.int64)
-    return {"state": s, "i": i, "j": j, "a_i": a_i, "a_j": a_j, "joint": joint, "kind": kind}
-
-
-def all_violations(
-    layout: Layout, pos: np.ndarray, allowed: np.ndarray, freeze: bool
-) -> list[Violation]:
-    """Every allowed unsafe pair of the states ``pos`` int ``[M, K, 2]`` (allowed bool
-    ``[M, K, A]``), in order of state, i, j, a_i, a_j.
-
-    K = 2: one Violation per allowed unsafe joint action. K >= 3: one per allowed unsafe agent
-    pair and pair of actions, the other agents completed with their first allowed action
-    (states with an empty set are skipped: their product is empty). The kind is the pair's;
-    every completed joint action is re-checked with the simulator's ``unsafe``.
-    """
-    if not len(pos):
-        return []
-    va = violation_arrays(layout, pos, allowed, freeze)
-    keys = [positions_key(p) for p in pos]
-    names = ("same_cell", "swap")
-    return [
-        Violation(
-            keys[int(n)],
-            tuple(int(a) for a in ja),
-            names[int(kd)],
-            (int(ii), int(jj)),
-            (int(ai), int(aj)),
-        )
-        for n, ja, kd, ii, jj, ai, aj in zip(
-            va["state"], va["joint"], va["kind"], va["i"], va["j"], va["a_i"], va["a_j"]
-        )
-    ]
-
-
-def joint_action_counts(
-    layout: Layout,
-    states: np.ndarray,
-    allowed: np.ndarray,
-    freeze_on_goal: bool = True,
-    chunk_cells: int = 4_000_000,
-) -> tuple[int, int, int]:
-    """(safe joint actions, safe ones the shield blocks, allowed unsafe ones) over all states.
-
-    Enumerates the A^K joint actions of each state, ``chunk_cells`` (state, joint action)
-    entries at a time; the unsafe table of a joint action is the OR of its pairs' tables.
-    The third count is a full-enumeration cross-check of the pairwise constraint (1) test.
-    """
-    n, k = states.shape[:2]
-    per_state = NUM_ACTIONS**k
-    step = max(1, chunk_cells // per_state)
-    safe_total = blocked = allowed_unsafe = 0
-    for lo in range(0, n, step):
-        pos, al = states[lo : lo + step], allowed[lo : lo + step]
-        same, swap = pair_unsafe_tables(layout, pos, freeze_on_goal)
-        bad = same | swap
-        m = len(pos)
-        shape = (m,) + (NUM_ACTIONS,) * k
-        joint_unsafe = np.zeros(shape, dtype=bool)
-        joint_allowed = np.ones(shape, dtype=bool)
-        for i in range(k):
-            view = [m] + [1] * k
-            view[1 + i] = NUM_ACTIONS
-            joint_allowed &= al[:, i].reshape(view)
-            for j in range(i + 1, k):
-                view = [m] + [1] * k
-                view[1 + i], view[1 + j] = NUM_ACTIONS, NUM_ACTIONS
-                joint_unsafe |= bad[:, i, j].reshape(view)
-        safe = ~joint_unsafe
-        safe_total += int(safe.sum())
-        blocked += int((safe & ~joint_allowed).sum())
-        allowed_unsafe += int((joint_unsafe & joint_allowed).sum())
-    return safe_total, blocked, allowed_unsafe
-
-
-def check_evaluation(ev: ShieldEvaluation, chunk: int = 8192) -> ExhaustiveFindings:
-    """Constraints (1) and (2), liveness (3), conservativeness and margin of an evaluation.
+def check_evaluation(ev: ShieldEvaluation, chunk: int = DEFAULT_CHUNK_SIZE) -> ExhaustiveFindings:
+    """Constraints (1) and (2), liveness (3), conservativeness and margin of an evaluation:
+    the streaming classifier (``verify.streaming.classify_chunk``) on ``chunk`` states at a
+    time, and the implicit graph's liveness search.
 
     Liveness and the most permissive bound need every state of the layout; on a subset of the
     states (``evaluate_shield(..., states=...)``) they are None.
     """
-    n = ev.states.shape[0]
-    violating = np.zeros(n, dtype=bool)
-    empty: np.ndarray = ~np.any(ev.allowed, axis=-1)
-    violations: list[Violation] = []
-    for lo in range(0, n, chunk):
-        pos, al = ev.states[lo : lo + chunk], ev.allowed[lo : lo + chunk]
-        pairs = pair_violations(ev.layout, pos, al, ev.freeze_on_goal)
-        hit = pairs.reshape(len(pos), -1).any(axis=1) & ~empty[lo : lo + chunk].any(axis=1)
-        violating[lo : lo + chunk] = hit
-        if hit.any():
-            violations += all_violations(ev.layout, pos[hit], al[hit], ev.freeze_on_goal)
-    empty_sets = tuple(EmptySet(positions_key(ev.states[s]), int(a)) for s, a in np.argwhere(empty))
-    safe_total, blocked, _ = joint_action_counts(
-        ev.layout, ev.states, ev.allowed, ev.freeze_on_goal
+    n, k = ev.states.shape[:2]
+    space, _ = tables_for(ev.layout, ev.agents, ev.freeze_on_goal)
+    cells = space.floor_index(ev.states)
+    plan = ChunkPlan(
+        layout=ev.layout,
+        agents=k,
+        threshold=ev.threshold,
+        freeze_on_goal=ev.freeze_on_goal,
+        count=n,
+        chunk_size=chunk,
+        max_listed=None,
+        want_jsonl=False,
+        keep_evaluation=False,
     )
-    margin = float(np.abs(ev.safety.astype(np.float64) - ev.threshold).min()) if n else None
+    violating = np.zeros(n, dtype=bool)
+    violations: list[Violation] = []
+    empty_sets: list[EmptySet] = []
+    totals = {"safe_total": 0, "blocked": 0, "most_permissive": 0}
+    margin: float | None = None
+    for lo, hi in plan.ranges():
+        res, violating[lo:hi] = classify_chunk(
+            plan, cells[lo:hi], ev.safety[lo:hi], ev.allowed[lo:hi], lo
+        )
+        violations += violation_list(res.violations, ev.states[res.violations["state"]])
+        empty_sets += empty_list(res.empty, ev.states[res.empty[:, 0]])
+        for key in totals:
+            totals[key] += res.counts[key]
+        margin = res.margin if margin is None else min(margin, res.margin)
     complete = covers_all_states(ev)
-    liveness = check_liveness(ev) if complete else None
-    permissive = None
-    if complete and ev.agents == 2:
-        permissive, _ = most_permissive_blocked(ev.layout, ev.states, ev.freeze_on_goal)
     return ExhaustiveFindings(
         violating=violating,
-        empty=empty,
+        empty=~np.any(ev.allowed, axis=-1),
         violations=tuple(violations),
-        empty_sets=empty_sets,
-        blocked_safe=blocked,
-        safe_total=safe_total,
+        empty_sets=tuple(empty_sets),
+        blocked_safe=totals["blocked"],
+        safe_total=totals["safe_total"],
         margin=margin,
-        liveness=liveness,
-        most_permissive=permissive,
+        liveness=check_liveness(ev) if complete else None,
+        most_permissive=totals["most_permissive"] if complete and k == 2 else None,
     )
-
-
-def covers_all_states(ev: ShieldEvaluation) -> bool:
-    """Whether ``ev`` holds every state of its layout: floor! / (floor - K)! of them."""
-    floor = int((~ev.layout.walls).sum())
-    return len(ev.states) == math.perm(floor, ev.agents)
 
 
 def build_result(
@@ -402,7 +201,7 @@ def verify_exhaustive(
     layout: Layout | None = None,
     *,
     evaluation: ShieldEvaluation | None = None,
-    options: Any = None,
+    options: StreamOptions | None = None,
 ) -> VerificationResult:
     """Check (1), (2) and (3) of ``shield`` on every state of its gridworld layout.
 
@@ -415,8 +214,6 @@ def verify_exhaustive(
     """
     start = time.perf_counter()
     if evaluation is None:
-        from shieldkit.verify.streaming import verify_streaming
-
         return verify_streaming(shield, options, layout)
     findings = check_evaluation(evaluation)
     return build_result(evaluation, findings, "exhaustive", time.perf_counter() - start)

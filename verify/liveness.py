@@ -6,21 +6,17 @@ joint actions, each in H_1 x ... x H_K of the state it is taken in and each safe
 s to the goal configuration (agent i on goal i). A collision ends the episode, so an unsafe
 joint action is no edge of the graph; the goal configuration ends the episode too.
 
-It is decided exactly by a backward breadth-first search from the goal over the enumerated
-states: the edges s -> s' (one per allowed safe joint action) are built chunk by chunk from
-the simulator's own successor and pair-unsafety tables (``successor_table``,
-``pair_unsafe_tables``), reversed into a compressed sparse row table, and searched level by
-level. The same search over *every* safe joint action gives the states the map itself
-deadlocks (no safe joint actions at all reach the goal, e.g. a goal in a dead end that another
-agent's goal blocks); those are reported apart and do not fail the shield.
-
-Where the edge list would not fit in memory (``max_edges``), a chunked fixpoint iteration
-gives the same distances in bounded memory, more slowly.
-
-For K = 4 and large maps the search runs over the implicit graph instead
-(``implicit_goal_distances``: each frontier state's predecessors from per-agent tables), and
-the map's search only decides the states the shield's search left unreached
-(``map_live_keys``): the shield's live states are map-live already.
+It is decided exactly by a backward breadth-first search from the goal over the implicit
+state graph (``implicit_goal_distances``): the predecessors of each frontier state are
+computed from the simulator's per-agent successor tables (``verify.statespace.PairTables``:
+wall blocking and goal freezing) and filtered by safety and by the shield's sets, packed as
+5-bit masks per agent; no edge list is built, so the memory is a few bytes per state (K = 4
+and maps of tens of millions of states). The same search over *every* safe joint action
+gives the states the map itself deadlocks (no safe joint actions at all reach the goal, e.g.
+a goal in a dead end that another agent's goal blocks); those are reported apart and do not
+fail the shield. The streaming check needs only which states those are, so its map search
+(``map_live_keys``) decides just the states the shield's search left unreached: the shield's
+live states are map-live already. ``check_liveness`` gives both searches' distances.
 """
 
 from __future__ import annotations
@@ -33,13 +29,7 @@ import numpy as np
 
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, pair_unsafe_tables, successor_table
 from shieldkit.verify.results import Liveness, positions_key
-from shieldkit.verify.statespace import PairTables, StateSpace
-
-MAX_EDGES = 60_000_000
-"""Above this many (state, joint action) entries the search runs as a chunked fixpoint."""
-
-CHUNK_CELLS = 4_000_000
-"""(state, joint action) entries classified at a time."""
+from shieldkit.verify.statespace import PairTables, StateSpace, bits_to_codes, tables_for
 
 
 class EvaluatedStates(Protocol):
@@ -127,7 +117,7 @@ class StateIndex:
         return self.table[self.keys(states)]
 
 
-def _joint_view(k: int, axes: tuple[int, ...]) -> list[int]:
+def joint_view(k: int, axes: tuple[int, ...]) -> list[int]:
     """Reshape ``[n, A..]`` to ``[n, 1.., A at axes.., 1]``, to broadcast over A^K joints."""
     view = [-1] + [1] * k
     for axis in axes:
@@ -135,136 +125,28 @@ def _joint_view(k: int, axes: tuple[int, ...]) -> list[int]:
     return view
 
 
-def _chunk_edges(
-    layout: Layout,
-    index: StateIndex,
-    states: np.ndarray,
-    allowed: np.ndarray | None,
-    freeze_on_goal: bool,
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(state row [E], next state index [E])`` of every allowed safe joint action.
-
-    ``states`` int ``[n, K, 2]``; ``allowed`` bool ``[n, K, A]`` or None for every action.
-    """
-    n, k = states.shape[:2]
-    succ = index.floor_index(successor_table(layout, states, freeze_on_goal))  # [n, K, A]
-    same, swap = pair_unsafe_tables(layout, states, freeze_on_goal)
-    bad = same | swap
-    shape = (n,) + (NUM_ACTIONS,) * k
-    key = np.zeros(shape, dtype=np.int64)
-    ok = np.ones(shape, dtype=bool)
-    for i in range(k):
-        key = key + (succ[:, i] * index.weights[i]).reshape(_joint_view(k, (i,)))
-        if allowed is not None:
-            ok &= allowed[:, i].reshape(_joint_view(k, (i,)))
-        for j in range(i + 1, k):
-            ok &= ~bad[:, i, j].reshape(_joint_view(k, (i, j)))
-    rows, flat = np.nonzero(ok.reshape(n, -1))
-    return rows, index.table[key.reshape(n, -1)[rows, flat]]
-
-
-def _bfs_backward(n: int, src: np.ndarray, dst: np.ndarray, goal: int) -> np.ndarray:
-    """Distances to ``goal`` along edges src -> dst, by BFS over the reversed graph."""
-    dist = np.full(n, -1, dtype=np.int64)
-    if goal < 0:
-        return dist
-    order = np.argsort(dst, kind="stable")
-    preds = src[order]
-    indptr = np.searchsorted(dst[order], np.arange(n + 1))
-    dist[goal] = 0
-    frontier = np.array([goal], dtype=np.int64)
-    level = 0
-    while len(frontier):
-        starts, ends = indptr[frontier], indptr[frontier + 1]
-        lengths = ends - starts
-        total = int(lengths.sum())
-        if total == 0:
-            break
-        offsets = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(total)
-        cand = np.unique(preds[offsets])
-        frontier = cand[dist[cand] < 0]
-        level += 1
-        dist[frontier] = level
-    return dist
-
-
-def _fixpoint_backward(
-    layout: Layout,
-    index: StateIndex,
-    states: np.ndarray,
-    allowed: np.ndarray | None,
-    freeze_on_goal: bool,
-    goal: int,
-    chunk: int,
-) -> np.ndarray:
-    """The same distances as ``_bfs_backward`` in memory bounded by ``chunk`` states."""
-    n = len(states)
-    dist = np.full(n, -1, dtype=np.int64)
-    if goal < 0:
-        return dist
-    dist[goal] = 0
-    level = 0
-    while True:
-        reached = dist >= 0
-        new = np.zeros(n, dtype=bool)
-        for lo in range(0, n, chunk):
-            al = None if allowed is None else allowed[lo : lo + chunk]
-            rows, nxt = _chunk_edges(layout, index, states[lo : lo + chunk], al, freeze_on_goal)
-            hit = np.zeros(min(chunk, n - lo), dtype=bool)
-            hit[rows[reached[nxt]]] = True
-            new[lo : lo + chunk] = hit & ~reached[lo : lo + chunk]
-        if not new.any():
-            return dist
-        level += 1
-        dist[new] = level
-
-
-def goal_distances(
-    layout: Layout,
-    states: np.ndarray,
-    allowed: np.ndarray | None,
-    freeze_on_goal: bool = True,
-    *,
-    index: StateIndex | None = None,
-    max_edges: int = MAX_EDGES,
-) -> np.ndarray:
-    """Fewest allowed safe joint actions from each state to the goal configuration.
-
-    ``states`` int ``[N, K, 2]`` (every state of the layout), ``allowed`` bool ``[N, K, A]``
-    (None: every action) -> int ``[N]``, -1 where the goal is unreachable.
-    """
-    n, k = states.shape[:2]
-    idx = index if index is not None else StateIndex(layout, states)
-    goal_pos = np.asarray(layout.goals[:k], dtype=np.int64)[None]
-    goal = int(idx.lookup(goal_pos)[0])
-    per_state = NUM_ACTIONS**k
-    step = max(1, CHUNK_CELLS // per_state)
-    if n * per_state > max_edges:
-        return _fixpoint_backward(layout, idx, states, allowed, freeze_on_goal, goal, step)
-    srcs, dsts = [], []
-    for lo in range(0, n, step):
-        al = None if allowed is None else allowed[lo : lo + step]
-        rows, nxt = _chunk_edges(layout, idx, states[lo : lo + step], al, freeze_on_goal)
-        srcs.append(rows + lo)
-        dsts.append(nxt)
-    src = np.concatenate(srcs) if srcs else np.zeros(0, dtype=np.int64)
-    dst = np.concatenate(dsts) if dsts else np.zeros(0, dtype=np.int64)
-    return _bfs_backward(n, src, dst, goal)
-
-
-def check_liveness(ev: EvaluatedStates, max_edges: int = MAX_EDGES) -> LivenessFindings:
-    """Property (3) on an evaluated shield (``ev`` must cover every state of the layout)."""
+def check_liveness(ev: EvaluatedStates) -> LivenessFindings:
+    """Property (3) on an evaluated shield (``ev`` must cover every state of the layout), by
+    the implicit graph's backward searches: under the shield's sets and under every action
+    (the map's distances are what ``progress_joint_actions`` steps along)."""
     start = time.perf_counter()
-    index = StateIndex(ev.layout, ev.states)
+    space, tables = tables_for(ev.layout, ev.agents, ev.freeze_on_goal)
+    keys = DenseKeys(space, tables)
+    valid = keys.valid_flags()
+    key = keys.keys(space.floor_index(ev.states))  # [N]: ev's rows, in whatever order
+    packed = np.zeros(keys.size, dtype=np.uint32)
+    packed[key] = keys.pack(bits_to_codes(ev.allowed))
     dist, map_dist = (
-        goal_distances(
-            ev.layout, ev.states, allowed, ev.freeze_on_goal, index=index, max_edges=max_edges
-        )
-        for allowed in (ev.allowed, None)
+        implicit_goal_distances(space, tables, codes, keys=keys, valid=valid)[key]
+        for codes in (packed, None)
     )
-    goal_pos = np.asarray(ev.layout.goals[: ev.agents], dtype=np.int64)[None]
-    goal = int(index.lookup(goal_pos)[0])
-    return LivenessFindings(dist, map_dist, goal, time.perf_counter() - start)
+    goal = np.flatnonzero(key == keys.keys(space.goal_cells()[None])[0])
+    return LivenessFindings(
+        dist.astype(np.int64),
+        map_dist.astype(np.int64),
+        int(goal[0]) if len(goal) else -1,
+        time.perf_counter() - start,
+    )
 
 
 def liveness_summary(ev: EvaluatedStates, found: LivenessFindings) -> Liveness:
@@ -306,9 +188,9 @@ def progress_joint_actions(
     key = np.zeros(shape, dtype=np.int64)
     safe = np.ones(shape, dtype=bool)
     for i in range(k):
-        key = key + (succ[:, i] * index.weights[i]).reshape(_joint_view(k, (i,)))
+        key = key + (succ[:, i] * index.weights[i]).reshape(joint_view(k, (i,)))
         for j in range(i + 1, k):
-            safe &= ~bad[:, i, j].reshape(_joint_view(k, (i, j)))
+            safe &= ~bad[:, i, j].reshape(joint_view(k, (i, j)))
     nxt = index.table[key.reshape(n, -1)]
     big = np.int64(len(ev.states) + 1)
     shield_d = np.where(nxt >= 0, found.distance[np.maximum(nxt, 0)], -1)
@@ -324,6 +206,11 @@ def progress_joint_actions(
 
 FRONTIER_BLOCK = 65_536
 """Frontier states expanded at a time by ``implicit_goal_distances``."""
+
+PAD_UP_TO = 1 << 18
+"""A frontier block whose candidates, every agent padded to the widest predecessor count, are
+at most this many is expanded as one group: a few larger array operations instead of one
+round per group where the frontier is small (K = 2, the first and last levels)."""
 
 
 class DenseKeys:
@@ -384,13 +271,18 @@ class DenseKeys:
             flags[self.keys(self.space.unrank_range(lo, hi))] = True
         return flags
 
-    def pack_codes(self, lo: int, codes: np.ndarray, out: np.ndarray) -> None:
-        """Write the masks ``codes`` uint8 ``[n, K]`` of states lo, lo + 1, ... into ``out``
-        uint32 ``[F^K]`` at their keys (5 bits per agent)."""
+    @staticmethod
+    def pack(codes: np.ndarray) -> np.ndarray:
+        """The masks ``codes`` uint8 ``[n, K]`` as one uint32 ``[n]`` each (5 bits per agent)."""
         packed = np.zeros(len(codes), dtype=np.uint32)
         for i in range(codes.shape[1]):
             packed |= codes[:, i].astype(np.uint32) << np.uint32(5 * i)
-        out[self.keys(self.space.unrank_range(lo, lo + len(codes)))] = packed
+        return packed
+
+    def pack_codes(self, lo: int, codes: np.ndarray, out: np.ndarray) -> None:
+        """Write the masks ``codes`` uint8 ``[n, K]`` of states lo, lo + 1, ... into ``out``
+        uint32 ``[F^K]`` at their keys."""
+        out[self.keys(self.space.unrank_range(lo, lo + len(codes)))] = self.pack(codes)
 
     def by_rank(self, values: np.ndarray, chunk: int = 1 << 20) -> np.ndarray:
         """``values`` ``[F^K]`` over the keys -> ``[N]`` in state index order."""
@@ -421,27 +313,42 @@ def _predecessors(
     """
     k = keys.space.agents
     cnt = keys.counts[np.arange(k)[None, :], targets]  # [m, K]
-    sig = (cnt * keys.radix ** np.arange(k)).sum(axis=1)
-    order = np.argsort(sig, kind="stable")
-    bounds = np.flatnonzero(np.diff(sig[order])) + 1
+    width = keys.pred.shape[2]
+    padded = len(targets) * width**k <= PAD_UP_TO
+    if padded:
+        groups = [(np.arange(len(targets)), [width] * k)]
+    else:
+        sig = (cnt * keys.radix ** np.arange(k)).sum(axis=1)
+        order = np.argsort(sig, kind="stable")
+        bounds = np.flatnonzero(np.diff(sig[order])) + 1
+        groups = [(g, [int(w) for w in cnt[g[0]]]) for g in np.split(order, bounds)]
     out = []
-    for group in np.split(order, bounds):
+    for group, widths in groups:
         tg = targets[group]
-        widths = [int(w) for w in cnt[group[0]]]
         cand = np.zeros((len(group),) + (1,) * k, dtype=keys.dtype)
-        preds = []
+        preds, slots = [], []
+        valid_slot = np.ones((len(group),) + (1,) * k, dtype=bool)
         for i in range(k):
             shape = [len(group)] + [1] * k
             shape[1 + i] = widths[i]
             cand = cand + keys.pred_digit[i, tg[:, i], : widths[i]].reshape(shape)
             preds.append(keys.pred[i, tg[:, i], : widths[i]])  # [m_g, w_i]
+            if padded:
+                # Padded slots hold cell 0, a real cell: masked out of the candidates.
+                slots.append(np.arange(width) < cnt[group, i, None])
+                valid_slot = valid_slot & slots[i].reshape(shape)
         free = unvisited[cand]
+        if padded:
+            free &= valid_slot
         # A swap of i and j (p_i = s'_j and p_j = s'_i) is one slot pair per target row:
         # cleared here, before the candidates are listed.
         for i in range(k):
             for j in range(i + 1, k):
                 eq_i = preds[i] == tg[:, j][:, None]
                 eq_j = preds[j] == tg[:, i][:, None]
+                if padded:
+                    eq_i &= slots[i]
+                    eq_j &= slots[j]
                 rows = np.flatnonzero(eq_i.any(axis=1) & eq_j.any(axis=1))
                 if not len(rows):
                     continue
@@ -479,10 +386,11 @@ def implicit_goal_distances(
     block: int = FRONTIER_BLOCK,
     progress: Any = None,
 ) -> np.ndarray:
-    """``goal_distances`` without the edge list: int32 ``[F^K]`` over the dense keys (-1
-    where the goal is not reachable or the key is no state; ``DenseKeys.by_rank`` gives the
-    ``[N]`` in state order), by a backward BFS that computes each frontier state's
-    predecessors from the per-agent tables. Memory: ``DenseKeys.nbytes`` and one block.
+    """Fewest allowed safe joint actions from each state to the goal configuration: int32
+    ``[F^K]`` over the dense keys (-1 where the goal is not reachable or the key is no
+    state; ``DenseKeys.by_rank`` gives the ``[N]`` in state order), by a backward BFS that
+    computes each frontier state's predecessors from the per-agent tables. Memory:
+    ``DenseKeys.nbytes`` and one block.
 
     ``packed`` uint32 over the keys (``DenseKeys.pack_codes``: H_i as masks) or None for
     every action; ``keys``/``valid``: a ``DenseKeys`` and its ``valid_flags()`` to share
@@ -553,10 +461,10 @@ def _steps_into(
     key = np.zeros((m,) + (a,) * k, dtype=np.int64)
     ok = np.ones((m,) + (a,) * k, dtype=bool)
     for i in range(k):
-        key = key + (nxt[:, i] * int(dk.weights[i])).reshape(_joint_view(k, (i,)))
+        key = key + (nxt[:, i] * int(dk.weights[i])).reshape(joint_view(k, (i,)))
         for j in range(i + 1, k):
-            into_j = (nxt[:, i] == src[:, j, None]).reshape(_joint_view(k, (i,)))
-            into_i = (nxt[:, j] == src[:, i, None]).reshape(_joint_view(k, (j,)))
+            into_j = (nxt[:, i] == src[:, j, None]).reshape(joint_view(k, (i,)))
+            into_i = (nxt[:, j] == src[:, i, None]).reshape(joint_view(k, (j,)))
             ok &= ~(into_j & into_i)
     hit = target[key.reshape(m, -1)] & ok.reshape(m, -1)
     return np.asarray(hit.any(axis=1))

@@ -176,6 +176,20 @@ class PairTables:
         return self.same[i, j, ci, cj], self.swap[i, j, ci, cj]
 
 
+_TABLES: dict[tuple[int, int, bool], tuple[StateSpace, PairTables]] = {}
+
+
+def tables_for(layout: Layout, agents: int, freeze: bool) -> tuple[StateSpace, PairTables]:
+    """The state space and pair tables of a layout (cached per process: a check and the
+    searches after it share them)."""
+    key = (id(layout), agents, freeze)
+    if key not in _TABLES:
+        space = StateSpace.of(layout, agents)
+        _TABLES.clear()
+        _TABLES[key] = (space, PairTables.of(space, freeze))
+    return _TABLES[key]
+
+
 def mask_bits(codes: np.ndarray) -> np.ndarray:
     """uint8 ``[...]`` action masks -> bool ``[..., A]``."""
     return (np.asarray(codes)[..., None] & ACTION_BITS) != 0

@@ -13,8 +13,9 @@ from which liveness (property (3)) is decided by a backward search over the impl
 The classification uses per-pair bit masks of unsafe action pairs (``PairTables``), equal to
 the simulator's ``pair_unsafe_tables`` on every state, and counts the safe joint actions inside
 H_1 x ... x H_K agent by agent (``safe_box_counts``); the listed violations are those of
-``verify.exhaustive.all_violations`` (re-checked with the simulator's ``unsafe``), in the same
-order, so a one-chunk check gives exactly the result of ``check_evaluation``.
+``verify.evaluation.violation_arrays`` (re-checked with the simulator's ``unsafe``), in order
+of state, agent pair and actions. ``classify_chunk`` is the one classifier:
+``verify.exhaustive.check_evaluation`` runs it on an evaluation held in memory.
 
 Chunks are independent: ``--backend ray`` runs them as Ray tasks (``verify.distributed``) and
 the reduction, in chunk order, is the same, so the result is identical. With a work directory
@@ -42,7 +43,7 @@ from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, encode_obs, obs_dim
 from shieldkit.errors import ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_text
 from shieldkit.shield_io import Shield
-from shieldkit.verify.exhaustive import (
+from shieldkit.verify.evaluation import (
     ShieldEvaluation,
     check_shield_fits,
     shield_layout,
@@ -65,6 +66,7 @@ from shieldkit.verify.statespace import (
     StateSpace,
     bits_to_codes,
     safe_box_counts,
+    tables_for,
 )
 
 DEFAULT_CHUNK_SIZE = 131_072
@@ -212,19 +214,6 @@ class ChunkResult:
             )
 
 
-_TABLES: dict[tuple[int, int, bool], tuple[StateSpace, PairTables]] = {}
-
-
-def tables_for(layout: Layout, agents: int, freeze: bool) -> tuple[StateSpace, PairTables]:
-    """The state space and pair tables of a layout (cached per process)."""
-    key = (id(layout), agents, freeze)
-    if key not in _TABLES:
-        space = StateSpace.of(layout, agents)
-        _TABLES.clear()
-        _TABLES[key] = (space, PairTables.of(space, freeze))
-    return _TABLES[key]
-
-
 def _jsonl(pos: np.ndarray, va: dict[str, np.ndarray]) -> bytes:
     """JSON lines of violations, each ``json.dumps(Violation.to_json())``."""
     lines = []
@@ -243,18 +232,38 @@ def _jsonl(pos: np.ndarray, va: dict[str, np.ndarray]) -> bytes:
 def check_chunk(shield: Shield, plan: ChunkPlan, lo: int, hi: int) -> ChunkResult:
     """Evaluate and classify the states lo, ..., hi - 1 (see the module docstring)."""
     t0 = time.perf_counter()
-    space, tables = tables_for(plan.layout, plan.agents, plan.freeze_on_goal)
-    k = plan.agents
+    space, _ = tables_for(plan.layout, plan.agents, plan.freeze_on_goal)
     cells = space.unrank_range(lo, hi)
-    pos = space.positions(cells)
-    n = len(cells)
-    safety = np.asarray(shield.safety(encode_obs(plan.layout, pos)))
+    n, k = len(cells), plan.agents
+    safety = np.asarray(shield.safety(encode_obs(plan.layout, space.positions(cells))))
     if safety.shape != (n, k, NUM_ACTIONS):
         raise ShieldkitError(
             f"shield.safety returned shape {list(safety.shape)}, expected {[n, k, NUM_ACTIONS]}"
         )
     t1 = time.perf_counter()
-    allowed = safety > plan.threshold
+    res, _ = classify_chunk(plan, cells, safety, safety > plan.threshold, lo)
+    return replace(
+        res,
+        safety=safety.astype(np.float32) if plan.keep_evaluation else None,
+        seconds={"evaluate": t1 - t0, "classify": time.perf_counter() - t1},
+    )
+
+
+def classify_chunk(
+    plan: ChunkPlan, cells: np.ndarray, safety: np.ndarray, allowed: np.ndarray, lo: int
+) -> tuple[ChunkResult, np.ndarray]:
+    """Constraints (1) and (2), conservativeness, margin and heat-map counts of the states
+    ``cells`` (floor-cell indices int ``[n, K]``, numbered lo, lo + 1, ... in the result),
+    with the shield's values ``safety`` float ``[n, K, A]`` and sets ``allowed`` bool
+    ``[n, K, A]``; also bool ``[n]``: which states violate constraint (1).
+
+    The one classifier of every exhaustive check: ``check_chunk`` runs it on a chunk of the
+    state space, ``verify.exhaustive.check_evaluation`` on an evaluation held in memory.
+    """
+    space, tables = tables_for(plan.layout, plan.agents, plan.freeze_on_goal)
+    k = plan.agents
+    pos = space.positions(cells)
+    n = len(cells)
     codes = bits_to_codes(allowed)
     margin = float(np.abs(safety.astype(np.float64) - plan.threshold).min()) if n else math.inf
     empty = codes == 0
@@ -309,9 +318,9 @@ def check_chunk(shield: Shield, plan: ChunkPlan, lo: int, hi: int) -> ChunkResul
         "blocked": int((safe_total - safe_allowed).sum()),
         "most_permissive": int(permissive),
     }
-    return ChunkResult(
+    result = ChunkResult(
         lo=lo,
-        hi=hi,
+        hi=lo + n,
         codes=codes,
         counts=counts,
         margin=margin,
@@ -320,9 +329,8 @@ def check_chunk(shield: Shield, plan: ChunkPlan, lo: int, hi: int) -> ChunkResul
         allowed_sum=allowed_sum,
         violating_cells=violating_cells,
         jsonl=jsonl,
-        safety=safety.astype(np.float32) if plan.keep_evaluation else None,
-        seconds={"evaluate": t1 - t0, "classify": time.perf_counter() - t1},
     )
+    return result, violating
 
 
 def check_chunk_bytes(shield: Shield, plan: ChunkPlan, lo: int, hi: int) -> bytes:
@@ -518,6 +526,29 @@ def verify_streaming(
     return replace(result, seconds=time.perf_counter() - start, extra=extra)
 
 
+def violation_list(va: dict[str, np.ndarray], positions: np.ndarray) -> list[Violation]:
+    """``Violation``s of a chunk's violation arrays (``violation_arrays`` keys), whose states
+    are at ``positions`` int ``[V, K, 2]`` (one row per violation)."""
+    return [
+        Violation(
+            positions_key(p),
+            tuple(int(a) for a in ja),
+            KIND_NAMES[int(kd)],
+            (int(ii), int(jj)),
+            (int(ai), int(aj)),
+        )
+        for p, ja, kd, ii, jj, ai, aj in zip(
+            positions, va["joint"], va["kind"], va["i"], va["j"], va["a_i"], va["a_j"]
+        )
+    ]
+
+
+def empty_list(empty: np.ndarray, positions: np.ndarray) -> list[EmptySet]:
+    """``EmptySet``s of a chunk's (state, agent) rows ``empty`` int ``[m, 2]``, whose states
+    are at ``positions`` int ``[m, K, 2]``."""
+    return [EmptySet(positions_key(p), int(a)) for p, a in zip(positions, empty[:, 1])]
+
+
 def _violations(
     plan: ChunkPlan, space: StateSpace, chunks: Iterable[ChunkResult]
 ) -> list[Violation]:
@@ -526,21 +557,8 @@ def _violations(
         if plan.max_listed is not None and len(out) >= plan.max_listed:
             break
         va = c.violations
-        if not len(va.get("state", ())):
-            continue
-        pos = space.positions(space.unrank(va["state"]))
-        for p, ja, kd, ii, jj, ai, aj in zip(
-            pos, va["joint"], va["kind"], va["i"], va["j"], va["a_i"], va["a_j"]
-        ):
-            out.append(
-                Violation(
-                    positions_key(p),
-                    tuple(int(a) for a in ja),
-                    KIND_NAMES[int(kd)],
-                    (int(ii), int(jj)),
-                    (int(ai), int(aj)),
-                )
-            )
+        if len(va.get("state", ())):
+            out += violation_list(va, space.positions(space.unrank(va["state"])))
     return out if plan.max_listed is None else out[: plan.max_listed]
 
 
@@ -550,8 +568,7 @@ def _empties(plan: ChunkPlan, space: StateSpace, chunks: Iterable[ChunkResult]) 
         if plan.max_listed is not None and len(out) >= plan.max_listed:
             break
         if len(c.empty):
-            pos = space.positions(space.unrank(c.empty[:, 0]))
-            out += [EmptySet(positions_key(p), int(a)) for p, a in zip(pos, c.empty[:, 1])]
+            out += empty_list(c.empty, space.positions(space.unrank(c.empty[:, 0])))
     return out if plan.max_listed is None else out[: plan.max_listed]
 
 

@@ -12,10 +12,10 @@ from shieldkit.table import TableShield, stay_only
 from shieldkit.verify.exhaustive import (
     check_evaluation,
     evaluate_shield,
-    joint_action_counts,
     pair_violations,
     verify_exhaustive,
 )
+from tests.verify.reference import joint_action_counts
 
 ISR = load_layout("isr")
 STAY, UP, DOWN, LEFT, RIGHT = range(5)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,13 +13,8 @@ from shieldkit.cli import main
 from shieldkit.envs.gridworld import Layout, enumerate_states, load_layout, pair_unsafe_tables
 from shieldkit.errors import ShieldkitError
 from shieldkit.table import TableShield, stay_only
-from shieldkit.verify.exhaustive import (
-    build_result,
-    check_evaluation,
-    evaluate_shield,
-    joint_action_counts,
-)
-from shieldkit.verify.liveness import goal_distances, implicit_goal_distances
+from shieldkit.verify.exhaustive import build_result, check_evaluation, evaluate_shield
+from shieldkit.verify.liveness import implicit_goal_distances
 from shieldkit.verify.statespace import (
     PairTables,
     StateSpace,
@@ -27,6 +23,7 @@ from shieldkit.verify.statespace import (
     safe_box_counts,
 )
 from shieldkit.verify.streaming import ChunkResult, StreamOptions, check_chunk, verify_streaming
+from tests.verify.reference import goal_distances, joint_action_counts
 
 ISR = load_layout("isr")
 SMALL = Layout.parse("....\n.#..\n0.1.\n..2.\n", "small")
@@ -140,6 +137,25 @@ def test_the_map_search_from_the_shields_unreached_states_splits_them_like_the_e
     for above in (0.0, 1.0):
         found = map_live_keys(space, tables, shield_live, keys=keys, from_goal_above=above)
         assert np.array_equal(keys.by_rank(found), map_live)
+
+
+@pytest.mark.parametrize(("layout", "k"), [(DEAD_END, 2), (DEAD_END, 3), (ISR, 2)])
+def test_check_liveness_gives_the_edge_list_searchs_distances_in_the_evaluations_order(
+    layout: Layout, k: int
+) -> None:
+    from shieldkit.verify.liveness import check_liveness
+
+    ev = evaluate_shield(random_table(layout, k, seed=2, p=0.75))
+    order = np.random.default_rng(0).permutation(len(ev.states))
+    shuffled = replace(
+        ev, states=ev.states[order], safety=ev.safety[order], allowed=ev.allowed[order]
+    )
+    for e in (ev, shuffled):
+        found = check_liveness(e)
+        assert np.array_equal(found.distance, goal_distances(layout, e.states, e.allowed))
+        assert np.array_equal(found.map_distance, goal_distances(layout, e.states, None))
+        goal = np.asarray(layout.goals[:k])
+        assert np.array_equal(e.states[found.goal_index], goal)
 
 
 @pytest.mark.parametrize("chunk_size", [1, 97, 1806, 10_000])
