@@ -132,6 +132,11 @@ class PairTables:
     pred_cells: np.ndarray
     """int64 ``[K, F * A]`` (padded): the predecessor cells, row c at
     ``pred_ptr[i, c]:pred_ptr[i, c + 1]``."""
+    same_words: np.ndarray
+    """uint64 ``[K, K, F, F]``: ``same`` as one word per pair of cells, byte a_i the mask
+    (``to_words``), so a pair's conflicts are one gather and a few word operations."""
+    swap_words: np.ndarray
+    """uint64 ``[K, K, F, F]``: the same for ``swap``."""
 
     @classmethod
     def of(cls, space: StateSpace, freeze_on_goal: bool = True) -> PairTables:
@@ -167,7 +172,7 @@ class PairTables:
             ptr[i, 1:] = np.cumsum(counts)
             _, d_sorted = np.nonzero(reach.T)  # sorted by target c, then d
             preds[i, : len(d_sorted)] = d_sorted
-        return cls(succ, same, swap, moves, ptr, preds)
+        return cls(succ, same, swap, moves, ptr, preds, to_words(same), to_words(swap))
 
     def conflicts(self, i: int, j: int, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(same, swap)`` masks uint8 ``[n, A]`` over a_j, indexed by a_i, for states
@@ -190,6 +195,27 @@ def tables_for(layout: Layout, agents: int, freeze: bool) -> tuple[StateSpace, P
     return _TABLES[key]
 
 
+def to_words(masks: np.ndarray) -> np.ndarray:
+    """uint8 ``[..., A]`` masks -> uint64 ``[...]`` words whose byte a is mask a (others 0)."""
+    buf = np.zeros((*masks.shape[:-1], 8), dtype=np.uint8)
+    buf[..., :NUM_ACTIONS] = masks
+    return buf.view(np.uint64)[..., 0]
+
+
+def word_masks(words: np.ndarray) -> np.ndarray:
+    """Inverse of ``to_words`` for uint64 ``[n]``: uint8 ``[n, A]`` (a view)."""
+    return np.ascontiguousarray(words).reshape(-1, 1).view(np.uint8)[:, :NUM_ACTIONS]
+
+
+def popcount_words(words: np.ndarray) -> np.ndarray:
+    """Set bits of each uint64 word (``[...]`` -> int64 ``[...]``), by the SWAR bit sums."""
+    x = np.asarray(words, dtype=np.uint64)
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return ((x * np.uint64(0x0101010101010101)) >> np.uint64(56)).astype(np.int64)
+
+
 def mask_bits(codes: np.ndarray) -> np.ndarray:
     """uint8 ``[...]`` action masks -> bool ``[..., A]``."""
     return (np.asarray(codes)[..., None] & ACTION_BITS) != 0
@@ -200,21 +226,37 @@ def bits_to_codes(allowed: np.ndarray) -> np.ndarray:
     return (np.asarray(allowed, dtype=np.uint8) * ACTION_BITS).sum(axis=-1, dtype=np.uint8)
 
 
-def safe_box_counts(tables: PairTables, cells: np.ndarray, codes: np.ndarray) -> np.ndarray:
-    """Safe joint actions inside H_1 x ... x H_K per state: int64 ``[n]``.
-
-    ``cells`` int ``[n, K]``, ``codes`` uint8 ``[n, K]`` (H_i as masks; all ones counts every
-    safe joint action). Exact: agent by agent, each choice of a_m removes the later agents'
-    actions that conflict with it, and the last agent's remaining actions are counted, so
-    5^(K-1) mask steps per state instead of 5^K joint actions.
-    """
-    n, k = codes.shape
-    conf = {
+def pair_conflicts(tables: PairTables, cells: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
+    """Per agent pair i < j, the masks ``same | swap`` uint8 ``[n, A]`` over a_j, indexed by
+    a_i, of the states ``cells`` int ``[n, K]``."""
+    k = cells.shape[1]
+    return {
         (i, j): np.bitwise_or(*tables.conflicts(i, j, cells))
         for i in range(k)
         for j in range(i + 1, k)
     }
-    total = np.zeros(n, dtype=np.int64)
+
+
+def safe_box_counts(
+    tables: PairTables,
+    cells: np.ndarray,
+    codes: np.ndarray,
+    conflicts: dict[tuple[int, int], np.ndarray] | None = None,
+) -> np.ndarray:
+    """Safe joint actions inside H_1 x ... x H_K per state: int64 ``[n]``.
+
+    ``cells`` int ``[n, K]``, ``codes`` uint8 ``[n, K]`` (H_i as masks; all ones counts every
+    safe joint action); ``conflicts``: ``pair_conflicts(tables, cells)`` when the caller has
+    it. Exact: agent by agent, each choice of a_m removes the later agents' actions that
+    conflict with it, and the last agent's remaining actions are counted, so 5^(K-1) mask
+    steps per state instead of 5^K joint actions.
+    """
+    n, k = codes.shape
+    conf = conflicts if conflicts is not None else pair_conflicts(tables, cells)
+    # What a_i leaves of a_j's actions, one contiguous row per a_i (columns are strided).
+    free = {pair: np.ascontiguousarray(~c.T) for pair, c in conf.items()}  # [A, n]
+    # At most A^K per state: summed in uint16 where that fits (K <= 6), which adds faster.
+    total = np.zeros(n, dtype=np.uint16 if NUM_ACTIONS**k < 2**16 else np.int64)
 
     def walk(m: int, masks: list[np.ndarray]) -> None:
         if m == k - 1:
@@ -222,11 +264,11 @@ def safe_box_counts(tables: PairTables, cells: np.ndarray, codes: np.ndarray) ->
             return
         head, rest = masks[0], masks[1:]
         for a in range(NUM_ACTIONS):
-            keep = np.where((head & ACTION_BITS[a]) != 0, np.uint8(0xFF), np.uint8(0))
+            keep = ((head >> np.uint8(a)) & np.uint8(1)) * np.uint8(0xFF)
             if not keep.any():
                 continue
-            nxt = [r & ~conf[(m, m + 1 + q)][:, a] & keep for q, r in enumerate(rest)]
+            nxt = [r & free[(m, m + 1 + q)][a] & keep for q, r in enumerate(rest)]
             walk(m + 1, nxt)
 
     walk(0, [codes[:, i].copy() for i in range(k)])
-    return total
+    return total.astype(np.int64)

@@ -65,8 +65,11 @@ from shieldkit.verify.statespace import (
     PairTables,
     StateSpace,
     bits_to_codes,
+    popcount_words,
     safe_box_counts,
     tables_for,
+    to_words,
+    word_masks,
 )
 
 DEFAULT_CHUNK_SIZE = 131_072
@@ -270,19 +273,28 @@ def classify_chunk(
     nonempty = ~empty.any(axis=1)
     same_n = np.zeros(n, dtype=np.int64)
     swap_n = np.zeros(n, dtype=np.int64)
+    conflicts = {}
+    # One uint64 word per state and agent pair, byte a_i the mask over a_j (``to_words``).
+    own = [
+        to_words(np.where((codes[:, i, None] & ACTION_BITS) != 0, np.uint8(0xFF), np.uint8(0)))
+        for i in range(k)
+    ]
+    other = [to_words(np.repeat(codes[:, j, None], NUM_ACTIONS, axis=1)) for j in range(k)]
     for i in range(k):
-        own = np.where((codes[:, i, None] & ACTION_BITS) != 0, np.uint8(0xFF), np.uint8(0))
         for j in range(i + 1, k):
-            same, swap = tables.conflicts(i, j, cells)
-            other = codes[:, j, None]
-            same_n += POPCOUNT[same & other & own].sum(axis=1, dtype=np.int64)
-            swap_n += POPCOUNT[swap & other & own].sum(axis=1, dtype=np.int64)
+            same = tables.same_words[i, j, cells[:, i], cells[:, j]]
+            swap = tables.swap_words[i, j, cells[:, i], cells[:, j]]
+            conflicts[(i, j)] = word_masks(same | swap)
+            both = other[j] & own[i]
+            same_n += popcount_words(same & both)
+            swap_n += popcount_words(swap & both)
     same_n *= nonempty
     swap_n *= nonempty
     per_state = same_n + swap_n
     violating = per_state > 0
-    safe_total = safe_box_counts(tables, cells, np.full((n, k), ALL_ACTIONS, dtype=np.uint8))
-    safe_allowed = safe_box_counts(tables, cells, codes)
+    every = np.full((n, k), ALL_ACTIONS, dtype=np.uint8)
+    safe_total = safe_box_counts(tables, cells, every, conflicts)
+    safe_allowed = safe_box_counts(tables, cells, codes, conflicts)
     # The first violations: the violating states in order until max_listed are covered.
     vstates = np.flatnonzero(violating)
     if plan.max_listed is not None and not plan.want_jsonl:
