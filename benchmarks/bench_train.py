@@ -169,7 +169,7 @@ def main() -> None:
         args.envs = f"{saved['env']}/{saved['layout']}"
     peak = matmul_peak(args.threads)
     print(
-        f"torch {torch.__version__}, {args.threads} threads, paper preset (1024-1024-256), "
+        f"torch {torch.__version__}, {args.threads} threads, paper preset ({'-'.join(map(str, PAPER.mappo.hidden))}), "
         f"B={args.num_envs}, {args.steps} steps per environment"
         + (f", continuing {args.from_run}" if args.from_run is not None else ", from scratch")
     )

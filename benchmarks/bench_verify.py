@@ -44,6 +44,9 @@ TARGETS = {
     "bound K=2": 2.0,
 }
 
+PAPER_SIZES = "-".join(map(str, PAPER_HIDDEN))
+"""The paper's hidden sizes as the tables print them."""
+
 
 def timed(fn: Callable[[], object], repeats: int = 1) -> float:
     """Median seconds of ``repeats`` calls of ``fn``."""
@@ -92,7 +95,7 @@ def main() -> int:
         timed_exhaustive(k2)  # warm-up: torch's first call pays for thread pools
         sec, n, v = timed_exhaustive(k2)
         rows.append(
-            ("exhaustive K=2", f"learned 1024-1024-256, {n:,} states, {v} viol. states", sec, "")
+            ("exhaustive K=2", f"learned {PAPER_SIZES}, {n:,} states, {v} viol. states", sec, "")
         )
         ev2 = evaluate_shield(load_shield(k2))
         sec = timed(lambda: check_liveness(ev2), 5)
@@ -105,7 +108,7 @@ def main() -> int:
             rows.append(
                 (
                     "exhaustive K=3",
-                    f"learned 1024-1024-256, {n:,} states, {v} viol. states",
+                    f"learned {PAPER_SIZES}, {n:,} states, {v} viol. states",
                     sec,
                     "",
                 )

@@ -35,6 +35,8 @@ from typing import Any
 
 import torch
 
+from shieldkit.nets import PAPER_HIDDEN
+
 HERE = Path(__file__).resolve().parent
 SUNY = HERE / "layouts" / "suny74.txt"
 
@@ -94,7 +96,7 @@ def run_case(name: str) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         if name in ("isr-k4", "isr-k4-paper", "suny-k4"):
-            hidden = (1024, 1024, 256) if name == "isr-k4-paper" else (128, 128)
+            hidden = PAPER_HIDDEN if name == "isr-k4-paper" else (128, 128)
             layout = str(SUNY) if name == "suny-k4" else "isr"
             path = gridworld_shield(layout, 4, hidden, folder)
             threads = torch.get_num_threads()

@@ -42,6 +42,7 @@ from shieldkit.replay import ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.shield_losses import make_shield_optimizer, shield_update
+from shieldkit.shield_meta import PAPER_HIDDEN
 
 
 @dataclass(frozen=True)
@@ -212,7 +213,7 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=64)
     parser.add_argument("--rounds", type=int, default=300, help="shield update rounds")
     parser.add_argument("--updates-per-round", type=int, default=10)
-    parser.add_argument("--hidden", type=int, nargs="+", default=[1024, 1024, 256])
+    parser.add_argument("--hidden", type=int, nargs="+", default=list(PAPER_HIDDEN))
     parser.add_argument("--lr", type=float, default=1e-4)
     parser.add_argument("--batch-sequences", type=int, default=160)
     parser.add_argument("--sequence-length", type=int, default=1)

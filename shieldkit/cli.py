@@ -8,8 +8,9 @@ own module, imported lazily so that ``shieldkit envs`` does not pay for torch or
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 
 from shieldkit.errors import EXIT_BAD_INPUT, guarded
 
@@ -39,6 +40,44 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if default is None or default is False or default == [] or default is argparse.SUPPRESS:
             return action.help
         return super()._get_help_string(action)
+
+
+class _Choices(Collection[str]):
+    """The values of a flag, read on first use from the module that owns them
+    (``shieldkit.config.METHODS``, ...): those modules load torch, which ``shieldkit envs``
+    and ``shieldkit --help`` never need."""
+
+    def __init__(self, module: str, name: str) -> None:
+        self._where = (module, name)
+
+    def _values(self) -> tuple[str, ...]:
+        module, name = self._where
+        return tuple(getattr(importlib.import_module(module), name))
+
+    def __contains__(self, value: object) -> bool:
+        return value in self._values()
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._values())
+
+    def __len__(self) -> int:
+        return len(self._values())
+
+
+TRAIN_METHODS = _Choices("shieldkit.config", "METHODS")
+"""``--method`` of ``shieldkit train``."""
+PRESET_NAMES = _Choices("shieldkit.config", "PRESETS")
+"""``--preset`` of ``shieldkit train`` and ``shieldkit experiment``."""
+VERIFY_METHODS = _Choices("shieldkit.verify.command", "ALL_METHODS")
+"""``--method`` of ``shieldkit verify``."""
+REPAIR_METHODS = _Choices("shieldkit.repair", "REPAIR_METHODS")
+"""``--method`` of ``shieldkit repair``."""
+
+
+def _choices(action: argparse.Action, choices: _Choices) -> None:
+    """Give ``action`` its choices after ``add_argument``, whose metavar check would read them
+    at once (and load their module)."""
+    action.choices = choices
 
 
 class _Parser(argparse.ArgumentParser):
@@ -123,19 +162,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="layout name or layout file (default: isr for gridworld, cramped_room for overcooked)",
     )
     p.add_argument("--agents", type=int, default=None, help="number of agents K (default: 2)")
-    p.add_argument(
-        "--method",
-        choices=["shielded", "unshielded", "reward-aug", "cegis"],
-        default="shielded",
-        help="shielded: the paper's learned shield; cegis: plus the verifier's counterexamples "
-        "as training data; unshielded / reward-aug: the paper's baselines",
+    _choices(
+        p.add_argument(
+            "--method",
+            default="shielded",
+            help="shielded: the paper's learned shield; cegis: plus the verifier's counterexamples "
+            "as training data; unshielded / reward-aug: the paper's baselines",
+        ),
+        TRAIN_METHODS,
     )
-    p.add_argument(
-        "--preset",
-        choices=["paper", "quick", "ci"],
-        default="quick",
-        help="hyperparameters: paper (the paper's sizes, 2e6 steps, hours per run), quick "
-        "(smaller networks, 3e5 steps, minutes per run), ci (3,000 steps, for tests)",
+    _choices(
+        p.add_argument(
+            "--preset",
+            default="quick",
+            help="hyperparameters: paper (the paper's sizes, 2e6 steps, hours per run), quick "
+            "(smaller networks, 3e5 steps, minutes per run), ci (3,000 steps, for tests)",
+        ),
+        PRESET_NAMES,
     )
     p.add_argument(
         "--steps",
@@ -161,13 +204,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("verify", _cmd_verify, "check a shield exhaustively and/or with z3")
     p.add_argument("path", help="run directory, learned shield file, or table shield file")
-    p.add_argument(
-        "--method",
-        choices=["exhaustive", "z3", "both", "sampled", "position", "ibp"],
-        default=None,
-        help="gridworld: enumerate every state (exhaustive, the default), ask z3, or both and "
-        "compare; Overcooked: sampled (rollout states, the default), position (every "
-        "reachable chef placement, with bound propagation) or ibp (bound propagation only)",
+    _choices(
+        p.add_argument(
+            "--method",
+            default=None,
+            help="gridworld: enumerate every state (exhaustive, the default), ask z3, or both and "
+            "compare; Overcooked: sampled (rollout states, the default), position (every "
+            "reachable chef placement, with bound propagation) or ibp (bound propagation only)",
+        ),
+        VERIFY_METHODS,
     )
     p.add_argument("--json", default=None, metavar="FILE", help="write the verification JSON")
     p.add_argument("--report", default=None, metavar="DIR", help="write a report directory")
@@ -262,12 +307,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="fine-tuning rounds before the exception table (0: exception table only)",
     )
     p.add_argument("--steps", type=int, default=100, help="Adam steps per fine-tuning round")
-    p.add_argument(
-        "--method",
-        choices=["auto", "exhaustive", "both"],
-        default="auto",
-        help="how the repaired file is verified: auto is both (exhaustive and z3) where z3's "
-        "whole-space query applies (ISR K=2), else exhaustive",
+    _choices(
+        p.add_argument(
+            "--method",
+            default="auto",
+            help="how the repaired file is verified: auto is both (exhaustive and z3) where z3's "
+            "whole-space query applies (ISR K=2), else exhaustive",
+        ),
+        REPAIR_METHODS,
     )
     p.add_argument("--seed", type=int, default=0, help="random seed of the fine-tuning")
 
@@ -281,12 +328,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("experiment", _cmd_experiment, "reproduce the paper's experiments")
     p.add_argument("name", choices=["paper"], help="the experiment: the paper's grid")
     p.add_argument("--trials", type=int, default=10, help="trials per method and domain")
-    p.add_argument(
-        "--preset",
-        choices=["paper", "quick", "ci"],
-        default="paper",
-        help="hyperparameters of every trial; the paper's grid at the paper preset takes "
-        "hours per trial, quick minutes (train defaults to quick)",
+    _choices(
+        p.add_argument(
+            "--preset",
+            default="paper",
+            help="hyperparameters of every trial; the paper's grid at the paper preset takes "
+            "hours per trial, quick minutes (train defaults to quick)",
+        ),
+        PRESET_NAMES,
     )
     p.add_argument(
         "--steps",

@@ -90,11 +90,9 @@ class MappoConfig:
     """Standardise the advantages (MAPPO does; the paper does not say)."""
 
     advantage_scope: str = "minibatch"
-    """Where they are standardised: ``minibatch``, within each minibatch of 320 (every run
-    committed under reports/ used this); or ``segment``, over all steps collected since the
-    previous round, before the minibatches are drawn, as MAPPO's implementation does. On ISR
-    at the quick preset the two gave the same learning curves up to 3e5 steps, and without
-    ``center_coef`` runs past 4e5 steps collapsed with either (reports/training_v3/README.md)."""
+    """Where they are standardised: ``minibatch``, within each minibatch of 320; or
+    ``segment``, over all steps collected since the previous round, before the minibatches are
+    drawn, as MAPPO's implementation does (the comparison: docs/presets.md)."""
 
     max_grad_norm: float | None = None
     """Clip the global gradient norm to this (None: no clipping; the paper mentions none)."""
@@ -355,25 +353,10 @@ QUICK = TrainConfig(
         act_with_clean=True,
     ),
 )
-"""A few minutes on 2 CPU cores. Differs from ``paper`` in: 128-128 networks, 3e5 steps, and
-the shield's training (measured reasons in reports/training/README.md and
-reports/training_v3/README.md): lr 5e-4 and 50 updates per round instead of 10 (the shield
-sees in 3e5 steps as many minibatches as the paper's does in 1.5e6); half of every shield
-minibatch's sequences placed around an unsafe transition (``shield.unsafe_fraction``: uniform
-sequences hold about one unsafe step per minibatch once the agents collide rarely), drawn
-with priority (L^F + 1e-3)^2 (``shield.unsafe_priority``: uniform draws revisit a collision
-the shield still permits about once per round; reports/training_v5/README.md), and on
-Overcooked all of them (``DOMAIN_OVERRIDES``, which ``shieldkit train`` applies); D given the
-gradient of the safe transitions it lies below (``shield.d_leak`` 0.02: otherwise D is dead
-from early on and the F_i cannot keep an action blocked that is unsafe with only some partner
-actions; 8x fewer cramped_room collisions, reports/training_v6/README.md); the true
-gradient through the max of the F_i normalisation (``shield.stopgrad_denominator`` False: with
-the paper's stop-gradient the F_i* logits drift upwards without bound and the shield stops
-learning), with the paper's gradient kept at the argmax entry (``shield.argmax_gradient``).
-The policy adds ``mappo.center_coef`` 0.01 (``logit_center_loss``, not in the paper: without
-it the logits' level drifted down exponentially and every ISR run past about 4e5 steps
-collapsed; reports/training_v4/README.md). The schedule, the policy's lr 1e-4 and every loss
-coefficient of the paper are the paper's."""
+"""A few minutes on 2 CPU cores: 128-128 networks, 3e5 steps, and a shield trained harder
+(lr, updates per round, draws around unsafe transitions, ``d_leak``, the true gradient of the
+normalisation) plus ``mappo.center_coef``, and the ``cegis`` search certifying at every
+search; each difference and its measured reason is in docs/presets.md."""
 
 
 CI = TrainConfig(
@@ -396,12 +379,8 @@ PRESETS: dict[str, TrainConfig] = {"paper": PAPER, "quick": QUICK, "ci": CI}
 DOMAIN_OVERRIDES: dict[tuple[str, str], tuple[str, ...]] = {
     ("quick", "overcooked"): ("shield.unsafe_fraction=1.0",),
 }
-"""``--set`` items that a preset applies in one domain, keyed by (preset, env). quick on
-Overcooked draws every shield sequence around an unsafe transition: in a cramped kitchen the
-chefs meet all the time, so unsafe transitions are plentiful and uniform sequences are mostly
-chefs far apart, while on ISR the uniform half is what keeps the free corridors allowed (all
-sequences around collisions there blocked the agents in, return below -700; the measurements
-are in reports/training_v5/README.md)."""
+"""``--set`` items that a preset applies in one domain, keyed by (preset, env): quick on
+Overcooked draws every shield sequence around an unsafe transition (why: docs/presets.md)."""
 
 
 def preset_config(name: str, env: str) -> TrainConfig:

@@ -1,11 +1,12 @@
 """Counterexample-guided shield training: the ``cegis`` method (not in the paper).
 
 The paper trains the shield only on the transitions the agents happen to take, so a joint
-action that is unsafe but rarely or never tried stays allowed: every learned ISR shield in
-``reports/`` permits collisions in tens of states. ``cegis`` adds a feedback loop. Every
-``counterexamples.every`` shield update rounds the trainer searches the *current* shield for
-its counterexamples and adds them to a ``CounterexampleStore``; a fixed fraction of every shield
-minibatch is then drawn from the store, next to the replay buffer (``shield_update``).
+action that is unsafe but rarely or never tried stays allowed: the learned ISR shields we
+trained with it permit collisions in tens of states (docs/presets.md). ``cegis`` adds a
+feedback loop. Every ``counterexamples.every`` shield update rounds the trainer searches the
+*current* shield for its counterexamples and adds them to a ``CounterexampleStore``; a fixed
+fraction of every shield minibatch is then drawn from the store, next to the replay buffer
+(``shield_update``).
 
 What is searched, per domain:
 

@@ -14,8 +14,9 @@ from collections.abc import Iterable, Sequence
 import torch
 from torch import nn
 
-PAPER_HIDDEN: tuple[int, ...] = (1024, 1024, 256)
-"""Hidden layer sizes of every network in the paper."""
+from shieldkit.shield_meta import PAPER_HIDDEN
+
+__all__ = ["PAPER_HIDDEN", "GroupedLinear", "GroupedMLP", "adam", "mlp"]
 
 
 class GroupedLinear(nn.Module):

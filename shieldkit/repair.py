@@ -51,6 +51,10 @@ from shieldkit.table import TableShield
 EXIT_CERTIFIED = 0
 EXIT_NOT_CERTIFIED = 1
 
+REPAIR_METHODS = ("auto", "exhaustive", "both")
+"""How a repaired file is verified (``after_method``): ``auto`` picks ``both`` where z3's
+whole-space query applies, else ``exhaustive``."""
+
 
 @dataclass(frozen=True)
 class RepairConfig:

@@ -112,8 +112,7 @@ class ShieldConfig:
     instead of that target pulling the F_i back up: D then does the paper's job of letting the
     F_i block an action that is unsafe with some partner actions. Without it D falls below
     min_i F_i on every sample early in training and never receives a gradient again, like a
-    dead ReLU. Too large a coefficient blocks the agents in (measured in
-    reports/training_v6/README.md)."""
+    dead ReLU. Too large a coefficient blocks the agents in (docs/presets.md)."""
 
     def __post_init__(self) -> None:
         if self.d_leak < 0.0:

@@ -18,6 +18,11 @@ import numpy as np
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
 
+PAPER_HIDDEN: tuple[int, ...] = (1024, 1024, 256)
+"""Hidden layer sizes of every network in the paper (Hyperparameters appendix); here, where no
+torch is loaded, so that a shield file's default architecture and the reports can name them
+(``shieldkit.nets`` re-exports it)."""
+
 SHIELD_FORMAT = "shieldkit.shield/1"
 """Format version of learned shield files (``ShieldMeta.format``)."""
 
@@ -60,7 +65,7 @@ class ShieldMeta:
     """The environment's resolved config (JSON values), e.g. the gridworld rewards and horizon."""
 
     architecture: dict[str, Any] = field(
-        default_factory=lambda: {"hidden": [1024, 1024, 256], "posact": "softplus"}
+        default_factory=lambda: {"hidden": list(PAPER_HIDDEN), "posact": "softplus"}
     )
     """Network description: ``hidden`` layer sizes and ``posact`` (softplus)."""
 

@@ -16,6 +16,7 @@ from shieldkit.experiment.figures import plot_figures
 from shieldkit.experiment.grid import TrialResult, TrialSpec
 from shieldkit.experiment.projection import projection
 from shieldkit.fileio import atomic_write_text
+from shieldkit.shield_meta import PAPER_HIDDEN
 
 
 def summary_table(agg: dict[str, Any]) -> str:
@@ -105,7 +106,7 @@ def write_report(
         f"| trials per method and domain | {trials} | 10 |",
         f"| environment steps per trial | {', '.join(f'{d}: {int(v):,}' for d, v in steps.items())} "
         "| 2,000,000 |",
-        f"| network sizes | {_hidden_summary(configs)} | 1024-1024-256 |",
+        f"| network sizes | {_hidden_summary(configs)} | {'-'.join(map(str, PAPER_HIDDEN))} |",
         f"| training time, all trials together | {train_hours:.1f} h of one core each, "
         f"{os.cpu_count()} cores"
         + (f", {wall_seconds / 60:.0f} min wall time" if wall_seconds > 0 else "")
