@@ -214,12 +214,15 @@ round per group where the frontier is small (K = 2, the first and last levels)."
 
 
 class DenseKeys:
-    """States as dense keys sum_i c_i F^i over floor-cell indices, with per-key tables.
+    """States as dense keys sum_i c_i F^(K-1-i) over floor-cell indices, with per-key tables.
 
     The candidate predecessors of a state are sums of one digit per agent, so a block of them
     is one broadcast addition. F^K is close to the state count (F! / (F - K)!: 86% for ISR
     with K = 4, 92% for a 74-cell map), so tables over the keys cost little more than tables
-    over the states and need no ranking in the search's inner loop.
+    over the states and need no ranking in the search's inner loop. Agent 0's cell is the
+    most significant digit, so the keys of states are in the order of the states' indices
+    (both are lexicographic in the cells): the r-th state is the r-th valid key, and tables
+    convert between the two orders without ranking a state.
     """
 
     def __init__(self, space: StateSpace, tables: PairTables) -> None:
@@ -228,7 +231,7 @@ class DenseKeys:
         self.base = f
         self.size = f**k
         self.dtype = np.int32 if self.size < 2**31 else np.int64
-        self.weights = (f ** np.arange(k, dtype=np.int64)).astype(self.dtype)
+        self.weights = (f ** np.arange(k - 1, -1, -1, dtype=np.int64)).astype(self.dtype)
         counts = np.diff(tables.pred_ptr, axis=1)  # [K, F]
         self.counts = counts
         width = int(counts.max())
@@ -244,6 +247,8 @@ class DenseKeys:
         )  # [K, F(target), W]: actions of agent i from that cell to c
         self.pred_digit = (pred * self.weights[:, None, None].astype(np.int64)).astype(self.dtype)
         self.radix = int(width + 1)
+        self._valid: np.ndarray | None = None
+        self._block_rank: np.ndarray | None = None
 
     def keys(self, cells: np.ndarray) -> np.ndarray:
         """Dense keys of floor-cell indices ``[n, K]``."""
@@ -254,7 +259,7 @@ class DenseKeys:
         """Floor-cell indices ``[n, K]`` of dense keys ``[n]``."""
         k = np.asarray(keys, dtype=self.dtype)
         out = np.empty((len(k), self.space.agents), dtype=self.dtype)
-        for i in range(self.space.agents):
+        for i in reversed(range(self.space.agents)):
             k, out[:, i] = np.divmod(k, self.dtype(self.base))
         return out
 
@@ -264,12 +269,33 @@ class DenseKeys:
         return self.size * (4 + 1 + (4 if with_codes else 0))
 
     def valid_flags(self, chunk: int = 1 << 20) -> np.ndarray:
-        """bool ``[F^K]``: True on the keys of states (distinct cells)."""
-        flags = np.zeros(self.size, dtype=bool)
-        for lo in range(0, self.space.count, chunk):
-            hi = min(self.space.count, lo + chunk)
-            flags[self.keys(self.space.unrank_range(lo, hi))] = True
-        return flags
+        """bool ``[F^K]``: True on the keys of states (distinct cells). Computed once; the
+        array is shared, so callers copy it before changing it."""
+        if self._valid is None:
+            flags = np.empty(self.size, dtype=bool)
+            k = self.space.agents
+            for lo in range(0, self.size, chunk):
+                cells = self.cells(np.arange(lo, min(self.size, lo + chunk), dtype=self.dtype))
+                ok = np.ones(len(cells), dtype=bool)
+                for i in range(k):
+                    for j in range(i + 1, k):
+                        ok &= cells[:, i] != cells[:, j]
+                flags[lo : lo + len(cells)] = ok
+            self._valid = flags
+        return self._valid
+
+    def rank_keys(self, lo: int, hi: int, block: int = 1 << 16) -> np.ndarray:
+        """Keys of the states of index lo, ..., hi - 1: the lo-th to (hi - 1)-th valid keys."""
+        valid = self.valid_flags()
+        if self._block_rank is None:
+            per_block = np.add.reduceat(valid, np.arange(0, self.size, block), dtype=np.int64)
+            self._block_rank = np.concatenate([[0], np.cumsum(per_block)])
+        ranks = self._block_rank
+        first = int(np.searchsorted(ranks, lo, side="right")) - 1
+        last = int(np.searchsorted(ranks, hi, side="left"))
+        keys = first * block + np.flatnonzero(valid[first * block : last * block])
+        start = lo - int(ranks[first])
+        return keys[start : start + hi - lo].astype(self.dtype)
 
     @staticmethod
     def pack(codes: np.ndarray) -> np.ndarray:
@@ -282,15 +308,11 @@ class DenseKeys:
     def pack_codes(self, lo: int, codes: np.ndarray, out: np.ndarray) -> None:
         """Write the masks ``codes`` uint8 ``[n, K]`` of states lo, lo + 1, ... into ``out``
         uint32 ``[F^K]`` at their keys."""
-        out[self.keys(self.space.unrank_range(lo, lo + len(codes)))] = self.pack(codes)
+        out[self.rank_keys(lo, lo + len(codes))] = self.pack(codes)
 
-    def by_rank(self, values: np.ndarray, chunk: int = 1 << 20) -> np.ndarray:
+    def by_rank(self, values: np.ndarray) -> np.ndarray:
         """``values`` ``[F^K]`` over the keys -> ``[N]`` in state index order."""
-        out = np.empty(self.space.count, dtype=values.dtype)
-        for lo in range(0, self.space.count, chunk):
-            hi = min(self.space.count, lo + chunk)
-            out[lo:hi] = values[self.keys(self.space.unrank_range(lo, hi))]
-        return out
+        return values[self.valid_flags()]
 
 
 def _predecessors(
