@@ -256,7 +256,7 @@ def safe_box_counts(
     # What a_i leaves of a_j's actions, one contiguous row per a_i (columns are strided).
     free = {pair: np.ascontiguousarray(~c.T) for pair, c in conf.items()}  # [A, n]
     # At most A^K per state: summed in uint16 where that fits (K <= 6), which adds faster.
-    total = np.zeros(n, dtype=np.uint16 if NUM_ACTIONS**k < 2**16 else np.int64)
+    total: np.ndarray = np.zeros(n, dtype=np.uint16 if NUM_ACTIONS**k < 2**16 else np.int64)
 
     def walk(m: int, masks: list[np.ndarray]) -> None:
         if m == k - 1:
