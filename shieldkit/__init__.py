@@ -26,6 +26,7 @@ _EXPORTS: dict[str, str] = {
     "ShieldMeta": "shieldkit.shield_meta",
     "LearnedShield": "shieldkit.shield",
     "ShieldConfig": "shieldkit.shield",
+    "ShieldNetConfig": "shieldkit.shield",
     "TableShield": "shieldkit.table",
     "load_shield": "shieldkit.shield_io",
     "save_shield": "shieldkit.shield_io",
@@ -49,6 +50,7 @@ __all__ = [
     "ShieldConfig",
     "ShieldFileError",
     "ShieldMeta",
+    "ShieldNetConfig",
     "ShieldedParallelEnv",
     "ShieldkitError",
     "TableShield",
@@ -65,7 +67,7 @@ __all__ = [
 if TYPE_CHECKING:
     from shieldkit.envs import make, parallel_env
     from shieldkit.errors import ShieldFileError, ShieldkitError
-    from shieldkit.shield import LearnedShield, ShieldConfig
+    from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig
     from shieldkit.shield_io import load_shield, save_shield
     from shieldkit.shield_meta import Shield, ShieldMeta
     from shieldkit.table import TableShield

@@ -37,8 +37,37 @@ SHIELD_UPDATE_UNITS = ("env", "vector")
 
 
 @dataclass(frozen=True)
+class ShieldNetConfig:
+    """The network of a learned shield: what ``LearnedShield`` needs to build and evaluate it
+    (a shield file records ``hidden`` and ``threshold``; the gradient flags change only how it
+    trains, never its values)."""
+
+    hidden: tuple[int, ...] = PAPER_HIDDEN
+    """Hidden layer sizes of F_i* and D (paper: 1024-1024-256, ReLU, Xavier normal)."""
+
+    threshold: float = 0.5
+    """t in H_i(s) = {a_i : F_i(s, a_i) > t} (Section 3.1, t = 0.5)."""
+
+    stopgrad_denominator: bool = True
+    """No gradient through the max of the normalisation (footnote 2 of Section 3.1.2);
+    ``ShieldConfig.stopgrad_denominator``."""
+
+    argmax_gradient: bool = False
+    """With ``stopgrad_denominator`` False, the paper's gradient at the largest logit's entry;
+    ``ShieldConfig.argmax_gradient``."""
+
+    def __post_init__(self) -> None:
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ShieldkitError(f"shield hidden sizes must be positive, got {self.hidden}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ShieldkitError(f"shield threshold must lie in (0, 1), got {self.threshold}")
+
+
+@dataclass(frozen=True)
 class ShieldConfig:
-    """Hyperparameters of the learned shield (paper defaults, Section 4.1 and Hyperparameters)."""
+    """Hyperparameters of the learned shield (paper defaults, Section 4.1 and Hyperparameters):
+    its network (``network``: hidden sizes, threshold, gradient flags) and its training (the
+    rest). One flat dataclass, so that ``config.json`` keeps its keys (``shield.hidden``, ...)."""
 
     hidden: tuple[int, ...] = PAPER_HIDDEN
     """Hidden layer sizes of F_i* and D (paper: 1024-1024-256, ReLU, Xavier normal)."""
@@ -114,6 +143,16 @@ class ShieldConfig:
     min_i F_i on every sample early in training and never receives a gradient again, like a
     dead ReLU. Too large a coefficient blocks the agents in (docs/presets.md)."""
 
+    @property
+    def network(self) -> ShieldNetConfig:
+        """The network part: what ``LearnedShield`` takes."""
+        return ShieldNetConfig(
+            hidden=self.hidden,
+            threshold=self.threshold,
+            stopgrad_denominator=self.stopgrad_denominator,
+            argmax_gradient=self.argmax_gradient,
+        )
+
     def __post_init__(self) -> None:
         if self.d_leak < 0.0:
             raise ShieldkitError(f"shield d_leak must be >= 0, got {self.d_leak}")
@@ -133,8 +172,7 @@ class ShieldConfig:
             )
         if self.unsafe_priority < 0.0:
             raise ShieldkitError(f"shield unsafe_priority must be >= 0, got {self.unsafe_priority}")
-        if not self.hidden or any(h <= 0 for h in self.hidden):
-            raise ShieldkitError(f"shield hidden sizes must be positive, got {self.hidden}")
+        _ = self.network  # builds the network part, which checks the hidden sizes
         for name in (
             "update_every",
             "updates_per_round",
@@ -146,7 +184,12 @@ class ShieldConfig:
                 raise ShieldkitError(f"shield config {name} must be positive")
 
 
-def shield_architecture(config: ShieldConfig) -> dict[str, Any]:
+def network_config(config: ShieldNetConfig | ShieldConfig) -> ShieldNetConfig:
+    """``config`` itself, or a ShieldConfig's network part."""
+    return config.network if isinstance(config, ShieldConfig) else config
+
+
+def shield_architecture(config: ShieldNetConfig | ShieldConfig) -> dict[str, Any]:
     """The ``architecture`` entry of a ShieldMeta for a LearnedShield built with ``config``."""
     return {"hidden": list(config.hidden), "posact": POSACT}
 
@@ -244,8 +287,11 @@ class LearnedShield(nn.Module):
     D(s, a) = MLP over [global state, one-hot joint action (K * A)].
     """
 
-    def __init__(self, meta: ShieldMeta, config: ShieldConfig) -> None:
+    def __init__(self, meta: ShieldMeta, config: ShieldNetConfig | ShieldConfig) -> None:
+        """``config``: the network (a full ShieldConfig gives its ``network``; its training
+        fields are the trainer's, not the shield's)."""
         super().__init__()
+        config = network_config(config)
         if meta.threshold != config.threshold:
             raise ShieldkitError(
                 f"shield metadata threshold {meta.threshold} differs from config threshold "
@@ -334,7 +380,7 @@ class LearnedShield(nn.Module):
         return self.safety(obs, batch_size) > self.threshold
 
 
-def config_from_meta(meta: ShieldMeta, **overrides: Any) -> ShieldConfig:
-    """The ShieldConfig that rebuilds the network described by ``meta`` (training fields default)."""
+def config_from_meta(meta: ShieldMeta) -> ShieldNetConfig:
+    """The network config that rebuilds the network described by ``meta`` (a shield file's)."""
     hidden = tuple(int(h) for h in meta.architecture.get("hidden", ()))
-    return ShieldConfig(hidden=hidden, threshold=meta.threshold, **overrides)
+    return ShieldNetConfig(hidden=hidden, threshold=meta.threshold)

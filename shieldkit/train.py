@@ -364,7 +364,7 @@ class Trainer:
             env_config=_env_config_dict(env),
             architecture=shield_architecture(cfg.shield),
         )
-        self.shield = LearnedShield(meta, cfg.shield)
+        self.shield = LearnedShield(meta, cfg.shield.network)
         self.shield_opt = make_shield_optimizer(self.shield, cfg.shield)
         capacity = max(cfg.shield.buffer_capacity, env.num_envs)
         self.buffer = ReplayBuffer(

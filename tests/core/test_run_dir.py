@@ -356,3 +356,32 @@ def test_sigterm_and_sigint_write_a_checkpoint_say_so_and_exit_128_plus_the_sign
         assert main([*CLI[3:], *args, "--out", str(tmp_path / "full")]) == 0
         full = (tmp_path / "full" / "metrics.csv").read_bytes()
         assert full == (out / "metrics.csv").read_bytes()
+
+
+def test_a_config_json_written_before_shield_config_had_a_network_part_still_resumes(
+    tmp_path: Path,
+) -> None:
+    # config.json of a ci ISR run written by shieldkit before ShieldConfig.network existed:
+    # its keys (shield.hidden, shield.threshold, ...) are those of today's config.json.
+    old = Path(__file__).resolve().parents[1] / "fixtures" / "runs" / "ci-isr-shielded-config.json"
+    config = dataclasses.replace(CI, layout="isr", total_steps=600, progress=False)
+    out = tmp_path / "run"
+    out.mkdir()
+    shutil.copy(old, out / "config.json")
+    (out / "metrics.csv").write_text("")  # killed before its first checkpoint: a restart
+    trainer = Trainer(config, out)
+    trainer.close()
+    saved, written = json.loads(old.read_text()), json.loads((out / "config.json").read_text())
+
+    def flat(d: dict[str, object], prefix: str = "") -> dict[str, object]:
+        out: dict[str, object] = {}
+        for key, value in d.items():
+            if isinstance(value, dict) and key != "env_config":
+                out.update(flat(value, f"{prefix}{key}."))
+            else:
+                out[prefix + key] = value
+        return out
+
+    # Every saved key path keeps its value; fields added to the code since may join them.
+    assert flat(saved).items() <= flat(written).items()
+    assert {"shield.hidden", "shield.threshold", "shield.lr"} <= set(flat(saved))

@@ -304,6 +304,25 @@ def test_learned_shield_rejects_metadata_that_disagrees_with_its_config() -> Non
         LearnedShield(shield.meta, ShieldConfig(hidden=(8,)))
 
 
+def test_the_network_part_is_what_the_shield_keeps_and_gives_the_same_shield() -> None:
+    from shieldkit.shield import ShieldNetConfig
+
+    full = dataclasses.replace(SMALL, lr=3e-3, d_leak=0.5, argmax_gradient=True)
+    assert full.network == ShieldNetConfig(
+        hidden=SMALL.hidden, threshold=0.5, stopgrad_denominator=True, argmax_gradient=True
+    )
+    shield = make_shield(2, 5, 8, 0)
+    torch.manual_seed(0)
+    from_full = LearnedShield(shield.meta, full)
+    torch.manual_seed(0)
+    from_net = LearnedShield(shield.meta, full.network)
+    assert from_full.config == from_net.config == full.network
+    obs = torch.rand(4, 2, 8)
+    assert torch.equal(from_full.individual_safety(obs), from_net.individual_safety(obs))
+    with pytest.raises(ShieldkitError, match="hidden"):
+        ShieldNetConfig(hidden=())
+
+
 @given(shield_sizes(), SEEDS)
 def test_learned_shield_has_the_shield_protocol_shapes_and_a_nonempty_set_per_agent(
     sizes: tuple[int, int, int], seed: int
