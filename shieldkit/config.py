@@ -189,6 +189,12 @@ class CounterexampleConfig:
     alone, then another search), stopping at the first search that finds nothing; then the
     regular round. 0: one search, then the regular round."""
 
+    certify_deadlocks: bool = False
+    """In the certify and final rounds after a search that found deadlocked states, draw the
+    store as the regular rounds do (``balanced`` or uniform) instead of its unsafe rows alone,
+    so that those rounds also open the ways out of the deadlocks (ISR K = 3: with unsafe rows
+    alone the rounds that removed the last violations kept 72,000 states deadlocked)."""
+
     act_with_clean: bool = False
     """Mask the policy with the last shield a search found clean (no allowed unsafe joint
     action and, with ``liveness``, no deadlocked state) instead of the shield being trained;

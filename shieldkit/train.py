@@ -757,13 +757,18 @@ class Trainer:
     def _certify(self, found: Any, searches: int, shield_round: int, phase: str) -> bool:
         """While the last search ``found`` something and fewer than ``searches`` more searches
         ran: one shield update round whose store draws are the unsafe rows alone (the safe
-        rows, which pull decisions open, stay out of these corrections), then another search,
+        rows, which pull decisions open, stay out of these corrections; with
+        ``counterexamples.certify_deadlocks``, after a search that found deadlocked states,
+        the store's ordinary draws, so that the round also opens ways out), then another search,
         logged as ``phase`` with ``shield_round`` counting up. True when the last search found
         nothing; under ``act_with_clean`` that shield then masks the policy."""
         for extra in range(1, searches + 1):
             if _clean(found):
                 break
-            self._update_shield(final=True)
+            unsafe_only = not (
+                self.config.counterexamples.certify_deadlocks and found.progress_rows
+            )
+            self._update_shield(final=True, store_unsafe_only=unsafe_only)
             found = self._search_counterexamples(shield_round + extra, phase)
         clean = _clean(found)
         if clean and self.config.counterexamples.act_with_clean:
@@ -782,7 +787,10 @@ class Trainer:
             found = self._search_counterexamples(done, "final")
             self._certify(found, rounds - 1, done, "final")
 
-    def _update_shield(self, final: bool = False) -> None:
+    def _update_shield(self, final: bool = False, store_unsafe_only: bool = False) -> None:
+        """One shield update round; ``final``: a certify or final round (no search before it,
+        no diagnostics row), whose store draws are its unsafe rows alone when
+        ``store_unsafe_only``."""
         from shieldkit.shield_losses import MAY_BE_NAN, shield_update
 
         cfg = self.config.shield
@@ -803,7 +811,7 @@ class Trainer:
             self.rng,
             self.store,
             self.config.counterexamples.fraction,
-            store_unsafe_only=final,
+            store_unsafe_only=store_unsafe_only,
             store_balanced=self.config.counterexamples.balanced,
         )
         for name, value in stats.items():

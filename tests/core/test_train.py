@@ -362,6 +362,28 @@ def test_certify_rounds_update_and_search_again_until_a_search_finds_nothing(
     trainer.close()
 
 
+@pytest.mark.parametrize("certify_deadlocks", [False, True])
+def test_certify_rounds_after_a_deadlock_draw_the_safe_rows_only_when_asked(
+    tmp_path: Path, certify_deadlocks: bool
+) -> None:
+    items = [
+        "counterexamples.certify_rounds=3",
+        f"counterexamples.certify_deadlocks={certify_deadlocks}",
+    ]
+    trainer = Trainer(apply_overrides(CEGIS, items), tmp_path)
+    found = iter([(0, 4), (2, 0), (0, 0)])  # (unsafe rows, progress rows) per search
+    trainer._search_counterexamples = lambda *a, **k: types.SimpleNamespace(  # type: ignore[method-assign]
+        **dict(zip(("unsafe_rows", "progress_rows"), next(found)))
+    )
+    draws: list[bool] = []
+    trainer._update_shield = lambda final=False, store_unsafe_only=False: draws.append(  # type: ignore[method-assign]
+        store_unsafe_only
+    )
+    trainer._certify(trainer._search_counterexamples(0), 3, 0, "certify")
+    assert draws == [not certify_deadlocks, True]
+    trainer.close()
+
+
 def test_a_clean_search_puts_that_shield_in_service_and_the_trained_one_moves_on(
     tmp_path: Path,
 ) -> None:
@@ -406,6 +428,7 @@ def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_re
         "final_rounds": 2,
         "balanced": False,
         "certify_rounds": 0,
+        "certify_deadlocks": False,
         "act_with_clean": False,
     }
     with pytest.raises(ShieldkitError, match=r"counterexamples\.every"):
