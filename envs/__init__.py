@@ -15,9 +15,9 @@ from shieldkit.envs.registry import ENV_IDS, make
 
 def parallel_env(env_id: str, render_mode: str | None = None, **kwargs: Any) -> Any:
     """A PettingZoo ``ParallelEnv`` over one environment of ``make(env_id, **kwargs)``."""
-    from shieldkit.envs.pettingzoo_env import ShieldkitParallelEnv
+    from shieldkit.envs.pettingzoo_env import VecParallelEnv
 
-    return ShieldkitParallelEnv(env_id, render_mode=render_mode, **kwargs)
+    return VecParallelEnv(env_id, render_mode=render_mode, **kwargs)
 
 
 def describe_envs() -> str:

@@ -1,4 +1,6 @@
-"""A PettingZoo ``ParallelEnv`` view of one shieldkit environment.
+"""``VecParallelEnv``: the PettingZoo ``ParallelEnv`` view of one shieldkit environment (a
+``VecEnv`` of ``num_envs = 1``); ``shieldkit.masking.ShieldedParallelEnv`` adds a shield's
+action masks to it, or to any other ``ParallelEnv``.
 
 Agents are named ``agent_0 .. agent_{K-1}``. Observations are the agent's flattened uint8
 observation (a gymnasium ``Box``), actions are ``Discrete(A)``. The team reward goes to every
@@ -10,6 +12,7 @@ observation is returned; the next ``reset`` starts a new episode. Same seed, sam
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import Any, ClassVar
 
 import numpy as np
@@ -19,7 +22,7 @@ from pettingzoo import ParallelEnv
 from shieldkit.envs.registry import make
 
 
-class ShieldkitParallelEnv(ParallelEnv):
+class VecParallelEnv(ParallelEnv):
     """One environment of ``shieldkit.envs.make(env_id, ...)`` with the PettingZoo parallel API."""
 
     metadata: ClassVar[dict[str, Any]] = {
@@ -112,3 +115,16 @@ class ShieldkitParallelEnv(ParallelEnv):
 
     def close(self) -> None:
         """Nothing to release."""
+
+
+def __getattr__(name: str) -> Any:
+    """``ShieldkitParallelEnv``, the deprecated old name of ``VecParallelEnv``, with a
+    DeprecationWarning (PEP 562), until 0.2."""
+    if name == "ShieldkitParallelEnv":
+        warnings.warn(
+            "ShieldkitParallelEnv is deprecated: use VecParallelEnv (removed in 0.2)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return VecParallelEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

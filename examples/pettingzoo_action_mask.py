@@ -52,12 +52,12 @@ import torch
 from shieldkit.cli import main as shieldkit
 from shieldkit.config import QUICK
 from shieldkit.envs import parallel_env
+from shieldkit.masking import ShieldedParallelEnv, shield_meta_for_env
 from shieldkit.replay import ReplayBuffer
 from shieldkit.shield import LearnedShield, shield_architecture
 from shieldkit.shield_io import load_shield, save_shield
 from shieldkit.shield_losses import make_shield_optimizer, shield_update
 from shieldkit.shield_meta import Shield, ShieldMeta
-from shieldkit.wrappers import ShieldedParallelEnv, shield_meta_for_env
 
 SHIELD = dataclasses.replace(QUICK.shield, batch_sequences=160, sequence_length=1, d_leak=0.0)
 """The shield's network and training: those of the ``quick`` preset (128-128 networks, Adam lr

@@ -33,9 +33,9 @@ _EXPORTS: dict[str, str] = {
     # environments and the PettingZoo action mask
     "make": "shieldkit.envs",
     "parallel_env": "shieldkit.envs",
-    "ShieldedParallelEnv": "shieldkit.wrappers",
-    "check_shield_fits_env": "shieldkit.wrappers",
-    "shield_meta_for_env": "shieldkit.wrappers",
+    "ShieldedParallelEnv": "shieldkit.masking",
+    "check_shield_fits_env": "shieldkit.masking",
+    "shield_meta_for_env": "shieldkit.masking",
     # verification (repair: ``from shieldkit.repair import repair``; the name is its module's)
     "verify_shield": "shieldkit.verify.command",
     # errors
@@ -67,12 +67,12 @@ __all__ = [
 if TYPE_CHECKING:
     from shieldkit.envs import make, parallel_env
     from shieldkit.errors import ShieldFileError, ShieldkitError
+    from shieldkit.masking import ShieldedParallelEnv, check_shield_fits_env, shield_meta_for_env
     from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig
     from shieldkit.shield_io import load_shield, save_shield
     from shieldkit.shield_meta import Shield, ShieldMeta
     from shieldkit.table import TableShield
     from shieldkit.verify.command import verify_shield
-    from shieldkit.wrappers import ShieldedParallelEnv, check_shield_fits_env, shield_meta_for_env
 
 
 def __getattr__(name: str) -> Any:

@@ -13,9 +13,9 @@ from pettingzoo.test import parallel_api_test
 from shieldkit.envs import parallel_env
 from shieldkit.envs.gridworld import NUM_ACTIONS, load_layout
 from shieldkit.errors import ShieldFileError
+from shieldkit.masking import ShieldedParallelEnv, check_shield_fits_env, shield_meta_for_env
 from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield, stay_only
-from shieldkit.wrappers import ShieldedParallelEnv, check_shield_fits_env, shield_meta_for_env
 
 # Same size as ISR (10 x 9), so the observation shapes agree, but another map.
 OTHER_10X9 = """\
@@ -180,3 +180,18 @@ def test_an_overcooked_shield_for_another_kitchen_is_refused_even_when_the_shape
     )
     with pytest.raises(ShieldFileError, match="layout 'coordination_ring', not this environment"):
         check_shield_fits_env(CountingShield(stay_only("isr", 2), meta), env)
+
+
+def test_the_old_names_still_import_with_a_deprecation_warning() -> None:
+    import importlib
+    import sys
+
+    import shieldkit.masking
+    from shieldkit.envs import pettingzoo_env
+
+    sys.modules.pop("shieldkit.wrappers", None)
+    with pytest.warns(DeprecationWarning, match="shieldkit.masking"):
+        old = importlib.import_module("shieldkit.wrappers")
+    assert old.ShieldedParallelEnv is shieldkit.masking.ShieldedParallelEnv
+    with pytest.warns(DeprecationWarning, match="VecParallelEnv"):
+        assert pettingzoo_env.ShieldkitParallelEnv is pettingzoo_env.VecParallelEnv
