@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,6 +20,7 @@ from shieldkit.errors import ShieldkitError
 from shieldkit.experiment import (
     DOMAINS,
     PAPER_METHODS,
+    TrialResult,
     aggregate,
     compare_claims,
     final_value,
@@ -70,41 +73,61 @@ def _table(out: Path) -> dict[str, object]:
     }
 
 
-def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(tmp_path: Path) -> None:
+TINY_GRID: dict[str, Any] = dict(
+    trials=2,
+    preset="ci",
+    steps=int(TINY[1]),
+    backend="local",
+    workers=2,
+    methods=("shielded", "unshielded"),
+    domains=ISR_ONLY,
+    progress=False,
+)
+"""ISR, shielded and unshielded, 2 trials of 600 ci steps on the local pool."""
+
+
+@pytest.fixture(scope="module")
+def tiny_grid(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``TINY_GRID`` run once, for the tests that compare with it; copy it before changing it."""
+    out = tmp_path_factory.mktemp("tiny") / "exp"
+    run_experiment(out, **TINY_GRID)
+    return out
+
+
+def _shielded_rows(out: Path) -> dict[str, object]:
+    return {k: v for k, v in _table(out).items() if k.endswith("/shielded")}
+
+
+def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(
+    tiny_grid: Path, tmp_path: Path
+) -> None:
     out = tmp_path / "exp"
-    grid = dict(
-        trials=2,
-        preset="ci",
-        steps=int(TINY[1]),
-        backend="local",
-        workers=2,
-        methods=("shielded", "unshielded"),
-        domains=ISR_ONLY,
-        progress=False,
-    )
-    report, results = run_experiment(out, **grid)  # type: ignore[arg-type]
-    assert all(r.exit_code == 0 for r in results)
-    text = report.read_text()
+    shutil.copytree(tiny_grid, out)
+    results = [TrialResult(**json.loads(p.read_text())) for p in out.glob("runs/*/trial.json")]
+    assert len(results) == 4 and all(r.exit_code == 0 for r in results)
+    text = (out / "README.md").read_text()
     assert "| isr | shielded | 2 |" in text and "## The paper's claims, point by point" in text
     assert (out / "figure2.png").exists()
     shielded = [r for r in results if "shielded-" in r.name and "un" not in r.name]
     assert all(r.violating_states is not None for r in shielded)
     first = _table(out)
     stamp = (out / "runs" / "isr-shielded-s0" / "metrics.csv").stat().st_mtime_ns
-    run_experiment(out, **grid)  # type: ignore[arg-type]
+    run_experiment(out, **TINY_GRID)
     assert (out / "runs" / "isr-shielded-s0" / "metrics.csv").stat().st_mtime_ns == stamp
     assert _table(out) == first
     (out / "runs" / "isr-unshielded-s1" / "trial.json").unlink()
-    report, _ = run_experiment(out, **grid, report_only=True)  # type: ignore[arg-type]
+    report, _ = run_experiment(out, **TINY_GRID, report_only=True)
     assert "| unfinished trials, left out | isr-unshielded-s1 |" in report.read_text()
     assert "| isr | unshielded | 1 |" in report.read_text()
     # Trials trained with another step count or preset are refused, never reused or reported.
     for change in ({"steps": 700}, {"preset": "quick", "steps": None}):
         with pytest.raises(ShieldkitError, match="was trained with"):
-            run_experiment(out, **{**grid, **change}, report_only=True)  # type: ignore[arg-type]
+            run_experiment(out, **{**TINY_GRID, **change}, report_only=True)
 
 
-def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
+def test_a_killed_experiment_resumes_to_the_uninterrupted_result(
+    tiny_grid: Path, tmp_path: Path
+) -> None:
     argv = [
         sys.executable,
         "-m",
@@ -124,9 +147,6 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path)
         "1",
         "--no-progress",
     ]
-    whole = tmp_path / "whole"
-    # Exit 1 is the verdict "a verified shield fails", with the report written.
-    assert subprocess.run([*argv, "--out", str(whole)], capture_output=True).returncode in (0, 1)
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
         [*argv, "--out", str(killed)],
@@ -140,24 +160,20 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path: Path)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert list(killed.glob("runs/*/trial.json")), "no trial finished before the kill"
+    # Exit 1 is the verdict "a verified shield fails", with the report written.
     assert subprocess.run([*argv, "--out", str(killed)], capture_output=True).returncode in (0, 1)
-    assert _table(killed) == _table(whole)
+    # The same seeds give the same trials, whatever the number of workers.
+    assert _table(killed) == _shielded_rows(tiny_grid)
 
 
 @pytest.mark.ray
-def test_the_ray_backend_gives_the_same_table_as_the_local_pool(tmp_path: Path) -> None:
+def test_the_ray_backend_gives_the_same_table_as_the_local_pool(
+    tiny_grid: Path, tmp_path: Path
+) -> None:
     pytest.importorskip("ray")
-    common = dict(
-        trials=2,
-        preset="ci",
-        steps=int(TINY[1]),
-        methods=("shielded",),
-        domains=ISR_ONLY,
-        progress=False,
-    )
-    run_experiment(tmp_path / "local", backend="local", workers=2, **common)  # type: ignore[arg-type]
-    run_experiment(tmp_path / "ray", backend="ray", **common)  # type: ignore[arg-type]
-    assert _table(tmp_path / "ray") == _table(tmp_path / "local")
+    ray_grid = {**TINY_GRID, "backend": "ray", "workers": None, "methods": ("shielded",)}
+    run_experiment(tmp_path / "ray", **ray_grid)
+    assert _table(tmp_path / "ray") == _shielded_rows(tiny_grid)
 
 
 def test_specs_cover_every_domain_method_and_trial(tmp_path: Path) -> None:
