@@ -17,7 +17,12 @@ Rows (each case runs in its own process, so its peak resident memory is its own)
 The shields have random weights (their verdicts do not matter, the work is the same). Prints
 a table with targets and ratios; the throughput row projects a 27.6M-state check on N CPUs.
 
-Run: ``.venv/bin/python benchmarks/bench_verify_scale.py [--cases isr-k4,suny-k4,...]``
+``--threads T`` sets torch's threads for the evaluation (default: torch's own, one per core).
+On cores that other jobs share, 1 thread can be several times faster than 2: each batched
+matmul waits for its slowest thread.
+
+Run: ``.venv/bin/python benchmarks/bench_verify_scale.py [--cases isr-k4,suny-k4,...]
+[--threads T]``
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -86,13 +92,15 @@ def eval_flops(states: int, agents: int, in_dim: int, hidden: tuple[int, ...]) -
     return 2.0 * states * agents * sum(a * b for a, b in itertools.pairwise(sizes))
 
 
-def run_case(name: str) -> dict[str, Any]:
-    """Run one case in this process; returns its measurements."""
+def run_case(name: str, threads: int = 0) -> dict[str, Any]:
+    """Run one case in this process (``threads`` > 0: torch's threads); its measurements."""
     from shieldkit.envs.gridworld import load_layout, obs_dim
     from shieldkit.shield_io import load_shield
     from shieldkit.verify.streaming import StreamOptions, verify_streaming
 
-    out: dict[str, Any] = {"case": name}
+    if threads > 0:
+        torch.set_num_threads(threads)
+    out: dict[str, Any] = {"case": name, "load": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         if name in ("isr-k4", "isr-k4-paper", "suny-k4"):
@@ -173,21 +181,25 @@ def run_case(name: str) -> dict[str, Any]:
         else:
             raise SystemExit(f"unknown case {name}")
     out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    out["load_after"] = os.getloadavg()[0]
     return out
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", default=",".join(TARGETS), help="comma-separated cases")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's own)")
     parser.add_argument("--case", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.case:
-        print(json.dumps(run_case(args.case)))
+        print(json.dumps(run_case(args.case, args.threads)))
         return 0
     rows = []
     for name in args.cases.split(","):
         proc = subprocess.run(
-            [sys.executable, __file__, "--case", name], capture_output=True, text=True
+            [sys.executable, __file__, "--case", name, "--threads", str(args.threads)],
+            capture_output=True,
+            text=True,
         )
         if proc.returncode:
             print(f"{name}: failed\n{proc.stderr[-2000:]}", file=sys.stderr)
@@ -210,7 +222,8 @@ def main() -> int:
             notes.append(
                 f"evaluate {r['evaluation_s']:.1f} s, classify {r['classify_s']:.1f} s, "
                 f"liveness {r['liveness_s']:.1f} s ({r['liveness_mb']:.0f} MiB), "
-                f"{r['states'] / r['seconds']:,.0f} states/s on {r['threads']} threads"
+                f"{r['states'] / r['seconds']:,.0f} states/s on {r['threads']} threads, "
+                f"load {r['load']:.1f}-{r['load_after']:.1f}"
             )
         if "peak_gflops" in r:
             notes.append(

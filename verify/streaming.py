@@ -124,7 +124,8 @@ class ChunkPlan:
     freeze_on_goal: bool
     """Goal freezing of the shield's env config."""
     count: int
-    """N, every state."""
+    """N, the states checked: every state of the layout (a subset for ``check_evaluation``
+    on an evaluation of some states)."""
     chunk_size: int
     """States per chunk."""
     max_listed: int | None
