@@ -4,11 +4,15 @@ Usage (from the repository root)::
 
     .venv/bin/python -m experiments.certified_trials EXPERIMENT_DIR OUT.json
     .venv/bin/python -m experiments.certified_trials --summary OUT.json
+    .venv/bin/python -m experiments.certified_trials --episodes EXPERIMENT_DIR OUT.json
 
 The first form reads each finished trial under ``EXPERIMENT_DIR/runs/`` (``trial.json``,
 ``config.json``, ``verification.json``, ``metrics.csv`` and, for cegis, ``counterexamples.csv``)
 and writes one row per trial to ``OUT.json``; both forms print the Markdown table and the
 per-method lines from the rows alone, so committed rows regenerate the table without the runs.
+With ``--episodes`` (any domain, e.g. Overcooked, whose shields are audited, not certified)
+the rows are unsafe actions per episode and return over the last 10%, with mean ± standard
+error per domain and method.
 """
 
 from __future__ import annotations
@@ -57,6 +61,57 @@ def trial_row(run: Path) -> dict[str, Any] | None:
     }
 
 
+def episode_row(run: Path) -> dict[str, Any] | None:
+    """Unsafe actions per episode and return over the last 10% of one finished trial, any
+    domain (None when it has not finished); for Overcooked, whose shields cannot be
+    certified exhaustively."""
+    if not (run / "trial.json").exists():
+        return None
+    total = json.loads((run / "config.json").read_text())["total_steps"]
+    with open(run / "metrics.csv", newline="") as fh:
+        last = [r for r in csv.DictReader(fh) if float(r["env_steps"]) >= 0.9 * total]
+    domain, method = run.name.split("-")[:2]
+    n = max(1, len(last))
+    return {
+        "trial": run.name,
+        "domain": domain,
+        "method": method,
+        "episodes_last10": len(last),
+        "unsafe_per_episode_last10": sum(float(r["unsafe_actions"]) for r in last) / n,
+        "return_last10": sum(float(r["return"]) for r in last) / n,
+    }
+
+
+def _mean_se(xs: list[float]) -> tuple[float, float]:
+    mean = sum(xs) / len(xs)
+    if len(xs) < 2:
+        return mean, 0.0
+    return mean, math.sqrt(sum((x - mean) ** 2 for x in xs) / (len(xs) - 1) / len(xs))
+
+
+def episode_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown: one row per trial, then mean ± standard error per domain and method."""
+    out = [
+        "| trial | episodes, last 10% | unsafe actions / episode, last 10% | return, last 10% |",
+        "|---|---|---|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {r['trial']} | {r['episodes_last10']} | {r['unsafe_per_episode_last10']:.3f} | "
+            f"{r['return_last10']:.1f} |"
+        )
+    out.append("")
+    for key in dict.fromkeys((r["domain"], r["method"]) for r in rows):
+        mine = [r for r in rows if (r["domain"], r["method"]) == key]
+        unsafe = _mean_se([r["unsafe_per_episode_last10"] for r in mine])
+        ret = _mean_se([r["return_last10"] for r in mine])
+        out.append(
+            f"- {key[0]} {key[1]} ({len(mine)} trials): unsafe actions per episode "
+            f"{unsafe[0]:.3f} ± {unsafe[1]:.3f}, return {ret[0]:.1f} ± {ret[1]:.1f}"
+        )
+    return "\n".join(out) + "\n"
+
+
 def table(rows: list[dict[str, Any]]) -> str:
     """Markdown: one row per trial, then one line per method (certified, return, zero unsafe)."""
     out = [
@@ -75,13 +130,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     out.append("")
     for method in dict.fromkeys(r["method"] for r in rows):
         mine = [r for r in rows if r["method"] == method]
-        ret = [r["return_last10"] for r in mine]
-        mean = sum(ret) / len(ret)
-        se = (
-            math.sqrt(sum((x - mean) ** 2 for x in ret) / (len(ret) - 1) / len(ret))
-            if len(ret) > 1
-            else 0.0
-        )
+        mean, se = _mean_se([r["return_last10"] for r in mine])
         out.append(
             f"- {method}: {sum(r['certified'] for r in mine)}/{len(mine)} certified; return "
             f"{mean:.1f} ± {se:.1f}; zero unsafe actions in the last 10%: "
@@ -96,16 +145,22 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("paths", nargs="+", type=Path, help="EXPERIMENT_DIR OUT.json")
     parser.add_argument("--summary", action="store_true", help="read the rows from the JSON")
+    parser.add_argument(
+        "--episodes",
+        action="store_true",
+        help="per-episode rows of any domain (unsafe actions, return) instead of certification",
+    )
     args = parser.parse_args(argv)
+    row, render = (episode_row, episode_table) if args.episodes else (trial_row, table)
     if args.summary:
         rows = json.loads(args.paths[0].read_text())["rows"]
     else:
         experiment, out = args.paths
-        found = (trial_row(run) for run in sorted((experiment / "runs").iterdir()))
+        found = (row(run) for run in sorted((experiment / "runs").iterdir()))
         rows = [r for r in found if r is not None]
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
-    print(table(rows), end="")
+    print(render(rows), end="")
     return 0
 
 

@@ -44,3 +44,21 @@ def test_rows_count_only_the_last_tenth_and_the_table_regenerates_from_them(
     assert "- cegis: 1/1 certified" in first and "zero unsafe actions in the last 10%: 1/1" in first
     assert certified_trials.main(["--summary", str(out)]) == 0
     assert capsys.readouterr().out == first
+
+
+def test_episode_rows_average_the_last_tenth_per_episode_and_regenerate_the_same_table(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    for seed, late in ((0, 0), (1, 2)):
+        fake_trial(tmp_path, f"cramped_room-cegis-s{seed}", True, late)
+    fake_trial(tmp_path, "cramped_room-unshielded-s0", True, 6)
+    out = tmp_path / "rows.json"
+    assert certified_trials.main(["--episodes", str(tmp_path), str(out)]) == 0
+    first = capsys.readouterr().out
+    rows = json.loads(out.read_text())["rows"]
+    s1 = next(r for r in rows if r["trial"] == "cramped_room-cegis-s1")
+    assert s1["episodes_last10"] == 2 and s1["unsafe_per_episode_last10"] == 1.0
+    assert s1["return_last10"] == 85.0 and s1["domain"] == "cramped_room"
+    assert "cramped_room cegis (2 trials): unsafe actions per episode 0.500 ± 0.500" in first
+    assert certified_trials.main(["--episodes", "--summary", str(out)]) == 0
+    assert capsys.readouterr().out == first
