@@ -13,8 +13,13 @@ Gridworld (ISR) searches all 1,806 states with the verifier's exhaustive pass (a
 liveness check when ``shieldkit.verify.liveness`` is there); Overcooked searches the distinct
 states of the replay buffer's newest ``counterexamples.window`` transitions.
 
+With ``--preset-schedule`` the run searches on the preset's own schedule instead (every
+``every`` rounds, then up to ``certify_rounds`` extra update + search rounds until clean), and
+the last column is the run's total search time over its total shield update time, the extra
+rounds included.
+
 Run: ``.venv/bin/python benchmarks/bench_cegis.py [--steps 20000] [--domains isr,cramped_room]
-[--json FILE] [--set KEY=VALUE ...]``
+[--json FILE] [--set KEY=VALUE ...] [--preset-schedule]``
 """
 
 from __future__ import annotations
@@ -36,11 +41,16 @@ from shieldkit.train import Trainer
 DOMAINS = {"isr": ("gridworld", "isr"), "cramped_room": ("overcooked", "cramped_room")}
 
 
-def measure(domain: str, steps: int, seed: int = 0, extra: Sequence[str] = ()) -> dict[str, Any]:
-    """Median search and shield-round seconds of a quick ``cegis`` run of ``steps`` steps."""
+def measure(
+    domain: str, steps: int, seed: int = 0, extra: Sequence[str] = (), preset_schedule: bool = False
+) -> dict[str, Any]:
+    """Median search and shield-round seconds of a quick ``cegis`` run of ``steps`` steps; with
+    ``preset_schedule`` the preset's own search schedule (``every``, ``certify_rounds``) instead
+    of a search before every round, so that the totals are those of a real run."""
     env, layout = DOMAINS[domain]
     base = preset_config("quick", env)
     every = base.counterexamples.every
+    schedule = [] if preset_schedule else ["counterexamples.every=1"]
     cfg = apply_overrides(
         base,
         [
@@ -50,7 +60,7 @@ def measure(domain: str, steps: int, seed: int = 0, extra: Sequence[str] = ()) -
             f"total_steps={steps}",
             f"checkpoint_every={10 * steps}",
             "progress=false",
-            "counterexamples.every=1",
+            *schedule,
             "counterexamples.final_rounds=0",
             *extra,
         ],
@@ -68,10 +78,10 @@ def measure(domain: str, steps: int, seed: int = 0, extra: Sequence[str] = ()) -
             searches.append(time.perf_counter() - start)
             return found
 
-        def timed_update(final: bool = False) -> None:
+        def timed_update(final: bool = False, store_unsafe_only: bool = False) -> None:
             before_search = trainer.timings["counterexamples"]
             start = time.perf_counter()
-            update_fn(final)
+            update_fn(final, store_unsafe_only)
             rounds.append(
                 time.perf_counter() - start - (trainer.timings["counterexamples"] - before_search)
             )
@@ -91,6 +101,8 @@ def measure(domain: str, steps: int, seed: int = 0, extra: Sequence[str] = ()) -
         "share_per_round": search_s / round_s,
         "every": every,
         "share_amortised": search_s / (every * round_s),
+        "searches": len(searches),
+        "share_total": float(np.sum(searches) / np.sum(rounds)),
         "store_rows": store_rows,
     }
 
@@ -102,21 +114,29 @@ def main() -> None:
     parser.add_argument("--domains", default="isr,cramped_room")
     parser.add_argument("--json", default=None)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument(
+        "--preset-schedule",
+        action="store_true",
+        help="search on the preset's schedule (every, certify_rounds) and report the totals",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     results = [
-        measure(d.strip(), args.steps, extra=args.set) for d in args.domains.split(",") if d.strip()
+        measure(d.strip(), args.steps, extra=args.set, preset_schedule=args.preset_schedule)
+        for d in args.domains.split(",")
+        if d.strip()
     ]
     print(
-        "| domain | rounds | search (median) | shield round (median) | search / round "
-        "| every | amortised share |"
+        "| domain | shield rounds | searches | search (median) | shield round (median) "
+        "| search / round | every | amortised share | searches / shield rounds, total time |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in results:
         print(
-            f"| {r['domain']} | {r['rounds']} | {r['search_median_s'] * 1e3:.1f} ms "
-            f"| {r['round_median_s'] * 1e3:.1f} ms | {100 * r['share_per_round']:.1f}% "
-            f"| {r['every']} | {100 * r['share_amortised']:.1f}% |"
+            f"| {r['domain']} | {r['rounds']} | {r['searches']} | "
+            f"{r['search_median_s'] * 1e3:.1f} ms | {r['round_median_s'] * 1e3:.1f} ms | "
+            f"{100 * r['share_per_round']:.1f}% | {r['every']} | "
+            f"{100 * r['share_amortised']:.1f}% | {100 * r['share_total']:.1f}% |"
         )
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
