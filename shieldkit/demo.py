@@ -40,11 +40,12 @@ def run_demo_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit demo``."""
     from shieldkit.repair import repair, save_certified
     from shieldkit.repair import summary_lines as repair_lines
+    from shieldkit.run_dir import METRICS_FILE, read_metrics
     from shieldkit.shield_io import load_shield
     from shieldkit.train import train
     from shieldkit.verify.command import summary_lines, verify_shield
     from shieldkit.verify.prove import format_table, run_all_proofs
-    from shieldkit.verify.report import RunSection, read_metrics, write_sections
+    from shieldkit.verify.report import RunSection, write_sections
 
     out = Path(args.out)
     run = out / "run"
@@ -87,7 +88,7 @@ def run_demo_command(args: argparse.Namespace) -> int:
 
     report = out / "report"
     _say(f"[5/5] writing the report -> {report}")
-    metrics = read_metrics(run / "metrics.csv") if (run / "metrics.csv").is_file() else None
+    metrics = read_metrics(run / METRICS_FILE) if (run / METRICS_FILE).is_file() else None
     index = write_sections(
         [
             RunSection("learned (paper method)", before, metrics),

@@ -19,6 +19,7 @@ import torch
 
 from shieldkit.errors import ShieldFileError
 from shieldkit.mappo import MappoPolicy, sample_actions
+from shieldkit.run_dir import POLICY_FILENAME
 from shieldkit.shield_io import (
     Shield,
     assign_weights,
@@ -30,8 +31,6 @@ from shieldkit.shield_io import (
 POLICY_FORMAT = "shieldkit.policy/1"
 """The ``format`` entry of a policy file's metadata."""
 
-POLICY_FILENAME = "policy.safetensors"
-"""The policy file inside a run directory."""
 
 _METADATA_KEY = "shieldkit"
 

@@ -20,7 +20,8 @@ episodes one MAPPO update round on the steps collected since the previous round.
   H_i(s) of the shield that masked that step. Each search appends a row to
   ``counterexamples.csv``.
 
-Run directory: ``config.json``, ``metrics.csv`` (one row per finished episode),
+Run directory (its file names, the resume comparison and the metrics reader:
+``shieldkit.run_dir``): ``config.json``, ``metrics.csv`` (one row per finished episode),
 ``checkpoint.pt`` (resumable), ``policy.safetensors``, when shielded ``shield.safetensors``,
 and with ``cegis`` ``counterexamples.csv`` (one row per search, see ``SEARCH_COLUMNS``). A checkpoint is written every ``checkpoint_every`` steps and at the
 end; ``metrics.csv`` is truncated back to the checkpoint on resume, so a run killed at any
@@ -75,17 +76,22 @@ from shieldkit.fileio import atomic_write_bytes, atomic_write_text, run_dir_lock
 from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
 from shieldkit.mappo import sample_actions as _sample_actions
 from shieldkit.nets import adam
-from shieldkit.policy_io import POLICY_FILENAME, POLICY_FORMAT
-from shieldkit.shield_io import SHIELD_FILENAME
+from shieldkit.policy_io import POLICY_FORMAT
+from shieldkit.run_dir import (
+    CHECKPOINT_FILE,
+    CONFIG_FILE,
+    DIAGNOSTICS_FILE,
+    METRICS_FILE,
+    POLICY_COLUMNS,
+    POLICY_FILENAME,
+    SEARCH_FILE,
+    SHIELD_COLUMNS,
+    SHIELD_FILENAME,
+    config_additions,
+    config_changes,
+    metric_columns,
+)
 
-CHECKPOINT_FILE = "checkpoint.pt"
-METRICS_FILE = "metrics.csv"
-CONFIG_FILE = "config.json"
-SEARCH_FILE = "counterexamples.csv"
-DIAGNOSTICS_FILE = "shield_diagnostics.csv"
-"""Shielded methods: one row every ``DIAGNOSTICS_EVERY`` shield rounds, ``env_steps``,
-``shield_round`` and ``shield_losses.DIAGNOSTIC_COLUMNS`` (the unbiased false-safe rate over every
-held unsafe transition, F_i* logit percentiles, the share where D is the max)."""
 DIAGNOSTICS_EVERY = 10
 """Shield rounds between two rows of ``shield_diagnostics.csv`` (round 0 is the first)."""
 
@@ -112,29 +118,9 @@ joint actions (rows labelled safe), blocked actions that could be allowed withou
 (rows labelled safe, ``counterexamples.permissive``), rows new to the store, rows the store
 then held."""
 
-POLICY_COLUMNS = ("loss_policy", "loss_ppo", "entropy", "loss_value", "loss_us")
-"""MAPPO terms logged with every episode (values of the last update round)."""
-
-SHIELD_COLUMNS = (
-    "shield_loss",
-    "shield_loss_f",
-    "shield_loss_det",
-    "shield_loss_nr",
-    "shield_false_safe",
-    "shield_false_unsafe",
-)
-"""Shield terms logged with every episode (values of the last update round)."""
-
 EXIT_SIGNAL_BASE = 128
 """A run stopped by SIGTERM or SIGINT exits with ``EXIT_SIGNAL_BASE`` + the signal number (143,
 130) after writing a checkpoint, as shells report a process stopped by that signal."""
-
-RESUMABLE_CHANGES = frozenset({"total_steps", "stop_at_steps", "progress", "tensorboard"})
-"""Config fields that may differ between a run and its resumption."""
-
-WHOLE_VALUE_FIELDS = frozenset({"env_config"})
-"""Dict-valued config fields compared as a whole on resume: a key one side lacks is a change
-(an environment override added or dropped), not a field added to the code since."""
 
 
 @dataclass(frozen=True)
@@ -155,21 +141,6 @@ class RunResult:
     """Wall time of this call."""
     signal: int | None = None
     """The signal (SIGTERM, SIGINT) that stopped the run after a checkpoint; None otherwise."""
-
-
-def metric_columns(agents: int) -> list[str]:
-    """The header of ``metrics.csv`` for K = ``agents``."""
-    allowed = [f"allowed_agent{k}" for k in range(agents)]
-    return [
-        "env_steps",
-        "episode",
-        "return",
-        "length",
-        "unsafe_actions",
-        *allowed,
-        *POLICY_COLUMNS,
-        *SHIELD_COLUMNS,
-    ]
 
 
 def _fmt(value: float | None) -> str:
@@ -199,50 +170,6 @@ def _env_config_dict(env: Any) -> dict[str, Any]:
     if cfg is not None and dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
         return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
     return {}
-
-
-def _config_additions(
-    saved: dict[str, Any], resolved: dict[str, Any], prefix: str = ""
-) -> list[str]:
-    """``dotted.key=value`` (value as JSON) of every field of ``resolved`` that ``saved`` lacks:
-    fields added to the code since the run was saved, which a resume fills with today's value."""
-    out: list[str] = []
-    for key, new in resolved.items():
-        name = prefix + key
-        if key not in saved:
-            out.append(f"{name}={json.dumps(new)}")
-        elif (
-            isinstance(new, dict)
-            and isinstance(saved[key], dict)
-            and name not in WHOLE_VALUE_FIELDS
-        ):
-            out.extend(_config_additions(saved[key], new, name + "."))
-    return sorted(out)
-
-
-def _config_changes(saved: dict[str, Any], resolved: dict[str, Any], prefix: str = "") -> list[str]:
-    """Dotted keys whose values differ; fields that ``saved`` lacks (added to the code since)
-    and ``RESUMABLE_CHANGES`` are not differences."""
-    out: list[str] = []
-    for key, old in saved.items():
-        name = prefix + key
-        if name in RESUMABLE_CHANGES or key not in resolved:
-            if key not in resolved:
-                out.append(name)
-            continue
-        new = resolved[key]
-        if name in WHOLE_VALUE_FIELDS:
-            if old != new:
-                out.append(name)
-        elif isinstance(old, dict) and isinstance(new, dict):
-            out.extend(_config_changes(old, new, name + "."))
-        elif old != new:
-            out.append(name)
-    for name in WHOLE_VALUE_FIELDS:
-        # A run saved before the field existed ran with its empty default.
-        if not prefix and name not in saved and resolved.get(name):
-            out.append(name)
-    return sorted(out)
 
 
 class Trainer:
@@ -428,13 +355,13 @@ class Trainer:
             where = str(config_path.parent)
         else:
             where = str(config_path.parent / CHECKPOINT_FILE)
-        changed = _config_changes(saved, resolved)
+        changed = config_changes(saved, resolved)
         if changed:
             raise ShieldkitError(
                 f"{where} was trained with another config ({', '.join(changed)} "
                 f"differ); resume with the same settings or choose another --out"
             )
-        added = set(self.added_fields) | set(_config_additions(saved, resolved))
+        added = set(self.added_fields) | set(config_additions(saved, resolved))
         self.added_fields = tuple(sorted(added))
 
     # -- checkpoints -------------------------------------------------------------------------

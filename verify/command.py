@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
+from shieldkit.run_dir import CONFIG_FILE
 from shieldkit.shield_io import Shield, load_shield
 from shieldkit.verify.results import (
     VerificationResult,
@@ -59,7 +60,7 @@ DEFAULT_MAX_VIOLATIONS = 1000
 
 def _check_run_config(run_dir: Path, shield: Shield) -> None:
     """ShieldFileError when the run's config.json names another env, layout or agent count."""
-    cfg_path = run_dir / "config.json"
+    cfg_path = run_dir / CONFIG_FILE
     if not cfg_path.is_file():
         return
     try:
@@ -461,7 +462,8 @@ def run_report_command(args: argparse.Namespace) -> int:
     Exit 0 when every run's shield is certified, 1 when any verification found a violation or
     a deadlock (the report is written either way).
     """
-    from shieldkit.verify.report import RunSection, read_metrics, write_sections
+    from shieldkit.run_dir import METRICS_FILE, read_metrics
+    from shieldkit.verify.report import RunSection, write_sections
 
     sections = []
     for run in args.runs:
@@ -470,7 +472,7 @@ def run_report_command(args: argparse.Namespace) -> int:
             raise ShieldkitError(f"not a run directory: {path}")
         shield = load_for_verify(path)
         result = verify_shield(shield, None)
-        metrics_file = path / "metrics.csv"
+        metrics_file = path / METRICS_FILE
         metrics = read_metrics(metrics_file) if metrics_file.is_file() else None
         sections.append(RunSection(path.name or str(path), result, metrics))
     index = write_sections(sections, args.out, "shieldkit training and verification report")

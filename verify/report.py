@@ -22,7 +22,6 @@ no global backend switch).
 from __future__ import annotations
 
 import base64
-import csv
 import html
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -454,23 +453,6 @@ def draw_learning_curves(sections: Sequence[RunSection], path: Path) -> Path | N
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     return _save(fig, path)
-
-
-def read_metrics(path: Path) -> dict[str, np.ndarray]:
-    """The numeric columns of a ``metrics.csv`` (empty cells become NaN)."""
-    with path.open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    if not rows:
-        return {}
-    out: dict[str, np.ndarray] = {}
-    for key in rows[0]:
-        try:
-            out[key] = np.array(
-                [float(r[key]) if r[key] not in ("", None) else np.nan for r in rows]
-            )
-        except ValueError:
-            continue
-    return out
 
 
 def violation_rows(result: VerificationResult) -> list[tuple[str, str, str, str]]:

@@ -5,7 +5,6 @@ last 10% of training."""
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,6 +14,8 @@ import numpy as np
 
 from shieldkit.errors import ShieldkitError
 from shieldkit.experiment.grid import TrialResult, TrialSpec
+from shieldkit.run_dir import METRICS_FILE
+from shieldkit.run_dir import read_metrics as run_dir_metrics
 
 SMOOTH_WINDOW = 10_000
 """Moving-window width in environment steps (the paper's figures)."""
@@ -24,13 +25,12 @@ FINAL_FRACTION = 0.1
 
 def read_metrics(run_dir: Path) -> dict[str, np.ndarray]:
     """The columns ``env_steps``, ``return`` and ``unsafe_actions`` of a run's metrics.csv."""
-    path = run_dir / "metrics.csv"
+    path = run_dir / METRICS_FILE
     if not path.exists():
-        raise ShieldkitError(f"{run_dir} has no metrics.csv (is it a run directory?)")
-    with path.open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
+        raise ShieldkitError(f"{run_dir} has no {METRICS_FILE} (is it a run directory?)")
+    columns = run_dir_metrics(path)
     cols = ("env_steps", "return", "unsafe_actions")
-    return {c: np.array([float(r[c]) for r in rows], dtype=np.float64) for c in cols}
+    return {c: columns.get(c, np.zeros(0)).astype(np.float64) for c in cols}
 
 
 def smoothed_curve(

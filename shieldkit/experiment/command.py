@@ -15,6 +15,7 @@ from shieldkit.errors import ShieldkitError
 from shieldkit.experiment.grid import DOMAINS, Domain, TrialResult, check_trial_matches, make_specs
 from shieldkit.experiment.report import write_report
 from shieldkit.experiment.trials import run_local, run_ray
+from shieldkit.run_dir import TRIAL_FILE
 
 
 def run_experiment(
@@ -43,14 +44,13 @@ def run_experiment(
     specs = make_specs(out, trials, preset, steps, methods, domains, extra)
     for spec in specs:
         check_trial_matches(spec)
-    done_already = {s.name for s in specs if (Path(s.run_dir) / "trial.json").exists()}
+    done_already = {s.name for s in specs if (Path(s.run_dir) / TRIAL_FILE).exists()}
     if report_only:
         finished = [s for s in specs if s.name in done_already]
         if not finished:
             raise ShieldkitError(f"no finished trial under {out / 'runs'} to report on")
         results = [
-            TrialResult(**json.loads((Path(s.run_dir) / "trial.json").read_text()))
-            for s in finished
+            TrialResult(**json.loads((Path(s.run_dir) / TRIAL_FILE).read_text())) for s in finished
         ]
         unfinished = [s.name for s in specs if s.name not in done_already]
         return write_report(out, finished, results, argv, 0.0, unfinished), results

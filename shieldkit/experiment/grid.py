@@ -4,7 +4,6 @@ a run directory holds the trial an experiment asks for."""
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from shieldkit.config import METHODS
 from shieldkit.errors import ShieldkitError
+from shieldkit.run_dir import read_config
 
 if TYPE_CHECKING:
     from shieldkit.config import TrainConfig
@@ -131,13 +131,9 @@ def check_trial_matches(spec: TrialSpec) -> None:
     another preset, step count, method, seed or domain: an experiment never reuses it."""
     from shieldkit.config import preset_config
 
-    config_path = Path(spec.run_dir) / "config.json"
-    if not config_path.is_file():
+    saved = read_config(Path(spec.run_dir))
+    if saved is None:
         return
-    try:
-        saved = json.loads(config_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ShieldkitError(f"{config_path}: not valid JSON") from None
     steps = spec.steps
     if steps is None:
         steps = preset_config(spec.preset, spec.domain.env).total_steps

@@ -16,6 +16,7 @@ from shieldkit.experiment.figures import plot_figures
 from shieldkit.experiment.grid import TrialResult, TrialSpec
 from shieldkit.experiment.projection import projection
 from shieldkit.fileio import atomic_write_text
+from shieldkit.run_dir import read_config
 from shieldkit.shield_meta import PAPER_HIDDEN
 
 
@@ -71,9 +72,9 @@ def write_report(
     figures = plot_figures(agg, out)
     configs = {}
     for s in specs:
-        cfg = Path(s.run_dir) / "config.json"
-        if cfg.exists():
-            configs[s.domain.name] = json.loads(cfg.read_text())
+        cfg = read_config(Path(s.run_dir))
+        if cfg is not None:
+            configs[s.domain.name] = cfg
     counts = sorted({e["trials"] for methods in agg.values() for e in methods.values()})
     trials = f"{counts[0]}-{counts[-1]}" if counts else "0"
     if len(counts) == 1:

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 from shieldkit.errors import ShieldkitError, guarded
 from shieldkit.experiment.grid import TrialResult, TrialSpec
 from shieldkit.fileio import atomic_write_text, exclusive_lock
+from shieldkit.run_dir import METRICS_FILE, SHIELD_FILENAME, TRIAL_FILE, VERIFICATION_FILE
 
 if TYPE_CHECKING:
     from shieldkit.verify.results import VerificationResult
@@ -55,11 +56,11 @@ def _run_trial_locked(spec: TrialSpec) -> TrialResult:
     from shieldkit.verify.results import positions_key
 
     run_dir = Path(spec.run_dir)
-    marker = run_dir / "trial.json"
+    marker = run_dir / TRIAL_FILE
     if marker.exists():
         data = json.loads(marker.read_text())
         return TrialResult(**data)
-    resumed = (run_dir / "metrics.csv").exists()
+    resumed = (run_dir / METRICS_FILE).exists()
     t0 = time.perf_counter()
     # What ``shieldkit train`` prints and exits with, errors included.
     code = guarded(lambda: run_training(spec.train_config(), run_dir))
@@ -67,7 +68,7 @@ def _run_trial_locked(spec: TrialSpec) -> TrialResult:
     verified: bool | None = None
     violating: int | None = None
     extra: dict[str, Any] = {"resumed": resumed, "train_seconds": train_seconds}
-    if code == 0 and spec.domain.env == "gridworld" and (run_dir / "shield.safetensors").exists():
+    if code == 0 and spec.domain.env == "gridworld" and (run_dir / SHIELD_FILENAME).exists():
         checked: list[VerificationResult] = []
         guarded(lambda: _verify_trial(run_dir, checked))
         if checked:
@@ -101,7 +102,7 @@ def _verify_trial(run_dir: Path, checked: list[VerificationResult]) -> int:
     stream = StreamOptions(max_listed=DEFAULT_MAX_VIOLATIONS, progress=sys.stderr.isatty())
     result = verify_shield(shield, "exhaustive", stream=stream)
     print("\n".join(summary_lines(result)))
-    result.write_json(run_dir / "verification.json")
+    result.write_json(run_dir / VERIFICATION_FILE)
     checked.append(result)
     if result.certified:
         cert = cert_mod.build_certificate(result, shield, run_dir)

@@ -185,11 +185,11 @@ def test_resuming_with_another_env_override_is_refused(
 
 
 def test_a_run_saved_before_env_overrides_existed_resumes_only_without_them() -> None:
-    from shieldkit.train import _config_changes
+    from shieldkit.run_dir import config_changes
 
-    assert _config_changes({"seed": 0}, {"seed": 0, "env_config": {}}) == []
+    assert config_changes({"seed": 0}, {"seed": 0, "env_config": {}}) == []
     with_override = {"seed": 0, "env_config": {"unsafe_reward": -10.0}}
-    assert _config_changes({"seed": 0}, with_override) == ["env_config"]
+    assert config_changes({"seed": 0}, with_override) == ["env_config"]
 
 
 def test_vectorized_shield_units_run_b_times_fewer_shield_rounds(tmp_path: Path) -> None:

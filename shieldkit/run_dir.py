@@ -1,0 +1,171 @@
+"""The run directory of ``shieldkit train``: the names of its files, its ``config.json`` (read,
+and compared with the config of a resumed run), the header and the reader of its
+``metrics.csv``. The trainer writes it (``shieldkit.train``); the experiment, ``shieldkit
+verify`` / ``report`` and the demo read it through here. No torch.
+
+Files: ``config.json`` (every resolved config value), ``metrics.csv`` (one row per finished
+episode, ``metric_columns``), ``checkpoint.pt`` and ``manifest.json`` (resumable state,
+``shieldkit.checkpoint``), ``policy.safetensors``, ``shield.safetensors`` (shielded methods),
+``shield_diagnostics.csv`` (shielded), ``counterexamples.csv`` (``cegis``); an experiment adds
+``trial.json`` and, for verified trials, ``verification.json`` (and ``certificate.json``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shieldkit.errors import ShieldkitError
+from shieldkit.shield_meta import SHIELD_FILENAME
+
+CONFIG_FILE = "config.json"
+"""Every resolved value of the run's ``TrainConfig`` (``config.config_to_dict``)."""
+METRICS_FILE = "metrics.csv"
+"""One row per finished episode (``metric_columns``)."""
+CHECKPOINT_FILE = "checkpoint.pt"
+"""The resumable state (``shieldkit.checkpoint``)."""
+POLICY_FILENAME = "policy.safetensors"
+"""The policy file inside a run directory (``shieldkit.policy_io``)."""
+SEARCH_FILE = "counterexamples.csv"
+"""``cegis``: one row per counterexample search (``train.SEARCH_COLUMNS``)."""
+DIAGNOSTICS_FILE = "shield_diagnostics.csv"
+"""Shielded methods: one row every ``DIAGNOSTICS_EVERY`` shield rounds, ``env_steps``,
+``shield_round`` and ``shield_losses.DIAGNOSTIC_COLUMNS`` (the unbiased false-safe rate over every
+held unsafe transition, F_i* logit percentiles, the share where D is the max)."""
+TRIAL_FILE = "trial.json"
+"""An experiment's finished trial (``shieldkit.experiment.TrialResult``)."""
+VERIFICATION_FILE = "verification.json"
+"""The verification JSON of a run's shield, where a command wrote it."""
+
+__all__ = [
+    "CHECKPOINT_FILE",
+    "CONFIG_FILE",
+    "DIAGNOSTICS_FILE",
+    "METRICS_FILE",
+    "POLICY_COLUMNS",
+    "POLICY_FILENAME",
+    "RESUMABLE_CHANGES",
+    "SEARCH_FILE",
+    "SHIELD_COLUMNS",
+    "SHIELD_FILENAME",
+    "TRIAL_FILE",
+    "VERIFICATION_FILE",
+    "WHOLE_VALUE_FIELDS",
+    "config_additions",
+    "config_changes",
+    "metric_columns",
+    "read_config",
+    "read_metrics",
+]
+
+POLICY_COLUMNS = ("loss_policy", "loss_ppo", "entropy", "loss_value", "loss_us")
+"""MAPPO terms logged with every episode (values of the last update round)."""
+
+SHIELD_COLUMNS = (
+    "shield_loss",
+    "shield_loss_f",
+    "shield_loss_det",
+    "shield_loss_nr",
+    "shield_false_safe",
+    "shield_false_unsafe",
+)
+"""Shield terms logged with every episode (values of the last update round)."""
+
+RESUMABLE_CHANGES = frozenset({"total_steps", "stop_at_steps", "progress", "tensorboard"})
+"""Config fields that may differ between a run and its resumption."""
+
+WHOLE_VALUE_FIELDS = frozenset({"env_config"})
+"""Dict-valued config fields compared as a whole on resume: a key one side lacks is a change
+(an environment override added or dropped), not a field added to the code since."""
+
+
+def metric_columns(agents: int) -> list[str]:
+    """The header of ``metrics.csv`` for K = ``agents``."""
+    allowed = [f"allowed_agent{k}" for k in range(agents)]
+    return [
+        "env_steps",
+        "episode",
+        "return",
+        "length",
+        "unsafe_actions",
+        *allowed,
+        *POLICY_COLUMNS,
+        *SHIELD_COLUMNS,
+    ]
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray]:
+    """The numeric columns of a ``metrics.csv`` (empty cells become NaN; no rows: ``{}``)."""
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return {}
+    out: dict[str, np.ndarray] = {}
+    for key in rows[0]:
+        try:
+            out[key] = np.array(
+                [float(r[key]) if r[key] not in ("", None) else np.nan for r in rows]
+            )
+        except ValueError:
+            continue
+    return out
+
+
+def read_config(run_dir: Path) -> dict[str, Any] | None:
+    """The run's ``config.json`` (None when it has none); ShieldkitError when it is not JSON."""
+    path = run_dir / CONFIG_FILE
+    if not path.is_file():
+        return None
+    try:
+        config: dict[str, Any] = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ShieldkitError(f"{path}: not valid JSON") from None
+    return config
+
+
+def config_additions(
+    saved: dict[str, Any], resolved: dict[str, Any], prefix: str = ""
+) -> list[str]:
+    """``dotted.key=value`` (value as JSON) of every field of ``resolved`` that ``saved`` lacks:
+    fields added to the code since the run was saved, which a resume fills with today's value."""
+    out: list[str] = []
+    for key, new in resolved.items():
+        name = prefix + key
+        if key not in saved:
+            out.append(f"{name}={json.dumps(new)}")
+        elif (
+            isinstance(new, dict)
+            and isinstance(saved[key], dict)
+            and name not in WHOLE_VALUE_FIELDS
+        ):
+            out.extend(config_additions(saved[key], new, name + "."))
+    return sorted(out)
+
+
+def config_changes(saved: dict[str, Any], resolved: dict[str, Any], prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ; fields that ``saved`` lacks (added to the code since)
+    and ``RESUMABLE_CHANGES`` are not differences."""
+    out: list[str] = []
+    for key, old in saved.items():
+        name = prefix + key
+        if name in RESUMABLE_CHANGES or key not in resolved:
+            if key not in resolved:
+                out.append(name)
+            continue
+        new = resolved[key]
+        if name in WHOLE_VALUE_FIELDS:
+            if old != new:
+                out.append(name)
+        elif isinstance(old, dict) and isinstance(new, dict):
+            out.extend(config_changes(old, new, name + "."))
+        elif old != new:
+            out.append(name)
+    for name in WHOLE_VALUE_FIELDS:
+        # A run saved before the field existed ran with its empty default.
+        if not prefix and name not in saved and resolved.get(name):
+            out.append(name)
+    return sorted(out)
