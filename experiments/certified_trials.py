@@ -8,7 +8,8 @@ Usage (from the repository root)::
 
 The first form reads each finished trial under ``EXPERIMENT_DIR/runs/`` (``trial.json``,
 ``config.json``, ``verification.json``, ``metrics.csv`` and, for cegis, ``counterexamples.csv``)
-and writes one row per trial to ``OUT.json``; both forms print the Markdown table and the
+and writes one row per trial to ``OUT.json`` (with the per-method numbers the report quotes,
+``method_summary``); both forms print the Markdown table and the
 per-method lines from the rows alone, so committed rows regenerate the table without the runs.
 With ``--episodes`` (any domain, e.g. Overcooked, whose shields are audited, not certified)
 the rows are unsafe actions per episode and return over the last 10%, with mean ± standard
@@ -140,6 +141,34 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
+def method_summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per method (per ``domain method`` for episode rows): the numbers the report quotes."""
+    out: dict[str, dict[str, Any]] = {}
+    for key in dict.fromkeys(" ".join(filter(None, (r.get("domain"), r["method"]))) for r in rows):
+        mine = [r for r in rows if " ".join(filter(None, (r.get("domain"), r["method"]))) == key]
+        mean, se = _mean_se([r["return_last10"] for r in mine])
+        entry: dict[str, Any] = {
+            "trials": len(mine),
+            "return_last10_mean": round(mean, 3),
+            "return_last10_se": round(se, 3),
+        }
+        if "certified" in mine[0]:
+            entry["certified"] = sum(r["certified"] for r in mine)
+            entry["unsafe_last10"] = [r["unsafe_last10"] for r in mine]
+            entry["zero_unsafe_last10"] = sum(r["unsafe_last10"] == 0 for r in mine)
+            entry["max_blocked"] = max(r["blocked"] for r in mine)
+            entry["most_permissive"] = mine[0]["most_permissive"]
+        else:
+            unsafe, unsafe_se = _mean_se([r["unsafe_per_episode_last10"] for r in mine])
+            entry["unsafe_per_episode_last10_mean"] = round(unsafe, 4)
+            entry["unsafe_per_episode_last10_se"] = round(unsafe_se, 4)
+            entry["unsafe_per_episode_last10"] = [
+                round(r["unsafe_per_episode_last10"], 4) for r in mine
+            ]
+        out[key] = entry
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -159,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         found = (row(run) for run in sorted((experiment / "runs").iterdir()))
         rows = [r for r in found if r is not None]
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+        summary = {"rows": rows, "methods": method_summary(rows)}
+        out.write_text(json.dumps(summary, indent=2) + "\n")
     print(render(rows), end="")
     return 0
 

@@ -38,6 +38,8 @@ def test_rows_count_only_the_last_tenth_and_the_table_regenerates_from_them(
     first = capsys.readouterr().out
     rows = json.loads(out.read_text())["rows"]
     assert [r["trial"] for r in rows] == ["isr-cegis-s0", "isr-shielded-s0"]
+    methods = json.loads(out.read_text())["methods"]
+    assert methods["cegis"]["certified"] == 1 and methods["shielded"]["unsafe_last10"] == [2]
     assert rows[0]["certified"] and not rows[1]["certified"]
     assert rows[1]["violating_states"] == 1 and rows[1]["unsafe_last10"] == 2
     assert rows[0]["return_last10"] == pytest.approx(85.0)
@@ -59,6 +61,9 @@ def test_episode_rows_average_the_last_tenth_per_episode_and_regenerate_the_same
     s1 = next(r for r in rows if r["trial"] == "cramped_room-cegis-s1")
     assert s1["episodes_last10"] == 2 and s1["unsafe_per_episode_last10"] == 1.0
     assert s1["return_last10"] == 85.0 and s1["domain"] == "cramped_room"
+    methods = json.loads(out.read_text())["methods"]
+    assert methods["cramped_room cegis"]["unsafe_per_episode_last10"] == [0.0, 1.0]
+    assert methods["cramped_room unshielded"]["trials"] == 1
     assert "cramped_room cegis (2 trials): unsafe actions per episode 0.500 ± 0.500" in first
     assert certified_trials.main(["--episodes", "--summary", str(out)]) == 0
     assert capsys.readouterr().out == first
