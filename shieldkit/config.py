@@ -204,16 +204,7 @@ class CounterexampleConfig:
     ``shield.safetensors`` is the masking shield. This is what a deployment does: the shield in
     service changes only to one that passed the audit."""
 
-    act_with_clean_after: float = 0.0
-    """With ``act_with_clean``: the share of ``total_steps`` after which a clean shield is put
-    in service; before it the shield being trained masks the policy, as without the option."""
-
     def __post_init__(self) -> None:
-        if not 0.0 <= self.act_with_clean_after <= 1.0:
-            raise ShieldkitError(
-                "counterexamples.act_with_clean_after must lie in [0, 1], got "
-                f"{self.act_with_clean_after}"
-            )
         if self.deadlocks < 0:
             raise ShieldkitError(f"counterexamples.deadlocks must be >= 0, got {self.deadlocks}")
         if self.certify_rounds < 0:

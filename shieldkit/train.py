@@ -698,9 +698,7 @@ class Trainer:
             self._update_shield(final=True, store_unsafe_only=unsafe_only)
             found = self._search_counterexamples(shield_round + extra, phase)
         clean = _clean(found)
-        cx = self.config.counterexamples
-        in_service = self.env_steps >= cx.act_with_clean_after * self.config.total_steps
-        if clean and cx.act_with_clean and in_service:
+        if clean and self.config.counterexamples.act_with_clean:
             self._keep_clean_shield()
         return clean
 

@@ -406,26 +406,6 @@ def test_a_clean_search_puts_that_shield_in_service_and_the_trained_one_moves_on
     trainer.close()
 
 
-def test_before_act_with_clean_after_a_clean_search_leaves_the_trained_shield_masking(
-    tmp_path: Path,
-) -> None:
-    items = [
-        "counterexamples.certify_rounds=5",
-        "counterexamples.act_with_clean=true",
-        "counterexamples.act_with_clean_after=0.5",
-    ]
-    trainer = Trainer(apply_overrides(CEGIS, items), tmp_path)
-    for _ in range(20):
-        trainer._step()
-    _fake_search(trainer, [0, 0])
-    trainer._update_shield()  # at 320 of 1,200 steps: before half-way
-    assert trainer.clean_shield is None and trainer.masking_shield is trainer.shield
-    trainer.env_steps = 600
-    trainer._update_shield()
-    assert trainer.clean_shield is not None
-    trainer.close()
-
-
 def _search_rows(run: Path) -> list[dict[str, str]]:
     with open(run / "counterexamples.csv", newline="") as fh:
         return list(csv.DictReader(fh))
@@ -450,7 +430,6 @@ def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_re
         "certify_rounds": 0,
         "certify_deadlocks": False,
         "act_with_clean": False,
-        "act_with_clean_after": 0.0,
     }
     with pytest.raises(ShieldkitError, match=r"counterexamples\.every"):
         train(apply_overrides(CEGIS, ["counterexamples.every=3"]), tmp_path)
