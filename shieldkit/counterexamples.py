@@ -530,31 +530,32 @@ def search_overcooked(
     joint = np.stack(np.meshgrid(*([np.arange(NUM_ACTIONS)] * k), indexing="ij"), axis=-1).reshape(
         -1, k
     )  # [A^K, K]
-    # Only states where some joint action is unsafe (the chefs close enough to collide) can
-    # hold a counterexample; collisions depend on the positions alone, so test those first.
-    positions = overcooked_positions(layout, state)  # [N, 2, 2]
+    # One row per distinct (state, obs), in the order of the first occurrence.
+    flat = np.ascontiguousarray(np.concatenate([state, obs.reshape(len(state), -1)], axis=1))
+    keys = flat.view(np.dtype((np.void, flat.shape[1]))).reshape(-1)
+    _, first = np.unique(keys, return_index=True)
+    distinct = np.sort(first)
+    state, obs = state[distinct], obs[distinct]
     n, j = len(state), len(joint)
+    # Collisions depend on the positions alone.
     bad = overcooked_unsafe(
         layout,
-        np.broadcast_to(positions[:, None], (n, j, 2, 2)),
+        np.broadcast_to(overcooked_positions(layout, state)[:, None], (n, j, 2, 2)),
         None,
         np.broadcast_to(joint[None], (n, j, k)),
     )  # [N, A^K]
+    # Only states where some joint action is unsafe (the chefs close enough to collide) can
+    # hold a counterexample; the others are evaluated only for over-blocked actions.
     near = np.flatnonzero(bad.any(axis=1))
-    # One row per distinct (state, obs), in the order of the first occurrence.
-    flat = np.ascontiguousarray(
-        np.concatenate([state[near], obs[near].reshape(near.size, -1)], axis=1)
-    )
-    keys = flat.view(np.dtype((np.void, flat.shape[1]))).reshape(-1)
-    _, first = np.unique(keys, return_index=True)
-    pick = near[np.sort(first)]
-    state, obs, bad = state[pick], obs[pick], bad[pick]
-    m = len(pick)
-    allowed = np.asarray(shield.allowed(obs)) if m else np.zeros((0, k, NUM_ACTIONS), bool)
-    permitted = np.ones((m, j), bool)
+    evaluate = np.arange(n) if permissive else near
+    allowed = np.zeros((n, k, NUM_ACTIONS), bool)
+    if evaluate.size:
+        allowed[evaluate] = np.asarray(shield.allowed(obs[evaluate]))
+    permitted = np.ones((near.size, j), bool)
     for agent in range(k):
-        permitted &= allowed[:, agent][:, joint[:, agent]]
-    s_idx, j_idx = np.nonzero(bad & permitted)
+        permitted &= allowed[near, agent][:, joint[:, agent]]
+    s_near, j_idx = np.nonzero(bad[near] & permitted)
+    s_idx = near[s_near]
     parts = [
         CounterexampleRows(
             obs=obs[s_idx],
@@ -563,39 +564,25 @@ def search_overcooked(
             unsafe=np.ones(s_idx.size, bool),
         )
     ]
-    searched = m
     overblocked = 0
     if permissive:
         if k != 2:
             raise ShieldkitError("Overcooked counterexamples need exactly 2 chefs")
-        w_obs, w_state = buffer.gather_raw(envs, steps, ("obs", "state"))
-        flat = np.ascontiguousarray(
-            np.concatenate([w_state, w_obs.reshape(len(w_state), -1)], axis=1)
+        o_idx, o_joint = overcooked_overblocked(
+            bad.reshape(-1, NUM_ACTIONS, NUM_ACTIONS), allowed, permissive
         )
-        keys = flat.view(np.dtype((np.void, flat.shape[1]))).reshape(-1)
-        _, first = np.unique(keys, return_index=True)
-        every = np.sort(first)
-        w_obs, w_state = w_obs[every], w_state[every]
-        w_bad = overcooked_unsafe(
-            layout,
-            np.broadcast_to(overcooked_positions(layout, w_state)[:, None], (len(every), j, 2, 2)),
-            None,
-            np.broadcast_to(joint[None], (len(every), j, k)),
-        ).reshape(-1, NUM_ACTIONS, NUM_ACTIONS)
-        w_allowed = np.asarray(shield.allowed(w_obs))
-        o_idx, o_joint = overcooked_overblocked(w_bad, w_allowed, permissive)
         parts.append(
             CounterexampleRows(
-                obs=w_obs[o_idx],
-                state=w_state[o_idx],
+                obs=obs[o_idx],
+                state=state[o_idx],
                 joint_actions=o_joint.astype(np.uint8),
                 unsafe=np.zeros(o_idx.size, bool),
             )
         )
-        searched, overblocked = len(every), int(o_idx.size)
+        overblocked = int(o_idx.size)
     return SearchResult(
         rows=CounterexampleRows.concat(parts),
-        states_searched=searched,
+        states_searched=int(evaluate.size),
         violating_states=int(np.unique(s_idx).size),
         unsafe_rows=int(s_idx.size),
         deadlocked_states=0,
