@@ -11,7 +11,7 @@ Shapes: B states (or envs), K agents, A actions per agent, S state features.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -21,6 +21,9 @@ from torch.nn import functional as F_nn
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.nets import PAPER_HIDDEN, GroupedMLP, mlp
 from shieldkit.shield_meta import ShieldMeta
+
+ArrayT = TypeVar("ArrayT", torch.Tensor, np.ndarray)
+"""A torch tensor or a numpy array (``allowed_actions`` works on either)."""
 
 POSACT = "softplus"
 """The positive activation of the normalisation (Section 3.1.2: softplus works well)."""
@@ -256,8 +259,9 @@ def mix_safety(d: torch.Tensor, f_taken: torch.Tensor) -> torch.Tensor:
     return torch.where(d > least, d, least)
 
 
-def allowed_actions(f: torch.Tensor, threshold: float) -> torch.Tensor:
-    """H_i(s) = {a_i : F_i(s, a_i) > t} (Section 3.1): ``f`` [..., K, A] -> bool [..., K, A]."""
+def allowed_actions(f: ArrayT, threshold: float) -> ArrayT:
+    """H_i(s) = {a_i : F_i(s, a_i) > t} (Section 3.1): ``f`` [..., K, A] -> bool [..., K, A]
+    (a torch tensor or a numpy array, returned as the same kind)."""
     return f > threshold
 
 
@@ -377,7 +381,7 @@ class LearnedShield(nn.Module):
 
     def allowed(self, obs: np.ndarray, batch_size: int = 8192) -> np.ndarray:
         """The Shield protocol: H_i(s) for numpy observations -> bool [B, K, A]."""
-        return self.safety(obs, batch_size) > self.threshold
+        return allowed_actions(self.safety(obs, batch_size), self.threshold)
 
 
 def config_from_meta(meta: ShieldMeta) -> ShieldNetConfig:

@@ -91,6 +91,7 @@ from shieldkit.run_dir import (
     config_changes,
     metric_columns,
 )
+from shieldkit.shield import allowed_actions
 
 DIAGNOSTICS_EVERY = 10
 """Shield rounds between two rows of ``shield_diagnostics.csv`` (round 0 is the first)."""
@@ -581,7 +582,7 @@ class Trainer:
                 shield = self.masking_shield
                 safety = shield.individual_safety(obs)
                 check_finite("shield safety F_i", safety)
-                mask = safety > shield.threshold
+                mask = allowed_actions(safety, shield.threshold)
             else:
                 mask = torch.ones(logits.shape, dtype=torch.bool)
             actions, logp = _sample_actions(logits, mask, self.sample_gen)
