@@ -185,9 +185,12 @@ def plot(summary: dict[str, Any], out: Path) -> Path:
                 ys = series.get(key, [])
                 if xs and ys:
                     ax.plot(xs, ys, style, color=colors[arm], label=label, linewidth=1.2)
+    from matplotlib.ticker import FuncFormatter
+
     for ax, _, _, title in panels:
         ax.set_title(title, fontsize=11)
         ax.set_xlabel("environment steps")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1e3:.0f}K"))
         ax.grid(alpha=0.3)
     axes[0, 1].set_yscale("symlog", linthresh=0.01)
     axes[0, 0].legend(fontsize=8)
