@@ -352,6 +352,25 @@ def gridworld_allowed_unsafe(ev: Any) -> tuple[np.ndarray, np.ndarray]:
     return n.astype(np.int64), joint
 
 
+def _overblocked_joint_actions(
+    allowed: np.ndarray, conflict: np.ndarray, limit: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The blocked (state, agent, action) entries with no conflict, as joint actions.
+
+    ``allowed`` and ``conflict`` bool [N, K, A] (conflict: the action is unsafe with some
+    allowed action of another agent). At most ``limit`` entries, evenly spaced over all found
+    (state order); each becomes the joint action with that action for its agent and the other
+    agents' first allowed action. Returns (state index int64 [M], joint action int64 [M, K]).
+    """
+    n, i, a = np.nonzero(~allowed & ~conflict & allowed.any(axis=-1, keepdims=True))
+    if n.size > limit:
+        keep = np.unique(np.linspace(0, n.size - 1, limit).round().astype(np.int64))
+        n, i, a = n[keep], i[keep], a[keep]
+    joint = allowed.argmax(axis=-1).astype(np.int64)[n]
+    joint[np.arange(n.size), i] = a
+    return n.astype(np.int64), joint
+
+
 def gridworld_overblocked(ev: Any, limit: int) -> tuple[np.ndarray, np.ndarray]:
     """Blocked actions the shield could allow without a violation, as safe joint actions.
 
@@ -368,12 +387,7 @@ def gridworld_overblocked(ev: Any, limit: int) -> tuple[np.ndarray, np.ndarray]:
     bad = same | swap  # [N, K, K, A, A]
     allowed = ev.allowed  # [N, K, A]
     conflict = (bad & allowed[:, None, :, None, :]).any(axis=(2, 4))  # [N, K(i), A(a_i)]
-    n, i, a = np.nonzero(~allowed & ~conflict & allowed.any(axis=-1, keepdims=True))
-    if n.size > limit:
-        keep = np.unique(np.linspace(0, n.size - 1, limit).round().astype(np.int64))
-        n, i, a = n[keep], i[keep], a[keep]
-    joint = allowed.argmax(axis=-1).astype(np.int64)[n]
-    joint[np.arange(n.size), i] = a
+    n, joint = _overblocked_joint_actions(allowed, conflict, limit)
     if n.size:
         ok = ~unsafe(ev.layout, ev.states[n], joint, ev.freeze_on_goal).unsafe
         n, joint = n[ok], joint[ok]
@@ -499,13 +513,7 @@ def overcooked_overblocked(
         ],
         axis=1,
     )  # [N, 2, A]
-    n, i, a = np.nonzero(~allowed & ~conflict & allowed.any(axis=-1, keepdims=True))
-    if n.size > limit:
-        keep = np.unique(np.linspace(0, n.size - 1, limit).round().astype(np.int64))
-        n, i, a = n[keep], i[keep], a[keep]
-    joint = allowed.argmax(axis=-1).astype(np.int64)[n]
-    joint[np.arange(n.size), i] = a
-    return n.astype(np.int64), joint
+    return _overblocked_joint_actions(allowed, conflict, limit)
 
 
 def search_overcooked(
