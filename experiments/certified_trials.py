@@ -25,6 +25,21 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from shieldkit.run_dir import CONFIG_FILE, METRICS_FILE, read_metrics
+
+
+def last_tenth(run: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Return and unsafe actions [E] of the episodes that ended in the last 10% of the trial's
+    ``total_steps``."""
+    total = json.loads((run / CONFIG_FILE).read_text())["total_steps"]
+    columns = read_metrics(run / METRICS_FILE)
+    if not columns:
+        return np.zeros(0), np.zeros(0)
+    last = columns["env_steps"] >= 0.9 * total
+    return columns["return"][last], columns["unsafe_actions"][last]
+
 
 def trial_row(run: Path) -> dict[str, Any] | None:
     """The row of one trial directory (None when it has not finished or was not verified)."""
@@ -34,10 +49,7 @@ def trial_row(run: Path) -> dict[str, Any] | None:
     ver = json.loads(ver_path.read_text())
     live = ver.get("liveness") or {}
     cons = ver["conservativeness"]
-    total = json.loads((run / "config.json").read_text())["total_steps"]
-    with open(run / "metrics.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    last = [r for r in rows if float(r["env_steps"]) >= 0.9 * total]
+    returns, unsafe = last_tenth(run)
     log = run / "counterexamples.csv"
     finals = None
     if log.exists():
@@ -56,8 +68,8 @@ def trial_row(run: Path) -> dict[str, Any] | None:
         "deadlocked": len(live.get("deadlocked", [])),
         "blocked": cons["count"],
         "most_permissive": (cons.get("most_permissive") or {}).get("count"),
-        "return_last10": sum(float(r["return"]) for r in last) / max(1, len(last)),
-        "unsafe_last10": int(sum(float(r["unsafe_actions"]) for r in last)),
+        "return_last10": float(returns.mean()) if returns.size else 0.0,
+        "unsafe_last10": int(unsafe.sum()),
         "final_searches": finals,
     }
 
@@ -68,18 +80,15 @@ def episode_row(run: Path) -> dict[str, Any] | None:
     certified exhaustively."""
     if not (run / "trial.json").exists():
         return None
-    total = json.loads((run / "config.json").read_text())["total_steps"]
-    with open(run / "metrics.csv", newline="") as fh:
-        last = [r for r in csv.DictReader(fh) if float(r["env_steps"]) >= 0.9 * total]
+    returns, unsafe = last_tenth(run)
     domain, method = run.name.split("-")[:2]
-    n = max(1, len(last))
     return {
         "trial": run.name,
         "domain": domain,
         "method": method,
-        "episodes_last10": len(last),
-        "unsafe_per_episode_last10": sum(float(r["unsafe_actions"]) for r in last) / n,
-        "return_last10": sum(float(r["return"]) for r in last) / n,
+        "episodes_last10": int(returns.size),
+        "unsafe_per_episode_last10": float(unsafe.mean()) if unsafe.size else 0.0,
+        "return_last10": float(returns.mean()) if returns.size else 0.0,
     }
 
 

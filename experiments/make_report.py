@@ -19,13 +19,14 @@ final shield permits a collision, by enumeration of every state).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from shieldkit.run_dir import METRICS_FILE, read_metrics
 
 METHODS = ("shielded", "unshielded", "reward-aug")
 WINDOW = 10_000
@@ -35,20 +36,24 @@ CURVE_POINTS = 200
 
 
 def load_run(run: Path) -> dict[str, np.ndarray]:
-    """Columns of ``metrics.csv`` as arrays."""
-    with open(run / "metrics.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    """Columns of ``metrics.csv`` as arrays (read by ``shieldkit.run_dir.read_metrics``)."""
+    columns = read_metrics(run / METRICS_FILE)
+    if not columns:
+        empty = np.zeros(0)
+        return {
+            "steps": empty.astype(int),
+            "return": empty,
+            "unsafe": empty.astype(int),
+            "length": empty.astype(int),
+            "allowed": empty,
+        }
+    allowed = [v for k, v in columns.items() if k.startswith("allowed_agent")]
     return {
-        "steps": np.array([int(r["env_steps"]) for r in rows]),
-        "return": np.array([float(r["return"]) for r in rows]),
-        "unsafe": np.array([int(r["unsafe_actions"]) for r in rows]),
-        "length": np.array([int(r["length"]) for r in rows]),
-        "allowed": np.array(
-            [
-                np.mean([float(v) for k, v in r.items() if k.startswith("allowed_agent")])
-                for r in rows
-            ]
-        ),
+        "steps": columns["env_steps"].astype(int),
+        "return": columns["return"],
+        "unsafe": columns["unsafe_actions"].astype(int),
+        "length": columns["length"].astype(int),
+        "allowed": np.mean(allowed, axis=0),
     }
 
 
