@@ -728,7 +728,6 @@ class Trainer:
             if cx.every and shield_round % cx.every == 0:
                 found = self._search_counterexamples(shield_round)
                 self._certify(found, cx.certify_rounds, shield_round, "certify")
-                # _certify's rounds ran under this round's number; the regular round follows.
         start = time.perf_counter()
         assert self.shield_opt is not None
         stats = shield_update(
