@@ -1,8 +1,9 @@
-"""Loading a trained MAPPO policy (``policy.safetensors``) and running it under a shield.
+"""Saving and loading a trained MAPPO policy (``policy.safetensors``), and running it under a
+shield.
 
 A policy file holds the actor and critic weights and JSON metadata (``shieldkit.policy/1``:
 env, layout, agents, obs_dim, state_dim, num_actions, hidden, method, env_steps), written by
-``shieldkit train``. Loading never runs code. ``shielded_sampler`` turns a policy and a
+``save_policy`` (``shieldkit train``). Loading never runs code. ``shielded_sampler`` turns a policy and a
 shield into the rollout function the sampled audit uses: the deployed system, the policy's
 actions restricted to H_i(s).
 """
@@ -16,8 +17,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import save
 
 from shieldkit.errors import ShieldFileError
+from shieldkit.fileio import atomic_write_bytes
 from shieldkit.mappo import MappoPolicy, sample_actions
 from shieldkit.run_dir import POLICY_FILENAME
 from shieldkit.shield_io import (
@@ -33,6 +36,33 @@ POLICY_FORMAT = "shieldkit.policy/1"
 
 
 _METADATA_KEY = "shieldkit"
+
+
+def save_policy(
+    policy: MappoPolicy,
+    path: str | os.PathLike[str],
+    *,
+    env_id: str,
+    layout: str,
+    method: str,
+    env_steps: int,
+) -> None:
+    """Write ``policy`` (actor and critic weights plus the ``POLICY_FORMAT`` metadata) to
+    ``path``, atomically."""
+    tensors = {n: t.detach().contiguous() for n, t in policy.state_dict().items()}
+    meta = {
+        "format": POLICY_FORMAT,
+        "env_id": env_id,
+        "layout": layout,
+        "agents": policy.agents,
+        "obs_dim": policy.obs_dim,
+        "state_dim": policy.state_dim,
+        "num_actions": policy.num_actions,
+        "hidden": list(policy.hidden),
+        "method": method,
+        "env_steps": env_steps,
+    }
+    atomic_write_bytes(path, save(tensors, metadata={_METADATA_KEY: json.dumps(meta)}))
 
 
 def load_policy(path: str | os.PathLike[str]) -> tuple[MappoPolicy, dict[str, Any]]:

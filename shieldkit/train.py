@@ -76,7 +76,7 @@ from shieldkit.fileio import atomic_write_bytes, atomic_write_text, run_dir_lock
 from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
 from shieldkit.mappo import sample_actions as _sample_actions
 from shieldkit.nets import adam
-from shieldkit.policy_io import POLICY_FORMAT
+from shieldkit.policy_io import save_policy
 from shieldkit.run_dir import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
@@ -461,26 +461,14 @@ class Trainer:
 
     def save_policy(self, path: Path) -> None:
         """``policy.safetensors``: actor and critic weights plus JSON metadata."""
-        tensors = {n: t.detach().contiguous() for n, t in self.policy.state_dict().items()}
-        meta = {
-            "shieldkit": json.dumps(
-                {
-                    "format": POLICY_FORMAT,
-                    "env_id": self.config.env,
-                    "layout": self.config.resolved_layout,
-                    "agents": self.policy.agents,
-                    "obs_dim": self.policy.obs_dim,
-                    "state_dim": self.policy.state_dim,
-                    "num_actions": self.policy.num_actions,
-                    "hidden": list(self.policy.hidden),
-                    "method": self.config.method,
-                    "env_steps": self.env_steps,
-                }
-            )
-        }
-        from safetensors.torch import save
-
-        atomic_write_bytes(path, save(tensors, metadata=meta))
+        save_policy(
+            self.policy,
+            path,
+            env_id=self.config.env,
+            layout=self.config.resolved_layout,
+            method=self.config.method,
+            env_steps=self.env_steps,
+        )
 
     def _load(self, path: Path, resolved: dict[str, Any]) -> None:
         """Check ``path`` against the manifest, then its config against ``resolved``, then
