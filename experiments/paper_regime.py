@@ -26,6 +26,7 @@ import numpy as np
 
 from experiments.make_report import load_run, smooth
 from shieldkit.checkpoint import read_manifest
+from shieldkit.run_dir import CONFIG_FILE, DIAGNOSTICS_FILE, METRICS_FILE, SHIELD_FILENAME
 
 ARMS: dict[str, str] = {
     "as_is": "the paper preset as is",
@@ -52,7 +53,7 @@ def _float(text: str) -> float:
 
 def read_diagnostics(run: Path) -> dict[str, list[float]]:
     """``shield_diagnostics.csv`` as columns (env_steps plus ``DIAG_COLUMNS``); empty if none."""
-    path = run / "shield_diagnostics.csv"
+    path = run / DIAGNOSTICS_FILE
     if not path.exists():
         return {}
     with open(path, newline="") as fh:
@@ -66,7 +67,7 @@ def read_diagnostics(run: Path) -> dict[str, list[float]]:
 def violating_states(run: Path) -> int | None:
     """States where the run's latest shield allows an unsafe joint action (the verifier's
     exhaustive check); None when there is no shield file yet."""
-    if not (run / "shield.safetensors").exists():
+    if not (run / SHIELD_FILENAME).exists():
         return None
     from shieldkit.shield_io import load_shield
     from shieldkit.verify.exhaustive import verify_exhaustive
@@ -76,7 +77,7 @@ def violating_states(run: Path) -> int | None:
 
 def summarize_trial(run: Path) -> dict[str, Any]:
     """One trial: its steps, last-10% statistics, smoothed curves, diagnostics and verdict."""
-    config = json.loads((run / "config.json").read_text())
+    config = json.loads((run / CONFIG_FILE).read_text())
     data = load_run(run)
     steps = data["steps"]
     # The shield file and the diagnostics are those of the last checkpoint; a running trial
@@ -120,7 +121,7 @@ def summarize(root: Path) -> dict[str, Any]:
     arms: dict[str, Any] = {}
     for arm, meaning in ARMS.items():
         runs = sorted((root / arm / "runs").glob("isr-shielded-s*"))
-        trials = [summarize_trial(r) for r in runs if (r / "metrics.csv").exists()]
+        trials = [summarize_trial(r) for r in runs if (r / METRICS_FILE).exists()]
         if trials:
             arms[arm] = {"meaning": meaning, "trials": trials}
     return {"arms": arms}
