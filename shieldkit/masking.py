@@ -27,7 +27,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from shieldkit.errors import ShieldFileError
-from shieldkit.shield_meta import Shield, ShieldMeta
+from shieldkit.shield_meta import Shield, ShieldMeta, fit_problems
 
 REWARD_ONLY_FIELDS = frozenset(
     {
@@ -94,9 +94,7 @@ def check_shield_fits_env(shield: Shield, env: ParallelEnv) -> None:
     """
     meta = shield.meta
     agents = list(env.possible_agents)
-    problems = []
-    if meta.agents != len(agents):
-        problems.append(f"{meta.agents} agents, not {len(agents)}")
+    problems = fit_problems(meta, agents=len(agents))
     for agent in agents:
         shape = env.observation_space(agent).shape
         if shape != (meta.obs_dim,):
@@ -109,9 +107,8 @@ def check_shield_fits_env(shield: Shield, env: ParallelEnv) -> None:
             break
     vec = _vec_env(env)
     if vec is not None and not problems:
-        if meta.env_id != vec.env_id:
-            problems.append(f"environment {meta.env_id!r}, not {vec.env_id!r}")
-        elif not _same_layout(meta, vec):
+        problems = fit_problems(meta, env_id=vec.env_id)
+        if not problems and not _same_layout(meta, vec):
             problems.append(
                 f"layout {meta.layout!r}, not this environment's layout {vec.layout_name!r}"
             )

@@ -26,6 +26,7 @@ from shieldkit.shield_meta import (
     TABLE_FORMAT,
     Shield,
     ShieldMeta,
+    fit_problems,
 )
 
 __all__ = [
@@ -247,16 +248,9 @@ def check_compatible(
     num_actions: int | None = None,
 ) -> None:
     """Raise ShieldFileError unless ``shield`` was made for this environment's observations."""
-    meta = shield.meta
-    problems = []
-    if meta.env_id != env_id:
-        problems.append(f"environment {meta.env_id!r}, not {env_id!r}")
-    if meta.agents != agents:
-        problems.append(f"{meta.agents} agents, not {agents}")
-    if meta.obs_dim != obs_dim:
-        problems.append(f"observation size {meta.obs_dim}, not {obs_dim}")
-    if num_actions is not None and meta.num_actions != num_actions:
-        problems.append(f"{meta.num_actions} actions, not {num_actions}")
+    problems = fit_problems(
+        shield.meta, env_id=env_id, agents=agents, obs_dim=obs_dim, num_actions=num_actions
+    )
     if problems:
         raise ShieldFileError(
             f"shield does not fit this environment: it is for {'; '.join(problems)}"

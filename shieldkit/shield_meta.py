@@ -159,3 +159,27 @@ class Shield(Protocol):
     def allowed(self, obs: np.ndarray) -> np.ndarray:
         """H_i(s) as a boolean mask for every state and agent."""
         ...
+
+
+def fit_problems(
+    meta: ShieldMeta,
+    *,
+    env_id: str | None = None,
+    agents: int | None = None,
+    obs_dim: int | None = None,
+    num_actions: int | None = None,
+) -> list[str]:
+    """Why a shield described by ``meta`` does not fit an environment with these properties,
+    one phrase each ("what the shield is for, not what the environment has"); empty when it
+    fits. A property left None is not compared. Every fit check (``shield_io.check_compatible``,
+    ``masking.check_shield_fits_env``, ``verify.evaluation.check_shield_fits``) starts here."""
+    problems = []
+    if env_id is not None and meta.env_id != env_id:
+        problems.append(f"environment {meta.env_id!r}, not {env_id!r}")
+    if agents is not None and meta.agents != agents:
+        problems.append(f"{meta.agents} agents, not {agents}")
+    if obs_dim is not None and meta.obs_dim != obs_dim:
+        problems.append(f"observation size {meta.obs_dim}, not {obs_dim}")
+    if num_actions is not None and meta.num_actions != num_actions:
+        problems.append(f"{meta.num_actions} actions, not {num_actions}")
+    return problems

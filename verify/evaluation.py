@@ -29,6 +29,7 @@ from shieldkit.envs.gridworld import (
 )
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield_io import Shield
+from shieldkit.shield_meta import fit_problems
 
 
 @dataclass(frozen=True)
@@ -80,21 +81,17 @@ def shield_layout(shield: Shield) -> Layout:
 def check_shield_fits(shield: Shield, layout: Layout) -> None:
     """ShieldkitError unless the shield's metadata matches ``layout``'s gridworld."""
     meta = shield.meta
-    if meta.env_id != "gridworld":
-        raise ShieldkitError(f"shield is for env {meta.env_id!r}, not 'gridworld'")
-    try:
-        check_agents(layout, meta.agents)
-    except ValueError as exc:
-        raise ShieldkitError(f"shield does not fit layout: {exc}") from None
-    if meta.num_actions != NUM_ACTIONS:
+    problems = fit_problems(meta, env_id="gridworld", num_actions=NUM_ACTIONS)
+    if not problems:
+        try:
+            check_agents(layout, meta.agents)
+        except ValueError as exc:
+            raise ShieldkitError(f"shield does not fit layout: {exc}") from None
+        problems = fit_problems(meta, obs_dim=obs_dim(layout, meta.agents))
+    if problems:
         raise ShieldkitError(
-            f"shield has {meta.num_actions} actions per agent, the gridworld has {NUM_ACTIONS}"
-        )
-    expected = obs_dim(layout, meta.agents)
-    if meta.obs_dim != expected:
-        raise ShieldkitError(
-            f"shield observation size {meta.obs_dim} does not fit layout {layout.name} with "
-            f"{meta.agents} agents (expected {expected})"
+            f"shield does not fit layout {layout.name} with {meta.agents} agents: it is for "
+            f"{'; '.join(problems)}"
         )
 
 
