@@ -31,7 +31,12 @@ What is searched, per domain:
 - Overcooked (states cannot be enumerated): the distinct states of the newest
   ``counterexamples.window`` transitions of the replay buffer; every one of the A^K = 36 joint
   actions of each is labelled by the environment's own ``overcooked_unsafe`` and the allowed
-  unsafe ones are added.
+  unsafe ones are added; with ``permissive``, also the over-blocked chef actions (safe with
+  every allowed action of the other chef, ``overcooked_overblocked``), labelled safe.
+
+How the store is drawn and when the search repeats (``balanced``, ``deadlocks``,
+``certify_rounds``, ``act_with_clean``): the ``CounterexampleConfig`` fields and
+docs/design.md.
 
 **What this assumes that the paper does not.** The paper's shield learns from the labels of
 transitions that happened: (s, a, unsafe) of the joint action the agents took. ``cegis`` also
