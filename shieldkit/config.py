@@ -353,7 +353,6 @@ QUICK = TrainConfig(
         window=5_000,
         permissive=500,
         final_rounds=20,
-        balanced=True,
         deadlocks=500,
         certify_rounds=5,
         act_with_clean=True,
@@ -383,10 +382,11 @@ PRESETS: dict[str, TrainConfig] = {"paper": PAPER, "quick": QUICK, "ci": CI}
 """Named presets selectable with ``--preset``."""
 
 DOMAIN_OVERRIDES: dict[tuple[str, str], tuple[str, ...]] = {
-    ("quick", "overcooked"): ("shield.unsafe_fraction=1.0",),
+    ("quick", "overcooked"): ("shield.unsafe_fraction=1.0", "counterexamples.balanced=true"),
 }
 """``--set`` items that a preset applies in one domain, keyed by (preset, env): quick on
-Overcooked draws every shield sequence around an unsafe transition (why: docs/presets.md)."""
+Overcooked draws every shield sequence around an unsafe transition, and draws the ``cegis``
+store balanced (why: docs/presets.md)."""
 
 
 def preset_config(name: str, env: str) -> TrainConfig:
