@@ -236,13 +236,19 @@ def test_a_chunk_round_trips_through_its_file_bytes() -> None:
     assert all(np.array_equal(back.violations[k], v) for k, v in chunk.violations.items())
 
 
+def _allow_all_isr(tmp_path: Path) -> Path:
+    """A table shield file for ISR (K = 2) that allows every action in every state."""
+    path = tmp_path / "t.json"
+    path.write_text(json.dumps({"format": "shieldkit.table/1", "env": "gridworld",
+                                "layout": "isr", "agents": 2, "default": "all", "states": []}))  # fmt: skip
+    return path
+
+
 @pytest.mark.parametrize("size", ["0", "-5", "100000000000"])
 def test_a_chunk_size_that_is_not_positive_or_does_not_fit_is_exit_two_with_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], size: str
 ) -> None:
-    path = tmp_path / "t.json"
-    path.write_text(json.dumps({"format": "shieldkit.table/1", "env": "gridworld",
-                                "layout": "isr", "agents": 2, "default": "all", "states": []}))  # fmt: skip
+    path = _allow_all_isr(tmp_path)
     assert main(["verify", str(path), "--chunk-size", size]) == 2
     err = capsys.readouterr().err
     assert err.startswith("shieldkit: error: --chunk-size") and err.count("\n") == 1
@@ -251,9 +257,7 @@ def test_a_chunk_size_that_is_not_positive_or_does_not_fit_is_exit_two_with_one_
 def test_the_cli_writes_the_first_violations_and_every_one_to_json_lines(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = tmp_path / "t.json"
-    path.write_text(json.dumps({"format": "shieldkit.table/1", "env": "gridworld",
-                                "layout": "isr", "agents": 2, "default": "all", "states": []}))  # fmt: skip
+    path = _allow_all_isr(tmp_path)
     out, every = tmp_path / "v.json", tmp_path / "every.jsonl"
     args = ["verify", str(path), "--json", str(out), "--max-violations", "10"]
     assert main([*args, "--all-violations", str(every), "--chunk-size", "500"]) == 1
@@ -266,9 +270,7 @@ def test_the_cli_writes_the_first_violations_and_every_one_to_json_lines(
 def test_an_unreachable_ray_address_is_exit_two_with_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = tmp_path / "t.json"
-    path.write_text(json.dumps({"format": "shieldkit.table/1", "env": "gridworld",
-                                "layout": "isr", "agents": 2, "default": "all", "states": []}))  # fmt: skip
+    path = _allow_all_isr(tmp_path)
     assert main(["verify", str(path), "--backend", "ray", "--address", "127.0.0.1:1"]) == 2
     err = capsys.readouterr().err
     assert "cannot reach the Ray cluster at 127.0.0.1:1" in err and err.count("\n") == 1
