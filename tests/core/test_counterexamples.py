@@ -25,7 +25,7 @@ from shieldkit.errors import ShieldkitError
 from shieldkit.replay import ReplayBuffer
 from shieldkit.shield import ShieldConfig
 from shieldkit.shield_losses import sample_minibatch, store_sequences
-from shieldkit.table import TableShield
+from shieldkit.table import TableShield, stay_only
 
 K, OBS, S = 2, 3, 4
 
@@ -234,9 +234,7 @@ def test_with_three_agents_every_allowed_unsafe_pair_is_covered_by_an_unsafe_joi
 
 def test_deadlocked_states_add_one_safe_progress_joint_action_each() -> None:
     layout = load_layout("isr")
-    stay = np.zeros((2, NUM_ACTIONS), bool)
-    stay[:, 0] = True
-    shield = TableShield(layout, 2, np.zeros((0, 2, 2), np.int64), np.zeros((0, 2, 5)), stay)
+    shield = stay_only(layout, 2)
     found = search_gridworld(shield, liveness=True)
     assert found.unsafe_rows == 0  # staying never collides
     assert found.deadlocked_states > 1000 and found.progress_rows == found.deadlocked_states
@@ -254,9 +252,7 @@ def test_a_deadlock_limit_keeps_the_progress_rows_of_the_states_nearest_the_goal
     from shieldkit.verify.liveness import check_liveness
 
     layout = load_layout("isr")
-    stay = np.zeros((2, NUM_ACTIONS), bool)
-    stay[:, 0] = True
-    shield = TableShield(layout, 2, np.zeros((0, 2, 2), np.int64), np.zeros((0, 2, 5)), stay)
+    shield = stay_only(layout, 2)
     every = search_gridworld(shield, liveness=True)
     few = search_gridworld(shield, liveness=True, deadlocks=30)
     assert few.deadlocked_states == every.deadlocked_states and few.progress_rows == 30
