@@ -92,6 +92,14 @@ def episode_row(run: Path) -> dict[str, Any] | None:
     }
 
 
+def _groups(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """The rows by ``method`` (``domain method`` for episode rows), in order of appearance."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        out.setdefault(" ".join(filter(None, (r.get("domain"), r["method"]))), []).append(r)
+    return out
+
+
 def _mean_se(xs: list[float]) -> tuple[float, float]:
     mean = sum(xs) / len(xs)
     if len(xs) < 2:
@@ -111,12 +119,11 @@ def episode_table(rows: list[dict[str, Any]]) -> str:
             f"{r['return_last10']:.1f} |"
         )
     out.append("")
-    for key in dict.fromkeys((r["domain"], r["method"]) for r in rows):
-        mine = [r for r in rows if (r["domain"], r["method"]) == key]
+    for key, mine in _groups(rows).items():
         unsafe = _mean_se([r["unsafe_per_episode_last10"] for r in mine])
         ret = _mean_se([r["return_last10"] for r in mine])
         out.append(
-            f"- {key[0]} {key[1]} ({len(mine)} trials): unsafe actions per episode "
+            f"- {key} ({len(mine)} trials): unsafe actions per episode "
             f"{unsafe[0]:.3f} ± {unsafe[1]:.3f}, return {ret[0]:.1f} ± {ret[1]:.1f}"
         )
     return "\n".join(out) + "\n"
@@ -138,8 +145,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{r['return_last10']:.1f} | {r['unsafe_last10']} | {finals} |"
         )
     out.append("")
-    for method in dict.fromkeys(r["method"] for r in rows):
-        mine = [r for r in rows if r["method"] == method]
+    for method, mine in _groups(rows).items():
         mean, se = _mean_se([r["return_last10"] for r in mine])
         out.append(
             f"- {method}: {sum(r['certified'] for r in mine)}/{len(mine)} certified; return "
@@ -153,8 +159,7 @@ def table(rows: list[dict[str, Any]]) -> str:
 def method_summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per method (per ``domain method`` for episode rows): the numbers the report quotes."""
     out: dict[str, dict[str, Any]] = {}
-    for key in dict.fromkeys(" ".join(filter(None, (r.get("domain"), r["method"]))) for r in rows):
-        mine = [r for r in rows if " ".join(filter(None, (r.get("domain"), r["method"]))) == key]
+    for key, mine in _groups(rows).items():
         mean, se = _mean_se([r["return_last10"] for r in mine])
         entry: dict[str, Any] = {
             "trials": len(mine),
