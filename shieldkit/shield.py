@@ -36,6 +36,7 @@ _LOG_SOFTPLUS_LINEAR_BELOW = -20.0
 
 
 SHIELD_UPDATE_UNITS = ("env", "vector")
+MIN_GRADIENTS = ("first", "split")
 """What ``ShieldConfig.update_every`` counts: summed environment steps or vectorized steps."""
 
 
@@ -59,7 +60,16 @@ class ShieldNetConfig:
     """With ``stopgrad_denominator`` False, the paper's gradient at the largest logit's entry;
     ``ShieldConfig.argmax_gradient``."""
 
+    min_gradient: str = "first"
+    """Which agents of a tie in min_i F_i(s, a_i) receive its gradient;
+    ``ShieldConfig.min_gradient``."""
+
     def __post_init__(self) -> None:
+        if self.min_gradient not in MIN_GRADIENTS:
+            raise ShieldkitError(
+                f"shield min_gradient must be one of {', '.join(MIN_GRADIENTS)}, "
+                f"got {self.min_gradient!r}"
+            )
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ShieldkitError(f"shield hidden sizes must be positive, got {self.hidden}")
         if not 0.0 < self.threshold < 1.0:
@@ -124,6 +134,14 @@ class ShieldConfig:
     so when every agent's most-safe action collides jointly, the unsafe target reaches no
     parameter and the shield keeps permitting the collision. False: the true gradient."""
 
+    min_gradient: str = "first"
+    """Where the gradient of min_i F_i(s, a_i) goes when several agents tie for the min (the
+    paper does not say): ``first``, all of it to the first of them (torch.min's rule, what
+    shieldkit always did); ``split``, evenly to all of them (torch.amin's rule). Ties are the
+    common case, not an edge: each agent's most-safe action has F_i = 1.0 exactly, so an unsafe
+    joint action of most-safe actions ties all K agents at 1.0, and under ``first`` its unsafe
+    target only ever lowers agent 0's F_0. Values are identical either way."""
+
     unsafe_fraction: float = 0.0
     """Fraction of each minibatch's sequences drawn around an unsafe transition; 0 samples
     uniformly, as the paper does. Not in the paper: it helps when unsafe transitions are rare
@@ -154,6 +172,7 @@ class ShieldConfig:
             threshold=self.threshold,
             stopgrad_denominator=self.stopgrad_denominator,
             argmax_gradient=self.argmax_gradient,
+            min_gradient=self.min_gradient,
         )
 
     def __post_init__(self) -> None:
@@ -248,14 +267,25 @@ def normalized_safety(
     return torch.exp(torch.clamp(log_p - log_max, max=0.0))
 
 
-def mix_safety(d: torch.Tensor, f_taken: torch.Tensor) -> torch.Tensor:
+def least_safety(f_taken: torch.Tensor, min_gradient: str = "first") -> torch.Tensor:
+    """min_i F_i(s, a_i): ``f_taken`` [B, K] -> [B].
+
+    The same values for both ``min_gradient`` rules (ShieldConfig.min_gradient); on a tie the
+    gradient goes to the first tied agent (``first``) or is split evenly among them (``split``).
+    """
+    if min_gradient == "split":
+        return torch.amin(f_taken, dim=-1)
+    return torch.min(f_taken, dim=-1).values
+
+
+def mix_safety(d: torch.Tensor, f_taken: torch.Tensor, min_gradient: str = "first") -> torch.Tensor:
     """F(s, a) = max(D(s, a), min_i F_i(s, a_i)), the IGS mixing of Section 3.1.1 (Theorem 2).
 
     ``d`` [B] (D(s, a), unconstrained), ``f_taken`` [B, K] (F_i(s, a_i) of each agent's action
-    in the joint action) -> F [B]. Gradients go to the extreme element only: to one agent of
-    the min (torch.min's index on ties) and, of the max, to D when D > min_i F_i, else to the min.
+    in the joint action) -> F [B]. Gradients go to the extreme element only: of the max, to D
+    when D > min_i F_i, else to the min, and of the min to its agents as ``least_safety`` says.
     """
-    least, _ = torch.min(f_taken, dim=-1)
+    least = least_safety(f_taken, min_gradient)
     return torch.where(d > least, d, least)
 
 
@@ -346,7 +376,7 @@ class LearnedShield(nn.Module):
         f_taken = torch.gather(f, -1, joint_actions.unsqueeze(-1)).squeeze(-1)
         one_hot = F_nn.one_hot(joint_actions, self.meta.num_actions).flatten(1).to(state.dtype)
         d = self.joint(torch.cat([state, one_hot], dim=-1)).squeeze(-1)
-        return mix_safety(d, f_taken), f_taken, d
+        return mix_safety(d, f_taken, self.config.min_gradient), f_taken, d
 
     @property
     def device(self) -> torch.device:

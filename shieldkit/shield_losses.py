@@ -15,7 +15,13 @@ import torch
 from shieldkit.errors import NonFiniteError
 from shieldkit.nets import adam
 from shieldkit.replay import ReplayBatch, ReplayBuffer
-from shieldkit.shield import LearnedShield, ShieldConfig, round_safety, safety_target
+from shieldkit.shield import (
+    LearnedShield,
+    ShieldConfig,
+    least_safety,
+    round_safety,
+    safety_target,
+)
 
 if TYPE_CHECKING:
     from shieldkit.counterexamples import CounterexampleStore
@@ -105,7 +111,7 @@ def shield_loss(
     fitted = F
     leak_excluded = batch.unsafe
     if batch.allow is not None:
-        fitted = torch.where(batch.allow, torch.min(f_taken, dim=-1).values, F)
+        fitted = torch.where(batch.allow, least_safety(f_taken, config.min_gradient), F)
         leak_excluded = batch.unsafe | batch.allow
     loss_f = mse_safety_loss(fitted, target)
     loss_det = determinism_loss(f_taken, config.threshold, config.eps_f)

@@ -189,6 +189,38 @@ def test_min_and_max_send_gradient_to_the_extreme_element_only() -> None:
     assert (f.grad[1] == 0).all() and d.grad[1] == 1.0
 
 
+@given(mixing_inputs())
+def test_both_min_gradient_rules_give_the_same_mixed_safety(
+    inputs: tuple[np.ndarray, np.ndarray],
+) -> None:
+    d, f = inputs
+    first = mix_safety(torch.from_numpy(d), torch.from_numpy(f), "first")
+    split = mix_safety(torch.from_numpy(d), torch.from_numpy(f), "split")
+    torch.testing.assert_close(first, split, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    ("rule", "expected"), [("first", [1.0, 0.0, 0.0]), ("split", [0.5, 0.0, 0.5])]
+)
+def test_a_tie_for_the_min_sends_the_gradient_where_min_gradient_says(
+    rule: str, expected: list[float]
+) -> None:
+    """Agents 0 and 2 both take their most-safe action (F_i = 1.0 exactly): ``first`` lowers
+    agent 0 alone on an unsafe target, ``split`` both tied agents equally, never agent 1."""
+    f = torch.tensor([[1.0, 1.0, 1.0]], requires_grad=True)
+    with torch.no_grad():
+        f[0, 1] = 1.0 + 1e-3  # agent 1 is above the tie: the min's gradient must not reach it
+    d = torch.tensor([0.0])
+    mix_safety(d, f, rule).sum().backward()
+    assert f.grad is not None
+    torch.testing.assert_close(f.grad[0], torch.tensor(expected))
+
+
+def test_shield_config_refuses_an_unknown_min_gradient_rule() -> None:
+    with pytest.raises(ShieldkitError, match="min_gradient"):
+        ShieldConfig(min_gradient="random")
+
+
 # --- Theorem 1 on finite tables ------------------------------------------------------------------
 
 

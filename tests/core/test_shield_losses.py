@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -206,6 +207,29 @@ def test_mse_loss_gradient_reaches_only_the_extreme_agent_of_the_min() -> None:
     nonzero = (f.grad != 0).nonzero().tolist()
     argmin = int(torch.argmin(f_taken[0]))
     assert nonzero == [[0, argmin, int(batch.joint_actions[0, argmin])]]
+
+
+@pytest.mark.parametrize(("rule", "agents_trained"), [("first", [0]), ("split", [0, 1, 2])])
+def test_an_unsafe_joint_action_of_most_safe_actions_trains_the_agents_min_gradient_names(
+    rule: str, agents_trained: list[int]
+) -> None:
+    """Every agent takes its argmax action, so all three F_i are 1.0 exactly: the paper's loss
+    reaches agent 0's network alone under ``first`` and every agent's under ``split``."""
+    config = dataclasses.replace(SMALL, min_gradient=rule)
+    shield = make_shield(3, 4, 5, 0)
+    shield = LearnedShield(shield.meta, config)
+    batch = random_batch(1, 3, 4, 5, 0)
+    with torch.no_grad():
+        most_safe = torch.argmax(shield.individual_logits(batch.obs), dim=-1)
+    batch = ReplayBatch(batch.obs, batch.state, most_safe, torch.tensor([True]))
+    with torch.no_grad():
+        shield.joint[-1].bias.fill_(-10.0)  # D far below the min, so the min decides F
+    loss, _ = shield_loss(shield, batch, config)
+    loss.backward()
+    last = list(shield.individual.modules())[-1]
+    assert last.bias.grad is not None
+    trained = [i for i in range(3) if last.bias.grad[i].abs().sum() > 0]
+    assert trained == agents_trained
 
 
 def test_reductions_mean_sum_and_none_agree() -> None:
