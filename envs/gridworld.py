@@ -285,6 +285,26 @@ def pair_unsafe_tables(
     return same & ~eye, swap & ~eye
 
 
+def colliding_agents(
+    layout: Layout, positions: np.ndarray, joint_actions: np.ndarray, freeze_on_goal: bool = True
+) -> np.ndarray:
+    """Which agents are in some unsafe pair of the joint action: bool ``[M, K]``.
+
+    ``positions`` int ``[M, K, 2]``, ``joint_actions`` int ``[M, K]``. Agent i is marked when
+    (a_i, a_j) is unsafe for i and some j (``pair_unsafe_tables``); a safe joint action marks
+    nobody, and with K = 2 an unsafe one marks both agents.
+    """
+    joint = np.asarray(joint_actions, dtype=np.int64)
+    m, k = joint.shape
+    same, swap = pair_unsafe_tables(layout, positions, freeze_on_goal)
+    rows = np.arange(m)[:, None, None]
+    i = np.arange(k)[None, :, None]
+    j = np.arange(k)[None, None, :]
+    pair_bad = (same | swap)[rows, i, j, joint[:, :, None], joint[:, None, :]]  # [M, K, K]
+    out: np.ndarray = pair_bad.any(axis=2)
+    return out
+
+
 def enumerate_states(layout: Layout, agents: int) -> np.ndarray:
     """Every state: all ordered placements of K agents on distinct floor cells, ``[N, K, 2]``.
 

@@ -14,7 +14,8 @@ What is searched, per domain:
   (``shieldkit.verify.exhaustive.evaluate_shield`` and ``pair_violations``). Each allowed unsafe
   joint action is a row labelled unsafe. For K = 2 every allowed unsafe joint action is added;
   for K >= 3 every allowed unsafe agent pair (i, j, a_i, a_j) with the other agents completed by
-  their first allowed action (the pairwise check is exact, see the verifier's docstring).
+  their first allowed action (the pairwise check is exact, see the verifier's docstring). Such a
+  row's target goes to the colliding agents alone (``CounterexampleRows.target_agents``).
 - Deadlocked gridworld states (property (3), ``shieldkit.verify.liveness``): states from which
   no sequence of allowed safe joint actions reaches every agent's goal, although one exists
   under all actions. The shield learns from them through *safe* rows: for each deadlocked state
@@ -65,6 +66,7 @@ Shapes: M rows, K agents, A actions, S state features.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -75,7 +77,7 @@ import torch
 from shieldkit.errors import ShieldkitError
 from shieldkit.replay import ReplayBatch, ReplayBuffer
 
-_FIELDS = ("obs", "state", "joint_actions", "unsafe")
+_FIELDS = ("obs", "state", "joint_actions", "unsafe", "target_agents")
 
 
 @dataclass(frozen=True)
@@ -94,8 +96,19 @@ class CounterexampleRows:
     unsafe: np.ndarray
     """bool [M]: the environment's label of (state, joint action)."""
 
+    target_agents: np.ndarray | None = None
+    """bool [M, K] or None (all agents): whose F_i the row's target goes to
+    (``ReplayBatch.target_agents``): for a row of an unsafe agent pair with K >= 3, the agents
+    in a collision of the joint action, not those only completing it."""
+
     def __len__(self) -> int:
         return int(self.unsafe.shape[0])
+
+    def agents_targeted(self) -> np.ndarray:
+        """``target_agents`` as bool [M, K], all True where it is None."""
+        if self.target_agents is None:
+            return np.ones(self.joint_actions.shape, bool)
+        return np.asarray(self.target_agents, bool)
 
     @staticmethod
     def empty(num_agents: int, obs_dim: int, state_dim: int) -> CounterexampleRows:
@@ -105,11 +118,13 @@ class CounterexampleRows:
             state=np.zeros((0, state_dim), np.uint8),
             joint_actions=np.zeros((0, num_agents), np.uint8),
             unsafe=np.zeros(0, bool),
+            target_agents=np.zeros((0, num_agents), bool),
         )
 
     @staticmethod
     def concat(parts: list[CounterexampleRows]) -> CounterexampleRows:
         """The rows of ``parts`` one after the other (at least one part)."""
+        parts = [dataclasses.replace(p, target_agents=p.agents_targeted()) for p in parts]
         return CounterexampleRows(
             *(np.concatenate([getattr(p, name) for p in parts]) for name in _FIELDS)
         )
@@ -208,6 +223,8 @@ class CounterexampleStore:
             "joint_actions": (m, k),
             "unsafe": (m,),
         }
+        rows = dataclasses.replace(rows, target_agents=rows.agents_targeted())
+        shapes["target_agents"] = (m, k)
         for name, shape in shapes.items():
             if np.shape(getattr(rows, name)) != shape:
                 raise ShieldkitError(
@@ -219,12 +236,14 @@ class CounterexampleStore:
             state=_as_uint8("state", rows.state),
             joint_actions=_as_uint8("joint_actions", rows.joint_actions),
             unsafe=np.asarray(rows.unsafe, bool),
+            target_agents=rows.agents_targeted(),
         )
 
     def add(self, rows: CounterexampleRows, found: int) -> int:
         """Add ``rows`` found in search round ``found``; returns how many were new."""
         rows = self._check(rows)
         held_unsafe = self._rows.unsafe.copy()
+        held_targets = self._rows.agents_targeted().copy()
         found_arr = self._found.copy()
         new_rows: list[int] = []
         new_keys: dict[bytes, int] = {}
@@ -234,6 +253,7 @@ class CounterexampleStore:
             if at is not None:
                 found_arr[at] = found
                 held_unsafe[at] = rows.unsafe[i]
+                held_targets[at] = rows.agents_targeted()[i]
             elif key in new_keys:  # a duplicate within ``rows``: the later label wins
                 new_rows[new_keys[key]] = i
             else:
@@ -245,6 +265,7 @@ class CounterexampleStore:
             state=np.concatenate([self._rows.state, rows.state[take]]),
             joint_actions=np.concatenate([self._rows.joint_actions, rows.joint_actions[take]]),
             unsafe=np.concatenate([held_unsafe, rows.unsafe[take]]),
+            target_agents=np.concatenate([held_targets, rows.agents_targeted()[take]]),
         )
         found_arr = np.concatenate([found_arr, np.full(take.size, found, np.int64)])
         if len(merged) > self.capacity:
@@ -301,6 +322,7 @@ class CounterexampleStore:
             joint_actions=torch.from_numpy(self._rows.joint_actions[pick].astype(np.int64)),
             unsafe=torch.from_numpy(unsafe),
             allow=torch.from_numpy(~unsafe),
+            target_agents=torch.from_numpy(self._rows.agents_targeted()[pick].copy()),
         )
 
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -313,7 +335,10 @@ class CounterexampleStore:
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         """Restore ``state_dict()`` output into a store of the same sizes."""
-        missing = [name for name in (*_FIELDS, "found", "sizes") if name not in state]
+        # ``target_agents`` is absent from the checkpoints written before it existed: those
+        # rows target all agents, as they did then.
+        required = [name for name in _FIELDS if name != "target_agents"]
+        missing = [name for name in (*required, "found", "sizes") if name not in state]
         if missing:
             raise ShieldkitError(f"counterexample store state lacks {', '.join(missing)}")
         sizes = (self.capacity, self.num_agents, self.obs_dim, self.state_dim)
@@ -322,7 +347,12 @@ class CounterexampleStore:
                 f"counterexample store state has sizes {np.asarray(state['sizes']).tolist()}, "
                 f"expected {list(sizes)}"
             )
-        rows = self._check(CounterexampleRows(*(np.asarray(state[n]) for n in _FIELDS)))
+        rows = self._check(
+            CounterexampleRows(
+                *(np.asarray(state[n]) for n in required),
+                target_agents=None if "target_agents" not in state else state["target_agents"],
+            )
+        )
         found = np.asarray(state["found"], np.int64)
         if found.shape != (len(rows),) or len(rows) > self.capacity:
             raise ShieldkitError("counterexample store state is inconsistent")
@@ -402,17 +432,30 @@ def gridworld_overblocked(ev: Any, limit: int) -> tuple[np.ndarray, np.ndarray]:
 def _gridworld_rows(
     ev: Any, index: np.ndarray, joint: np.ndarray, unsafe: bool
 ) -> CounterexampleRows:
-    """Rows of states ``ev.states[index]`` with joint actions ``joint`` [M, K], one label."""
-    from shieldkit.envs.gridworld import encode_obs
+    """Rows of states ``ev.states[index]`` with joint actions ``joint`` [M, K], one label.
+
+    Unsafe rows target the agents in a collision (``colliding_agents``): with K >= 3 the
+    others only complete the joint action with their first allowed action, and when one of
+    them were the min of the F_i the unsafe target would lower a decision that did not
+    collide (at ISR K = 3 that blocked every agent but one action everywhere). Safe rows
+    target every agent: each must allow its action.
+    """
+    from shieldkit.envs.gridworld import colliding_agents, encode_obs
 
     k = ev.agents
-    obs = encode_obs(ev.layout, ev.states[index].reshape(-1, k, 2))
+    states = ev.states[index].reshape(-1, k, 2)
+    joint = joint.reshape(-1, k)
+    obs = encode_obs(ev.layout, states)
+    targets = np.ones(joint.shape, bool)
+    if unsafe and index.size:
+        targets = colliding_agents(ev.layout, states, joint, ev.freeze_on_goal)
     return CounterexampleRows(
         obs=obs,
         # The gridworld's global state is the shared observation (GridworldVecEnv.state()).
         state=obs[:, 0].copy(),
-        joint_actions=joint.reshape(-1, k).astype(np.uint8),
+        joint_actions=joint.astype(np.uint8),
         unsafe=np.full(index.size, unsafe),
+        target_agents=targets,
     )
 
 

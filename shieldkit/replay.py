@@ -48,6 +48,12 @@ class ReplayBatch:
     shield learns to *allow* that joint action (the ``cegis`` progress rows of deadlocked
     states; ``shield_losses.shield_loss``)."""
 
+    target_agents: torch.Tensor | None = None
+    """bool [N, K] or None (all agents, every transition of the replay buffer): the agents
+    whose F_i(s, a_i) the row's L^F target is put on, through the min over them alone. A
+    ``cegis`` row of an unsafe agent pair with K >= 3 names that pair: the other agents only
+    complete the joint action and did not cause the collision (``shield_losses.shield_loss``)."""
+
     def to(self, device: torch.device | str) -> ReplayBatch:
         """The same batch on ``device``."""
         return ReplayBatch(
@@ -56,6 +62,7 @@ class ReplayBatch:
             joint_actions=self.joint_actions.to(device),
             unsafe=self.unsafe.to(device),
             allow=None if self.allow is None else self.allow.to(device),
+            target_agents=None if self.target_agents is None else self.target_agents.to(device),
         )
 
     def __len__(self) -> int:
@@ -64,12 +71,23 @@ class ReplayBatch:
     @staticmethod
     def concat(batches: list[ReplayBatch]) -> ReplayBatch:
         """The rows of ``batches`` one after the other (at least one batch); ``allow`` is
-        None when no batch has one, else False for the rows of the batches without."""
+        None when no batch has one, else False for the rows of the batches without;
+        ``target_agents`` likewise None or all agents for the rows of the batches without."""
         allow = None
         if any(b.allow is not None for b in batches):
             allow = torch.cat(
                 [
                     b.allow if b.allow is not None else torch.zeros(len(b), dtype=torch.bool)
+                    for b in batches
+                ]
+            )
+        target_agents = None
+        if any(b.target_agents is not None for b in batches):
+            target_agents = torch.cat(
+                [
+                    b.target_agents
+                    if b.target_agents is not None
+                    else torch.ones(b.joint_actions.shape, dtype=torch.bool)
                     for b in batches
                 ]
             )
@@ -79,6 +97,7 @@ class ReplayBatch:
             joint_actions=torch.cat([b.joint_actions for b in batches]),
             unsafe=torch.cat([b.unsafe for b in batches]),
             allow=allow,
+            target_agents=target_agents,
         )
 
 

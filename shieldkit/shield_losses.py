@@ -19,6 +19,7 @@ from shieldkit.shield import (
     LearnedShield,
     ShieldConfig,
     least_safety,
+    mix_safety,
     round_safety,
     safety_target,
 )
@@ -99,6 +100,9 @@ def shield_loss(
     min_i F_i(s, a_i) instead of F(s, a): their safe target must open every agent's allowed
     set H_i for that joint action, which a high D(s, a) in F = max(D, min_i F_i) would fit
     without allowing anything. They are left out of ``d_leak_loss`` for the same reason.
+    Rows with ``batch.target_agents`` take L^F on max(D, min over the named agents' F_i): the
+    ``cegis`` rows of an unsafe pair with K >= 3, whose other agents did not collide (not in
+    the paper, whose experiments have K = 2).
 
     Returns the scalar loss and statistics: each term, the fraction of transitions predicted
     safe (F > t) and labelled unsafe, the unsafe transitions predicted safe, the safe ones
@@ -108,10 +112,15 @@ def shield_loss(
     safety = shield.individual_safety(batch.obs)
     F, f_taken, d = shield.joint_terms(batch.obs, batch.state, batch.joint_actions, safety)
     target = safety_target(batch.unsafe, config.eps_f)
-    fitted = F
+    fitted, f_fit = F, f_taken
+    if batch.target_agents is not None:
+        # The other agents' F_i can never be the min (F_i <= 1 < 2): the target reaches only
+        # the named agents.
+        f_fit = torch.where(batch.target_agents, f_taken, torch.full_like(f_taken, 2.0))
+        fitted = mix_safety(d, f_fit, config.min_gradient)
     leak_excluded = batch.unsafe
     if batch.allow is not None:
-        fitted = torch.where(batch.allow, least_safety(f_taken, config.min_gradient), F)
+        fitted = torch.where(batch.allow, least_safety(f_fit, config.min_gradient), fitted)
         leak_excluded = batch.unsafe | batch.allow
     loss_f = mse_safety_loss(fitted, target)
     loss_det = determinism_loss(f_taken, config.threshold, config.eps_f)

@@ -232,6 +232,62 @@ def test_with_three_agents_every_allowed_unsafe_pair_is_covered_by_an_unsafe_joi
                 assert any(p == tuple(pos.ravel()) and q[i] == a and q[jj] == b for p, q in covered)
 
 
+def test_with_three_agents_an_unsafe_row_targets_the_colliding_agents_and_not_the_others() -> None:
+    layout = load_layout("isr")
+    states = enumerate_states(layout, 3)[::120]
+    masks = np.random.default_rng(5).random((len(states), 3, NUM_ACTIONS)) < 0.5
+    masks[..., 0] = True
+    shield = TableShield(
+        layout, 3, states, masks, np.eye(1, NUM_ACTIONS, 0, dtype=bool).repeat(3, 0)
+    )
+    found = search_gridworld(shield, liveness=False, permissive=50)
+    from shieldkit.envs.gridworld import decode_positions, pair_unsafe_tables
+
+    rows = found.rows
+    targets = rows.agents_targeted()
+    pos = decode_positions(layout, rows.obs[:, 0])
+    same, swap = pair_unsafe_tables(layout, pos, True)
+    bad = same | swap
+    ja = rows.joint_actions.astype(np.int64)
+    for r in range(len(rows)):
+        if not rows.unsafe[r]:
+            assert targets[r].all()  # a safe row must open every agent's action
+            continue
+        colliding = {
+            x for x, y in itertools.permutations(range(3), 2) if bad[r, x, y, ja[r, x], ja[r, y]]
+        }
+        assert set(np.flatnonzero(targets[r]).tolist()) == colliding and len(colliding) >= 2
+    assert (~targets[rows.unsafe]).any()  # some rows have an agent that only completes them
+
+
+def test_agents_a_row_does_not_name_are_targeted_all_when_it_names_none() -> None:
+    rows = _rows([1, 2])
+    assert rows.target_agents is None and rows.agents_targeted().all()
+    store = CounterexampleStore(10, K, OBS, S)
+    store.add(rows, found=0)
+    batch = store.sample(4, np.random.default_rng(0))
+    assert batch.target_agents is not None and bool(batch.target_agents.all())
+
+
+def test_a_store_checkpoint_written_before_target_agents_loads_with_every_agent_targeted() -> None:
+    store = CounterexampleStore(5, K, OBS, S)
+    named = _rows([1, 2])
+    named = CounterexampleRows(
+        named.obs, named.state, named.joint_actions, named.unsafe,
+        target_agents=np.array([[True, False], [False, True]]),
+    )  # fmt: skip
+    store.add(named, found=0)
+    state = store.state_dict()
+    assert state["target_agents"].tolist() == [[True, False], [False, True]]
+    back = CounterexampleStore(5, K, OBS, S)
+    back.load_state_dict(state)
+    assert back.rows.agents_targeted().tolist() == [[True, False], [False, True]]
+    old = {key: value for key, value in state.items() if key != "target_agents"}
+    older = CounterexampleStore(5, K, OBS, S)
+    older.load_state_dict(old)
+    assert older.rows.agents_targeted().all()
+
+
 def test_deadlocked_states_add_one_safe_progress_joint_action_each() -> None:
     layout = load_layout("isr")
     shield = stay_only(layout, 2)

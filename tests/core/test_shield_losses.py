@@ -232,6 +232,47 @@ def test_an_unsafe_joint_action_of_most_safe_actions_trains_the_agents_min_gradi
     assert trained == agents_trained
 
 
+@given(SEEDS)
+def test_targeting_every_agent_gives_exactly_the_loss_and_gradients_of_no_targets(
+    seed: int,
+) -> None:
+    shield = make_shield(2, 4, 5, seed)
+    batch = random_batch(12, 2, 4, 5, seed)
+    named = dataclasses.replace(batch, target_agents=torch.ones(12, 2, dtype=torch.bool))
+    grads = []
+    for b in (batch, named):
+        shield.zero_grad()
+        loss, _ = shield_loss(shield, b, SMALL)
+        loss.backward()
+        grads.append([p.grad.clone() for p in shield.parameters() if p.grad is not None])
+        if b is batch:
+            first_loss = loss.detach()
+    assert torch.equal(first_loss, loss.detach())
+    assert all(torch.equal(a, b) for a, b in zip(grads[0], grads[1], strict=True))
+
+
+def test_an_unsafe_target_never_reaches_an_agent_the_row_does_not_name() -> None:
+    """Agent 2 only completes the joint action (its F_2 is the lowest of the three, so the
+    paper's min would send it the whole gradient); the row names agents 0 and 1."""
+    shield = make_shield(3, 4, 5, 0)
+    batch = random_batch(1, 3, 4, 5, 0)
+    with torch.no_grad():
+        f = shield.individual_safety(batch.obs)[0]
+        shield.joint[-1].bias.fill_(-10.0)  # D far below the min, so the min decides F
+    order = torch.argsort(f, dim=-1, descending=True)
+    joint = torch.tensor([[int(order[0, 0]), int(order[1, 0]), int(order[2, 1])]])
+    named = ReplayBatch(
+        batch.obs, batch.state, joint, torch.tensor([True]),
+        target_agents=torch.tensor([[True, True, False]]),
+    )  # fmt: skip
+    # Without L^det, whose own gradient reaches every agent's F_i off 1 and eps_F.
+    loss, _ = shield_loss(shield, named, dataclasses.replace(SMALL, alpha_det=0.0))
+    loss.backward()
+    last = list(shield.individual.modules())[-1]
+    assert last.bias.grad is not None
+    assert last.bias.grad[2].abs().sum() == 0 and last.bias.grad[:2].abs().sum() > 0
+
+
 def test_reductions_mean_sum_and_none_agree() -> None:
     f = torch.rand(7, 3, generator=torch.Generator().manual_seed(0))
     d = torch.randn(7, generator=torch.Generator().manual_seed(1))

@@ -17,6 +17,7 @@ from shieldkit.envs.gridworld import (
     GridworldConfig,
     GridworldVecEnv,
     Layout,
+    colliding_agents,
     decode_positions,
     encode_obs,
     enumerate_states,
@@ -126,6 +127,21 @@ def test_pair_tables_decide_three_agent_safety_exactly() -> None:
         for i, j in itertools.combinations(range(3), 2):
             pairs |= bad[n, i, j, joints[:, i], joints[:, j]]
         assert np.array_equal(truth, pairs)
+
+
+def test_colliding_agents_are_those_of_an_unsafe_pair_and_nobody_else() -> None:
+    lay = Layout.parse("######\n#....#\n#0123#\n######\n", "row")
+    pos = np.array([[[1, 1], [1, 2], [1, 3]]] * 3)  # off their goals (row 2), which freeze them
+    joint = np.array(
+        [
+            [STAY, RIGHT, LEFT],  # agents 1 and 2 swap; agent 0 stays apart
+            [RIGHT, STAY, STAY],  # agent 0 walks into agent 1
+            [DOWN, DOWN, DOWN],  # everyone moves down side by side: safe
+        ]
+    )
+    got = colliding_agents(lay, pos, joint)
+    assert got.tolist() == [[False, True, True], [True, True, False], [False, False, False]]
+    assert np.array_equal(got.any(axis=1), unsafe(lay, pos, joint).unsafe)
 
 
 def test_observations_round_trip_through_decode() -> None:
