@@ -206,15 +206,21 @@ def test_a_gridworld_round_finds_exactly_the_violations_of_a_planted_shield(seed
     assert np.array_equal(found.rows.state, found.rows.obs[:, 0])  # the gridworld state
 
 
-def test_with_three_agents_every_allowed_unsafe_pair_is_covered_by_an_unsafe_joint_action() -> None:
+def _three_agent_table() -> tuple[np.ndarray, np.ndarray, TableShield]:
+    """Every 120th ISR K = 3 state with random sets (stay always allowed): states, sets, shield.
+
+    Unlisted states allow only "stay" and nothing moves into anyone: few finds there."""
     layout = load_layout("isr")
     states = enumerate_states(layout, 3)[::120]
     masks = np.random.default_rng(5).random((len(states), 3, NUM_ACTIONS)) < 0.5
     masks[..., 0] = True
-    # Unlisted states allow only "stay" for agent 0 and nothing moves into anyone: few finds.
-    shield = TableShield(
-        layout, 3, states, masks, np.eye(1, NUM_ACTIONS, 0, dtype=bool).repeat(3, 0)
-    )
+    stay = np.eye(1, NUM_ACTIONS, 0, dtype=bool).repeat(3, 0)
+    return states, masks, TableShield(layout, 3, states, masks, stay)
+
+
+def test_with_three_agents_every_allowed_unsafe_pair_is_covered_by_an_unsafe_joint_action() -> None:
+    states, masks, shield = _three_agent_table()
+    layout = shield.layout
     found = search_gridworld(shield, liveness=False)
     from shieldkit.envs.gridworld import decode_positions, pair_unsafe_tables
 
@@ -233,13 +239,8 @@ def test_with_three_agents_every_allowed_unsafe_pair_is_covered_by_an_unsafe_joi
 
 
 def test_with_three_agents_an_unsafe_row_targets_the_colliding_agents_and_not_the_others() -> None:
-    layout = load_layout("isr")
-    states = enumerate_states(layout, 3)[::120]
-    masks = np.random.default_rng(5).random((len(states), 3, NUM_ACTIONS)) < 0.5
-    masks[..., 0] = True
-    shield = TableShield(
-        layout, 3, states, masks, np.eye(1, NUM_ACTIONS, 0, dtype=bool).repeat(3, 0)
-    )
+    _, _, shield = _three_agent_table()
+    layout = shield.layout
     found = search_gridworld(shield, liveness=False, permissive=50)
     from shieldkit.envs.gridworld import decode_positions, pair_unsafe_tables
 
