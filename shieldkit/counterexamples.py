@@ -349,8 +349,11 @@ class CounterexampleStore:
             )
         rows = self._check(
             CounterexampleRows(
-                *(np.asarray(state[n]) for n in required),
-                target_agents=None if "target_agents" not in state else state["target_agents"],
+                obs=np.asarray(state["obs"]),
+                state=np.asarray(state["state"]),
+                joint_actions=np.asarray(state["joint_actions"]),
+                unsafe=np.asarray(state["unsafe"]),
+                target_agents=state.get("target_agents"),
             )
         )
         found = np.asarray(state["found"], np.int64)
