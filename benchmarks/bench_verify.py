@@ -4,8 +4,8 @@
 - ISR K = 3 (74,046 states), paper-size learned shield, exhaustive, loading included: < 30 s.
 - z3 whole-space check, ISR K = 2: < 60 s.
 - Liveness, property (3), adds < 1 s to ISR K = 2 and < 10 s to K = 3; the most permissive
-  bound adds < 2 s to K = 2 (the rows time those parts alone, on the shield evaluation the
-  exhaustive check already made, median of 5 for K = 2).
+  bound adds < 2 s to K = 2 and K = 3 (the rows time those parts alone, on the shield
+  evaluation the exhaustive check already made, median of 5 for K = 2).
 
 The learned shields have random weights (saved to and loaded from a temporary file, as
 ``shieldkit verify`` does); the z3 rows also use the table shield that allows every action
@@ -101,7 +101,7 @@ def main() -> int:
         sec = timed(lambda: check_liveness(ev2), 5)
         rows.append(("liveness K=2", "learned, backward search of both graphs", sec, ""))
         sec = timed(lambda: most_permissive_blocked(ev2.layout, ev2.states), 5)
-        rows.append(("bound K=2", "largest safe box per state, 961 boxes", sec, ""))
+        rows.append(("bound K=2", "largest safe box per state, 31 cover boxes", sec, ""))
         if not args.skip_k3:
             k3_file = paper_shield_file(3, folder)
             sec, n, v = timed_exhaustive(k3_file)
@@ -116,6 +116,8 @@ def main() -> int:
             ev3 = evaluate_shield(load_shield(k3_file))
             sec = timed(lambda: check_liveness(ev3))
             rows.append(("liveness K=3", "learned, backward search of both graphs", sec, ""))
+            sec = timed(lambda: most_permissive_blocked(ev3.layout, ev3.states))
+            rows.append(("bound K=3", "components, smallest vertex covers' boxes", sec, ""))
         learned = load_shield(k2)
         start = time.perf_counter()
         result = verify_z3(learned, query="whole")

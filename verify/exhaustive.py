@@ -57,6 +57,7 @@ from shieldkit.verify.streaming import (
     DEFAULT_CHUNK_SIZE,
     ChunkPlan,
     StreamOptions,
+    bound_total,
     classify_chunk,
     empty_list,
     verify_streaming,
@@ -100,7 +101,8 @@ class ExhaustiveFindings:
     liveness: LivenessFindings | None = None
     """Property (3), when every state was evaluated."""
     most_permissive: int | None = None
-    """Safe joint actions the most permissive shield satisfying (1) and (2) blocks (K = 2)."""
+    """Safe joint actions the most permissive shield satisfying (1) and (2) blocks (every
+    state evaluated, K <= ``verify.permissive.BOUND_MAX_AGENTS``; else None)."""
 
 
 def check_evaluation(ev: ShieldEvaluation, chunk: int = DEFAULT_CHUNK_SIZE) -> ExhaustiveFindings:
@@ -109,9 +111,11 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = DEFAULT_CHUNK_SIZE) -> E
     time, and the implicit graph's liveness search.
 
     Liveness and the most permissive bound need every state of the layout; on a subset of the
-    states (``evaluate_shield(..., states=...)``) they are None.
+    states (``evaluate_shield(..., states=...)``) they are None, and so is the bound for K >
+    ``verify.permissive.BOUND_MAX_AGENTS``.
     """
     n, k = ev.states.shape[:2]
+    complete = covers_all_states(ev)
     space, _ = tables_for(ev.layout, ev.agents, ev.freeze_on_goal)
     cells = space.floor_index(ev.states)
     plan = ChunkPlan(
@@ -124,11 +128,13 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = DEFAULT_CHUNK_SIZE) -> E
         max_listed=None,
         want_jsonl=False,
         keep_evaluation=False,
+        bound=complete,
     )
     violating = np.zeros(n, dtype=bool)
     violations: list[Violation] = []
     empty_sets: list[EmptySet] = []
-    totals = {"safe_total": 0, "blocked": 0, "most_permissive": 0}
+    totals = {"safe_total": 0, "blocked": 0}
+    bounds: list[int] = []
     margin: float | None = None
     for lo, hi in plan.ranges():
         res, violating[lo:hi] = classify_chunk(
@@ -139,7 +145,7 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = DEFAULT_CHUNK_SIZE) -> E
         for key in totals:
             totals[key] += res.counts[key]
         margin = res.margin if margin is None else min(margin, res.margin)
-    complete = covers_all_states(ev)
+        bounds.append(res.counts["most_permissive"])
     return ExhaustiveFindings(
         violating=violating,
         empty=~np.any(ev.allowed, axis=-1),
@@ -149,7 +155,7 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = DEFAULT_CHUNK_SIZE) -> E
         safe_total=totals["safe_total"],
         margin=margin,
         liveness=check_liveness(ev) if complete else None,
-        most_permissive=totals["most_permissive"] if complete and k == 2 else None,
+        most_permissive=bound_total(bounds),
     )
 
 

@@ -7,10 +7,15 @@ pairs decide it). So the fewest safe joint actions any such shield must block in
 
     blocked_min(s) = safe(s) - max { |H_1| * ... * |H_K| : the box is nonempty and safe },
 
-found exactly by trying every combination of nonempty subsets (31 per agent for A = 5:
-961 boxes per state for K = 2). Summed over the states it is the bound that ``shieldkit
-verify`` prints next to a shield's measured conservativeness ("the most permissive certified
-decentralized shield must block M"). Liveness can only raise it.
+found exactly by trying every combination of nonempty subsets (``best_boxes``: 31 per agent
+for A = 5, 961 boxes per state for K = 2, 31^K for K agents). Summed over the states it is the
+bound that ``shieldkit verify`` prints next to a shield's measured conservativeness ("the most
+permissive certified decentralized shield must block M"). Liveness can only raise it.
+
+For K >= 3, ``largest_box_sizes`` finds the same sizes without trying 31^K boxes: it splits
+each state's conflict graph into components and, in each, tries only the boxes of a smallest
+vertex cover (its docstring says why that is exact). ``most_permissive_blocked`` on ISR with
+K = 3 (74,046 states) took 0.3 s instead of 15 s with 31^3 boxes per state (2 busy cores).
 
 ``best_boxes`` also answers the repair questions: the largest safe box inside the shield's
 current sets (fewest allowed joint actions lost), or the largest one that keeps a given joint
@@ -19,7 +24,9 @@ action (a way towards the goal).
 
 from __future__ import annotations
 
+import functools
 import itertools
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -32,8 +39,24 @@ SUBSETS = np.arange(1, 1 << NUM_ACTIONS, dtype=np.int64)
 _BITS = (SUBSETS[:, None] >> np.arange(NUM_ACTIONS)) & 1 == 1  # [31, A]
 _SIZE = _BITS.sum(axis=1).astype(np.int64)  # [31]
 
+_ALL = (1 << NUM_ACTIONS) - 1
+_FREE = np.array([bin(_ALL & ~c).count("1") for c in range(_ALL + 1)], dtype=np.int32)
+"""int ``[32]``: how many actions the subset code c leaves out."""
+
 MAX_BOXES_PER_CHUNK = 20_000_000
 """(state, box) entries tried at a time."""
+
+MAX_COVER_BOXES_PER_CHUNK = 4_000_000
+"""(state, cover box) entries ``largest_box_sizes`` tries at a time."""
+
+STATES_PER_CHUNK = 65_536
+"""States whose pair tables ``most_permissive_blocked`` builds at a time."""
+
+BOUND_MAX_AGENTS = 4
+"""The largest K for which the verifier computes the bound (``verify.streaming``). ISR with
+K = 4 (2,961,840 states): about 2 s more classification (4.4 -> 6.3 s at load 3) in a check of
+about 30 s; with K = 3, 0.1 s. Each further agent multiplies the states by about the floor
+cells and a fully connected component's cover boxes by 31."""
 
 
 def mask_codes(masks: np.ndarray) -> np.ndarray:
@@ -49,10 +72,18 @@ def code_masks(codes: np.ndarray) -> np.ndarray:
 def _conflicts(bad: np.ndarray) -> np.ndarray:
     """``bad`` bool ``[n, A, A]`` (pair table of agents i, j) -> int ``[n, 31]``: for each
     subset S_i of agent i, the code of agent j's actions that are unsafe with some a in S_i."""
-    rows = mask_codes(bad)  # [n, A]: code of the j-actions unsafe with a_i = a
-    picked = np.where(_BITS[None, :, :], rows[:, None, :], 0)  # [n, 31, A]
-    out: np.ndarray = np.bitwise_or.reduce(picked, axis=2)
-    return out
+    return _subset_conflicts(mask_codes(bad))
+
+
+def _subset_conflicts(rows: np.ndarray) -> np.ndarray:
+    """``rows`` int ``[n, A]`` (row a: code of agent j's actions unsafe with a_i = a) -> int
+    ``[n, 31]`` of the same dtype: for each subset S_i (in ``SUBSETS`` order), the code of j's
+    actions unsafe with some a in S_i."""
+    rows = np.asarray(rows)
+    out = np.zeros((len(rows), 1 << NUM_ACTIONS), dtype=rows.dtype)  # by subset code
+    for a in range(NUM_ACTIONS):  # the codes with highest bit a: a lower code, plus a
+        out[:, 1 << a : 2 << a] = out[:, : 1 << a] | rows[:, a, None]
+    return out[:, 1:]
 
 
 def best_boxes(
@@ -117,21 +148,156 @@ def safe_counts(bad: np.ndarray) -> np.ndarray:
     return out
 
 
+def conflict_masks(bad: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
+    """``bad`` bool ``[n, K, K, A, A]`` -> per pair i < j the int ``[n, A]`` codes of row a_i:
+    agent j's actions unsafe with a_i (the masks ``verify.statespace.pair_conflicts`` gives)."""
+    k = bad.shape[1]
+    return {(i, j): mask_codes(bad[:, i, j]) for i, j in itertools.combinations(range(k), 2)}
+
+
+@functools.cache
+def _cover_plan(
+    k: int, pattern: int
+) -> tuple[int, tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]]:
+    """The conflict graph with edge q (the q-th pair i < j) where bit q of ``pattern`` is set
+    -> (agents in no edge, per component of 2 or more agents (a smallest vertex cover, the
+    component's other agents))."""
+    pairs = list(itertools.combinations(range(k), 2))
+    edges = [pair for q, pair in enumerate(pairs) if pattern >> q & 1]
+    label = list(range(k))
+    for _ in range(k):
+        for i, j in edges:
+            label[i] = label[j] = min(label[i], label[j])
+    parts = []
+    for root in sorted(set(label)):
+        agents = [a for a in range(k) if label[a] == root]
+        inner = [(i, j) for i, j in edges if i in agents]
+        if not inner:
+            continue
+        cover = next(
+            c
+            for size in range(1, len(agents))
+            for c in itertools.combinations(agents, size)
+            if all(i in c or j in c for i, j in inner)
+        )
+        parts.append((cover, tuple(a for a in agents if a not in cover)))
+    return k - sum(len(c) + len(r) for c, r in parts), tuple(parts)
+
+
+def _towards(conflicts: Mapping[tuple[int, int], np.ndarray], c: int, r: int) -> np.ndarray:
+    """int ``[n, A]``: row a_c holds the code of agent r's actions unsafe with it."""
+    if c < r:
+        return np.asarray(conflicts[(c, r)], dtype=np.uint8)
+    return mask_codes(code_masks(conflicts[(r, c)]).transpose(0, 2, 1)).astype(np.uint8)
+
+
+def _cover_boxes(
+    conflicts: Mapping[tuple[int, int], np.ndarray],
+    edges: set[tuple[int, int]],
+    cover: tuple[int, ...],
+    rest: tuple[int, ...],
+) -> np.ndarray:
+    """The largest safe box of one component of every state: int ``[n]``. Every subset
+    combination of the ``cover`` agents (31^|cover|) that no edge between them rules out,
+    times, for each agent of ``rest``, its actions that no cover agent's subset conflicts
+    with (0 where none is left)."""
+    n = len(next(iter(conflicts.values())))
+    p, n_sub = len(cover), len(SUBSETS)
+    shape = (n,) + (n_sub,) * p
+
+    def along(*axes: int) -> list[int]:
+        view = [n] + [1] * p
+        for x in axes:
+            view[1 + x] = n_sub
+        return view
+
+    wide = NUM_ACTIONS ** (p + len(rest)) >= 2**31
+    valid = np.ones(shape, dtype=bool)
+    size = np.ones((1,) + (n_sub,) * p, dtype=np.int64 if wide else np.int32)
+    for x, c in enumerate(cover):
+        size = size * _SIZE.reshape([1, *along(x)[1:]]).astype(size.dtype)
+        for y in range(x + 1, p):
+            if (c, cover[y]) in edges:
+                hit = _subset_conflicts(conflicts[(c, cover[y])])  # [n, S_c]
+                codes = SUBSETS.astype(hit.dtype)[None, None, :]
+                valid &= ((hit[:, :, None] & codes) == 0).reshape(along(x, y))
+    total = np.where(valid, size, 0)
+    for r in rest:
+        taken = np.zeros(shape, dtype=np.uint8)
+        for x, c in enumerate(cover):
+            if (min(c, r), max(c, r)) in edges:
+                taken = taken | _subset_conflicts(_towards(conflicts, c, r)).reshape(along(x))
+        total = total * _FREE[taken]
+    out: np.ndarray = total.reshape(n, -1).max(axis=1).astype(np.int64)
+    return out
+
+
+def largest_box_sizes(
+    conflicts: Mapping[tuple[int, int], np.ndarray], k: int, n: int
+) -> np.ndarray:
+    """The size of each state's largest safe nonempty box, 0 where there is none, as
+    ``best_boxes(bad)[1]`` gives it: int ``[n]`` from ``conflicts`` (``conflict_masks(bad)``
+    or ``verify.statespace.pair_conflicts``: per pair i < j, int ``[n, A]``) of n states.
+
+    Exact, by three steps that each keep the maximum:
+
+    - Components. The box is safe iff no edge (i, j) of the conflict graph (i, j adjacent
+      when their pair table has an unsafe entry) has an unsafe pair in H_i x H_j. Agents of
+      different components share no constraint, so the safe boxes are the products of one
+      safe box per component and the largest is the product of the components' largest (0
+      when some component has none, as for the whole state). An agent in no edge takes all A
+      actions: a state without conflicts has A^K.
+    - Vertex cover. In a component, fix the subsets of a vertex cover C; every other agent r
+      is adjacent only to agents of C, so its constraints are "H_r avoids the actions that
+      conflict with the fixed subsets", independent of the other agents outside C, and the
+      product is largest with H_r all of its remaining actions. So the component's largest
+      box is the maximum over the subset combinations of C alone (31^|C| instead of 31^c).
+    - Grouping. States with the same conflict graph share the plan (components and a
+      smallest cover) and are solved in one vectorised call per component.
+
+    For K = 2 a conflicting state has one cover agent (31 boxes), for K = 3 at most two.
+    """
+    pairs = list(itertools.combinations(range(k), 2))
+    pattern = np.zeros(n, dtype=np.int64)
+    for q, pair in enumerate(pairs):
+        pattern |= (np.asarray(conflicts[pair]) != 0).any(axis=1).astype(np.int64) << q
+    size = np.full(n, NUM_ACTIONS**k, dtype=np.int64)
+    order = np.argsort(pattern, kind="stable")
+    kinds, starts = np.unique(pattern[order], return_index=True)
+    for code, rows in zip(kinds, np.split(order, starts[1:])):
+        if code == 0:
+            continue
+        alone, parts = _cover_plan(k, int(code))
+        edges = {pair for q, pair in enumerate(pairs) if code >> q & 1}
+        part = np.full(len(rows), NUM_ACTIONS**alone, dtype=np.int64)
+        for cover, rest in parts:
+            step = max(1, MAX_COVER_BOXES_PER_CHUNK // len(SUBSETS) ** len(cover))
+            for lo in range(0, len(rows), step):
+                sub = rows[lo : lo + step]
+                picked = {pair: np.asarray(conflicts[pair], np.uint8)[sub] for pair in edges}
+                part[lo : lo + step] *= _cover_boxes(picked, edges, cover, rest)
+        size[rows] = part
+    return size
+
+
 def most_permissive_blocked(
     layout: Layout, states: np.ndarray, freeze_on_goal: bool = True, chunk: int | None = None
 ) -> tuple[int, int]:
     """``(M, safe)``: the fewest safe joint actions any shield satisfying (1) and (2) blocks
-    over ``states`` int ``[N, K, 2]``, and the safe joint actions there."""
+    over ``states`` int ``[N, K, 2]``, and the safe joint actions there (the pair tables of
+    ``chunk`` states at a time; a state without an unsafe pair has all A^K actions safe and
+    blocks none; the others' boxes by ``largest_box_sizes``)."""
     n, k = states.shape[:2]
-    step = chunk or max(1, MAX_BOXES_PER_CHUNK // len(SUBSETS) ** k)
+    step = chunk or STATES_PER_CHUNK
     blocked = safe = 0
     for lo in range(0, n, step):
         same, swap = pair_unsafe_tables(layout, states[lo : lo + step], freeze_on_goal)
         bad = same | swap
-        _, size = best_boxes(bad)
+        conflicted = np.flatnonzero(bad.any(axis=(1, 2, 3, 4)))  # the others: A^K, none blocked
+        bad = bad[conflicted]
         counts = safe_counts(bad)
-        blocked += int((counts - size).sum())
-        safe += int(counts.sum())
+        blocked += int((counts - largest_box_sizes(conflict_masks(bad), k, len(bad))).sum())
+        safe += int(counts.sum()) + NUM_ACTIONS**k * (len(same) - len(conflicted))
     return blocked, safe
 
 

@@ -10,7 +10,8 @@ deadlocked: [{positions}], map_deadlocked: [{positions}], live_states, goal}``.
 unsafe *agent pair* for K >= 3 (``agents: [i, j]``, ``actions: [a_i, a_j]``, plus one completed
 ``joint_action``), never one witness per state. ``conservativeness.most_permissive`` is the
 fewest safe joint actions that any decentralized shield satisfying (1) and (2) must block
-(``{count, fraction}``, K = 2; ``null`` where it is not computed). ``liveness`` is property (3):
+(``{count, fraction}``, for K <= 4, ``verify.permissive.BOUND_MAX_AGENTS``, when every state
+was checked; ``null`` where it is not computed). ``liveness`` is property (3):
 from every state some sequence of allowed, safe joint actions reaches every agent on its goal;
 ``deadlocked`` are the states where the shield breaks it, ``map_deadlocked`` those from which
 no safe joint actions at all reach the goal (the map's fault, not the shield's; they do not fail
@@ -266,7 +267,8 @@ class VerificationResult:
     """Property (3), when every state was enumerated (None for sampled audits)."""
     most_permissive_count: int | None = None
     """The fewest safe joint actions any decentralized shield satisfying (1) and (2) must
-    block (per state, the largest H_1 x H_2 without an unsafe pair; K = 2 only, else None)."""
+    block (per state, the largest H_1 x ... x H_K without an unsafe pair; for K <=
+    ``verify.permissive.BOUND_MAX_AGENTS`` on every state, else None)."""
     safe_joint_actions: int = 0
     """Safe joint actions over all checked states (the denominator of the fractions)."""
     sampled: SampledStats | None = None

@@ -50,7 +50,7 @@ from shieldkit.verify.evaluation import (
     violation_arrays,
 )
 from shieldkit.verify.liveness import DenseKeys, implicit_goal_distances, map_live_keys
-from shieldkit.verify.permissive import most_permissive_blocked
+from shieldkit.verify.permissive import BOUND_MAX_AGENTS, largest_box_sizes
 from shieldkit.verify.results import (
     EmptySet,
     Liveness,
@@ -134,6 +134,10 @@ class ChunkPlan:
     """Whether chunks format every violation as JSON lines."""
     keep_evaluation: bool
     """Whether the (single) chunk keeps its safety values."""
+    bound: bool = True
+    """Whether chunks compute the most permissive bound (``verify.permissive``), as they do
+    for K <= ``BOUND_MAX_AGENTS``; False for a check of some of the states, which reports none
+    (``verify.exhaustive.check_evaluation``)."""
 
     def ranges(self) -> list[tuple[int, int]]:
         """The chunks' index ranges, in order."""
@@ -319,8 +323,8 @@ def classify_chunk(
         [np.bincount(cells[violating, i], minlength=f) for i in range(k)]
     ).astype(np.int64)
     permissive = -1
-    if k == 2:
-        permissive, _ = most_permissive_blocked(plan.layout, pos, plan.freeze_on_goal)
+    if plan.bound and k <= BOUND_MAX_AGENTS:
+        permissive = int((safe_total - largest_box_sizes(conflicts, k, n)).sum())
     counts = {
         "violations": int(per_state.sum()),
         "same_cell": int(same_n.sum()),
@@ -661,6 +665,14 @@ def _umask() -> int:
     return mask
 
 
+def bound_total(parts: Iterable[int]) -> int | None:
+    """The most permissive bound: the sum of the chunks' ``counts["most_permissive"]``; None
+    unless every chunk computed it (``ChunkPlan.bound``; a chunk resumed from the work
+    directory of an older version, which computed it for K = 2 only, holds -1)."""
+    listed = list(parts)
+    return None if not listed or min(listed) < 0 else sum(listed)
+
+
 def _reduce(
     shield: Shield,
     plan: ChunkPlan,
@@ -725,7 +737,7 @@ def _reduce(
         else 0.0,
         margin=margin,
         liveness=liveness,
-        most_permissive_count=total["most_permissive"] if k == 2 else None,
+        most_permissive_count=bound_total(c.counts["most_permissive"] for c in chunks),
         safe_joint_actions=total["safe_total"],
         violation_count=n_viol if n_viol > len(violations) else None,
         violating_state_count=total["violating_states"] if n_viol > len(violations) else None,
