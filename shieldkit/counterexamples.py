@@ -462,6 +462,26 @@ def _gridworld_rows(
     )
 
 
+def gridworld_replay_targets(layout: Any, freeze_on_goal: bool) -> Any:
+    """``replay_targets`` for ``shield_losses.sample_minibatch`` on a gridworld: the unsafe
+    transitions of the replay buffer target their colliding agents (``colliding_agents``), as
+    the store's unsafe rows do, and the safe ones every agent. The positions are decoded from
+    the first agent's observation, which is lossless (``encode_obs``)."""
+    from shieldkit.envs.gridworld import colliding_agents, decode_positions
+
+    def targets(batch: ReplayBatch) -> torch.Tensor:
+        out = np.ones(tuple(batch.joint_actions.shape), bool)
+        rows = np.flatnonzero(batch.unsafe.numpy())
+        if rows.size:
+            obs = batch.obs[rows, 0].numpy().astype(np.uint8)
+            joint = batch.joint_actions[rows].numpy()
+            pos = decode_positions(layout, obs)
+            out[rows] = colliding_agents(layout, pos, joint, freeze_on_goal)
+        return torch.from_numpy(out)
+
+    return targets
+
+
 def search_gridworld(
     shield: Any, liveness: bool = True, permissive: int = 0, deadlocks: int = 0
 ) -> SearchResult:

@@ -6,7 +6,9 @@ paper's L(s, a)), as TorchRL's losses do. Shapes: N transitions, K agents.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -212,6 +214,7 @@ def sample_minibatch(
     store_fraction: float = 0.0,
     store_unsafe_only: bool = False,
     store_balanced: bool = False,
+    replay_targets: Callable[[ReplayBatch], torch.Tensor] | None = None,
 ) -> ReplayBatch:
     """One shield minibatch: ``batch_sequences`` sequences of ``sequence_length`` steps of the
     replay buffer (``ReplayBuffer.sample`` with ``unsafe_fraction`` and ``weights``).
@@ -220,15 +223,19 @@ def sample_minibatch(
     sequences are instead ``sequence_length`` rows each drawn uniformly from the store; those
     rows come after the replay buffer's (``store_unsafe_only``: from its unsafe rows alone;
     ``store_balanced``: half from its unsafe and half from its safe rows).
-    Without a store, the draws are exactly the paper's.
+    ``replay_targets`` (``cegis`` with K >= 3) gives the replay rows their ``target_agents``
+    (bool [N, K]) from the batch. Without a store and targets, the draws are exactly the paper's.
     """
     from_store = store_sequences(config, store_fraction) if store is not None and len(store) else 0
     from_replay = config.batch_sequences - from_store
     parts = []
     if from_replay:
-        parts.append(
-            buffer.sample(from_replay, config.sequence_length, rng, config.unsafe_fraction, weights)
+        replay = buffer.sample(
+            from_replay, config.sequence_length, rng, config.unsafe_fraction, weights
         )
+        if replay_targets is not None:
+            replay = dataclasses.replace(replay, target_agents=replay_targets(replay))
+        parts.append(replay)
     if from_store:
         assert store is not None
         rows = from_store * config.sequence_length
@@ -246,6 +253,7 @@ def shield_update(
     store_fraction: float = 0.0,
     store_unsafe_only: bool = False,
     store_balanced: bool = False,
+    replay_targets: Callable[[ReplayBatch], torch.Tensor] | None = None,
 ) -> dict[str, float]:
     """One update round: ``updates_per_round`` Adam steps on minibatches of the buffer.
 
@@ -254,8 +262,8 @@ def shield_update(
     drawn by ``unsafe_priorities`` evaluated once at the start of the round). ``store`` and
     ``store_fraction`` (the ``cegis`` method, not in the paper): that fraction of the sequences
     comes from the counterexample store (``sample_minibatch``; ``store_unsafe_only`` draws its
-    unsafe rows alone, ``store_balanced`` both labels equally). Returns the statistics of
-    shield_loss averaged over the round (over the whole minibatch, store rows included), plus
+    unsafe rows alone, ``store_balanced`` both labels equally; ``replay_targets`` as there).
+    Returns the statistics of shield_loss averaged over the round (over the whole minibatch, store rows included), plus
     ``shield_updates``. Raises NonFiniteError if the loss is not finite.
     """
     shield.train()
@@ -264,7 +272,15 @@ def shield_update(
     weights = unsafe_priorities(shield, buffer, config)
     for _ in range(config.updates_per_round):
         batch = sample_minibatch(
-            buffer, config, rng, weights, store, store_fraction, store_unsafe_only, store_balanced
+            buffer,
+            config,
+            rng,
+            weights,
+            store,
+            store_fraction,
+            store_unsafe_only,
+            store_balanced,
+            replay_targets,
         ).to(device)
         loss, stats = shield_loss(shield, batch, config)
         if not torch.isfinite(loss):

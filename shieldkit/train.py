@@ -205,6 +205,13 @@ class Trainer:
         self.clean_shield: Any = None
         """``counterexamples.act_with_clean``: a copy of the last shield a search found clean,
         which masks the policy (None until the first clean search, or when the option is off)."""
+        self.replay_targets: Any = None
+        """``cegis`` on a gridworld with K >= 3: the replay buffer's unsafe transitions target
+        their colliding agents, as the store's rows do (``gridworld_replay_targets``)."""
+        if self.cegis and config.env == "gridworld" and env.num_agents >= 3:
+            from shieldkit.counterexamples import gridworld_replay_targets
+
+            self.replay_targets = gridworld_replay_targets(env.layout, env.config.freeze_on_goal)
         if self.shielded:
             self._build_shield()
         self.sample_gen = torch.Generator().manual_seed(config.seed)
@@ -728,6 +735,7 @@ class Trainer:
             self.config.counterexamples.fraction,
             store_unsafe_only=store_unsafe_only,
             store_balanced=self.config.counterexamples.balanced,
+            replay_targets=self.replay_targets,
         )
         for name, value in stats.items():
             if name not in MAY_BE_NAN and not math.isfinite(value):

@@ -261,6 +261,28 @@ def test_with_three_agents_an_unsafe_row_targets_the_colliding_agents_and_not_th
     assert (~targets[rows.unsafe]).any()  # some rows have an agent that only completes them
 
 
+def test_replay_targets_name_the_colliding_agents_of_unsafe_transitions_and_all_of_safe_ones() -> (
+    None
+):
+    from shieldkit.counterexamples import gridworld_replay_targets
+    from shieldkit.envs.gridworld import Layout, encode_obs
+    from shieldkit.replay import ReplayBatch
+
+    lay = Layout.parse("######\n#....#\n#0123#\n######\n", "row")
+    pos = np.array([[[1, 1], [1, 2], [1, 3]]] * 2)  # off their goals
+    obs = encode_obs(lay, pos).astype(np.float32)
+    stay, right, left = 0, 4, 3
+    joint = np.array([[stay, right, left], [stay, right, left]])  # agents 1 and 2 swap
+    batch = ReplayBatch(
+        obs=torch.from_numpy(obs),
+        state=torch.from_numpy(obs[:, 0].copy()),
+        joint_actions=torch.from_numpy(joint),
+        unsafe=torch.tensor([True, False]),  # the second row is (wrongly) labelled safe
+    )
+    targets = gridworld_replay_targets(lay, True)(batch)
+    assert targets.tolist() == [[False, True, True], [True, True, True]]
+
+
 def test_agents_a_row_does_not_name_are_targeted_all_when_it_names_none() -> None:
     rows = _rows([1, 2])
     assert rows.target_agents is None and rows.agents_targeted().all()

@@ -321,6 +321,16 @@ def test_a_killed_and_resumed_cegis_run_writes_the_same_metrics_searches_and_wei
     assert "counterexamples" in data
 
 
+def test_a_three_agent_cegis_run_targets_the_colliding_agents_in_its_replay_draws(
+    tmp_path: Path,
+) -> None:
+    trainer = Trainer(dataclasses.replace(CEGIS, agents=3, total_steps=600), tmp_path / "k3")
+    assert trainer.replay_targets is not None
+    assert Trainer(CEGIS, tmp_path / "k2").replay_targets is None  # K = 2: every agent collides
+    trainer.run()
+    assert _search_rows(tmp_path / "k3")
+
+
 def test_a_killed_and_resumed_run_that_acts_with_clean_shields_resumes_identically(
     tmp_path: Path,
 ) -> None:
