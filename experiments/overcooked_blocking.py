@@ -1,0 +1,121 @@
+"""How much of an Overcooked shield's blocking a decentralized shield could give back.
+
+Usage: ``.venv/bin/python -m experiments.overcooked_blocking OUT.md RUN_DIR [RUN_DIR ...]``
+
+For each Overcooked run directory (its ``checkpoint.pt`` holds the replay buffer), the newest
+``STEPS_PER_ENV`` steps of every environment stream are taken, and the run's final shield is
+evaluated on them. Per state it counts:
+- blocked: chef actions outside H_i(s) (of 2 x 6);
+- over-blocked: blocked actions that are unsafe with no allowed action of the other chef
+  (``counterexamples.overcooked_overblocked``), i.e. that a shield could add to H_i(s)
+  without permitting a collision there. A shield with none is *locally maximal*: every box it
+  could grow into holds a collision, so its remaining blocking is the price of deciding each
+  chef's set on its own, not excess conservativeness;
+- near: states where some joint action collides (the chefs are close);
+- safe joint actions blocked, against the fewest that any shield with H_0 x H_1 safe must
+  block in the same states (the largest safe box, ``largest_safe_boxes``).
+Writes a Markdown table to OUT.md and prints it.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shieldkit.checkpoint import load_checkpoint
+from shieldkit.shield_io import load_shield
+
+STEPS_PER_ENV = 2_000
+"""Newest steps of each environment stream that are evaluated."""
+
+
+def largest_safe_boxes(bad: np.ndarray) -> np.ndarray:
+    """Size of the largest safe box H_0 x H_1 (both nonempty) of each state: ``bad`` bool
+    [M, A, A] (joint action (a_0, a_1) unsafe) -> int [M]. Exact for two chefs: for each of
+    the 2^A - 1 sets H_0, the best H_1 is every action safe with all of H_0."""
+    m, a, _ = bad.shape
+    best = np.zeros(m, np.int64)
+    for code in range(1, 1 << a):
+        members = [i for i in range(a) if code >> i & 1]
+        conflict = bad[:, members, :].any(axis=1)  # [M, A]: chef 1's actions unsafe with H_0
+        free = a - conflict.sum(axis=1)
+        best = np.maximum(best, np.where(free > 0, len(members) * free, 0))
+    return best
+
+
+def blocking_counts(
+    layout: Any, obs: np.ndarray, state: np.ndarray, allowed: np.ndarray
+) -> dict[str, float]:
+    """Per-state means over M states: ``obs`` [M, 2, obs_dim], ``state`` [M, S], ``allowed``
+    bool [M, 2, A] (the shield's H_i). Returns ``states``, ``near`` (share), ``blocked``,
+    ``overblocked``, ``blocked_far`` (blocked actions in states with no possible collision),
+    ``joint_blocked`` (safe joint actions outside H_0 x H_1) and ``joint_blocked_min`` (the
+    fewest any safe decentralized shield blocks there: ``largest_safe_boxes``), per state."""
+    from shieldkit.counterexamples import overcooked_overblocked, overcooked_positions
+    from shieldkit.envs.overcooked import NUM_ACTIONS, overcooked_unsafe
+
+    m, a = len(state), NUM_ACTIONS
+    joint = np.stack(np.meshgrid(np.arange(a), np.arange(a), indexing="ij"), -1).reshape(-1, 2)
+    positions = overcooked_positions(layout, state)
+    bad = overcooked_unsafe(
+        layout,
+        np.broadcast_to(positions[:, None], (m, a * a, 2, 2)),
+        None,
+        np.broadcast_to(joint[None], (m, a * a, 2)),
+    ).reshape(m, a, a)
+    over, _ = overcooked_overblocked(bad, allowed, limit=allowed.size)
+    near = bad.any(axis=(1, 2))
+    blocked = ~allowed
+    box = allowed[:, 0, :, None] & allowed[:, 1, None, :]  # [M, A, A]: H_0 x H_1
+    safe = ~bad
+    return {
+        "states": float(m),
+        "near": float(near.mean()),
+        "blocked": float(blocked.sum() / m),
+        "overblocked": float(over.size / m),
+        "blocked_far": float(blocked[~near].sum() / m),
+        "joint_blocked": float((safe & ~box).sum() / m),
+        "joint_blocked_min": float((safe.sum(axis=(1, 2)) - largest_safe_boxes(bad)).sum() / m),
+    }
+
+
+def run_counts(run: Path, steps_per_env: int = STEPS_PER_ENV) -> dict[str, float]:
+    """``blocking_counts`` of a run directory's newest buffered states and final shield."""
+    from shieldkit.envs.overcooked import make_overcooked
+
+    buffer = load_checkpoint(run / "checkpoint.pt")["buffer"]
+    shield = load_shield(run)
+    # The checkpointed buffer is [B, steps held, ...], oldest step first.
+    obs_all, state_all = np.asarray(buffer["obs"]), np.asarray(buffer["state"])
+    obs = obs_all[:, -steps_per_env:].reshape(-1, *obs_all.shape[2:])
+    state = state_all[:, -steps_per_env:].reshape(-1, state_all.shape[-1])
+    layout = make_overcooked(shield.meta.layout or "", 2, 1, 0).layout
+    allowed = np.asarray(shield.allowed(obs.astype(np.float32)))
+    return blocking_counts(layout, obs, state, allowed)
+
+
+def main(argv: list[str]) -> int:
+    out, runs = Path(argv[0]), [Path(p) for p in argv[1:]]
+    lines = [
+        "| run | states | chefs near (share) | blocked actions / state | over-blocked / state "
+        "| blocked far from the other chef / state | safe joint actions blocked / state "
+        "| the most permissive safe shield / state |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        c = run_counts(run)
+        lines.append(
+            f"| {run.name} | {int(c['states']):,} | {c['near']:.3f} | {c['blocked']:.3f} "
+            f"| {c['overblocked']:.4f} | {c['blocked_far']:.4f} | {c['joint_blocked']:.3f} "
+            f"| {c['joint_blocked_min']:.3f} |"
+        )
+    out.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
