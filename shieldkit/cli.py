@@ -317,6 +317,13 @@ def build_parser() -> argparse.ArgumentParser:
         REPAIR_METHODS,
     )
     p.add_argument("--seed", type=int, default=0, help="random seed of the fine-tuning")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads of the fine-tuning and verification (0: torch's default); one, as "
+        "in training, is the fastest on a busy machine and reproducible",
+    )
 
     p = add("prove", _cmd_prove, "z3 proofs of the architecture's guarantees")
     p.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")

@@ -453,11 +453,26 @@ def save_certified(
         return outcome, cert_mod.write_certificate(cert, cert_mod.default_certificate_path(out))
 
 
+def set_torch_threads(threads: int) -> None:
+    """torch's intra-op threads for the rest of the process (``--threads``; 0: leave torch's
+    default). The command's default is one, as in training (``TrainConfig.torch_threads``):
+    on the shared 2-core machine at load 4-5 a fine-tuning step of ISR K = 3 (8,192 states,
+    hidden 128-128) took 62 ms with one thread and 190-580 ms with torch's default two, whose
+    threads wait for each other; one thread also makes the fine-tuning reproducible."""
+    if threads < 0:
+        raise ShieldkitError(f"--threads must be >= 0, got {threads}")
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
 def run_repair_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit repair``."""
     from shieldkit.verify import certificate as cert_mod
     from shieldkit.verify.command import load_for_verify
 
+    set_torch_threads(args.threads)
     source = Path(args.path)
     out = Path(args.out)
     shield = load_for_verify(source)

@@ -102,14 +102,17 @@ def test_a_file_with_exception_tensors_but_no_announcement_is_refused(tmp_path: 
 
 
 def test_the_repair_command_writes_a_certified_shield_and_its_certificate(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    threads: list[int] = []
+    monkeypatch.setattr(torch, "set_num_threads", threads.append)
     source = save_shield(learned(SMALL, seed=3), tmp_path / "in.safetensors")
     original = source.read_bytes()
     out = tmp_path / "fixed.safetensors"
     report = tmp_path / "repair.json"
     code = main(["repair", str(source), "--out", str(out), "--rounds", "0", "--json", str(report)])
     assert code == 0
+    assert threads == [1]  # one torch thread unless --threads says otherwise
     assert source.read_bytes() == original
     text = capsys.readouterr().out
     assert "CERTIFIED" in text and "exception table" in text
@@ -150,6 +153,10 @@ def test_a_repair_that_does_not_certify_exits_one_and_writes_nothing(
         (lambda p: ["repair", str(p / "stay.json"), "--out", str(p / "stay.json")], "input"),
         (lambda p: ["repair", str(p / "stay.json"), "--out", str(p)], "directory"),
         (lambda p: ["repair", str(p / "garbage.safetensors"), "--out", str(p / "o")], ""),
+        (
+            lambda p: ["repair", str(p / "stay.json"), "--out", str(p / "o"), "--threads", "-1"],
+            "--threads",
+        ),
     ],
 )
 def test_bad_repair_input_is_exit_two_with_one_line(
