@@ -204,7 +204,18 @@ class CounterexampleConfig:
     ``shield.safetensors`` is the masking shield. This is what a deployment does: the shield in
     service changes only to one that passed the audit."""
 
+    final_repair: int = 0
+    """Gridworlds: when the final rounds end without a clean search, up to this many rounds of
+    ``shieldkit repair``'s fine-tuning of the F_i networks (towards the nearest certified
+    sets, every state, each round verified exhaustively; no exception table), kept only if
+    they certify; a search then logs the result (``phase = repair``). 0: none. The last rounds
+    of a K = 3 run leave a handful of violating states that these rounds remove."""
+
     def __post_init__(self) -> None:
+        if self.final_repair < 0:
+            raise ShieldkitError(
+                f"counterexamples.final_repair must be >= 0, got {self.final_repair}"
+            )
         if self.deadlocks < 0:
             raise ShieldkitError(f"counterexamples.deadlocks must be >= 0, got {self.deadlocks}")
         if self.certify_rounds < 0:

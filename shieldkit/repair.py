@@ -265,6 +265,26 @@ def finetune(
     shield.eval()
 
 
+def finetune_until_certified(
+    shield: Any, layout: Layout, states: np.ndarray, targets: np.ndarray, config: RepairConfig
+) -> tuple[Any, int, bool, float]:
+    """Fine-tune a copy of the learned ``shield`` towards ``targets`` bool ``[N, K, A]`` on
+    ``states`` (``finetune``), ``config.rounds`` rounds at most, each followed by an exhaustive
+    verification, until one certifies. Returns (the copy, rounds run, certified, the weight
+    change ||theta' - theta|| / ||theta|| of its F_i networks); ``shield`` is not modified."""
+    from shieldkit.verify.command import verify_shield
+
+    tuned = copy.deepcopy(shield)
+    start_params = [p.detach().clone() for p in _individual_params(tuned)]
+    rounds, certified = 0, False
+    while rounds < config.rounds and not certified:
+        rounds += 1
+        finetune(tuned, layout, states, targets, config, config.steps_per_round)
+        certified = verify_shield(tuned, "exhaustive").certified
+    change = _weight_change(start_params, [p.detach() for p in _individual_params(tuned)])
+    return tuned, rounds, certified, change
+
+
 def _weight_change(before: list[Any], after: list[Any]) -> float:
     import torch
 
@@ -329,16 +349,13 @@ def repair(
     ev = before.extra["evaluation"]
     targets = certified_targets(layout, ev.states, ev.allowed, ev.freeze_on_goal)
     candidate: Any = shield
-    rounds, tuned_ok, change = 0, False, None
+    rounds, tuned_ok = 0, False
+    change: float | None = None
     learned = hasattr(shield, "individual") and hasattr(shield, "individual_safety")
     if learned and not before.certified and cfg.rounds > 0:
-        tuned = copy.deepcopy(shield)
-        start_params = [p.detach().clone() for p in _individual_params(tuned)]
-        while rounds < cfg.rounds and not tuned_ok:
-            rounds += 1
-            finetune(tuned, layout, ev.states, targets, cfg, cfg.steps_per_round)
-            tuned_ok = verify_shield(tuned, "exhaustive").certified
-        change = _weight_change(start_params, [p.detach() for p in _individual_params(tuned)])
+        tuned, rounds, tuned_ok, change = finetune_until_certified(
+            shield, layout, ev.states, targets, cfg
+        )
         # Keep the fine-tuned networks only if they need no larger a table than the input.
         tuned_sets = evaluate_shield(tuned).allowed
         if tuned_ok or len(_changed(tuned_sets, targets)) <= len(_changed(ev.allowed, targets)):

@@ -704,11 +704,35 @@ class Trainer:
         search that found nothing when it can: on a gridworld that search is the exhaustive
         check of (1) and of liveness (3). Under ``act_with_clean`` the run's shield is the last
         clean one either way."""
-        rounds = self.config.counterexamples.final_rounds
-        if rounds:
-            done = (self.next_shield_at - self.shield_interval) // self.shield_interval
+        cx = self.config.counterexamples
+        done = (self.next_shield_at - self.shield_interval) // self.shield_interval
+        clean = False
+        if cx.final_rounds:
             found = self._search_counterexamples(done, "final")
-            self._certify(found, rounds - 1, done, "final")
+            clean = self._certify(found, cx.final_rounds - 1, done, "final")
+        if cx.final_repair and not clean and self.env.env_id == "gridworld":
+            self._final_repair(done + cx.final_rounds)
+
+    def _final_repair(self, shield_round: int) -> None:
+        """``counterexamples.final_repair``: fine-tune the trained shield's networks towards
+        the nearest certified sets (``repair.finetune_until_certified``) and keep the result
+        if it certifies; then one search, logged as ``phase = repair``."""
+        from shieldkit.repair import RepairConfig, certified_targets, finetune_until_certified
+        from shieldkit.verify.exhaustive import evaluate_shield
+
+        start = time.perf_counter()
+        ev = evaluate_shield(self.shield)
+        targets = certified_targets(ev.layout, ev.states, ev.allowed, ev.freeze_on_goal)
+        config = RepairConfig(rounds=self.config.counterexamples.final_repair)
+        tuned, _, certified, _ = finetune_until_certified(
+            self.shield, ev.layout, ev.states, targets, config
+        )
+        if certified:
+            self.shield.load_state_dict(tuned.state_dict())
+        self.timings["counterexamples"] += time.perf_counter() - start
+        found = self._search_counterexamples(shield_round, "repair")
+        if _clean(found) and self.config.counterexamples.act_with_clean:
+            self._keep_clean_shield()
 
     def _update_shield(self, final: bool = False, store_unsafe_only: bool = False) -> None:
         """One shield update round; ``final``: a certify or final round (no search before it,

@@ -514,3 +514,13 @@ def test_overblocked_rows_are_blocked_actions_that_could_be_allowed_without_a_vi
     assert len(few) == 7
     result = search_gridworld(shield, liveness=False, permissive=7)
     assert result.overblocked_rows == 7 and int((~result.rows.unsafe).sum()) == 7
+
+
+@pytest.mark.parametrize(
+    "field", ["every", "permissive", "final_rounds", "certify_rounds", "deadlocks", "final_repair"]
+)
+def test_a_negative_counterexample_count_is_refused_naming_its_field(field: str) -> None:
+    from shieldkit.config import CounterexampleConfig
+
+    with pytest.raises(ShieldkitError, match=f"counterexamples.{field} must be >= 0"):
+        CounterexampleConfig(**{field: -1})  # type: ignore[arg-type]

@@ -421,6 +421,34 @@ def _search_rows(run: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.parametrize(("rounds", "certifies"), [(2, False), (30, True)])
+def test_final_repair_keeps_the_fine_tuned_networks_only_when_they_certify(
+    tmp_path: Path, rounds: int, certifies: bool
+) -> None:
+    """A 600-step run ends with a shield that permits a collision in all 217 ISR states where
+    one is possible; 2 repair rounds do not certify it (the run's shield is the trained one,
+    byte for byte), 30 do. The search logged after them agrees with the verifier."""
+    from shieldkit.verify.command import verify_shield
+
+    base = apply_overrides(
+        dataclasses.replace(CEGIS, total_steps=600), ["counterexamples.final_rounds=1"]
+    )
+    cfg = apply_overrides(base, [f"counterexamples.final_repair={rounds}"])
+    train(cfg, tmp_path / "run")
+    rows = _search_rows(tmp_path / "run")
+    final, repair = rows[-2], rows[-1]
+    assert final["phase"] == "final" and repair["phase"] == "repair"
+    assert final["violating_states"] == "217"
+    clean = repair["unsafe_rows"] == "0" and repair["progress_rows"] == "0"
+    assert clean == certifies
+    assert verify_shield(load_shield(tmp_path / "run"), "exhaustive").certified == certifies
+    if not certifies:
+        train(base, tmp_path / "without")
+        a = load_file(str(tmp_path / "run" / "shield.safetensors"))
+        b = load_file(str(tmp_path / "without" / "shield.safetensors"))
+        assert all(torch.equal(a[key], b[key]) for key in a)
+
+
 def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_resume(
     tmp_path: Path,
 ) -> None:
