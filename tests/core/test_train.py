@@ -468,6 +468,7 @@ def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_re
         "certify_rounds": 0,
         "certify_deadlocks": False,
         "act_with_clean": False,
+        "final_repair": 0,
     }
     with pytest.raises(ShieldkitError, match=r"counterexamples\.every"):
         train(apply_overrides(CEGIS, ["counterexamples.every=3"]), tmp_path)
