@@ -263,8 +263,9 @@ def shield_update(
     ``store_fraction`` (the ``cegis`` method, not in the paper): that fraction of the sequences
     comes from the counterexample store (``sample_minibatch``; ``store_unsafe_only`` draws its
     unsafe rows alone, ``store_balanced`` both labels equally; ``replay_targets`` as there).
-    Returns the statistics of shield_loss averaged over the round (over the whole minibatch, store rows included), plus
-    ``shield_updates``. Raises NonFiniteError if the loss is not finite.
+    Returns the statistics of shield_loss averaged over the round (over the whole minibatch,
+    store rows included), plus ``shield_updates``. Raises NonFiniteError if the loss is not
+    finite.
     """
     shield.train()
     device = shield.device
