@@ -33,6 +33,7 @@ ARMS: dict[str, str] = {
     "penalty10": "collision penalty -10 (env.unsafe_reward=-10)",
     "vector_steps": "shield rounds every 1000 vectorized steps (shield.update_unit=vector)",
     "true_gradient": "true gradient through the max (shield.stopgrad_denominator=false)",
+    "unsafe_draws": "half the shield's sequences around unsafe steps (shield.unsafe_fraction=0.5)",
     "combined": "the best two combined",
 }
 """Arm folder names under RUNS_ROOT and what each changes from ``--preset paper``."""

@@ -30,4 +30,5 @@ for trials in 1 2; do
     arm true_gradient "$trials" --set shield.stopgrad_denominator=false
     arm vector_steps "$trials" --set shield.update_unit=vector
     arm as_is "$trials"
+    arm unsafe_draws "$trials" --set shield.unsafe_fraction=0.5
 done
