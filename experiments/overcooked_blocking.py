@@ -54,18 +54,11 @@ def blocking_counts(
     ``overblocked``, ``blocked_far`` (blocked actions in states with no possible collision),
     ``joint_blocked`` (safe joint actions outside H_0 x H_1) and ``joint_blocked_min`` (the
     fewest any safe decentralized shield blocks there: ``largest_safe_boxes``), per state."""
-    from shieldkit.counterexamples import overcooked_overblocked, overcooked_positions
-    from shieldkit.envs.overcooked import NUM_ACTIONS, overcooked_unsafe
+    from shieldkit.counterexamples import overcooked_overblocked, overcooked_unsafe_table
+    from shieldkit.envs.overcooked import NUM_ACTIONS
 
     m, a = len(state), NUM_ACTIONS
-    joint = np.stack(np.meshgrid(np.arange(a), np.arange(a), indexing="ij"), -1).reshape(-1, 2)
-    positions = overcooked_positions(layout, state)
-    bad = overcooked_unsafe(
-        layout,
-        np.broadcast_to(positions[:, None], (m, a * a, 2, 2)),
-        None,
-        np.broadcast_to(joint[None], (m, a * a, 2)),
-    ).reshape(m, a, a)
+    bad = overcooked_unsafe_table(layout, state).reshape(m, a, a)
     over, _ = overcooked_overblocked(bad, allowed, limit=allowed.size)
     near = bad.any(axis=(1, 2))
     blocked = ~allowed

@@ -244,6 +244,7 @@ class CounterexampleStore:
         rows = self._check(rows)
         held_unsafe = self._rows.unsafe.copy()
         held_targets = self._rows.agents_targeted().copy()
+        targets = rows.agents_targeted()
         found_arr = self._found.copy()
         new_rows: list[int] = []
         new_keys: dict[bytes, int] = {}
@@ -253,7 +254,7 @@ class CounterexampleStore:
             if at is not None:
                 found_arr[at] = found
                 held_unsafe[at] = rows.unsafe[i]
-                held_targets[at] = rows.agents_targeted()[i]
+                held_targets[at] = targets[i]
             elif key in new_keys:  # a duplicate within ``rows``: the later label wins
                 new_rows[new_keys[key]] = i
             else:
@@ -265,7 +266,7 @@ class CounterexampleStore:
             state=np.concatenate([self._rows.state, rows.state[take]]),
             joint_actions=np.concatenate([self._rows.joint_actions, rows.joint_actions[take]]),
             unsafe=np.concatenate([held_unsafe, rows.unsafe[take]]),
-            target_agents=np.concatenate([held_targets, rows.agents_targeted()[take]]),
+            target_agents=np.concatenate([held_targets, targets[take]]),
         )
         found_arr = np.concatenate([found_arr, np.full(take.size, found, np.int64)])
         if len(merged) > self.capacity:
@@ -555,6 +556,30 @@ def overcooked_positions(layout: Any, state: np.ndarray) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
+def overcooked_joint_actions() -> np.ndarray:
+    """Every joint action of the two chefs, int64 [A^2, 2], chef 0's action major."""
+    from shieldkit.envs.overcooked import NUM_ACTIONS
+
+    grid = np.meshgrid(np.arange(NUM_ACTIONS), np.arange(NUM_ACTIONS), indexing="ij")
+    return np.stack(grid, axis=-1).reshape(-1, 2).astype(np.int64)
+
+
+def overcooked_unsafe_table(layout: Any, state: np.ndarray) -> np.ndarray:
+    """Which joint actions collide in each global state [M, S]: bool [M, A^2], in the order of
+    ``overcooked_joint_actions`` (collisions depend on the chefs' positions alone)."""
+    from shieldkit.envs.overcooked import overcooked_unsafe
+
+    joint = overcooked_joint_actions()
+    m, j = len(state), len(joint)
+    out: np.ndarray = overcooked_unsafe(
+        layout,
+        np.broadcast_to(overcooked_positions(layout, state)[:, None], (m, j, 2, 2)),
+        None,
+        np.broadcast_to(joint[None], (m, j, 2)),
+    )
+    return out
+
+
 def recent_window(buffer: ReplayBuffer, window: int) -> tuple[np.ndarray, np.ndarray]:
     """(env [M], step [M]) of the newest ``window`` transitions held (all B streams, the
     newest ceil(window / B) steps of each, as many as are held)."""
@@ -595,7 +620,7 @@ def search_overcooked(
     ``overcooked_unsafe``; the unsafe ones become rows (labelled unsafe). With ``permissive``
     > 0, also up to that many blocked actions that could be allowed without a violation
     (``overcooked_overblocked``, over every distinct state of the window), labelled safe."""
-    from shieldkit.envs.overcooked import NUM_ACTIONS, overcooked_unsafe
+    from shieldkit.envs.overcooked import NUM_ACTIONS
 
     start = time.perf_counter()
     meta = shield.meta
@@ -606,9 +631,7 @@ def search_overcooked(
         )
     envs, steps = recent_window(buffer, window)
     obs, state = buffer.gather_raw(envs, steps, ("obs", "state"))
-    joint = np.stack(np.meshgrid(*([np.arange(NUM_ACTIONS)] * k), indexing="ij"), axis=-1).reshape(
-        -1, k
-    )  # [A^K, K]
+    joint = overcooked_joint_actions()  # [A^2, 2]
     # One row per distinct (state, obs), in the order of the first occurrence.
     flat = np.ascontiguousarray(np.concatenate([state, obs.reshape(len(state), -1)], axis=1))
     keys = flat.view(np.dtype((np.void, flat.shape[1]))).reshape(-1)
@@ -616,13 +639,7 @@ def search_overcooked(
     distinct = np.sort(first)
     state, obs = state[distinct], obs[distinct]
     n, j = len(state), len(joint)
-    # Collisions depend on the positions alone.
-    bad = overcooked_unsafe(
-        layout,
-        np.broadcast_to(overcooked_positions(layout, state)[:, None], (n, j, 2, 2)),
-        None,
-        np.broadcast_to(joint[None], (n, j, k)),
-    )  # [N, A^K]
+    bad = overcooked_unsafe_table(layout, state)  # [N, A^2]
     # Only states where some joint action is unsafe (the chefs close enough to collide) can
     # hold a counterexample; the others are evaluated only for over-blocked actions.
     near = np.flatnonzero(bad.any(axis=1))
