@@ -866,6 +866,42 @@ def render_state(
     return img
 
 
+def reachable_poses(
+    layout: OvercookedLayout, config: OvercookedConfig | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every reachable pose pair of the two chefs, sorted: ``(positions int64 [P, 2, 2] (x, y),
+    orientations int64 [P, 2])``.
+
+    Breadth-first from the layout's start state over all 36 joint actions, stepped by
+    ``OvercookedVecEnv`` itself, so with its movement and collision rules (which depend on the
+    chefs' poses alone, not on objects or time; every frontier is stepped at timestep 0).
+    """
+    joint = np.stack(
+        np.meshgrid(np.arange(NUM_ACTIONS), np.arange(NUM_ACTIONS), indexing="ij"), -1
+    ).reshape(-1, 2)
+
+    def keys(state: OvercookedState) -> np.ndarray:
+        return np.concatenate([state.positions.reshape(len(state), -1), state.orientations], 1)
+
+    frontier = start_states(layout, 1)
+    seen = {tuple(r) for r in keys(frontier)}
+    while len(frontier):
+        n = len(frontier) * len(joint)
+        batch = frontier[np.repeat(np.arange(len(frontier)), len(joint))]
+        stepper = OvercookedVecEnv(layout, n, config)
+        stepper.set_states(dataclasses.replace(batch, timestep=np.zeros(n, np.int64)))
+        stepper.step(np.tile(joint, (len(frontier), 1)))
+        reached = stepper.get_states()
+        new = []
+        for i, row in enumerate(map(tuple, keys(reached))):
+            if row not in seen:
+                seen.add(row)
+                new.append(i)
+        frontier = reached[np.array(new, dtype=np.int64)]
+    rows = np.array(sorted(seen), dtype=np.int64)
+    return rows[:, :4].reshape(-1, 2, 2), rows[:, 4:]
+
+
 def make_overcooked(
     layout: str | Path,
     agents: int,
@@ -915,6 +951,7 @@ __all__ = [
     "make_overcooked",
     "overcooked_unsafe",
     "parse_layout",
+    "reachable_poses",
     "render_state",
     "start_states",
     "unsafe",

@@ -33,7 +33,10 @@ What is searched, per domain:
   ``counterexamples.window`` transitions of the replay buffer; every one of the A^K = 36 joint
   actions of each is labelled by the environment's own ``overcooked_unsafe`` and the allowed
   unsafe ones are added; with ``permissive``, also the over-blocked chef actions (safe with
-  every allowed action of the other chef, ``overcooked_overblocked``), labelled safe.
+  every allowed action of the other chef, ``overcooked_overblocked``), labelled safe. With
+  ``counterexamples.pose_kitchens``, also states beyond the window: that many of the current
+  kitchens with the chefs moved to every reachable pose pair within collision reach
+  (``pose_states``), whose allowed unsafe joint actions are added.
 
 How the store is drawn and when the search repeats (``balanced``, ``deadlocks``,
 ``certify_rounds``, ``act_with_clean``): the ``CounterexampleConfig`` fields and
@@ -612,14 +615,75 @@ def overcooked_overblocked(
     return _overblocked_joint_actions(allowed, conflict, limit)
 
 
+def near_collision_poses(env: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The reachable pose pairs of ``env``'s kitchen (``envs.overcooked.reachable_poses``) in
+    which some joint action collides: ``(positions int64 [P, 2, 2], orientations int64
+    [P, 2])``. Only these can hold a counterexample."""
+    from shieldkit.envs.overcooked import overcooked_unsafe, reachable_poses
+
+    positions, orientations = reachable_poses(env.layout, env.config)
+    joint = overcooked_joint_actions()
+    p, j = len(positions), len(joint)
+    bad = overcooked_unsafe(
+        env.layout,
+        np.broadcast_to(positions[:, None], (p, j, 2, 2)),
+        None,
+        np.broadcast_to(joint[None], (p, j, 2)),
+    )
+    near = bad.any(axis=1)
+    return positions[near], orientations[near]
+
+
+def pose_states(env: Any, kitchens: int, poses: tuple[np.ndarray, np.ndarray]) -> Any:
+    """The first ``kitchens`` of ``env``'s B current kitchens, each with the chefs moved to
+    every pose pair of ``poses`` (positions [P, 2, 2], orientations [P, 2]) and everything else
+    (held objects, pots, counters, time step) kept: an ``OvercookedState`` of min(kitchens, B)
+    * P states, kitchen major."""
+    current = env.get_states()[:kitchens]
+    positions, orientations = poses
+    n, p = len(current), len(positions)
+    return dataclasses.replace(
+        current[np.repeat(np.arange(n), p)],
+        positions=np.tile(positions, (n, 1, 1)),
+        orientations=np.tile(orientations, (n, 1)),
+    )
+
+
+def _allowed_unsafe(
+    shield: Any, obs: np.ndarray, bad: np.ndarray, allowed: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(state index [M], joint action index [M]) of every joint action that ``bad`` [N, A^2]
+    labels unsafe and the shield allows, in states ``obs`` [N, K, obs_dim]; ``allowed`` [N, K,
+    A]: the shield's H_i where already evaluated (only states with some unsafe joint action
+    are evaluated otherwise)."""
+    joint = overcooked_joint_actions()
+    near = np.flatnonzero(bad.any(axis=1))
+    if allowed is None:
+        allowed = np.zeros((len(obs), joint.shape[1], int(joint.max()) + 1), bool)
+        if near.size:
+            allowed[near] = np.asarray(shield.allowed(obs[near]))
+    permitted = np.ones((near.size, len(joint)), bool)
+    for agent in range(joint.shape[1]):
+        permitted &= allowed[near, agent][:, joint[:, agent]]
+    s_near, j_idx = np.nonzero(bad[near] & permitted)
+    return near[s_near], j_idx
+
+
 def search_overcooked(
-    shield: Any, layout: Any, buffer: ReplayBuffer, window: int, permissive: int = 0
+    shield: Any,
+    layout: Any,
+    buffer: ReplayBuffer,
+    window: int,
+    permissive: int = 0,
+    posed: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SearchResult:
     """Counterexamples of an Overcooked shield on the states of the replay buffer's newest
     ``window`` transitions: every allowed joint action of every distinct state, labelled with
     ``overcooked_unsafe``; the unsafe ones become rows (labelled unsafe). With ``permissive``
     > 0, also up to that many blocked actions that could be allowed without a violation
-    (``overcooked_overblocked``, over every distinct state of the window), labelled safe."""
+    (``overcooked_overblocked``, over every distinct state of the window), labelled safe.
+    ``posed``: (obs [N', K, obs_dim], state [N', S]) of further states searched for unsafe
+    rows alone (``pose_states``: kitchens with the chefs moved), counted with the window's."""
     from shieldkit.envs.overcooked import NUM_ACTIONS
 
     start = time.perf_counter()
@@ -638,7 +702,7 @@ def search_overcooked(
     _, first = np.unique(keys, return_index=True)
     distinct = np.sort(first)
     state, obs = state[distinct], obs[distinct]
-    n, j = len(state), len(joint)
+    n = len(state)
     bad = overcooked_unsafe_table(layout, state)  # [N, A^2]
     # Only states where some joint action is unsafe (the chefs close enough to collide) can
     # hold a counterexample; the others are evaluated only for over-blocked actions.
@@ -647,11 +711,7 @@ def search_overcooked(
     allowed = np.zeros((n, k, NUM_ACTIONS), bool)
     if evaluate.size:
         allowed[evaluate] = np.asarray(shield.allowed(obs[evaluate]))
-    permitted = np.ones((near.size, j), bool)
-    for agent in range(k):
-        permitted &= allowed[near, agent][:, joint[:, agent]]
-    s_near, j_idx = np.nonzero(bad[near] & permitted)
-    s_idx = near[s_near]
+    s_idx, j_idx = _allowed_unsafe(shield, obs, bad, allowed)
     parts = [
         CounterexampleRows(
             obs=obs[s_idx],
@@ -660,6 +720,22 @@ def search_overcooked(
             unsafe=np.ones(s_idx.size, bool),
         )
     ]
+    searched, violating, unsafe_rows = int(evaluate.size), int(np.unique(s_idx).size), s_idx.size
+    if posed is not None and len(posed[0]):
+        p_obs, p_state = posed
+        p_bad = overcooked_unsafe_table(layout, p_state)
+        p_idx, pj_idx = _allowed_unsafe(shield, p_obs, p_bad)
+        parts.append(
+            CounterexampleRows(
+                obs=p_obs[p_idx],
+                state=p_state[p_idx],
+                joint_actions=joint[pj_idx].astype(np.uint8),
+                unsafe=np.ones(p_idx.size, bool),
+            )
+        )
+        searched += int(p_bad.any(axis=1).sum())
+        violating += int(np.unique(p_idx).size)
+        unsafe_rows += p_idx.size
     overblocked = 0
     if permissive:
         if k != 2:
@@ -678,9 +754,9 @@ def search_overcooked(
         overblocked = int(o_idx.size)
     return SearchResult(
         rows=CounterexampleRows.concat(parts),
-        states_searched=int(evaluate.size),
-        violating_states=int(np.unique(s_idx).size),
-        unsafe_rows=int(s_idx.size),
+        states_searched=searched,
+        violating_states=violating,
+        unsafe_rows=int(unsafe_rows),
         deadlocked_states=0,
         progress_rows=0,
         seconds=time.perf_counter() - start,
@@ -696,10 +772,22 @@ def search(
     liveness: bool = True,
     permissive: int = 0,
     deadlocks: int = 0,
+    pose_kitchens: int = 0,
+    poses: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SearchResult:
-    """The counterexample search of the trainer's environment ``env`` (see the module doc)."""
+    """The counterexample search of the trainer's environment ``env`` (see the module doc).
+
+    Overcooked with ``pose_kitchens`` > 0: also the first ``pose_kitchens`` current kitchens
+    of ``env`` with the chefs moved to every pose pair of ``poses`` (None: computed,
+    ``near_collision_poses``; pass them to search repeatedly without the breadth-first search).
+    """
     if env.env_id == "gridworld":
         return search_gridworld(shield, liveness, permissive, deadlocks)
     if env.env_id == "overcooked":
-        return search_overcooked(shield, env.layout, buffer, window, permissive)
+        posed = None
+        if pose_kitchens:
+            states = pose_states(env, pose_kitchens, poses or near_collision_poses(env))
+            obs = env.encode(states)
+            posed = (obs, np.ascontiguousarray(obs[:, 0]))  # the global state: chef 0's view
+        return search_overcooked(shield, env.layout, buffer, window, permissive, posed)
     raise ShieldkitError(f"no counterexample search for environment {env.env_id!r}")

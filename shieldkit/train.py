@@ -311,6 +311,8 @@ class Trainer:
             self.store = CounterexampleStore(
                 cfg.counterexamples.capacity, env.num_agents, env.obs_dim, env.state_dim
             )
+        self._poses: tuple[np.ndarray, np.ndarray] | None = None
+        """``counterexamples.pose_kitchens``: the near-collision pose pairs, found once."""
 
     def _prepare_dir(self, resume: bool) -> None:
         out = self.out_dir
@@ -647,12 +649,22 @@ class Trainer:
     def _search_counterexamples(self, shield_round: int, phase: str = "train") -> Any:
         """``cegis``: search the current shield, add the finds to the store, log one row;
         returns the ``counterexamples.SearchResult``."""
-        from shieldkit.counterexamples import search
+        from shieldkit.counterexamples import near_collision_poses, search
 
         start = time.perf_counter()
         cx = self.config.counterexamples
+        if cx.pose_kitchens and self.env.env_id == "overcooked" and self._poses is None:
+            self._poses = near_collision_poses(self.env)
         found = search(
-            self.shield, self.env, self.buffer, cx.window, cx.liveness, cx.permissive, cx.deadlocks
+            self.shield,
+            self.env,
+            self.buffer,
+            cx.window,
+            cx.liveness,
+            cx.permissive,
+            cx.deadlocks,
+            cx.pose_kitchens,
+            self._poses,
         )
         new = self.store.add(found.rows, shield_round)
         values = (

@@ -53,41 +53,12 @@ ROUNDING_SLACK = 1e-4
 
 
 def reachable_poses(shield: Shield, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Every reachable pose pair: ``(positions int [P, 2, 2] (x, y), orientations int [P, 2])``.
+    """Every reachable pose pair of the shield's kitchen: ``(positions int [P, 2, 2] (x, y),
+    orientations int [P, 2])`` (``shieldkit.envs.overcooked.reachable_poses``)."""
+    from shieldkit.envs.overcooked import reachable_poses as poses_of
 
-    Breadth-first from the start state over all 36 joint actions, stepped by the environment
-    itself (its movement and collision rules, which do not depend on objects).
-    """
-    from shieldkit.envs.overcooked import NUM_ACTIONS
-
-    env = shield_env(shield, 1, seed)
-    start = env.get_states()
-    joint = np.stack(
-        np.meshgrid(np.arange(NUM_ACTIONS), np.arange(NUM_ACTIONS), indexing="ij"), -1
-    ).reshape(-1, 2)
-
-    def key(pos: np.ndarray, ori: np.ndarray) -> np.ndarray:
-        return np.concatenate([pos.reshape(len(pos), -1), ori], axis=1)
-
-    seen = {tuple(r) for r in key(start.positions, start.orientations)}
-    frontier = start
-    while len(frontier):
-        n = len(frontier) * len(joint)
-        batch = frontier[np.repeat(np.arange(len(frontier)), len(joint))]
-        batch = dataclasses.replace(batch, timestep=np.zeros(n, np.int64))
-        stepper = shield_env(shield, n, seed)
-        stepper.set_states(batch)
-        stepper.step(np.tile(joint, (len(frontier), 1)))
-        nxt = stepper.get_states()
-        rows = key(nxt.positions, nxt.orientations)
-        new_idx = []
-        for i, r in enumerate(map(tuple, rows)):
-            if r not in seen:
-                seen.add(r)
-                new_idx.append(i)
-        frontier = nxt[np.array(new_idx, dtype=np.int64)] if new_idx else nxt[:0]
-    rows = np.array(sorted(seen), dtype=np.int64)
-    return rows[:, :4].reshape(-1, 2, 2), rows[:, 4:]
+    probe = shield_env(shield, 1, seed)
+    return poses_of(probe.layout, probe.config)
 
 
 def observation_box(shield: Shield, positions: np.ndarray, orientations: np.ndarray) -> Any:

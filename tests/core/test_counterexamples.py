@@ -480,6 +480,79 @@ def test_an_overcooked_search_with_permissive_rows_adds_safe_rows_and_keeps_the_
     assert int((~more.rows.unsafe).sum()) == more.overblocked_rows
 
 
+def test_near_collision_poses_are_the_reachable_pose_pairs_where_some_joint_action_collides() -> (
+    None
+):
+    from shieldkit.counterexamples import near_collision_poses, overcooked_joint_actions
+    from shieldkit.envs import make
+    from shieldkit.envs.overcooked import overcooked_unsafe, reachable_poses
+
+    env = make("overcooked", layout="cramped_room", num_envs=2, seed=0)
+    positions, orientations = near_collision_poses(env)
+    all_pos, all_ori = reachable_poses(env.layout, env.config)
+    joint = overcooked_joint_actions()
+    reach = {(tuple(p.ravel()), tuple(o)) for p, o in zip(all_pos, all_ori)}
+    expected = {
+        key
+        for key in reach
+        if overcooked_unsafe(
+            env.layout, np.repeat(np.array(key[0]).reshape(1, 2, 2), 36, 0), None, joint
+        ).any()
+    }
+    got = {(tuple(p.ravel()), tuple(o)) for p, o in zip(positions, orientations)}
+    assert got == expected and 0 < len(got) < len(reach)
+
+
+def test_pose_states_move_the_chefs_of_the_current_kitchens_and_keep_everything_else() -> None:
+    import dataclasses
+
+    from shieldkit.counterexamples import near_collision_poses, pose_states
+    from shieldkit.envs import make
+
+    env = make("overcooked", layout="cramped_room", num_envs=4, seed=3)
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        env.step(rng.integers(0, env.num_actions, (4, 2)))
+    poses = near_collision_poses(env)
+    states = pose_states(env, 2, poses)
+    p = len(poses[0])
+    current = env.get_states()
+    assert len(states) == 2 * p
+    assert np.array_equal(states.positions[p : 2 * p], poses[0])
+    assert np.array_equal(states.orientations[:p], poses[1])
+    for f in dataclasses.fields(states):
+        if f.name not in ("positions", "orientations"):
+            kept = np.asarray(getattr(current, f.name))[[0] * p + [1] * p]
+            assert np.array_equal(np.asarray(getattr(states, f.name)), kept), f.name
+    assert len(pose_states(env, 10, poses)) == 4 * p  # at most the B kitchens
+
+
+def test_a_posed_search_finds_collisions_where_no_chef_has_been() -> None:
+    from shieldkit.counterexamples import near_collision_poses, search
+    from shieldkit.envs import make
+
+    env = make("overcooked", layout="cramped_room", num_envs=4, seed=1)
+    buffer = ReplayBuffer(4_000, 4, 2, env.obs_dim, env.state_dim)
+    obs, _ = env.reset(seed=1)
+    for _ in range(30):  # every chef stays: the window holds the start poses alone
+        actions = np.full((4, 2), 4)
+        state = env.state()
+        obs_next, _, _, _, info = env.step(actions)
+        buffer.add(obs, state, actions, info["unsafe"], np.zeros(4, bool))
+        obs = np.array(obs_next, copy=True)
+    shield = _AllowAll(env)
+    window = search(shield, env, buffer, 40)
+    posed = search(shield, env, buffer, 40, pose_kitchens=1)
+    poses = near_collision_poses(env)
+    assert posed.unsafe_rows > window.unsafe_rows
+    again = search(shield, env, buffer, 40, pose_kitchens=1, poses=poses)
+    assert again.unsafe_rows == posed.unsafe_rows
+    assert np.array_equal(again.rows.obs, posed.rows.obs)
+    got = {tuple(p.ravel()) for p in overcooked_positions(env.layout, posed.rows.state)}
+    assert got == {tuple(p.ravel()) for p in poses[0]}  # every near pose, allow-all
+    assert posed.rows.unsafe.all()
+
+
 def test_overblocked_rows_are_blocked_actions_that_could_be_allowed_without_a_violation() -> None:
     from shieldkit.counterexamples import gridworld_overblocked
     from shieldkit.envs.gridworld import pair_unsafe_tables
@@ -517,7 +590,16 @@ def test_overblocked_rows_are_blocked_actions_that_could_be_allowed_without_a_vi
 
 
 @pytest.mark.parametrize(
-    "field", ["every", "permissive", "final_rounds", "certify_rounds", "deadlocks", "final_repair"]
+    "field",
+    [
+        "every",
+        "permissive",
+        "final_rounds",
+        "certify_rounds",
+        "deadlocks",
+        "final_repair",
+        "pose_kitchens",
+    ],
 )
 def test_a_negative_counterexample_count_is_refused_naming_its_field(field: str) -> None:
     from shieldkit.config import CounterexampleConfig

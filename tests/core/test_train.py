@@ -531,6 +531,23 @@ def test_an_overcooked_cegis_run_searches_its_replay_window_and_resumes_identica
     assert all(int(r["deadlocked_states"]) == 0 for r in searches)  # no liveness search
 
 
+def test_an_overcooked_cegis_run_with_posed_kitchens_resumes_identically(tmp_path: Path) -> None:
+    cx = dataclasses.replace(CEGIS.counterexamples, pose_kitchens=2)
+    cfg = dataclasses.replace(
+        CEGIS, env="overcooked", total_steps=800, checkpoint_every=400, counterexamples=cx
+    )
+    train(cfg, tmp_path / "full")
+    train(dataclasses.replace(cfg, stop_at_steps=600), tmp_path / "cut")
+    assert train(cfg, tmp_path / "cut").resumed_from == 400
+    for name in ("metrics.csv", "counterexamples.csv"):
+        assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "cut" / name).read_bytes()
+    plain = dataclasses.replace(cfg, counterexamples=CEGIS.counterexamples)
+    train(plain, tmp_path / "plain")
+    posed_rows = sum(int(r["unsafe_rows"]) for r in _search_rows(tmp_path / "full"))
+    plain_rows = sum(int(r["unsafe_rows"]) for r in _search_rows(tmp_path / "plain"))
+    assert posed_rows > plain_rows
+
+
 def test_the_progress_bar_total_is_the_steps_rounded_up_to_whole_batches(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
