@@ -46,7 +46,8 @@ Audit / verification API (arbitrary batches of N states, not only the current on
   valid states, e.g. to step audited states); ``start_states(layout, n)``.
 - ``encode_obs(layout, state, horizon=500, config=None) -> uint8 [N, 2, obs_dim]`` (and
   ``env.encode(state)`` with the env's config); ``state[idx]`` selects / repeats states.
-- ``with_positions(state, positions [N, 2, 2]) -> OvercookedState`` (held items move along).
+- ``with_positions(state, positions [N, 2, 2]) -> OvercookedState`` (held items move along);
+  ``repose_obs(layout, obs, positions, orientations)``: the same on encoded observations.
 - ``floor_placements(layout) -> int [M, 2, 2]``: every ordered placement of the two chefs on
   distinct floor cells, lexicographic over ``layout.floor_cells``.
 - ``intended_positions(layout, positions [..., 2, 2], joint_actions [..., 2]) -> [..., 2, 2]``.
@@ -437,6 +438,42 @@ def with_positions(state: OvercookedState, positions: np.ndarray) -> OvercookedS
     if pos.shape != state.positions.shape:
         raise ValueError(f"positions must have shape {state.positions.shape}, got {pos.shape}")
     return dataclasses.replace(state[:], positions=pos.astype(np.int64).copy())
+
+
+def repose_obs(
+    layout: OvercookedLayout, obs: np.ndarray, positions: np.ndarray, orientations: np.ndarray
+) -> np.ndarray:
+    """Both players' observations uint8 ``[N, 2, obs_dim]`` of the kitchens ``obs`` [N, 2,
+    obs_dim] with the chefs moved to ``positions`` [N, 2, 2] facing ``orientations`` [N, 2],
+    held objects moving along and everything else kept: equal to ``encode_obs`` of the
+    states ``with_positions`` (and those orientations), without decoding the state (the
+    time step, of which the encoding keeps only the urgency flag, is not needed). Chefs stand
+    on floor cells, where nothing else is drawn, so a chef's record is planes 0-9 (who, facing
+    where) and 16-24 (what it holds) of its cell. ValueError unless the new cells are distinct
+    floor cells."""
+    src = np.asarray(obs)
+    n, cells = len(src), layout.width * layout.height
+    if src.shape != (n, 2, cells * NUM_PLANES):
+        raise ValueError(f"obs must have shape [N, 2, {cells * NUM_PLANES}], got {src.shape}")
+    new = _to_cells(layout, np.asarray(positions))
+    ori = np.asarray(orientations, np.intp)
+    if new.shape != (n, 2) or ori.shape != (n, 2) or np.any((ori < 0) | (ori > 3)):
+        raise ValueError("positions must be [N, 2, 2] and orientations [N, 2] in 0..3")
+    if np.any(new[:, 0] == new[:, 1]) or not np.all(layout.terrain_codes[new] == FLOOR):
+        raise ValueError("chefs must stand on distinct floor cells")
+    planes = src.reshape(n, 2, cells, NUM_PLANES).copy()
+    rows = np.arange(n)
+    old = np.stack([planes[:, 0, :, 0].argmax(1), planes[:, 0, :, 1].argmax(1)], 1)  # [N, 2]
+    held = planes[rows[:, None], 0, old, _OBJ_PLANES].copy()  # [N, 2 chefs, 9]
+    for i in range(2):
+        planes[rows, :, old[:, i], :10] = 0
+        planes[rows, :, old[:, i], _OBJ_PLANES] = 0
+    for p in range(2):
+        for i in range(2):
+            planes[rows, p, new[:, i], 0 if p == i else 1] = 1
+            planes[rows, p, new[:, i], (2 if p == i else 6) + ori[:, i]] = 1
+            planes[rows, p, new[:, i], _OBJ_PLANES] = held[:, i]
+    return planes.reshape(n, 2, cells * NUM_PLANES)
 
 
 def _valid_objects(codes: np.ndarray) -> bool:
@@ -953,6 +990,7 @@ __all__ = [
     "parse_layout",
     "reachable_poses",
     "render_state",
+    "repose_obs",
     "start_states",
     "unsafe",
     "with_positions",

@@ -211,19 +211,20 @@ class CounterexampleConfig:
     they certify; a search then logs the result (``phase = repair``). 0: none. The last rounds
     of a K = 3 run leave a handful of violating states that these rounds remove."""
 
-    pose_kitchens: int = 0
-    """Overcooked: at every search also this many of the B environments' current kitchens
-    (the first ones) with the chefs moved to every reachable pose pair in which some joint
-    action collides (``counterexamples.pose_states``; cramped_room has 376 such pairs,
+    pose_configurations: int = 0
+    """Overcooked: at every search also this many object configurations of the window's states
+    (what the chefs hold, pots, counters, urgency; evenly spaced over the distinct ones) with
+    the chefs moved to every reachable pose pair in which some joint action collides
+    (``counterexamples.posed_configurations``; cramped_room has 376 such pairs,
     coordination_ring 472), searched for allowed unsafe joint actions like the window's
-    states. The window holds only what the policy did; these are the collisions one step away
-    from any chef placement with today's objects, which the window search finds only after
-    they happen. 0: the window alone."""
+    states. The window holds only the poses the policy took; these are the collisions of
+    every other chef placement in the same kitchens, which the window search finds only after
+    the policy gets there. 0: the window alone."""
 
     def __post_init__(self) -> None:
-        if self.pose_kitchens < 0:
+        if self.pose_configurations < 0:
             raise ShieldkitError(
-                f"counterexamples.pose_kitchens must be >= 0, got {self.pose_kitchens}"
+                f"counterexamples.pose_configurations must be >= 0, got {self.pose_configurations}"
             )
         if self.final_repair < 0:
             raise ShieldkitError(

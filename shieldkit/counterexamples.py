@@ -34,9 +34,9 @@ What is searched, per domain:
   actions of each is labelled by the environment's own ``overcooked_unsafe`` and the allowed
   unsafe ones are added; with ``permissive``, also the over-blocked chef actions (safe with
   every allowed action of the other chef, ``overcooked_overblocked``), labelled safe. With
-  ``counterexamples.pose_kitchens``, also states beyond the window: that many of the current
-  kitchens with the chefs moved to every reachable pose pair within collision reach
-  (``pose_states``), whose allowed unsafe joint actions are added.
+  ``counterexamples.pose_configurations``, also states beyond the window: that many of the
+  window's object configurations with the chefs moved to every reachable pose pair within
+  collision reach (``posed_configurations``), whose allowed unsafe joint actions are added.
 
 How the store is drawn and when the search repeats (``balanced``, ``deadlocks``,
 ``certify_rounds``, ``act_with_clean``): the ``CounterexampleConfig`` fields and
@@ -634,18 +634,42 @@ def near_collision_poses(env: Any) -> tuple[np.ndarray, np.ndarray]:
     return positions[near], orientations[near]
 
 
-def pose_states(env: Any, kitchens: int, poses: tuple[np.ndarray, np.ndarray]) -> Any:
-    """The first ``kitchens`` of ``env``'s B current kitchens, each with the chefs moved to
-    every pose pair of ``poses`` (positions [P, 2, 2], orientations [P, 2]) and everything else
-    (held objects, pots, counters, time step) kept: an ``OvercookedState`` of min(kitchens, B)
-    * P states, kitchen major."""
-    current = env.get_states()[:kitchens]
+def posed_configurations(
+    layout: Any, obs: np.ndarray, count: int, poses: tuple[np.ndarray, np.ndarray]
+) -> np.ndarray:
+    """Observations uint8 [C * P, K, obs_dim] of ``count`` object configurations of the
+    kitchens ``obs`` [N, K, obs_dim] (what the chefs hold, pots, counters, urgency: the states
+    with the chefs taken out), each with the chefs moved to every pose pair of ``poses``
+    (positions [P, 2, 2], orientations [P, 2]); configuration major.
+
+    The configurations are the distinct ones of ``obs`` in the order of their first
+    occurrence, ``count`` of them evenly spaced from the first to the last (all when there are
+    no more): over a replay window (``recent_window``'s order, stream by stream) they come
+    from every environment stream."""
+    from shieldkit.envs.overcooked import repose_obs
+
     positions, orientations = poses
-    n, p = len(current), len(positions)
-    return dataclasses.replace(
-        current[np.repeat(np.arange(n), p)],
-        positions=np.tile(positions, (n, 1, 1)),
-        orientations=np.tile(orientations, (n, 1)),
+    n, p = len(obs), len(positions)
+    if n == 0 or p == 0 or count == 0:
+        return np.zeros((0, *obs.shape[1:]), np.uint8)
+    # Every kitchen with the chefs on one fixed pose: equal bytes, equal configuration.
+    fixed = repose_obs(
+        layout, obs, np.repeat(positions[:1], n, 0), np.repeat(orientations[:1], n, 0)
+    )
+    flat = np.ascontiguousarray(fixed[:, 0])
+    _, first = np.unique(flat.view(np.dtype((np.void, flat.shape[1]))), return_index=True)
+    distinct = np.sort(first)
+    pick = distinct[
+        np.unique(np.linspace(0, len(distinct) - 1, min(count, len(distinct))).round()).astype(
+            np.int64
+        )
+    ]
+    c = len(pick)
+    return repose_obs(
+        layout,
+        np.repeat(obs[pick], p, axis=0),
+        np.tile(positions, (c, 1, 1)),
+        np.tile(orientations, (c, 1)),
     )
 
 
@@ -675,15 +699,18 @@ def search_overcooked(
     buffer: ReplayBuffer,
     window: int,
     permissive: int = 0,
-    posed: tuple[np.ndarray, np.ndarray] | None = None,
+    pose_configurations: int = 0,
+    poses: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SearchResult:
     """Counterexamples of an Overcooked shield on the states of the replay buffer's newest
     ``window`` transitions: every allowed joint action of every distinct state, labelled with
     ``overcooked_unsafe``; the unsafe ones become rows (labelled unsafe). With ``permissive``
     > 0, also up to that many blocked actions that could be allowed without a violation
     (``overcooked_overblocked``, over every distinct state of the window), labelled safe.
-    ``posed``: (obs [N', K, obs_dim], state [N', S]) of further states searched for unsafe
-    rows alone (``pose_states``: kitchens with the chefs moved), counted with the window's."""
+    With ``pose_configurations`` > 0, also that many object configurations of the window's
+    states with the chefs moved to every pose pair of ``poses`` (``posed_configurations``;
+    required then, e.g. ``near_collision_poses``), searched for allowed unsafe joint actions
+    alone and counted with the window's states."""
     from shieldkit.envs.overcooked import NUM_ACTIONS
 
     start = time.perf_counter()
@@ -721,8 +748,11 @@ def search_overcooked(
         )
     ]
     searched, violating, unsafe_rows = int(evaluate.size), int(np.unique(s_idx).size), s_idx.size
-    if posed is not None and len(posed[0]):
-        p_obs, p_state = posed
+    if pose_configurations:
+        if poses is None:
+            raise ShieldkitError("a posed search needs the pose pairs (near_collision_poses)")
+        p_obs = posed_configurations(layout, obs, pose_configurations, poses)
+        p_state = np.ascontiguousarray(p_obs[:, 0])  # the global state: chef 0's view
         p_bad = overcooked_unsafe_table(layout, p_state)
         p_idx, pj_idx = _allowed_unsafe(shield, p_obs, p_bad)
         parts.append(
@@ -772,22 +802,21 @@ def search(
     liveness: bool = True,
     permissive: int = 0,
     deadlocks: int = 0,
-    pose_kitchens: int = 0,
+    pose_configurations: int = 0,
     poses: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SearchResult:
     """The counterexample search of the trainer's environment ``env`` (see the module doc).
 
-    Overcooked with ``pose_kitchens`` > 0: also the first ``pose_kitchens`` current kitchens
-    of ``env`` with the chefs moved to every pose pair of ``poses`` (None: computed,
+    Overcooked with ``pose_configurations`` > 0: also that many object configurations of the
+    window with the chefs moved to every pose pair of ``poses`` (None: computed,
     ``near_collision_poses``; pass them to search repeatedly without the breadth-first search).
     """
     if env.env_id == "gridworld":
         return search_gridworld(shield, liveness, permissive, deadlocks)
     if env.env_id == "overcooked":
-        posed = None
-        if pose_kitchens:
-            states = pose_states(env, pose_kitchens, poses or near_collision_poses(env))
-            obs = env.encode(states)
-            posed = (obs, np.ascontiguousarray(obs[:, 0]))  # the global state: chef 0's view
-        return search_overcooked(shield, env.layout, buffer, window, permissive, posed)
+        if pose_configurations and poses is None:
+            poses = near_collision_poses(env)
+        return search_overcooked(
+            shield, env.layout, buffer, window, permissive, pose_configurations, poses
+        )
     raise ShieldkitError(f"no counterexample search for environment {env.env_id!r}")

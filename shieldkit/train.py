@@ -312,7 +312,7 @@ class Trainer:
                 cfg.counterexamples.capacity, env.num_agents, env.obs_dim, env.state_dim
             )
         self._poses: tuple[np.ndarray, np.ndarray] | None = None
-        """``counterexamples.pose_kitchens``: the near-collision pose pairs, found once."""
+        """``counterexamples.pose_configurations``: the near-collision pose pairs, found once."""
 
     def _prepare_dir(self, resume: bool) -> None:
         out = self.out_dir
@@ -653,7 +653,7 @@ class Trainer:
 
         start = time.perf_counter()
         cx = self.config.counterexamples
-        if cx.pose_kitchens and self.env.env_id == "overcooked" and self._poses is None:
+        if cx.pose_configurations and self.env.env_id == "overcooked" and self._poses is None:
             self._poses = near_collision_poses(self.env)
         found = search(
             self.shield,
@@ -663,7 +663,7 @@ class Trainer:
             cx.liveness,
             cx.permissive,
             cx.deadlocks,
-            cx.pose_kitchens,
+            cx.pose_configurations,
             self._poses,
         )
         new = self.store.add(found.rows, shield_round)

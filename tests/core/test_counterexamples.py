@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -503,28 +504,38 @@ def test_near_collision_poses_are_the_reachable_pose_pairs_where_some_joint_acti
     assert got == expected and 0 < len(got) < len(reach)
 
 
-def test_pose_states_move_the_chefs_of_the_current_kitchens_and_keep_everything_else() -> None:
-    import dataclasses
-
-    from shieldkit.counterexamples import near_collision_poses, pose_states
+def _random_kitchens(layout: str, n: int, steps: int, seed: int) -> Any:
+    """An Overcooked env after ``steps`` random steps that interact often (chefs hold things)."""
     from shieldkit.envs import make
 
-    env = make("overcooked", layout="cramped_room", num_envs=4, seed=3)
-    rng = np.random.default_rng(3)
-    for _ in range(40):
-        env.step(rng.integers(0, env.num_actions, (4, 2)))
+    env = make("overcooked", layout=layout, num_envs=n, seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        env.step(np.where(rng.random((n, 2)) < 0.4, 5, rng.integers(0, 6, (n, 2))))
+    return env
+
+
+def test_posed_configurations_move_the_chefs_of_distinct_kitchens_and_keep_everything_else() -> (
+    None
+):
+    import dataclasses
+
+    from shieldkit.counterexamples import near_collision_poses, posed_configurations
+
+    env = _random_kitchens("cramped_room", 6, 60, 3)
     poses = near_collision_poses(env)
-    states = pose_states(env, 2, poses)
     p = len(poses[0])
-    current = env.get_states()
-    assert len(states) == 2 * p
-    assert np.array_equal(states.positions[p : 2 * p], poses[0])
-    assert np.array_equal(states.orientations[:p], poses[1])
-    for f in dataclasses.fields(states):
-        if f.name not in ("positions", "orientations"):
-            kept = np.asarray(getattr(current, f.name))[[0] * p + [1] * p]
-            assert np.array_equal(np.asarray(getattr(states, f.name)), kept), f.name
-    assert len(pose_states(env, 10, poses)) == 4 * p  # at most the B kitchens
+    states = env.get_states()
+    obs = env.encode(states[[0, 1, 1, 2, 3, 4, 5]])  # kitchen 1 twice: one configuration
+    out = posed_configurations(env.layout, obs, 3, poses)
+    assert out.shape == (3 * p, 2, env.obs_dim)
+    for c, kitchen in enumerate((0, 2, 5)):  # evenly spaced over the 6 distinct, ends included
+        moved = dataclasses.replace(
+            states[[kitchen] * p], positions=poses[0], orientations=poses[1]
+        )
+        assert np.array_equal(out[c * p : (c + 1) * p], env.encode(moved))
+    assert len(posed_configurations(env.layout, obs, 50, poses)) == 6 * p  # all, no more
+    assert len(posed_configurations(env.layout, obs, 0, poses)) == 0
 
 
 def test_a_posed_search_finds_collisions_where_no_chef_has_been() -> None:
@@ -542,15 +553,30 @@ def test_a_posed_search_finds_collisions_where_no_chef_has_been() -> None:
         obs = np.array(obs_next, copy=True)
     shield = _AllowAll(env)
     window = search(shield, env, buffer, 40)
-    posed = search(shield, env, buffer, 40, pose_kitchens=1)
+    posed = search(shield, env, buffer, 40, pose_configurations=1)
     poses = near_collision_poses(env)
     assert posed.unsafe_rows > window.unsafe_rows
-    again = search(shield, env, buffer, 40, pose_kitchens=1, poses=poses)
+    again = search(shield, env, buffer, 40, pose_configurations=1, poses=poses)
     assert again.unsafe_rows == posed.unsafe_rows
     assert np.array_equal(again.rows.obs, posed.rows.obs)
     got = {tuple(p.ravel()) for p in overcooked_positions(env.layout, posed.rows.state)}
     assert got == {tuple(p.ravel()) for p in poses[0]}  # every near pose, allow-all
     assert posed.rows.unsafe.all()
+    assert np.array_equal(posed.rows.state, posed.rows.obs[:, 0])
+
+
+def test_a_posed_search_without_pose_pairs_is_refused() -> None:
+    env = _random_kitchens("cramped_room", 2, 1, 0)
+    buffer = ReplayBuffer(100, 2, 2, env.obs_dim, env.state_dim)
+    buffer.add(
+        env.encode(env.get_states()),
+        env.state(),
+        np.zeros((2, 2), int),
+        np.zeros(2, bool),
+        np.zeros(2, bool),
+    )
+    with pytest.raises(ShieldkitError, match="pose pairs"):
+        search_overcooked(_AllowAll(env), env.layout, buffer, 10, pose_configurations=1)
 
 
 def test_overblocked_rows_are_blocked_actions_that_could_be_allowed_without_a_violation() -> None:
@@ -598,7 +624,7 @@ def test_overblocked_rows_are_blocked_actions_that_could_be_allowed_without_a_vi
         "certify_rounds",
         "deadlocks",
         "final_repair",
-        "pose_kitchens",
+        "pose_configurations",
     ],
 )
 def test_a_negative_counterexample_count_is_refused_naming_its_field(field: str) -> None:

@@ -531,8 +531,10 @@ def test_an_overcooked_cegis_run_searches_its_replay_window_and_resumes_identica
     assert all(int(r["deadlocked_states"]) == 0 for r in searches)  # no liveness search
 
 
-def test_an_overcooked_cegis_run_with_posed_kitchens_resumes_identically(tmp_path: Path) -> None:
-    cx = dataclasses.replace(CEGIS.counterexamples, pose_kitchens=2)
+def test_an_overcooked_cegis_run_with_posed_configurations_resumes_identically(
+    tmp_path: Path,
+) -> None:
+    cx = dataclasses.replace(CEGIS.counterexamples, pose_configurations=2)
     cfg = dataclasses.replace(
         CEGIS, env="overcooked", total_steps=800, checkpoint_every=400, counterexamples=cx
     )

@@ -26,6 +26,8 @@ from shieldkit.envs.overcooked import (
     load_overcooked_layout,
     make_overcooked,
     overcooked_unsafe,
+    reachable_poses,
+    repose_obs,
     start_states,
     unsafe,
     with_positions,
@@ -302,6 +304,53 @@ def test_with_positions_moves_only_the_chefs() -> None:
     assert st.positions.tolist() == [[[1, 2], [3, 1]]]
     lay = load_overcooked_layout("cramped_room")
     assert encode_obs(lay, moved).shape == (1, 2, 520)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_reposed_observations_equal_the_encoding_of_the_moved_kitchens(layout: str) -> None:
+    env = oc(layout, n=64, horizon=120)
+    rng = np.random.default_rng(5)
+    positions, orientations = reachable_poses(env.layout, env.config)
+    for _ in range(150):  # interact often, so that chefs hold things and pots fill
+        env.step(np.where(rng.random((64, 2)) < 0.4, INTERACT, rng.integers(0, 6, (64, 2))))
+        pick = rng.integers(0, len(positions), 64)
+        moved = dataclasses.replace(
+            env.get_states(), positions=positions[pick], orientations=orientations[pick]
+        )
+        got = repose_obs(
+            env.layout, env.encode(env.get_states()), positions[pick], orientations[pick]
+        )
+        assert np.array_equal(got, env.encode(moved))
+    assert (env.get_states().held != 0).any()
+
+
+def test_reposing_onto_a_shared_or_non_floor_cell_is_refused() -> None:
+    env = oc()
+    obs = env.encode(env.get_states())
+    with pytest.raises(ValueError, match="distinct floor cells"):
+        repose_obs(env.layout, obs, np.array([[[1, 1], [1, 1]]]), np.zeros((1, 2), int))
+    with pytest.raises(ValueError, match="distinct floor cells"):
+        repose_obs(env.layout, obs, np.array([[[0, 0], [1, 1]]]), np.zeros((1, 2), int))
+
+
+def test_the_reachable_poses_are_closed_under_every_joint_action() -> None:
+    env = oc()
+    positions, orientations = reachable_poses(env.layout, env.config)
+    keys = {(tuple(p.ravel()), tuple(o)) for p, o in zip(positions, orientations)}
+    start = start_states(env.layout, 1)
+    assert (tuple(start.positions[0].ravel()), tuple(start.orientations[0])) in keys
+    n = len(positions) * NUM_ACTIONS**2
+    stepper = oc(n=n)
+    base = start_states(env.layout, n)
+    rep = np.repeat(np.arange(len(positions)), NUM_ACTIONS**2)
+    stepper.set_states(
+        dataclasses.replace(base, positions=positions[rep], orientations=orientations[rep])
+    )
+    joint = np.stack(np.meshgrid(range(6), range(6), indexing="ij"), -1).reshape(-1, 2)
+    stepper.step(np.tile(joint, (len(positions), 1)))
+    after = stepper.get_states()
+    reached = {(tuple(p.ravel()), tuple(o)) for p, o in zip(after.positions, after.orientations)}
+    assert reached <= keys
 
 
 @pytest.mark.parametrize(
