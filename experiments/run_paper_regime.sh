@@ -4,6 +4,7 @@
 # directory under $OUT; the first pass runs seed 0 of every arm, the second adds seed 1, so an
 # interrupted queue has the most informative trials first. Kill it at any time and run it
 # again: finished trials are skipped and unfinished ones resume from their last checkpoint.
+# `as_is` runs last in each pass: reports/paper_preset_isr/ already has a 7e5-step trial of it.
 # The report is `python -m experiments.paper_regime $OUT reports/paper_regime`.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -29,6 +30,6 @@ for trials in 1 2; do
     arm penalty10 "$trials" --set env.unsafe_reward=-10
     arm true_gradient "$trials" --set shield.stopgrad_denominator=false
     arm vector_steps "$trials" --set shield.update_unit=vector
-    arm as_is "$trials"
     arm unsafe_draws "$trials" --set shield.unsafe_fraction=0.5
+    arm as_is "$trials"
 done
