@@ -89,7 +89,22 @@ def episode_row(run: Path) -> dict[str, Any] | None:
         "episodes_last10": int(returns.size),
         "unsafe_per_episode_last10": float(unsafe.mean()) if unsafe.size else 0.0,
         "return_last10": float(returns.mean()) if returns.size else 0.0,
+        "allowed_last10": allowed_last_tenth(run),
     }
+
+
+def allowed_last_tenth(run: Path) -> list[float]:
+    """Per agent, the mean number of actions the masking shield allowed per step over the
+    episodes that ended in the last 10% (``allowed_agent{i}`` of ``metrics.csv``; empty
+    without those columns): a shield that leaves one agent a single action shows here even
+    where the return hides it."""
+    total = json.loads((run / CONFIG_FILE).read_text())["total_steps"]
+    columns = read_metrics(run / METRICS_FILE)
+    if not columns:
+        return []
+    last = columns["env_steps"] >= 0.9 * total
+    keys = sorted(k for k in columns if k.startswith("allowed_agent"))
+    return [float(columns[k][last].mean()) for k in keys if last.any()]
 
 
 def _groups(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
@@ -110,13 +125,15 @@ def _mean_se(xs: list[float]) -> tuple[float, float]:
 def episode_table(rows: list[dict[str, Any]]) -> str:
     """Markdown: one row per trial, then mean ± standard error per domain and method."""
     out = [
-        "| trial | episodes, last 10% | unsafe actions / episode, last 10% | return, last 10% |",
-        "|---|---|---|---|",
+        "| trial | episodes, last 10% | unsafe actions / episode, last 10% | return, last 10% "
+        "| actions allowed per step, each agent |",
+        "|---|---|---|---|---|",
     ]
     for r in rows:
+        allowed = " / ".join(f"{a:.2f}" for a in r.get("allowed_last10") or []) or "n/a"
         out.append(
             f"| {r['trial']} | {r['episodes_last10']} | {r['unsafe_per_episode_last10']:.3f} | "
-            f"{r['return_last10']:.1f} |"
+            f"{r['return_last10']:.1f} | {allowed} |"
         )
     out.append("")
     for key, mine in _groups(rows).items():

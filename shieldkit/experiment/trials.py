@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -22,12 +23,26 @@ if TYPE_CHECKING:
     from shieldkit.verify.results import VerificationResult
 
 
+ORPHANED_EXIT = 143
+"""A pool worker's result for a trial it did not start because the experiment process that
+queued it is gone (what the trial would exit with had SIGTERM stopped it: 128 + 15)."""
+
+_parent_pid: int | None = None
+"""In a local pool worker: the experiment process's pid (``_die_with_parent``)."""
+
+
 def run_trial(spec: TrialSpec) -> TrialResult:
     """Train (resuming if a checkpoint exists), then verify a gridworld shield.
 
     One torch thread per trial, whatever the backend, so that the same seed gives the same
-    numbers on the local pool and on Ray.
+    numbers on the local pool and on Ray. A local pool worker whose experiment process is
+    gone starts nothing: the pool had already handed it the next queued trials, and the
+    parent-death SIGTERM, which stops the trial running then, is delivered only once.
     """
+    if _parent_pid is not None and os.getppid() != _parent_pid:
+        return TrialResult(
+            spec.name, ORPHANED_EXIT, 0.0, None, None, {"skipped": "experiment process gone"}
+        )
     import torch
 
     torch.set_num_threads(1)
@@ -41,7 +56,10 @@ def run_trial(spec: TrialSpec) -> TrialResult:
 
 
 def _die_with_parent() -> None:
-    """Pool initializer: on Linux, ask for SIGTERM when the experiment process dies."""
+    """Pool initializer: on Linux, ask for SIGTERM when the experiment process dies, and
+    remember that process, so that no further trial starts once it is gone (``run_trial``)."""
+    global _parent_pid
+    _parent_pid = os.getppid()
     try:
         import ctypes
 

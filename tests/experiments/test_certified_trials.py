@@ -10,7 +10,9 @@ import pytest
 from experiments import certified_trials
 
 
-def fake_trial(root: Path, name: str, certified: bool, unsafe_late: int) -> None:
+def fake_trial(
+    root: Path, name: str, certified: bool, unsafe_late: int, allowed: bool = False
+) -> None:
     run = root / "runs" / name
     run.mkdir(parents=True)
     (run / "trial.json").write_text("{}")
@@ -24,6 +26,9 @@ def fake_trial(root: Path, name: str, certified: bool, unsafe_late: int) -> None
     }
     (run / "verification.json").write_text(json.dumps(ver))
     rows = ["env_steps,return,unsafe_actions", "100,-50,3", f"950,80,{unsafe_late}", "1000,90,0"]
+    if allowed:  # the masking shield's allowed actions per step, per agent
+        extra = [",allowed_agent0,allowed_agent1", ",6,6", ",5,1", ",6,1"]
+        rows = [r + e for r, e in zip(rows, extra)]
     (run / "metrics.csv").write_text("\n".join(rows) + "\n")
 
 
@@ -52,7 +57,7 @@ def test_episode_rows_average_the_last_tenth_per_episode_and_regenerate_the_same
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     for seed, late in ((0, 0), (1, 2)):
-        fake_trial(tmp_path, f"cramped_room-cegis-s{seed}", True, late)
+        fake_trial(tmp_path, f"cramped_room-cegis-s{seed}", True, late, allowed=True)
     fake_trial(tmp_path, "cramped_room-unshielded-s0", True, 6)
     out = tmp_path / "rows.json"
     assert certified_trials.main(["--episodes", str(tmp_path), str(out)]) == 0
@@ -61,6 +66,8 @@ def test_episode_rows_average_the_last_tenth_per_episode_and_regenerate_the_same
     s1 = next(r for r in rows if r["trial"] == "cramped_room-cegis-s1")
     assert s1["episodes_last10"] == 2 and s1["unsafe_per_episode_last10"] == 1.0
     assert s1["return_last10"] == 85.0 and s1["domain"] == "cramped_room"
+    assert s1["allowed_last10"] == [5.5, 1.0]
+    assert "| 5.50 / 1.00 |" in first
     methods = json.loads(out.read_text())["methods"]
     assert methods["cramped_room cegis"]["unsafe_per_episode_last10"] == [0.0, 1.0]
     assert methods["cramped_room unshielded"]["trials"] == 1
