@@ -13,7 +13,9 @@ and writes one row per trial to ``OUT.json`` (with the per-method numbers the re
 per-method lines from the rows alone, so committed rows regenerate the table without the runs.
 With ``--episodes`` (any domain, e.g. Overcooked, whose shields are audited, not certified)
 the rows are unsafe actions per episode and return over the last 10%, with mean ± standard
-error per domain and method.
+error per domain and method, the actions the masking shield allowed each agent, and, for an
+Overcooked shield, the position-complete audit of the final shield (``verify --method
+position``, a few seconds per trial).
 """
 
 from __future__ import annotations
@@ -90,6 +92,31 @@ def episode_row(run: Path) -> dict[str, Any] | None:
         "unsafe_per_episode_last10": float(unsafe.mean()) if unsafe.size else 0.0,
         "return_last10": float(returns.mean()) if returns.size else 0.0,
         "allowed_last10": allowed_last_tenth(run),
+        "position_audit": position_audit(run),
+    }
+
+
+def position_audit(run: Path) -> dict[str, int] | None:
+    """``shieldkit verify RUN --method position`` (its defaults: every reachable pose pair x 64
+    object configurations of 20 random-action episodes, seed 0) of an Overcooked trial's
+    final shield: states checked, states with an allowed unsafe joint action, and those
+    joint actions; None without a shield (``unshielded``) or off Overcooked."""
+    from shieldkit.run_dir import SHIELD_FILENAME
+    from shieldkit.verify.command import load_for_verify
+    from shieldkit.verify.positions import verify_positions
+
+    config = json.loads((run / CONFIG_FILE).read_text())
+    if config.get("env") != "overcooked" or not (run / SHIELD_FILENAME).exists():
+        return None
+    result = verify_positions(load_for_verify(run))
+    if result.position_audit is None or result.position_audit.get("audit") is None:
+        return None
+    audit = result.position_audit["audit"]
+    states = result.violating_state_count
+    return {
+        "states": int(audit["states"]),
+        "violating_states": int(states if states is not None else audit["violations"]),
+        "allowed_unsafe": int(audit["violations"]),
     }
 
 
@@ -126,14 +153,17 @@ def episode_table(rows: list[dict[str, Any]]) -> str:
     """Markdown: one row per trial, then mean ± standard error per domain and method."""
     out = [
         "| trial | episodes, last 10% | unsafe actions / episode, last 10% | return, last 10% "
-        "| actions allowed per step, each agent |",
-        "|---|---|---|---|---|",
+        "| actions allowed per step, each agent "
+        "| position audit of the final shield: states with an allowed unsafe joint action |",
+        "|---|---|---|---|---|---|",
     ]
     for r in rows:
         allowed = " / ".join(f"{a:.2f}" for a in r.get("allowed_last10") or []) or "n/a"
+        pos = r.get("position_audit")
+        audit = f"{pos['violating_states']:,} of {pos['states']:,}" if pos else "n/a"
         out.append(
             f"| {r['trial']} | {r['episodes_last10']} | {r['unsafe_per_episode_last10']:.3f} | "
-            f"{r['return_last10']:.1f} | {allowed} |"
+            f"{r['return_last10']:.1f} | {allowed} | {audit} |"
         )
     out.append("")
     for key, mine in _groups(rows).items():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -74,3 +75,23 @@ def test_episode_rows_average_the_last_tenth_per_episode_and_regenerate_the_same
     assert "cramped_room cegis (2 trials): unsafe actions per episode 0.500 ± 0.500" in first
     assert certified_trials.main(["--episodes", "--summary", str(out)]) == 0
     assert capsys.readouterr().out == first
+
+
+def test_an_overcooked_trial_with_a_shield_gets_the_position_audit_of_its_final_shield(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from shieldkit.config import preset_config
+    from shieldkit.train import run_training
+
+    run = tmp_path / "runs" / "cramped_room-shielded-s0"
+    config = dataclasses.replace(preset_config("ci", "overcooked"), total_steps=200)
+    assert run_training(config, run) == 0
+    (run / "trial.json").write_text("{}")
+    out = tmp_path / "rows.json"
+    assert certified_trials.main(["--episodes", str(tmp_path), str(out)]) == 0
+    row = json.loads(out.read_text())["rows"][0]
+    audit = row["position_audit"]
+    assert audit["states"] > 0
+    assert 0 <= audit["violating_states"] <= audit["states"]
+    assert audit["allowed_unsafe"] >= audit["violating_states"]
+    assert f"of {audit['states']:,} |" in capsys.readouterr().out
