@@ -38,7 +38,11 @@ import torch
 from shieldkit.config import apply_overrides, preset_config
 from shieldkit.train import Trainer
 
-DOMAINS = {"isr": ("gridworld", "isr"), "cramped_room": ("overcooked", "cramped_room")}
+DOMAINS = {
+    "isr": ("gridworld", "isr"),
+    "cramped_room": ("overcooked", "cramped_room"),
+    "coordination_ring": ("overcooked", "coordination_ring"),
+}
 
 
 def measure(
@@ -48,7 +52,7 @@ def measure(
     ``preset_schedule`` the preset's own search schedule (``every``, ``certify_rounds``) instead
     of a search before every round, so that the totals are those of a real run."""
     env, layout = DOMAINS[domain]
-    base = preset_config("quick", env)
+    base = preset_config("quick", env, "cegis")
     every = base.counterexamples.every
     schedule = [] if preset_schedule else ["counterexamples.every=1"]
     cfg = apply_overrides(

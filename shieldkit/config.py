@@ -407,20 +407,37 @@ PRESETS: dict[str, TrainConfig] = {"paper": PAPER, "quick": QUICK, "ci": CI}
 """Named presets selectable with ``--preset``."""
 
 DOMAIN_OVERRIDES: dict[tuple[str, str], tuple[str, ...]] = {
-    ("quick", "overcooked"): ("shield.unsafe_fraction=1.0", "counterexamples.balanced=true"),
+    ("quick", "overcooked"): ("shield.unsafe_fraction=1.0",),
 }
 """``--set`` items that a preset applies in one domain, keyed by (preset, env): quick on
-Overcooked draws every shield sequence around an unsafe transition, and draws the ``cegis``
-store balanced (why: docs/presets.md)."""
+Overcooked draws every shield sequence around an unsafe transition (why: docs/presets.md)."""
+
+METHOD_OVERRIDES: dict[tuple[str, str, str], tuple[str, ...]] = {
+    ("quick", "overcooked", "cegis"): (
+        "counterexamples.pose_configurations=8",
+        "shield.min_gradient=split",
+    ),
+}
+"""``--set`` items that a preset applies to one method in one domain, keyed by (preset, env,
+method), after DOMAIN_OVERRIDES: quick ``cegis`` on Overcooked also searches 8 object
+configurations of the window with the chefs at every near-collision pose pair, and shares the
+gradient of a tie in min_i F_i, without which the many posed unsafe rows lowered chef 0 alone
+until it had one action left (why: docs/presets.md; the paper's ``shielded`` method keeps
+``first``)."""
 
 
-def preset_config(name: str, env: str) -> TrainConfig:
-    """Preset ``name`` for domain ``env``: PRESETS[name] with ``env`` set, then the preset's
-    DOMAIN_OVERRIDES for that domain. ShieldkitError for an unknown preset."""
+def preset_config(name: str, env: str, method: str | None = None) -> TrainConfig:
+    """Preset ``name`` for domain ``env`` (and ``method``, when given): PRESETS[name] with
+    ``env`` (and ``method``) set, then the preset's DOMAIN_OVERRIDES for that domain and its
+    METHOD_OVERRIDES for that method. ShieldkitError for an unknown preset."""
     if name not in PRESETS:
         raise ShieldkitError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
     config = dataclasses.replace(PRESETS[name], env=env)
-    return apply_overrides(config, list(DOMAIN_OVERRIDES.get((name, env), ())))
+    items = list(DOMAIN_OVERRIDES.get((name, env), ()))
+    if method is not None:
+        config = dataclasses.replace(config, method=method)
+        items += METHOD_OVERRIDES.get((name, env, method), ())
+    return apply_overrides(config, items)
 
 
 # -- --set KEY=VALUE ------------------------------------------------------------------------

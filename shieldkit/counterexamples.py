@@ -680,10 +680,12 @@ def _allowed_unsafe(
     labels unsafe and the shield allows, in states ``obs`` [N, K, obs_dim]; ``allowed`` [N, K,
     A]: the shield's H_i where already evaluated (only states with some unsafe joint action
     are evaluated otherwise)."""
+    from shieldkit.envs.overcooked import NUM_ACTIONS
+
     joint = overcooked_joint_actions()
     near = np.flatnonzero(bad.any(axis=1))
     if allowed is None:
-        allowed = np.zeros((len(obs), joint.shape[1], int(joint.max()) + 1), bool)
+        allowed = np.zeros((len(obs), joint.shape[1], NUM_ACTIONS), bool)
         if near.size:
             allowed[near] = np.asarray(shield.allowed(obs[near]))
     permitted = np.ones((near.size, len(joint)), bool)
@@ -691,6 +693,85 @@ def _allowed_unsafe(
         permitted &= allowed[near, agent][:, joint[:, agent]]
     s_near, j_idx = np.nonzero(bad[near] & permitted)
     return near[s_near], j_idx
+
+
+@dataclass(frozen=True)
+class OvercookedSearchStates:
+    """What an Overcooked search looks at, before any shield is evaluated: shapes N distinct
+    window states, N' posed states."""
+
+    obs: np.ndarray
+    """uint8 [N, K, obs_dim]: the distinct (state, obs) of the window, first occurrence order."""
+
+    state: np.ndarray
+    """uint8 [N, S]: their global states."""
+
+    bad: np.ndarray
+    """bool [N, A^2]: ``overcooked_unsafe_table`` of each."""
+
+    posed_obs: np.ndarray
+    """uint8 [N', K, obs_dim]: ``posed_configurations`` of ``obs`` (N' = 0 without)."""
+
+    posed_bad: np.ndarray
+    """bool [N', A^2]: their unsafe tables."""
+
+
+def overcooked_search_states(
+    layout: Any,
+    buffer: ReplayBuffer,
+    window: int,
+    pose_configurations: int = 0,
+    poses: tuple[np.ndarray, np.ndarray] | None = None,
+) -> OvercookedSearchStates:
+    """The states of ``search_overcooked`` and their unsafe tables (see there)."""
+    envs, steps = recent_window(buffer, window)
+    obs, state = buffer.gather_raw(envs, steps, ("obs", "state"))
+    # One row per distinct (state, obs), in the order of the first occurrence.
+    flat = np.ascontiguousarray(np.concatenate([state, obs.reshape(len(state), -1)], axis=1))
+    keys = flat.view(np.dtype((np.void, flat.shape[1]))).reshape(-1)
+    _, first = np.unique(keys, return_index=True)
+    distinct = np.sort(first)
+    state, obs = state[distinct], obs[distinct]
+    posed = np.zeros((0, *obs.shape[1:]), np.uint8)
+    if pose_configurations:
+        if poses is None:
+            raise ShieldkitError("a posed search needs the pose pairs (near_collision_poses)")
+        posed = posed_configurations(layout, obs, pose_configurations, poses)
+    return OvercookedSearchStates(
+        obs=obs,
+        state=state,
+        bad=overcooked_unsafe_table(layout, state),
+        posed_obs=posed,
+        posed_bad=overcooked_unsafe_table(layout, np.ascontiguousarray(posed[:, 0])),
+    )
+
+
+class SearchCache:
+    """The last ``OvercookedSearchStates`` with the buffer progress it was computed at: the
+    certify and final rounds search again without an environment step between, so only the
+    shield has changed and the states are reused (derived data, never checkpointed)."""
+
+    def __init__(self) -> None:
+        self._key: tuple[int, int, int, int] | None = None
+        self._states: OvercookedSearchStates | None = None
+
+    def states(
+        self,
+        layout: Any,
+        buffer: ReplayBuffer,
+        window: int,
+        pose_configurations: int,
+        poses: tuple[np.ndarray, np.ndarray] | None,
+    ) -> OvercookedSearchStates:
+        """``overcooked_search_states``, recomputed only when the buffer or the settings
+        changed since the last call."""
+        key = (id(buffer), buffer.steps_added, window, pose_configurations)
+        if self._states is None or key != self._key:
+            self._states = overcooked_search_states(
+                layout, buffer, window, pose_configurations, poses
+            )
+            self._key = key
+        return self._states
 
 
 def search_overcooked(
@@ -701,6 +782,7 @@ def search_overcooked(
     permissive: int = 0,
     pose_configurations: int = 0,
     poses: tuple[np.ndarray, np.ndarray] | None = None,
+    cache: SearchCache | None = None,
 ) -> SearchResult:
     """Counterexamples of an Overcooked shield on the states of the replay buffer's newest
     ``window`` transitions: every allowed joint action of every distinct state, labelled with
@@ -710,7 +792,8 @@ def search_overcooked(
     With ``pose_configurations`` > 0, also that many object configurations of the window's
     states with the chefs moved to every pose pair of ``poses`` (``posed_configurations``;
     required then, e.g. ``near_collision_poses``), searched for allowed unsafe joint actions
-    alone and counted with the window's states."""
+    alone and counted with the window's states. ``cache``: reuse the states of the last
+    search while the buffer has not changed."""
     from shieldkit.envs.overcooked import NUM_ACTIONS
 
     start = time.perf_counter()
@@ -720,17 +803,13 @@ def search_overcooked(
         return SearchResult(
             CounterexampleRows.empty(k, meta.obs_dim, meta.state_dim), 0, 0, 0, 0, 0, 0.0
         )
-    envs, steps = recent_window(buffer, window)
-    obs, state = buffer.gather_raw(envs, steps, ("obs", "state"))
+    if cache is None:
+        found = overcooked_search_states(layout, buffer, window, pose_configurations, poses)
+    else:
+        found = cache.states(layout, buffer, window, pose_configurations, poses)
     joint = overcooked_joint_actions()  # [A^2, 2]
-    # One row per distinct (state, obs), in the order of the first occurrence.
-    flat = np.ascontiguousarray(np.concatenate([state, obs.reshape(len(state), -1)], axis=1))
-    keys = flat.view(np.dtype((np.void, flat.shape[1]))).reshape(-1)
-    _, first = np.unique(keys, return_index=True)
-    distinct = np.sort(first)
-    state, obs = state[distinct], obs[distinct]
+    obs, state, bad = found.obs, found.state, found.bad
     n = len(state)
-    bad = overcooked_unsafe_table(layout, state)  # [N, A^2]
     # Only states where some joint action is unsafe (the chefs close enough to collide) can
     # hold a counterexample; the others are evaluated only for over-blocked actions.
     near = np.flatnonzero(bad.any(axis=1))
@@ -748,12 +827,9 @@ def search_overcooked(
         )
     ]
     searched, violating, unsafe_rows = int(evaluate.size), int(np.unique(s_idx).size), s_idx.size
-    if pose_configurations:
-        if poses is None:
-            raise ShieldkitError("a posed search needs the pose pairs (near_collision_poses)")
-        p_obs = posed_configurations(layout, obs, pose_configurations, poses)
+    if len(found.posed_obs):
+        p_obs, p_bad = found.posed_obs, found.posed_bad
         p_state = np.ascontiguousarray(p_obs[:, 0])  # the global state: chef 0's view
-        p_bad = overcooked_unsafe_table(layout, p_state)
         p_idx, pj_idx = _allowed_unsafe(shield, p_obs, p_bad)
         parts.append(
             CounterexampleRows(
@@ -804,12 +880,14 @@ def search(
     deadlocks: int = 0,
     pose_configurations: int = 0,
     poses: tuple[np.ndarray, np.ndarray] | None = None,
+    cache: SearchCache | None = None,
 ) -> SearchResult:
     """The counterexample search of the trainer's environment ``env`` (see the module doc).
 
     Overcooked with ``pose_configurations`` > 0: also that many object configurations of the
     window with the chefs moved to every pose pair of ``poses`` (None: computed,
     ``near_collision_poses``; pass them to search repeatedly without the breadth-first search).
+    ``cache`` (Overcooked): reuse the searched states while the buffer is unchanged.
     """
     if env.env_id == "gridworld":
         return search_gridworld(shield, liveness, permissive, deadlocks)
@@ -817,6 +895,6 @@ def search(
         if pose_configurations and poses is None:
             poses = near_collision_poses(env)
         return search_overcooked(
-            shield, env.layout, buffer, window, permissive, pose_configurations, poses
+            shield, env.layout, buffer, window, permissive, pose_configurations, poses, cache
         )
     raise ShieldkitError(f"no counterexample search for environment {env.env_id!r}")

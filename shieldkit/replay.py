@@ -181,6 +181,12 @@ class ReplayBuffer:
         return min(self._added, self.steps_per_env)
 
     @property
+    def steps_added(self) -> int:
+        """Steps added per environment since creation (or since the loaded checkpoint's
+        creation): it changes exactly when the held transitions do."""
+        return self._added
+
+    @property
     def nbytes(self) -> int:
         """Bytes of storage allocated so far."""
         return sum(a.nbytes for block in self._blocks for a in block.values())

@@ -313,6 +313,9 @@ class Trainer:
             )
         self._poses: tuple[np.ndarray, np.ndarray] | None = None
         """``counterexamples.pose_configurations``: the near-collision pose pairs, found once."""
+        self._search_cache: Any = None
+        """``counterexamples.SearchCache`` of the Overcooked searches (states reused between
+        searches with no environment step between)."""
 
     def _prepare_dir(self, resume: bool) -> None:
         out = self.out_dir
@@ -649,12 +652,14 @@ class Trainer:
     def _search_counterexamples(self, shield_round: int, phase: str = "train") -> Any:
         """``cegis``: search the current shield, add the finds to the store, log one row;
         returns the ``counterexamples.SearchResult``."""
-        from shieldkit.counterexamples import near_collision_poses, search
+        from shieldkit.counterexamples import SearchCache, near_collision_poses, search
 
         start = time.perf_counter()
         cx = self.config.counterexamples
         if cx.pose_configurations and self.env.env_id == "overcooked" and self._poses is None:
             self._poses = near_collision_poses(self.env)
+        if self._search_cache is None:
+            self._search_cache = SearchCache()
         found = search(
             self.shield,
             self.env,
@@ -665,6 +670,7 @@ class Trainer:
             cx.deadlocks,
             cx.pose_configurations,
             self._poses,
+            self._search_cache,
         )
         new = self.store.add(found.rows, shield_round)
         values = (
@@ -1026,8 +1032,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The resolved ``TrainConfig`` of ``shieldkit train`` flags: the preset for the domain
     (``preset_config``), then the explicit flags, then every ``--set KEY=VALUE`` in order."""
-    config = preset_config(args.preset, args.env)
-    changes: dict[str, Any] = {"method": args.method, "seed": args.seed}
+    config = preset_config(args.preset, args.env, args.method)
+    changes: dict[str, Any] = {"seed": args.seed}
     if args.layout is not None:
         changes["layout"] = args.layout
     if args.agents is not None:

@@ -77,7 +77,6 @@ class TrialSpec:
         from shieldkit.config import apply_overrides, preset_config
 
         changes: dict[str, Any] = {
-            "method": self.method,
             "seed": self.seed,
             "layout": self.domain.layout,
             "agents": self.domain.agents,
@@ -85,7 +84,8 @@ class TrialSpec:
         }
         if self.steps is not None:
             changes["total_steps"] = self.steps
-        config = dataclasses.replace(preset_config(self.preset, self.domain.env), **changes)
+        preset = preset_config(self.preset, self.domain.env, self.method)
+        config = dataclasses.replace(preset, **changes)
         return apply_overrides(config, list(self.extra))
 
 

@@ -632,3 +632,31 @@ def test_a_negative_counterexample_count_is_refused_naming_its_field(field: str)
 
     with pytest.raises(ShieldkitError, match=f"counterexamples.{field} must be >= 0"):
         CounterexampleConfig(**{field: -1})  # type: ignore[arg-type]
+
+
+def test_a_search_cache_reuses_the_states_until_the_buffer_changes_and_finds_the_same() -> None:
+    from shieldkit.counterexamples import SearchCache, near_collision_poses
+    from shieldkit.envs import make
+
+    env = make("overcooked", layout="cramped_room", num_envs=4, seed=2)
+    buffer = ReplayBuffer(4_000, 4, 2, env.obs_dim, env.state_dim)
+    rng = np.random.default_rng(2)
+
+    def steps(n: int) -> None:
+        for _ in range(n):
+            actions = rng.integers(0, env.num_actions, (4, 2))
+            obs, state = env.encode(env.get_states()), env.state()
+            _, _, _, _, info = env.step(actions)
+            buffer.add(obs, state, actions, info["unsafe"], np.zeros(4, bool))
+
+    steps(30)
+    poses, cache, shield = near_collision_poses(env), SearchCache(), _AllowAll(env)
+    first = cache.states(env.layout, buffer, 80, 2, poses)
+    assert cache.states(env.layout, buffer, 80, 2, poses) is first
+    cached = search_overcooked(shield, env.layout, buffer, 80, 10, 2, poses, cache)
+    plain = search_overcooked(shield, env.layout, buffer, 80, 10, 2, poses)
+    assert cached.unsafe_rows == plain.unsafe_rows > 0
+    assert np.array_equal(cached.rows.obs, plain.rows.obs)
+    steps(1)
+    assert cache.states(env.layout, buffer, 80, 2, poses) is not first
+    assert cache.states(env.layout, buffer, 40, 2, poses) is not first

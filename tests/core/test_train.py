@@ -265,6 +265,22 @@ def test_a_preset_applies_its_domain_overrides_and_nothing_else() -> None:
     assert preset_config("paper", "overcooked") == dataclasses.replace(PAPER, env="overcooked")
 
 
+def test_a_preset_applies_its_method_overrides_to_that_method_alone() -> None:
+    from shieldkit.config import METHOD_OVERRIDES
+
+    for (name, env, method), items in METHOD_OVERRIDES.items():
+        base = dataclasses.replace(preset_config(name, env), method=method)
+        assert preset_config(name, env, method) == apply_overrides(base, list(items)) != base
+    cegis = preset_config("quick", "overcooked", "cegis")
+    assert cegis.counterexamples.pose_configurations == 8 and cegis.shield.min_gradient == "split"
+    paper_method = preset_config("quick", "overcooked", "shielded")
+    assert paper_method == dataclasses.replace(
+        preset_config("quick", "overcooked"), method="shielded"
+    )
+    assert paper_method.shield.min_gradient == "first"
+    assert preset_config("quick", "gridworld", "cegis").counterexamples.pose_configurations == 0
+
+
 def test_an_unknown_preset_is_a_clear_error() -> None:
     with pytest.raises(ShieldkitError, match="unknown preset 'fast'"):
         preset_config("fast", "gridworld")
@@ -469,6 +485,7 @@ def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_re
         "certify_deadlocks": False,
         "act_with_clean": False,
         "final_repair": 0,
+        "pose_configurations": 0,
     }
     with pytest.raises(ShieldkitError, match=r"counterexamples\.every"):
         train(apply_overrides(CEGIS, ["counterexamples.every=3"]), tmp_path)
