@@ -165,6 +165,8 @@ class SearchResult:
 
 def _as_uint8(name: str, array: np.ndarray) -> np.ndarray:
     out = np.asarray(array)
+    if out.dtype == np.uint8:  # the searches' rows: nothing to convert or check
+        return out
     converted = out.astype(np.uint8)
     if not np.array_equal(converted, out):
         raise ShieldkitError(f"counterexample store: {name} must hold integers in [0, 255]")
@@ -278,7 +280,13 @@ class CounterexampleStore:
             keep = np.sort(order[: self.capacity])
             merged = CounterexampleRows(*(getattr(merged, n)[keep] for n in _FIELDS))
             found_arr = found_arr[keep]
-            self._set(merged, found_arr)
+            # The index's own key objects, by row: no row is turned into bytes again.
+            key_of: list[bytes] = [b""] * len(self._rows)
+            for key, at in self._index.items():
+                key_of[at] = key
+            key_of += [keys[i] for i in new_rows]
+            self._rows, self._found = merged, found_arr
+            self._index = {key_of[at]: j for j, at in enumerate(keep.tolist())}
         else:
             self._rows, self._found = merged, found_arr
             base = len(merged) - take.size
