@@ -34,7 +34,7 @@ ARMS: dict[str, str] = {
     "vector_steps": "shield rounds every 1000 vectorized steps (shield.update_unit=vector)",
     "true_gradient": "true gradient through the max (shield.stopgrad_denominator=false)",
     "unsafe_draws": "half the shield's sequences around unsafe steps (shield.unsafe_fraction=0.5)",
-    "combined": "the best two combined",
+    "combined": "unsafe_draws and true_gradient, the best two of seed 0",
 }
 """Arm folder names under RUNS_ROOT and what each changes from ``--preset paper``."""
 

@@ -31,5 +31,8 @@ for trials in 1 2; do
     arm true_gradient "$trials" --set shield.stopgrad_denominator=false
     arm vector_steps "$trials" --set shield.update_unit=vector
     arm unsafe_draws "$trials" --set shield.unsafe_fraction=0.5
+    # The best two of the first pass's seed 0: unsafe_draws (the only shield that learned) and
+    # true_gradient (212 states, logits bounded).
+    arm combined "$trials" --set shield.unsafe_fraction=0.5 --set shield.stopgrad_denominator=false
     arm as_is "$trials"
 done
