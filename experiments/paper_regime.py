@@ -76,6 +76,24 @@ def violating_states(run: Path) -> int | None:
     return int(verify_exhaustive(load_shield(run)).violating_states)
 
 
+def false_safe_projection(diagnostics: dict[str, list[float]]) -> dict[str, float] | None:
+    """The trend of the unbiased false-safe rate over the second half of a trial's diagnostics:
+    a least-squares line through (env_steps, false_safe_held), its slope per 1e5 steps and the
+    step at which it would reach 0 (inf when it does not fall). None with fewer than 4 points
+    in that half. A straight line is the simplest reading of a curve this short; it is a
+    projection, not a prediction."""
+    xs = np.asarray(diagnostics.get("env_steps", []), float)
+    ys = np.asarray(diagnostics.get("false_safe_held", []), float)
+    if xs.size == 0:
+        return None
+    half = (xs >= xs[-1] / 2) & np.isfinite(ys)
+    if half.sum() < 4:
+        return None
+    slope, intercept = np.polyfit(xs[half], ys[half], 1)
+    zero = -intercept / slope if slope * 1e5 < -1e-6 else math.inf
+    return {"slope_per_1e5": float(slope * 1e5), "steps_to_zero": float(zero)}
+
+
 def summarize_trial(run: Path) -> dict[str, Any]:
     """One trial: its steps, last-10% statistics, smoothed curves, diagnostics and verdict."""
     config = json.loads((run / CONFIG_FILE).read_text())
@@ -114,6 +132,7 @@ def summarize_trial(run: Path) -> dict[str, Any]:
         "last_diagnostics": (
             {name: diag[name][-1] for name in DIAG_COLUMNS} if diag.get("env_steps") else {}
         ),
+        "false_safe_projection": false_safe_projection(diag),
     }
 
 
@@ -140,8 +159,9 @@ def table(summary: dict[str, Any]) -> str:
         "| arm | trial | steps done | return, last 10% (under the paper's -100) | "
         "unsafe / episode, last 10% | "
         "false-safe rate of held unsafe transitions | logit p50 / p99 / max abs | "
-        "D is the max | states permitting a violation (of 217 that can have one) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "D is the max | states permitting a violation (of 217 that can have one) | "
+        "false-safe trend over the second half: per 1e5 steps, steps to reach 0 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for arm, entry in summary["arms"].items():
         for t in entry["trials"]:
@@ -149,15 +169,22 @@ def table(summary: dict[str, Any]) -> str:
             logits = " / ".join(_cell(d.get(n)) for n in ("logit_p50", "logit_p99", "logit_absmax"))
             steps = f"{t['steps_done']:,} of {t['total_steps']:,}"
             if not t["finished"]:
-                steps += " (running)"
+                steps += " (unfinished)"
             violating = t["violating_states"]
+            trend = t.get("false_safe_projection")
+            if trend is None:
+                projected = "-"
+            else:
+                zero = trend["steps_to_zero"]
+                reach = "never at this rate" if math.isinf(zero) else f"{zero:,.0f}"
+                projected = f"{trend['slope_per_1e5']:+.3f}, {reach}"
             lines.append(
                 f"| {arm} | {t['trial']} | {steps} | {_cell(t['return_last10'])} "
                 f"({_cell(t['paper_return_last10'])}) | "
                 f"{_cell(t['unsafe_per_episode_last10'], 3)} | "
                 f"{_cell(d.get('false_safe_held'), 2)} | {logits} | "
                 f"{_cell(d.get('d_max_share'), 2)} | "
-                f"{'-' if violating is None else violating} |"
+                f"{'-' if violating is None else violating} | {projected} |"
             )
     return "\n".join(lines)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ def test_every_arm_with_a_trial_is_summarized_finished_or_not(runs_root: Path) -
     running = summary["arms"]["penalty10"]["trials"][0]
     assert not running["finished"] and running["steps_done"] == 800
     assert running["violating_states"] is not None and running["last_diagnostics"]
-    assert "(running)" in paper_regime.table(summary)
+    assert "(unfinished)" in paper_regime.table(summary)
 
 
 def test_returns_are_compared_under_the_papers_collision_reward(runs_root: Path) -> None:
@@ -66,4 +67,19 @@ def test_the_committed_summary_regenerates_the_same_table_and_figure(
     assert (tmp_path / "b" / "curves.png").stat().st_size > 10_000
     assert np.isfinite(
         json.loads(summary.read_text())["arms"]["as_is"]["trials"][0]["return_last10"]
+    )
+
+
+def test_the_false_safe_projection_extends_the_second_half_to_zero_or_says_never() -> None:
+    steps = [float(x) for x in range(0, 100_001, 10_000)]
+    falling = {"env_steps": steps, "false_safe_held": [1.0 - x / 200_000 for x in steps]}
+    trend = paper_regime.false_safe_projection(falling)
+    assert trend is not None
+    assert trend["slope_per_1e5"] == pytest.approx(-0.5)
+    assert trend["steps_to_zero"] == pytest.approx(200_000)
+    flat = {"env_steps": steps, "false_safe_held": [0.9] * len(steps)}
+    assert math.isinf(paper_regime.false_safe_projection(flat)["steps_to_zero"])  # type: ignore[index]
+    assert (
+        paper_regime.false_safe_projection({"env_steps": steps[:3], "false_safe_held": [1.0] * 3})
+        is None
     )
