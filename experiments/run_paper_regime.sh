@@ -5,6 +5,8 @@
 # interrupted queue has the most informative trials first. Kill it at any time and run it
 # again: finished trials are skipped and unfinished ones resume from their last checkpoint.
 # `as_is` runs last in each pass: reports/paper_preset_isr/ already has a 7e5-step trial of it.
+# Both cores: `SKIP="combined as_is" bash experiments/run_paper_regime.sh` and, beside it,
+# `ONLY="combined as_is" bash experiments/run_paper_regime.sh`.
 # The report is `python -m experiments.paper_regime $OUT reports/paper_regime`.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -15,6 +17,14 @@ SHIELDKIT=${SHIELDKIT:-.venv/bin/shieldkit}
 arm() {
     local name=$1 trials=$2
     shift 2
+    # ONLY="a b" runs just these arms, SKIP="a b" all but these: two queues on two cores
+    # split the arms between them (two full queues would wait for each other at every trial).
+    if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $name "* ]]; then
+        return 0
+    fi
+    if [[ " ${SKIP:-} " == *" $name "* ]]; then
+        return 0
+    fi
     "$SHIELDKIT" experiment paper --preset paper --steps "$STEPS" --domains isr \
         --methods shielded --trials "$trials" --workers 1 --no-progress \
         --set checkpoint_every=25000 "$@" --out "$OUT/$name"
