@@ -32,15 +32,28 @@ import numpy as np
 from shieldkit.run_dir import CONFIG_FILE, METRICS_FILE, read_metrics
 
 
-def last_tenth(run: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Return and unsafe actions [E] of the episodes that ended in the last 10% of the trial's
-    ``total_steps``."""
+def _last_tenth_columns(run: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """``metrics.csv`` as columns, and which episodes ended in the last 10% of the trial's
+    ``total_steps`` (bool [E]); empty without episodes."""
     total = json.loads((run / CONFIG_FILE).read_text())["total_steps"]
     columns = read_metrics(run / METRICS_FILE)
     if not columns:
+        return {}, np.zeros(0, bool)
+    return columns, columns["env_steps"] >= 0.9 * total
+
+
+def _returns_unsafe(
+    columns: dict[str, np.ndarray], last: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    if not columns:
         return np.zeros(0), np.zeros(0)
-    last = columns["env_steps"] >= 0.9 * total
     return columns["return"][last], columns["unsafe_actions"][last]
+
+
+def last_tenth(run: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Return and unsafe actions [E] of the episodes that ended in the last 10% of the trial's
+    ``total_steps``."""
+    return _returns_unsafe(*_last_tenth_columns(run))
 
 
 def trial_row(run: Path) -> dict[str, Any] | None:
@@ -82,7 +95,8 @@ def episode_row(run: Path) -> dict[str, Any] | None:
     certified exhaustively."""
     if not (run / "trial.json").exists():
         return None
-    returns, unsafe = last_tenth(run)
+    columns, last = _last_tenth_columns(run)
+    returns, unsafe = _returns_unsafe(columns, last)
     domain, method = run.name.split("-")[:2]
     return {
         "trial": run.name,
@@ -91,7 +105,7 @@ def episode_row(run: Path) -> dict[str, Any] | None:
         "episodes_last10": int(returns.size),
         "unsafe_per_episode_last10": float(unsafe.mean()) if unsafe.size else 0.0,
         "return_last10": float(returns.mean()) if returns.size else 0.0,
-        "allowed_last10": allowed_last_tenth(run),
+        "allowed_last10": allowed_last_tenth(columns, last),
         "position_audit": position_audit(run),
     }
 
@@ -120,16 +134,11 @@ def position_audit(run: Path) -> dict[str, int] | None:
     }
 
 
-def allowed_last_tenth(run: Path) -> list[float]:
+def allowed_last_tenth(columns: dict[str, np.ndarray], last: np.ndarray) -> list[float]:
     """Per agent, the mean number of actions the masking shield allowed per step over the
-    episodes that ended in the last 10% (``allowed_agent{i}`` of ``metrics.csv``; empty
-    without those columns): a shield that leaves one agent a single action shows here even
-    where the return hides it."""
-    total = json.loads((run / CONFIG_FILE).read_text())["total_steps"]
-    columns = read_metrics(run / METRICS_FILE)
-    if not columns:
-        return []
-    last = columns["env_steps"] >= 0.9 * total
+    episodes ``last`` (``allowed_agent{i}`` of the ``metrics.csv`` ``columns``; empty without
+    those columns or episodes): a shield that leaves one agent a single action shows here
+    even where the return hides it."""
     keys = sorted(k for k in columns if k.startswith("allowed_agent"))
     return [float(columns[k][last].mean()) for k in keys if last.any()]
 

@@ -575,20 +575,26 @@ def overcooked_joint_actions() -> np.ndarray:
     return np.stack(grid, axis=-1).reshape(-1, 2).astype(np.int64)
 
 
-def overcooked_unsafe_table(layout: Any, state: np.ndarray) -> np.ndarray:
-    """Which joint actions collide in each global state [M, S]: bool [M, A^2], in the order of
-    ``overcooked_joint_actions`` (collisions depend on the chefs' positions alone)."""
+def _colliding_joint_actions(layout: Any, positions: np.ndarray) -> np.ndarray:
+    """bool [M, A^2]: which joint actions (``overcooked_joint_actions`` order) collide with
+    the chefs at ``positions`` int [M, 2, 2]."""
     from shieldkit.envs.overcooked import overcooked_unsafe
 
     joint = overcooked_joint_actions()
-    m, j = len(state), len(joint)
+    m, j = len(positions), len(joint)
     out: np.ndarray = overcooked_unsafe(
         layout,
-        np.broadcast_to(overcooked_positions(layout, state)[:, None], (m, j, 2, 2)),
+        np.broadcast_to(positions[:, None], (m, j, 2, 2)),
         None,
         np.broadcast_to(joint[None], (m, j, 2)),
     )
     return out
+
+
+def overcooked_unsafe_table(layout: Any, state: np.ndarray) -> np.ndarray:
+    """Which joint actions collide in each global state [M, S]: bool [M, A^2], in the order of
+    ``overcooked_joint_actions`` (collisions depend on the chefs' positions alone)."""
+    return _colliding_joint_actions(layout, overcooked_positions(layout, state))
 
 
 def recent_window(buffer: ReplayBuffer, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -627,18 +633,10 @@ def near_collision_poses(env: Any) -> tuple[np.ndarray, np.ndarray]:
     """The reachable pose pairs of ``env``'s kitchen (``envs.overcooked.reachable_poses``) in
     which some joint action collides: ``(positions int64 [P, 2, 2], orientations int64
     [P, 2])``. Only these can hold a counterexample."""
-    from shieldkit.envs.overcooked import overcooked_unsafe, reachable_poses
+    from shieldkit.envs.overcooked import reachable_poses
 
     positions, orientations = reachable_poses(env.layout, env.config)
-    joint = overcooked_joint_actions()
-    p, j = len(positions), len(joint)
-    bad = overcooked_unsafe(
-        env.layout,
-        np.broadcast_to(positions[:, None], (p, j, 2, 2)),
-        None,
-        np.broadcast_to(joint[None], (p, j, 2)),
-    )
-    near = bad.any(axis=1)
+    near = _colliding_joint_actions(env.layout, positions).any(axis=1)
     return positions[near], orientations[near]
 
 
@@ -720,6 +718,9 @@ class OvercookedSearchStates:
     posed_obs: np.ndarray
     """uint8 [N', K, obs_dim]: ``posed_configurations`` of ``obs`` (N' = 0 without)."""
 
+    posed_state: np.ndarray
+    """uint8 [N', S]: their global states (chef 0's view)."""
+
     posed_bad: np.ndarray
     """bool [N', A^2]: their unsafe tables."""
 
@@ -745,23 +746,34 @@ def overcooked_search_states(
         if poses is None:
             raise ShieldkitError("a posed search needs the pose pairs (near_collision_poses)")
         posed = posed_configurations(layout, obs, pose_configurations, poses)
+    posed_state = np.ascontiguousarray(posed[:, 0])  # the global state: chef 0's view
     return OvercookedSearchStates(
         obs=obs,
         state=state,
         bad=overcooked_unsafe_table(layout, state),
         posed_obs=posed,
-        posed_bad=overcooked_unsafe_table(layout, np.ascontiguousarray(posed[:, 0])),
+        posed_state=posed_state,
+        posed_bad=overcooked_unsafe_table(layout, posed_state),
     )
 
 
 class SearchCache:
-    """The last ``OvercookedSearchStates`` with the buffer progress it was computed at: the
-    certify and final rounds search again without an environment step between, so only the
-    shield has changed and the states are reused (derived data, never checkpointed)."""
+    """What repeated Overcooked searches of one run can share (derived data, never
+    checkpointed): the near-collision pose pairs, found once, and the last
+    ``OvercookedSearchStates`` with the buffer progress it was computed at (the certify and
+    final rounds search again without an environment step between, so only the shield has
+    changed)."""
 
     def __init__(self) -> None:
         self._key: tuple[int, int, int, int] | None = None
         self._states: OvercookedSearchStates | None = None
+        self._poses: tuple[np.ndarray, np.ndarray] | None = None
+
+    def poses(self, env: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``near_collision_poses(env)``, computed on the first call."""
+        if self._poses is None:
+            self._poses = near_collision_poses(env)
+        return self._poses
 
     def states(
         self,
@@ -836,8 +848,7 @@ def search_overcooked(
     ]
     searched, violating, unsafe_rows = int(evaluate.size), int(np.unique(s_idx).size), s_idx.size
     if len(found.posed_obs):
-        p_obs, p_bad = found.posed_obs, found.posed_bad
-        p_state = np.ascontiguousarray(p_obs[:, 0])  # the global state: chef 0's view
+        p_obs, p_state, p_bad = found.posed_obs, found.posed_state, found.posed_bad
         p_idx, pj_idx = _allowed_unsafe(shield, p_obs, p_bad)
         parts.append(
             CounterexampleRows(
@@ -893,15 +904,15 @@ def search(
     """The counterexample search of the trainer's environment ``env`` (see the module doc).
 
     Overcooked with ``pose_configurations`` > 0: also that many object configurations of the
-    window with the chefs moved to every pose pair of ``poses`` (None: computed,
-    ``near_collision_poses``; pass them to search repeatedly without the breadth-first search).
-    ``cache`` (Overcooked): reuse the searched states while the buffer is unchanged.
+    window with the chefs moved to every pose pair of ``poses`` (None: ``near_collision_poses``,
+    found once per ``cache``). ``cache`` (Overcooked): reuse the pose pairs, and the searched
+    states while the buffer is unchanged.
     """
     if env.env_id == "gridworld":
         return search_gridworld(shield, liveness, permissive, deadlocks)
     if env.env_id == "overcooked":
         if pose_configurations and poses is None:
-            poses = near_collision_poses(env)
+            poses = near_collision_poses(env) if cache is None else cache.poses(env)
         return search_overcooked(
             shield, env.layout, buffer, window, permissive, pose_configurations, poses, cache
         )

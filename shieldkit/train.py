@@ -202,6 +202,9 @@ class Trainer:
         self.buffer: Any = None
         self.store: Any = None
         """The ``cegis`` CounterexampleStore (None for the other methods)."""
+        self._search_cache: Any = None
+        """``cegis``: the ``counterexamples.SearchCache`` its searches share (the pose pairs,
+        and the states between searches with no environment step between)."""
         self.clean_shield: Any = None
         """``counterexamples.act_with_clean``: a copy of the last shield a search found clean,
         which masks the policy (None until the first clean search, or when the option is off)."""
@@ -306,16 +309,12 @@ class Trainer:
             capacity, env.num_envs, env.num_agents, env.obs_dim, env.state_dim
         )
         if self.cegis:
-            from shieldkit.counterexamples import CounterexampleStore
+            from shieldkit.counterexamples import CounterexampleStore, SearchCache
 
             self.store = CounterexampleStore(
                 cfg.counterexamples.capacity, env.num_agents, env.obs_dim, env.state_dim
             )
-        self._poses: tuple[np.ndarray, np.ndarray] | None = None
-        """``counterexamples.pose_configurations``: the near-collision pose pairs, found once."""
-        self._search_cache: Any = None
-        """``counterexamples.SearchCache`` of the Overcooked searches (states reused between
-        searches with no environment step between)."""
+            self._search_cache = SearchCache()
 
     def _prepare_dir(self, resume: bool) -> None:
         out = self.out_dir
@@ -652,14 +651,10 @@ class Trainer:
     def _search_counterexamples(self, shield_round: int, phase: str = "train") -> Any:
         """``cegis``: search the current shield, add the finds to the store, log one row;
         returns the ``counterexamples.SearchResult``."""
-        from shieldkit.counterexamples import SearchCache, near_collision_poses, search
+        from shieldkit.counterexamples import search
 
         start = time.perf_counter()
         cx = self.config.counterexamples
-        if cx.pose_configurations and self.env.env_id == "overcooked" and self._poses is None:
-            self._poses = near_collision_poses(self.env)
-        if self._search_cache is None:
-            self._search_cache = SearchCache()
         found = search(
             self.shield,
             self.env,
@@ -669,8 +664,7 @@ class Trainer:
             cx.permissive,
             cx.deadlocks,
             cx.pose_configurations,
-            self._poses,
-            self._search_cache,
+            cache=self._search_cache,
         )
         new = self.store.add(found.rows, shield_round)
         values = (
