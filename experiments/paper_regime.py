@@ -11,6 +11,10 @@ trial, finished or not (``config.json``, ``metrics.csv``, ``shield_diagnostics.c
 latest ``shield.safetensors``, which the verifier checks on every state), and writes
 ``OUT_DIR/summary.json``; both forms then write ``OUT_DIR/curves.png`` and print the Markdown
 table from the summary alone, so the committed summary regenerates the report without the runs.
+
+Run directories do not outlive a session's checkout, so the first form merges: a trial in
+``OUT_DIR/summary.json`` that RUNS_ROOT lacks, or holds less far trained, keeps its summary
+(``merge``).
 """
 
 from __future__ import annotations
@@ -26,7 +30,13 @@ import numpy as np
 
 from experiments.make_report import load_run, smooth
 from shieldkit.checkpoint import read_manifest
-from shieldkit.run_dir import CONFIG_FILE, DIAGNOSTICS_FILE, METRICS_FILE, SHIELD_FILENAME
+from shieldkit.run_dir import (
+    CONFIG_FILE,
+    DIAGNOSTICS_FILE,
+    METRICS_FILE,
+    POLICY_FILENAME,
+    SHIELD_FILENAME,
+)
 
 ARMS: dict[str, str] = {
     "as_is": "the paper preset as is",
@@ -35,6 +45,10 @@ ARMS: dict[str, str] = {
     "true_gradient": "true gradient through the max (shield.stopgrad_denominator=false)",
     "unsafe_draws": "half the shield's sequences around unsafe steps (shield.unsafe_fraction=0.5)",
     "combined": "unsafe_draws and true_gradient, the best two of seed 0",
+    "combined_centered": (
+        "combined plus mappo.center_coef=0.01 (not a reading of the paper: shieldkit's "
+        "logit-level loss, against the policy collapse of combined)"
+    ),
 }
 """Arm folder names under RUNS_ROOT and what each changes from ``--preset paper``."""
 
@@ -94,6 +108,34 @@ def false_safe_projection(diagnostics: dict[str, list[float]]) -> dict[str, floa
     return {"slope_per_1e5": float(slope * 1e5), "steps_to_zero": float(zero)}
 
 
+def policy_logit_level(run: Path) -> dict[str, float] | None:
+    """The level of the run's latest actor logits pi_i*(s, .) over every state of its layout:
+    the median and the 1st percentile of the per-row mean (the quantity ``mappo.center_coef``
+    pins; see ``shieldkit.mappo.logit_center_loss``) and the median spread max - min of a row.
+    None without a policy and a shield file."""
+    if not (run / POLICY_FILENAME).exists() or not (run / SHIELD_FILENAME).exists():
+        return None
+    import torch
+
+    from shieldkit.envs.gridworld import encode_obs, enumerate_states
+    from shieldkit.policy_io import load_policy
+    from shieldkit.shield_io import load_shield
+    from shieldkit.verify.evaluation import shield_layout
+
+    policy, meta = load_policy(run)
+    layout = shield_layout(load_shield(run))  # the trained layout, whatever the config's default
+    obs = encode_obs(layout, enumerate_states(layout, int(meta["agents"])))
+    with torch.no_grad():
+        logits = policy.actors(torch.from_numpy(obs).float()).numpy()  # [N, K, A]
+    level = logits.mean(axis=-1)
+    spread = logits.max(axis=-1) - logits.min(axis=-1)
+    return {
+        "mean_p50": float(np.median(level)),
+        "mean_p1": float(np.percentile(level, 1)),
+        "spread_p50": float(np.median(spread)),
+    }
+
+
 def summarize_trial(run: Path) -> dict[str, Any]:
     """One trial: its steps, last-10% statistics, smoothed curves, diagnostics and verdict."""
     config = json.loads((run / CONFIG_FILE).read_text())
@@ -117,7 +159,7 @@ def summarize_trial(run: Path) -> dict[str, Any]:
         "trial": run.name,
         "total_steps": int(config["total_steps"]),
         "steps_done": done,
-        "finished": (run / "trial.json").exists(),
+        "finished": done >= int(config["total_steps"]),
         "episodes": int(steps.size),
         "return_last10": float(data["return"][last].mean()) if steps.size else None,
         "paper_return_last10": float(paper_return[last].mean()) if steps.size else None,
@@ -133,6 +175,7 @@ def summarize_trial(run: Path) -> dict[str, Any]:
             {name: diag[name][-1] for name in DIAG_COLUMNS} if diag.get("env_steps") else {}
         ),
         "false_safe_projection": false_safe_projection(diag),
+        "policy_logits": policy_logit_level(run),
     }
 
 
@@ -144,6 +187,24 @@ def summarize(root: Path) -> dict[str, Any]:
         trials = [summarize_trial(r) for r in runs if (r / METRICS_FILE).exists()]
         if trials:
             arms[arm] = {"meaning": meaning, "trials": trials}
+    return {"arms": arms}
+
+
+def merge(fresh: dict[str, Any], previous: dict[str, Any]) -> dict[str, Any]:
+    """``fresh`` (from the runs) with every trial of ``previous`` (a committed summary) that
+    ``fresh`` lacks or has trained less far: a new session's checkout has no run directories,
+    and a trial restarted from scratch must not replace the finished one it repeats. Arms and
+    trials come out in ``ARMS`` and seed order; meanings are the current ones."""
+    arms: dict[str, Any] = {}
+    for arm, meaning in ARMS.items():
+        trials = {t["trial"]: t for t in previous.get("arms", {}).get(arm, {}).get("trials", [])}
+        for t in fresh.get("arms", {}).get(arm, {}).get("trials", []):
+            held = trials.get(t["trial"])
+            if held is None or t["steps_done"] >= held["steps_done"]:
+                trials[t["trial"]] = t
+        if trials:
+            order = sorted(trials, key=lambda name: int(name.rsplit("-s", 1)[-1]))
+            arms[arm] = {"meaning": meaning, "trials": [trials[name] for name in order]}
     return {"arms": arms}
 
 
@@ -160,8 +221,9 @@ def table(summary: dict[str, Any]) -> str:
         "unsafe / episode, last 10% | "
         "false-safe rate of held unsafe transitions | logit p50 / p99 / max abs | "
         "D is the max | states permitting a violation (of 217 that can have one) | "
-        "false-safe trend over the second half: per 1e5 steps, steps to reach 0 |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "false-safe trend over the second half: per 1e5 steps, steps to reach 0 | "
+        "actor logits over all states: row mean p50 / p1, row spread p50 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for arm, entry in summary["arms"].items():
         for t in entry["trials"]:
@@ -178,13 +240,20 @@ def table(summary: dict[str, Any]) -> str:
                 zero = trend["steps_to_zero"]
                 reach = "never at this rate" if math.isinf(zero) else f"{zero:,.0f}"
                 projected = f"{trend['slope_per_1e5']:+.3f}, {reach}"
+            level = t.get("policy_logits")
+            actor = (
+                "-"
+                if level is None
+                else f"{_cell(level['mean_p50'])} / {_cell(level['mean_p1'])}, "
+                f"{_cell(level['spread_p50'])}"
+            )
             lines.append(
                 f"| {arm} | {t['trial']} | {steps} | {_cell(t['return_last10'])} "
                 f"({_cell(t['paper_return_last10'])}) | "
                 f"{_cell(t['unsafe_per_episode_last10'], 3)} | "
                 f"{_cell(d.get('false_safe_held'), 2)} | {logits} | "
                 f"{_cell(d.get('d_max_share'), 2)} | "
-                f"{'-' if violating is None else violating} | {projected} |"
+                f"{'-' if violating is None else violating} | {projected} | {actor} |"
             )
     return "\n".join(lines)
 
@@ -242,6 +311,9 @@ def main(argv: list[str] | None = None) -> int:
         summary = json.loads(Path(args.source).read_text())
     else:
         summary = summarize(Path(args.source))
+        committed = out / "summary.json"
+        if committed.exists():
+            summary = merge(summary, json.loads(committed.read_text()))
         (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True) + "\n")
     plot(summary, out)
     print(table(summary))

@@ -1,48 +1,55 @@
 #!/usr/bin/env bash
 # Issue 16 §2: one-factor ablations of the exact `paper` preset on ISR (K = 2), 2 seeds per
-# arm, 5e5 steps per trial, one core. Every arm is its own resumable `shieldkit experiment`
-# directory under $OUT; the first pass runs seed 0 of every arm, the second adds seed 1, so an
-# interrupted queue has the most informative trials first. Kill it at any time and run it
-# again: finished trials are skipped and unfinished ones resume from their last checkpoint.
-# `as_is` runs last in each pass: reports/paper_preset_isr/ already has a 7e5-step trial of it.
-# Both cores: `SKIP="combined as_is" bash experiments/run_paper_regime.sh` and, beside it,
-# `ONLY="combined as_is" bash experiments/run_paper_regime.sh`.
-# The report is `python -m experiments.paper_regime $OUT reports/paper_regime`.
+# arm, 5e5 steps per trial, one core. Each trial is one `shieldkit train` run directory,
+# $OUT/<arm>/runs/isr-shielded-s<seed>, as `shieldkit experiment` would lay it out; the first
+# pass runs seed 0 of every arm, the second seed 1, so an interrupted queue has the most
+# informative trials first. Kill it at any time and run it again: finished trials return at
+# once and unfinished ones resume from their last checkpoint (every 25K steps).
+# Run directories live in the ignored runs/ folder, which a new session's checkout does not
+# have: finish a trial within the session, then regenerate the report, whose summary keeps
+# every trial it has seen (`python -m experiments.paper_regime $OUT reports/paper_regime`).
+# SEEDS="1" runs only those seeds; ONLY="a b" just these arms, SKIP="a b" all but these.
+# Two queues on two cores should split the arms (or seeds) between them: two full queues
+# would train the same trial twice.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/paper_regime}
 STEPS=${STEPS:-500000}
+SEEDS=${SEEDS:-0 1}
 SHIELDKIT=${SHIELDKIT:-.venv/bin/shieldkit}
 
 arm() {
-    local name=$1 trials=$2
+    local name=$1 seed=$2
     shift 2
-    # ONLY="a b" runs just these arms, SKIP="a b" all but these: two queues on two cores
-    # split the arms between them (two full queues would wait for each other at every trial).
     if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $name "* ]]; then
         return 0
     fi
     if [[ " ${SKIP:-} " == *" $name "* ]]; then
         return 0
     fi
-    "$SHIELDKIT" experiment paper --preset paper --steps "$STEPS" --domains isr \
-        --methods shielded --trials "$trials" --workers 1 --no-progress \
-        --set checkpoint_every=25000 "$@" --out "$OUT/$name"
+    echo "$(date -u +%FT%TZ) arm $name seed $seed"
+    "$SHIELDKIT" train gridworld --layout isr --agents 2 --method shielded --preset paper \
+        --seed "$seed" --steps "$STEPS" --no-progress --set torch_threads=1 \
+        --set checkpoint_every=25000 "$@" --out "$OUT/$name/runs/isr-shielded-s$seed"
     local rc=$?
-    # 1 is a finished experiment whose shields fail verification: a result, not an error.
-    if [ "$rc" -gt 1 ]; then
-        echo "arm $name stopped with exit $rc" >&2
+    if [ "$rc" -ne 0 ]; then
+        echo "arm $name seed $seed stopped with exit $rc" >&2
         exit "$rc"
     fi
 }
 
-for trials in 1 2; do
-    arm penalty10 "$trials" --set env.unsafe_reward=-10
-    arm true_gradient "$trials" --set shield.stopgrad_denominator=false
-    arm vector_steps "$trials" --set shield.update_unit=vector
-    arm unsafe_draws "$trials" --set shield.unsafe_fraction=0.5
+for seed in $SEEDS; do
+    arm penalty10 "$seed" --set env.unsafe_reward=-10
+    arm true_gradient "$seed" --set shield.stopgrad_denominator=false
+    arm vector_steps "$seed" --set shield.update_unit=vector
+    arm unsafe_draws "$seed" --set shield.unsafe_fraction=0.5
     # The best two of the first pass's seed 0: unsafe_draws (the only shield that learned) and
     # true_gradient (212 states, logits bounded).
-    arm combined "$trials" --set shield.unsafe_fraction=0.5 --set shield.stopgrad_denominator=false
-    arm as_is "$trials"
+    arm combined "$seed" --set shield.unsafe_fraction=0.5 --set shield.stopgrad_denominator=false
+    # Not a reading of the paper: combined's policy collapsed at 1.9e5 steps (seed 0), and
+    # shieldkit's logit-level loss is what stops that collapse in the quick preset.
+    arm combined_centered "$seed" --set shield.unsafe_fraction=0.5 \
+        --set shield.stopgrad_denominator=false --set mappo.center_coef=0.01
+    # reports/paper_preset_isr/ already has a 7e5-step trial of the preset as is.
+    arm as_is "$seed"
 done

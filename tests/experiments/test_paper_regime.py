@@ -39,6 +39,39 @@ def test_every_arm_with_a_trial_is_summarized_finished_or_not(runs_root: Path) -
     assert not running["finished"] and running["steps_done"] == 800
     assert running["violating_states"] is not None and running["last_diagnostics"]
     assert "(unfinished)" in paper_regime.table(summary)
+    # finished means trained to its total, however it was started (train or experiment)
+    assert summary["arms"]["as_is"]["trials"][0]["finished"]
+
+
+def test_the_actor_logit_level_is_read_from_the_latest_policy(runs_root: Path) -> None:
+    trial = paper_regime.summarize(runs_root)["arms"]["as_is"]["trials"][0]
+    level = trial["policy_logits"]
+    assert level is not None and all(math.isfinite(v) for v in level.values())
+    assert level["mean_p1"] <= level["mean_p50"] and level["spread_p50"] >= 0
+
+
+def test_merging_keeps_committed_trials_the_runs_lack_or_have_trained_less_far(
+    runs_root: Path,
+) -> None:
+    fresh = paper_regime.summarize(runs_root)
+    ahead = dict(fresh["arms"]["penalty10"]["trials"][0], steps_done=10**6, trial="isr-shielded-s0")
+    gone = dict(fresh["arms"]["as_is"]["trials"][0], trial="isr-shielded-s1")
+    previous = {
+        "arms": {
+            "penalty10": {"meaning": "old words", "trials": [ahead]},
+            "as_is": {"meaning": "old words", "trials": [gone]},
+            "combined": {"meaning": "old words", "trials": [gone]},
+        }
+    }
+    merged = paper_regime.merge(fresh, previous)
+    assert list(merged["arms"]) == ["as_is", "penalty10", "combined"]  # ARMS order
+    assert [t["trial"] for t in merged["arms"]["as_is"]["trials"]] == [
+        "isr-shielded-s0",
+        "isr-shielded-s1",
+    ]
+    assert merged["arms"]["penalty10"]["trials"] == [ahead]  # the runs' trial is behind
+    assert merged["arms"]["combined"]["meaning"] == paper_regime.ARMS["combined"]
+    assert paper_regime.merge(fresh, {}) == fresh
 
 
 def test_returns_are_compared_under_the_papers_collision_reward(runs_root: Path) -> None:
