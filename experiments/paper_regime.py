@@ -4,17 +4,19 @@ Usage (from the repository root)::
 
     .venv/bin/python -m experiments.paper_regime RUNS_ROOT OUT_DIR
     .venv/bin/python -m experiments.paper_regime --summary OUT_DIR/summary.json OUT_DIR
+    .venv/bin/python -m experiments.paper_regime --list-finished OUT_DIR/summary.json
 
-RUNS_ROOT is the folder ``experiments/run_paper_regime.sh`` fills: one ``shieldkit experiment``
-directory per arm (``ARMS``), each with its trials under ``runs/``. The first form reads every
-trial, finished or not (``config.json``, ``metrics.csv``, ``shield_diagnostics.csv`` and the
+RUNS_ROOT is the folder ``experiments/run_paper_regime.sh`` fills: one folder per arm
+(``ARMS``), with one ``shieldkit train`` run directory per trial,
+``<arm>/runs/isr-<method>-s<seed>``, as ``shieldkit experiment`` lays out its trials. The first
+form reads every trial, finished or not (``config.json``, ``metrics.csv``, ``shield_diagnostics.csv`` and the
 latest ``shield.safetensors``, which the verifier checks on every state), and writes
 ``OUT_DIR/summary.json``; both forms then write ``OUT_DIR/curves.png`` and print the Markdown
 table from the summary alone, so the committed summary regenerates the report without the runs.
 
 Run directories do not outlive a session's checkout, so the first form merges: a trial in
 ``OUT_DIR/summary.json`` that RUNS_ROOT lacks, or holds less far trained, keeps its summary
-(``merge``).
+(``merge``). The third form is how the queue skips trials the committed summary has finished.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import numpy as np
 
 from experiments.make_report import load_run, smooth
 from shieldkit.checkpoint import read_manifest
+from shieldkit.config import DEFAULT_LAYOUTS
 from shieldkit.run_dir import (
     CONFIG_FILE,
     DIAGNOSTICS_FILE,
@@ -49,8 +52,11 @@ ARMS: dict[str, str] = {
         "combined plus mappo.center_coef=0.01 (not a reading of the paper: shieldkit's "
         "logit-level loss, against the policy collapse of combined)"
     ),
+    "unshielded": "the paper's baseline MAPPO without a shield (--method unshielded)",
+    "reward_aug": "the paper's reward-augmentation baseline (--method reward-aug)",
 }
-"""Arm folder names under RUNS_ROOT and what each changes from ``--preset paper``."""
+"""Arm folder names under RUNS_ROOT and what each changes from ``--preset paper``; the last two
+are the paper's baselines at the same preset, for its "reward above both baselines"."""
 
 PAPER_UNSAFE_REWARD = -100.0
 """The reward of an unsafe step in the paper's gridworld; returns are compared under it."""
@@ -112,18 +118,17 @@ def policy_logit_level(run: Path) -> dict[str, float] | None:
     """The level of the run's latest actor logits pi_i*(s, .) over every state of its layout:
     the median and the 1st percentile of the per-row mean (the quantity ``mappo.center_coef``
     pins; see ``shieldkit.mappo.logit_center_loss``) and the median spread max - min of a row.
-    None without a policy and a shield file."""
-    if not (run / POLICY_FILENAME).exists() or not (run / SHIELD_FILENAME).exists():
+    None without a policy file."""
+    if not (run / POLICY_FILENAME).exists():
         return None
     import torch
 
-    from shieldkit.envs.gridworld import encode_obs, enumerate_states
+    from shieldkit.envs.gridworld import encode_obs, enumerate_states, load_layout
     from shieldkit.policy_io import load_policy
-    from shieldkit.shield_io import load_shield
-    from shieldkit.verify.evaluation import shield_layout
 
     policy, meta = load_policy(run)
-    layout = shield_layout(load_shield(run))  # the trained layout, whatever the config's default
+    config = json.loads((run / CONFIG_FILE).read_text())
+    layout = load_layout(config.get("layout") or DEFAULT_LAYOUTS[config["env"]])
     obs = encode_obs(layout, enumerate_states(layout, int(meta["agents"])))
     with torch.no_grad():
         logits = policy.actors(torch.from_numpy(obs).float()).numpy()  # [N, K, A]
@@ -183,7 +188,7 @@ def summarize(root: Path) -> dict[str, Any]:
     """Every trial of every arm found under ``root``."""
     arms: dict[str, Any] = {}
     for arm, meaning in ARMS.items():
-        runs = sorted((root / arm / "runs").glob("isr-shielded-s*"))
+        runs = sorted((root / arm / "runs").glob("isr-*-s*"))
         trials = [summarize_trial(r) for r in runs if (r / METRICS_FILE).exists()]
         if trials:
             arms[arm] = {"meaning": meaning, "trials": trials}
@@ -206,6 +211,16 @@ def merge(fresh: dict[str, Any], previous: dict[str, Any]) -> dict[str, Any]:
             order = sorted(trials, key=lambda name: int(name.rsplit("-s", 1)[-1]))
             arms[arm] = {"meaning": meaning, "trials": [trials[name] for name in order]}
     return {"arms": arms}
+
+
+def finished_trials(summary: dict[str, Any]) -> list[str]:
+    """``<arm>/<trial>`` of every finished trial in ``summary`` (what the queue skips)."""
+    return [
+        f"{arm}/{t['trial']}"
+        for arm, entry in summary["arms"].items()
+        for t in entry["trials"]
+        if t["finished"]
+    ]
 
 
 def _cell(value: float | None, digits: int = 1) -> str:
@@ -302,9 +317,20 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; see the module docstring."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("source", help="RUNS_ROOT, or with --summary a summary.json")
-    parser.add_argument("out", help="report folder")
+    parser.add_argument("out", nargs="?", help="report folder")
     parser.add_argument("--summary", action="store_true", help="source is a summary.json")
+    parser.add_argument(
+        "--list-finished",
+        action="store_true",
+        help="source is a summary.json: print <arm>/<trial> of its finished trials, one a line",
+    )
     args = parser.parse_args(argv)
+    if args.list_finished:
+        for name in finished_trials(json.loads(Path(args.source).read_text())):
+            print(name)
+        return 0
+    if args.out is None:
+        parser.error("the report folder is required")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.summary:

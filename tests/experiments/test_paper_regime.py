@@ -29,12 +29,16 @@ def runs_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
         dataclasses.replace(penalty, stop_at_steps=800),
         root / "penalty10" / "runs" / "isr-shielded-s0",
     )
+    train(
+        dataclasses.replace(base, method="unshielded"),
+        root / "unshielded" / "runs" / "isr-unshielded-s0",
+    )
     return root
 
 
 def test_every_arm_with_a_trial_is_summarized_finished_or_not(runs_root: Path) -> None:
     summary = paper_regime.summarize(runs_root)
-    assert list(summary["arms"]) == ["as_is", "penalty10"]
+    assert list(summary["arms"]) == ["as_is", "penalty10", "unshielded"]
     running = summary["arms"]["penalty10"]["trials"][0]
     assert not running["finished"] and running["steps_done"] == 800
     assert running["violating_states"] is not None and running["last_diagnostics"]
@@ -48,6 +52,24 @@ def test_the_actor_logit_level_is_read_from_the_latest_policy(runs_root: Path) -
     level = trial["policy_logits"]
     assert level is not None and all(math.isfinite(v) for v in level.values())
     assert level["mean_p1"] <= level["mean_p50"] and level["spread_p50"] >= 0
+
+
+def test_a_baseline_trial_has_no_shield_to_verify_but_its_policy_is_read(runs_root: Path) -> None:
+    trial = paper_regime.summarize(runs_root)["arms"]["unshielded"]["trials"][0]
+    assert trial["trial"] == "isr-unshielded-s0" and trial["finished"]
+    assert trial["violating_states"] is None and trial["policy_logits"] is not None
+
+
+def test_the_queue_is_told_which_trials_the_summary_has_finished(
+    runs_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps(paper_regime.summarize(runs_root)))
+    assert paper_regime.main(["--list-finished", str(summary)]) == 0
+    assert capsys.readouterr().out.split() == [
+        "as_is/isr-shielded-s0",
+        "unshielded/isr-unshielded-s0",
+    ]
 
 
 def test_merging_keeps_committed_trials_the_runs_lack_or_have_trained_less_far(
@@ -64,7 +86,7 @@ def test_merging_keeps_committed_trials_the_runs_lack_or_have_trained_less_far(
         }
     }
     merged = paper_regime.merge(fresh, previous)
-    assert list(merged["arms"]) == ["as_is", "penalty10", "combined"]  # ARMS order
+    assert list(merged["arms"]) == ["as_is", "penalty10", "combined", "unshielded"]  # ARMS order
     assert [t["trial"] for t in merged["arms"]["as_is"]["trials"]] == [
         "isr-shielded-s0",
         "isr-shielded-s1",
