@@ -64,8 +64,16 @@ PAPER_UNSAFE_REWARD = -100.0
 CURVE_POINTS = 60
 """Points per smoothed curve in the summary (from 10K steps to the trial's last episode)."""
 
-DIAG_COLUMNS = ("false_safe_held", "logit_p50", "logit_p99", "logit_absmax", "d_max_share")
-"""Columns of ``shield_diagnostics.csv`` the summary keeps (see shield_losses)."""
+DIAG_COLUMNS = (
+    "false_safe_held",
+    "logit_p50",
+    "logit_p99",
+    "logit_absmax",
+    "d_max_share",
+    "policy_level_p50",
+)
+"""Columns of ``shield_diagnostics.csv`` the summary keeps (see shield_losses and
+``mappo.POLICY_LEVEL_COLUMNS``; NaN in a log begun before a column existed)."""
 
 
 def _float(text: str) -> float:
@@ -81,7 +89,7 @@ def read_diagnostics(run: Path) -> dict[str, list[float]]:
         rows = list(csv.DictReader(fh))
     out = {"env_steps": [float(r["env_steps"]) for r in rows]}
     for name in DIAG_COLUMNS:
-        out[name] = [_float(r[name]) for r in rows]
+        out[name] = [_float(r.get(name) or "nan") for r in rows]
     return out
 
 
@@ -280,14 +288,16 @@ def plot(summary: dict[str, Any], out: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
+    fig, axes = plt.subplots(3, 2, figsize=(11, 10), constrained_layout=True)
     colors = dict(zip(ARMS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     panels = [
         (axes[0, 0], "curves", "return", "return under the paper's rewards (10K-step window)"),
         (axes[0, 1], "curves", "unsafe", "unsafe actions per episode"),
         (axes[1, 0], "diagnostics", "false_safe_held", "held unsafe transitions rated safe"),
         (axes[1, 1], "diagnostics", "logit_p99", "99th percentile of the logits F_i*"),
+        (axes[2, 0], "diagnostics", "policy_level_p50", "median row mean of the actor logits"),
     ]
+    axes[2, 1].axis("off")
     for arm, entry in summary["arms"].items():
         for n, t in enumerate(entry["trials"]):
             style = "-" if n == 0 else "--"
@@ -301,11 +311,14 @@ def plot(summary: dict[str, Any], out: Path) -> Path:
     from matplotlib.ticker import FuncFormatter
 
     for ax, _, _, title in panels:
+        if not ax.lines:  # a column the trials' shieldkit did not log yet
+            ax.text(0.5, 0.5, "not logged by these trials", ha="center", transform=ax.transAxes)
         ax.set_title(title, fontsize=11)
         ax.set_xlabel("environment steps")
         ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1e3:.0f}K"))
         ax.grid(alpha=0.3)
     axes[0, 1].set_yscale("symlog", linthresh=0.01)
+    axes[2, 0].set_yscale("symlog", linthresh=1.0)
     axes[0, 0].legend(fontsize=8)
     path = out / "curves.png"
     fig.savefig(path, dpi=110)

@@ -203,6 +203,20 @@ def logit_center_loss(logits: torch.Tensor) -> torch.Tensor:
     return logits.mean(dim=-1).square().sum(dim=-1)
 
 
+POLICY_LEVEL_COLUMNS = ("policy_level_p01", "policy_level_p50")
+"""``policy_logit_level``: the 1st and 50th percentiles of the row mean of the raw actor logits,
+the level ``logit_center_loss`` pins (``shield_diagnostics.csv``; not in the paper)."""
+
+
+def policy_logit_level(logits: torch.Tensor) -> dict[str, float]:
+    """``POLICY_LEVEL_COLUMNS`` of raw actor logits ``[N, K, A]`` (N >= 1): percentiles over the
+    N x K rows of mean_a pi_i*(a|s). The softmax ignores the level, so it drifts unseen; a
+    drift into the hundreds preceded every policy collapse measured on ISR."""
+    level = logits.detach().double().mean(dim=-1).flatten()
+    q = torch.quantile(level, torch.tensor([0.01, 0.5], dtype=torch.float64))
+    return {"policy_level_p01": float(q[0]), "policy_level_p50": float(q[1])}
+
+
 def value_loss(values: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
     """Critic regression (V(s) - R)^2 per sample, [N] -> [N] (coefficient 0.01 in the paper)."""
     return (values - returns).square()

@@ -34,8 +34,9 @@ SEARCH_FILE = "counterexamples.csv"
 """``cegis``: one row per counterexample search (``train.SEARCH_COLUMNS``)."""
 DIAGNOSTICS_FILE = "shield_diagnostics.csv"
 """Shielded methods: one row every ``DIAGNOSTICS_EVERY`` shield rounds, ``env_steps``,
-``shield_round`` and ``shield_losses.DIAGNOSTIC_COLUMNS`` (the unbiased false-safe rate over every
-held unsafe transition, F_i* logit percentiles, the share where D is the max)."""
+``shield_round``, ``shield_losses.DIAGNOSTIC_COLUMNS`` (the unbiased false-safe rate over every
+held unsafe transition, F_i* logit percentiles, the share where D is the max) and
+``mappo.POLICY_LEVEL_COLUMNS`` (the level of the actor logits on the same sample)."""
 TRIAL_FILE = "trial.json"
 """An experiment's finished trial (``shieldkit.experiment.TrialResult``)."""
 VERIFICATION_FILE = "verification.json"

@@ -324,6 +324,14 @@ of the raw logits F_i* on an evenly spaced sample of the held transitions (the p
 stop-gradient lets them drift); the share of that sample where D is the max of F."""
 
 
+def evenly_spaced_sample(buffer: ReplayBuffer, rows: int = 4096) -> ReplayBatch:
+    """Up to ``rows`` held transitions evenly spaced over the buffer (no randomness), as a batch
+    (``ReplayBuffer.gather``): the sample every diagnostic of a round is taken on."""
+    held = len(buffer)
+    index = np.unique(np.linspace(0, held - 1, min(rows, held)).astype(np.int64))
+    return buffer.gather(index % buffer.num_envs, index // buffer.num_envs)
+
+
 def shield_diagnostics(
     shield: LearnedShield,
     buffer: ReplayBuffer,
@@ -348,9 +356,7 @@ def shield_diagnostics(
             nan = math.nan
             out.update(dict.fromkeys(DIAGNOSTIC_COLUMNS[2:], nan))
             return out
-        index = np.unique(np.linspace(0, held - 1, min(sample_rows, held)).astype(np.int64))
-        sample = buffer.gather(index % buffer.num_envs, index // buffer.num_envs)
-        sample = sample.to(shield.device)
+        sample = evenly_spaced_sample(buffer, sample_rows).to(shield.device)
         logits = shield.individual_logits(sample.obs).double().flatten()
         _, f_taken, d = shield.joint_terms(sample.obs, sample.state, sample.joint_actions)
         q = torch.quantile(logits, torch.tensor([0.01, 0.5, 0.99], dtype=torch.float64))

@@ -144,6 +144,28 @@ class RunResult:
     """The signal (SIGTERM, SIGINT) that stopped the run after a checkpoint; None otherwise."""
 
 
+def open_diagnostics(path: Path) -> tuple[TextIO, tuple[str, ...]]:
+    """``shield_diagnostics.csv`` opened for appending (its header written when it is empty),
+    and the columns its rows hold. A file begun by an older shieldkit keeps its own header, so
+    a resumed run's rows still match it: they hold only those columns."""
+    from shieldkit.mappo import POLICY_LEVEL_COLUMNS
+    from shieldkit.shield_losses import DIAGNOSTIC_COLUMNS
+
+    columns = ("env_steps", "shield_round", *DIAGNOSTIC_COLUMNS, *POLICY_LEVEL_COLUMNS)
+    log = open(path, "a+", newline="")
+    if log.tell() == 0:
+        log.write(",".join(columns) + "\n")
+        log.flush()
+        return log, columns
+    log.seek(0)
+    held = tuple(log.readline().strip().split(","))
+    log.seek(0, os.SEEK_END)
+    if held[:2] != columns[:2] or not set(held) <= set(columns):
+        log.close()
+        raise ShieldkitError(f"{path}: not a shieldkit diagnostics log; choose another --out")
+    return log, held
+
+
 def _fmt(value: float | None) -> str:
     if value is None:
         return ""
@@ -254,6 +276,8 @@ class Trainer:
         self._metrics: TextIO | None = None
         self._search_log: TextIO | None = None
         self._diag_log: TextIO | None = None
+        self._diag_columns: tuple[str, ...] = ()
+        """The columns of ``shield_diagnostics.csv`` (its header's, for a resumed run)."""
         self._tb: Any = None
         self.added_fields: tuple[str, ...] = ()
         """``key=value`` of the config fields the resumed run's config.json lacked (fields
@@ -347,13 +371,7 @@ class Trainer:
                 self._search_log.write(",".join(SEARCH_COLUMNS) + "\n")
                 self._search_log.flush()
         if self.shielded:
-            from shieldkit.shield_losses import DIAGNOSTIC_COLUMNS
-
-            self._diag_log = open(out / DIAGNOSTICS_FILE, "a", newline="")
-            if self._diag_log.tell() == 0:
-                header = ("env_steps", "shield_round", *DIAGNOSTIC_COLUMNS)
-                self._diag_log.write(",".join(header) + "\n")
-                self._diag_log.flush()
+            self._diag_log, self._diag_columns = open_diagnostics(out / DIAGNOSTICS_FILE)
 
     def _check_resumable(
         self, config_path: Path, resolved: dict[str, Any], saved: dict[str, Any] | None = None
@@ -785,18 +803,26 @@ class Trainer:
             self._log_diagnostics(shield_round)
 
     def _log_diagnostics(self, shield_round: int) -> None:
-        """One row of ``shield_diagnostics.csv`` (and TensorBoard scalars)."""
-        from shieldkit.shield_losses import DIAGNOSTIC_COLUMNS, shield_diagnostics
+        """One row of ``shield_diagnostics.csv`` (and TensorBoard scalars): the shield's
+        ``shield_diagnostics`` and the policy's ``policy_logit_level`` on the same sample."""
+        from shieldkit.mappo import POLICY_LEVEL_COLUMNS, policy_logit_level
+        from shieldkit.shield_losses import evenly_spaced_sample, shield_diagnostics
 
         start = time.perf_counter()
         diag = shield_diagnostics(self.shield, self.buffer, self.config.shield)
+        if len(self.buffer):
+            with torch.no_grad():
+                obs = evenly_spaced_sample(self.buffer).obs
+                diag.update(policy_logit_level(self.policy.actors(obs)))
+        names = self._diag_columns[2:]
         values = [str(self.env_steps), str(shield_round)]
-        values += [_fmt(diag[c]) for c in DIAGNOSTIC_COLUMNS]
+        values += [_fmt(diag.get(c, math.nan)) for c in names]
         assert self._diag_log is not None
         self._write_log(self._diag_log, ",".join(values) + "\n")
         if self._tb is not None:
-            for name in DIAGNOSTIC_COLUMNS:
-                self._tb.add_scalar(f"shield/{name}", diag[name], self.env_steps)
+            for name in names:
+                group = "policy" if name in POLICY_LEVEL_COLUMNS else "shield"
+                self._tb.add_scalar(f"{group}/{name}", diag.get(name, math.nan), self.env_steps)
         self.timings["shield"] += time.perf_counter() - start
 
     def _update_policy(self) -> None:

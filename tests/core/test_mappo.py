@@ -21,6 +21,7 @@ from shieldkit.mappo import (
     masked_entropy,
     masked_log_probs,
     masked_logits,
+    policy_logit_level,
     ppo_clip_loss,
     ppo_delta_loss,
     sample_actions,
@@ -397,3 +398,13 @@ def test_mappo_loss_adds_the_centring_term_with_its_coefficient() -> None:
     expected = logit_center_loss(policy.actors(batch.obs)).mean()
     torch.testing.assert_close(terms["loss_center"], expected.detach())
     torch.testing.assert_close(centred.detach(), (plain + 0.5 * expected).detach())
+
+
+def test_the_policy_logit_level_is_the_percentiles_of_each_rows_mean_logit() -> None:
+    rows = torch.arange(100, dtype=torch.float32).reshape(50, 2, 1)  # row means 0..99
+    logits = rows + torch.tensor([-1.0, 0.0, 1.0])  # [50, 2, 3]: the spread changes no mean
+    level = policy_logit_level(logits)
+    assert level["policy_level_p50"] == pytest.approx(49.5)
+    assert level["policy_level_p01"] == pytest.approx(0.99)
+    shifted = policy_logit_level(logits - 1000.0)  # the softmax cannot see this drift
+    assert shifted["policy_level_p50"] == pytest.approx(-950.5)

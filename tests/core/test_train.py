@@ -578,3 +578,38 @@ def test_the_progress_bar_total_is_the_steps_rounded_up_to_whole_batches(
     batches = -(-1_001 // config.num_envs)
     assert bar.total == batches * config.num_envs > 1_001
     assert train(config, tmp_path / "run").env_steps == bar.total
+
+
+def test_the_diagnostics_log_the_policy_logit_level_beside_the_shields(tmp_path: Path) -> None:
+    from shieldkit.mappo import POLICY_LEVEL_COLUMNS
+    from shieldkit.shield_losses import DIAGNOSTIC_COLUMNS
+
+    train(SMALL, tmp_path)
+    with open(tmp_path / "shield_diagnostics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows and list(rows[0]) == [
+        "env_steps",
+        "shield_round",
+        *DIAGNOSTIC_COLUMNS,
+        *POLICY_LEVEL_COLUMNS,
+    ]
+    for row in rows:
+        assert float(row["policy_level_p01"]) <= float(row["policy_level_p50"])
+
+
+def test_a_diagnostics_log_begun_by_an_older_shieldkit_keeps_its_own_columns(
+    tmp_path: Path,
+) -> None:
+    from shieldkit.train import open_diagnostics
+
+    old = "env_steps,shield_round,unsafe_held,false_safe_held\n1008,0,3,1\n"
+    path = tmp_path / "shield_diagnostics.csv"
+    path.write_text(old)
+    log, columns = open_diagnostics(path)
+    log.write("2016,10,4,0.5\n")
+    log.close()
+    assert columns == ("env_steps", "shield_round", "unsafe_held", "false_safe_held")
+    assert path.read_text() == old + "2016,10,4,0.5\n"
+    path.write_text("step,loss\n1,2\n")
+    with pytest.raises(ShieldkitError, match="not a shieldkit diagnostics log"):
+        open_diagnostics(path)
