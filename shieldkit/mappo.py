@@ -210,8 +210,8 @@ the level ``logit_center_loss`` pins (``shield_diagnostics.csv``; not in the pap
 
 def policy_logit_level(logits: torch.Tensor) -> dict[str, float]:
     """``POLICY_LEVEL_COLUMNS`` of raw actor logits ``[N, K, A]`` (N >= 1): percentiles over the
-    N x K rows of mean_a pi_i*(a|s). The softmax ignores the level, so it drifts unseen; a
-    drift into the hundreds preceded every policy collapse measured on ISR."""
+    N x K rows of mean_a pi_i*(a|s). The softmax ignores the level, so it drifts unseen; on
+    ISR it fell exponentially before every policy collapse measured (reports/paper_regime/)."""
     level = logits.detach().double().mean(dim=-1).flatten()
     q = torch.quantile(level, torch.tensor([0.01, 0.5], dtype=torch.float64))
     return {"policy_level_p01": float(q[0]), "policy_level_p50": float(q[1])}
