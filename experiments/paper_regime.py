@@ -306,7 +306,7 @@ def plot(summary: dict[str, Any], out: Path) -> Path:
                 series = t[group]
                 xs = series.get("steps") or series.get("env_steps") or []
                 ys = series.get(key, [])
-                if xs and ys:
+                if xs and ys and np.isfinite(np.asarray(ys, float)).any():
                     ax.plot(xs, ys, style, color=colors[arm], label=label, linewidth=1.2)
     from matplotlib.ticker import FuncFormatter
 
