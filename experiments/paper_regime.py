@@ -8,9 +8,10 @@ Usage (from the repository root)::
 
 RUNS_ROOT is the folder ``experiments/run_paper_regime.sh`` fills: one folder per arm
 (``ARMS``), with one ``shieldkit train`` run directory per trial,
-``<arm>/runs/isr-<method>-s<seed>``, as ``shieldkit experiment`` lays out its trials. The first
-form reads every trial, finished or not (``config.json``, ``metrics.csv``, ``shield_diagnostics.csv`` and the
-latest ``shield.safetensors``, which the verifier checks on every state), and writes
+``<arm>/runs/isr-<method>-s<seed>``, as ``shieldkit experiment`` lays out its trials. The
+first form reads every trial, finished or not (``config.json``, ``metrics.csv``,
+``shield_diagnostics.csv``, the latest ``policy.safetensors`` and ``shield.safetensors``,
+which the verifier checks on every state), and writes
 ``OUT_DIR/summary.json``; both forms then write ``OUT_DIR/curves.png`` and print the Markdown
 table from the summary alone, so the committed summary regenerates the report without the runs.
 
@@ -122,16 +123,17 @@ def false_safe_projection(diagnostics: dict[str, list[float]]) -> dict[str, floa
     return {"slope_per_1e5": float(slope * 1e5), "steps_to_zero": float(zero)}
 
 
-def policy_logit_level(run: Path) -> dict[str, float] | None:
-    """The level of the run's latest actor logits pi_i*(s, .) over every state of its layout:
-    the median and the 1st percentile of the per-row mean (the quantity ``mappo.center_coef``
-    pins; see ``shieldkit.mappo.logit_center_loss``) and the median spread max - min of a row.
-    None without a policy file."""
+def final_actor_logits(run: Path) -> dict[str, float] | None:
+    """The run's latest actor logits pi_i*(s, .) on every state of its layout: the level
+    (``shieldkit.mappo.policy_logit_level``, the quantity ``mappo.center_coef`` pins) as
+    ``mean_p50`` and ``mean_p1``, and the median spread max - min of a row. None without a
+    policy file."""
     if not (run / POLICY_FILENAME).exists():
         return None
     import torch
 
     from shieldkit.envs.gridworld import encode_obs, enumerate_states, load_layout
+    from shieldkit.mappo import policy_logit_level
     from shieldkit.policy_io import load_policy
 
     policy, meta = load_policy(run)
@@ -139,13 +141,13 @@ def policy_logit_level(run: Path) -> dict[str, float] | None:
     layout = load_layout(config.get("layout") or DEFAULT_LAYOUTS[config["env"]])
     obs = encode_obs(layout, enumerate_states(layout, int(meta["agents"])))
     with torch.no_grad():
-        logits = policy.actors(torch.from_numpy(obs).float()).numpy()  # [N, K, A]
-    level = logits.mean(axis=-1)
-    spread = logits.max(axis=-1) - logits.min(axis=-1)
+        logits = policy.actors(torch.from_numpy(obs).float())  # [N, K, A]
+    level = policy_logit_level(logits)
+    spread = (logits.amax(dim=-1) - logits.amin(dim=-1)).double().quantile(0.5)
     return {
-        "mean_p50": float(np.median(level)),
-        "mean_p1": float(np.percentile(level, 1)),
-        "spread_p50": float(np.median(spread)),
+        "mean_p50": level["policy_level_p50"],
+        "mean_p1": level["policy_level_p01"],
+        "spread_p50": float(spread),
     }
 
 
@@ -188,7 +190,7 @@ def summarize_trial(run: Path) -> dict[str, Any]:
             {name: diag[name][-1] for name in DIAG_COLUMNS} if diag.get("env_steps") else {}
         ),
         "false_safe_projection": false_safe_projection(diag),
-        "policy_logits": policy_logit_level(run),
+        "policy_logits": final_actor_logits(run),
     }
 
 
