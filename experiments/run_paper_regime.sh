@@ -20,11 +20,15 @@ STEPS=${STEPS:-500000}
 SEEDS=${SEEDS:-0 1}
 REPORT=${REPORT:-reports/paper_regime}
 SHIELDKIT=${SHIELDKIT:-.venv/bin/shieldkit}
+PYTHON=${PYTHON:-.venv/bin/python}
 
 # Trials the committed report has finished (their run directories are gone with the session
 # that trained them): never trained again.
-FINISHED=$(.venv/bin/python -m experiments.paper_regime --list-finished "$REPORT/summary.json" \
-    2>/dev/null || true)
+FINISHED=""
+if [ -f "$REPORT/summary.json" ]; then
+    FINISHED=$("$PYTHON" -m experiments.paper_regime --list-finished "$REPORT/summary.json") ||
+        exit 2
+fi
 
 arm() {
     local name=$1 seed=$2 method=$3

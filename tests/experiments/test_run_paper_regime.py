@@ -35,6 +35,7 @@ def run_queue(tmp_path: Path, finished: list[tuple[str, str]], **env: str) -> li
         env={
             **os.environ,
             "SHIELDKIT": str(stub),
+            "PYTHON": sys.executable,
             "OUT": str(tmp_path / "runs"),
             "REPORT": str(report),
             **env,
