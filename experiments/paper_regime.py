@@ -123,11 +123,11 @@ def false_safe_projection(diagnostics: dict[str, list[float]]) -> dict[str, floa
     return {"slope_per_1e5": float(slope * 1e5), "steps_to_zero": float(zero)}
 
 
-def final_actor_logits(run: Path) -> dict[str, float] | None:
-    """The run's latest actor logits pi_i*(s, .) on every state of its layout: the level
-    (``shieldkit.mappo.policy_logit_level``, the quantity ``mappo.center_coef`` pins) as
-    ``mean_p50`` and ``mean_p1``, and the median spread max - min of a row. None without a
-    policy file."""
+def final_actor_logits(run: Path, config: dict[str, Any]) -> dict[str, float] | None:
+    """The run's latest actor logits pi_i*(s, .) on every state of its layout (read from
+    ``config``, its parsed ``config.json``): the level (``shieldkit.mappo.policy_logit_level``,
+    the quantity ``mappo.center_coef`` pins) as ``mean_p50`` and ``mean_p1``, and the median
+    spread max - min of a row. None without a policy file."""
     if not (run / POLICY_FILENAME).exists():
         return None
     import torch
@@ -137,7 +137,6 @@ def final_actor_logits(run: Path) -> dict[str, float] | None:
     from shieldkit.policy_io import load_policy
 
     policy, meta = load_policy(run)
-    config = json.loads((run / CONFIG_FILE).read_text())
     layout = load_layout(config.get("layout") or DEFAULT_LAYOUTS[config["env"]])
     obs = encode_obs(layout, enumerate_states(layout, int(meta["agents"])))
     with torch.no_grad():
@@ -190,7 +189,7 @@ def summarize_trial(run: Path) -> dict[str, Any]:
             {name: diag[name][-1] for name in DIAG_COLUMNS} if diag.get("env_steps") else {}
         ),
         "false_safe_projection": false_safe_projection(diag),
-        "policy_logits": final_actor_logits(run),
+        "policy_logits": final_actor_logits(run, config),
     }
 
 

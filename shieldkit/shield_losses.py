@@ -338,10 +338,12 @@ def shield_diagnostics(
     config: ShieldConfig,
     sample_rows: int = 4096,
     chunk: int = 8192,
+    sample: ReplayBatch | None = None,
 ) -> dict[str, float]:
     """The ``DIAGNOSTIC_COLUMNS`` of the shield on ``buffer`` (no gradient, no randomness: the
     training is unchanged). Cost: one forward pass over the held unsafe transitions and one over
-    ``sample_rows`` evenly spaced held transitions."""
+    ``sample_rows`` evenly spaced held transitions (``sample``, when the caller has already
+    drawn them with ``evenly_spaced_sample``)."""
     envs, steps = buffer.unsafe_steps()
     false_safe = 0
     with torch.no_grad():
@@ -356,7 +358,9 @@ def shield_diagnostics(
             nan = math.nan
             out.update(dict.fromkeys(DIAGNOSTIC_COLUMNS[2:], nan))
             return out
-        sample = evenly_spaced_sample(buffer, sample_rows).to(shield.device)
+        if sample is None:
+            sample = evenly_spaced_sample(buffer, sample_rows)
+        sample = sample.to(shield.device)
         logits = shield.individual_logits(sample.obs).double().flatten()
         _, f_taken, d = shield.joint_terms(sample.obs, sample.state, sample.joint_actions)
         q = torch.quantile(logits, torch.tensor([0.01, 0.5, 0.99], dtype=torch.float64))

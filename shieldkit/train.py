@@ -809,11 +809,11 @@ class Trainer:
         from shieldkit.shield_losses import evenly_spaced_sample, shield_diagnostics
 
         start = time.perf_counter()
-        diag = shield_diagnostics(self.shield, self.buffer, self.config.shield)
-        if len(self.buffer):
+        sample = evenly_spaced_sample(self.buffer) if len(self.buffer) else None
+        diag = shield_diagnostics(self.shield, self.buffer, self.config.shield, sample=sample)
+        if sample is not None:
             with torch.no_grad():
-                obs = evenly_spaced_sample(self.buffer).obs
-                diag.update(policy_logit_level(self.policy.actors(obs)))
+                diag.update(policy_logit_level(self.policy.actors(sample.obs)))
         names = self._diag_columns[2:]
         values = [str(self.env_steps), str(shield_round)]
         values += [_fmt(diag.get(c, math.nan)) for c in names]
