@@ -33,13 +33,14 @@ import numpy as np
 
 from experiments.make_report import load_run, smooth
 from shieldkit.checkpoint import read_manifest
-from shieldkit.config import DEFAULT_LAYOUTS
+from shieldkit.errors import ShieldkitError
 from shieldkit.run_dir import (
     CONFIG_FILE,
     DIAGNOSTICS_FILE,
     METRICS_FILE,
     POLICY_FILENAME,
     SHIELD_FILENAME,
+    read_config,
 )
 
 ARMS: dict[str, str] = {
@@ -123,9 +124,9 @@ def false_safe_projection(diagnostics: dict[str, list[float]]) -> dict[str, floa
     return {"slope_per_1e5": float(slope * 1e5), "steps_to_zero": float(zero)}
 
 
-def final_actor_logits(run: Path, config: dict[str, Any]) -> dict[str, float] | None:
-    """The run's latest actor logits pi_i*(s, .) on every state of its layout (read from
-    ``config``, its parsed ``config.json``): the level (``shieldkit.mappo.policy_logit_level``,
+def final_actor_logits(run: Path) -> dict[str, float] | None:
+    """The run's latest actor logits pi_i*(s, .) on every state of the layout its policy file
+    names: the level (``shieldkit.mappo.policy_logit_level``,
     the quantity ``mappo.center_coef`` pins) as ``mean_p50`` and ``mean_p1``, and the median
     spread max - min of a row. None without a policy file."""
     if not (run / POLICY_FILENAME).exists():
@@ -137,7 +138,7 @@ def final_actor_logits(run: Path, config: dict[str, Any]) -> dict[str, float] | 
     from shieldkit.policy_io import load_policy
 
     policy, meta = load_policy(run)
-    layout = load_layout(config.get("layout") or DEFAULT_LAYOUTS[config["env"]])
+    layout = load_layout(str(meta["layout"]))
     obs = encode_obs(layout, enumerate_states(layout, int(meta["agents"])))
     with torch.no_grad():
         logits = policy.actors(torch.from_numpy(obs).float())  # [N, K, A]
@@ -152,7 +153,9 @@ def final_actor_logits(run: Path, config: dict[str, Any]) -> dict[str, float] | 
 
 def summarize_trial(run: Path) -> dict[str, Any]:
     """One trial: its steps, last-10% statistics, smoothed curves, diagnostics and verdict."""
-    config = json.loads((run / CONFIG_FILE).read_text())
+    config = read_config(run)
+    if config is None:
+        raise ShieldkitError(f"{run}: no {CONFIG_FILE}")
     data = load_run(run)
     steps = data["steps"]
     # The shield file and the diagnostics are those of the last checkpoint; a running trial
@@ -189,7 +192,7 @@ def summarize_trial(run: Path) -> dict[str, Any]:
             {name: diag[name][-1] for name in DIAG_COLUMNS} if diag.get("env_steps") else {}
         ),
         "false_safe_projection": false_safe_projection(diag),
-        "policy_logits": final_actor_logits(run, config),
+        "policy_logits": final_actor_logits(run),
     }
 
 
