@@ -66,6 +66,7 @@ def measure(
             "progress=false",
             *schedule,
             "counterexamples.final_rounds=0",
+            "counterexamples.final_repair=0",
             *extra,
         ],
     )

@@ -413,17 +413,20 @@ DOMAIN_OVERRIDES: dict[tuple[str, str], tuple[str, ...]] = {
 Overcooked draws every shield sequence around an unsafe transition (why: docs/presets.md)."""
 
 METHOD_OVERRIDES: dict[tuple[str, str, str], tuple[str, ...]] = {
+    ("quick", "gridworld", "cegis"): ("counterexamples.final_repair=5",),
     ("quick", "overcooked", "cegis"): (
         "counterexamples.pose_configurations=8",
         "shield.min_gradient=split",
     ),
 }
 """``--set`` items that a preset applies to one method in one domain, keyed by (preset, env,
-method), after DOMAIN_OVERRIDES: quick ``cegis`` on Overcooked also searches 8 object
-configurations of the window with the chefs at every near-collision pose pair, and shares the
-gradient of a tie in min_i F_i, without which the many posed unsafe rows lowered chef 0 alone
-until it had one action left (why: docs/presets.md; the paper's ``shielded`` method keeps
-``first``)."""
+method), after DOMAIN_OVERRIDES. Quick ``cegis`` on a gridworld ends, when its final rounds
+leave the shield uncertified, with up to 5 rounds of ``shieldkit repair``'s fine-tuning (ISR
+K = 2 runs end certified without them; K = 3 runs need them). Quick ``cegis`` on Overcooked
+also searches 8 object configurations of the window with the chefs at every near-collision
+pose pair, and shares the gradient of a tie in min_i F_i, without which the many posed unsafe
+rows lowered chef 0 alone until it had one action left (why: docs/presets.md; the paper's
+``shielded`` method keeps ``first``)."""
 
 
 def preset_config(name: str, env: str, method: str | None = None) -> TrainConfig:

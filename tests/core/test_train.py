@@ -278,7 +278,9 @@ def test_a_preset_applies_its_method_overrides_to_that_method_alone() -> None:
         preset_config("quick", "overcooked"), method="shielded"
     )
     assert paper_method.shield.min_gradient == "first"
-    assert preset_config("quick", "gridworld", "cegis").counterexamples.pose_configurations == 0
+    grid_cegis = preset_config("quick", "gridworld", "cegis").counterexamples
+    assert grid_cegis.pose_configurations == 0 and grid_cegis.final_repair == 5
+    assert preset_config("quick", "gridworld", "shielded").counterexamples.final_repair == 0
 
 
 def test_an_unknown_preset_is_a_clear_error() -> None:
