@@ -323,6 +323,8 @@ def plot(summary: dict[str, Any], out: Path) -> Path:
         ax.grid(alpha=0.3)
     axes[0, 1].set_yscale("symlog", linthresh=0.01)
     axes[2, 0].set_yscale("symlog", linthresh=1.0)
+    lo, hi = axes[2, 0].get_ylim()  # at least the linear band, so that -1, 0 and 1 get ticks
+    axes[2, 0].set_ylim(min(lo, -1.0), max(hi, 1.0))
     axes[0, 0].legend(fontsize=8)
     path = out / "curves.png"
     fig.savefig(path, dpi=110)

@@ -355,6 +355,17 @@ def _positive(obj: object, *names: str) -> None:
 PAPER = TrainConfig(preset="paper")
 """The Hyperparameters appendix exactly (B = 16 parallel envs; the paper gives no B)."""
 
+PAPER_REGIME = TrainConfig(
+    preset="paper-regime",
+    mappo=MappoConfig(center_coef=0.01),
+    shield=ShieldConfig(unsafe_fraction=0.5, stopgrad_denominator=False),
+)
+"""The paper's preset with two readings of details it leaves open (half of the shield's
+sequences drawn around unsafe transitions; the true gradient through the max of the F_i
+normalisation, not footnote 2's stop-gradient) and one loss it does not have
+(``mappo.center_coef``, against the policy collapse those two readings cause): the closest to
+the paper's claims that its sizes reach here (reports/paper_regime/, docs/presets.md)."""
+
 QUICK = TrainConfig(
     preset="quick",
     total_steps=300_000,
@@ -403,7 +414,12 @@ CI = TrainConfig(
 )
 """Seconds: tiny networks, few updates, horizon 50, 3,000 steps; for tests and smoke runs."""
 
-PRESETS: dict[str, TrainConfig] = {"paper": PAPER, "quick": QUICK, "ci": CI}
+PRESETS: dict[str, TrainConfig] = {
+    "paper": PAPER,
+    "paper-regime": PAPER_REGIME,
+    "quick": QUICK,
+    "ci": CI,
+}
 """Named presets selectable with ``--preset``."""
 
 DOMAIN_OVERRIDES: dict[tuple[str, str], tuple[str, ...]] = {

@@ -52,6 +52,23 @@ def test_paper_preset_holds_the_papers_hyperparameters() -> None:
     assert (s.lr, PAPER.total_steps, PAPER.reward_aug_penalty) == (1e-4, 2_000_000, -100.0)
 
 
+def test_the_paper_regime_preset_is_the_paper_with_three_named_changes() -> None:
+    regime = PRESETS["paper-regime"]
+    assert regime.shield.unsafe_fraction == 0.5 and not regime.shield.stopgrad_denominator
+    assert regime.mappo.center_coef == 0.01 and PAPER.mappo.center_coef == 0.0
+    undone = dataclasses.replace(
+        regime,
+        preset="paper",
+        mappo=dataclasses.replace(regime.mappo, center_coef=PAPER.mappo.center_coef),
+        shield=dataclasses.replace(
+            regime.shield,
+            unsafe_fraction=PAPER.shield.unsafe_fraction,
+            stopgrad_denominator=PAPER.shield.stopgrad_denominator,
+        ),
+    )
+    assert undone == PAPER
+
+
 def test_overrides_set_nested_fields_with_their_types() -> None:
     cfg = apply_overrides(
         CI, ["shield.lr=3e-4", "mappo.hidden=64,64", "num_envs=8", "mappo.max_grad_norm=none"]
