@@ -14,6 +14,9 @@ first form reads every trial, finished or not (``config.json``, ``metrics.csv``,
 which the verifier checks on every state), and writes
 ``OUT_DIR/summary.json``; both forms then write ``OUT_DIR/curves.png`` and print the Markdown
 table from the summary alone, so the committed summary regenerates the report without the runs.
+When ``OUT_DIR/README.md`` holds the markers ``TABLE_BEGIN`` and ``TABLE_END``, the table
+between them is replaced by the new one (``replace_table``), so the report's table is never
+pasted by hand.
 
 Run directories do not outlive a session's checkout, so the first form merges: a trial in
 ``OUT_DIR/summary.json`` that RUNS_ROOT lacks, or holds less far trained, keeps its summary
@@ -26,6 +29,7 @@ import argparse
 import csv
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -235,6 +239,27 @@ def finished_trials(summary: dict[str, Any]) -> list[str]:
     ]
 
 
+TABLE_BEGIN = "<!-- paper_regime table: begin (written by experiments.paper_regime) -->"
+"""Line after which ``main`` writes the table into the report's README."""
+
+TABLE_END = "<!-- paper_regime table: end -->"
+"""Line before which the written table ends."""
+
+
+def replace_table(readme: str, new_table: str) -> str:
+    """``readme`` with everything between the lines ``TABLE_BEGIN`` and ``TABLE_END`` replaced
+    by ``new_table`` between blank lines (so that Markdown sees a table, not the comment's
+    continuation); ShieldkitError unless each marker is there exactly once, in that order."""
+    lines = readme.split("\n")
+    begins = [i for i, line in enumerate(lines) if line.strip() == TABLE_BEGIN]
+    ends = [i for i, line in enumerate(lines) if line.strip() == TABLE_END]
+    if len(begins) != 1 or len(ends) != 1 or ends[0] < begins[0]:
+        raise ShieldkitError(
+            f"the report README must hold the line {TABLE_BEGIN!r} once, then {TABLE_END!r} once"
+        )
+    return "\n".join([*lines[: begins[0] + 1], "", new_table, "", *lines[ends[0] :]])
+
+
 def _cell(value: float | None, digits: int = 1) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "-"
@@ -361,7 +386,15 @@ def main(argv: list[str] | None = None) -> int:
             summary = merge(summary, json.loads(committed.read_text()))
         (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True) + "\n")
     plot(summary, out)
-    print(table(summary))
+    text = table(summary)
+    print(text)
+    readme = out / "README.md"
+    if readme.exists() and TABLE_BEGIN in readme.read_text():
+        try:
+            readme.write_text(replace_table(readme.read_text(), text))
+        except ShieldkitError as exc:
+            print(f"error: {readme}: {exc}; the README is unchanged", file=sys.stderr)
+            return 2
     return 0
 
 

@@ -138,3 +138,38 @@ def test_the_false_safe_projection_extends_the_second_half_to_zero_or_says_never
         paper_regime.false_safe_projection({"env_steps": steps[:3], "false_safe_held": [1.0] * 3})
         is None
     )
+
+
+def report_readme(folder: Path, text: str) -> Path:
+    """A report folder whose README.md holds ``text``; returns the README's path."""
+    folder.mkdir()
+    (folder / "README.md").write_text(text)
+    return folder / "README.md"
+
+
+def test_the_report_readme_gets_the_new_table_between_its_markers(
+    runs_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "report"
+    before, after = "# Report\n\ntext before\n", "\ntext after\n"
+    old = f"{paper_regime.TABLE_BEGIN}\n| old | table |\n{paper_regime.TABLE_END}"
+    readme = report_readme(out, before + old + after)
+    assert paper_regime.main([str(runs_root), str(out)]) == 0
+    printed = capsys.readouterr().out.strip()
+    assert readme.read_text() == (
+        f"{before}{paper_regime.TABLE_BEGIN}\n\n{printed}\n\n{paper_regime.TABLE_END}{after}"
+    )
+    assert paper_regime.main(["--summary", str(out / "summary.json"), str(out)]) == 0
+    assert readme.read_text().count("| arm | trial |") == 1  # replaced, not appended
+
+
+def test_a_readme_with_a_broken_marker_pair_is_left_unchanged(
+    runs_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "report"
+    broken = f"# Report\n{paper_regime.TABLE_BEGIN}\n| old | table |\n"  # no end marker
+    readme = report_readme(out, broken)
+    assert paper_regime.main([str(runs_root), str(out)]) == 2
+    assert "README is unchanged" in capsys.readouterr().err
+    assert readme.read_text() == broken
+    assert (out / "summary.json").exists()  # the summary is still written
