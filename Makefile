@@ -3,8 +3,9 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-# The constraints file pins the CPU build of torch that this machine kind keeps on disk;
-# elsewhere `make CONSTRAINTS=` (empty) lets pip choose the torch that suits the machine.
+# The constraints file pins the CPU build of torch that this machine kind keeps on disk, and
+# the numpy, ruff and mypy that the checks last passed with; elsewhere `make CONSTRAINTS=`
+# (empty) lets pip choose the torch that suits the machine.
 CONSTRAINTS ?= constraints/cpu.txt
 PIP_C := $(if $(CONSTRAINTS),-c $(CONSTRAINTS),)
 STAMP := $(VENV)/.installed

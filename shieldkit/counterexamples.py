@@ -312,7 +312,7 @@ class CounterexampleStore:
         """
         if len(self) == 0:
             raise ShieldkitError("counterexample store is empty")
-        unsafe_rows = np.flatnonzero(self._rows.unsafe) if unsafe_only else np.zeros(0)
+        unsafe_rows = np.flatnonzero(self._rows.unsafe) if unsafe_only else np.zeros(0, np.intp)
         labels = self._rows.unsafe
         if unsafe_rows.size:
             pick = unsafe_rows[rng.integers(0, unsafe_rows.size, size=n)]

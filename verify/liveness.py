@@ -539,7 +539,7 @@ def map_live_keys(
     for lo in range(0, len(todo), step):
         cells = dk.cells(todo[lo : lo + step])
         seeds.append(todo[lo : lo + step][_steps_into(dk, tables, cells, into_live)])
-    seed = np.concatenate(seeds) if seeds else np.zeros(0, dk.dtype)
+    seed: np.ndarray = np.concatenate(seeds) if seeds else np.zeros(0, dk.dtype)
     dist = np.full(dk.size, -1, dtype=np.int32)
     dist[seed] = 0
     unreached[seed] = False
