@@ -389,9 +389,10 @@ def main(argv: list[str] | None = None) -> int:
     text = table(summary)
     print(text)
     readme = out / "README.md"
-    if readme.exists() and TABLE_BEGIN in readme.read_text():
+    current = readme.read_text() if readme.exists() else ""
+    if TABLE_BEGIN in current:
         try:
-            readme.write_text(replace_table(readme.read_text(), text))
+            readme.write_text(replace_table(current, text))
         except ShieldkitError as exc:
             print(f"error: {readme}: {exc}; the README is unchanged", file=sys.stderr)
             return 2
