@@ -13,7 +13,7 @@ evaluated on them. Per state it counts:
   chef's set on its own, not excess conservativeness;
 - near: states where some joint action collides (the chefs are close);
 - safe joint actions blocked, against the fewest that any shield with H_0 x H_1 safe must
-  block in the same states (the largest safe box, ``largest_safe_boxes``).
+  block in the same states (the largest safe box, ``verify.permissive.largest_box_sizes``).
 Writes a Markdown table to OUT.md and prints it.
 """
 
@@ -32,20 +32,6 @@ STEPS_PER_ENV = 2_000
 """Newest steps of each environment stream that are evaluated."""
 
 
-def largest_safe_boxes(bad: np.ndarray) -> np.ndarray:
-    """Size of the largest safe box H_0 x H_1 (both nonempty) of each state: ``bad`` bool
-    [M, A, A] (joint action (a_0, a_1) unsafe) -> int [M]. Exact for two chefs: for each of
-    the 2^A - 1 sets H_0, the best H_1 is every action safe with all of H_0."""
-    m, a, _ = bad.shape
-    best = np.zeros(m, np.int64)
-    for code in range(1, 1 << a):
-        members = [i for i in range(a) if code >> i & 1]
-        conflict = bad[:, members, :].any(axis=1)  # [M, A]: chef 1's actions unsafe with H_0
-        free = a - conflict.sum(axis=1)
-        best = np.maximum(best, np.where(free > 0, len(members) * free, 0))
-    return best
-
-
 def blocking_counts(
     layout: Any, obs: np.ndarray, state: np.ndarray, allowed: np.ndarray
 ) -> dict[str, float]:
@@ -53,9 +39,10 @@ def blocking_counts(
     bool [M, 2, A] (the shield's H_i). Returns ``states``, ``near`` (share), ``blocked``,
     ``overblocked``, ``blocked_far`` (blocked actions in states with no possible collision),
     ``joint_blocked`` (safe joint actions outside H_0 x H_1) and ``joint_blocked_min`` (the
-    fewest any safe decentralized shield blocks there: ``largest_safe_boxes``), per state."""
+    fewest any safe decentralized shield blocks there: the largest safe box), per state."""
     from shieldkit.counterexamples import overcooked_overblocked, overcooked_unsafe_table
     from shieldkit.envs.overcooked import NUM_ACTIONS
+    from shieldkit.verify.permissive import largest_box_sizes, mask_codes
 
     m, a = len(state), NUM_ACTIONS
     bad = overcooked_unsafe_table(layout, state).reshape(m, a, a)
@@ -64,6 +51,7 @@ def blocking_counts(
     blocked = ~allowed
     box = allowed[:, 0, :, None] & allowed[:, 1, None, :]  # [M, A, A]: H_0 x H_1
     safe = ~bad
+    largest = largest_box_sizes({(0, 1): mask_codes(bad)}, 2, m)
     return {
         "states": float(m),
         "near": float(near.mean()),
@@ -71,7 +59,7 @@ def blocking_counts(
         "overblocked": float(over.size / m),
         "blocked_far": float(blocked[~near].sum() / m),
         "joint_blocked": float((safe & ~box).sum() / m),
-        "joint_blocked_min": float((safe.sum(axis=(1, 2)) - largest_safe_boxes(bad)).sum() / m),
+        "joint_blocked_min": float((safe.sum(axis=(1, 2)) - largest).sum() / m),
     }
 
 

@@ -33,15 +33,21 @@ import numpy as np
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, enumerate_states, pair_unsafe_tables
 from shieldkit.table import TableShield
 
-SUBSETS = np.arange(1, 1 << NUM_ACTIONS, dtype=np.int64)
-"""Codes of the nonempty subsets of the A actions (bit a set: action a in the subset)."""
 
-_BITS = (SUBSETS[:, None] >> np.arange(NUM_ACTIONS)) & 1 == 1  # [31, A]
-_SIZE = _BITS.sum(axis=1).astype(np.int64)  # [31]
+@functools.cache
+def _subset_tables(a: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For A = ``a`` actions: the codes of the nonempty subsets int ``[2^A - 1]`` (bit x set:
+    action x in the subset), their sizes int ``[2^A - 1]``, and for every code c int
+    ``[2^A]`` how many actions c leaves out."""
+    subsets = np.arange(1, 1 << a, dtype=np.int64)
+    size = ((subsets[:, None] >> np.arange(a)) & 1).sum(axis=1).astype(np.int64)
+    every = (1 << a) - 1
+    free = np.array([bin(every & ~c).count("1") for c in range(every + 1)], dtype=np.int32)
+    return subsets, size, free
 
-_ALL = (1 << NUM_ACTIONS) - 1
-_FREE = np.array([bin(_ALL & ~c).count("1") for c in range(_ALL + 1)], dtype=np.int32)
-"""int ``[32]``: how many actions the subset code c leaves out."""
+
+SUBSETS, _SIZE, _ = _subset_tables(NUM_ACTIONS)
+"""The gridworld's (A = 5) subset codes and their sizes, both ``[31]``."""
 
 MAX_BOXES_PER_CHUNK = 20_000_000
 """(state, box) entries tried at a time."""
@@ -61,12 +67,13 @@ cells and a fully connected component's cover boxes by 31."""
 
 def mask_codes(masks: np.ndarray) -> np.ndarray:
     """bool ``[..., A]`` -> int ``[...]`` subset codes."""
-    return (np.asarray(masks, dtype=np.int64) << np.arange(NUM_ACTIONS)).sum(axis=-1)
+    masks = np.asarray(masks, dtype=np.int64)
+    return (masks << np.arange(masks.shape[-1])).sum(axis=-1)
 
 
-def code_masks(codes: np.ndarray) -> np.ndarray:
-    """int ``[...]`` subset codes -> bool ``[..., A]``."""
-    return (np.asarray(codes)[..., None] >> np.arange(NUM_ACTIONS)) & 1 == 1
+def code_masks(codes: np.ndarray, num_actions: int = NUM_ACTIONS) -> np.ndarray:
+    """int ``[...]`` subset codes -> bool ``[..., A]`` (A = ``num_actions``)."""
+    return (np.asarray(codes)[..., None] >> np.arange(num_actions)) & 1 == 1
 
 
 def _conflicts(bad: np.ndarray) -> np.ndarray:
@@ -77,11 +84,11 @@ def _conflicts(bad: np.ndarray) -> np.ndarray:
 
 def _subset_conflicts(rows: np.ndarray) -> np.ndarray:
     """``rows`` int ``[n, A]`` (row a: code of agent j's actions unsafe with a_i = a) -> int
-    ``[n, 31]`` of the same dtype: for each subset S_i (in ``SUBSETS`` order), the code of j's
-    actions unsafe with some a in S_i."""
+    ``[n, 2^A - 1]`` of the same dtype: for each subset S_i (in subset-code order, as
+    ``SUBSETS`` for A = 5), the code of j's actions unsafe with some a in S_i."""
     rows = np.asarray(rows)
-    out = np.zeros((len(rows), 1 << NUM_ACTIONS), dtype=rows.dtype)  # by subset code
-    for a in range(NUM_ACTIONS):  # the codes with highest bit a: a lower code, plus a
+    out = np.zeros((len(rows), 1 << rows.shape[1]), dtype=rows.dtype)  # by subset code
+    for a in range(rows.shape[1]):  # the codes with highest bit a: a lower code, plus a
         out[:, 1 << a : 2 << a] = out[:, : 1 << a] | rows[:, a, None]
     return out[:, 1:]
 
@@ -188,7 +195,8 @@ def _towards(conflicts: Mapping[tuple[int, int], np.ndarray], c: int, r: int) ->
     """int ``[n, A]``: row a_c holds the code of agent r's actions unsafe with it."""
     if c < r:
         return np.asarray(conflicts[(c, r)], dtype=np.uint8)
-    return mask_codes(code_masks(conflicts[(r, c)]).transpose(0, 2, 1)).astype(np.uint8)
+    rows = np.asarray(conflicts[(r, c)])
+    return mask_codes(code_masks(rows, rows.shape[1]).transpose(0, 2, 1)).astype(np.uint8)
 
 
 def _cover_boxes(
@@ -198,11 +206,12 @@ def _cover_boxes(
     rest: tuple[int, ...],
 ) -> np.ndarray:
     """The largest safe box of one component of every state: int ``[n]``. Every subset
-    combination of the ``cover`` agents (31^|cover|) that no edge between them rules out,
+    combination of the ``cover`` agents ((2^A - 1)^|cover|) that no edge between them rules out,
     times, for each agent of ``rest``, its actions that no cover agent's subset conflicts
     with (0 where none is left)."""
-    n = len(next(iter(conflicts.values())))
-    p, n_sub = len(cover), len(SUBSETS)
+    n, a = np.shape(next(iter(conflicts.values())))
+    subsets, subset_size, free = _subset_tables(a)
+    p, n_sub = len(cover), len(subsets)
     shape = (n,) + (n_sub,) * p
 
     def along(*axes: int) -> list[int]:
@@ -211,15 +220,15 @@ def _cover_boxes(
             view[1 + x] = n_sub
         return view
 
-    wide = NUM_ACTIONS ** (p + len(rest)) >= 2**31
+    wide = a ** (p + len(rest)) >= 2**31
     valid = np.ones(shape, dtype=bool)
     size = np.ones((1,) + (n_sub,) * p, dtype=np.int64 if wide else np.int32)
     for x, c in enumerate(cover):
-        size = size * _SIZE.reshape([1, *along(x)[1:]]).astype(size.dtype)
+        size = size * subset_size.reshape([1, *along(x)[1:]]).astype(size.dtype)
         for y in range(x + 1, p):
             if (c, cover[y]) in edges:
                 hit = _subset_conflicts(conflicts[(c, cover[y])])  # [n, S_c]
-                codes = SUBSETS.astype(hit.dtype)[None, None, :]
+                codes = subsets.astype(hit.dtype)[None, None, :]
                 valid &= ((hit[:, :, None] & codes) == 0).reshape(along(x, y))
     total = np.where(valid, size, 0)
     for r in rest:
@@ -227,7 +236,7 @@ def _cover_boxes(
         for x, c in enumerate(cover):
             if (min(c, r), max(c, r)) in edges:
                 taken = taken | _subset_conflicts(_towards(conflicts, c, r)).reshape(along(x))
-        total = total * _FREE[taken]
+        total = total * free[taken]
     out: np.ndarray = total.reshape(n, -1).max(axis=1).astype(np.int64)
     return out
 
@@ -238,6 +247,7 @@ def largest_box_sizes(
     """The size of each state's largest safe nonempty box, 0 where there is none, as
     ``best_boxes(bad)[1]`` gives it: int ``[n]`` from ``conflicts`` (``conflict_masks(bad)``
     or ``verify.statespace.pair_conflicts``: per pair i < j, int ``[n, A]``) of n states.
+    Any A up to 8 (the codes are taken as uint8): the gridworld's 5, Overcooked's 6.
 
     Exact, by three steps that each keep the maximum:
 
@@ -258,10 +268,14 @@ def largest_box_sizes(
     For K = 2 a conflicting state has one cover agent (31 boxes), for K = 3 at most two.
     """
     pairs = list(itertools.combinations(range(k), 2))
+    a = np.shape(conflicts[pairs[0]])[1] if pairs else NUM_ACTIONS
+    if a > 8:
+        raise ValueError(f"largest_box_sizes takes at most 8 actions, got {a}")
+    n_sub = (1 << a) - 1
     pattern = np.zeros(n, dtype=np.int64)
     for q, pair in enumerate(pairs):
         pattern |= (np.asarray(conflicts[pair]) != 0).any(axis=1).astype(np.int64) << q
-    size = np.full(n, NUM_ACTIONS**k, dtype=np.int64)
+    size = np.full(n, a**k, dtype=np.int64)
     order = np.argsort(pattern, kind="stable")
     kinds, starts = np.unique(pattern[order], return_index=True)
     for code, rows in zip(kinds, np.split(order, starts[1:])):
@@ -269,9 +283,9 @@ def largest_box_sizes(
             continue
         alone, parts = _cover_plan(k, int(code))
         edges = {pair for q, pair in enumerate(pairs) if code >> q & 1}
-        part = np.full(len(rows), NUM_ACTIONS**alone, dtype=np.int64)
+        part = np.full(len(rows), a**alone, dtype=np.int64)
         for cover, rest in parts:
-            step = max(1, MAX_COVER_BOXES_PER_CHUNK // len(SUBSETS) ** len(cover))
+            step = max(1, MAX_COVER_BOXES_PER_CHUNK // n_sub ** len(cover))
             for lo in range(0, len(rows), step):
                 sub = rows[lo : lo + step]
                 picked = {pair: np.asarray(conflicts[pair], np.uint8)[sub] for pair in edges}

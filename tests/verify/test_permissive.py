@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from shieldkit.envs.gridworld import (
     NUM_ACTIONS,
@@ -22,6 +25,7 @@ from shieldkit.verify.permissive import (
     best_boxes,
     conflict_masks,
     largest_box_sizes,
+    mask_codes,
     most_permissive_blocked,
     safe_counts,
 )
@@ -87,6 +91,47 @@ def test_a_fully_connected_component_and_an_unsatisfiable_one_are_solved_exactly
     sizes = largest_box_sizes(conflict_masks(bad), 4, len(bad))
     assert np.array_equal(sizes, brute_force_sizes(bad))
     assert sizes[-1] == 0
+
+
+def brute_force_pair_box(bad: np.ndarray) -> int:
+    """The largest |H_0| * |H_1| over every pair of nonempty sets with no unsafe pair inside,
+    for ``bad`` bool ``[A, A]`` of any A."""
+    a = bad.shape[0]
+    best = 0
+    for code0, code1 in itertools.product(range(1, 1 << a), repeat=2):
+        h0 = [i for i in range(a) if code0 >> i & 1]
+        h1 = [j for j in range(a) if code1 >> j & 1]
+        if not bad[np.ix_(h0, h1)].any():
+            best = max(best, len(h0) * len(h1))
+    return best
+
+
+def pair_box_sizes(bad: np.ndarray) -> list[int]:
+    """``largest_box_sizes`` of two agents' tables bool ``[n, A, A]``."""
+    return largest_box_sizes({(0, 1): mask_codes(bad)}, 2, len(bad)).tolist()
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.integers(min_value=2, max_value=6).flatmap(
+        lambda a: arrays(bool, st.tuples(st.integers(1, 3), st.just(a), st.just(a)))
+    )
+)
+def test_the_largest_two_agent_boxes_are_exact_for_any_number_of_actions(bad: np.ndarray) -> None:
+    assert pair_box_sizes(bad) == [brute_force_pair_box(b) for b in bad]
+
+
+def test_a_state_where_every_overcooked_joint_action_collides_has_no_safe_box() -> None:
+    bad = np.ones((1, 6, 6), bool)
+    assert pair_box_sizes(bad) == [0]
+    bad[0, 2, :] = False  # chef 0's action 2 is safe with everything
+    assert pair_box_sizes(bad) == [6]
+    assert pair_box_sizes(np.zeros((1, 6, 6), bool)) == [36]
+
+
+def test_more_than_eight_actions_are_refused() -> None:
+    with pytest.raises(ValueError, match="at most 8 actions"):
+        largest_box_sizes({(0, 1): np.zeros((1, 9), np.int64)}, 2, 1)
 
 
 @pytest.mark.parametrize("layout", SMALL_LAYOUTS, ids=lambda lay: lay.name)
