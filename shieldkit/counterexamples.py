@@ -181,6 +181,11 @@ class CounterexampleStore:
     action); adding it again refreshes its ``found`` round and takes the new label. When more
     than ``capacity`` rows are held, those with the oldest ``found`` round go first (ties: the
     earliest added).
+
+    The rows live in ``capacity`` preallocated slots: a new row takes a free slot or the slot
+    of a row it evicts, so an ``add`` copies only the rows it adds (a full Overcooked store is
+    about 100 MB). ``_order`` lists the slots in the order their rows were first added, which
+    is the order that ``rows``, ``found``, ``sample`` and ``state_dict`` see.
     """
 
     def __init__(self, capacity: int, num_agents: int, obs_dim: int, state_dim: int) -> None:
@@ -190,22 +195,33 @@ class CounterexampleStore:
         self.num_agents = num_agents
         self.obs_dim = obs_dim
         self.state_dim = state_dim
-        self._rows = CounterexampleRows.empty(num_agents, obs_dim, state_dim)
-        self._found = np.zeros(0, np.int64)
-        self._index: dict[bytes, int] = {}
+        # np.zeros: pages a store never fills are never touched.
+        self._slots = CounterexampleRows(
+            obs=np.zeros((capacity, num_agents, obs_dim), np.uint8),
+            state=np.zeros((capacity, state_dim), np.uint8),
+            joint_actions=np.zeros((capacity, num_agents), np.uint8),
+            unsafe=np.zeros(capacity, bool),
+            target_agents=np.zeros((capacity, num_agents), bool),
+        )
+        self._slot_found = np.zeros(capacity, np.int64)
+        self._slot_serial = np.zeros(capacity, np.int64)  # when the slot's row was first added
+        self._slot_key: list[bytes] = [b""] * capacity
+        self._order = np.zeros(0, np.intp)  # held slots, earliest added first
+        self._next_serial = 0
+        self._index: dict[bytes, int] = {}  # row bytes -> slot
 
     def __len__(self) -> int:
-        return len(self._rows)
+        return int(self._order.size)
 
     @property
     def rows(self) -> CounterexampleRows:
-        """The held rows (read them, do not modify)."""
-        return self._rows
+        """The held rows in the order first added (a copy)."""
+        return CounterexampleRows(*(getattr(self._slots, n)[self._order] for n in _FIELDS))
 
     @property
     def found(self) -> np.ndarray:
-        """int64 [M]: the search round that last found each held row."""
-        return self._found
+        """int64 [M]: the search round that last found each held row (a copy)."""
+        return self._slot_found[self._order]
 
     def _keys(self, rows: CounterexampleRows) -> list[bytes]:
         m, k = len(rows), self.num_agents
@@ -246,57 +262,78 @@ class CounterexampleStore:
 
     def add(self, rows: CounterexampleRows, found: int) -> int:
         """Add ``rows`` found in search round ``found``; returns how many were new."""
-        rows = self._check(rows)
-        held_unsafe = self._rows.unsafe.copy()
-        held_targets = self._rows.agents_targeted().copy()
-        targets = rows.agents_targeted()
-        found_arr = self._found.copy()
+        rows = self._check(rows)  # every field set, target_agents included
+        keys = self._keys(rows)
+        hit_slots: list[int] = []
+        hit_rows: list[int] = []
         new_rows: list[int] = []
         new_keys: dict[bytes, int] = {}
-        keys = self._keys(rows)
         for i, key in enumerate(keys):
             at = self._index.get(key)
             if at is not None:
-                found_arr[at] = found
-                held_unsafe[at] = rows.unsafe[i]
-                held_targets[at] = targets[i]
+                hit_slots.append(at)
+                hit_rows.append(i)
             elif key in new_keys:  # a duplicate within ``rows``: the later label wins
                 new_rows[new_keys[key]] = i
             else:
                 new_keys[key] = len(new_rows)
                 new_rows.append(i)
-        take = np.asarray(new_rows, np.int64)
-        merged = CounterexampleRows(
-            obs=np.concatenate([self._rows.obs, rows.obs[take]]),
-            state=np.concatenate([self._rows.state, rows.state[take]]),
-            joint_actions=np.concatenate([self._rows.joint_actions, rows.joint_actions[take]]),
-            unsafe=np.concatenate([held_unsafe, rows.unsafe[take]]),
-            target_agents=np.concatenate([held_targets, targets[take]]),
-        )
-        found_arr = np.concatenate([found_arr, np.full(take.size, found, np.int64)])
-        if len(merged) > self.capacity:
-            # Newest ``found`` first, earliest added first among equals; keep the order added.
-            order = np.lexsort((np.arange(len(merged)), -found_arr))
-            keep = np.sort(order[: self.capacity])
-            merged = CounterexampleRows(*(getattr(merged, n)[keep] for n in _FIELDS))
-            found_arr = found_arr[keep]
-            # The index's own key objects, by row: no row is turned into bytes again.
-            key_of: list[bytes] = [b""] * len(self._rows)
-            for key, at in self._index.items():
-                key_of[at] = key
-            key_of += [keys[i] for i in new_rows]
-            self._rows, self._found = merged, found_arr
-            self._index = {key_of[at]: j for j, at in enumerate(keep.tolist())}
+        # A row held and found twice in ``rows``: its last occurrence's label wins (numpy does
+        # not promise which of repeated indices an assignment applies).
+        slots_hit = np.asarray(hit_slots, np.intp)
+        _, first_from_end = np.unique(slots_hit[::-1], return_index=True)
+        last = slots_hit.size - 1 - first_from_end
+        slots_hit, rows_hit = slots_hit[last], np.asarray(hit_rows, np.intp)[last]
+        self._slot_found[slots_hit] = found
+        self._slots.unsafe[slots_hit] = rows.unsafe[rows_hit]
+        slot_targets = self._slots.target_agents
+        assert slot_targets is not None  # allocated in __init__
+        slot_targets[slots_hit] = rows.agents_targeted()[rows_hit]
+
+        take = np.asarray(new_rows, np.intp)
+        held = self._order
+        serial = self._next_serial + np.arange(take.size, dtype=np.int64)
+        self._next_serial += int(take.size)
+        if held.size + take.size <= self.capacity:
+            kept_new = np.arange(take.size)
+            free = np.arange(held.size, held.size + take.size)
+            survivors = held
         else:
-            self._rows, self._found = merged, found_arr
-            base = len(merged) - take.size
-            for offset, i in enumerate(new_rows):
-                self._index[keys[i]] = base + offset
+            # Newest ``found`` first, earliest added first among equals.
+            found_all = np.concatenate([self._slot_found[held], np.full(take.size, found)])
+            serial_all = np.concatenate([self._slot_serial[held], serial])
+            ranked = np.lexsort((serial_all, -found_all))
+            keep, drop = ranked[: self.capacity], ranked[self.capacity :]
+            dropped = held[drop[drop < held.size]]
+            for slot in dropped.tolist():
+                del self._index[self._slot_key[slot]]
+            kept_new = np.sort(keep[keep >= held.size]) - held.size
+            survivors = held[keep[keep < held.size]]
+            # The held slots are always 0..len - 1: the tail, then the slots just freed.
+            free = np.concatenate([np.arange(held.size, self.capacity), dropped])
+        src = take[kept_new]
+        for name in _FIELDS:
+            getattr(self._slots, name)[free] = getattr(rows, name)[src]
+        self._slot_found[free] = found
+        self._slot_serial[free] = serial[kept_new]
+        for slot, i in zip(free.tolist(), src.tolist()):
+            self._slot_key[slot] = keys[i]
+            self._index[keys[i]] = slot
+        slots = np.concatenate([survivors, free])
+        self._order = slots[np.argsort(self._slot_serial[slots], kind="stable")]
         return int(take.size)
 
     def _set(self, rows: CounterexampleRows, found: np.ndarray) -> None:
-        self._rows, self._found = rows, found
-        self._index = {key: i for i, key in enumerate(self._keys(rows))}
+        m = len(rows)
+        for name in _FIELDS:
+            getattr(self._slots, name)[:m] = getattr(rows, name)
+        self._slot_found[:m] = found
+        self._slot_serial[:m] = np.arange(m)
+        self._next_serial = m
+        self._order = np.arange(m, dtype=np.intp)
+        keys = self._keys(rows)
+        self._slot_key[:m] = keys
+        self._index = {key: i for i, key in enumerate(keys)}
 
     def sample(
         self, n: int, rng: np.random.Generator, unsafe_only: bool = False, balanced: bool = False
@@ -312,8 +349,8 @@ class CounterexampleStore:
         """
         if len(self) == 0:
             raise ShieldkitError("counterexample store is empty")
-        unsafe_rows = np.flatnonzero(self._rows.unsafe) if unsafe_only else np.zeros(0, np.intp)
-        labels = self._rows.unsafe
+        labels = self._slots.unsafe[self._order]  # by rank: the order first added
+        unsafe_rows = np.flatnonzero(labels) if unsafe_only else np.zeros(0, np.intp)
         if unsafe_rows.size:
             pick = unsafe_rows[rng.integers(0, unsafe_rows.size, size=n)]
         elif balanced and not unsafe_only and labels.any() and not labels.all():
@@ -327,20 +364,22 @@ class CounterexampleStore:
             )
         else:
             pick = rng.integers(0, len(self), size=n)
-        unsafe = self._rows.unsafe[pick].copy()
+        slot = self._order[pick]
+        unsafe = self._slots.unsafe[slot]
         return ReplayBatch(
-            obs=torch.from_numpy(self._rows.obs[pick].astype(np.float32)),
-            state=torch.from_numpy(self._rows.state[pick].astype(np.float32)),
-            joint_actions=torch.from_numpy(self._rows.joint_actions[pick].astype(np.int64)),
+            obs=torch.from_numpy(self._slots.obs[slot].astype(np.float32)),
+            state=torch.from_numpy(self._slots.state[slot].astype(np.float32)),
+            joint_actions=torch.from_numpy(self._slots.joint_actions[slot].astype(np.int64)),
             unsafe=torch.from_numpy(unsafe),
             allow=torch.from_numpy(~unsafe),
-            target_agents=torch.from_numpy(self._rows.agents_targeted()[pick].copy()),
+            target_agents=torch.from_numpy(self._slots.agents_targeted()[slot]),
         )
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The held rows, their ``found`` rounds and the store's sizes (for checkpoints)."""
-        out = {name: getattr(self._rows, name).copy() for name in _FIELDS}
-        out["found"] = self._found.copy()
+        rows = self.rows
+        out = {name: getattr(rows, name) for name in _FIELDS}
+        out["found"] = self.found
         sizes = (self.capacity, self.num_agents, self.obs_dim, self.state_dim)
         out["sizes"] = np.array(sizes, np.int64)
         return out

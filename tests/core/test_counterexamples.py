@@ -84,6 +84,36 @@ def test_the_store_is_bounded_and_drops_the_rows_found_longest_ago(
         assert held == sorted(held, key=lambda i: last_found[i][1])
 
 
+@given(
+    capacity=st.integers(1, 12),
+    rounds=st.lists(
+        st.lists(st.tuples(st.integers(0, 30), st.booleans()), max_size=15), min_size=1, max_size=8
+    ),
+    seed=st.integers(0, 2**16),
+)
+def test_a_full_store_keeps_each_rows_last_label_and_round_and_samples_in_the_order_added(
+    capacity: int, rounds: list[list[tuple[int, bool]]], seed: int
+) -> None:
+    store = CounterexampleStore(capacity, K, OBS, S)
+    label: dict[int, bool] = {}
+    for r, found in enumerate(rounds):
+        ids = [i for i, _ in found]
+        rows = _rows(ids)
+        rows = CounterexampleRows(
+            rows.obs, rows.state, rows.joint_actions, np.array([bad for _, bad in found], bool)
+        )
+        store.add(rows, found=2 * r)  # rounds need not be consecutive
+        label.update(found)  # a row found twice in one add: the later label wins
+        held = _ids(store.rows)
+        assert store.rows.unsafe.tolist() == [label[i] for i in held]
+        latest = {i: 2 * q for q, f in enumerate(rounds[: r + 1]) for i, _ in f}
+        assert store.found.tolist() == [latest[i] for i in held]
+    if len(store):
+        batch = store.sample(16, np.random.default_rng(seed))
+        pick = np.random.default_rng(seed).integers(0, len(store), size=16)
+        assert torch.equal(batch.obs, torch.from_numpy(store.rows.obs[pick].astype(np.float32)))
+
+
 def test_balanced_draws_take_half_their_rows_from_each_label_however_few_one_has() -> None:
     store = CounterexampleStore(1_000, K, OBS, S)
     store.add(_rows(list(range(900))), found=0)
