@@ -114,14 +114,14 @@ class CounterexampleRows:
         return np.asarray(self.target_agents, bool)
 
     @staticmethod
-    def empty(num_agents: int, obs_dim: int, state_dim: int) -> CounterexampleRows:
-        """No rows, with the given sizes."""
+    def empty(num_agents: int, obs_dim: int, state_dim: int, rows: int = 0) -> CounterexampleRows:
+        """``rows`` all-zero rows (none by default), with the given sizes."""
         return CounterexampleRows(
-            obs=np.zeros((0, num_agents, obs_dim), np.uint8),
-            state=np.zeros((0, state_dim), np.uint8),
-            joint_actions=np.zeros((0, num_agents), np.uint8),
-            unsafe=np.zeros(0, bool),
-            target_agents=np.zeros((0, num_agents), bool),
+            obs=np.zeros((rows, num_agents, obs_dim), np.uint8),
+            state=np.zeros((rows, state_dim), np.uint8),
+            joint_actions=np.zeros((rows, num_agents), np.uint8),
+            unsafe=np.zeros(rows, bool),
+            target_agents=np.zeros((rows, num_agents), bool),
         )
 
     @staticmethod
@@ -196,13 +196,7 @@ class CounterexampleStore:
         self.obs_dim = obs_dim
         self.state_dim = state_dim
         # np.zeros: pages a store never fills are never touched.
-        self._slots = CounterexampleRows(
-            obs=np.zeros((capacity, num_agents, obs_dim), np.uint8),
-            state=np.zeros((capacity, state_dim), np.uint8),
-            joint_actions=np.zeros((capacity, num_agents), np.uint8),
-            unsafe=np.zeros(capacity, bool),
-            target_agents=np.zeros((capacity, num_agents), bool),
-        )
+        self._slots = CounterexampleRows.empty(num_agents, obs_dim, state_dim, rows=capacity)
         self._slot_found = np.zeros(capacity, np.int64)
         self._slot_serial = np.zeros(capacity, np.int64)  # when the slot's row was first added
         self._slot_key: list[bytes] = [b""] * capacity
@@ -287,7 +281,7 @@ class CounterexampleStore:
         self._slot_found[slots_hit] = found
         self._slots.unsafe[slots_hit] = rows.unsafe[rows_hit]
         slot_targets = self._slots.target_agents
-        assert slot_targets is not None  # allocated in __init__
+        assert slot_targets is not None  # set by ``CounterexampleRows.empty``
         slot_targets[slots_hit] = rows.agents_targeted()[rows_hit]
 
         take = np.asarray(new_rows, np.intp)
