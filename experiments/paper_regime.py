@@ -350,7 +350,9 @@ def plot(summary: dict[str, Any], out: Path) -> Path:
     axes[2, 0].set_yscale("symlog", linthresh=1.0)
     lo, hi = axes[2, 0].get_ylim()  # at least the linear band, so that -1, 0 and 1 get ticks
     axes[2, 0].set_ylim(min(lo, -1.0), max(hi, 1.0))
-    axes[0, 0].legend(fontsize=8)
+    # The sixth panel holds the legend: on the return panel it hid the collapsed curves.
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    axes[2, 1].legend(handles, labels, loc="center", ncol=2, fontsize=9, frameon=False)
     path = out / "curves.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
