@@ -302,7 +302,10 @@ class CounterexampleStore:
             for slot in dropped.tolist():
                 del self._index[self._slot_key[slot]]
             kept_new = np.sort(keep[keep >= held.size]) - held.size
-            survivors = held[keep[keep < held.size]]
+            # ``held`` is in the order added, so sorted positions keep that order. ``keep`` is
+            # rank order, ascending runs within each ``found`` round, which timsort ("stable")
+            # merges in a fraction of quicksort's time.
+            survivors = held[np.sort(keep[keep < held.size], kind="stable")]
             # The held slots are always 0..len - 1: the tail, then the slots just freed.
             free = np.concatenate([np.arange(held.size, self.capacity), dropped])
         src = take[kept_new]
@@ -313,8 +316,9 @@ class CounterexampleStore:
         for slot, i in zip(free.tolist(), src.tolist()):
             self._slot_key[slot] = keys[i]
             self._index[keys[i]] = slot
-        slots = np.concatenate([survivors, free])
-        self._order = slots[np.argsort(self._slot_serial[slots], kind="stable")]
+        # Survivors in the order added, then the new rows, whose serials exceed every held one's
+        # and rise with ``kept_new``: the order added, with no sort.
+        self._order = np.concatenate([survivors, free])
         return int(take.size)
 
     def _set(self, rows: CounterexampleRows, found: np.ndarray) -> None:
