@@ -331,6 +331,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("report", _cmd_report, "learning curves, shield statistics and verification")
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--out", required=True, help="report directory")
+    p.add_argument(
+        "--max-violations",
+        type=int,
+        default=1000,
+        metavar="N",
+        help="list the first N entries of each list of each run's verification (-1: all); "
+        "the counts stay exact",
+    )
 
     p = add("experiment", _cmd_experiment, "reproduce the paper's experiments")
     p.add_argument("name", choices=["paper"], help="the experiment: the paper's grid")

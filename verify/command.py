@@ -133,7 +133,8 @@ def verify_shield(
     position / ibp (``method`` None: ``exhaustive`` or ``sampled``, by the shield's env).
 
     ``stream``: how the exhaustive check streams over the states (chunk size, listed
-    entries, work directory, backend; ``verify.streaming.StreamOptions``). ``policy``: a
+    entries, work directory, backend; ``verify.streaming.StreamOptions``); its listed entries
+    and JSON-lines file apply to every method (None: every entry listed, no file). ``policy``: a
     trained policy file or run directory whose actor, restricted to the shield's allowed
     sets, chooses the rollout actions of the Overcooked audits (None: random actions); a
     gridworld check enumerates every state and takes no policy. ``configurations``: object
@@ -157,12 +158,13 @@ def verify_shield(
         if method == "sampled":
             from shieldkit.verify.sampled import verify_sampled
 
-            return verify_sampled(
+            sampled = verify_sampled(
                 shield, episodes=episodes, seed=seed, policy=rollout, policy_name=name
             )
+            return _listed(sampled, stream)
         from shieldkit.verify.positions import verify_positions
 
-        return verify_positions(
+        audited = verify_positions(
             shield,
             episodes=episodes,
             configurations=configurations,
@@ -171,6 +173,7 @@ def verify_shield(
             policy_name=name,
             audit=method == "position",
         )
+        return _listed(audited, stream)
     if env != "gridworld":
         raise ShieldkitError(f"cannot verify a shield for environment {env!r}")
     if method in OVERCOOKED_METHODS:
@@ -202,8 +205,27 @@ def verify_shield(
     from shieldkit.verify import smt
 
     if method == "z3":
-        return smt.verify_z3(shield, evaluation=evaluation, query=z3_query)
-    return smt.verify_both(shield, evaluation=evaluation, query=z3_query)
+        return _listed(smt.verify_z3(shield, evaluation=evaluation, query=z3_query), stream)
+    return _listed(smt.verify_both(shield, evaluation=evaluation, query=z3_query), stream)
+
+
+def _listed(result: VerificationResult, stream: StreamOptions | None) -> VerificationResult:
+    """Apply ``--all-violations`` and ``--max-violations`` to a check that collected every
+    entry (the Overcooked audits, z3): write every violation as JSON lines, then keep the
+    first ``max_listed`` entries of each list, with exact counts. None: everything, as is."""
+    if stream is None:
+        return result
+    if stream.all_violations is not None:
+        from shieldkit.fileio import atomic_write_text
+
+        target = Path(stream.all_violations)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(
+            target, "".join(json.dumps(v.to_json()) + "\n" for v in result.violations)
+        )
+    if stream.max_listed is None:
+        return result
+    return result.listing_first(stream.max_listed)
 
 
 def _violation_lines(result: VerificationResult, limit: int = 10) -> list[str]:
@@ -441,7 +463,7 @@ def run_verify_command(args: argparse.Namespace) -> int:
 
         index = write_report(result, report_dir)
         print(f"report      {index}")
-    if stream.all_violations is not None and result.env == "gridworld":
+    if stream.all_violations is not None:
         print(f"violations  every one in {stream.all_violations} (JSON lines)")
     if result.certified:
         from shieldkit.verify import certificate as cert_mod
@@ -471,7 +493,7 @@ def run_report_command(args: argparse.Namespace) -> int:
         if not path.is_dir():
             raise ShieldkitError(f"not a run directory: {path}")
         shield = load_for_verify(path)
-        result = verify_shield(shield, None)
+        result = verify_shield(shield, None, stream=stream_options(args, path))
         metrics_file = path / METRICS_FILE
         metrics = read_metrics(metrics_file) if metrics_file.is_file() else None
         sections.append(RunSection(path.name or str(path), result, metrics))

@@ -473,7 +473,7 @@ def listed_note(result: VerificationResult) -> list[str]:
         return []
     return [
         f"The first {len(result.violations):,} of {result.violations_total:,} are listed "
-        "(`--max-violations`; `--all-violations FILE` writes every one).",
+        "(`--max-violations N`; `shieldkit verify --all-violations FILE` writes every one).",
         "",
     ]
 

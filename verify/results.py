@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -362,6 +362,41 @@ class VerificationResult:
         return (
             self.holds and self.liveness is not None and self.method in ("exhaustive", "z3", "both")
         )
+
+    def listing_first(self, max_listed: int) -> VerificationResult:
+        """This result with each list (violations, empty sets, deadlocked states) cut to its
+        first ``max_listed`` entries and the exact counts kept (``--max-violations``), for the
+        checks that collect every entry before listing (Overcooked audits, z3). The streaming
+        exhaustive check cuts its lists itself, as it reduces its chunks."""
+        if max_listed < 0:
+            raise ValueError(f"max_listed must be 0 or more, got {max_listed}")
+        cut = self
+        if self.violations_total > max_listed:
+            cut = replace(
+                cut,
+                violations=self.violations[:max_listed],
+                violation_count=self.violations_total,
+                violating_state_count=self.violating_states,
+                violation_kinds=self.kind_counts,
+            )
+        if self.empty_total > max_listed:
+            cut = replace(cut, empty=self.empty[:max_listed], empty_count=self.empty_total)
+        live = self.liveness
+        if live is not None:
+            if live.deadlocked_total > max_listed:
+                live = replace(
+                    live,
+                    deadlocked=live.deadlocked[:max_listed],
+                    deadlocked_count=live.deadlocked_total,
+                )
+            if live.map_deadlocked_total > max_listed:
+                live = replace(
+                    live,
+                    map_deadlocked=live.map_deadlocked[:max_listed],
+                    map_deadlocked_count=live.map_deadlocked_total,
+                )
+            cut = replace(cut, liveness=live)
+        return cut
 
     @property
     def most_permissive_fraction(self) -> float | None:

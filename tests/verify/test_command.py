@@ -147,6 +147,26 @@ def test_a_violating_table_shield_exits_one_and_lists_the_violation(
     assert "VIOLATION FOUND" in capsys.readouterr().out
 
 
+def test_z3_lists_the_first_max_violations_with_the_exact_counts_of_the_exhaustive_check(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = save_shield(learned_isr_shield(), tmp_path / "s.safetensors")
+    full, cut, every = tmp_path / "full.json", tmp_path / "cut.json", tmp_path / "every.jsonl"
+    assert main(["verify", str(path), "--max-violations", "-1", "--json", str(full)]) == 1
+    args = ["verify", str(path), "--method", "z3", "--max-violations", "2", "--json", str(cut),
+            "--all-violations", str(every)]  # fmt: skip
+    assert main(args) == 1
+    expected = json.loads(full.read_text())["constraint1"]["violations"]
+    listed = json.loads(cut.read_text())["constraint1"]
+    assert len(expected) > 2 and len(listed["violations"]) == 2
+    assert (listed["listed"], listed["count"]) == (2, len(expected))
+    assert listed["violating_states"] == len({json.dumps(v["positions"]) for v in expected})
+    written = [json.loads(line) for line in every.read_text().splitlines()]
+    key = json.dumps
+    assert sorted(map(key, written)) == sorted(map(key, expected))
+    assert f"every one in {every}" in capsys.readouterr().out
+
+
 def test_a_learned_shield_from_a_ci_training_run_round_trips_through_both_methods(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -266,3 +286,23 @@ def test_episodes_on_a_gridworld_shield_is_refused_with_a_hint(
     path = most_permissive_table(ISR, 2).save(tmp_path / "best.json")
     assert main(["verify", str(path), "--episodes", "5"]) == 2
     assert "enumerates every state" in one_line_error(capsys)
+
+
+def test_listing_first_cuts_every_list_and_keeps_every_count_and_the_verdict() -> None:
+    from shieldkit.verify.exhaustive import verify_exhaustive
+
+    nothing = TableShield(ISR, 2, np.zeros((0, 2, 2)), np.zeros((0, 2, 5)), np.zeros((2, 5), bool))
+    for shield in (stay_only(ISR, 2), nothing):
+        full = verify_exhaustive(shield)
+        cut = full.listing_first(1)
+        assert full.liveness is not None and cut.liveness is not None
+        assert full.empty_total + full.liveness.deadlocked_total > 2
+        assert (cut.empty_total, cut.liveness.deadlocked_total) == (
+            full.empty_total,
+            full.liveness.deadlocked_total,
+        )
+        assert cut.empty == full.empty[:1]
+        assert cut.liveness.deadlocked == full.liveness.deadlocked[:1]
+        assert cut.holds == full.holds and cut.truncated
+        with pytest.raises(ValueError, match="0 or more"):
+            full.listing_first(-1)

@@ -101,3 +101,21 @@ def test_report_command_rejects_a_path_that_is_not_a_run_directory(
 ) -> None:
     assert main(["report", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
     assert "not a run directory" in capsys.readouterr().err
+
+
+def test_report_command_lists_the_first_max_violations_and_keeps_the_counts_exact(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "leaky"
+    run.mkdir()
+    (run / "shield.safetensors").write_text(json.dumps(allow_everything().to_json()))
+    full = tmp_path / "full.json"
+    assert main(["verify", str(run), "--max-violations", "-1", "--json", str(full)]) == 1
+    every = json.loads(full.read_text())["constraint1"]["violations"]
+    out = tmp_path / "report"
+    assert main(["report", str(run), "--out", str(out), "--max-violations", "2"]) == 1
+    (found,) = out.glob("**/verification.json")
+    listed = json.loads(found.read_text())["constraint1"]
+    assert listed["violations"] == every[:2]
+    assert (listed["listed"], listed["count"]) == (2, len(every))
+    capsys.readouterr()

@@ -102,6 +102,29 @@ def test_a_learned_overcooked_shield_file_gets_a_sampled_audit_from_the_cli(
     assert "sampled audit" in capsys.readouterr().err
 
 
+def test_a_sampled_audit_lists_the_first_max_violations_and_writes_every_one(
+    tmp_path: Path,
+) -> None:
+    from shieldkit.verify.command import verify_shield
+    from shieldkit.verify.streaming import StreamOptions
+
+    shield = FixedShield([0, 1, 2, 3, 4, 5])
+    full = verify_sampled(shield, episodes=1, seed=0)
+    every = tmp_path / "every.jsonl"
+    options = StreamOptions(max_listed=3, all_violations=every)
+    cut = verify_shield(shield, "sampled", episodes=1, seed=0, stream=options)
+    assert full.violations_total > 3 and cut.truncated and not full.truncated
+    assert cut.violations == full.violations[:3]
+    assert (cut.violations_total, cut.violating_states, cut.kind_counts) == (
+        full.violations_total,
+        full.violating_states,
+        full.kind_counts,
+    )
+    listed = cut.to_json()["constraint1"]
+    assert (listed["listed"], listed["count"]) == (3, full.violations_total)
+    assert every.read_text().splitlines() == [json.dumps(v.to_json()) for v in full.violations]
+
+
 @pytest.mark.parametrize(("failures", "trials"), [(1, 10), (3, 100), (7, 50), (0, 30)])
 def test_clopper_pearson_bound_leaves_five_percent_in_the_lower_tail(
     failures: int, trials: int
