@@ -80,6 +80,18 @@ def _choices(action: argparse.Action, choices: _Choices) -> None:
     action.choices = choices
 
 
+def _max_violations_flag(parser: argparse.ArgumentParser, where: str) -> None:
+    """``--max-violations N`` of ``verify`` and ``report``; its default is
+    ``shieldkit.verify.command.DEFAULT_MAX_VIOLATIONS`` (not imported: it loads torch)."""
+    parser.add_argument(
+        "--max-violations",
+        type=int,
+        default=1000,
+        metavar="N",
+        help=f"list the first N entries of each list {where} (-1: all); the counts stay exact",
+    )
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse, but usage errors exit 2 with one line (argparse prints the usage too)."""
 
@@ -223,14 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="states per chunk of the streaming exhaustive check (default 131072)",
     )
-    p.add_argument(
-        "--max-violations",
-        type=int,
-        default=1000,
-        metavar="N",
-        help="list the first N entries of each list in the JSON and report (-1: all); the "
-        "counts stay exact",
-    )
+    _max_violations_flag(p, "in the JSON and report")
     p.add_argument(
         "--all-violations",
         default=None,
@@ -331,14 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("report", _cmd_report, "learning curves, shield statistics and verification")
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--out", required=True, help="report directory")
-    p.add_argument(
-        "--max-violations",
-        type=int,
-        default=1000,
-        metavar="N",
-        help="list the first N entries of each list of each run's verification (-1: all); "
-        "the counts stay exact",
-    )
+    _max_violations_flag(p, "of each run's verification")
 
     p = add("experiment", _cmd_experiment, "reproduce the paper's experiments")
     p.add_argument("name", choices=["paper"], help="the experiment: the paper's grid")
