@@ -12,7 +12,6 @@ observation is returned; the next ``reset`` starts a new episode. Same seed, sam
 from __future__ import annotations
 
 import functools
-import warnings
 from typing import Any, ClassVar
 
 import numpy as np
@@ -115,16 +114,3 @@ class VecParallelEnv(ParallelEnv):
 
     def close(self) -> None:
         """Nothing to release."""
-
-
-def __getattr__(name: str) -> Any:
-    """``ShieldkitParallelEnv``, the deprecated old name of ``VecParallelEnv``, with a
-    DeprecationWarning (PEP 562), until 0.2."""
-    if name == "ShieldkitParallelEnv":
-        warnings.warn(
-            "ShieldkitParallelEnv is deprecated: use VecParallelEnv (removed in 0.2)",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return VecParallelEnv
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

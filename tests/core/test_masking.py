@@ -182,16 +182,11 @@ def test_an_overcooked_shield_for_another_kitchen_is_refused_even_when_the_shape
         check_shield_fits_env(CountingShield(stay_only("isr", 2), meta), env)
 
 
-def test_the_old_names_still_import_with_a_deprecation_warning() -> None:
+def test_the_unreleased_old_names_are_gone() -> None:
     import importlib
-    import sys
 
-    import shieldkit.masking
     from shieldkit.envs import pettingzoo_env
 
-    sys.modules.pop("shieldkit.wrappers", None)
-    with pytest.warns(DeprecationWarning, match="shieldkit.masking"):
-        old = importlib.import_module("shieldkit.wrappers")
-    assert old.ShieldedParallelEnv is shieldkit.masking.ShieldedParallelEnv
-    with pytest.warns(DeprecationWarning, match="VecParallelEnv"):
-        assert pettingzoo_env.ShieldkitParallelEnv is pettingzoo_env.VecParallelEnv
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module("shieldkit.wrappers")
+    assert not hasattr(pettingzoo_env, "ShieldkitParallelEnv")

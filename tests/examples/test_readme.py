@@ -1,4 +1,5 @@
-"""The README's "Use a shield in your own code" snippet runs, and its command table is complete."""
+"""The README's "Use a shield in your own code" snippet runs, it stays short, and docs/cli.md
+names every flag of every command."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from shieldkit.verify.permissive import most_permissive_table
 
 ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()
+CLI_DOC = (ROOT / "docs" / "cli.md").read_text()
 
 
 def section(title: str) -> str:
@@ -39,23 +41,30 @@ def test_the_readme_says_how_to_reach_the_venvs_commands() -> None:
     assert "source .venv/bin/activate" in README and ".venv/bin/shieldkit" in README
 
 
-def table_row(command: str) -> str:
-    rows = [line for line in README.splitlines() if line.startswith(f"| `shieldkit {command} ")]
-    assert len(rows) == 1, command
-    return rows[0]
+def command_section(command: str) -> str:
+    """The text of docs/cli.md under ``### `shieldkit COMMAND` ``, up to the next heading."""
+    start = CLI_DOC.index(f"### `shieldkit {command}`\n")
+    end = CLI_DOC.find("\n#", start + 1)
+    return CLI_DOC[start : end if end >= 0 else None]
+
+
+def test_the_readme_stays_a_five_minute_read() -> None:
+    assert len(README.splitlines()) <= 200
+    assert max(len(line) for line in README.splitlines()) <= 200
 
 
 @pytest.mark.parametrize(
     "command", ["train", "verify", "repair", "prove", "report", "experiment", "demo"]
 )
-def test_every_flag_of_every_command_is_in_the_readmes_command_table(command: str) -> None:
+def test_every_flag_of_every_command_is_in_docs_cli(command: str) -> None:
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
-    row = table_row(command)
+    row = command_section(command)
+    assert f"| `shieldkit {command}" in README, f"the README's command table lacks {command}"
     for action in sub.choices[command]._actions:  # type: ignore[union-attr]
         for flag in action.option_strings:
             if flag.startswith("--") and flag != "--help":
-                assert f"{flag}" in row, f"shieldkit {command} {flag} is not in the README"
+                assert f"{flag}" in row, f"shieldkit {command} {flag} is not in docs/cli.md"
         for choice in action.choices or ():
             if action.option_strings:
                 assert str(choice) in row, f"shieldkit {command} {action.dest} {choice}"
