@@ -296,6 +296,21 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="where a certified shield's certificate goes (default: beside the shield)",
     )
+    p.add_argument(
+        "--layout",
+        default=None,
+        metavar="L",
+        help="local-view shields: the map to check on (a layout name or file; default: the "
+        "one the shield records)",
+    )
+    p.add_argument(
+        "--agents",
+        type=int,
+        default=None,
+        metavar="K",
+        help="local-view shields: check K agents on every state (exhaustive, liveness "
+        "included) instead of the compositional check for every K",
+    )
 
     p = add(
         "repair",

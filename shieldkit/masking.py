@@ -171,6 +171,10 @@ class ShieldedParallelEnv(ParallelEnv):
     """
 
     def __init__(self, env: ParallelEnv, shield: Shield, enforce: bool = False) -> None:
+        # A local-view shield reads any K: present it as this env's K-agent shield.
+        bind_env = getattr(shield, "bind_env", None)
+        if callable(bind_env):
+            shield = bind_env(env)
         check_shield_fits_env(shield, env)
         self.env = env
         self.shield = shield

@@ -100,8 +100,9 @@ def read_file(path: str | os.PathLike[str], filename: str, what: str) -> tuple[P
 def load_shield(path: str | os.PathLike[str]) -> Shield:
     """Rebuild a shield from a file, without any other input and without unpickling.
 
-    ``path``: a learned shield (safetensors), a table shield (JSON, ``shieldkit.table/1``), or
-    a run directory holding ``shield.safetensors``. Raises ShieldFileError with one clear line
+    ``path``: a learned shield (safetensors), a table shield (JSON, ``shieldkit.table/1``), a
+    local-view shield (``shieldkit.local-shield/1`` safetensors or ``shieldkit.local-table/1``
+    JSON, ``shieldkit.local_shield``), or a run directory holding ``shield.safetensors``. Raises ShieldFileError with one clear line
     for a missing, truncated, corrupted or foreign file, or weights that do not fit the metadata.
     """
     p, data = read_file(path, SHIELD_FILENAME, "shield")
@@ -124,6 +125,10 @@ def _load_json_shield(path: Path, data: bytes) -> Shield:
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise ShieldFileError(f"{path}: not a shield file (invalid JSON)") from None
     fmt = raw.get("format") if isinstance(raw, dict) else None
+    from shieldkit.local_shield import LOCAL_TABLE_FORMAT, local_table_from_dict
+
+    if fmt == LOCAL_TABLE_FORMAT:
+        return local_table_from_dict(raw, str(path))
     if fmt != TABLE_FORMAT:
         raise ShieldFileError(
             f"{path}: not a shield file (JSON format {fmt!r}, expected {TABLE_FORMAT!r})"
@@ -164,13 +169,18 @@ def read_safetensors_header(path: Path, data: bytes, what: str = "shield") -> di
     return header
 
 
-def _load_learned_shield(path: Path, data: bytes) -> LearnedShield | ExceptionShield:
+def _load_learned_shield(path: Path, data: bytes) -> Shield:
     import torch
 
     from shieldkit.shield import LearnedShield, config_from_meta
 
     header = read_safetensors_header(path, data)
     metadata = header.get("__metadata__")
+    from shieldkit.local_shield import METADATA_KEY as LOCAL_KEY
+    from shieldkit.local_shield import load_learned_local
+
+    if isinstance(metadata, dict) and LOCAL_KEY in metadata:
+        return load_learned_local(path, data, header)
     if not isinstance(metadata, dict) or _METADATA_KEY not in metadata:
         raise ShieldFileError(f"{path}: a safetensors file without shieldkit metadata")
     meta = ShieldMeta.from_json(metadata[_METADATA_KEY], source=str(path))

@@ -21,18 +21,27 @@ import platform
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from shieldkit.errors import ShieldFileError
 from shieldkit.fileio import atomic_write_text
 from shieldkit.shield_io import SHIELD_FILENAME, Shield
 from shieldkit.verify.results import VerificationResult
 
+if TYPE_CHECKING:
+    from shieldkit.verify.compositional import CompositionalResult
+
 CERTIFICATE_FORMAT = "shieldkit.certificate/1"
 """Format version of certificate files."""
 
 CERTIFICATE_FILENAME = "certificate.json"
 """The certificate's file name next to a run directory's ``shield.safetensors``."""
+
+SCOPE_K = "K agents on this map"
+"""Scope of a certificate from a check of every state of K agents (exhaustive, z3)."""
+
+SCOPE_ANY_K = "any K on this map"
+"""Scope of a certificate from the compositional check of a local-view shield."""
 
 _PACKAGES = ("shieldkit", "torch", "z3-solver", "numpy")
 
@@ -87,21 +96,28 @@ def _methods(result: VerificationResult) -> list[str]:
 
 
 def build_certificate(
-    result: VerificationResult, shield: Shield, path: str | Path
+    result: VerificationResult | CompositionalResult, shield: Shield, path: str | Path
 ) -> dict[str, Any]:
     """The certificate of a certified ``result`` for the shield file at ``path``.
 
-    Raises ValueError when the result is not certified: a certificate is only for a shield
-    whose (1), (2) and (3) hold on every state.
+    ``scope``: ``"K agents on this map"`` for a check of every state (the fields below), or
+    ``"any K on this map"`` for the compositional check of a local-view shield
+    (``local_certificate``). Raises ValueError when the result is not certified: a
+    certificate is only for a shield whose properties hold.
     """
     if not result.certified:
         raise ValueError("only a certified verification result gets a certificate")
+    from shieldkit.verify.compositional import CompositionalResult
+
+    if isinstance(result, CompositionalResult):
+        return local_certificate(result, shield, path)
     file = shield_file(path)
     meta = shield.meta
     live = result.liveness
     return {
         "format": CERTIFICATE_FORMAT,
         "verdict": "certified",
+        "scope": SCOPE_K,
         "shield": {
             "file": file.name,
             "sha256": sha256_file(file),
@@ -127,6 +143,48 @@ def build_certificate(
         "map_deadlocked_states": 0 if live is None else live.map_deadlocked_total,
         "conservativeness": result.to_json()["conservativeness"],
         "margin": result.margin,
+        "versions": _versions(),
+        "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }
+
+
+def local_certificate(
+    result: CompositionalResult, shield: Shield, path: str | Path
+) -> dict[str, Any]:
+    """The certificate of a passed compositional check: (1) and (2) for every K on the map,
+    with the view definition and the theorem's conditions (docs/design.md)."""
+    from shieldkit.verify.compositional import CONDITIONS, LIVENESS_NOTE
+
+    file = shield_file(path)
+    meta = shield.meta
+    return {
+        "format": CERTIFICATE_FORMAT,
+        "verdict": "certified",
+        "scope": SCOPE_ANY_K,
+        "shield": {
+            "file": file.name,
+            "sha256": sha256_file(file),
+            "format": meta.format,
+            "architecture": meta.architecture,
+            "dtype": shield_dtype(shield),
+        },
+        "env": "gridworld",
+        "layout": result.layout.name,
+        "layout_text": result.layout.text,
+        "env_config": {"freeze_on_goal": result.freeze_on_goal},
+        "agents": "any",
+        "threshold": meta.threshold,
+        "view": result.spec.to_json(),
+        "theorem": "if (1') and (2') hold on this map, then for every K and every state of K "
+        "agents on it (any frozen flags, any ids) (1) and (2) hold",
+        "conditions": list(CONDITIONS),
+        "properties": {"constraint1": True, "constraint2": True, "liveness": None},
+        "liveness_note": LIVENESS_NOTE,
+        "methods": ["compositional"],
+        "views_evaluated": result.views_evaluated,
+        "pairs_checked": result.pairs,
+        "triples": result.triples,
+        "assignments_joined": result.assignments,
         "versions": _versions(),
         "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }

@@ -51,8 +51,12 @@ OVERCOOKED_METHODS = ("sampled", "position", "ibp")
 """Methods for Overcooked shields: the rollout audit, the position-complete audit (every
 reachable chef placement, with bound propagation too), bound propagation alone."""
 
-ALL_METHODS = (*METHODS, *OVERCOOKED_METHODS)
-"""Values of ``--method`` (default: ``exhaustive`` for gridworld, ``sampled`` for Overcooked)."""
+LOCAL_METHODS = ("compositional",)
+"""Methods for local-view shields beside those of gridworld shields (with ``--agents K``)."""
+
+ALL_METHODS = (*METHODS, *OVERCOOKED_METHODS, *LOCAL_METHODS)
+"""Values of ``--method`` (default: ``exhaustive`` for gridworld, ``sampled`` for Overcooked,
+``compositional`` for a local-view shield without ``--agents``)."""
 
 DEFAULT_MAX_VIOLATIONS = 1000
 """``--max-violations`` default: entries listed per list of the JSON and report."""
@@ -402,6 +406,16 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
 
     cert = cert_mod.load_certificate(args.certificate)
     shield = load_for_verify(args.path)
+    from shieldkit.local_shield import LocalShield
+
+    if cert.get("scope") == cert_mod.SCOPE_ANY_K:
+        from shieldkit.verify.compositional import recheck_local_certificate
+
+        return recheck_local_certificate(args, cert, shield)
+    if isinstance(shield, LocalShield):
+        from shieldkit.verify.compositional import bind_for_certificate
+
+        shield = bind_for_certificate(shield, cert)
     mismatch = cert_mod.hash_mismatch(cert, args.path)
     if mismatch:
         sys.stderr.write(f"shieldkit: {mismatch}\n")
@@ -424,9 +438,29 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
 
 def run_verify_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit verify``."""
+    from shieldkit.local_shield import LocalShield
+
     if getattr(args, "certificate", None):
         return _recheck_certificate(args)
     method = getattr(args, "method", None)
+    shield = load_for_verify(args.path)
+    if isinstance(shield, LocalShield):
+        from shieldkit.verify.compositional import layout_for, run_local_verify
+
+        agents = getattr(args, "agents", None)
+        if agents is None or method == "compositional":
+            return run_local_verify(args, shield)
+        # --agents K: every state of K agents, through the adapter that presents it as a
+        # K-agent shield; the certificate's scope is then "K agents on this map".
+        shield = shield.bind(layout_for(shield, getattr(args, "layout", None)), int(agents))
+    elif method == "compositional":
+        raise ShieldkitError("--method compositional is for local-view shields")
+    else:
+        for flag in ("layout", "agents"):
+            if getattr(args, flag, None) is not None:
+                raise ShieldkitError(
+                    f"--{flag} is for local-view shields; this shield records its own"
+                )
     stream = stream_options(args, args.path)
     if stream.backend not in ("local", "ray"):
         raise ShieldkitError(f"unknown backend {stream.backend!r}: use local or ray")
@@ -436,7 +470,6 @@ def run_verify_command(args: argparse.Namespace) -> int:
         raise ShieldkitError(
             f"--chunk-size must be a positive number of states, got {stream.chunk_size}"
         )
-    shield = load_for_verify(args.path)
     if stream.backend == "ray" and (method or "exhaustive") != "exhaustive":
         raise ShieldkitError("--backend ray shards the exhaustive check (--method exhaustive)")
     if stream.backend == "ray" and stream.address:

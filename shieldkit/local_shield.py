@@ -1,0 +1,572 @@
+"""Local-view shields: one allowed-set function g of the safety view, shared by every agent.
+
+H_i = g(view_i), where view_i is agent i's safety view (``shieldkit.envs.local_view``): the 12
+cells within Manhattan distance 2 of it and its own frozen flag. g never sees K, an absolute
+id or the map beyond the window, so one shield serves any number of agents on any map, and
+``verify.compositional`` decides (1) and (2) for every K at once. Two kinds:
+
+- ``LearnedLocalShield``: one MLP over ``view_features`` -> 5 logits -> F_i by the paper's
+  normalization (``shieldkit.shield.normalized_safety``: POSACT / max POSACT, so F_i = 1 at
+  the argmax and H_i is never empty), H_i = {a : F_i > t}. File: safetensors weights plus
+  JSON metadata under ``__metadata__["shieldkit.local-shield"]`` (format
+  ``shieldkit.local-shield/1``, the view, hidden sizes, threshold, optional layout).
+- ``LocalTableShield``: hand-written rules, JSON format ``shieldkit.local-table/1``::
+
+      {"format": "shieldkit.local-table/1", "view": {"features": ["frozen"]},
+       "default": "all" | "none" | [actions],
+       "rules": [{"pattern": ["  ?  ", " ??? ", "??@??", " ?A? ", "  ?  "],
+                  "allowed": [0, 1, 3, 4], "note": "..."}, ...],
+       "layout": optional layout name or path, "env_config": {"freeze_on_goal": true}}
+
+  H(view) = default minus, for every rule whose pattern matches the view, the actions that
+  rule does not allow (``local_view.parse_picture`` gives the pattern characters).
+
+Both implement ``allowed_for_views(codes) -> bool [N, A]`` (what the compositional check and a
+fleet environment call) and the ``Shield`` protocol's ``allowed`` / ``safety`` on gridworld
+observations of ANY K: positions decoded from the one-hot observation, frozen flags from the
+layout's goals and ``freeze_on_goal``, ids = agent indices. ``bind(layout, K)`` presents the
+shield as a K-agent ``Shield`` (``BoundLocalShield``), which the exhaustive verifier and the
+PettingZoo wrapper take as any other shield.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from shieldkit.envs.gridworld import (
+    NUM_ACTIONS,
+    Layout,
+    check_agents,
+    decode_positions,
+    load_layout,
+    obs_dim,
+)
+from shieldkit.envs.local_view import (
+    ViewSpec,
+    feature_dim,
+    frozen_flags,
+    matches,
+    parse_picture,
+    view_features,
+    views,
+)
+from shieldkit.errors import NonFiniteError, ShieldFileError, ShieldkitError
+from shieldkit.fileio import atomic_write_bytes, atomic_write_text
+from shieldkit.shield_meta import ShieldMeta
+
+if TYPE_CHECKING:
+    import torch
+
+LOCAL_SHIELD_FORMAT = "shieldkit.local-shield/1"
+"""Format of learned local shield files (safetensors + metadata)."""
+LOCAL_TABLE_FORMAT = "shieldkit.local-table/1"
+"""Format of local table files (JSON)."""
+METADATA_KEY = "shieldkit.local-shield"
+"""The safetensors ``__metadata__`` key that marks a learned local shield."""
+
+ALL_MASK = (1 << NUM_ACTIONS) - 1
+
+
+def _layout_of(ref: str | None, text: str | None, source: str) -> Layout | None:
+    """The recorded layout (its grid text first), or None when the file records none."""
+    if ref is None and text is None:
+        return None
+    try:
+        return Layout.parse(text, ref or "<recorded>") if text else load_layout(ref or "")
+    except ValueError as exc:
+        raise ShieldFileError(f"{source}: {exc}") from None
+
+
+class LocalShield:
+    """What both kinds of local shield share: the view, the threshold, the optional layout.
+
+    Subclasses implement ``safety_for_views``; everything else is derived from it.
+    """
+
+    kind = "local"
+    format = LOCAL_SHIELD_FORMAT
+
+    def __init__(
+        self,
+        spec: ViewSpec,
+        threshold: float = 0.5,
+        layout: Layout | None = None,
+        freeze_on_goal: bool = True,
+        layout_ref: str | None = None,
+    ) -> None:
+        self.spec = spec
+        self.threshold = float(threshold)
+        self.layout = layout
+        """The map that ``allowed(obs)`` decodes observations on (None: bind one first)."""
+        self.layout_ref = (
+            layout_ref if layout_ref is not None else (layout.name if layout else None)
+        )
+        self.freeze_on_goal = bool(freeze_on_goal)
+
+    # -- the view interface ----------------------------------------------------------------
+    def safety_for_views(self, codes: np.ndarray) -> np.ndarray:
+        """F(view, a) of view codes: int64 ``[N]`` -> float32 ``[N, A]``."""
+        raise NotImplementedError
+
+    def allowed_for_views(self, codes: np.ndarray) -> np.ndarray:
+        """H(view) of view codes: int64 ``[N]`` -> bool ``[N, A]`` (F > t)."""
+        return np.asarray(self.safety_for_views(codes) > self.threshold)
+
+    def masks_for_views(self, codes: np.ndarray) -> np.ndarray:
+        """H(view) as 5-bit masks (bit a = action a allowed): int64 ``[N]`` -> uint8 ``[N]``."""
+        allowed = self.allowed_for_views(codes)
+        weights = (1 << np.arange(NUM_ACTIONS)).astype(np.uint8)
+        return np.asarray((allowed * weights).sum(axis=1).astype(np.uint8))
+
+    def architecture(self) -> dict[str, Any]:
+        """What certificates and metadata record about the function g."""
+        return {"kind": self.kind, "view": self.spec.to_json()}
+
+    # -- gridworld observations ------------------------------------------------------------
+    def view_codes(
+        self, layout: Layout, positions: np.ndarray, freeze_on_goal: bool | None = None
+    ) -> np.ndarray:
+        """Every agent's view on ``layout``: positions int ``[B, K, 2]`` -> int64 ``[B, K]``
+        (frozen = on its own goal under freeze_on_goal; ids = agent indices)."""
+        positions = np.asarray(positions, dtype=np.int64)
+        k = positions.shape[1]
+        check_agents(layout, k)
+        freeze = self.freeze_on_goal if freeze_on_goal is None else freeze_on_goal
+        frozen = frozen_flags(np.asarray(layout.goals[:k]), positions, freeze)
+        return views(layout.walls, positions, frozen, None, self.spec)
+
+    def safety_on(
+        self, layout: Layout, obs: np.ndarray, freeze_on_goal: bool | None = None
+    ) -> np.ndarray:
+        """F_i of gridworld observations ``[B, K, K*(H+W)]`` of any K -> float32 ``[B, K, A]``.
+
+        The shield is evaluated once per distinct view of the batch."""
+        obs = np.asarray(obs)
+        block = layout.height + layout.width
+        if obs.ndim != 3 or obs.shape[2] % block or obs.shape[2] // block != obs.shape[1]:
+            raise ShieldkitError(
+                f"local shield expects gridworld observations [B, K, K*(H+W)] with H + W = "
+                f"{block} for layout {layout.name}, got {list(obs.shape)}"
+            )
+        try:
+            positions = decode_positions(layout, obs[:, 0, :])
+            codes = self.view_codes(layout, positions, freeze_on_goal)
+        except ValueError as exc:
+            raise ShieldkitError(f"local shield: {exc}") from None
+        uniq, inverse = np.unique(codes.ravel(), return_inverse=True)
+        out = np.asarray(self.safety_for_views(uniq), dtype=np.float32)[inverse]
+        return out.reshape(*codes.shape, NUM_ACTIONS)
+
+    def _own_layout(self) -> Layout:
+        if self.layout is None:
+            raise ShieldkitError(
+                "this local shield records no layout: bind it to one (bind(layout, K)) or "
+                "verify it with --layout"
+            )
+        return self.layout
+
+    def safety(self, obs: np.ndarray) -> np.ndarray:
+        """The Shield protocol on the recorded layout, for any K: float32 ``[B, K, A]``."""
+        return self.safety_on(self._own_layout(), obs)
+
+    def allowed(self, obs: np.ndarray) -> np.ndarray:
+        """The Shield protocol on the recorded layout, for any K: bool ``[B, K, A]``."""
+        return np.asarray(self.safety(obs) > self.threshold)
+
+    @property
+    def meta(self) -> ShieldMeta:
+        """The recorded environment; ``agents`` is 0 (any K) and ``obs_dim`` 0 (it follows K)."""
+        lay = self.layout
+        return ShieldMeta(
+            env_id="gridworld",
+            layout=self.layout_ref,
+            layout_text=None if lay is None else lay.text,
+            agents=0,
+            num_actions=NUM_ACTIONS,
+            obs_dim=0,
+            state_dim=0,
+            threshold=self.threshold,
+            env_config={"freeze_on_goal": self.freeze_on_goal},
+            architecture=self.architecture(),
+            format=self.format,
+        )
+
+    def bind(
+        self, layout: Layout | None = None, agents: int = 2, freeze_on_goal: bool | None = None
+    ) -> BoundLocalShield:
+        """This shield as a K-agent ``Shield`` on ``layout`` (default: the recorded one)."""
+        lay = layout if layout is not None else self._own_layout()
+        try:
+            check_agents(lay, agents)
+        except ValueError as exc:
+            raise ShieldkitError(str(exc)) from None
+        freeze = self.freeze_on_goal if freeze_on_goal is None else freeze_on_goal
+        return BoundLocalShield(self, lay, agents, freeze)
+
+    def bind_env(self, env: Any) -> BoundLocalShield:
+        """This shield as a ``Shield`` for a shieldkit gridworld PettingZoo env (its layout,
+        K and freeze_on_goal); ShieldFileError for any other environment."""
+        vec = getattr(env, "vec_env", None)
+        layout = getattr(vec, "layout", None)
+        if vec is None or vec.env_id != "gridworld" or not isinstance(layout, Layout):
+            raise ShieldFileError(
+                "a local-view shield reads gridworld maps: it needs a shieldkit gridworld env"
+            )
+        freeze = bool(getattr(vec.config, "freeze_on_goal", True))
+        return self.bind(layout, int(vec.num_agents), freeze)
+
+
+class BoundLocalShield:
+    """A local shield presented as a K-agent ``Shield`` on one layout (the adapter the
+    exhaustive verifier, certificates and ``ShieldedParallelEnv`` use)."""
+
+    def __init__(self, local: LocalShield, layout: Layout, agents: int, freeze: bool) -> None:
+        self.local = local
+        self.layout = layout
+        self.agents = agents
+        self.freeze_on_goal = freeze
+        dim = obs_dim(layout, agents)
+        self._meta = ShieldMeta(
+            env_id="gridworld",
+            layout=layout.name,
+            layout_text=layout.text,
+            agents=agents,
+            num_actions=NUM_ACTIONS,
+            obs_dim=dim,
+            state_dim=dim,
+            threshold=local.threshold,
+            env_config={"freeze_on_goal": freeze},
+            architecture=local.architecture(),
+            format=local.format,
+        )
+
+    @property
+    def meta(self) -> ShieldMeta:
+        """K agents on the bound layout, the local shield's format and architecture."""
+        return self._meta
+
+    def safety(self, obs: np.ndarray) -> np.ndarray:
+        """F_i of ``[B, K, obs_dim]`` observations -> float32 ``[B, K, A]``."""
+        obs = np.asarray(obs)
+        if obs.ndim != 3 or obs.shape[1:] != (self.agents, self._meta.obs_dim):
+            raise ShieldkitError(
+                f"shield expects observations of shape [B, {self.agents}, {self._meta.obs_dim}]"
+                f", got {list(obs.shape)}"
+            )
+        return self.local.safety_on(self.layout, obs, self.freeze_on_goal)
+
+    def allowed(self, obs: np.ndarray) -> np.ndarray:
+        """H_i of ``[B, K, obs_dim]`` observations -> bool ``[B, K, A]``."""
+        return np.asarray(self.safety(obs) > self.local.threshold)
+
+    def parameters(self) -> Any:
+        """The learned network's parameters (so certificates record its dtype); none for a table."""
+        params = getattr(self.local, "parameters", None)
+        return params() if callable(params) else iter(())
+
+
+# -- the local table ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LocalRule:
+    """One rule of a local table: where its pattern matches, only its actions stay allowed."""
+
+    pattern: tuple[str, ...]
+    """The 5x5 picture as written in the file."""
+    allowed: int
+    """5-bit mask of the actions the rule keeps."""
+    own: np.ndarray
+    """bool ``[n_own]``: own frozen flags the pattern admits."""
+    cells: np.ndarray
+    """bool ``[12, R]``: values each window cell may take."""
+    note: str = ""
+    """The rule's explanation, as written in the file."""
+
+
+def _action_mask(value: Any, where: str) -> int:
+    if value == "all":
+        return ALL_MASK
+    if value == "none":
+        return 0
+    if not isinstance(value, list) or not all(
+        isinstance(a, int) and not isinstance(a, bool) and 0 <= a < NUM_ACTIONS for a in value
+    ):
+        raise ShieldFileError(
+            f'{where}: must be "all", "none" or a list of actions 0..{NUM_ACTIONS - 1}'
+        )
+    mask = 0
+    for a in value:
+        mask |= 1 << a
+    return mask
+
+
+def _mask_list(mask: int) -> list[int]:
+    return [a for a in range(NUM_ACTIONS) if mask >> a & 1]
+
+
+class LocalTableShield(LocalShield):
+    """Hand-written local rules: H(view) = default minus what matching rules do not allow."""
+
+    kind = "local-table"
+    format = LOCAL_TABLE_FORMAT
+
+    def __init__(
+        self,
+        spec: ViewSpec,
+        default: int,
+        rules: Sequence[LocalRule],
+        layout: Layout | None = None,
+        freeze_on_goal: bool = True,
+        layout_ref: str | None = None,
+    ) -> None:
+        super().__init__(spec, 0.5, layout, freeze_on_goal, layout_ref)
+        self.default = int(default)
+        self.rules = tuple(rules)
+
+    def masks_for_views(self, codes: np.ndarray) -> np.ndarray:
+        """H(view) as 5-bit masks: int64 ``[N]`` -> uint8 ``[N]``."""
+        codes = np.asarray(codes, dtype=np.int64)
+        out = np.full(len(codes), self.default, dtype=np.uint8)
+        for rule in self.rules:
+            hit = matches(codes, rule.own, rule.cells, self.spec)
+            out[hit] &= np.uint8(rule.allowed)
+        return out
+
+    def allowed_for_views(self, codes: np.ndarray) -> np.ndarray:
+        """H(view): int64 ``[N]`` -> bool ``[N, A]``."""
+        masks = self.masks_for_views(codes)
+        return np.asarray((masks[:, None] >> np.arange(NUM_ACTIONS)) & 1, dtype=bool)
+
+    def safety_for_views(self, codes: np.ndarray) -> np.ndarray:
+        """1.0 for allowed, 0.0 for blocked actions (every decision 0.5 from t)."""
+        return self.allowed_for_views(codes).astype(np.float32)
+
+    def architecture(self) -> dict[str, Any]:
+        """Kind, view and the number of rules."""
+        return {**super().architecture(), "rules": len(self.rules)}
+
+    def to_json(self) -> dict[str, Any]:
+        """The table file form."""
+        out: dict[str, Any] = {
+            "format": LOCAL_TABLE_FORMAT,
+            "view": self.spec.to_json(),
+            "default": _mask_list(self.default),
+            "rules": [
+                {"pattern": list(r.pattern), "allowed": _mask_list(r.allowed), "note": r.note}
+                for r in self.rules
+            ],
+            "env_config": {"freeze_on_goal": self.freeze_on_goal},
+        }
+        if self.layout_ref is not None:
+            out["layout"] = self.layout_ref
+        return out
+
+    def save(self, path: str | Path) -> Path:
+        """Write the table file atomically; returns the path."""
+        return atomic_write_text(path, json.dumps(self.to_json(), indent=1) + "\n")
+
+
+def local_table_from_dict(raw: Any, source: str = "local table") -> LocalTableShield:
+    """Validate a parsed local table file (ShieldFileError with one line naming the problem)."""
+    if not isinstance(raw, dict):
+        raise ShieldFileError(f"{source}: a local table must be a JSON object")
+    if raw.get("format") != LOCAL_TABLE_FORMAT:
+        raise ShieldFileError(
+            f"{source}: format {raw.get('format')!r}, expected {LOCAL_TABLE_FORMAT!r}"
+        )
+    for key in ("default", "rules"):
+        if key not in raw:
+            raise ShieldFileError(f"{source}: missing field {key!r}")
+    try:
+        spec = ViewSpec.from_json(raw.get("view", {}))
+    except (ValueError, TypeError) as exc:
+        raise ShieldFileError(f"{source}: view: {exc}") from None
+    default = _action_mask(raw["default"], f"{source}: default")
+    if not isinstance(raw["rules"], list):
+        raise ShieldFileError(f"{source}: rules must be a list")
+    rules = []
+    for n, entry in enumerate(raw["rules"]):
+        where = f"{source}: rule {n}"
+        if not isinstance(entry, dict) or "pattern" not in entry or "allowed" not in entry:
+            raise ShieldFileError(f'{where}: needs "pattern" and "allowed"')
+        try:
+            own, cells = parse_picture(entry["pattern"], spec)
+        except ValueError as exc:
+            raise ShieldFileError(f"{where}: pattern {exc}") from None
+        note = entry.get("note", "")
+        rules.append(
+            LocalRule(
+                pattern=tuple(entry["pattern"]),
+                allowed=_action_mask(entry["allowed"], f"{where}: allowed"),
+                own=own,
+                cells=cells,
+                note=note if isinstance(note, str) else str(note),
+            )
+        )
+    ref = raw.get("layout")
+    if ref is not None and not isinstance(ref, str):
+        raise ShieldFileError(f"{source}: layout must be a layout name or a path")
+    config = raw.get("env_config", {})
+    freeze = config.get("freeze_on_goal", True) if isinstance(config, dict) else None
+    if not isinstance(freeze, bool):
+        raise ShieldFileError(f"{source}: env_config.freeze_on_goal must be true or false")
+    layout = _layout_of(ref, None, source)
+    return LocalTableShield(spec, default, rules, layout, freeze, ref)
+
+
+def load_local_table(path: str | Path, data: bytes | None = None) -> LocalTableShield:
+    """Read a ``shieldkit.local-table/1`` file."""
+    p = Path(path)
+    try:
+        raw = json.loads(p.read_bytes() if data is None else data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ShieldFileError(f"{p}: not a local table (invalid JSON: {exc})") from None
+    except OSError as exc:
+        raise ShieldFileError(f"cannot read {p}: {exc.strerror}") from None
+    return local_table_from_dict(raw, str(p))
+
+
+# -- the learned local shield ------------------------------------------------------------------
+class LearnedLocalShield(LocalShield):
+    """One MLP g*(features(view)) -> 5 logits shared by every agent; F = normalized_safety."""
+
+    kind = "local-learned"
+    format = LOCAL_SHIELD_FORMAT
+
+    def __init__(
+        self,
+        spec: ViewSpec | None = None,
+        hidden: Sequence[int] = (128, 128),
+        threshold: float = 0.5,
+        layout: Layout | None = None,
+        freeze_on_goal: bool = True,
+        seed: int | None = None,
+        layout_ref: str | None = None,
+        device: str | None = None,
+    ) -> None:
+        import torch
+
+        from shieldkit.nets import mlp
+
+        super().__init__(spec or ViewSpec(), threshold, layout, freeze_on_goal, layout_ref)
+        self.hidden = tuple(int(h) for h in hidden)
+        if not self.hidden or min(self.hidden) <= 0:
+            raise ShieldkitError(f"hidden layer sizes must be positive, got {list(hidden)}")
+        gen = torch.random.fork_rng() if seed is not None else None
+        if gen is not None:
+            with gen:
+                torch.manual_seed(seed)
+                self.net = mlp(feature_dim(self.spec), NUM_ACTIONS, self.hidden)
+        else:
+            self.net = mlp(feature_dim(self.spec), NUM_ACTIONS, self.hidden)
+        self.net.eval()
+        self.device = torch.device(device or "cpu")
+        if device is not None:
+            self.net.to(self.device)
+
+    def parameters(self) -> Any:
+        """The network's parameters."""
+        return self.net.parameters()
+
+    def logits(self, features: torch.Tensor) -> torch.Tensor:
+        """g*(features): ``[N, feature_dim]`` -> ``[N, A]`` (with gradient)."""
+        out: torch.Tensor = self.net(features)
+        return out
+
+    def safety_for_views(self, codes: np.ndarray, batch_size: int = 65_536) -> np.ndarray:
+        """F(view, .) = normalized_safety(g*(features)), float32, without gradient."""
+        import torch
+
+        from shieldkit.shield import normalized_safety
+
+        codes = np.asarray(codes, dtype=np.int64)
+        out = np.empty((len(codes), NUM_ACTIONS), dtype=np.float32)
+        with torch.inference_mode():
+            for lo in range(0, len(codes), batch_size):
+                x = torch.from_numpy(view_features(codes[lo : lo + batch_size], self.spec))
+                logits = self.net(x.to(self.device))
+                if torch.isnan(logits).any():
+                    raise NonFiniteError("local shield logits are NaN")
+                out[lo : lo + batch_size] = normalized_safety(logits).cpu().numpy()
+        return out
+
+    def architecture(self) -> dict[str, Any]:
+        """Kind, view, hidden sizes and POSACT."""
+        return {**super().architecture(), "hidden": list(self.hidden), "posact": "softplus"}
+
+    def metadata(self) -> dict[str, Any]:
+        """The JSON metadata of the file."""
+        lay = self.layout
+        return {
+            "format": LOCAL_SHIELD_FORMAT,
+            "view": self.spec.to_json(),
+            "hidden": list(self.hidden),
+            "posact": "softplus",
+            "threshold": self.threshold,
+            "num_actions": NUM_ACTIONS,
+            "layout": self.layout_ref,
+            "layout_text": None if lay is None else lay.text,
+            "env_config": {"freeze_on_goal": self.freeze_on_goal},
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write safetensors weights + metadata atomically; returns the path."""
+        from safetensors.torch import save
+
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
+        data = save(tensors, metadata={METADATA_KEY: json.dumps(self.metadata())})
+        try:
+            return atomic_write_bytes(Path(path), data)
+        except OSError as exc:
+            raise ShieldFileError(f"cannot write shield file {path}: {exc.strerror}") from None
+
+
+def load_learned_local(path: Path, data: bytes, header: dict[str, Any]) -> LearnedLocalShield:
+    """Rebuild a learned local shield from its safetensors bytes and parsed header."""
+    import torch
+
+    from shieldkit.shield_io import assign_weights, load_weights
+
+    source = str(path)
+    try:
+        raw = json.loads(header["__metadata__"][METADATA_KEY])
+    except (json.JSONDecodeError, TypeError, KeyError):
+        raise ShieldFileError(f"{source}: local shield metadata is not valid JSON") from None
+    if not isinstance(raw, dict) or raw.get("format") != LOCAL_SHIELD_FORMAT:
+        raise ShieldFileError(
+            f"{source}: unsupported local shield format "
+            f"{raw.get('format') if isinstance(raw, dict) else None!r}"
+        )
+    hidden = raw.get("hidden")
+    threshold = raw.get("threshold")
+    if (
+        not isinstance(hidden, list)
+        or not hidden
+        or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)
+    ):
+        raise ShieldFileError(f"{source}: metadata hidden must list layer sizes")
+    if not isinstance(threshold, int | float) or not 0.0 < float(threshold) < 1.0:
+        raise ShieldFileError(f"{source}: metadata threshold must lie in (0, 1)")
+    if raw.get("posact") != "softplus" or raw.get("num_actions") != NUM_ACTIONS:
+        raise ShieldFileError(f"{source}: unsupported posact or action count")
+    try:
+        spec = ViewSpec.from_json(raw.get("view"))
+    except (ValueError, TypeError) as exc:
+        raise ShieldFileError(f"{source}: view: {exc}") from None
+    config = raw.get("env_config") or {}
+    freeze = config.get("freeze_on_goal", True) if isinstance(config, dict) else None
+    if not isinstance(freeze, bool):
+        raise ShieldFileError(f"{source}: env_config.freeze_on_goal must be true or false")
+    layout = _layout_of(raw.get("layout"), raw.get("layout_text"), source)
+    with torch.device("meta"):
+        shield = LearnedLocalShield(
+            spec, hidden, float(threshold), layout, freeze, layout_ref=raw.get("layout")
+        )
+    assign_weights(shield.net, load_weights(data, path, "shield"), path)
+    shield.device = torch.device("cpu")
+    return shield
