@@ -133,12 +133,16 @@ class LocalShield:
         self, layout: Layout, positions: np.ndarray, freeze_on_goal: bool | None = None
     ) -> np.ndarray:
         """Every agent's view on ``layout``: positions int ``[B, K, 2]`` -> int64 ``[B, K]``
-        (frozen = on its own goal under freeze_on_goal; ids = agent indices)."""
+        for any K (frozen = on its own goal under freeze_on_goal, agents without a goal digit
+        never; ids = agent indices)."""
         positions = np.asarray(positions, dtype=np.int64)
         k = positions.shape[1]
-        check_agents(layout, k)
         freeze = self.freeze_on_goal if freeze_on_goal is None else freeze_on_goal
-        frozen = frozen_flags(np.asarray(layout.goals[:k]), positions, freeze)
+        # Agents beyond the layout's goal digits have no goal: they are never frozen.
+        goals = np.full((k, 2), -1, dtype=np.int64)
+        known = min(k, len(layout.goals))
+        goals[:known] = np.asarray(layout.goals[:known], dtype=np.int64).reshape(known, 2)
+        frozen = frozen_flags(goals, positions, freeze)
         return views(layout.walls, positions, frozen, None, self.spec)
 
     def safety_on(

@@ -1,0 +1,105 @@
+"""The safety view: encoding round trip, and what a view must not depend on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from shieldkit.envs.gridworld import load_layout
+from shieldkit.envs.local_view import (
+    NUM_CELLS,
+    OFFSETS,
+    ViewSpec,
+    decode,
+    encode,
+    parse_picture,
+    views,
+)
+from tests.strategies import SEEDS
+
+ISR = load_layout("isr")
+SPECS = st.sampled_from([ViewSpec(()), ViewSpec(("frozen",)), ViewSpec(("frozen", "lower_id"))])
+
+
+def random_state(seed: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """K agents on distinct ISR floor cells and random frozen flags: [1, K, 2], [1, K]."""
+    rng = np.random.default_rng(seed)
+    floor = ISR.floor_cells
+    pos = floor[rng.choice(len(floor), size=k, replace=False)][None]
+    return pos, rng.random((1, k)) < 0.5
+
+
+def test_the_window_is_the_twelve_cells_at_distance_one_or_two_in_order() -> None:
+    assert len(OFFSETS) == NUM_CELLS == 12
+    assert all(1 <= abs(r) + abs(c) <= 2 for r, c in OFFSETS)
+    keys = [(abs(r) + abs(c), r, c) for r, c in OFFSETS]
+    assert keys == sorted(keys)
+
+
+@given(spec=SPECS, seed=SEEDS)
+def test_decoding_a_code_gives_back_its_own_flag_and_cell_values(spec: ViewSpec, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    own = rng.integers(0, spec.own_values, 50).astype(bool)
+    values = rng.integers(0, spec.radix, (50, NUM_CELLS))
+    got_own, got_values = decode(encode(own, values, spec), spec)
+    assert np.array_equal(got_values, values)
+    assert np.array_equal(got_own, own if spec.own_values == 2 else np.zeros(50, bool))
+
+
+@settings(max_examples=40)
+@given(spec=SPECS, seed=SEEDS, k=st.integers(2, 12))
+def test_a_view_ignores_agents_outside_its_window_and_the_number_of_agents(
+    spec: ViewSpec, seed: int, k: int
+) -> None:
+    pos, frozen = random_state(seed, k)
+    full = views(ISR.walls, pos, frozen, None, spec)[0]
+    for i in range(k):
+        near = np.abs(pos[0] - pos[0, i]).sum(axis=1) <= 2
+        keep = np.flatnonzero(near)  # i itself and every agent its window shows
+        # ids keep their relative order, so lower_id bits are unchanged.
+        sub = views(ISR.walls, pos[:, keep], frozen[:, keep], keep[None], spec)[0]
+        assert sub[list(keep).index(i)] == full[i]
+
+
+@settings(max_examples=40)
+@given(spec=SPECS, seed=SEEDS, k=st.integers(2, 10))
+def test_renumbering_the_agents_changes_only_the_lower_id_bits(
+    spec: ViewSpec, seed: int, k: int
+) -> None:
+    pos, frozen = random_state(seed, k)
+    perm = np.random.default_rng(seed + 1).permutation(k)
+    before = views(ISR.walls, pos, frozen, None, spec)[0]
+    after = views(ISR.walls, pos[:, perm], frozen[:, perm], None, spec)[0]
+    own_b, val_b = decode(before[perm], spec)
+    own_a, val_a = decode(after, spec)
+    assert np.array_equal(own_a, own_b)
+    lower = spec.bit("lower_id")
+    assert np.array_equal(strip(val_a, lower), strip(val_b, lower))
+    if not lower:
+        assert np.array_equal(after, before[perm])
+
+
+def strip(values: np.ndarray, bit: int) -> np.ndarray:
+    """Cell values with the ``bit`` feature cleared on agent cells."""
+    return np.where(values >= 2, 2 + ((values - 2) & ~bit), values)
+
+
+def test_two_agents_on_one_cell_or_on_a_wall_are_refused() -> None:
+    with pytest.raises(ValueError, match="two agents on one cell"):
+        views(ISR.walls, np.array([[[1, 1], [1, 1]]]))
+    with pytest.raises(ValueError, match="wall"):
+        views(ISR.walls, np.array([[[0, 0], [1, 1]]]))
+    with pytest.raises(ValueError, match="off the map"):
+        views(ISR.walls, np.array([[[-1, 0]]]))
+
+
+def test_a_pattern_names_the_row_and_column_of_a_bad_character() -> None:
+    rows = ["  ?  ", " ?x? ", "??@??", " ??? ", "  ?  "]
+    with pytest.raises(ValueError, match="row 2, column 3"):
+        parse_picture(rows)
+    with pytest.raises(ValueError, match="outside the window"):
+        parse_picture(["? ?  ", " ??? ", "??@??", " ??? ", "  ?  "])
+    with pytest.raises(ValueError, match="lower_id"):
+        parse_picture(["  <  ", " ??? ", "??@??", " ??? ", "  ?  "])

@@ -1,0 +1,246 @@
+"""The compositional check of local-view shields, cross-checked with the exhaustive verifier."""
+
+from __future__ import annotations
+
+import json
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shieldkit.cli import main
+from shieldkit.envs.gridworld import Layout, load_layout, unsafe
+from shieldkit.envs.local_view import ViewSpec
+from shieldkit.local_shield import (
+    LearnedLocalShield,
+    LocalShield,
+    LocalTableShield,
+    load_local_table,
+    local_table_from_dict,
+)
+from shieldkit.shield_io import load_shield
+from shieldkit.verify.compositional import CompositionalResult, verify_compositional
+from shieldkit.verify.exhaustive import verify_exhaustive
+
+ISR = load_layout("isr")
+RULE_FILE = Path(__file__).parents[2] / "examples" / "local_rules" / "yield_contested_cells.json"
+
+
+def rule_table() -> LocalTableShield:
+    """The audited rule: never move into a cell another agent could move into."""
+    return load_local_table(RULE_FILE)
+
+
+def planted_table() -> LocalTableShield:
+    """The audited rule without its two 'an agent two cells to my right / left' rules: two
+    agents two cells apart in a row, the middle cell empty, may both step into it."""
+    raw = json.loads(RULE_FILE.read_text())
+    raw["rules"] = [
+        r
+        for r in raw["rules"]
+        if not (r["pattern"][2] in ("????A", "A????") and r["note"].startswith("no "))
+    ]
+    assert len(raw["rules"]) == 18
+    return local_table_from_dict(raw, "planted")
+
+
+@cache
+def checked(name: str) -> tuple[LocalShield, CompositionalResult]:
+    shield: LocalShield = {
+        "rule": rule_table,
+        "planted": planted_table,
+        "learned": lambda: LearnedLocalShield(ViewSpec(), (32, 32), seed=3),
+    }[name]()
+    return shield, verify_compositional(shield, ISR, max_listed=50)
+
+
+def exhaustive_patterns(shield: LocalShield, k: int) -> tuple[bool, set[tuple[int, ...]]]:
+    """(1) of the exhaustive check of K agents, and its violations as compositional pair
+    patterns (p, q, frozen p, frozen q, p's id lower, a_p, a_q) with p before q."""
+    result = verify_exhaustive(shield.bind(ISR, k))
+    w = ISR.width
+    out = set()
+    for v in result.violations:
+        pos = np.asarray(v.positions)
+        i, j = v.agents if v.agents is not None else (0, 1)
+        a_i, a_j = v.joint_action[i], v.joint_action[j]
+        ci, cj = int(pos[i, 0] * w + pos[i, 1]), int(pos[j, 0] * w + pos[j, 1])
+        fi = tuple(pos[i]) == ISR.goals[i]
+        fj = tuple(pos[j]) == ISR.goals[j]
+        if ci < cj:
+            out.add((ci, cj, int(fi), int(fj), 0, int(a_i), int(a_j)))
+        else:
+            out.add((cj, ci, int(fj), int(fi), 0, int(a_j), int(a_i)))
+    return result.constraint1_holds, out
+
+
+@pytest.mark.parametrize(
+    ("name", "k"),
+    [
+        ("rule", 2),
+        ("planted", 2),
+        ("learned", 2),
+        ("rule", 3),
+        pytest.param("planted", 3, marks=pytest.mark.slow),
+        pytest.param("learned", 3, marks=pytest.mark.slow),
+    ],
+)
+def test_every_exhaustive_violation_is_a_compositional_one_and_a_pass_implies_a_pass(
+    name: str, k: int
+) -> None:
+    shield, comp = checked(name)
+    holds, patterns = exhaustive_patterns(shield, k)
+    assert patterns <= comp.pattern_set()
+    if comp.constraint1_holds:
+        assert holds and not patterns
+
+
+def test_the_audited_rule_certifies_for_every_k_on_isr() -> None:
+    _, result = checked("rule")
+    assert result.holds and result.certified
+    assert result.views_evaluated > 0 and result.triples <= result.pairs
+
+
+def test_planted_violations_are_found_exactly() -> None:
+    _, result = checked("planted")
+    w = ISR.width
+    expected = set()
+    for r, c in ISR.floor_cells.tolist():
+        if c + 2 < ISR.width and not ISR.walls[r, c + 1] and not ISR.walls[r, c + 2]:
+            expected.add((r * w + c, r * w + c + 2, 0, 0, 0, 4, 3))
+    assert expected
+    assert result.pattern_set() == expected
+    assert result.constraint2_holds  # the planted rules never empty a set
+    assert {v["kind"] for v in result.violations} == {"same_cell"}
+
+
+@pytest.mark.parametrize("name", ["planted", "learned"])
+def test_every_reported_violation_replays_on_its_state_with_the_envs_unsafe(name: str) -> None:
+    shield, result = checked(name)
+    assert result.violations
+    for v in result.violations:
+        state = v["state"]
+        pos = np.asarray(state["positions"])
+        layout = Layout(ISR.name, ISR.text, ISR.walls, tuple(map(tuple, state["goals"])))
+        assert np.array_equal(np.all(pos == np.asarray(state["goals"]), axis=1), state["frozen"])
+        allowed = shield.allowed_for_views(shield.view_codes(layout, pos[None])[0])
+        i, j = state["agents"]
+        joint = np.asarray(state["joint_action"])
+        assert allowed[i, joint[i]] and allowed[j, joint[j]]
+        assert list(joint[[i, j]]) == v["actions"]
+        assert unsafe(layout, pos[None], joint[None]).unsafe[0]
+
+
+def test_an_empty_allowed_set_is_reported_with_a_state_that_shows_it() -> None:
+    raw = json.loads(RULE_FILE.read_text())
+    raw["rules"].append(
+        {"pattern": ["  #  ", " #A# ", "??@??", " ??? ", "  ?  "], "allowed": "none"}
+    )
+    shield = local_table_from_dict(raw, "emptying")
+    result = verify_compositional(shield, ISR, max_listed=5)
+    assert not result.constraint2_holds and result.empty_total > 0
+    entry = result.empty[0]
+    pos = np.asarray(entry["state"]["positions"])
+    layout = Layout(ISR.name, ISR.text, ISR.walls, tuple(map(tuple, entry["state"]["goals"])))
+    code = shield.view_codes(layout, pos[None])[0, entry["state"]["agent"]]
+    assert not shield.allowed_for_views(np.array([code])).any()
+
+
+def test_a_saved_learned_local_shield_loads_with_the_same_allowed_sets(tmp_path: Path) -> None:
+    shield = LearnedLocalShield(ViewSpec(("frozen", "lower_id")), (16,), seed=1, layout=ISR)
+    shield.save(tmp_path / "local.safetensors")
+    again = load_shield(tmp_path / "local.safetensors")
+    assert isinstance(again, LearnedLocalShield)
+    assert again.spec == shield.spec and again.layout is not None
+    codes = shield.view_codes(ISR, ISR.floor_cells[None, :9])[0]
+    assert np.array_equal(again.allowed_for_views(codes), shield.allowed_for_views(codes))
+
+
+def test_a_local_shield_masks_a_pettingzoo_gridworld_at_any_k() -> None:
+    from shieldkit.envs import parallel_env
+    from shieldkit.masking import ShieldedParallelEnv
+
+    for k in (2, 3, 4):
+        env = ShieldedParallelEnv(parallel_env("gridworld", layout="isr", agents=k), rule_table())
+        obs, _ = env.reset(seed=0)
+        assert len(obs) == k
+        assert all(o["action_mask"][0] == 1 for o in obs.values())
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "Traceback" not in err
+    return err
+
+
+def test_verify_certifies_the_rule_for_any_k_and_writes_a_scoped_certificate(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    target = tmp_path / "rule.json"
+    target.write_text(RULE_FILE.read_text())
+    assert main(["verify", str(target), "--layout", "isr", "--json", str(tmp_path / "v.json")]) == 0
+    cert = json.loads((tmp_path / "rule.certificate.json").read_text())
+    assert cert["scope"] == "any K on this map" and cert["agents"] == "any"
+    assert cert["view"]["features"] == ["frozen"] and len(cert["conditions"]) == 2
+    assert json.loads((tmp_path / "v.json").read_text())["constraint1"]["holds"]
+    args = ["verify", str(target), "--certificate", str(tmp_path / "rule.certificate.json")]
+    assert main(args) == 0
+    target.write_text(RULE_FILE.read_text().replace('"default": "all"', '"default": [0, 1]'))
+    assert main(args) == 1
+
+
+def test_verify_with_agents_checks_every_state_and_reports_liveness(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The rule deadlocks two agents in facing dead ends (ISR [[0, 1], [1, 0]]): exit 1.
+    assert main(["verify", str(RULE_FILE), "--layout", "isr", "--agents", "2"]) == 1
+    out = capsys.readouterr().out
+    assert "K=2" in out and "deadlocked" in out
+
+
+def test_verify_of_a_violating_local_table_exits_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "planted.json"
+    planted_table().save(path)
+    assert main(["verify", str(path), "--layout", "isr"]) == 1
+    assert "VIOLATED" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--layout", "nosuch"], "unknown gridworld layout"),
+        (["--layout", "isr", "--agents", "9"], "supports 1 to 4 agents"),
+        (["--layout", "isr", "--method", "z3"], "--agents K"),
+        ([], "records no map"),
+    ],
+)
+def test_bad_local_verify_input_is_exit_two_with_one_line(
+    extra: list[str], needle: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["verify", str(RULE_FILE), *extra]) == 2
+    assert needle in one_line_error(capsys)
+
+
+def test_a_local_table_with_a_bad_pattern_is_exit_two_naming_the_rule(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    raw = json.loads(RULE_FILE.read_text())
+    raw["rules"][3]["pattern"][1] = " ?Z? "
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(raw))
+    assert main(["verify", str(path), "--layout", "isr"]) == 2
+    assert "rule 3: pattern row 2, column 3" in one_line_error(capsys)
+
+
+def test_layout_on_a_joint_state_shield_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from shieldkit.table import stay_only
+
+    path = tmp_path / "stay.json"
+    stay_only("isr", 2).save(path)
+    assert main(["verify", str(path), "--layout", "isr"]) == 2
+    assert "local-view shields" in one_line_error(capsys)
