@@ -106,6 +106,7 @@ def check_shield_fits_env(shield: Shield, env: ParallelEnv) -> None:
             problems.append(f"{meta.num_actions} actions, not {int(n)} ({agent})")
             break
     vec = _vec_env(env)
+    fix = ""
     if vec is not None and not problems:
         problems = fit_problems(meta, env_id=vec.env_id)
         if not problems and not _same_layout(meta, vec):
@@ -113,12 +114,24 @@ def check_shield_fits_env(shield: Shield, env: ParallelEnv) -> None:
                 f"layout {meta.layout!r}, not this environment's layout {vec.layout_name!r}"
             )
         ours = _config_dict(vec)
-        for key, value in sorted(meta.env_config.items()):
-            if key in ours and key not in REWARD_ONLY_FIELDS and ours[key] != value:
-                problems.append(f"{key}={json.dumps(value)}, not {json.dumps(ours[key])}")
+        settings = [
+            key
+            for key, value in sorted(meta.env_config.items())
+            if key in ours and key not in REWARD_ONLY_FIELDS and ours[key] != value
+        ]
+        problems += [
+            f"{key}={json.dumps(meta.env_config[key])}, not {json.dumps(ours[key])}"
+            for key in settings
+        ]
+        if settings:
+            made = ", ".join(f"{key}={meta.env_config[key]!r}" for key in settings)
+            fix = (
+                f" (make the environment with {made}, or use a shield made and verified for "
+                "this one)"
+            )
     if problems:
         raise ShieldFileError(
-            f"the shield does not fit this environment: it is for {'; '.join(problems)}"
+            f"the shield does not fit this environment: it is for {'; '.join(problems)}{fix}"
         )
 
 

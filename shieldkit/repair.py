@@ -365,7 +365,13 @@ def repair(
     exceptions = 0
     if isinstance(shield, TableShield):
         candidate = TableShield(
-            layout, shield.agents, ev.states, targets, shield.default, layout_ref=shield.meta.layout
+            layout,
+            shield.agents,
+            ev.states,
+            targets,
+            shield.default,
+            layout_ref=shield.meta.layout,
+            env_config=shield.meta.env_config,
         )
     elif not tuned_ok and not before.certified:
         now = evaluate_shield(candidate)

@@ -3,12 +3,16 @@
 File format ``shieldkit.table/1`` (DESIGN.md)::
 
     {"format": "shieldkit.table/1", "env": "gridworld", "layout": "isr" or a layout path,
-     "agents": 2, "default": "all" | "none" | [[actions of agent 0], [actions of agent 1], ...],
+     "agents": 2, "env_config": {"freeze_on_goal": true} (optional),
+     "default": "all" | "none" | [[actions of agent 0], [actions of agent 1], ...],
      "states": [{"positions": [[r, c], ...], "allowed": [[actions of agent 0], ...]}, ...]}
 
 ``default`` gives the allowed sets of every state that is not listed. A listed state that is
 not a state of the layout (a wall, off the grid, two agents on one cell, the wrong number of
 agents) is bad input: :class:`~shieldkit.errors.ShieldFileError` naming the state's index.
+``env_config`` holds gridworld settings (``GridworldConfig`` fields) the table was made for,
+over ``DEFAULT_ENV_CONFIG``; the wrapper and the verifier read it as they read a learned
+shield's. A relative layout path is relative to the table file's folder.
 
 A :class:`TableShield` implements the ``Shield`` protocol: it decodes the positions from each
 observation (``decode_positions``), looks them up, and answers F_i(s, a_i) = 1.0 for allowed
@@ -17,6 +21,7 @@ and 0.0 for blocked actions (so every decision is 0.5 away from the threshold t 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -25,7 +30,9 @@ from typing import Any
 import numpy as np
 
 from shieldkit.envs.gridworld import (
+    BUILTIN_LAYOUTS,
     NUM_ACTIONS,
+    GridworldConfig,
     Layout,
     decode_positions,
     enumerate_states,
@@ -38,6 +45,35 @@ from shieldkit.shield_meta import TABLE_FORMAT, ShieldMeta
 
 AllowedFn = Callable[[np.ndarray], Any]
 """``positions int [K, 2] -> allowed``: a bool ``[K, A]`` mask or K lists of actions."""
+
+DEFAULT_ENV_CONFIG: dict[str, Any] = {"freeze_on_goal": GridworldConfig.freeze_on_goal}
+"""What a table without ``env_config`` was made for: the setting that decides which joint
+actions are unsafe, at its default (rewards and limits do not change a table's sets)."""
+
+_CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(GridworldConfig))
+
+
+def table_env_config(given: Mapping[str, Any] | None, where: str = "env_config") -> dict[str, Any]:
+    """``DEFAULT_ENV_CONFIG`` with the settings ``given`` (``GridworldConfig`` field names,
+    JSON values of the field's type); ShieldFileError naming a bad one."""
+    if given is None:
+        return dict(DEFAULT_ENV_CONFIG)
+    if not isinstance(given, Mapping):
+        raise ShieldFileError(f"{where}: must be an object of gridworld settings")
+    defaults = GridworldConfig()
+    for key, value in given.items():
+        if key not in _CONFIG_FIELDS:
+            raise ShieldFileError(
+                f"{where}: unknown gridworld setting {key!r} (known: {', '.join(_CONFIG_FIELDS)})"
+            )
+        default = getattr(defaults, key)
+        # int for a float field is fine (JSON writes 100.0 as 100 in some writers).
+        kinds: tuple[type, ...] = (int, float) if isinstance(default, float) else (type(default),)
+        if not isinstance(value, kinds) or isinstance(value, bool) != isinstance(default, bool):
+            raise ShieldFileError(
+                f"{where}.{key}: must be {type(default).__name__}, not {json.dumps(value)}"
+            )
+    return {**DEFAULT_ENV_CONFIG, **given}
 
 
 def _cell_keys(layout: Layout, positions: np.ndarray) -> np.ndarray:
@@ -119,6 +155,7 @@ class TableShield:
         default: np.ndarray,
         layout_ref: str | None = None,
         threshold: float = 0.5,
+        env_config: Mapping[str, Any] | None = None,
     ) -> None:
         self.layout = layout
         self.agents = agents
@@ -142,7 +179,7 @@ class TableShield:
             obs_dim=dim,
             state_dim=dim,
             threshold=threshold,
-            env_config={},
+            env_config=table_env_config(env_config),
             architecture={"kind": "table", "listed_states": len(self._keys)},
             format=TABLE_FORMAT,
         )
@@ -193,6 +230,7 @@ class TableShield:
             "env": "gridworld",
             "layout": self._meta.layout,
             "agents": self.agents,
+            "env_config": dict(self._meta.env_config),
             "default": lists(self.default),
             "states": [
                 {"positions": s.tolist(), "allowed": lists(m)}
@@ -212,18 +250,27 @@ class TableShield:
         fn: AllowedFn,
         states: np.ndarray | None = None,
         default: str | np.ndarray = "none",
+        env_config: Mapping[str, Any] | None = None,
     ) -> TableShield:
         """A table listing ``fn(positions)`` for every state (or for ``states`` int ``[M, K, 2]``).
 
         ``fn`` returns a bool ``[K, A]`` mask or K lists of actions; unlisted states get
-        ``default`` (``"all"``, ``"none"`` or a bool ``[K, A]`` mask).
+        ``default`` (``"all"``, ``"none"`` or a bool ``[K, A]`` mask). ``env_config``: the
+        gridworld settings the sets are for (None: ``DEFAULT_ENV_CONFIG``).
         """
         lay = load_layout(layout) if isinstance(layout, str) else layout
         listed = enumerate_states(lay, agents) if states is None else np.asarray(states)
         masks = np.zeros((len(listed), agents, NUM_ACTIONS), dtype=bool)
         for i, s in enumerate(listed):
             masks[i] = _coerce_mask(fn(s), agents, f"allowed sets of state {i}")
-        return cls(lay, agents, listed, masks, _default_mask(default, agents, "default"))
+        return cls(
+            lay,
+            agents,
+            listed,
+            masks,
+            _default_mask(default, agents, "default"),
+            env_config=env_config,
+        )
 
 
 def _default_mask(default: Any, agents: int, where: str) -> np.ndarray:
@@ -239,8 +286,21 @@ def _default_mask(default: Any, agents: int, where: str) -> np.ndarray:
     return _mask_from_lists(default, agents, where)
 
 
-def table_shield_from_dict(raw: Mapping[str, Any], source: str = "table shield") -> TableShield:
-    """Validate a parsed table file and build the shield (ShieldFileError with one clear line)."""
+def _layout_path(layout_ref: str, folder: Path | None) -> str:
+    """A layout file path relative to ``folder`` (the table file's), names and absolute paths
+    as given: a table reads the same map from any working directory."""
+    if folder is None or layout_ref in BUILTIN_LAYOUTS or Path(layout_ref).is_absolute():
+        return layout_ref
+    return str(folder / layout_ref)
+
+
+def table_shield_from_dict(
+    raw: Mapping[str, Any], source: str = "table shield", folder: str | Path | None = None
+) -> TableShield:
+    """Validate a parsed table file and build the shield (ShieldFileError with one clear line).
+
+    ``folder``: where a relative layout path is resolved (the table file's folder; None:
+    the working directory)."""
     if not isinstance(raw, Mapping):
         raise ShieldFileError(f"{source}: a table shield must be a JSON object")
     if raw.get("format") != TABLE_FORMAT:
@@ -255,8 +315,15 @@ def table_shield_from_dict(raw: Mapping[str, Any], source: str = "table shield")
     layout_ref = raw["layout"]
     if not isinstance(layout_ref, str):
         raise ShieldFileError(f"{source}: layout must be a layout name or a path")
+    resolved = _layout_path(layout_ref, None if folder is None else Path(folder))
+    if resolved != layout_ref and not Path(resolved).is_file():
+        raise ShieldFileError(
+            f"{source}: unknown gridworld layout {layout_ref!r} (no file {resolved}): known "
+            f"layouts are {', '.join(BUILTIN_LAYOUTS)}, or give the path of a layout file, "
+            "relative to the table's folder"
+        )
     try:
-        layout = load_layout(layout_ref)
+        layout = load_layout(resolved)
     except ValueError as exc:
         raise ShieldFileError(f"{source}: {exc}") from None
     agents = raw["agents"]
@@ -269,6 +336,9 @@ def table_shield_from_dict(raw: Mapping[str, Any], source: str = "table shield")
             f"{source}: agents must be an integer from 1 to {layout.max_agents} for layout "
             f"{layout.name}, got {agents!r}"
         )
+    if "env_config" in raw and not isinstance(raw["env_config"], Mapping):
+        raise ShieldFileError(f"{source}: env_config: must be an object of gridworld settings")
+    env_config = table_env_config(raw.get("env_config"), f"{source}: env_config")
     default = _default_mask(raw["default"], agents, f"{source}: default")
     entries = raw["states"]
     if not isinstance(entries, list):
@@ -289,7 +359,9 @@ def table_shield_from_dict(raw: Mapping[str, Any], source: str = "table shield")
                 f"{seen[key]}"
             )
         seen[key] = n
-    return TableShield(layout, agents, states, masks, default, layout_ref=layout_ref)
+    return TableShield(
+        layout, agents, states, masks, default, layout_ref=layout_ref, env_config=env_config
+    )
 
 
 def load_table_shield(path: str | Path) -> TableShield:
@@ -303,7 +375,7 @@ def load_table_shield(path: str | Path) -> TableShield:
         raise ShieldFileError(f"{p}: not a table shield (invalid JSON: {exc})") from None
     except OSError as exc:
         raise ShieldFileError(f"cannot read {p}: {exc.strerror}") from None
-    return table_shield_from_dict(raw, str(p))
+    return table_shield_from_dict(raw, str(p), p.parent)
 
 
 def stay_only(layout: Layout | str, agents: int) -> TableShield:

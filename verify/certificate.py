@@ -7,17 +7,23 @@ dtype the shield was evaluated in, the properties and the methods that checked t
 states checked, and the versions of shieldkit, torch, z3 and numpy. The hash binds it: a
 certificate says nothing about any other file.
 
-``shieldkit verify SHIELD --certificate CERT`` re-checks: it refuses (exit 1) a shield whose
-hash differs from the certificate's, then runs the certificate's methods again and compares.
-A certificate is evidence to re-check, not a signature: anyone can write one, so the check
-reruns the verification rather than trusting the recorded verdict.
+``shieldkit verify SHIELD --certificate CERT`` re-derives it: it refuses (exit 1) a shield
+whose hash differs from the certificate's, then verifies the shield again under the
+conditions the certificate states (``stated_shield``: its env config, layout, K and
+threshold, with its methods), rebuilds the certificate from that result and the shield file
+(``derive_certificate``) and compares every field but ``created`` and ``versions``
+(``compare_certificate``). A certificate is evidence to re-derive, not a signature: anyone
+can write one, so nothing it states is taken on trust.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import math
 import platform
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
@@ -25,7 +31,7 @@ from typing import Any
 
 from shieldkit.errors import ShieldFileError
 from shieldkit.fileio import atomic_write_text
-from shieldkit.shield_io import SHIELD_FILENAME, Shield
+from shieldkit.shield_io import SHIELD_FILENAME, Shield, ShieldMeta
 from shieldkit.verify.results import VerificationResult
 
 CERTIFICATE_FORMAT = "shieldkit.certificate/1"
@@ -35,6 +41,26 @@ CERTIFICATE_FILENAME = "certificate.json"
 """The certificate's file name next to a run directory's ``shield.safetensors``."""
 
 _PACKAGES = ("shieldkit", "torch", "z3-solver", "numpy")
+
+CERTIFIED = "certified"
+"""``verdict`` of a certified shield (a re-derivation that does not certify says
+``NOT certified``)."""
+
+METHOD_NAMES = ("exhaustive", "z3")
+"""The methods a certificate may name."""
+
+STATED_CONDITIONS = ("env_config", "layout", "layout_text", "agents", "threshold")
+"""Certificate fields (named as ``ShieldMeta``'s) that state under what the shield was
+verified: the re-check verifies under these, not under the shield file's own."""
+
+NOT_COMPARED = ("created", "versions")
+"""Certificate fields the re-check does not compare (versions only give a note)."""
+
+FLOAT_TOLERANCE = 1e-6
+"""Numbers of which either side is a float are equal within this, absolute or relative.
+F_i is float32 (an ulp is 6e-8 at 1.0), and another BLAS or thread count may sum in
+another order and move it by a few ulps; a bound within 1e-6 of the recorded one states
+the same. Integers, strings and booleans are compared exactly."""
 
 
 def shield_file(path: str | Path) -> Path:
@@ -96,12 +122,21 @@ def build_certificate(
     """
     if not result.certified:
         raise ValueError("only a certified verification result gets a certificate")
+    return derive_certificate(result, shield, path)
+
+
+def derive_certificate(
+    result: VerificationResult, shield: Shield, path: str | Path
+) -> dict[str, Any]:
+    """The certificate fields that ``result`` and the shield file at ``path`` give, whatever
+    the verdict (``build_certificate`` writes only certified ones; the re-check compares a
+    certificate with this)."""
     file = shield_file(path)
     meta = shield.meta
     live = result.liveness
     return {
         "format": CERTIFICATE_FORMAT,
-        "verdict": "certified",
+        "verdict": CERTIFIED if result.certified else "NOT certified",
         "shield": {
             "file": file.name,
             "sha256": sha256_file(file),
@@ -137,8 +172,16 @@ def write_certificate(certificate: dict[str, Any], path: str | Path) -> Path:
     return atomic_write_text(path, json.dumps(certificate, indent=2) + "\n")
 
 
+def _malformed(source: str, name: str, value: Any, expected: str) -> ShieldFileError:
+    shown = json.dumps(value)
+    shown = shown if len(shown) <= 40 else shown[:37] + "..."
+    return ShieldFileError(f"{source}: certificate field {name} must be {expected}, not {shown}")
+
+
 def load_certificate(path: str | Path) -> dict[str, Any]:
-    """Read a certificate file; ShieldFileError with one line when it is not one."""
+    """Read a certificate file; ShieldFileError with one line (the file and the field) when
+    it is not one, or when a field the re-check runs on has a wrong type. The other fields'
+    types are checked against the re-derivation (``compare_certificate``)."""
     p = Path(path)
     if not p.is_file():
         raise ShieldFileError(f"certificate file not found: {p}")
@@ -149,19 +192,41 @@ def load_certificate(path: str | Path) -> dict[str, Any]:
     if not isinstance(raw, dict) or raw.get("format") != CERTIFICATE_FORMAT:
         raise ShieldFileError(f"{p}: not a certificate (format must be {CERTIFICATE_FORMAT!r})")
     shield = raw.get("shield")
-    if not isinstance(shield, dict) or not isinstance(shield.get("sha256"), str):
-        raise ShieldFileError(f"{p}: certificate lacks shield.sha256")
-    if not isinstance(raw.get("methods"), list) or not raw["methods"]:
-        raise ShieldFileError(f"{p}: certificate lacks its methods")
+    if not isinstance(shield, dict):
+        raise _malformed(str(p), "shield", shield, "an object")
+    if not isinstance(shield.get("sha256"), str):
+        raise _malformed(str(p), "shield.sha256", shield.get("sha256"), "a string")
+    methods = raw.get("methods")
+    if (
+        not isinstance(methods, list)
+        or not methods
+        or not all(isinstance(m, str) and m in METHOD_NAMES for m in methods)
+    ):
+        raise _malformed(
+            str(p), "methods", methods, f"a list of method names ({', '.join(METHOD_NAMES)})"
+        )
+    for name, ok, expected in (
+        ("env_config", lambda v: isinstance(v, dict), "an object"),
+        ("layout", lambda v: v is None or isinstance(v, str), "a string or null"),
+        ("layout_text", lambda v: v is None or isinstance(v, str), "a string or null"),
+        ("agents", lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+        (
+            "threshold",
+            lambda v: isinstance(v, int | float) and not isinstance(v, bool),
+            "a number",
+        ),
+    ):
+        if name in raw and not ok(raw[name]):
+            raise _malformed(str(p), name, raw[name], expected)
     return raw
 
 
 def certificate_method(certificate: dict[str, Any]) -> str:
     """The ``verify --method`` that reruns the certificate's checks."""
     methods = set(certificate["methods"])
-    if methods == {"exhaustive", "z3"}:
+    if methods == set(METHOD_NAMES):
         return "both"
-    if len(methods) == 1 and next(iter(methods)) in ("exhaustive", "z3"):
+    if len(methods) == 1 and next(iter(methods)) in METHOD_NAMES:
         return next(iter(methods))
     raise ShieldFileError(f"certificate names unknown methods {sorted(methods)}")
 
@@ -173,37 +238,183 @@ def hash_mismatch(certificate: dict[str, Any], path: str | Path) -> str | None:
     expected = certificate["shield"]["sha256"]
     if actual != expected:
         return (
-            f"certificate does not match {file}: the file's SHA-256 is {actual[:16]}..., the "
-            f"certificate is for {expected[:16]}... (changed or another shield)"
+            f"certificate does not match {file}: shield.sha256: the certificate says "
+            f"{expected[:16]}..., the file's SHA-256 is {actual[:16]}... (changed or another "
+            "shield)"
         )
     return None
 
 
-def recheck_problems(
-    certificate: dict[str, Any], shield: Shield, result: VerificationResult
-) -> list[str]:
-    """What differs between a certificate and a fresh verification of its shield."""
+@dataclass(frozen=True)
+class StatedShield:
+    """A shield under the conditions a certificate states: the shield's F_i and H_i, with
+    the certificate's env config, layout, K and threshold in its metadata."""
+
+    shield: Shield
+    """The shield file's shield."""
+    meta: ShieldMeta
+    """Its metadata with ``STATED_CONDITIONS`` replaced by the certificate's."""
+
+    def safety(self, obs: Any) -> Any:
+        """F_i(s, a_i), as the shield computes it."""
+        return self.shield.safety(obs)
+
+    def allowed(self, obs: Any) -> Any:
+        """H_i(s), as the shield decides it."""
+        return self.shield.allowed(obs)
+
+
+def stated_shield(certificate: dict[str, Any], shield: Shield) -> StatedShield:
+    """``shield`` under the conditions of a certificate read by ``load_certificate`` (a
+    condition the certificate lacks keeps the shield file's)."""
     meta = shield.meta
-    problems = []
-    for name, recorded, now in (
-        ("env", certificate.get("env"), meta.env_id),
-        ("layout text", certificate.get("layout_text"), meta.layout_text),
-        ("agents", certificate.get("agents"), meta.agents),
-        ("threshold", certificate.get("threshold"), meta.threshold),
-        ("states checked", certificate.get("states_checked"), result.states_checked),
-    ):
-        if recorded != now:
-            problems.append(f"{name}: certificate says {recorded!r}, the shield gives {now!r}")
-    if not result.certified:
-        failed = [
-            name
-            for name, ok in (
-                ("(1)", result.constraint1_holds),
-                ("(2)", result.constraint2_holds),
-                ("(3)", result.liveness_holds),
-                ("exhaustive/z3 agreement", result.agreement is None or result.agreement.agree),
+    stated = {name: certificate.get(name, getattr(meta, name)) for name in STATED_CONDITIONS}
+    stated["env_config"] = dict(stated["env_config"])
+    stated["threshold"] = float(stated["threshold"])
+    return StatedShield(shield, dataclasses.replace(meta, **stated))
+
+
+class _Absent:
+    """The side of a comparison that lacks the field."""
+
+    def __repr__(self) -> str:
+        return "<absent>"
+
+
+ABSENT: Any = _Absent()
+"""``Difference.stated`` or ``Difference.derived`` when that side lacks the field."""
+
+
+def _show(value: Any) -> str:
+    shown = json.dumps(value)
+    return shown if len(shown) <= 60 else shown[:57] + "..."
+
+
+@dataclass(frozen=True)
+class Difference:
+    """One field where a certificate and its re-derivation differ."""
+
+    field: str
+    """Dotted path of the field (``env_config.freeze_on_goal``, ``methods[1]``)."""
+    stated: Any
+    """The certificate's value (``ABSENT``: the certificate lacks the field)."""
+    derived: Any
+    """The re-derivation's value (``ABSENT``: the re-derivation has no such field)."""
+
+    def line(self) -> str:
+        """The difference in words, naming the field and both values."""
+        if self.stated is ABSENT:
+            return (
+                f"{self.field}: the certificate lacks it, the re-derivation gives "
+                f"{_show(self.derived)}"
             )
-            if not ok
+        if self.derived is ABSENT:
+            return (
+                f"{self.field}: the certificate has it ({_show(self.stated)}), the "
+                "re-derivation lacks it"
+            )
+        return (
+            f"{self.field}: the certificate says {_show(self.stated)}, the re-derivation "
+            f"gives {_show(self.derived)}"
+        )
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int | float):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "a list"
+    if isinstance(value, dict):
+        return "an object"
+    return "null" if value is None else type(value).__name__
+
+
+def _same(stated: Any, derived: Any) -> bool:
+    """Equal JSON leaves of one kind (numbers with a float within ``FLOAT_TOLERANCE``)."""
+    if _kind(stated) == "a number" and (isinstance(stated, float) or isinstance(derived, float)):
+        return math.isclose(stated, derived, rel_tol=FLOAT_TOLERANCE, abs_tol=FLOAT_TOLERANCE)
+    return bool(stated == derived)
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _differences(stated: Any, derived: Any, path: str, source: str) -> list[Difference]:
+    if isinstance(stated, dict) and isinstance(derived, dict):
+        out = []
+        for key, value in derived.items():
+            if key not in stated:
+                out.append(Difference(_join(path, key), ABSENT, value))
+            else:
+                out += _differences(stated[key], value, _join(path, key), source)
+        out += [
+            Difference(_join(path, k), v, ABSENT) for k, v in stated.items() if k not in derived
         ]
-        problems.append(f"the re-check no longer certifies the shield: {', '.join(failed)} failed")
-    return problems
+        return out
+    if isinstance(stated, list) and isinstance(derived, list) and len(stated) == len(derived):
+        return [
+            d
+            for i, (a, b) in enumerate(zip(stated, derived))
+            for d in _differences(a, b, f"{path}[{i}]", source)
+        ]
+    # null stands for "none" anywhere (no agreement, no bound): a value, not a type error.
+    if stated is not None and derived is not None and _kind(stated) != _kind(derived):
+        raise _malformed(source, path, stated, _kind(derived))
+    return [] if _same(stated, derived) else [Difference(path, stated, derived)]
+
+
+def _input_first(difference: Difference) -> int:
+    """Sort key: what the verification ran on (the shield, env, conditions, methods) before
+    what it found, so the first line names a cause rather than its consequence."""
+    top = difference.field.split(".")[0].split("[")[0]
+    return 0 if top in ("shield", "env", *STATED_CONDITIONS, "methods") else 1
+
+
+def compare_certificate(
+    certificate: dict[str, Any], derived: dict[str, Any], source: str = "certificate"
+) -> tuple[list[Difference], list[Difference]]:
+    """``(differences, version changes)`` between a certificate and its re-derivation, over
+    every field of either (``NOT_COMPARED`` aside; ``versions`` are the second list). A
+    field whose JSON type differs from the re-derivation's is malformed: ShieldFileError
+    naming ``source`` and the field."""
+    derived = json.loads(json.dumps(derived))
+    stated = {k: v for k, v in certificate.items() if k not in NOT_COMPARED}
+    mine = {k: v for k, v in derived.items() if k not in NOT_COMPARED}
+    found = sorted(_differences(stated, mine, "", source), key=_input_first)
+    versions = _differences(
+        certificate.get("versions", {}), derived["versions"], "versions", source
+    )
+    return found, versions
+
+
+def recheck_problems(
+    certificate: dict[str, Any],
+    shield: Shield,
+    path: str | Path,
+    result: VerificationResult,
+    source: str = "certificate",
+) -> tuple[list[str], str | None]:
+    """What differs between a certificate and the re-derivation from ``result`` (a fresh
+    verification under the certificate's conditions) and the shield file at ``path``: one
+    line per difference, and one note on the versions (None: the same versions)."""
+    found, versions = compare_certificate(
+        certificate, derive_certificate(result, shield, path), source
+    )
+    note = None
+    if versions:
+
+        def side(value: Any) -> str:
+            return "none" if value is ABSENT else _show(value)
+
+        changes = "; ".join(
+            f"{d.field.removeprefix('versions.')} {side(d.stated)} in the certificate, "
+            f"{side(d.derived)} here"
+            for d in versions
+        )
+        note = f"versions differ from the certificate's (not a failure): {changes}"
+    return [d.line() for d in found], note

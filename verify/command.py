@@ -397,28 +397,43 @@ def exit_code(result: VerificationResult) -> int:
 
 
 def _recheck_certificate(args: argparse.Namespace) -> int:
-    """``verify SHIELD --certificate CERT``: the hash first, then the certificate's methods."""
+    """``verify SHIELD --certificate CERT``: the hash first, then a fresh verification under
+    the certificate's stated conditions, re-derived into a certificate and compared field
+    by field (``verify.certificate``)."""
     from shieldkit.verify import certificate as cert_mod
 
-    cert = cert_mod.load_certificate(args.certificate)
+    source = str(args.certificate)
+    cert = cert_mod.load_certificate(source)
     shield = load_for_verify(args.path)
     mismatch = cert_mod.hash_mismatch(cert, args.path)
     if mismatch:
         sys.stderr.write(f"shieldkit: {mismatch}\n")
         return EXIT_VIOLATION
-    result = verify_shield(
-        shield,
-        cert_mod.certificate_method(cert),
-        z3_query=str(getattr(args, "z3_query", None) or "auto"),
-    )
+    method = cert_mod.certificate_method(cert)
+    z3_query = str(getattr(args, "z3_query", None) or "auto")
+    stated = cert_mod.stated_shield(cert, shield)
+    try:
+        result = verify_shield(stated, method, z3_query=z3_query)
+    except ShieldkitError:
+        if stated.meta == shield.meta:
+            raise
+        # The shield cannot be evaluated as the certificate states (another K, a layout
+        # that does not parse or fit): the stated conditions differ from the file's, which
+        # the re-derivation under the file's own conditions names.
+        result = verify_shield(shield, method, z3_query=z3_query)
     print("\n".join(summary_lines(result)))
-    problems = cert_mod.recheck_problems(cert, shield, result)
+    problems, note = cert_mod.recheck_problems(cert, shield, args.path, result, source)
+    if note:
+        print(note)
     if problems:
-        sys.stderr.write(
-            f"shieldkit: certificate {args.certificate} does not hold: {problems[0]}\n"
-        )
+        more = ""
+        if len(problems) > 1:
+            fields = [line.split(":")[0] for line in problems[1:]]
+            shown = ", ".join(fields[:6]) + (", ..." if len(fields) > 6 else "")
+            more = f" (and {len(fields)} more: {shown})"
+        sys.stderr.write(f"shieldkit: certificate {source} does not hold: {problems[0]}{more}\n")
         return EXIT_VIOLATION
-    print(f"certificate {args.certificate} re-checked: matches the shield and holds")
+    print(f"certificate {source} re-checked: every field matches a fresh verification")
     return EXIT_OK
 
 

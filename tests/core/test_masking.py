@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -14,6 +15,7 @@ from shieldkit.envs import parallel_env
 from shieldkit.envs.gridworld import NUM_ACTIONS, load_layout
 from shieldkit.errors import ShieldFileError
 from shieldkit.masking import ShieldedParallelEnv, check_shield_fits_env, shield_meta_for_env
+from shieldkit.shield_io import load_shield
 from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield, stay_only
 
@@ -195,3 +197,28 @@ def test_the_old_names_still_import_with_a_deprecation_warning() -> None:
     assert old.ShieldedParallelEnv is shieldkit.masking.ShieldedParallelEnv
     with pytest.warns(DeprecationWarning, match="VecParallelEnv"):
         assert pettingzoo_env.ShieldkitParallelEnv is pettingzoo_env.VecParallelEnv
+
+
+def test_a_table_file_without_env_config_is_refused_where_agents_on_goals_move(
+    tmp_path: Path,
+) -> None:
+    path = stay_only("isr", 2).save(tmp_path / "table.json")
+    raw = json.loads(path.read_text())
+    raw.pop("env_config", None)  # as written before tables recorded their env config
+    path.write_text(json.dumps(raw))
+    env = parallel_env("gridworld", layout="isr", agents=2, freeze_on_goal=False)
+    with pytest.raises(ShieldFileError, match=r"freeze_on_goal=true, not false \(make the env"):
+        ShieldedParallelEnv(env, load_shield(path))
+
+
+def test_a_table_made_for_moving_agents_on_goals_fits_only_such_an_env(tmp_path: Path) -> None:
+    table = TableShield.from_function(
+        "isr", 2, lambda p: [[0], [0]], states=np.zeros((0, 2, 2)),
+        env_config={"freeze_on_goal": False},
+    )  # fmt: skip
+    shield = load_shield(table.save(tmp_path / "table.json"))
+    ShieldedParallelEnv(
+        parallel_env("gridworld", layout="isr", agents=2, freeze_on_goal=False), shield
+    )
+    with pytest.raises(ShieldFileError, match="freeze_on_goal=false, not true"):
+        ShieldedParallelEnv(parallel_env("gridworld", layout="isr", agents=2), shield)

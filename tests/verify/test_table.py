@@ -89,6 +89,11 @@ def test_an_invalid_listed_state_is_bad_input_naming_its_index(state: Any, reaso
         ({"env": "overcooked"}, "table shields are for env 'gridworld'"),
         ({"agents": 9}, "agents must be an integer from 1 to 4"),
         ({"default": "some"}, "default"),
+        ({"env_config": ["freeze_on_goal"]}, "env_config: must be an object"),
+        ({"env_config": None}, "env_config: must be an object"),
+        ({"env_config": {"freeze": True}}, "env_config: unknown gridworld setting 'freeze'"),
+        ({"env_config": {"freeze_on_goal": 0}}, "env_config.freeze_on_goal: must be bool"),
+        ({"env_config": {"horizon": 1.5}}, "env_config.horizon: must be int"),
         ({"format": "shieldkit.table/0"}, "format"),
         ({"states": [{"positions": [[1, 1], [1, 3]], "allowed": [[7], [0]]}]}, "action 7"),
         (
@@ -128,3 +133,48 @@ def test_a_layout_file_path_is_accepted(tmp_path: Path) -> None:
     path = tmp_path / "tiny.json"
     path.write_text(json.dumps(table(layout=str(lay), states=[])))
     assert load_shield(path).meta.obs_dim == 2 * (3 + 3)
+
+
+def test_a_table_records_its_env_config_and_a_table_without_one_gets_the_defaults(
+    tmp_path: Path,
+) -> None:
+    assert table_shield_from_dict(table()).meta.env_config == {"freeze_on_goal": True}
+    moving = TableShield.from_function(
+        ISR, 2, lambda p: [[0], [0]], states=np.zeros((0, 2, 2)),
+        env_config={"freeze_on_goal": False, "horizon": 50},
+    )  # fmt: skip
+    path = moving.save(tmp_path / "moving.json")
+    assert json.loads(path.read_text())["env_config"] == {"freeze_on_goal": False, "horizon": 50}
+    assert load_shield(path).meta.env_config == {"freeze_on_goal": False, "horizon": 50}
+
+
+def test_the_verifier_checks_a_table_under_its_recorded_env_config(tmp_path: Path) -> None:
+    from shieldkit.verify.exhaustive import verify_exhaustive
+    from shieldkit.verify.permissive import most_permissive_table
+
+    raw = most_permissive_table(ISR, 2).to_json()
+    frozen = tmp_path / "frozen.json"
+    frozen.write_text(json.dumps(raw))
+    moving = tmp_path / "moving.json"
+    moving.write_text(json.dumps({**raw, "env_config": {"freeze_on_goal": False}}))
+    assert verify_exhaustive(load_shield(frozen)).certified
+    # The same sets let an agent on its goal be walked into once it may move again.
+    result = verify_exhaustive(load_shield(moving))
+    assert not result.constraint1_holds and result.violations_total == 8
+
+
+def test_a_relative_layout_path_is_read_from_the_tables_folder_from_any_cwd(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    folder = tmp_path / "tables"
+    folder.mkdir()
+    (folder / "tiny.txt").write_text("0..\n.#.\n..1\n")
+    (folder / "tiny.json").write_text(json.dumps(table(layout="tiny.txt", states=[])))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    # A decoy of the same name in the working directory: another map of another size.
+    (elsewhere / "tiny.txt").write_text("0...\n....\n...1\n")
+    monkeypatch.chdir(elsewhere)
+    shield = load_shield(Path("..") / "tables" / "tiny.json")
+    assert shield.meta.layout == "tiny.txt" and shield.meta.layout_text == "0..\n.#.\n..1\n"
+    assert shield.meta.obs_dim == 2 * (3 + 3)
