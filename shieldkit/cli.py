@@ -288,7 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--certificate",
         default=None,
         metavar="CERT",
-        help="re-check this certificate.json against the shield (its SHA-256, then its methods)",
+        help="re-derive this certificate.json: the shield's SHA-256, then every stated field "
+        "from a fresh verification under the certificate's conditions",
     )
     p.add_argument(
         "--certificate-out",
