@@ -901,11 +901,14 @@ def bind_for_certificate(shield: LocalShield, cert: dict[str, Any]) -> Any:
 
 def recheck_local_certificate(args: Any, cert: dict[str, Any], shield: Any) -> int:
     """``verify LOCAL --certificate CERT`` of an "any K on this map" certificate: the hash,
-    then the compositional check again on the recorded map and view."""
+    then the compositional check again on the map and under the goal rule the certificate
+    states, re-derived into a certificate (``certificate.local_certificate``) and compared
+    field by field, as an exhaustive certificate is."""
     import sys
 
     from shieldkit.verify import certificate as cert_mod
 
+    source = str(args.certificate)
     mismatch = cert_mod.hash_mismatch(cert, args.path)
     if mismatch:
         sys.stderr.write(f"shieldkit: {mismatch}\n")
@@ -913,19 +916,23 @@ def recheck_local_certificate(args: Any, cert: dict[str, Any], shield: Any) -> i
     if not isinstance(shield, LocalShield):
         raise ShieldkitError("an 'any K on this map' certificate is for a local-view shield")
     layout = _recorded_layout(cert)
-    result = verify_compositional(shield, layout, max_listed=10)
+    freeze = cert.get("env_config", {}).get("freeze_on_goal")
+    if not isinstance(freeze, bool):
+        raise ShieldkitError(
+            f"{source}: certificate field env_config.freeze_on_goal must be true or false"
+        )
+    result = verify_compositional(shield, layout, freeze_on_goal=freeze, max_listed=10)
     print("\n".join(summary_lines(result)))
-    problems = []
-    if cert.get("view") != result.spec.to_json():
-        problems.append("the shield's view differs from the certificate's")
-    if cert.get("env_config", {}).get("freeze_on_goal") != result.freeze_on_goal:
-        problems.append("freeze_on_goal differs from the certificate's")
-    if not result.holds:
-        problems.append("the re-check no longer certifies the shield")
-    if problems:
+    found, versions = cert_mod.compare_certificate(
+        cert, cert_mod.local_certificate(result, shield, args.path), source
+    )
+    if versions:
+        print("versions differ from the certificate's (not a failure)")
+    if found:
+        more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
         sys.stderr.write(
-            f"shieldkit: certificate {args.certificate} does not hold: {problems[0]}\n"
+            f"shieldkit: certificate {source} does not hold: {found[0].line()}{more}\n"
         )
         return 1
-    print(f"certificate {args.certificate} re-checked: matches the shield and holds")
+    print(f"certificate {source} re-checked: every field matches a fresh compositional check")
     return 0

@@ -244,3 +244,31 @@ def test_layout_on_a_joint_state_shield_is_refused(
     stay_only("isr", 2).save(path)
     assert main(["verify", str(path), "--layout", "isr"]) == 2
     assert "local-view shields" in one_line_error(capsys)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("env_config", {"freeze_on_goal": False}),
+        ("verdict", "NOT certified"),
+        ("pairs_checked", 1),
+        ("views_evaluated", 7),
+        ("view", {"radius": 1}),
+        ("conditions", ["anything"]),
+        ("threshold", 0.25),
+        ("properties", {"constraint1": True, "constraint2": False, "liveness": None}),
+    ],
+)
+def test_every_field_of_an_any_k_certificate_is_re_derived(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], field: str, value: object
+) -> None:
+    target = tmp_path / "rule.json"
+    target.write_text(RULE_FILE.read_text())
+    assert main(["verify", str(target), "--layout", "isr"]) == 0
+    cert_path = tmp_path / "rule.certificate.json"
+    cert = json.loads(cert_path.read_text())
+    cert[field] = value
+    cert_path.write_text(json.dumps(cert))
+    capsys.readouterr()
+    assert main(["verify", str(target), "--certificate", str(cert_path)]) == 1
+    assert field in one_line_error(capsys)
