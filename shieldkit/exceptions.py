@@ -96,6 +96,10 @@ class ExceptionShield:
         rows = np.flatnonzero(self._keys[idx] == keys)
         return rows, idx[rows]
 
+    def match(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(rows of obs [B, K, obs_dim] that the table lists, their index into the table)``."""
+        return self._match(obs)
+
     def safety(self, obs: np.ndarray) -> np.ndarray:
         """F_i(s, a_i): the base's, except 1.0 / 0.0 (allowed / not) in the listed states."""
         out = np.array(self.base.safety(obs), dtype=np.float32, copy=True)

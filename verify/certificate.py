@@ -127,6 +127,8 @@ def build_certificate(
         "map_deadlocked_states": 0 if live is None else live.map_deadlocked_total,
         "conservativeness": result.to_json()["conservativeness"],
         "margin": result.margin,
+        "float_error_bound": None if result.numerics is None else result.numerics.float_error_bound,
+        "numerics": None if result.numerics is None else result.numerics.to_json(),
         "versions": _versions(),
         "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }

@@ -312,6 +312,8 @@ def summary_lines(result: VerificationResult) -> list[str]:
     )
     if result.margin is not None:
         lines.append(f"margin      min |F_i - t| = {result.margin:.3g}")
+    if result.numerics is not None:
+        lines += numerics_lines(result)
     if result.sampled is not None:
         s = result.sampled
         bound = (
@@ -339,6 +341,35 @@ def summary_lines(result: VerificationResult) -> list[str]:
             f"{result.extra.get('backend', 'local')}"
         )
     lines.append(f"verdict     {verdict(result)}")
+    return lines
+
+
+def numerics_lines(result: VerificationResult) -> list[str]:
+    """Summary lines of the float error bounds against the margin (``verify.numerics``)."""
+    num = result.numerics
+    if num is None:
+        return []
+    if not num.modelled:
+        return ["float error  not modelled for this shield type (taken as 0)"]
+    slack = "n/a" if num.min_slack is None else f"{num.min_slack:.3g}"
+    lines = [
+        f"float error  bound <= {num.float_error_bound:.3g} on every entry (any float32 "
+        f"evaluation); min (|F_i - t| - bound_i) = {slack}"
+    ]
+    if not num.holds:
+        at = num.slack_at
+        where = (
+            ""
+            if at is None
+            else (
+                f"; e.g. {list(map(list, at.positions))} agent {at.agent} action {at.action}: "
+                f"F_i = {at.safety:.9g}, bound {at.bound:.3g}"
+            )
+        )
+        lines.append(
+            f"             VIOLATED: {num.within_error:,} decisions within floating-point error "
+            f"of the threshold{where}"
+        )
     return lines
 
 

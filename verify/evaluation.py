@@ -54,6 +54,10 @@ class ShieldEvaluation:
     """Time to enumerate the states and evaluate the shield."""
     env_config: dict[str, object] = field(default_factory=dict)
     """The shield's recorded environment config."""
+    error_bound: np.ndarray | None = None
+    """float64 ``[N, K, A]``: how far any float32 evaluation of F_i may lie from ``safety``
+    (``verify.numerics.safety_error_bound``; 0 where the shield decides exactly); None: the
+    shield's arithmetic is not modelled."""
 
 
 def shield_layout(shield: Shield) -> Layout:
@@ -104,8 +108,11 @@ def evaluate_shield(
     """Evaluate ``shield`` on every state of its layout (or on ``states`` int ``[N, K, 2]``).
 
     One ``safety`` call per batch of ``batch_size`` states; H_i is taken as F_i > t, which
-    is how ``LearnedShield.allowed`` and the table shield decide.
+    is how ``LearnedShield.allowed`` and the table shield decide. Every entry also gets its
+    float error bound (``ShieldEvaluation.error_bound``).
     """
+    from shieldkit.verify.numerics import safety_error_bound
+
     start = time.perf_counter()
     lay = layout if layout is not None else shield_layout(shield)
     check_shield_fits(shield, lay)
@@ -113,15 +120,22 @@ def evaluate_shield(
     pos = enumerate_states(lay, k) if states is None else np.asarray(states, dtype=np.int64)
     t = float(shield.meta.threshold)
     safety = np.empty((len(pos), k, NUM_ACTIONS), dtype=np.float32)
+    bound: np.ndarray | None = np.empty((len(pos), k, NUM_ACTIONS), dtype=np.float64)
     for lo in range(0, len(pos), batch_size):
         chunk = pos[lo : lo + batch_size]
-        out = np.asarray(shield.safety(encode_obs(lay, chunk)))
+        obs = encode_obs(lay, chunk)
+        out = np.asarray(shield.safety(obs))
         if out.shape != (len(chunk), k, NUM_ACTIONS):
             raise ShieldkitError(
                 f"shield.safety returned shape {list(out.shape)}, expected "
                 f"{[len(chunk), k, NUM_ACTIONS]}"
             )
         safety[lo : lo + batch_size] = out
+        part = safety_error_bound(shield, obs)
+        if part is None or bound is None:
+            bound = None
+        else:
+            bound[lo : lo + batch_size] = part
     freeze = bool(shield.meta.env_config.get("freeze_on_goal", True))
     return ShieldEvaluation(
         layout=lay,
@@ -133,6 +147,7 @@ def evaluate_shield(
         freeze_on_goal=freeze,
         seconds=time.perf_counter() - start,
         env_config=dict(shield.meta.env_config),
+        error_bound=bound,
     )
 
 

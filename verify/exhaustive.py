@@ -51,6 +51,7 @@ from shieldkit.verify.evaluation import (
     violation_arrays,
 )
 from shieldkit.verify.liveness import LivenessFindings, check_liveness, liveness_summary
+from shieldkit.verify.numerics import ChunkNumerics, Numerics, reduce_numerics
 from shieldkit.verify.results import EmptySet, VerificationResult, Violation
 from shieldkit.verify.statespace import tables_for
 from shieldkit.verify.streaming import (
@@ -103,6 +104,8 @@ class ExhaustiveFindings:
     most_permissive: int | None = None
     """Safe joint actions the most permissive shield satisfying (1) and (2) blocks (every
     state evaluated, K <= ``verify.permissive.BOUND_MAX_AGENTS``; else None)."""
+    numerics: Numerics | None = None
+    """The float error bounds against the margins (``verify.numerics``)."""
 
 
 def check_evaluation(ev: ShieldEvaluation, chunk: int = DEFAULT_CHUNK_SIZE) -> ExhaustiveFindings:
@@ -136,10 +139,15 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = DEFAULT_CHUNK_SIZE) -> E
     totals = {"safe_total": 0, "blocked": 0}
     bounds: list[int] = []
     margin: float | None = None
+    parts: list[ChunkNumerics] = []
+    eb = ev.error_bound
     for lo, hi in plan.ranges():
         res, violating[lo:hi] = classify_chunk(
-            plan, cells[lo:hi], ev.safety[lo:hi], ev.allowed[lo:hi], lo
-        )
+            plan, cells[lo:hi], ev.safety[lo:hi], ev.allowed[lo:hi], lo,
+            None if eb is None else eb[lo:hi],
+        )  # fmt: skip
+        if res.numerics is not None:
+            parts.append(res.numerics)
         violations += violation_list(res.violations, ev.states[res.violations["state"]])
         empty_sets += empty_list(res.empty, ev.states[res.empty[:, 0]])
         for key in totals:
@@ -156,6 +164,7 @@ def check_evaluation(ev: ShieldEvaluation, chunk: int = DEFAULT_CHUNK_SIZE) -> E
         margin=margin,
         liveness=check_liveness(ev) if complete else None,
         most_permissive=bound_total(bounds),
+        numerics=reduce_numerics(parts, lambda rows: ev.states[rows]),
     )
 
 
@@ -190,6 +199,7 @@ def build_result(
         conservativeness_count=findings.blocked_safe,
         conservativeness_fraction=frac,
         margin=findings.margin,
+        numerics=findings.numerics,
         liveness=live,
         most_permissive_count=findings.most_permissive,
         safe_joint_actions=findings.safe_total,

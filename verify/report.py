@@ -126,6 +126,10 @@ def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
         )
     rows += [
         ("margin min |F_i - t|", "n/a" if result.margin is None else f"{result.margin:.3g}"),
+        (
+            "float error bound (any float32 evaluation)",
+            "n/a" if result.numerics is None else f"{result.numerics.float_error_bound:.3g}",
+        ),
         ("time", f"{result.seconds:.2f} s"),
     ]
     if result.sampled is not None:

@@ -3,8 +3,16 @@
 JSON fields, exactly: ``env``, ``layout``, ``agents``, ``method``, ``states_checked``,
 ``joint_actions_checked``, ``seconds``, ``constraint1: {holds, violations: [{positions,
 joint_action, kind}]}``, ``constraint2: {holds, empty: [{positions, agent}]}``, ``agreement``,
-``conservativeness: {count, fraction, most_permissive}``, ``margin``, ``liveness: {holds,
-deadlocked: [{positions}], map_deadlocked: [{positions}], live_states, goal}``.
+``conservativeness: {count, fraction, most_permissive}``, ``margin``, ``float_error_bound``,
+``numerics: {holds, model, float_error_bound, min_slack, within_error, margin_at, bound_at,
+slack_at}``, ``liveness: {holds, deadlocked: [{positions}], map_deadlocked: [{positions}],
+live_states, goal}``.
+
+``float_error_bound`` is the largest bound on how far any float32 evaluation of F_i can lie
+from the checked value (``verify.numerics``); ``numerics`` says where the margin, the bound
+and the smallest |F_i - t| - bound_i are attained and how many decisions lie within their
+bound of t (``within_error``: then the shield is not certified). Both are ``null`` where no
+bound is computed (the Overcooked audits).
 
 ``constraint1.violations`` lists every allowed unsafe joint action for K = 2 and every allowed
 unsafe *agent pair* for K >= 3 (``agents: [i, j]``, ``actions: [a_i, a_j]``, plus one completed
@@ -31,6 +39,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+
+from shieldkit.verify.numerics import Numerics
 
 Positions = tuple[tuple[int, int], ...]
 """A gridworld state: the (row, col) of agent 0, 1, ... ."""
@@ -261,6 +271,9 @@ class VerificationResult:
     """``conservativeness_count`` over all safe joint actions (0 when there are none)."""
     margin: float | None
     """Smallest |F_i(s, a_i) - t| over all states, agents and actions (None: no states)."""
+    numerics: Numerics | None = None
+    """The float error bounds of the checked entries against their |F_i - t|
+    (``verify.numerics``; None where none is computed: the Overcooked audits)."""
     agreement: Agreement | None = None
     """Exhaustive vs z3, when both ran."""
     liveness: Liveness | None = None
@@ -340,6 +353,12 @@ class VerificationResult:
         return self.liveness is None or self.liveness.holds
 
     @property
+    def numerics_holds(self) -> bool:
+        """Every checked decision is farther from t than its float error bound (or no bound
+        was computed)."""
+        return self.numerics is None or self.numerics.holds
+
+    @property
     def violating_states(self) -> int:
         """Distinct states with at least one allowed unsafe joint action (exact)."""
         if self.violating_state_count is not None:
@@ -348,13 +367,20 @@ class VerificationResult:
 
     @property
     def holds(self) -> bool:
-        """(1), (2) and, where checked, (3) hold and, when both methods ran, they agree (and
-        bound propagation, where it is the method, certified everything)."""
+        """(1), (2) and, where checked, (3) hold, no decision lies within its float error bound
+        of t, and, when both methods ran, they agree (and bound propagation, where it is the
+        method, certified everything)."""
         agreed = self.agreement is None or self.agreement.agree
         if self.method == "ibp":
             ibp = (self.position_audit or {}).get("ibp") or {}
             agreed = agreed and ibp.get("uncertified", 1) == 0
-        return self.constraint1_holds and self.constraint2_holds and self.liveness_holds and agreed
+        return (
+            self.constraint1_holds
+            and self.constraint2_holds
+            and self.liveness_holds
+            and self.numerics_holds
+            and agreed
+        )
 
     @property
     def certified(self) -> bool:
@@ -437,6 +463,8 @@ class VerificationResult:
                 },
             },
             "margin": self.margin,
+            "float_error_bound": None if self.numerics is None else self.numerics.float_error_bound,
+            "numerics": None if self.numerics is None else self.numerics.to_json(),
             "liveness": None if self.liveness is None else self.liveness.to_json(),
         }
         if self.violations_total > len(self.violations):
@@ -490,6 +518,11 @@ def verdict(result: VerificationResult) -> str:
         return "VIOLATION FOUND"
     if not result.liveness_holds:
         return "NOT CERTIFIED: the shield deadlocks some states (property 3)"
+    if result.numerics is not None and not result.numerics.holds:
+        return (
+            f"NOT CERTIFIED: {result.numerics.within_error:,} decisions within floating-point "
+            "error of the threshold"
+        )
     if result.method == "ibp":
         ibp = (result.position_audit or {}).get("ibp") or {}
         if ibp.get("uncertified", 1) == 0:

@@ -50,6 +50,12 @@ from shieldkit.verify.evaluation import (
     violation_arrays,
 )
 from shieldkit.verify.liveness import DenseKeys, implicit_goal_distances, map_live_keys
+from shieldkit.verify.numerics import (
+    ChunkNumerics,
+    chunk_numerics,
+    reduce_numerics,
+    safety_error_bound,
+)
 from shieldkit.verify.permissive import BOUND_MAX_AGENTS, largest_box_sizes
 from shieldkit.verify.results import (
     EmptySet,
@@ -175,7 +181,13 @@ class ChunkResult:
     safety: np.ndarray | None = None
     """float32 ``[n, K, A]`` (only with ``ChunkPlan.keep_evaluation``)."""
     seconds: dict[str, float] = field(default_factory=dict)
-    """Time of the chunk's parts (``evaluate``, ``classify``)."""
+    """Time of the chunk's parts (``evaluate``, ``bound``, ``classify``)."""
+    numerics: ChunkNumerics | None = None
+    """The chunk's float error bounds against its margins (``verify.numerics``); None only in
+    a chunk file written before they were computed (such a chunk is recomputed)."""
+    bound: np.ndarray | None = None
+    """float64 ``[n, K, A]``: the float error bound of each entry (only with
+    ``ChunkPlan.keep_evaluation`` and a shield whose arithmetic is modelled)."""
 
     def to_bytes(self) -> bytes:
         """The chunk as an ``.npz`` file's bytes (what the work directory holds)."""
@@ -188,7 +200,8 @@ class ChunkResult:
             "meta": np.frombuffer(
                 json.dumps(
                     {"lo": self.lo, "hi": self.hi, "counts": self.counts, "margin": self.margin,
-                     "seconds": self.seconds}
+                     "seconds": self.seconds,
+                     "numerics": None if self.numerics is None else self.numerics.to_json()}
                 ).encode(),
                 dtype=np.uint8,
             ),
@@ -197,6 +210,8 @@ class ChunkResult:
             arrays[f"v_{key}"] = value
         if self.safety is not None:
             arrays["safety"] = self.safety
+        if self.bound is not None:
+            arrays["bound"] = self.bound
         buf = io.BytesIO()
         np.savez(buf, **arrays)  # type: ignore[arg-type]
         return buf.getvalue()
@@ -219,6 +234,10 @@ class ChunkResult:
                 jsonl=bytes(z["jsonl"]),
                 safety=z["safety"] if "safety" in z.files else None,
                 seconds={k: float(v) for k, v in meta.get("seconds", {}).items()},
+                numerics=None
+                if meta.get("numerics") is None
+                else ChunkNumerics.from_json(meta["numerics"]),
+                bound=z["bound"] if "bound" in z.files else None,
             )
 
 
@@ -243,27 +262,40 @@ def check_chunk(shield: Shield, plan: ChunkPlan, lo: int, hi: int) -> ChunkResul
     space, _ = tables_for(plan.layout, plan.agents, plan.freeze_on_goal)
     cells = space.unrank_range(lo, hi)
     n, k = len(cells), plan.agents
-    safety = np.asarray(shield.safety(encode_obs(plan.layout, space.positions(cells))))
+    obs = encode_obs(plan.layout, space.positions(cells))
+    safety = np.asarray(shield.safety(obs))
     if safety.shape != (n, k, NUM_ACTIONS):
         raise ShieldkitError(
             f"shield.safety returned shape {list(safety.shape)}, expected {[n, k, NUM_ACTIONS]}"
         )
     t1 = time.perf_counter()
-    res, _ = classify_chunk(plan, cells, safety, safety > plan.threshold, lo)
+    # Every entry gets its bound, not only the smallest margins: each decision is checked.
+    bound = safety_error_bound(shield, obs)
+    t2 = time.perf_counter()
+    res, _ = classify_chunk(plan, cells, safety, safety > plan.threshold, lo, bound)
+    keep = plan.keep_evaluation
     return replace(
         res,
-        safety=safety.astype(np.float32) if plan.keep_evaluation else None,
-        seconds={"evaluate": t1 - t0, "classify": time.perf_counter() - t1},
+        safety=safety.astype(np.float32) if keep else None,
+        bound=bound if keep else None,
+        seconds={"evaluate": t1 - t0, "bound": t2 - t1, "classify": time.perf_counter() - t2},
     )
 
 
 def classify_chunk(
-    plan: ChunkPlan, cells: np.ndarray, safety: np.ndarray, allowed: np.ndarray, lo: int
+    plan: ChunkPlan,
+    cells: np.ndarray,
+    safety: np.ndarray,
+    allowed: np.ndarray,
+    lo: int,
+    bound: np.ndarray | None = None,
 ) -> tuple[ChunkResult, np.ndarray]:
-    """Constraints (1) and (2), conservativeness, margin and heat-map counts of the states
-    ``cells`` (floor-cell indices int ``[n, K]``, numbered lo, lo + 1, ... in the result),
-    with the shield's values ``safety`` float ``[n, K, A]`` and sets ``allowed`` bool
-    ``[n, K, A]``; also bool ``[n]``: which states violate constraint (1).
+    """Constraints (1) and (2), conservativeness, margin, float error bounds and heat-map
+    counts of the states ``cells`` (floor-cell indices int ``[n, K]``, numbered lo, lo + 1,
+    ... in the result), with the shield's values ``safety`` float ``[n, K, A]``, sets
+    ``allowed`` bool ``[n, K, A]`` and float error bounds ``bound`` float ``[n, K, A]``
+    (``verify.numerics.safety_error_bound``; None: not modelled, taken as 0); also bool
+    ``[n]``: which states violate constraint (1).
 
     The one classifier of every exhaustive check: ``check_chunk`` runs it on a chunk of the
     state space, ``verify.exhaustive.check_evaluation`` on an evaluation held in memory.
@@ -346,6 +378,7 @@ def classify_chunk(
         allowed_sum=allowed_sum,
         violating_cells=violating_cells,
         jsonl=jsonl,
+        numerics=chunk_numerics(safety, bound, plan.threshold, lo),
     )
     return result, violating
 
@@ -441,9 +474,11 @@ def load_finished(work: Path | None, lo: int) -> ChunkResult | None:
     if not path.is_file():
         return None
     try:
-        return ChunkResult.from_bytes(path.read_bytes())
+        found = ChunkResult.from_bytes(path.read_bytes())
     except (OSError, ValueError, KeyError):
         return None  # a damaged file is recomputed
+    # A chunk written without float error bounds is recomputed rather than trusted.
+    return found if found.numerics is not None else None
 
 
 # -- running the chunks -----------------------------------------------------------------------
@@ -539,6 +574,7 @@ def verify_streaming(
         check_seconds=checked - start,
         evaluation_seconds=sum(c.seconds.get("evaluate", 0.0) for c in chunks),
         classify_seconds=sum(c.seconds.get("classify", 0.0) for c in chunks),
+        bound_seconds=sum(c.seconds.get("bound", 0.0) for c in chunks),
     )
     return replace(result, seconds=time.perf_counter() - start, extra=extra)
 
@@ -687,6 +723,10 @@ def _reduce(
     empties = _empties(plan, space, chunks)
     margins = [c.margin for c in chunks if math.isfinite(c.margin)]
     margin = min(margins) if margins else None
+    numerics = reduce_numerics(
+        [c.numerics for c in chunks if c.numerics is not None],
+        lambda rows: space.positions(space.unrank(rows)),
+    )
     liveness = (
         streaming_liveness(space, tables, chunks, plan.max_listed, opts.progress)
         if opts.liveness
@@ -718,6 +758,9 @@ def _reduce(
             freeze_on_goal=plan.freeze_on_goal,
             seconds=sum(c.seconds.get("evaluate", 0.0) for c in chunks),
             env_config=dict(shield.meta.env_config),
+            error_bound=np.concatenate([c.bound for c in chunks if c.bound is not None])
+            if all(c.bound is not None for c in chunks)
+            else None,
         )
         extra["evaluation"] = ev
     n_viol, n_empty = total["violations"], total["empty"]
@@ -736,6 +779,7 @@ def _reduce(
         if total["safe_total"]
         else 0.0,
         margin=margin,
+        numerics=numerics,
         liveness=liveness,
         most_permissive_count=bound_total(c.counts["most_permissive"] for c in chunks),
         safe_joint_actions=total["safe_total"],

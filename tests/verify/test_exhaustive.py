@@ -228,8 +228,9 @@ def test_result_json_has_exactly_the_design_fields() -> None:
     assert set(data) == {
         "env", "layout", "agents", "method", "states_checked", "joint_actions_checked",
         "seconds", "constraint1", "constraint2", "agreement", "conservativeness", "margin",
-        "liveness",
+        "float_error_bound", "numerics", "liveness",
     }  # fmt: skip
+    assert data["float_error_bound"] == 0.0 and data["numerics"]["holds"] is True
     assert data["constraint1"] == {
         "holds": False,
         "violations": [
