@@ -312,6 +312,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="fine-tuning rounds before the exception table (0: exception table only)",
     )
     p.add_argument("--steps", type=int, default=100, help="Adam steps per fine-tuning round")
+    p.add_argument(
+        "--min-margin",
+        type=float,
+        default=None,
+        metavar="M",
+        help="smallest |F_i - t| the repaired networks may decide with, and beyond each "
+        "entry's float error bound (default 1e-3); closer states get exact exception entries",
+    )
     _choices(
         p.add_argument(
             "--method",

@@ -116,6 +116,13 @@ class MappoConfig:
             )
 
 
+MIN_MARGIN = 1e-3
+"""Default smallest |F_i - t| that ``shieldkit repair`` and the ``cegis`` method's final repair
+aim for (``RepairConfig.min_margin``, ``CounterexampleConfig.min_margin``): 15-20x the float
+error bound of the ci and quick shields on ISR (``verify.numerics``: 4.5e-5 to 6.5e-5), so a
+decision that passes it is also robust to arithmetic somewhat sloppier than binary32's."""
+
+
 @dataclass(frozen=True)
 class CounterexampleConfig:
     """Counterexample-guided shield training, the ``cegis`` method (not in the paper).
@@ -211,6 +218,11 @@ class CounterexampleConfig:
     they certify; a search then logs the result (``phase = repair``). 0: none. The last rounds
     of a K = 3 run leave a handful of violating states that these rounds remove."""
 
+    min_margin: float = MIN_MARGIN
+    """Gridworlds: the final shield should decide every entry at least this far from t and
+    beyond its float error bound (``verify.numerics``); a final shield that is clean but
+    thinner gets the ``final_repair`` rounds too, whose fine-tuning aims for it."""
+
     pose_configurations: int = 0
     """Overcooked: at every search also this many object configurations of the window's states
     (what the chefs hold, pots, counters, urgency; evenly spaced over the distinct ones) with
@@ -225,6 +237,10 @@ class CounterexampleConfig:
         if self.pose_configurations < 0:
             raise ShieldkitError(
                 f"counterexamples.pose_configurations must be >= 0, got {self.pose_configurations}"
+            )
+        if not 0.0 <= self.min_margin < 0.5:
+            raise ShieldkitError(
+                f"counterexamples.min_margin must be in [0, 0.5), got {self.min_margin}"
             )
         if self.final_repair < 0:
             raise ShieldkitError(

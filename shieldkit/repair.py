@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from shieldkit.config import MIN_MARGIN
 from shieldkit.envs.gridworld import (
     NUM_ACTIONS,
     Layout,
@@ -70,6 +71,11 @@ class RepairConfig:
     margin: float = 0.1
     """Targets sit this far from the threshold: F_i >= t + margin for an allowed action,
     F_i <= t - margin for a blocked one (decisions on the threshold can flip elsewhere)."""
+    min_margin: float = MIN_MARGIN
+    """The repaired shield's networks decide every entry they decide at least this far from
+    t (and farther than its float error bound, ``verify.numerics``): fine-tuning counts as
+    certified only then, and the states where the networks stay closer get exception-table
+    entries, which decide exactly (``shieldkit.config.MIN_MARGIN``; 0: only the bound)."""
     batch_states: int = 8192
     """States per fine-tuning step: every state whose sets must change, then a random draw of
     the others as retention (all of them when the layout has at most this many: ISR K = 2)."""
@@ -83,6 +89,8 @@ class RepairConfig:
             raise ShieldkitError("repair needs batch_states > 0")
         if not 0.0 <= self.margin < 0.5:
             raise ShieldkitError("repair margin must be in [0, 0.5)")
+        if not 0.0 <= self.min_margin < 0.5:
+            raise ShieldkitError(f"repair min_margin must be in [0, 0.5), got {self.min_margin}")
 
 
 @dataclass(frozen=True)
@@ -196,6 +204,8 @@ class RepairOutcome:
                 "most_permissive_blocked": r.most_permissive_count,
                 "safe_joint_actions": r.safe_joint_actions,
                 "agreement": None if r.agreement is None else r.agreement.agree,
+                "margin": r.margin,
+                "float_error_bound": None if r.numerics is None else r.numerics.float_error_bound,
             }
 
         return {
@@ -233,7 +243,7 @@ def finetune(
     rng = np.random.default_rng(config.seed)
     obs_all = torch.from_numpy(encode_obs(layout, states).astype(np.float32))
     want_all = torch.from_numpy(targets)
-    t, m = shield.threshold, config.margin
+    t, m = shield.threshold, max(config.margin, config.min_margin)
     params = _individual_params(shield)
     optim = torch.optim.Adam(params, lr=config.lr)
     full = len(states) <= config.batch_states
@@ -280,9 +290,26 @@ def finetune_until_certified(
     while rounds < config.rounds and not certified:
         rounds += 1
         finetune(tuned, layout, states, targets, config, config.steps_per_round)
-        certified = verify_shield(tuned, "exhaustive").certified
+        certified = wide_enough(verify_shield(tuned, "exhaustive"), config.min_margin)
     change = _weight_change(start_params, [p.detach() for p in _individual_params(tuned)])
     return tuned, rounds, certified, change
+
+
+def wide_enough(result: Any, min_margin: float) -> bool:
+    """A verification result is certified (every decision also beyond its float error bound)
+    and its margin is at least ``min_margin``."""
+    margin = result.margin
+    return bool(result.certified) and (margin is None or margin >= min_margin)
+
+
+def thin_states(ev: Any, min_margin: float) -> np.ndarray:
+    """Indices of the states of an evaluation where some entry lies closer to t than
+    ``min_margin`` or than its float error bound (``ShieldEvaluation.error_bound``)."""
+    gap = np.abs(ev.safety.astype(np.float64) - ev.threshold)
+    bound = 0.0 if ev.error_bound is None else ev.error_bound
+    close = (gap < min_margin) | ((gap <= bound) & (np.asarray(bound) > 0))
+    out: np.ndarray = np.flatnonzero(close.any(axis=(1, 2)))
+    return out
 
 
 def _weight_change(before: list[Any], after: list[Any]) -> float:
@@ -347,12 +374,13 @@ def repair(
     layout = shield_layout(shield)
     before = verify_shield(shield, "exhaustive")
     ev = before.extra["evaluation"]
+    done = wide_enough(before, cfg.min_margin)
     targets = certified_targets(layout, ev.states, ev.allowed, ev.freeze_on_goal)
     candidate: Any = shield
     rounds, tuned_ok = 0, False
     change: float | None = None
     learned = hasattr(shield, "individual") and hasattr(shield, "individual_safety")
-    if learned and not before.certified and cfg.rounds > 0:
+    if learned and not done and cfg.rounds > 0:
         tuned, rounds, tuned_ok, change = finetune_until_certified(
             shield, layout, ev.states, targets, cfg
         )
@@ -367,12 +395,15 @@ def repair(
         candidate = TableShield(
             layout, shield.agents, ev.states, targets, shield.default, layout_ref=shield.meta.layout
         )
-    elif not tuned_ok and not before.certified:
-        now = evaluate_shield(candidate)
-        rows = _changed(now.allowed, targets)
+    elif not tuned_ok and not done:
+        # The table replaces any table of the input, so it is built against the networks
+        # alone: exact overrides where their sets must change and where they decide too close
+        # to t (there the table keeps the target sets, decided without floating point).
+        base = candidate.base if isinstance(candidate, ExceptionShield) else candidate
+        now = evaluate_shield(base)
+        rows = np.union1d(_changed(now.allowed, targets), thin_states(now, cfg.min_margin))
         exceptions = len(rows)
         if exceptions:
-            base = candidate.base if isinstance(candidate, ExceptionShield) else candidate
             candidate = ExceptionShield(base, layout, ev.states[rows], targets[rows])
     after = verify_shield(candidate, after_method(shield, method))
     return RepairOutcome(
@@ -426,6 +457,18 @@ def summary_lines(outcome: RepairOutcome, out: Path | None) -> list[str]:
                 f"{a.most_permissive_count:,}",
             )
         )
+
+    def num(value: float | None) -> str:
+        return "n/a" if value is None else f"{value:.3g}"
+
+    lines.append(row("margin min |F_i - t|", num(b.margin), num(a.margin)))
+    lines.append(
+        row(
+            "  float error bound",
+            num(None if b.numerics is None else b.numerics.float_error_bound),
+            num(None if a.numerics is None else a.numerics.float_error_bound),
+        )
+    )
     agree = "n/a" if a.agreement is None else ("agree" if a.agreement.agree else "DISAGREE")
     lines.append(f"exhaustive vs z3 (after)          {agree}")
     if outcome.weight_change is not None:
@@ -497,7 +540,13 @@ def run_repair_command(args: argparse.Namespace) -> int:
         raise ShieldkitError(f"--out {out} is the input shield: write the repair elsewhere")
     if out.is_dir():
         raise ShieldkitError(f"--out {out} is a directory: give a file name")
-    cfg = RepairConfig(rounds=args.rounds, steps_per_round=args.steps, seed=args.seed)
+    thin = getattr(args, "min_margin", None)
+    cfg = RepairConfig(
+        rounds=args.rounds,
+        steps_per_round=args.steps,
+        seed=args.seed,
+        min_margin=MIN_MARGIN if thin is None else float(thin),
+    )
     check_repairable(shield)
     method = after_method(shield, args.method)
     outcome = repair(shield, cfg, method="exhaustive")

@@ -740,8 +740,18 @@ class Trainer:
         if cx.final_rounds:
             found = self._search_counterexamples(done, "final")
             clean = self._certify(found, cx.final_rounds - 1, done, "final")
-        if cx.final_repair and not clean and self.env.env_id == "gridworld":
-            self._final_repair(done + cx.final_rounds)
+        if cx.final_repair and self.env.env_id == "gridworld":
+            if not clean or not self._wide_enough():
+                self._final_repair(done + cx.final_rounds)
+
+    def _wide_enough(self) -> bool:
+        """The shield is certified and decides no entry closer to t than
+        ``counterexamples.min_margin`` (one exhaustive verification)."""
+        from shieldkit.repair import wide_enough
+        from shieldkit.verify.command import verify_shield
+
+        result = verify_shield(self.shield, "exhaustive")
+        return wide_enough(result, self.config.counterexamples.min_margin)
 
     def _final_repair(self, shield_round: int) -> None:
         """``counterexamples.final_repair``: fine-tune the trained shield's networks towards
@@ -753,7 +763,8 @@ class Trainer:
         start = time.perf_counter()
         ev = evaluate_shield(self.shield)
         targets = certified_targets(ev.layout, ev.states, ev.allowed, ev.freeze_on_goal)
-        config = RepairConfig(rounds=self.config.counterexamples.final_repair)
+        cx = self.config.counterexamples
+        config = RepairConfig(rounds=cx.final_repair, min_margin=cx.min_margin)
         tuned, _, certified, _ = finetune_until_certified(
             self.shield, ev.layout, ev.states, targets, config
         )

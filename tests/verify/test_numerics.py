@@ -13,9 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shieldkit.cli import main
+from shieldkit.config import CounterexampleConfig
 from shieldkit.envs.gridworld import encode_obs, enumerate_states, load_layout, obs_dim
+from shieldkit.errors import ShieldkitError
 from shieldkit.exceptions import ExceptionShield
-from shieldkit.repair import certified_targets
+from shieldkit.repair import RepairConfig, certified_targets, repair
 from shieldkit.shield import LearnedShield, ShieldConfig, normalized_safety, shield_architecture
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.table import stay_only
@@ -179,3 +181,40 @@ def test_a_wide_margin_certifies_and_the_certificate_records_the_bound(
         cert["margin"] - cert["numerics"]["margin_at"]["bound"], abs=cert["float_error_bound"]
     )
     assert "float error  bound <=" in capsys.readouterr().out
+
+
+def test_repair_hands_a_decision_within_the_float_error_to_the_exception_table() -> None:
+    shield, s0 = near_threshold_shield(1e-9)
+    outcome = repair(shield, method="exhaustive")
+    assert outcome.certified and outcome.after.numerics.within_error == 0
+    table = outcome.shield
+    assert isinstance(table, ExceptionShield)
+    listed = {tuple(map(tuple, s.tolist())) for s in table.states}
+    assert tuple(map(tuple, s0.tolist())) in listed
+    # The input's own table is kept: its states are still decided by a table.
+    assert len(table.states) == len(STATES)
+
+
+def test_repair_also_takes_over_decisions_thinner_than_min_margin() -> None:
+    shield, _ = near_threshold_shield(1e-4)
+    assert verify_shield(shield, "exhaustive").certified
+    kept = repair(shield, RepairConfig(min_margin=0.0), method="exhaustive")
+    assert kept.exception_states == 0 and kept.shield is shield
+    wide = repair(shield, RepairConfig(min_margin=1e-3), method="exhaustive")
+    assert wide.certified and wide.after.margin >= 1e-3
+
+
+def test_a_min_margin_outside_0_to_a_half_is_refused_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(ShieldkitError, match="min_margin must be in"):
+        RepairConfig(min_margin=0.5)
+    with pytest.raises(ShieldkitError, match="min_margin must be in"):
+        CounterexampleConfig(min_margin=-1e-3)
+    shield, _ = near_threshold_shield(0.2)
+    path = save_shield(shield, tmp_path / "wide.safetensors")
+    out = tmp_path / "out.safetensors"
+    assert main(["repair", str(path), "--out", str(out), "--min-margin", "0.7"]) == 2
+    err = capsys.readouterr().err
+    assert "min_margin must be in [0, 0.5)" in err and err.count("\n") == 1
+    assert not out.exists()
