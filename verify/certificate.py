@@ -181,6 +181,8 @@ def derive_certificate(
         "map_deadlocked_states": 0 if live is None else live.map_deadlocked_total,
         "conservativeness": result.to_json()["conservativeness"],
         "margin": result.margin,
+        "float_error_bound": None if result.numerics is None else result.numerics.float_error_bound,
+        "numerics": None if result.numerics is None else result.numerics.to_json(),
         "versions": _versions(),
         "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }
@@ -336,6 +338,12 @@ class StatedShield:
     def allowed(self, obs: Any) -> Any:
         """H_i(s), as the shield decides it."""
         return self.shield.allowed(obs)
+
+    def float_error_bound(self, obs: Any) -> Any:
+        """The float error bound of the shield's F_i (``verify.numerics``)."""
+        from shieldkit.verify.numerics import safety_error_bound
+
+        return safety_error_bound(self.shield, obs)
 
 
 def stated_shield(certificate: dict[str, Any], shield: Shield) -> StatedShield:
