@@ -69,8 +69,13 @@ def _figure(width: float, height: float) -> Any:
 
 
 def _save(fig: Any, path: Path) -> Path:
-    fig.savefig(path, format="png", bbox_inches="tight")
-    return path
+    import io
+
+    from shieldkit.fileio import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def _states(n: int) -> str:
@@ -678,10 +683,10 @@ def write_sections(
         md += ["## Proofs", "", "```", appendix, "```", ""]
         page.append(f"<h2>Proofs</h2><pre>{html.escape(appendix)}</pre>")
     page.append("</body></html>")
-    (base / "report.md").write_text("\n".join(md) + "\n")
-    index = base / "index.html"
-    index.write_text("\n".join(page) + "\n")
-    return index
+    from shieldkit.fileio import atomic_write_text
+
+    atomic_write_text(base / "report.md", "\n".join(md) + "\n")
+    return atomic_write_text(base / "index.html", "\n".join(page) + "\n")
 
 
 def _slug(name: str) -> str:

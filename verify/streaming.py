@@ -30,7 +30,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
@@ -41,7 +40,7 @@ import numpy as np
 
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, encode_obs, obs_dim
 from shieldkit.errors import ShieldkitError
-from shieldkit.fileio import atomic_write_bytes, atomic_write_text
+from shieldkit.fileio import atomic_write_bytes, atomic_write_chunks, atomic_write_text
 from shieldkit.shield_io import Shield
 from shieldkit.verify.evaluation import (
     ShieldEvaluation,
@@ -645,24 +644,7 @@ def streaming_liveness(
 def _write_all_violations(path: Path, chunks: list[ChunkResult]) -> None:
     """Concatenate the chunks' JSON lines into ``path`` atomically (streamed, not in memory)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            for c in chunks:
-                fh.write(c.jsonl)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    atomic_write_chunks(path, (c.jsonl for c in chunks))
 
 
 def bound_total(parts: Iterable[int]) -> int | None:
