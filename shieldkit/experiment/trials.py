@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -17,18 +15,11 @@ from typing import TYPE_CHECKING, Any
 from shieldkit.errors import ShieldkitError, guarded
 from shieldkit.experiment.grid import TrialResult, TrialSpec
 from shieldkit.fileio import atomic_write_text, exclusive_lock
+from shieldkit.pool import ORPHANED_EXIT, WorkerPool, parent_gone
 from shieldkit.run_dir import METRICS_FILE, SHIELD_FILENAME, TRIAL_FILE, VERIFICATION_FILE
 
 if TYPE_CHECKING:
     from shieldkit.verify.results import VerificationResult
-
-
-ORPHANED_EXIT = 143
-"""A pool worker's result for a trial it did not start because the experiment process that
-queued it is gone (what the trial would exit with had SIGTERM stopped it: 128 + 15)."""
-
-_parent_pid: int | None = None
-"""In a local pool worker: the experiment process's pid (``_die_with_parent``)."""
 
 
 def run_trial(spec: TrialSpec) -> TrialResult:
@@ -39,7 +30,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     gone starts nothing: the pool had already handed it the next queued trials, and the
     parent-death SIGTERM, which stops the trial running then, is delivered only once.
     """
-    if _parent_pid is not None and os.getppid() != _parent_pid:
+    if parent_gone():
         return TrialResult(
             spec.name, ORPHANED_EXIT, 0.0, None, None, {"skipped": "experiment process gone"}
         )
@@ -53,20 +44,6 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     # (The trainer then takes the run directory's own lock, which never waits.)
     with exclusive_lock(run_dir.parent / f".{run_dir.name}.lock", wait=True):
         return _run_trial_locked(spec)
-
-
-def _die_with_parent() -> None:
-    """Pool initializer: on Linux, ask for SIGTERM when the experiment process dies, and
-    remember that process, so that no further trial starts once it is gone (``run_trial``)."""
-    global _parent_pid
-    _parent_pid = os.getppid()
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # pragma: no cover - not Linux
-        pass
 
 
 def _run_trial_locked(spec: TrialSpec) -> TrialResult:
@@ -132,14 +109,11 @@ def _verify_trial(run_dir: Path, checked: list[VerificationResult]) -> int:
 def run_local(
     specs: Sequence[TrialSpec], workers: int, on_done: Callable[[TrialResult], None] | None = None
 ) -> list[TrialResult]:
-    """Run trials on a pool of ``workers`` processes (spawned: no forked torch state)."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    """Run trials on a ``WorkerPool`` of ``workers`` processes."""
+    from concurrent.futures import as_completed
 
     results: dict[str, TrialResult] = {}
-    with ProcessPoolExecutor(
-        max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_die_with_parent
-    ) as pool:
+    with WorkerPool(workers) as pool:
         futures = {pool.submit(run_trial, s): s for s in specs}
         for fut in as_completed(futures):
             res = fut.result()

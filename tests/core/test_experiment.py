@@ -240,11 +240,12 @@ def test_a_trial_trains_with_the_config_its_shieldkit_train_flags_give(tmp_path:
 def test_a_pool_worker_whose_experiment_process_is_gone_starts_no_further_trial(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    from shieldkit import pool
     from shieldkit.experiment import trials
 
     spec = make_specs(tmp_path, 1, "ci", 600, ("shielded",), ISR_ONLY)[0]
-    monkeypatch.setattr(trials, "_parent_pid", os.getppid() + 1)  # not this process's parent
+    monkeypatch.setattr(pool, "_parent_pid", os.getppid() + 1)  # not this process's parent
     result = trials.run_trial(spec)
-    assert result.exit_code == trials.ORPHANED_EXIT and not Path(spec.run_dir).exists()
-    monkeypatch.setattr(trials, "_parent_pid", os.getppid())  # the parent is alive: it runs
+    assert result.exit_code == pool.ORPHANED_EXIT and not Path(spec.run_dir).exists()
+    monkeypatch.setattr(pool, "_parent_pid", os.getppid())  # the parent is alive: it runs
     assert trials.run_trial(spec).exit_code == 0 and Path(spec.run_dir).exists()
