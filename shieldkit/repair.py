@@ -29,6 +29,7 @@ import argparse
 import copy
 import dataclasses
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +45,7 @@ from shieldkit.envs.gridworld import (
 )
 from shieldkit.errors import ShieldkitError
 from shieldkit.exceptions import ExceptionShield
-from shieldkit.fileio import run_dir_lock
+from shieldkit.fileio import atomic_write_text, check_outputs, fsync_dir, run_dir_lock
 from shieldkit.shield_meta import Shield
 from shieldkit.table import TableShield
 
@@ -443,19 +444,37 @@ def summary_lines(outcome: RepairOutcome, out: Path | None) -> list[str]:
     return lines
 
 
+def remove_certificate(shield_path: Path) -> None:
+    """Delete the certificate beside ``shield_path`` (the file a symlink there points to; a
+    symlink stays) and fsync its folder, so that no certificate of an earlier shield survives
+    a crash once the new shield is in place. A missing one is fine."""
+    from shieldkit.verify import certificate as cert_mod
+
+    real = Path(os.path.realpath(cert_mod.default_certificate_path(shield_path)))
+    if real.is_file():
+        real.unlink()
+        fsync_dir(real.parent)
+
+
 def save_certified(
     outcome: RepairOutcome, out: Path, method: str
 ) -> tuple[RepairOutcome, Path | None]:
     """Write the repaired shield to ``out`` (a table as JSON, else safetensors) under the
     lock of its folder, read the file back and verify it with ``method``; when that is
     certified, write its certificate beside it. Returns the outcome with ``after`` the file's
-    verification, and the certificate's path (None: the file does not verify; it is left)."""
+    verification, and the certificate's path (None: the file does not verify; it is left).
+
+    Shield and certificate are written as a pair: the old certificate is removed (and its
+    folder fsynced) before the new shield is moved into place, and the new certificate is
+    written last, so a crash at any point leaves no certificate or one of the shield on disk.
+    """
     from shieldkit.shield_io import save_shield
     from shieldkit.verify import certificate as cert_mod
     from shieldkit.verify.command import load_for_verify, verify_shield
 
     # One writer at a time in the output's folder (a run directory, say).
     with run_dir_lock(out.resolve().parent):
+        remove_certificate(out)
         if isinstance(outcome.shield, TableShield):
             outcome.shield.save(out)
         else:
@@ -487,14 +506,24 @@ def set_torch_threads(threads: int) -> None:
 def run_repair_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit repair``."""
     from shieldkit.verify import certificate as cert_mod
-    from shieldkit.verify.command import load_for_verify
+    from shieldkit.verify.command import input_run_dirs, load_for_verify
 
     set_torch_threads(args.threads)
     source = Path(args.path)
     out = Path(args.out)
     shield = load_for_verify(source)
-    if out.resolve() == cert_mod.shield_file(source).resolve():
-        raise ShieldkitError(f"--out {out} is the input shield: write the repair elsewhere")
+    check_outputs(
+        outputs=[
+            ("--out", out),
+            ("--json", args.json),
+            ("the certificate of --out", cert_mod.default_certificate_path(out)),
+        ],
+        inputs=[
+            ("the input shield", cert_mod.shield_file(source)),
+            ("the certificate of the input shield", cert_mod.default_certificate_path(source)),
+        ],
+        input_dirs=input_run_dirs(source),
+    )
     if out.is_dir():
         raise ShieldkitError(f"--out {out} is a directory: give a file name")
     cfg = RepairConfig(rounds=args.rounds, steps_per_round=args.steps, seed=args.seed)
@@ -517,5 +546,5 @@ def run_repair_command(args: argparse.Namespace) -> int:
             "output": str(written) if written else None,
         }
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(data, indent=2) + "\n")
+        atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
     return EXIT_CERTIFIED if outcome.certified else EXIT_NOT_CERTIFIED

@@ -422,12 +422,49 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def input_run_dirs(path: str | Path) -> list[tuple[str, Path]]:
+    """The run directory a command reads with the shield at ``path``: ``path`` itself, or the
+    folder of a shield file that holds a run's ``config.json``; for ``fileio.check_outputs``."""
+    p = Path(path)
+    if p.is_dir():
+        return [("the input run directory", p)]
+    if (p.parent / CONFIG_FILE).is_file():
+        return [("the run directory of the input shield", p.parent)]
+    return []
+
+
+def check_verify_outputs(args: argparse.Namespace, stream: StreamOptions) -> None:
+    """ShieldkitError (one line) when an output of ``verify`` would overwrite an input: the
+    shield, the policy, a file of the run directory or of the work directory."""
+    from shieldkit.fileio import check_outputs
+    from shieldkit.verify.certificate import default_certificate_path, shield_file
+
+    certificate = default_certificate_path(args.path)
+    policy = getattr(args, "policy", None)
+    work = [] if stream.work_dir is None else [("the work directory", stream.work_dir)]
+    check_outputs(
+        outputs=[
+            ("--json", getattr(args, "json", None)),
+            ("--all-violations", stream.all_violations),
+            ("--report", getattr(args, "report", None)),
+            ("--certificate-out", getattr(args, "certificate_out", None) or certificate),
+        ],
+        inputs=[
+            ("the input shield", shield_file(args.path)),
+            ("the policy", policy),
+        ],
+        input_dirs=[*input_run_dirs(args.path), *work],
+        may_replace=[certificate],
+    )
+
+
 def run_verify_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit verify``."""
     if getattr(args, "certificate", None):
         return _recheck_certificate(args)
     method = getattr(args, "method", None)
     stream = stream_options(args, args.path)
+    check_verify_outputs(args, stream)
     if stream.backend not in ("local", "ray"):
         raise ShieldkitError(f"unknown backend {stream.backend!r}: use local or ray")
     if stream.address and stream.backend != "ray":
@@ -484,14 +521,20 @@ def run_report_command(args: argparse.Namespace) -> int:
     Exit 0 when every run's shield is certified, 1 when any verification found a violation or
     a deadlock (the report is written either way).
     """
+    from shieldkit.fileio import check_outputs
     from shieldkit.run_dir import METRICS_FILE, read_metrics
     from shieldkit.verify.report import RunSection, write_sections
 
+    for run in args.runs:
+        if not Path(run).is_dir():
+            raise ShieldkitError(f"not a run directory: {run}")
+    check_outputs(
+        outputs=[("--out", args.out)],
+        input_dirs=[("the input run directory", Path(run)) for run in args.runs],
+    )
     sections = []
     for run in args.runs:
         path = Path(run)
-        if not path.is_dir():
-            raise ShieldkitError(f"not a run directory: {path}")
         shield = load_for_verify(path)
         result = verify_shield(shield, None, stream=stream_options(args, path))
         metrics_file = path / METRICS_FILE
