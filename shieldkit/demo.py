@@ -27,6 +27,7 @@ from pathlib import Path
 
 from shieldkit.config import preset_config
 from shieldkit.errors import ShieldkitError
+from shieldkit.fileio import atomic_write_text
 
 DEMO_PRESET = "quick"
 """The preset the demo trains with (3e5 steps: about 2.5 minutes here)."""
@@ -78,11 +79,11 @@ def run_demo_command(args: argparse.Namespace) -> int:
     after = outcome.after
     after.write_json(out / "repaired-verification.json")
     _say("\n".join("      " + line for line in repair_lines(outcome, repaired_path)))
-    (out / "repair.json").write_text(json.dumps(outcome.to_json(), indent=2) + "\n")
+    atomic_write_text(out / "repair.json", json.dumps(outcome.to_json(), indent=2) + "\n")
 
     _say("[4/5] proving the architecture's guarantees with z3")
     proofs = run_all_proofs()
-    (out / "prove.json").write_text(json.dumps([asdict(r) for r in proofs], indent=2) + "\n")
+    atomic_write_text(out / "prove.json", json.dumps([asdict(r) for r in proofs], indent=2) + "\n")
     proved = all(r.holds for r in proofs)
     _say(f"      {sum(r.holds for r in proofs)}/{len(proofs)} statements hold")
 

@@ -47,7 +47,6 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 import z3
@@ -406,5 +405,7 @@ def run_prove_command(args: argparse.Namespace) -> int:
     results = run_all_proofs()
     print(format_table(results))
     if getattr(args, "json", None):
-        Path(args.json).write_text(json.dumps([asdict(r) for r in results], indent=2) + "\n")
+        from shieldkit.fileio import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps([asdict(r) for r in results], indent=2) + "\n")
     return 0 if all(r.holds for r in results) else 1
