@@ -246,7 +246,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--work-dir",
         default=None,
         metavar="DIR",
-        help="keep each finished chunk in DIR; a killed check rerun with it resumes there",
+        help="keep each finished chunk in DIR; a killed check rerun with it resumes there (a "
+        "chunk that is not this check's, or is damaged, is recomputed)",
+    )
+    # The default is shieldkit.verify.cost.DEFAULT_MAX_STATES (a test checks they agree).
+    p.add_argument(
+        "--max-states",
+        type=int,
+        default=50_000_000,
+        metavar="N",
+        help="refuse (exit 2) a check of more than N states, counted before enumerating; one "
+        "that needs more memory than is available is refused too",
     )
     p.add_argument(
         "--backend",

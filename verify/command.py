@@ -201,7 +201,21 @@ def verify_shield(
 
             return verify_streaming(shield, opts, runner=ray_runner(opts.address))
         return verify_exhaustive(shield, options=opts)
-    evaluation = evaluate_shield(shield)
+    from shieldkit.verify.cost import DEFAULT_MAX_STATES, check_feasible
+    from shieldkit.verify.evaluation import check_shield_fits, shield_layout
+
+    # z3 and both evaluate every state at once: refuse what cannot fit before enumerating.
+    layout = shield_layout(shield)
+    check_shield_fits(shield, layout)
+    limit = None if stream is None else stream.max_states
+    check_feasible(
+        layout,
+        shield.meta.agents,
+        max_states=DEFAULT_MAX_STATES if limit is None else limit,
+        in_memory=True,
+        method=method,
+    )
+    evaluation = evaluate_shield(shield, layout)
     from shieldkit.verify import smt
 
     if method == "z3":
@@ -388,6 +402,7 @@ def stream_options(args: argparse.Namespace, path: str | Path) -> StreamOptions:
         backend=str(getattr(args, "backend", None) or "local"),
         address=getattr(args, "address", None),
         shield_sha256=sha,
+        max_states=getattr(args, "max_states", None),
     )
 
 

@@ -89,12 +89,13 @@ def ray_runner(address: str | None, num_cpus: int | None = None) -> Any:
         try:
             task = ray.remote(num_cpus=1)(check_chunk_bytes)
             shield_ref = ray.put(shield)
-            pending = {task.remote(shield_ref, plan, lo, hi): lo for lo, hi in ranges}
+            pending = {task.remote(shield_ref, plan, lo, hi): (lo, hi) for lo, hi in ranges}
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1)
                 for ref in done:
-                    pending.pop(ref)
-                    yield ChunkResult.from_bytes(ray.get(ref))
+                    lo, hi = pending.pop(ref)
+                    # Checked as a chunk read from a work directory is (a BadChunk is exit 2).
+                    yield ChunkResult.from_bytes(ray.get(ref), plan, lo, hi)
         finally:
             if started:
                 ray.shutdown()

@@ -21,15 +21,30 @@ Chunks are independent: ``--backend ray`` runs them as Ray tasks (``verify.distr
 the reduction, in chunk order, is the same, so the result is identical. With a work directory
 every finished chunk is written atomically (``shieldkit.fileio``), and a killed check resumes
 from the chunks it finished. ``--all-violations FILE`` streams every violation to JSON lines.
+
+A chunk read back (from the work directory, or from a Ray worker) is never trusted: its file
+records what it was computed for (``ChunkPlan.binding``: the shield's SHA-256, the layout
+text, env config, K, threshold, chunk size, listing options and its own range [lo, hi)) and
+a SHA-256 over its content, and ``ChunkResult.from_bytes`` checks both, then every array's
+dtype and shape against the plan and the counts against the allowed masks (the empty sets and
+their listing, the listed violations' actions, the per-agent totals), and a resumed chunk's
+masks are compared with the shield's own on a random sample of its states
+(``spot_check``). A chunk that fails any of this, or cannot be read at all, is recomputed;
+one line on stderr says so and ``result.extra["rejected_chunks"]`` counts them.
+
+Before anything is enumerated, ``verify.cost.check_feasible`` estimates the states, time and
+memory and refuses (one line, exit 2) a check above ``--max-states`` or the available memory.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -79,8 +94,22 @@ KEEP_EVALUATION_UP_TO = 131_072
 """A check of at most this many states also keeps the whole ``ShieldEvaluation`` in
 ``result.extra["evaluation"]`` (reports and repair read it), as the one-chunk path did."""
 
-FORMAT = "shieldkit.verify-chunks/1"
-"""Format of a work directory's ``manifest.json``."""
+FORMAT = "shieldkit.verify-chunks/2"
+"""Format of a work directory's ``manifest.json`` and of its chunk files (version 2: each
+chunk records what it was computed for and a checksum of its content)."""
+
+SPOT_CHECK_STATES = 64
+"""States of each resumed chunk whose allowed sets are recomputed from the shield and
+compared with the chunk's (chosen at random, so a chunk cannot be made to pass them)."""
+
+COUNT_KEYS = (
+    "violations", "same_cell", "swap", "violating_states", "empty", "safe_total", "blocked",
+    "most_permissive",
+)  # fmt: skip
+"""The keys of ``ChunkResult.counts``."""
+
+VIOLATION_KEYS = ("state", "i", "j", "a_i", "a_j", "joint", "kind")
+"""The keys of ``ChunkResult.violations`` (``violation_arrays``)."""
 
 KIND_NAMES = ("same_cell", "swap")
 """Violation kinds by code."""
@@ -106,9 +135,13 @@ class StreamOptions:
     address: str | None = None
     """Ray cluster address (``--address``); None starts a local Ray."""
     shield_sha256: str | None = None
-    """SHA-256 of the shield file, recorded in the work directory's manifest."""
+    """SHA-256 of the shield file, recorded in the work directory's manifest and in every
+    chunk file; None: ``shield_digest`` of the shield object (with a work directory)."""
     liveness: bool = True
     """Decide property (3) (needs every state)."""
+    max_states: int | None = None
+    """Refuse a check of more states than this (``--max-states``; None: the default,
+    ``verify.cost.DEFAULT_MAX_STATES``)."""
 
 
 @dataclass(frozen=True)
@@ -138,6 +171,10 @@ class ChunkPlan:
     """Whether chunks compute the most permissive bound (``verify.permissive``), as they do
     for K <= ``BOUND_MAX_AGENTS``; False for a check of some of the states, which reports none
     (``verify.exhaustive.check_evaluation``)."""
+    shield_sha256: str | None = None
+    """SHA-256 of the shield (its file's, or ``shield_digest``) that every chunk records."""
+    env_config: str = "{}"
+    """The shield's env config as canonical JSON (sorted keys), which every chunk records."""
 
     def ranges(self) -> list[tuple[int, int]]:
         """The chunks' index ranges, in order."""
@@ -145,6 +182,27 @@ class ChunkPlan:
             (lo, min(self.count, lo + self.chunk_size))
             for lo in range(0, self.count, self.chunk_size)
         ]
+
+    def binding(self, lo: int, hi: int) -> dict[str, Any]:
+        """What the chunk of states [lo, hi) of this check is bound to (its file records it,
+        and a chunk that records anything else is not one of this check's)."""
+        return {
+            "format": FORMAT,
+            "shield_sha256": self.shield_sha256,
+            "layout_text": self.layout.text,
+            "env_config": json.loads(self.env_config),
+            "agents": self.agents,
+            "threshold": self.threshold,
+            "freeze_on_goal": self.freeze_on_goal,
+            "states": self.count,
+            "chunk_size": self.chunk_size,
+            "lo": lo,
+            "hi": hi,
+            "max_listed": self.max_listed,
+            "want_jsonl": self.want_jsonl,
+            "keep_evaluation": self.keep_evaluation,
+            "bound": self.bound,
+        }
 
 
 @dataclass(frozen=True)
@@ -177,49 +235,203 @@ class ChunkResult:
     seconds: dict[str, float] = field(default_factory=dict)
     """Time of the chunk's parts (``evaluate``, ``classify``)."""
 
-    def to_bytes(self) -> bytes:
-        """The chunk as an ``.npz`` file's bytes (what the work directory holds)."""
+    def to_bytes(self, plan: ChunkPlan) -> bytes:
+        """The chunk as an ``.npz`` file's bytes (what the work directory holds): its arrays,
+        its ``plan.binding`` and a SHA-256 over all of them (``from_bytes`` checks both)."""
+        meta = {
+            "lo": self.lo, "hi": self.hi, "counts": self.counts, "margin": self.margin,
+            "seconds": self.seconds, "binding": plan.binding(self.lo, self.hi),
+        }  # fmt: skip
         arrays: dict[str, np.ndarray] = {
             "codes": self.codes,
             "empty": self.empty,
             "allowed_sum": self.allowed_sum,
             "violating_cells": self.violating_cells,
             "jsonl": np.frombuffer(self.jsonl, dtype=np.uint8),
-            "meta": np.frombuffer(
-                json.dumps(
-                    {"lo": self.lo, "hi": self.hi, "counts": self.counts, "margin": self.margin,
-                     "seconds": self.seconds}
-                ).encode(),
-                dtype=np.uint8,
-            ),
-        }  # fmt: skip
+            # JSON writes inf as Infinity, which json.loads reads back.
+            "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+        }
         for key, value in self.violations.items():
             arrays[f"v_{key}"] = value
         if self.safety is not None:
             arrays["safety"] = self.safety
+        arrays["sha256"] = np.frombuffer(_checksum(arrays).encode(), dtype=np.uint8)
         buf = io.BytesIO()
         np.savez(buf, **arrays)  # type: ignore[arg-type]
         return buf.getvalue()
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> ChunkResult:
-        """Inverse of ``to_bytes``."""
-        with np.load(io.BytesIO(data)) as z:
-            meta = json.loads(bytes(z["meta"]).decode())
-            return cls(
-                lo=int(meta["lo"]),
-                hi=int(meta["hi"]),
-                codes=z["codes"],
-                counts={k: int(v) for k, v in meta["counts"].items()},
-                margin=float(meta["margin"]),
-                violations={k[2:]: z[k] for k in z.files if k.startswith("v_")},
-                empty=z["empty"],
-                allowed_sum=z["allowed_sum"],
-                violating_cells=z["violating_cells"],
-                jsonl=bytes(z["jsonl"]),
-                safety=z["safety"] if "safety" in z.files else None,
-                seconds={k: float(v) for k, v in meta.get("seconds", {}).items()},
-            )
+    def from_bytes(cls, data: bytes, plan: ChunkPlan, lo: int, hi: int) -> ChunkResult:
+        """Inverse of ``to_bytes`` for the chunk [lo, hi) of ``plan``; ``BadChunk`` (naming
+        why) for bytes that cannot be read, whose checksum fails, that were computed for
+        anything else, or whose arrays do not fit the plan and each other."""
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                arrays = {name: z[name] for name in z.files}
+        except Exception as exc:  # whatever a damaged file raises, it is damaged
+            raise BadChunk(f"unreadable ({type(exc).__name__})") from None
+        try:
+            return _checked_chunk(arrays, plan, lo, hi)
+        except BadChunk:
+            raise
+        except Exception as exc:  # a field of the wrong type or shape
+            raise BadChunk(f"inconsistent ({type(exc).__name__})") from None
+
+
+class BadChunk(ShieldkitError):
+    """A chunk file that is not a valid chunk of this check (the message says why)."""
+
+
+def _checksum(arrays: dict[str, np.ndarray]) -> str:
+    """Hex SHA-256 over every array but ``sha256``: its name, dtype, shape and bytes."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        if name == "sha256":
+            continue
+        value = np.ascontiguousarray(arrays[name])
+        digest.update(json.dumps([name, value.dtype.str, list(value.shape)]).encode())
+        digest.update(value.tobytes())
+    return digest.hexdigest()
+
+
+def _expect(
+    arrays: dict[str, np.ndarray], name: str, dtype: Any, shape: tuple[int | None, ...]
+) -> np.ndarray:
+    """``arrays[name]``, or BadChunk unless it has ``dtype`` and ``shape`` (None: any length)."""
+    value = arrays[name]
+    if (
+        value.dtype != np.dtype(dtype)
+        or len(value.shape) != len(shape)
+        or any(want is not None and got != want for got, want in zip(value.shape, shape))
+    ):
+        raise BadChunk(
+            f"{name} is {value.dtype}{list(value.shape)}, expected "
+            f"{np.dtype(dtype)}{['*' if d is None else d for d in shape]}"
+        )
+    return value
+
+
+def _checked_chunk(arrays: dict[str, np.ndarray], plan: ChunkPlan, lo: int, hi: int) -> ChunkResult:
+    """The ChunkResult of a chunk file's arrays, after checking them (``from_bytes``)."""
+    if "sha256" not in arrays or "meta" not in arrays:
+        raise BadChunk("not a chunk of this format (no checksum)")
+    if bytes(_expect(arrays, "sha256", np.uint8, (64,))).decode() != _checksum(arrays):
+        raise BadChunk("its checksum does not match its content")
+    meta = json.loads(bytes(_expect(arrays, "meta", np.uint8, (None,))).decode())
+    want = json.loads(json.dumps(plan.binding(lo, hi)))
+    theirs = meta.get("binding")
+    if not isinstance(theirs, dict):
+        raise BadChunk("it records no binding")
+    for key in want:
+        if theirs.get(key) != want[key]:
+            what = "another shield" if key == "shield_sha256" else f"another {key}"
+            raise BadChunk(f"it was computed for {what}")
+    if set(theirs) != set(want):
+        raise BadChunk("it records an unknown binding")
+    n, k, f = hi - lo, plan.agents, len(plan.layout.floor_cells)
+    names = {"codes", "empty", "allowed_sum", "violating_cells", "jsonl", "meta", "sha256"}
+    names |= {f"v_{key}" for key in VIOLATION_KEYS}
+    if plan.keep_evaluation:
+        names.add("safety")
+    if set(arrays) != names:
+        raise BadChunk(f"it holds the arrays {sorted(arrays)}, expected {sorted(names)}")
+    codes = _expect(arrays, "codes", np.uint8, (n, k))
+    if n and int(codes.max()) > int(ALL_ACTIONS):
+        raise BadChunk("an allowed mask has bits beyond the actions")
+    counts = meta["counts"]
+    if not isinstance(counts, dict) or set(counts) != set(COUNT_KEYS):
+        raise BadChunk("its counts have other keys")
+    if any(type(v) is not int for v in counts.values()):
+        raise BadChunk("a count is not an integer")
+    computes_bound = plan.bound and k <= BOUND_MAX_AGENTS
+    if min(v for key, v in counts.items() if key != "most_permissive") < 0 or (
+        (counts["most_permissive"] >= 0) != computes_bound
+    ):
+        raise BadChunk("a count is out of range")
+    if counts["same_cell"] + counts["swap"] != counts["violations"]:
+        raise BadChunk("its violation kinds do not add up to its violations")
+    if counts["violating_states"] > n or counts["blocked"] > counts["safe_total"]:
+        raise BadChunk("a count exceeds the chunk's states")
+    margin = meta["margin"]
+    if type(margin) is not float or not 0.0 <= margin < math.inf:
+        raise BadChunk("its margin is not a finite number")
+    # The empty sets follow from the masks: recompute them.
+    empty = _expect(arrays, "empty", np.int64, (None, 2))
+    zero = np.argwhere(codes == 0)
+    if counts["empty"] != len(zero):
+        raise BadChunk("its empty-set count does not match its masks")
+    if plan.max_listed is not None:
+        zero = zero[: plan.max_listed]
+    zero[:, 0] += lo
+    if not np.array_equal(empty, zero):
+        raise BadChunk("its listed empty sets do not match its masks")
+    va = {key: arrays[f"v_{key}"] for key in VIOLATION_KEYS}
+    listed = counts["violations"]
+    if plan.max_listed is not None:
+        listed = min(listed, plan.max_listed)
+    for key in VIOLATION_KEYS:
+        _expect(arrays, f"v_{key}", np.int64, (listed, k) if key == "joint" else (listed,))
+    _check_violations(va, codes, lo, hi, k)
+    sums = _expect(arrays, "allowed_sum", np.int64, (k, f))
+    cells = _expect(arrays, "violating_cells", np.int64, (k, f))
+    if (sums < 0).any() or not np.array_equal(
+        sums.sum(axis=1), POPCOUNT[codes].astype(np.int64).sum(axis=0)
+    ):
+        raise BadChunk("its per-cell allowed counts do not match its masks")
+    if (cells < 0).any() or (cells.sum(axis=1) != counts["violating_states"]).any():
+        raise BadChunk("its per-cell violating counts do not match its violating states")
+    jsonl = bytes(_expect(arrays, "jsonl", np.uint8, (None,)))
+    if jsonl.count(b"\n") != (counts["violations"] if plan.want_jsonl else 0):
+        raise BadChunk("its JSON lines do not match its violations")
+    safety = None
+    if plan.keep_evaluation:
+        safety = _expect(arrays, "safety", np.float32, (n, k, NUM_ACTIONS))
+        if not np.array_equal(bits_to_codes(safety > plan.threshold), codes):
+            raise BadChunk("its safety values do not give its masks")
+    seconds = meta.get("seconds", {})
+    if not isinstance(seconds, dict):
+        raise BadChunk("its timings are not a mapping")
+    return ChunkResult(
+        lo=lo,
+        hi=hi,
+        codes=codes,
+        counts=dict(counts),
+        margin=margin,
+        violations=va,
+        empty=empty,
+        allowed_sum=sums,
+        violating_cells=cells,
+        jsonl=jsonl,
+        safety=safety,
+        seconds={str(key): float(v) for key, v in seconds.items()},
+    )
+
+
+def _check_violations(
+    va: dict[str, np.ndarray], codes: np.ndarray, lo: int, hi: int, k: int
+) -> None:
+    """BadChunk unless the listed violations lie in [lo, hi), in order, with agents i < j,
+    actions in range that their joint action holds and their states' masks allow."""
+    state, i, j, a_i, a_j, kind = (va[key] for key in ("state", "i", "j", "a_i", "a_j", "kind"))
+    if not len(state):
+        return
+    joint = va["joint"]
+    rows = np.arange(len(state))
+    ok = (
+        (state >= lo).all() and (state < hi).all() and (np.diff(state) >= 0).all()
+        and (0 <= i).all() and (i < j).all() and (j < k).all()
+        and ((kind == 0) | (kind == 1)).all()
+        and (joint >= 0).all() and (joint < NUM_ACTIONS).all()
+    )  # fmt: skip
+    if not ok:
+        raise BadChunk("a listed violation is out of range")
+    if not (np.array_equal(joint[rows, i], a_i) and np.array_equal(joint[rows, j], a_j)):
+        raise BadChunk("a listed violation's joint action does not hold its actions")
+    allowed = codes[state - lo]
+    bit_i = (allowed[rows, i] >> a_i.astype(np.uint8)) & 1
+    bit_j = (allowed[rows, j] >> a_j.astype(np.uint8)) & 1
+    if not (bit_i.all() and bit_j.all()):
+        raise BadChunk("a listed violation's actions are not allowed by its masks")
 
 
 def _jsonl(pos: np.ndarray, va: dict[str, np.ndarray]) -> bytes:
@@ -352,7 +564,7 @@ def classify_chunk(
 
 def check_chunk_bytes(shield: Shield, plan: ChunkPlan, lo: int, hi: int) -> bytes:
     """``check_chunk`` as ``.npz`` bytes (what a Ray task returns: one buffer, no pickles)."""
-    return check_chunk(shield, plan, lo, hi).to_bytes()
+    return check_chunk(shield, plan, lo, hi).to_bytes(plan)
 
 
 # -- bad input --------------------------------------------------------------------------------
@@ -393,11 +605,12 @@ def check_chunk_size(layout: Layout, agents: int, chunk_size: int) -> None:
 # -- the work directory (resume) --------------------------------------------------------------
 
 
-def _manifest(plan: ChunkPlan, options: StreamOptions) -> dict[str, Any]:
+def _manifest(plan: ChunkPlan) -> dict[str, Any]:
     return {
         "format": FORMAT,
-        "shield_sha256": options.shield_sha256,
+        "shield_sha256": plan.shield_sha256,
         "layout_text": plan.layout.text,
+        "env_config": json.loads(plan.env_config),
         "agents": plan.agents,
         "threshold": plan.threshold,
         "freeze_on_goal": plan.freeze_on_goal,
@@ -408,11 +621,12 @@ def _manifest(plan: ChunkPlan, options: StreamOptions) -> dict[str, Any]:
     }
 
 
-def open_work_dir(path: Path, plan: ChunkPlan, options: StreamOptions) -> None:
-    """Create ``path`` with its manifest, or check that it holds chunks of this very check."""
+def open_work_dir(path: Path, plan: ChunkPlan) -> None:
+    """Create ``path`` with its manifest, or check that it holds chunks of this very check
+    (each chunk file is checked again when it is read: ``ChunkResult.from_bytes``)."""
     path.mkdir(parents=True, exist_ok=True)
     manifest = path / "manifest.json"
-    mine = _manifest(plan, options)
+    mine = _manifest(plan)
     if manifest.is_file():
         try:
             theirs = json.loads(manifest.read_text())
@@ -433,17 +647,81 @@ def _chunk_path(work: Path, lo: int) -> Path:
     return work / f"chunk-{lo:012d}.npz"
 
 
-def load_finished(work: Path | None, lo: int) -> ChunkResult | None:
-    """The chunk starting at ``lo`` from the work directory, if it finished there."""
+def load_finished(work: Path | None, plan: ChunkPlan, lo: int, hi: int) -> ChunkResult | None:
+    """The chunk [lo, hi) of ``plan`` from the work directory, if it finished there; BadChunk
+    (naming why) for a file that is not a valid chunk of this check."""
     if work is None:
         return None
     path = _chunk_path(work, lo)
     if not path.is_file():
         return None
     try:
-        return ChunkResult.from_bytes(path.read_bytes())
-    except (OSError, ValueError, KeyError):
-        return None  # a damaged file is recomputed
+        data = path.read_bytes()
+    except OSError as exc:
+        raise BadChunk(f"unreadable ({exc.strerror or type(exc).__name__})") from None
+    return ChunkResult.from_bytes(data, plan, lo, hi)
+
+
+def spot_check(
+    shield: Shield, plan: ChunkPlan, chunk: ChunkResult, rng: np.random.Generator
+) -> None:
+    """BadChunk unless the shield's allowed sets equal the chunk's masks on
+    ``SPOT_CHECK_STATES`` of its states drawn by ``rng`` (a resumed chunk made for another
+    shield, whatever it records, differs from this one's somewhere)."""
+    space, _ = tables_for(plan.layout, plan.agents, plan.freeze_on_goal)
+    n = chunk.hi - chunk.lo
+    rows = np.sort(rng.choice(n, size=min(n, SPOT_CHECK_STATES), replace=False))
+    cells = space.unrank(chunk.lo + rows)
+    safety = np.asarray(shield.safety(encode_obs(plan.layout, space.positions(cells))))
+    if safety.shape != (len(rows), plan.agents, NUM_ACTIONS):
+        raise ShieldkitError(
+            f"shield.safety returned shape {list(safety.shape)}, expected "
+            f"{[len(rows), plan.agents, NUM_ACTIONS]}"
+        )
+    differ = np.flatnonzero((bits_to_codes(safety > plan.threshold) != chunk.codes[rows]).any(1))
+    if len(differ):
+        raise BadChunk(
+            f"the shield's allowed sets differ from its masks in state {chunk.lo + rows[differ[0]]}"
+        )
+
+
+def shield_digest(shield: Shield) -> str | None:
+    """Hex SHA-256 of what defines an in-memory shield (its metadata and its table, exception
+    table or weights), or None for a shield of a kind it does not know."""
+    from shieldkit.exceptions import ExceptionShield
+    from shieldkit.table import TableShield
+
+    digest = hashlib.sha256(shield.meta.to_json().encode())
+    layers: list[Any] = [shield]
+    while isinstance(layers[-1], ExceptionShield):
+        layers.append(layers[-1].base)
+    for layer in layers:
+        if isinstance(layer, ExceptionShield):
+            digest.update(layer.metadata().encode())
+            arrays = layer.tensors()
+        elif isinstance(layer, TableShield):
+            digest.update(json.dumps(layer.to_json(), sort_keys=True).encode())
+            arrays = {}
+        elif callable(getattr(layer, "state_dict", None)):
+            import torch
+
+            # Raw bytes (as uint8) so every dtype, bfloat16 too, is hashed exactly.
+            arrays = {
+                f"{name}:{t.dtype}:{list(t.shape)}": t.detach()
+                .to("cpu")
+                .contiguous()
+                .reshape(-1)
+                .view(torch.uint8)
+                .numpy()
+                for name, t in layer.state_dict().items()
+            }
+        else:
+            return None
+        for name in sorted(arrays):
+            value = np.ascontiguousarray(arrays[name])
+            digest.update(json.dumps([name, value.dtype.str, list(value.shape)]).encode())
+            digest.update(value.tobytes())
+    return digest.hexdigest()
 
 
 # -- running the chunks -----------------------------------------------------------------------
@@ -495,7 +773,19 @@ def verify_streaming(
     check_chunk_size(lay, k, opts.chunk_size)
     if opts.max_listed is not None and opts.max_listed < 0:
         raise ShieldkitError(f"--max-violations must be 0 or more, got {opts.max_listed}")
+    from shieldkit.verify.cost import DEFAULT_MAX_STATES, check_feasible
+
+    limit = DEFAULT_MAX_STATES if opts.max_states is None else opts.max_states
+    check_feasible(lay, k, max_states=limit)
     freeze = bool(shield.meta.env_config.get("freeze_on_goal", True))
+    digest = opts.shield_sha256
+    if digest is None and opts.work_dir is not None:
+        digest = shield_digest(shield)
+        if digest is None:
+            raise ShieldkitError(
+                f"--work-dir binds its chunks to the shield's file or contents, and this "
+                f"{type(shield).__name__} has neither; verify its file, or run without --work-dir"
+            )
     space, tables = tables_for(lay, k, freeze)
     keep_ev = space.count <= min(KEEP_EVALUATION_UP_TO, opts.chunk_size)
     plan = ChunkPlan(
@@ -508,23 +798,36 @@ def verify_streaming(
         max_listed=opts.max_listed,
         want_jsonl=opts.all_violations is not None,
         keep_evaluation=keep_ev,
+        shield_sha256=digest,
+        env_config=json.dumps(dict(shield.meta.env_config), sort_keys=True),
     )
     if opts.work_dir is not None:
-        open_work_dir(Path(opts.work_dir), plan, opts)
+        open_work_dir(Path(opts.work_dir), plan)
     work = None if opts.work_dir is None else Path(opts.work_dir)
     ranges = plan.ranges()
     done: dict[int, ChunkResult] = {}
-    for lo, _ in ranges:
-        found = load_finished(work, lo)
-        if found is not None:
-            done[lo] = found
+    rejected: list[str] = []
+    rng = np.random.default_rng()  # fresh entropy: no file can know which states are checked
+    for lo, hi in ranges:
+        try:
+            found = load_finished(work, plan, lo, hi)
+            if found is not None:
+                spot_check(shield, plan, found, rng)
+                done[lo] = found
+        except BadChunk as exc:
+            rejected.append(f"{_chunk_path(Path(), lo).name}: {exc}")
+    if rejected:
+        sys.stderr.write(
+            f"shieldkit: {work}: recomputing {len(rejected):,} chunk file(s) that are not "
+            f"valid chunks of this check (first {rejected[0]})\n"
+        )
     todo = [r for r in ranges if r[0] not in done]
     resumed = len(done)
     with _bar(opts, space.count, "verify", "states") as bar:
         bar.update(sum(c.hi - c.lo for c in done.values()))
         for res in (runner or run_local)(shield, plan, todo):
             if work is not None:
-                atomic_write_bytes(_chunk_path(work, res.lo), res.to_bytes())
+                atomic_write_bytes(_chunk_path(work, res.lo), res.to_bytes(plan))
             done[res.lo] = res
             bar.update(res.hi - res.lo)
     chunks = [done[lo] for lo, _ in ranges]
@@ -534,6 +837,8 @@ def verify_streaming(
     extra.update(
         chunks=len(chunks),
         resumed_chunks=resumed,
+        rejected_chunks=len(rejected),
+        rejected=tuple(rejected),
         chunk_size=plan.chunk_size,
         backend=opts.backend,
         check_seconds=checked - start,

@@ -230,7 +230,7 @@ def test_a_chunk_round_trips_through_its_file_bytes() -> None:
 
     plan = ChunkPlan(ISR, 2, 0.5, True, space.count, 500, 10, True, False)
     chunk = check_chunk(shield, plan, 500, 1000)
-    back = ChunkResult.from_bytes(chunk.to_bytes())
+    back = ChunkResult.from_bytes(chunk.to_bytes(plan), plan, 500, 1000)
     assert back.counts == chunk.counts and back.jsonl == chunk.jsonl
     assert np.array_equal(back.codes, chunk.codes)
     assert all(np.array_equal(back.violations[k], v) for k, v in chunk.violations.items())
