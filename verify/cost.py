@@ -1,7 +1,7 @@
 """What a check of every state costs, estimated before anything is enumerated.
 
 A gridworld with F floor cells and K agents has F! / (F - K)! states: 1,806 for ISR with
-K = 2, 2.96 million with K = 4, about 2e17 for K = 10 on a 72-cell map. A check of every state
+K = 2, 2.96 million with K = 4, 1.9e18 for K = 10 on a 72-cell map. A check of every state
 must refuse the last at once instead of walking its index range for ever, so every exhaustive
 check (streaming, z3, both, and ``shieldkit repair`` / ``report`` through them) first calls
 ``check_feasible``: it counts the states and the liveness search's dense keys (F^K) with
@@ -73,12 +73,15 @@ class CheckEstimate:
     """The states per second the estimate assumes."""
 
 
-def estimate_check(layout: Layout, agents: int, *, in_memory: bool = False) -> CheckEstimate:
+def estimate_check(
+    layout: Layout, agents: int, *, in_memory: bool = False, liveness: bool = True
+) -> CheckEstimate:
     """The cost of checking every state of ``layout`` with ``agents`` agents, by arithmetic on
     Python integers (ShieldkitError when the layout has no room for K agents or goals).
 
     ``in_memory``: the z3 / both methods, which evaluate every state at once; else the
-    streaming exhaustive check, whose chunks come and go.
+    streaming exhaustive check, whose chunks come and go. ``liveness``: whether property (3)
+    is decided (its search's tables count).
     """
     try:
         check_agents(layout, agents)
@@ -93,7 +96,7 @@ def estimate_check(layout: Layout, agents: int, *, in_memory: bool = False) -> C
     ) + STREAM_BYTES_PER_STATE
     # PairTables: same/swap masks [K, K, F, F, A] and their uint64 words, moves [K, F, F].
     tables = k * k * f * f * (2 * NUM_ACTIONS + 16) + k * f * f
-    memory = states * per_state + keys * LIVENESS_BYTES_PER_KEY + tables
+    memory = states * per_state + (keys * LIVENESS_BYTES_PER_KEY if liveness else 0) + tables
     rate = Z3_STATES_PER_SECOND if in_memory else STREAM_STATES_PER_SECOND
     return CheckEstimate(layout.name, k, states, keys, memory, states / rate, rate)
 
@@ -106,16 +109,17 @@ def check_feasible(
     in_memory: bool = False,
     available: int | None = None,
     method: str = "exhaustive",
+    liveness: bool = True,
 ) -> CheckEstimate:
     """The estimate (``estimate_check``), or a one-line ShieldkitError when the check has more
     states than ``max_states`` (None: no limit) or needs more memory than ``available``
     (None: what the machine has available now, ``verify.streaming.available_memory``).
 
-    ``method`` names the check in the message.
+    ``method`` names the check in the message; ``liveness`` as in ``estimate_check``.
     """
     if max_states is not None and max_states <= 0:
         raise ShieldkitError(f"--max-states must be a positive number of states, got {max_states}")
-    est = estimate_check(layout, agents, in_memory=in_memory)
+    est = estimate_check(layout, agents, in_memory=in_memory, liveness=liveness)
     if available is None:
         from shieldkit.verify.streaming import available_memory
 
@@ -142,7 +146,7 @@ def check_feasible(
             "(--backend ray spreads the chunks over a cluster)"
         )
     if in_memory:
-        streamed = estimate_check(layout, agents)
+        streamed = estimate_check(layout, agents, liveness=liveness)
         fits = streamed.memory_bytes <= available
         if fits and (max_states is None or streamed.states <= max_states):
             advice = "use --method exhaustive, which streams over the states"

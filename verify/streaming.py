@@ -776,7 +776,7 @@ def verify_streaming(
     from shieldkit.verify.cost import DEFAULT_MAX_STATES, check_feasible
 
     limit = DEFAULT_MAX_STATES if opts.max_states is None else opts.max_states
-    check_feasible(lay, k, max_states=limit)
+    check_feasible(lay, k, max_states=limit, liveness=opts.liveness)
     freeze = bool(shield.meta.env_config.get("freeze_on_goal", True))
     digest = opts.shield_sha256
     if digest is None and opts.work_dir is not None:

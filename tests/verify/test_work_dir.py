@@ -297,6 +297,10 @@ def test_the_estimated_memory_covers_what_the_liveness_search_reports() -> None:
     result = verify_streaming(allow_everything(small, 3))
     assert result.liveness is not None and result.liveness.memory_bytes is not None
     assert estimate_check(small, 3).memory_bytes >= result.liveness.memory_bytes
+    assert (
+        estimate_check(small, 3, liveness=False).memory_bytes
+        < estimate_check(small, 3).memory_bytes
+    )
 
 
 def _ten_agent_table(tmp_path: Path) -> Path:
