@@ -11,7 +11,7 @@ from typing import Any
 
 from shieldkit.envs.base import VecEnv
 
-ENV_IDS = ("gridworld", "overcooked")
+ENV_IDS = ("gridworld", "overcooked", "fleet")
 """The environment ids ``make`` knows."""
 
 
@@ -42,4 +42,8 @@ def make(
             seed,
             **overrides,
         )
+    if env_id == "fleet":
+        from shieldkit.envs.fleet import make_fleet
+
+        return make_fleet(layout, agents, num_envs, seed, **overrides)
     raise ValueError(f"unknown environment {env_id!r}: known environments are {', '.join(ENV_IDS)}")

@@ -1,0 +1,483 @@
+"""The fleet gridworld: K agents (up to thousands) on a large map, vectorized over B envs.
+
+Rules (docs/design.md, "Fleet"; the gridworld-collision rules with per-agent goals drawn on
+any map):
+
+- Each episode starts the K agents on distinct free cells with distinct goals: drawn per
+  episode (seeded; 2K distinct free cells, so no agent starts on any goal) or the first K lines
+  of a MovingAI scenario (the same instance every episode).
+- A move into an obstacle or off the map leaves the agent in place (a wall bump). Under
+  ``on_goal="freeze"`` an agent on its goal stays there and its actions are ignored; under
+  ``on_goal="restart"`` (lifelong, POGEMA's ``on_target="restart"``) an agent that reaches its
+  goal gets a new one at once (distinct from every other agent's goal and from its own cell).
+- The joint action is unsafe when two agents' next positions (after wall blocking and
+  freezing) are equal or two agents exchange cells; following into a vacated cell is safe.
+  ``info["unsafe"]`` [B] flags it, ``info["collisions"]`` [B] counts the colliding agent
+  pairs, ``info["colliding"]`` [B, K] marks the agents in them.
+- Collision treatment (``collision``): ``"block"`` (default) keeps every colliding agent in
+  place (repeated until no agent collides, since a blocked agent can block a follower) and the
+  episode goes on, as in POGEMA's ``block_both``: with hundreds of agents some pair collides in
+  almost every step, so ending the episode would end every episode at once. ``"terminate"`` is
+  the paper's rule for training: the step gives ``unsafe_reward`` and ends the episode.
+- Rewards: agent i gets ``step_reward`` (while not frozen) + ``wall_penalty`` per bump +
+  ``collision_penalty`` when it collides + ``goal_reward`` when it reaches its goal,
+  in ``info["agent_reward"]`` [B, K]; ``reward`` [B] is the team reward, their sum
+  (``unsafe_reward`` instead on a terminating unsafe step). Under freeze the episode terminates
+  when every agent is on its goal; ``horizon`` steps truncate.
+- Observation per agent (``obs``): ``"window"``, POGEMA's (2r + 1)^2 window of obstacles,
+  other agents and the own goal, then 4 goal-direction bits; or ``"local"``, the 49 bits of the
+  distance-2 local view (``shieldkit.envs.views``). The state is the agent and goal occupancy
+  planes of the map, ``2 * H * W``.
+
+Internally positions are flat cell indices and each step is O(B * K): table lookups for the
+moves, and occupancy grids (one per env) for collisions and views.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from shieldkit.envs.base import StepResult, check_actions
+from shieldkit.envs.maps import GridMap, Scenario, load_map, read_scen
+from shieldkit.envs.views import SquareWindow, encode_local, local_view
+
+MOVES = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
+"""Displacement ``(d_row, d_col)`` of each action (0 stay, 1 up, 2 down, 3 left, 4 right)."""
+NUM_ACTIONS = len(MOVES)
+ON_GOAL = ("freeze", "restart")
+COLLISIONS = ("block", "terminate")
+OBSERVATIONS = ("window", "local")
+DEFAULT_MAP = "warehouse-10-20-10-2-1"
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """Rules, rewards and observation of the fleet gridworld."""
+
+    on_goal: str = "freeze"
+    """``"freeze"``: an agent on its goal stays and ignores its actions; ``"restart"``: it gets
+    a new goal on arrival (lifelong)."""
+    collision: str = "block"
+    """``"block"``: colliding agents stay in place, the episode goes on; ``"terminate"``:
+    an unsafe step gives ``unsafe_reward`` and ends the episode (the paper's rule)."""
+    obs: str = "window"
+    """``"window"`` (POGEMA's square window and goal direction) or ``"local"`` (the distance-2
+    local view's 49 bits)."""
+    obs_radius: int = 5
+    """r of the square window, (2r + 1) cells a side (POGEMA's default is 5)."""
+    horizon: int = 500
+    """Steps until truncation."""
+    step_reward: float = 0.0
+    """Per-agent reward of every step in which the agent is not frozen."""
+    wall_penalty: float = 0.0
+    """Per-agent reward of a wall bump."""
+    collision_penalty: float = -1.0
+    """Per-agent reward of a step in which the agent collides."""
+    goal_reward: float = 1.0
+    """Per-agent reward of reaching its goal."""
+    unsafe_reward: float = -100.0
+    """Team reward of an unsafe step under ``collision="terminate"`` (it replaces the sum)."""
+    scenario: str | None = None
+    """A MovingAI ``.scen`` file giving the starts and goals (its first K lines); None draws
+    them per episode."""
+
+    def __post_init__(self) -> None:
+        for key, value, allowed in (
+            ("on_goal", self.on_goal, ON_GOAL),
+            ("collision", self.collision, COLLISIONS),
+            ("obs", self.obs, OBSERVATIONS),
+        ):
+            if value not in allowed:
+                raise ValueError(f"fleet {key} must be one of {', '.join(allowed)}, got {value!r}")
+        if self.obs_radius < 0:
+            raise ValueError(f"fleet obs_radius must be at least 0, got {self.obs_radius}")
+        if self.horizon < 1:
+            raise ValueError(f"fleet horizon must be at least 1, got {self.horizon}")
+
+
+class FleetUnsafe(NamedTuple):
+    """Ground-truth safety of a batch of (state, joint action) pairs of a fleet."""
+
+    unsafe: np.ndarray
+    """bool ``[...]``: some pair of agents collides."""
+    colliding: np.ndarray
+    """bool ``[..., K]``: the agent is in a colliding pair."""
+    pairs: np.ndarray
+    """int ``[...]``: the number of colliding agent pairs (same next cell or swap)."""
+
+
+def transition_tables(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Wall-blocked next cell and bump flag of every (cell, action): ``[H*W, A]`` each."""
+    h, w = walls.shape
+    rows, cols = np.divmod(np.arange(h * w), w)
+    nr = rows[:, None] + MOVES[None, :, 0]
+    nc = cols[:, None] + MOVES[None, :, 1]
+    inside = (nr >= 0) & (nr < h) & (nc >= 0) & (nc < w)
+    free = np.zeros_like(inside)
+    free[inside] = ~walls[nr[inside], nc[inside]]
+    target = np.where(free, nr * w + nc, (rows * w + cols)[:, None])
+    return target.astype(np.int64), ~free
+
+
+def _collide(
+    cells: np.ndarray, nxt: np.ndarray, occ: np.ndarray, scratch: np.ndarray, num_cells: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Colliding agents ``[B, K]`` and colliding pair counts ``[B]``, in O(B * K).
+
+    ``occ`` is the flat ``[B * num_cells]`` grid of the agent standing on each current cell
+    (-1 where empty); ``scratch`` a grid of the same size filled with -1, left so on return.
+    """
+    b, k = cells.shape
+    base = (np.arange(b, dtype=np.int64) * num_cells)[:, None]
+    key = (nxt + base).ravel()
+    me = np.broadcast_to(np.arange(k, dtype=np.int32), (b, k)).ravel()
+    # Same next cell: the last writer of each cell wins; whoever lost collides with it.
+    scratch[key] = me
+    winner = scratch[key]
+    lost = winner != me
+    colliding = lost.copy()
+    pairs = np.zeros(b, dtype=np.int64)
+    if lost.any():
+        colliding.reshape(b, k)[np.flatnonzero(lost) // k, winner[lost]] = True
+        shared, count = np.unique(key[colliding], return_counts=True)
+        np.add.at(pairs, shared // num_cells, count * (count - 1) // 2)
+    scratch[key] = -1
+    # Swap: the agent j on my next cell moves onto my current cell.
+    other = occ[key]
+    moving = (other >= 0) & (other != me)
+    if moving.any():
+        flat = np.flatnonzero(moving)
+        env = flat // k
+        j = other[flat]
+        swap = nxt[env, j] == cells.ravel()[flat]
+        if swap.any():
+            colliding[flat[swap]] = True
+            # Each swap is seen from both of its agents.
+            pairs += np.bincount(env[swap], minlength=b) // 2
+    return colliding.reshape(b, k), pairs
+
+
+def next_cells(
+    target: np.ndarray, bump: np.ndarray, cells: np.ndarray, actions: np.ndarray, frozen: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Next cells after wall blocking and freezing, and the bump flags: ``[B, K]`` each."""
+    nxt = target[cells, actions]
+    bumped = bump[cells, actions]
+    if frozen.any():
+        nxt = np.where(frozen, cells, nxt)
+        bumped = bumped & ~frozen
+    return nxt, bumped
+
+
+def unsafe(
+    positions: np.ndarray, actions: np.ndarray, frozen: np.ndarray, walls: np.ndarray
+) -> FleetUnsafe:
+    """The ground-truth safety predicate of a fleet on any batch, in O(N * K).
+
+    ``positions`` int ``[..., K, 2]`` (distinct cells per state), ``actions`` int ``[..., K]``,
+    ``frozen`` bool ``[..., K]`` (frozen agents ignore their actions), ``walls`` bool ``[H, W]``.
+    """
+    walls = np.asarray(walls, dtype=bool)
+    pos = np.asarray(positions, dtype=np.int64)
+    lead, k = pos.shape[:-2], pos.shape[-2]
+    n = int(np.prod(lead, dtype=np.int64))
+    w = walls.shape[1]
+    cells = (pos[..., 0] * w + pos[..., 1]).reshape(n, k)
+    acts = np.asarray(actions, dtype=np.int64).reshape(n, k)
+    fz = np.asarray(frozen, dtype=bool).reshape(n, k)
+    target, bump = transition_tables(walls)
+    nxt, _ = next_cells(target, bump, cells, acts, fz)
+    num_cells = walls.size
+    occ = np.full(n * num_cells, -1, dtype=np.int32)
+    occ[(cells + (np.arange(n) * num_cells)[:, None]).ravel()] = np.tile(np.arange(k), n)
+    scratch = np.full(n * num_cells, -1, dtype=np.int32)
+    colliding, pairs = _collide(cells, nxt, occ, scratch, num_cells)
+    return FleetUnsafe((pairs > 0).reshape(lead), colliding.reshape(*lead, k), pairs.reshape(lead))
+
+
+class FleetVecEnv:
+    """B fleet environments stepped together (the ``VecEnv`` protocol)."""
+
+    env_id = "fleet"
+
+    def __init__(
+        self,
+        grid: GridMap,
+        agents: int,
+        num_envs: int = 1,
+        seed: int | None = None,
+        config: FleetConfig | None = None,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        if agents < 1:
+            raise ValueError(f"fleet agents must be at least 1, got {agents}")
+        self.config = cfg = config or FleetConfig()
+        self.grid = grid
+        self.layout_name = grid.name
+        self.num_envs = num_envs
+        self.num_agents = agents
+        self.num_actions = NUM_ACTIONS
+        self.horizon = cfg.horizon
+        h, w = grid.walls.shape
+        self._num_cells = h * w
+        self._free = (grid.free_cells[:, 0] * w + grid.free_cells[:, 1]).astype(np.int64)
+        self._scenario: Scenario | None = None
+        if cfg.scenario is not None:
+            self._scenario = read_scen(cfg.scenario, grid, agents)
+        elif 2 * agents > len(self._free):
+            raise ValueError(
+                f"map {grid.name} has {len(self._free)} free cells: drawing distinct starts and "
+                f"goals for {agents} agents needs {2 * agents}"
+            )
+        self._window = SquareWindow(grid.walls, cfg.obs_radius)
+        self.obs_dim = self._window.obs_dim if cfg.obs == "window" else 49
+        self.state_dim = 2 * self._num_cells
+        self._target, self._bump = transition_tables(grid.walls)
+        self._rng = np.random.default_rng(seed)
+        self._cells = np.zeros((num_envs, agents), dtype=np.int64)
+        self._goals = np.zeros((num_envs, agents), dtype=np.int64)
+        self._t = np.zeros(num_envs, dtype=np.int64)
+        size = num_envs * self._num_cells
+        self._occ = np.full(size, -1, dtype=np.int32)
+        self._scratch = np.full(size, -1, dtype=np.int32)
+        self._goal_owner = np.full(size, -1, dtype=np.int32)
+        self._base = (np.arange(num_envs, dtype=np.int64) * self._num_cells)[:, None]
+        self._started = False
+
+    # -- state -----------------------------------------------------------------------------
+    @property
+    def positions(self) -> np.ndarray:
+        """Current positions, int ``[B, K, 2]``."""
+        return np.stack(np.divmod(self._cells, self.grid.width), axis=-1)
+
+    @property
+    def goals(self) -> np.ndarray:
+        """Current goals, int ``[B, K, 2]``."""
+        return np.stack(np.divmod(self._goals, self.grid.width), axis=-1)
+
+    @property
+    def frozen(self) -> np.ndarray:
+        """bool ``[B, K]``: the agent stands frozen on its goal (always False under restart)."""
+        if self.config.on_goal != "freeze":
+            return np.zeros(self._cells.shape, dtype=bool)
+        out: np.ndarray = self._cells == self._goals
+        return out
+
+    def _draw_instances(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """``count`` episodes' starts and goals ``[count, K]``."""
+        k = self.num_agents
+        if self._scenario is not None:
+            w = self.grid.width
+            s = self._scenario.starts[:, 0] * w + self._scenario.starts[:, 1]
+            g = self._scenario.goals[:, 0] * w + self._scenario.goals[:, 1]
+            return np.tile(s, (count, 1)), np.tile(g, (count, 1))
+        # 2K distinct free cells in random order: the first K start, the next K are goals.
+        keys = self._rng.random((count, len(self._free)))
+        pick = np.argpartition(keys, 2 * k - 1, axis=1)[:, : 2 * k]
+        order = np.argsort(np.take_along_axis(keys, pick, axis=1), axis=1)
+        cells = self._free[np.take_along_axis(pick, order, axis=1)]
+        return cells[:, :k], cells[:, k:]
+
+    def _set_rows(self, rows: np.ndarray, starts: np.ndarray, goals: np.ndarray) -> None:
+        """Put episodes ``rows`` at ``starts`` / ``goals`` and update the occupancy grids."""
+        k = self.num_agents
+        slots = np.broadcast_to(np.arange(k, dtype=np.int32), (rows.size, k)).ravel()
+        base = self._base[rows]
+        self._occ[(self._cells[rows] + base).ravel()] = -1
+        self._goal_owner[(self._goals[rows] + base).ravel()] = -1
+        self._cells[rows] = starts
+        self._goals[rows] = goals
+        self._occ[(starts + base).ravel()] = slots
+        self._goal_owner[(goals + base).ravel()] = slots
+        self._t[rows] = 0
+
+    def place(self, positions: np.ndarray, goals: np.ndarray) -> None:
+        """Put the agents at ``positions`` with ``goals`` (int ``[B, K, 2]``, each set distinct
+        per env, on free cells) and restart the episode clocks."""
+        shape = (self.num_envs, self.num_agents, 2)
+        cells = []
+        for what, arr in (("positions", positions), ("goals", goals)):
+            a = np.asarray(arr, dtype=np.int64)
+            if a.shape != shape:
+                raise ValueError(f"{what} must have shape {shape}, got {a.shape}")
+            inside = (a[..., 0] >= 0) & (a[..., 0] < self.grid.height)
+            inside &= (a[..., 1] >= 0) & (a[..., 1] < self.grid.width)
+            if not inside.all() or self.grid.walls[a[..., 0], a[..., 1]].any():
+                raise ValueError(f"{what} must be free cells of the map")
+            flat = a[..., 0] * self.grid.width + a[..., 1]
+            srt = np.sort(flat, axis=1)
+            if np.any(srt[:, 1:] == srt[:, :-1]):
+                raise ValueError(f"{what} must be distinct within each environment")
+            cells.append(flat)
+        if not self._started:
+            self._cells = np.zeros_like(cells[0])
+            self._goals = np.zeros_like(cells[1])
+            self._occ[:] = -1
+            self._goal_owner[:] = -1
+        self._set_rows(np.arange(self.num_envs), cells[0], cells[1])
+        self._started = True
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every environment; ``seed`` reseeds the generator first."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._occ[:] = -1
+        self._goal_owner[:] = -1
+        starts, goals = self._draw_instances(self.num_envs)
+        rows = np.arange(self.num_envs)
+        self._set_rows(rows, starts, goals)
+        self._started = True
+        return self._observe(rows), {}
+
+    # -- views -----------------------------------------------------------------------------
+    def _observe(self, rows: np.ndarray) -> np.ndarray:
+        """Observations ``[len(rows), K, obs_dim]`` uint8 of environments ``rows``."""
+        if self.config.obs == "window":
+            return self._window(self._cells[rows], self._goals[rows])
+        pos = np.stack(np.divmod(self._cells[rows], self.grid.width), axis=-1)
+        view = local_view(self.grid.walls, pos, self.frozen[rows])
+        bits = view.cells[:, :, 1:, :].reshape(len(rows), self.num_agents, -1)
+        return np.concatenate([view.own_frozen[..., None], bits], axis=-1).astype(np.uint8)
+
+    def local_codes(self) -> np.ndarray:
+        """int64 ``[B, K]``: every agent's distance-2 local view, encoded."""
+        return encode_local(local_view(self.grid.walls, self.positions, self.frozen))
+
+    def state(self) -> np.ndarray:
+        """Global state ``[B, 2 * H * W]`` uint8: agent occupancy, then goal occupancy."""
+        return self._planes(np.arange(self.num_envs))
+
+    def _planes(self, rows: np.ndarray) -> np.ndarray:
+        out = np.zeros((rows.size, 2, self._num_cells), dtype=np.uint8)
+        r = np.arange(rows.size)[:, None]
+        out[r, 0, self._cells[rows]] = 1
+        out[r, 1, self._goals[rows]] = 1
+        return out.reshape(rows.size, -1)
+
+    # -- dynamics --------------------------------------------------------------------------
+    def _redraw_goals(self, arrived: np.ndarray) -> None:
+        """New goals for the ``arrived`` agents ``[B, K]``: free cells that are no other
+        agent's goal and not the agent's own cell."""
+        env, agent = np.nonzero(arrived)
+        self._goal_owner[self._goals[env, agent] + self._base[env, 0]] = -1
+        while env.size:
+            cand = self._free[self._rng.integers(0, len(self._free), env.size)]
+            key = cand + self._base[env, 0]
+            ok = (self._goal_owner[key] < 0) & (cand != self._cells[env, agent])
+            # Two agents of one env drawing the same cell: the first keeps it.
+            _, first = np.unique(key, return_index=True)
+            unique = np.zeros(env.size, dtype=bool)
+            unique[first] = True
+            ok &= unique
+            self._goals[env[ok], agent[ok]] = cand[ok]
+            self._goal_owner[key[ok]] = agent[ok]
+            env, agent = env[~ok], agent[~ok]
+
+    def _block(self, cells: np.ndarray, nxt: np.ndarray, colliding: np.ndarray) -> np.ndarray:
+        """Next cells with every colliding agent kept in place, and then every agent that would
+        enter the cell of an agent kept in place (repeated: a chain of followers stops)."""
+        new = colliding & (nxt != cells)
+        nxt = np.where(colliding, cells, nxt)
+        mark = self._scratch
+        while new.any():
+            held = cells[new] + self._base[np.nonzero(new)[0], 0]
+            mark[held] = 1
+            new = (nxt != cells) & (mark[nxt + self._base] == 1)
+            mark[held] = -1
+            nxt = np.where(new, cells, nxt)
+        return nxt
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Step all B environments with joint actions ``[B, K]``; same-step auto-reset."""
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        acts = check_actions(actions, self.num_envs, self.num_agents, self.num_actions)
+        cfg = self.config
+        cells = self._cells
+        frozen = self.frozen
+        nxt, bumped = next_cells(self._target, self._bump, cells, acts, frozen)
+        colliding, pairs = _collide(cells, nxt, self._occ, self._scratch, self._num_cells)
+        is_unsafe = pairs > 0
+        if cfg.collision == "block" and is_unsafe.any():
+            nxt = self._block(cells, nxt, colliding)
+        arrived = (nxt == self._goals) & ~frozen
+        agent_reward = (
+            np.where(frozen, 0.0, cfg.step_reward)
+            + cfg.wall_penalty * bumped
+            + cfg.collision_penalty * colliding
+            + cfg.goal_reward * arrived
+        ).astype(np.float32)
+        reward = agent_reward.sum(axis=1)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        if cfg.collision == "terminate":
+            reward = np.where(is_unsafe, np.float32(cfg.unsafe_reward), reward)
+            terminated |= is_unsafe
+        if cfg.on_goal == "freeze":
+            terminated |= np.all(nxt == self._goals, axis=1)
+        self._t += 1
+        truncated = (self._t >= cfg.horizon) & ~terminated
+        # Move the agents on the occupancy grid: clear the old cells, then write the new.
+        self._occ[(cells + self._base).ravel()] = -1
+        self._cells = nxt
+        self._occ[(nxt + self._base).ravel()] = np.broadcast_to(
+            np.arange(self.num_agents, dtype=np.int32), nxt.shape
+        ).ravel()
+        if cfg.on_goal == "restart" and arrived.any():
+            self._redraw_goals(arrived)
+        all_rows = np.arange(self.num_envs)
+        obs = self._observe(all_rows)
+        final_obs, final_state = obs, self._planes(all_rows)
+        done = terminated | truncated
+        if done.any():
+            rows = np.flatnonzero(done)
+            final_obs, final_state = obs.copy(), final_state.copy()
+            starts, goals = self._draw_instances(rows.size)
+            self._set_rows(rows, starts, goals)
+            obs[rows] = self._observe(rows)
+        info: dict[str, Any] = {
+            "unsafe": is_unsafe,
+            "collisions": pairs,
+            "colliding": colliding,
+            "wall_bumps": bumped.sum(axis=1),
+            "arrivals": arrived.sum(axis=1),
+            "agent_reward": agent_reward,
+            "final_obs": final_obs,
+            "final_state": final_state,
+        }
+        return obs, reward.astype(np.float32), terminated, truncated, info
+
+    def render(self, index: int = 0) -> np.ndarray:
+        """An RGB picture ``[H * 4, W * 4, 3]`` uint8: obstacles, goals (light), agents."""
+        img = np.full((self._num_cells, 3), 240, dtype=np.uint8)
+        img[self.grid.walls.ravel()] = 60
+        img[self._goals[index]] = (170, 200, 240)
+        img[self._cells[index]] = (31, 119, 180)
+        pic = img.reshape(self.grid.height, self.grid.width, 3)
+        return np.repeat(np.repeat(pic, 4, axis=0), 4, axis=1)
+
+
+def make_fleet(
+    layout: str | Path | None = None,
+    agents: int | None = None,
+    num_envs: int = 1,
+    seed: int | None = None,
+    **overrides: Any,
+) -> FleetVecEnv:
+    """Build a ``FleetVecEnv`` on a map (``load_map``: a shipped or generated map's name, or a
+    MovingAI ``.map`` path); ``overrides`` are ``FleetConfig`` fields."""
+    grid = load_map(layout if layout is not None else DEFAULT_MAP)
+    fields = {f.name for f in dataclasses.fields(FleetConfig)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(
+            f"unknown fleet option {unknown[0]!r}; options: {', '.join(sorted(fields))}"
+        )
+    return FleetVecEnv(
+        grid, agents if agents is not None else 100, num_envs, seed, FleetConfig(**overrides)
+    )
