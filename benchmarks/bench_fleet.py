@@ -13,7 +13,9 @@ arrival) with colliding moves blocked, which is POGEMA's ``on_target="restart"``
 
 Ours is measured at B = 1 (one environment per step call, as POGEMA) and batched (B
 environments per call, ``--batch-100`` / ``--batch-1000``); agent-steps/s = env steps/s x K.
-Every number is the median over ``--repeats`` timed blocks.
+Each case runs ``--rounds`` interleaved rounds (ours, then POGEMA, so that both see the same
+load); a round's number is the median over ``--repeats`` timed blocks, the table's the median
+over the rounds.
 
 POGEMA pins ``gymnasium==0.28.1`` and ``numpy<=1.26.4``, which shieldkit's own requirements
 exclude, so it runs in its own environment as a subprocess: ``python3 -m venv /tmp/pogema &&
@@ -189,6 +191,7 @@ def main() -> int:
     default_py = "/tmp/pogema/bin/python"
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--radius", type=int, default=5)
     parser.add_argument("--batch-100", type=int, default=16)
     parser.add_argument("--batch-1000", type=int, default=4)
@@ -211,23 +214,42 @@ def main() -> int:
         rows: list[Result] = []
         for case in cases:
             steps = 200 if case.agents <= 100 else 40
-            ours1 = ours_rate(case.layout, case.agents, 1, steps, args.repeats, args.radius)
-            oursb = ours_rate(
-                case.layout, case.agents, case.batch, max(steps // 4, 10), args.repeats, args.radius
+            rounds: list[tuple[float, float, float | None]] = []
+            # Interleaved rounds (ours, then POGEMA), so that both see the same load.
+            for _ in range(args.rounds):
+                ours1 = ours_rate(case.layout, case.agents, 1, steps, args.repeats, args.radius)
+                oursb = ours_rate(
+                    case.layout,
+                    case.agents,
+                    case.batch,
+                    max(steps // 4, 10),
+                    args.repeats,
+                    args.radius,
+                )
+                pog = pogema_rate(
+                    args.pogema_python,
+                    {**case.pogema, "agents": case.agents},
+                    steps // 2,
+                    args.repeats,
+                    args.radius,
+                )
+                rounds.append((ours1, oursb, pog))
+            pogs = [r[2] for r in rounds if r[2] is not None]
+            rows.append(
+                Result(
+                    case.label,
+                    case.agents,
+                    case.batch,
+                    statistics.median(r[0] for r in rounds),
+                    statistics.median(r[1] for r in rounds),
+                    statistics.median(pogs) if len(pogs) == len(rounds) else None,
+                )
             )
-            pog = pogema_rate(
-                args.pogema_python,
-                {**case.pogema, "agents": case.agents},
-                steps // 2,
-                max(3, args.repeats // 2),
-                args.radius,
-            )
-            rows.append(Result(case.label, case.agents, case.batch, ours1, oursb, pog))
             print(rows[-1].line(), flush=True)
     print(
         f"\n{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"load {os.getloadavg()[0]:.1f}; medians of {args.repeats} blocks (POGEMA: "
-        f"{max(3, args.repeats // 2)}); POGEMA from {args.pogema_python}"
+        f"load {os.getloadavg()[0]:.1f}; medians over {args.rounds} interleaved rounds of "
+        f"medians of {args.repeats} blocks; POGEMA from {args.pogema_python}"
     )
     if args.json:
         args.json.write_text(json.dumps([r.as_json() for r in rows], indent=2) + "\n")

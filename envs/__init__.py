@@ -43,6 +43,23 @@ def describe_envs() -> str:
     for name, why in oc.UNSUPPORTED_REFERENCE_LAYOUTS.items():
         rows.append(("overcooked", name, "-", f"not supported: {why}"))
     rows.append(("overcooked", "<file.layout>", "2", "any reference .layout file"))
+    from shieldkit.envs.maps import BUILTIN_MAPS, load_map
+
+    for name in BUILTIN_MAPS:
+        grid = load_map(name)
+        rows.append(
+            (
+                "fleet",
+                name,
+                f"1-{grid.num_free // 2}",
+                f"{grid.height}x{grid.width}, {grid.num_free} free cells",
+            )
+        )
+    rows.append(
+        ("fleet", "warehouse-L-R-N-h-a", "1-free/2", "generated warehouse (docs/design.md)")
+    )
+    rows.append(("fleet", "random-H-W-D[-sSEED]", "1-free/2", "random obstacles, D % density"))
+    rows.append(("fleet", "<file.map>", "1-free/2", "any MovingAI .map file (+ scenario=.scen)"))
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
 

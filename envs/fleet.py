@@ -135,7 +135,7 @@ def _collide(
     b, k = cells.shape
     base = (np.arange(b, dtype=np.int64) * num_cells)[:, None]
     key = (nxt + base).ravel()
-    me = np.broadcast_to(np.arange(k, dtype=np.int32), (b, k)).ravel()
+    me = np.tile(np.arange(k, dtype=np.int32), b)
     # Same next cell: the last writer of each cell wins; whoever lost collides with it.
     scratch[key] = me
     winner = scratch[key]
@@ -248,6 +248,10 @@ class FleetVecEnv:
         self._scratch = np.full(size, -1, dtype=np.int32)
         self._goal_owner = np.full(size, -1, dtype=np.int32)
         self._base = (np.arange(num_envs, dtype=np.int64) * self._num_cells)[:, None]
+        self._slots = np.ascontiguousarray(
+            np.broadcast_to(np.arange(agents, dtype=np.int32), (num_envs, agents))
+        )
+        self._all_rows = np.arange(num_envs)
         self._started = False
 
     # -- state -----------------------------------------------------------------------------
@@ -339,6 +343,8 @@ class FleetVecEnv:
     def _observe(self, rows: np.ndarray) -> np.ndarray:
         """Observations ``[len(rows), K, obs_dim]`` uint8 of environments ``rows``."""
         if self.config.obs == "window":
+            if rows is self._all_rows:
+                return self._window(self._cells, self._goals)
             return self._window(self._cells[rows], self._goals[rows])
         pos = np.stack(np.divmod(self._cells[rows], self.grid.width), axis=-1)
         view = local_view(self.grid.walls, pos, self.frozen[rows])
@@ -425,12 +431,10 @@ class FleetVecEnv:
         # Move the agents on the occupancy grid: clear the old cells, then write the new.
         self._occ[(cells + self._base).ravel()] = -1
         self._cells = nxt
-        self._occ[(nxt + self._base).ravel()] = np.broadcast_to(
-            np.arange(self.num_agents, dtype=np.int32), nxt.shape
-        ).ravel()
+        self._occ[(nxt + self._base).ravel()] = self._slots.ravel()
         if cfg.on_goal == "restart" and arrived.any():
             self._redraw_goals(arrived)
-        all_rows = np.arange(self.num_envs)
+        all_rows = self._all_rows
         obs = self._observe(all_rows)
         final_obs, final_state = obs, self._planes(all_rows)
         done = terminated | truncated

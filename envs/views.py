@@ -246,7 +246,10 @@ class SquareWindow:
         out[..., 2 * s2 :] = 0
         dr = self._row[goals] - self._row[cells]
         dc = self._col[goals] - self._col[cells]
-        target = 2 * s2 + (np.clip(dr, -r, r) + r) * side + np.clip(dc, -r, r) + r
+        # np.minimum / np.maximum: np.clip's wrapper costs more than the work at K = 100.
+        cr = np.minimum(np.maximum(dr, -r), r)
+        cc = np.minimum(np.maximum(dc, -r), r)
+        target = 2 * s2 + (cr + r) * side + cc + r
         out.reshape(b * k, self.obs_dim)[np.arange(b * k), target.ravel()] = 1
         out[..., 3 * s2] = dr < 0
         out[..., 3 * s2 + 1] = dr > 0
