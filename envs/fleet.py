@@ -53,6 +53,8 @@ ON_GOAL = ("freeze", "restart")
 COLLISIONS = ("block", "terminate")
 OBSERVATIONS = ("window", "local")
 DEFAULT_MAP = "warehouse-10-20-10-2-1"
+UNSAFE_GRID_CELLS = 1 << 22
+"""Cells of the occupancy grids ``unsafe`` builds at once (it walks a large batch in chunks)."""
 
 
 @dataclass(frozen=True)
@@ -193,10 +195,17 @@ def unsafe(
     target, bump = transition_tables(walls)
     nxt, _ = next_cells(target, bump, cells, acts, fz)
     num_cells = walls.size
-    occ = np.full(n * num_cells, -1, dtype=np.int32)
-    occ[(cells + (np.arange(n) * num_cells)[:, None]).ravel()] = np.tile(np.arange(k), n)
-    scratch = np.full(n * num_cells, -1, dtype=np.int32)
-    colliding, pairs = _collide(cells, nxt, occ, scratch, num_cells)
+    colliding = np.zeros((n, k), dtype=bool)
+    pairs = np.zeros(n, dtype=np.int64)
+    # Occupancy grids of a chunk of states at a time: memory O(chunk * H * W), not O(N * H * W).
+    chunk = max(1, UNSAFE_GRID_CELLS // num_cells)
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        m = hi - lo
+        occ = np.full(m * num_cells, -1, dtype=np.int32)
+        occ[(cells[lo:hi] + (np.arange(m) * num_cells)[:, None]).ravel()] = np.tile(np.arange(k), m)
+        scratch = np.full(m * num_cells, -1, dtype=np.int32)
+        colliding[lo:hi], pairs[lo:hi] = _collide(cells[lo:hi], nxt[lo:hi], occ, scratch, num_cells)
     return FleetUnsafe((pairs > 0).reshape(lead), colliding.reshape(*lead, k), pairs.reshape(lead))
 
 
@@ -234,6 +243,12 @@ class FleetVecEnv:
             raise ValueError(
                 f"map {grid.name} has {len(self._free)} free cells: drawing distinct starts and "
                 f"goals for {agents} agents needs {2 * agents}"
+            )
+        if cfg.on_goal == "restart" and agents >= len(self._free):
+            # A new goal must be a free cell that is neither another agent's goal nor its cell.
+            raise ValueError(
+                f"map {grid.name} has {len(self._free)} free cells: lifelong goals for {agents} "
+                f"agents need at least {agents + 1}"
             )
         self._window = SquareWindow(grid.walls, cfg.obs_radius)
         self.obs_dim = self._window.obs_dim if cfg.obs == "window" else 49

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from shieldkit.envs import VecEnv, make, parallel_env
+from shieldkit.envs import VecEnv, fleet, make, parallel_env
 from shieldkit.envs import gridworld as gw
 from shieldkit.envs.fleet import FleetConfig, FleetVecEnv, unsafe
 from shieldkit.envs.maps import GridMap, parse_map, random_map
@@ -41,15 +41,19 @@ def _brute_pairs(cells: np.ndarray, nxt: np.ndarray) -> int:
 @given(SEEDS, st.integers(min_value=1, max_value=4))
 def test_the_fleet_predicate_agrees_with_the_gridworlds_on_isr(seed: int, k: int) -> None:
     rng = np.random.default_rng(seed)
-    floor = ISR.floor_cells
-    # Half of the states put agent 0 on its goal, so that freezing matters.
-    pos = np.stack([floor[rng.choice(len(floor), k, replace=False)] for _ in range(64)])
-    pos[::2, 0] = ISR.goals[0]
-    for n in range(0, 64, 2):
-        clash = np.all(pos[n, 1:] == ISR.goals[0], axis=1)
-        pos[n, 1:][clash] = pos[n + 1, 0] if not np.all(pos[n + 1, 0] == ISR.goals[0]) else floor[0]
-    distinct = np.array([len({tuple(p) for p in s}) == k for s in pos])
-    pos = pos[distinct]
+    floor = [tuple(c) for c in ISR.floor_cells.tolist()]
+    states = []
+    for _ in range(64):
+        # Each agent sits on its own goal with probability 0.3 (when free), so freezing matters.
+        cells: list[tuple[int, int]] = []
+        for i in range(k):
+            goal = ISR.goals[i]
+            if rng.random() < 0.3 and goal not in cells:
+                cells.append(goal)
+            else:
+                cells.append(floor[rng.choice([n for n, c in enumerate(floor) if c not in cells])])
+        states.append(cells)
+    pos = np.array(states)
     acts = rng.integers(0, 5, (len(pos), k))
     frozen = np.all(pos == np.array(ISR.goals[:k]), axis=-1)
     ours = unsafe(pos, acts, frozen, ISR.walls)
@@ -77,6 +81,21 @@ def test_pair_counts_match_the_quadratic_definition_for_hundreds_of_agents(seed:
     nxt = np.where(frozen[0], cells, target[cells, acts[0]])
     assert res.pairs[0] == _brute_pairs(cells, nxt)
     assert res.unsafe[0] == (res.pairs[0] > 0)
+
+
+def test_a_large_batch_is_checked_in_chunks_with_the_same_result(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    rng = np.random.default_rng(0)
+    free = OPEN.free_cells
+    pos = np.stack([free[rng.choice(15, 4, replace=False)] for _ in range(50)])
+    acts = rng.integers(0, 5, (50, 4))
+    frozen = rng.random((50, 4)) < 0.3
+    whole = unsafe(pos, acts, frozen, OPEN.walls)
+    monkeypatch.setattr(fleet, "UNSAFE_GRID_CELLS", 40)  # 2 states per chunk
+    chunked = unsafe(pos, acts, frozen, OPEN.walls)
+    assert whole.unsafe.any() and not whole.unsafe.all()
+    assert all(np.array_equal(a, b) for a, b in zip(whole, chunked))
 
 
 def test_the_predicate_works_on_any_leading_batch_shape() -> None:
@@ -282,6 +301,10 @@ def test_a_thousand_agents_step_on_the_warehouse_map() -> None:
         ({"agents": 0}, "agents must be at least 1"),
         ({"agents": 60}, "has 100 free cells: drawing distinct starts and goals for 60 agents"),
         ({"num_envs": 0}, "num_envs must be at least 1"),
+        (
+            {"layout": "random-4-4-0", "agents": 16, "scenario": None, "on_goal": "restart"},
+            "has 16 free cells",
+        ),
     ],
 )
 def test_bad_fleet_options_are_value_errors(kwargs: dict[str, object], message: str) -> None:
