@@ -530,11 +530,10 @@ class LearnedLocalShield(LocalShield):
             raise ShieldFileError(f"cannot write shield file {path}: {exc.strerror}") from None
 
 
-def load_learned_local(path: Path, data: bytes, header: dict[str, Any]) -> LearnedLocalShield:
-    """Rebuild a learned local shield from its safetensors bytes and parsed header."""
+def learned_local_from_header(path: Path, header: dict[str, Any]) -> LearnedLocalShield:
+    """The learned local shield that a safetensors file's parsed ``header`` describes, built on
+    the meta device: ``shield_io`` assigns the file's weights to its ``net``."""
     import torch
-
-    from shieldkit.shield_io import assign_weights, load_weights
 
     source = str(path)
     try:
@@ -571,6 +570,4 @@ def load_learned_local(path: Path, data: bytes, header: dict[str, Any]) -> Learn
         shield = LearnedLocalShield(
             spec, hidden, float(threshold), layout, freeze, layout_ref=raw.get("layout")
         )
-    assign_weights(shield.net, load_weights(data, path, "shield"), path)
-    shield.device = torch.device("cpu")
     return shield

@@ -177,10 +177,13 @@ def _load_learned_shield(path: Path, data: bytes) -> Shield:
     header = read_safetensors_header(path, data)
     metadata = header.get("__metadata__")
     from shieldkit.local_shield import METADATA_KEY as LOCAL_KEY
-    from shieldkit.local_shield import load_learned_local
+    from shieldkit.local_shield import learned_local_from_header
 
     if isinstance(metadata, dict) and LOCAL_KEY in metadata:
-        return load_learned_local(path, data, header)
+        local = learned_local_from_header(path, header)
+        assign_weights(local.net, load_weights(data, path, "shield"), path)
+        local.device = torch.device("cpu")
+        return local
     if not isinstance(metadata, dict) or _METADATA_KEY not in metadata:
         raise ShieldFileError(f"{path}: a safetensors file without shieldkit metadata")
     meta = ShieldMeta.from_json(metadata[_METADATA_KEY], source=str(path))

@@ -458,7 +458,7 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
     from shieldkit.local_shield import LocalShield
 
     if cert.get("scope") == cert_mod.SCOPE_ANY_K:
-        from shieldkit.verify.compositional import recheck_local_certificate
+        from shieldkit.verify.local_command import recheck_local_certificate
 
         return recheck_local_certificate(args, cert, shield)
     if isinstance(shield, LocalShield):
@@ -542,7 +542,8 @@ def run_verify_command(args: argparse.Namespace) -> int:
     method = getattr(args, "method", None)
     shield = load_for_verify(args.path)
     if isinstance(shield, LocalShield):
-        from shieldkit.verify.compositional import layout_for, run_local_verify
+        from shieldkit.verify.compositional import layout_for
+        from shieldkit.verify.local_command import run_local_verify
 
         agents = getattr(args, "agents", None)
         if agents is None or method == "compositional":

@@ -836,52 +836,7 @@ def layout_for(shield: LocalShield, ref: str | None) -> Layout:
         raise ShieldkitError(str(exc)) from None
 
 
-_EXHAUSTIVE_ONLY = (
-    ("episodes", None, "--episodes"),
-    ("policy", None, "--policy"),
-    ("work_dir", None, "--work-dir"),
-    ("all_violations", None, "--all-violations"),
-    ("report", None, "--report"),
-    ("chunk_size", None, "--chunk-size"),
-    ("address", None, "--address"),
-)
-
-
-def run_local_verify(args: Any, shield: LocalShield) -> int:
-    """``shieldkit verify LOCAL_SHIELD [--layout L]``: the compositional check, its summary,
-    ``--json``, and a certificate of scope "any K on this map" when (1') and (2') hold."""
-    from shieldkit.verify import certificate as cert_mod
-
-    method = getattr(args, "method", None)
-    if method not in (None, "compositional"):
-        raise ShieldkitError(
-            f"--method {method} checks every state of K agents: give --agents K with it (a "
-            "local-view shield is checked for every K with --method compositional)"
-        )
-    for name, default, flag in _EXHAUSTIVE_ONLY:
-        if getattr(args, name, default) not in (default, False):
-            raise ShieldkitError(f"{flag} is not an option of the compositional check")
-    if getattr(args, "backend", "local") not in (None, "local"):
-        raise ShieldkitError("--backend ray shards the exhaustive check, not the compositional one")
-    layout = layout_for(shield, getattr(args, "layout", None))
-    limit = getattr(args, "max_violations", 1000)
-    result = verify_compositional(shield, layout, max_listed=limit)
-    print("\n".join(summary_lines(result)))
-    json_path = getattr(args, "json", None)
-    if json_path:
-        result.write_json(json_path)
-    if result.certified:
-        target = getattr(args, "certificate_out", None) or cert_mod.default_certificate_path(
-            args.path
-        )
-        written = cert_mod.write_certificate(
-            cert_mod.build_certificate(result, shield, args.path), target
-        )
-        print(f"certificate {written}")
-    return 0 if result.holds else 1
-
-
-def _recorded_layout(cert: dict[str, Any]) -> Layout:
+def recorded_layout(cert: dict[str, Any]) -> Layout:
     text = cert.get("layout_text")
     if not isinstance(text, str):
         raise ShieldkitError("certificate lacks the map's layout_text")
@@ -896,43 +851,4 @@ def bind_for_certificate(shield: LocalShield, cert: dict[str, Any]) -> Any:
     agents = cert.get("agents")
     if not isinstance(agents, int) or isinstance(agents, bool):
         raise ShieldkitError("certificate of a local-view shield lacks its number of agents")
-    return shield.bind(_recorded_layout(cert), agents)
-
-
-def recheck_local_certificate(args: Any, cert: dict[str, Any], shield: Any) -> int:
-    """``verify LOCAL --certificate CERT`` of an "any K on this map" certificate: the hash,
-    then the compositional check again on the map and under the goal rule the certificate
-    states, re-derived into a certificate (``certificate.local_certificate``) and compared
-    field by field, as an exhaustive certificate is."""
-    import sys
-
-    from shieldkit.verify import certificate as cert_mod
-
-    source = str(args.certificate)
-    mismatch = cert_mod.hash_mismatch(cert, args.path)
-    if mismatch:
-        sys.stderr.write(f"shieldkit: {mismatch}\n")
-        return 1
-    if not isinstance(shield, LocalShield):
-        raise ShieldkitError("an 'any K on this map' certificate is for a local-view shield")
-    layout = _recorded_layout(cert)
-    freeze = cert.get("env_config", {}).get("freeze_on_goal")
-    if not isinstance(freeze, bool):
-        raise ShieldkitError(
-            f"{source}: certificate field env_config.freeze_on_goal must be true or false"
-        )
-    result = verify_compositional(shield, layout, freeze_on_goal=freeze, max_listed=10)
-    print("\n".join(summary_lines(result)))
-    found, versions = cert_mod.compare_certificate(
-        cert, cert_mod.local_certificate(result, shield, args.path), source
-    )
-    if versions:
-        print("versions differ from the certificate's (not a failure)")
-    if found:
-        more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
-        sys.stderr.write(
-            f"shieldkit: certificate {source} does not hold: {found[0].line()}{more}\n"
-        )
-        return 1
-    print(f"certificate {source} re-checked: every field matches a fresh compositional check")
-    return 0
+    return shield.bind(recorded_layout(cert), agents)

@@ -17,7 +17,9 @@ for the message, and only the state count and the memory decide.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, check_agents
 from shieldkit.errors import ShieldkitError
@@ -50,6 +52,17 @@ the live flag kept while the map's search runs."""
 MEMORY_BYTES_PER_STATE_AND_AGENT = 16 + 4 * NUM_ACTIONS + NUM_ACTIONS
 """An evaluation held in memory (z3, both, repair): positions int64 ``[N, K, 2]``, safety
 values float32 ``[N, K, A]`` and allowed sets bool ``[N, K, A]``."""
+
+
+def available_memory() -> int:
+    """Bytes of memory available to this process (MemAvailable, else the physical memory)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
 
 
 @dataclass(frozen=True)
@@ -113,7 +126,7 @@ def check_feasible(
 ) -> CheckEstimate:
     """The estimate (``estimate_check``), or a one-line ShieldkitError when the check has more
     states than ``max_states`` (None: no limit) or needs more memory than ``available``
-    (None: what the machine has available now, ``verify.streaming.available_memory``).
+    (None: what the machine has available now, ``available_memory``).
 
     ``method`` names the check in the message; ``liveness`` as in ``estimate_check``.
     """
@@ -121,8 +134,6 @@ def check_feasible(
         raise ShieldkitError(f"--max-states must be a positive number of states, got {max_states}")
     est = estimate_check(layout, agents, in_memory=in_memory, liveness=liveness)
     if available is None:
-        from shieldkit.verify.streaming import available_memory
-
         available = available_memory()
     too_many = max_states is not None and est.states > max_states
     too_big = est.memory_bytes > available

@@ -42,7 +42,6 @@ import hashlib
 import io
 import json
 import math
-import os
 import shutil
 import sys
 import time
@@ -57,6 +56,7 @@ from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, encode_obs, obs_dim
 from shieldkit.errors import ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_chunks, atomic_write_text
 from shieldkit.shield_io import Shield
+from shieldkit.verify.cost import DEFAULT_MAX_STATES, available_memory, check_feasible
 from shieldkit.verify.evaluation import (
     ShieldEvaluation,
     check_shield_fits,
@@ -613,17 +613,6 @@ def check_chunk_bytes(shield: Shield, plan: ChunkPlan, lo: int, hi: int) -> byte
 # -- bad input --------------------------------------------------------------------------------
 
 
-def available_memory() -> int:
-    """Bytes of memory available to this process (MemAvailable, else the physical memory)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-
-
 def chunk_bytes(layout: Layout, agents: int, chunk_size: int) -> int:
     """Estimated peak bytes of one chunk: the observations (uint8 ``[n, K, obs_dim]``, one
     float32 batch of them), the safety values and the per-state tables of the classification."""
@@ -816,7 +805,6 @@ def verify_streaming(
     check_chunk_size(lay, k, opts.chunk_size)
     if opts.max_listed is not None and opts.max_listed < 0:
         raise ShieldkitError(f"--max-violations must be 0 or more, got {opts.max_listed}")
-    from shieldkit.verify.cost import DEFAULT_MAX_STATES, check_feasible
 
     limit = DEFAULT_MAX_STATES if opts.max_states is None else opts.max_states
     check_feasible(lay, k, max_states=limit, liveness=opts.liveness)
