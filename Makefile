@@ -15,7 +15,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q $(PIP_C) -e '.[test,ray]'
+	$(BIN)/python -m pip install -q $(PIP_C) -e '.[test,ray,export]'
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -125,6 +125,12 @@ def _cmd_repair(args: argparse.Namespace) -> int:
     return run_repair_command(args)
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from shieldkit.export import run_export_command
+
+    return run_export_command(args)
+
+
 def _cmd_prove(args: argparse.Namespace) -> int:
     from shieldkit.verify.prove import run_prove_command
 
@@ -296,6 +302,24 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="where a certified shield's certificate goes (default: beside the shield)",
     )
+    p.add_argument(
+        "--runtime",
+        choices=["numpy", "onnx"],
+        default=None,
+        help="an exported artifact directory: evaluate it with this runtime (default: the one "
+        "it was exported for)",
+    )
+
+    p = add("export", _cmd_export, "write per-agent deployment artifacts that run without torch")
+    p.add_argument("shield", help="run directory, learned shield file, or repaired shield file")
+    p.add_argument(
+        "--format",
+        choices=["numpy", "onnx"],
+        default="numpy",
+        help="numpy: .npz weights for shieldkit.runtime; onnx: one ONNX graph per agent that "
+        "computes F_i (needs the export extra)",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="the artifact directory")
 
     p = add(
         "repair",

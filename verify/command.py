@@ -81,15 +81,36 @@ def _check_run_config(run_dir: Path, shield: Shield) -> None:
         raise ShieldFileError(f"{run_dir}: the run's config.json says {problems[0]}")
 
 
-def load_for_verify(path: str | Path) -> Shield:
-    """Load the shield at ``path`` (run dir, .safetensors or table JSON) and check it is sane."""
+def load_for_verify(path: str | Path, runtime: str | None = None) -> Shield:
+    """Load the shield at ``path`` (run dir, .safetensors, table JSON, or an exported artifact
+    directory, evaluated by ``runtime``: numpy or onnx, None for the artifact's own) and check
+    it is sane."""
     p = Path(path)
     if not p.exists():
         raise ShieldFileError(f"no such shield file or run directory: {p}")
+    from shieldkit.export import artifact_shield, is_artifact_dir
+
+    if is_artifact_dir(p):
+        return artifact_shield(p, runtime)
+    if runtime is not None:
+        raise ShieldkitError(
+            "--runtime is for an exported artifact directory (shieldkit export); a shield "
+            "file or run directory is evaluated by torch"
+        )
     shield = load_shield(p)
     if p.is_dir():
         _check_run_config(p, shield)
     return shield
+
+
+def verified_file(path: str | Path) -> Path:
+    """The file a certificate of ``path`` binds: an artifact directory's manifest (which binds
+    every artifact file by SHA-256), else the shield file."""
+    from shieldkit.export import is_artifact_dir
+    from shieldkit.runtime import MANIFEST_FILENAME
+    from shieldkit.verify.certificate import shield_file
+
+    return Path(path) / MANIFEST_FILENAME if is_artifact_dir(path) else shield_file(path)
 
 
 def _rollout_policy(path: str | Path, shield: Shield, seed: int) -> Policy:
@@ -367,13 +388,13 @@ def position_lines(audit: dict[str, Any]) -> list[str]:
 
 def stream_options(args: argparse.Namespace, path: str | Path) -> StreamOptions:
     """The ``StreamOptions`` of the verify flags."""
-    from shieldkit.verify.certificate import sha256_file, shield_file
+    from shieldkit.verify.certificate import sha256_file
     from shieldkit.verify.streaming import DEFAULT_CHUNK_SIZE
 
     work = getattr(args, "work_dir", None)
     sha = None
     if work:
-        file = shield_file(path)
+        file = verified_file(path)
         sha = sha256_file(file) if file.is_file() else None
     limit = getattr(args, "max_violations", DEFAULT_MAX_VIOLATIONS)
     every = getattr(args, "all_violations", None)
@@ -401,8 +422,8 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
     from shieldkit.verify import certificate as cert_mod
 
     cert = cert_mod.load_certificate(args.certificate)
-    shield = load_for_verify(args.path)
-    mismatch = cert_mod.hash_mismatch(cert, args.path)
+    shield = load_for_verify(args.path, getattr(args, "runtime", None))
+    mismatch = cert_mod.hash_mismatch(cert, verified_file(args.path))
     if mismatch:
         sys.stderr.write(f"shieldkit: {mismatch}\n")
         return EXIT_VIOLATION
@@ -436,7 +457,7 @@ def run_verify_command(args: argparse.Namespace) -> int:
         raise ShieldkitError(
             f"--chunk-size must be a positive number of states, got {stream.chunk_size}"
         )
-    shield = load_for_verify(args.path)
+    shield = load_for_verify(args.path, getattr(args, "runtime", None))
     if stream.backend == "ray" and (method or "exhaustive") != "exhaustive":
         raise ShieldkitError("--backend ray shards the exhaustive check (--method exhaustive)")
     if stream.backend == "ray" and stream.address:
@@ -468,12 +489,19 @@ def run_verify_command(args: argparse.Namespace) -> int:
     if result.certified:
         from shieldkit.verify import certificate as cert_mod
 
-        target = getattr(args, "certificate_out", None) or cert_mod.default_certificate_path(
-            args.path
-        )
-        written = cert_mod.write_certificate(
-            cert_mod.build_certificate(result, shield, args.path), target
-        )
+        bound = verified_file(args.path)
+        target = getattr(args, "certificate_out", None) or cert_mod.default_certificate_path(bound)
+        certificate = cert_mod.build_certificate(result, shield, bound)
+        artifact = getattr(shield, "manifest", None)
+        if isinstance(artifact, dict):
+            # An exported artifact: the certificate binds its manifest and names the runtime
+            # that was checked and the source shield it came from.
+            certificate["artifact"] = {
+                "runtime": getattr(shield, "runtime", None),
+                "source_sha256": artifact["source"]["sha256"],
+                "source_certificate": artifact["source"]["certificate"],
+            }
+        written = cert_mod.write_certificate(certificate, target)
         print(f"certificate {written}")
     return exit_code(result)
 

@@ -54,7 +54,7 @@ def test_the_readme_stays_a_five_minute_read() -> None:
 
 
 @pytest.mark.parametrize(
-    "command", ["train", "verify", "repair", "prove", "report", "experiment", "demo"]
+    "command", ["train", "verify", "export", "repair", "prove", "report", "experiment", "demo"]
 )
 def test_every_flag_of_every_command_is_in_docs_cli(command: str) -> None:
     parser = build_parser()
