@@ -7,6 +7,11 @@ observation (a gymnasium ``Box``), actions are ``Discrete(A)``. The team reward 
 agent. ``infos[agent]["unsafe"]`` carries the ground-truth safety flag of the step just taken.
 When the episode ends every agent is removed (PettingZoo's convention) and the terminal
 observation is returned; the next ``reset`` starts a new episode. Same seed, same trajectory.
+
+Every gridworld agent sees the same observation (the state is fully observable), so a policy
+shared by all agents cannot tell them apart; ``agent_id=True`` appends the one-hot agent index
+(K entries) to each agent's observation. ``ShieldedParallelEnv`` strips it again before the
+shield reads the observation (``agent_id_size``), so a shield's masks do not change.
 """
 
 from __future__ import annotations
@@ -30,7 +35,14 @@ class VecParallelEnv(ParallelEnv):
         "is_parallelizable": True,
     }
 
-    def __init__(self, env_id: str, render_mode: str | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        env_id: str,
+        render_mode: str | None = None,
+        agent_id: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        """``agent_id``: append the one-hot agent index to every observation."""
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         kwargs.pop("num_envs", None)
@@ -38,8 +50,12 @@ class VecParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         self.possible_agents = [f"agent_{i}" for i in range(self._env.num_agents)]
         self.agents: list[str] = []
+        self.agent_id_size = self._env.num_agents if agent_id else 0
+        """Trailing observation entries that are the agent index, not the environment's."""
+        self._ids = np.eye(self._env.num_agents, dtype=np.uint8)
         high = 255 if env_id == "overcooked" else 1
-        self._obs_space = spaces.Box(0, high, (self._env.obs_dim,), dtype=np.uint8)
+        width = self._env.obs_dim + self.agent_id_size
+        self._obs_space = spaces.Box(0, high, (width,), dtype=np.uint8)
         self._act_space = spaces.Discrete(self._env.num_actions)
 
     @property
@@ -49,7 +65,7 @@ class VecParallelEnv(ParallelEnv):
 
     @functools.cache  # noqa: B019 - spaces must be the same object each call
     def observation_space(self, agent: str) -> spaces.Space:
-        """``Box(0, high, (obs_dim,), uint8)`` for every agent."""
+        """``Box(0, high, (obs_dim (+ K with agent_id),), uint8)`` for every agent."""
         return self._obs_space
 
     @functools.cache  # noqa: B019
@@ -58,6 +74,11 @@ class VecParallelEnv(ParallelEnv):
         return self._act_space
 
     def _split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        if self.agent_id_size:
+            return {
+                a: np.concatenate([obs[0, i], self._ids[i]])
+                for i, a in enumerate(self.possible_agents)
+            }
         return {a: obs[0, i].copy() for i, a in enumerate(self.possible_agents)}
 
     def reset(

@@ -28,12 +28,17 @@ _EXPORTS: dict[str, str] = {
     "ShieldConfig": "shieldkit.shield",
     "ShieldNetConfig": "shieldkit.shield",
     "TableShield": "shieldkit.table",
+    "table_shield_from_dict": "shieldkit.table",
     "load_shield": "shieldkit.shield_io",
     "save_shield": "shieldkit.shield_io",
     # environments and the PettingZoo action mask
     "make": "shieldkit.envs",
     "parallel_env": "shieldkit.envs",
     "ShieldedParallelEnv": "shieldkit.masking",
+    "allow_all": "shieldkit.masking",
+    "ShieldedVecEnv": "shieldkit.vector",
+    "env": "shieldkit.adapters",
+    "aec_env": "shieldkit.adapters",
     "check_shield_fits_env": "shieldkit.masking",
     "shield_meta_for_env": "shieldkit.masking",
     # verification (repair: ``from shieldkit.repair import repair``; the name is its module's)
@@ -52,26 +57,38 @@ __all__ = [
     "ShieldMeta",
     "ShieldNetConfig",
     "ShieldedParallelEnv",
+    "ShieldedVecEnv",
     "ShieldkitError",
     "TableShield",
     "__version__",
+    "aec_env",
+    "allow_all",
     "check_shield_fits_env",
+    "env",
     "load_shield",
     "make",
     "parallel_env",
     "save_shield",
     "shield_meta_for_env",
+    "table_shield_from_dict",
     "verify_shield",
 ]
 
 if TYPE_CHECKING:
+    from shieldkit.adapters import aec_env, env
     from shieldkit.envs import make, parallel_env
     from shieldkit.errors import ShieldFileError, ShieldkitError
-    from shieldkit.masking import ShieldedParallelEnv, check_shield_fits_env, shield_meta_for_env
+    from shieldkit.masking import (
+        ShieldedParallelEnv,
+        allow_all,
+        check_shield_fits_env,
+        shield_meta_for_env,
+    )
     from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig
     from shieldkit.shield_io import load_shield, save_shield
     from shieldkit.shield_meta import Shield, ShieldMeta
-    from shieldkit.table import TableShield
+    from shieldkit.table import TableShield, table_shield_from_dict
+    from shieldkit.vector import ShieldedVecEnv
     from shieldkit.verify.command import verify_shield
 
 

@@ -5,9 +5,15 @@ observations of the shape the shield was trained on. Each agent's observation be
 PettingZoo convention ``{"observation": obs, "action_mask": int8[A]}`` with the mask set to
 the agent's allowed set H_i(s) (Section 2.4: the shield provides the actions an agent may
 take; the learner renormalises its policy over them). The shield is evaluated once per step,
-on all K observations together. With ``enforce=True`` a disallowed action is replaced by the
-allowed action with the highest safety value and counted in ``infos[agent]["shield_overrides"]``
-— a safety net for learners that ignore the mask.
+on all K observations together; ``action_masks()`` gives the same sets as bool ``[K, A]``
+(sb3-contrib's convention). With ``enforce=True`` a disallowed action is replaced by the
+allowed action with the highest safety value — a safety net for learners that ignore the mask:
+``infos[agent]["shield_overridden"]`` says whether this step's action was replaced,
+``infos[agent]["shield_overrides"]`` counts the replacements of the current episode (reset by
+``reset()``), ``shield_overrides_total`` those of the wrapper's lifetime. ``allow_all(env)`` is
+the unshielded baseline with the same interface (every action allowed). An env whose
+observations end in an appended agent index (``VecParallelEnv(agent_id=True)``,
+``agent_id_size`` entries) is shielded on the observation without it.
 
 The wrapper refuses a shield made for another environment (``check_shield_fits_env``): K, the
 observation shape and the action count always; for shieldkit's own environments
@@ -163,15 +169,67 @@ def shield_meta_for_env(
     )
 
 
+class _WithoutAgentId:
+    """``env`` as the shield sees it: observation spaces without the appended agent index."""
+
+    def __init__(self, env: ParallelEnv, size: int) -> None:
+        self._env = env
+        self._size = size
+        self.possible_agents = list(env.possible_agents)
+        self.vec_env = getattr(env, "vec_env", None)
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        space = self._env.observation_space(agent)
+        shape = (int(space.shape[0]) - self._size,)
+        return spaces.Box(0, 1, shape, dtype=np.uint8)
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._env.action_space(agent)
+
+
+class AllowAll:
+    """The unshielded baseline as a ``Shield``: every action allowed (F_i = 1) everywhere."""
+
+    def __init__(self, meta: ShieldMeta) -> None:
+        self._meta = meta
+
+    @property
+    def meta(self) -> ShieldMeta:
+        """The environment's description (architecture ``{"kind": "allow_all"}``)."""
+        return self._meta
+
+    def safety(self, obs: np.ndarray) -> np.ndarray:
+        """1.0 for every state, agent and action: [B, K, obs_dim] -> [B, K, A]."""
+        obs = np.asarray(obs)
+        return np.ones((obs.shape[0], self._meta.agents, self._meta.num_actions), np.float32)
+
+    def allowed(self, obs: np.ndarray) -> np.ndarray:
+        """Every action: bool [B, K, A], all True."""
+        out: np.ndarray = self.safety(obs) > self._meta.threshold
+        return out
+
+
+def allow_all(env: ParallelEnv) -> ShieldedParallelEnv:
+    """``env`` wrapped like ``ShieldedParallelEnv`` but with every action allowed: the
+    unshielded baseline with the same observations, ``action_mask`` and infos."""
+    size = int(getattr(env, "agent_id_size", 0))
+    view = _WithoutAgentId(env, size) if size else env
+    meta = shield_meta_for_env(view, {"kind": "allow_all"})
+    return ShieldedParallelEnv(env, AllowAll(meta))
+
+
 class ShieldedParallelEnv(ParallelEnv):
     """``env`` with the shield's allowed sets as ``action_mask`` in every observation.
 
+    ``enforce``: replace a disallowed action by the allowed one with the highest safety value
+    (see the module docstring for the ``shield_overridden`` / ``shield_overrides`` infos).
     Raises ShieldFileError when the shield was made for another environment
     (``check_shield_fits_env``).
     """
 
     def __init__(self, env: ParallelEnv, shield: Shield, enforce: bool = False) -> None:
-        check_shield_fits_env(shield, env)
+        self._strip = int(getattr(env, "agent_id_size", 0))
+        check_shield_fits_env(shield, _WithoutAgentId(env, self._strip) if self._strip else env)
         self.env = env
         self.shield = shield
         self.enforce = enforce
@@ -193,6 +251,8 @@ class ShieldedParallelEnv(ParallelEnv):
         self._safety: dict[str, np.ndarray] = {}
         self._allowed: dict[str, np.ndarray] = {}
         self._overrides = 0
+        self.shield_overrides_total = 0
+        """Actions replaced by ``enforce`` over the wrapper's lifetime."""
 
     def observation_space(self, agent: str) -> spaces.Space:
         """``Dict(observation=..., action_mask=Box(0, 1, (A,), int8))``."""
@@ -207,7 +267,8 @@ class ShieldedParallelEnv(ParallelEnv):
         H_i = F_i > t (how every shield's ``allowed`` decides, and what verify checks)."""
         if not obs:
             return {}
-        batch = np.stack([obs[a] for a in self.possible_agents])[None]
+        end = len(obs[self.possible_agents[0]]) - self._strip
+        batch = np.stack([obs[a][:end] for a in self.possible_agents])[None]
         safety = np.asarray(self.shield.safety(batch))[0]
         allowed = safety > self._threshold
         self._safety = {a: safety[i] for i, a in enumerate(self.possible_agents)}
@@ -224,7 +285,15 @@ class ShieldedParallelEnv(ParallelEnv):
         """Reset the wrapped env and mask its first observations."""
         obs, infos = self.env.reset(seed=seed, options=options)
         self.agents = list(self.env.agents)
+        self._overrides = 0
         return self._mask(obs), infos
+
+    def action_masks(self) -> np.ndarray:
+        """The current allowed sets H_i(s) of every agent, bool ``[K, A]`` (possible_agents
+        order), as sb3-contrib's maskable algorithms read them."""
+        if not self._allowed:
+            raise RuntimeError("call reset() before action_masks()")
+        return np.stack([self._allowed[a] for a in self.possible_agents])
 
     def step(self, actions: dict[str, Any]) -> tuple[Any, Any, Any, Any, Any]:
         """Step the wrapped env (replacing disallowed actions when ``enforce``)."""
@@ -237,6 +306,7 @@ class ShieldedParallelEnv(ParallelEnv):
                     actions[agent] = int(np.argmax(score))
                     overridden[agent] = True
                     self._overrides += 1
+                    self.shield_overrides_total += 1
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         self.agents = list(self.env.agents)
         for agent in infos:
@@ -244,6 +314,7 @@ class ShieldedParallelEnv(ParallelEnv):
                 **infos[agent],
                 "shield_overridden": overridden.get(agent, False),
                 "shield_overrides": self._overrides,
+                "shield_overrides_total": self.shield_overrides_total,
             }
         return self._mask(obs), rewards, terms, truncs, infos
 
