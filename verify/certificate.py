@@ -152,7 +152,7 @@ def derive_certificate(
     file = shield_file(path)
     meta = shield.meta
     live = result.liveness
-    return {
+    certificate: dict[str, Any] = {
         "format": CERTIFICATE_FORMAT,
         "verdict": CERTIFIED if result.certified else "NOT certified",
         "scope": SCOPE_K,
@@ -186,6 +186,16 @@ def derive_certificate(
         "versions": _versions(),
         "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }
+    artifact = getattr(shield, "manifest", None)
+    if isinstance(artifact, dict):
+        # An exported artifact: the certificate binds its manifest and names the runtime
+        # that was checked and the source shield it came from.
+        certificate["artifact"] = {
+            "runtime": getattr(shield, "runtime", None),
+            "source_sha256": artifact["source"]["sha256"],
+            "source_certificate": artifact["source"]["certificate"],
+        }
+    return certificate
 
 
 def local_certificate(

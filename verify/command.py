@@ -85,15 +85,36 @@ def _check_run_config(run_dir: Path, shield: Shield) -> None:
         raise ShieldFileError(f"{run_dir}: the run's config.json says {problems[0]}")
 
 
-def load_for_verify(path: str | Path) -> Shield:
-    """Load the shield at ``path`` (run dir, .safetensors or table JSON) and check it is sane."""
+def load_for_verify(path: str | Path, runtime: str | None = None) -> Shield:
+    """Load the shield at ``path`` (run dir, .safetensors, table JSON, or an exported artifact
+    directory, evaluated by ``runtime``: numpy or onnx, None for the artifact's own) and check
+    it is sane."""
     p = Path(path)
     if not p.exists():
         raise ShieldFileError(f"no such shield file or run directory: {p}")
+    from shieldkit.export import artifact_shield, is_artifact_dir
+
+    if is_artifact_dir(p):
+        return artifact_shield(p, runtime)
+    if runtime is not None:
+        raise ShieldkitError(
+            "--runtime is for an exported artifact directory (shieldkit export); a shield "
+            "file or run directory is evaluated by torch"
+        )
     shield = load_shield(p)
     if p.is_dir():
         _check_run_config(p, shield)
     return shield
+
+
+def verified_file(path: str | Path) -> Path:
+    """The file a certificate of ``path`` binds: an artifact directory's manifest (which binds
+    every artifact file by SHA-256), else the shield file."""
+    from shieldkit.export import is_artifact_dir
+    from shieldkit.runtime import MANIFEST_FILENAME
+    from shieldkit.verify.certificate import shield_file
+
+    return Path(path) / MANIFEST_FILENAME if is_artifact_dir(path) else shield_file(path)
 
 
 def _rollout_policy(path: str | Path, shield: Shield, seed: int) -> Policy:
@@ -416,13 +437,13 @@ def position_lines(audit: dict[str, Any]) -> list[str]:
 
 def stream_options(args: argparse.Namespace, path: str | Path) -> StreamOptions:
     """The ``StreamOptions`` of the verify flags."""
-    from shieldkit.verify.certificate import sha256_file, shield_file
+    from shieldkit.verify.certificate import sha256_file
     from shieldkit.verify.streaming import DEFAULT_CHUNK_SIZE
 
     work = getattr(args, "work_dir", None)
     sha = None
     if work:
-        file = shield_file(path)
+        file = verified_file(path)
         sha = sha256_file(file) if file.is_file() else None
     limit = getattr(args, "max_violations", DEFAULT_MAX_VIOLATIONS)
     every = getattr(args, "all_violations", None)
@@ -454,7 +475,7 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
 
     source = str(args.certificate)
     cert = cert_mod.load_certificate(source)
-    shield = load_for_verify(args.path)
+    shield = load_for_verify(args.path, getattr(args, "runtime", None))
     from shieldkit.local_shield import LocalShield
 
     if cert.get("scope") == cert_mod.SCOPE_ANY_K:
@@ -465,7 +486,7 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
         from shieldkit.verify.compositional import bind_for_certificate
 
         shield = bind_for_certificate(shield, cert)
-    mismatch = cert_mod.hash_mismatch(cert, args.path)
+    mismatch = cert_mod.hash_mismatch(cert, verified_file(args.path))
     if mismatch:
         sys.stderr.write(f"shieldkit: {mismatch}\n")
         return EXIT_VIOLATION
@@ -482,7 +503,9 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
         # the re-derivation under the file's own conditions names.
         result = verify_shield(shield, method, z3_query=z3_query)
     print("\n".join(summary_lines(result)))
-    problems, note = cert_mod.recheck_problems(cert, shield, args.path, result, source)
+    problems, note = cert_mod.recheck_problems(
+        cert, shield, verified_file(args.path), result, source
+    )
     if note:
         print(note)
     if problems:
@@ -512,9 +535,9 @@ def check_verify_outputs(args: argparse.Namespace, stream: StreamOptions) -> Non
     """ShieldkitError (one line) when an output of ``verify`` would overwrite an input: the
     shield, the policy, a file of the run directory or of the work directory."""
     from shieldkit.fileio import check_outputs
-    from shieldkit.verify.certificate import default_certificate_path, shield_file
+    from shieldkit.verify.certificate import default_certificate_path
 
-    certificate = default_certificate_path(args.path)
+    certificate = default_certificate_path(verified_file(args.path))
     policy = getattr(args, "policy", None)
     work = [] if stream.work_dir is None else [("the work directory", stream.work_dir)]
     check_outputs(
@@ -525,7 +548,7 @@ def check_verify_outputs(args: argparse.Namespace, stream: StreamOptions) -> Non
             ("--certificate-out", getattr(args, "certificate_out", None) or certificate),
         ],
         inputs=[
-            ("the input shield", shield_file(args.path)),
+            ("the input shield", verified_file(args.path)),
             ("the policy", policy),
         ],
         input_dirs=[*input_run_dirs(args.path), *work],
@@ -540,7 +563,7 @@ def run_verify_command(args: argparse.Namespace) -> int:
     if getattr(args, "certificate", None):
         return _recheck_certificate(args)
     method = getattr(args, "method", None)
-    shield = load_for_verify(args.path)
+    shield = load_for_verify(args.path, getattr(args, "runtime", None))
     if isinstance(shield, LocalShield):
         from shieldkit.verify.compositional import layout_for
         from shieldkit.verify.local_command import run_local_verify
@@ -600,12 +623,10 @@ def run_verify_command(args: argparse.Namespace) -> int:
     if result.certified:
         from shieldkit.verify import certificate as cert_mod
 
-        target = getattr(args, "certificate_out", None) or cert_mod.default_certificate_path(
-            args.path
-        )
-        written = cert_mod.write_certificate(
-            cert_mod.build_certificate(result, shield, args.path), target
-        )
+        bound = verified_file(args.path)
+        target = getattr(args, "certificate_out", None) or cert_mod.default_certificate_path(bound)
+        certificate = cert_mod.build_certificate(result, shield, bound)
+        written = cert_mod.write_certificate(certificate, target)
         print(f"certificate {written}")
     return exit_code(result)
 
