@@ -31,6 +31,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from shieldkit.envs.base import StepResult, check_actions
+from shieldkit.untrusted import MAX_LAYOUT_BYTES, check_grid, read_text
 
 MOVES = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
 """Displacement ``(d_row, d_col)`` of each action: ``[A=5, 2]``."""
@@ -88,6 +89,7 @@ class Layout:
         if not lines:
             raise ValueError(f"layout {name}: empty layout")
         width = len(lines[0])
+        check_grid(len(lines), width, f"layout {name}")
         goals: dict[int, tuple[int, int]] = {}
         walls = np.zeros((len(lines), width), dtype=bool)
         for r, line in enumerate(lines):
@@ -132,7 +134,7 @@ def load_layout(layout: str | Path) -> Layout:
         return Layout.parse(text, key)
     path = Path(key)
     if path.is_file():
-        return Layout.parse(path.read_text(), key)
+        return Layout.parse(read_text(path, "layout", MAX_LAYOUT_BYTES), key)
     raise ValueError(
         f"unknown gridworld layout {key!r}: known layouts are {', '.join(BUILTIN_LAYOUTS)}, "
         "or give the path of a layout file"

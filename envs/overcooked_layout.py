@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from shieldkit.untrusted import MAX_LAYOUT_BYTES, check_grid, read_text
+
 BUILTIN_LAYOUTS = (
     "cramped_room",
     "coordination_ring",
@@ -566,6 +568,7 @@ def parse_layout(text: str, name: str) -> OvercookedLayout:
             "two chefs is not supported (shieldkit's Overcooked has exactly 2)"
         )
     width = len(rows[0])
+    check_grid(len(rows), width, f"layout {name}")
     for y, row in enumerate(rows):
         if len(row) != width:
             raise ValueError(
@@ -660,7 +663,7 @@ def load_overcooked_layout(layout: str | Path) -> OvercookedLayout:
         )
     path = Path(key)
     if path.is_file():
-        return parse_layout(path.read_text(), key)
+        return parse_layout(read_text(path, "layout", MAX_LAYOUT_BYTES), key)
     raise ValueError(
         f"unknown overcooked layout {key!r}: known layouts are {', '.join(BUILTIN_LAYOUTS)}, "
         "or the path of a reference .layout file"

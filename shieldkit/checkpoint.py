@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from shieldkit.errors import ShieldkitError
+from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_text
+from shieldkit.untrusted import read_json
 
 CHECKPOINT_FORMAT = "shieldkit.checkpoint/1"
 """Format tag stored in every checkpoint."""
@@ -187,14 +188,13 @@ def read_manifest(run_dir: Path) -> dict[str, Any] | None:
     """The parsed ``manifest.json`` of ``run_dir``; None when there is none; ShieldkitError when
     it is not a manifest."""
     path = run_dir / MANIFEST_FILE
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
+    if not path.is_file():
         return None
-    except (ValueError, UnicodeDecodeError):
+    try:
+        data = read_json(path, "run manifest")
+    except ShieldFileError as exc:
         raise ShieldkitError(
-            f"{path} is damaged (not JSON); restore it from a backup, or train again into an "
-            "empty --out"
+            f"{exc}; restore it from a backup, or train again into an empty --out"
         ) from None
     if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT:
         raise ShieldkitError(f"{path} is not a shieldkit manifest")

@@ -1,7 +1,7 @@
 """The ``shieldkit`` command line (contract in docs/design.md).
 
 Exit codes: 0 success / property holds, 1 verification found a violation, 2 bad input or
-usage. Errors are one line on stderr, never a traceback. Each subcommand's work lives in its
+usage, 70 an internal error (a bug). Errors are one line on stderr, never a traceback. Each subcommand's work lives in its
 own module, imported lazily so that ``shieldkit envs`` does not pay for torch or z3.
 """
 
@@ -26,7 +26,8 @@ DESCRIPTION = (
 
 EPILOG = (
     "Exit codes: 0 success (every checked property holds), 1 a verification found a violation, "
-    "2 bad input or usage. Run 'shieldkit COMMAND --help' for a command's flags and defaults; "
+    "2 bad input or usage, 70 an internal error (a bug). Run 'shieldkit COMMAND --help' for a "
+    "command's flags and defaults; "
     "README.md lists every command, docs/design.md the file formats."
 )
 """Printed after the top-level command list."""

@@ -23,6 +23,7 @@ import numpy as np
 from shieldkit.envs.gridworld import Layout, decode_positions
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.shield_meta import ShieldMeta
+from shieldkit.untrusted import parse_json
 
 EXCEPTIONS_FORMAT = "shieldkit.exceptions/1"
 """Format version of the exception table inside a shield file."""
@@ -32,6 +33,9 @@ METADATA_KEY = "shieldkit.exceptions"
 
 STATES_TENSOR = "exceptions.states"
 ALLOWED_TENSOR = "exceptions.allowed"
+
+EXCEPTION_DTYPES = {STATES_TENSOR: "I64", ALLOWED_TENSOR: "U8"}
+"""The safetensors dtype of each exception-table tensor (``tensors`` writes these)."""
 
 
 def _keys(layout: Layout, positions: np.ndarray) -> np.ndarray:
@@ -59,6 +63,9 @@ class ExceptionShield:
         allowed = np.asarray(allowed, dtype=bool).reshape(-1, k, a)
         if len(states) != len(allowed):
             raise ShieldkitError("exception table: as many allowed sets as states are needed")
+        inside = (states >= 0) & (states < np.array([layout.height, layout.width]))
+        if not inside.all():
+            raise ShieldkitError(f"exception table lists a state off the {layout.name} grid")
         self.base = base
         self.layout = layout
         keys = _keys(layout, states)
@@ -131,10 +138,7 @@ def split_exception_tensors(
     present = STATES_TENSOR in tensors or ALLOWED_TENSOR in tensors
     if not announced:
         return tensors, None
-    try:
-        info = json.loads(metadata[METADATA_KEY])
-    except json.JSONDecodeError:
-        raise ShieldFileError(f"{path}: exception table metadata is not JSON") from None
+    info = parse_json(metadata[METADATA_KEY], path, "shield file", part="exception table metadata")
     if not isinstance(info, dict) or info.get("format") != EXCEPTIONS_FORMAT:
         raise ShieldFileError(f"{path}: unsupported exception table format")
     if not present or STATES_TENSOR not in tensors or ALLOWED_TENSOR not in tensors:

@@ -26,10 +26,12 @@ from shieldkit.run_dir import POLICY_FILENAME
 from shieldkit.shield_io import (
     Shield,
     assign_weights,
+    check_dtypes,
     load_weights,
     read_file,
     read_safetensors_header,
 )
+from shieldkit.untrusted import parse_json, small_int
 
 POLICY_FORMAT = "shieldkit.policy/1"
 """The ``format`` entry of a policy file's metadata."""
@@ -75,20 +77,26 @@ def load_policy(path: str | os.PathLike[str]) -> tuple[MappoPolicy, dict[str, An
     header = read_safetensors_header(p, data, what="policy")
     metadata = header.get("__metadata__")
     raw = metadata.get(_METADATA_KEY) if isinstance(metadata, dict) else None
-    try:
-        meta = json.loads(raw) if isinstance(raw, str) else None
-    except json.JSONDecodeError:
-        meta = None
+    meta = parse_json(raw, str(p), "policy file", part="metadata") if isinstance(raw, str) else None
     if not isinstance(meta, dict) or meta.get("format") != POLICY_FORMAT:
         raise ShieldFileError(f"{p}: not a shieldkit policy file (no {POLICY_FORMAT} metadata)")
-    try:
-        agents, obs_dim, state_dim, actions = (
-            int(meta[k]) for k in ("agents", "obs_dim", "state_dim", "num_actions")
+    sizes: list[Any] = [meta.get(k) for k in ("agents", "obs_dim", "state_dim", "num_actions")]
+    hidden: Any = meta.get("hidden")
+    if (
+        not all(small_int(n) and n >= 0 for n in sizes)
+        or not isinstance(hidden, list)
+        or not all(small_int(h) and h > 0 for h in hidden)
+    ):
+        raise ShieldFileError(
+            f"{p}: invalid policy metadata (agents, obs_dim, state_dim, num_actions and hidden "
+            "must be integers of a network's size)"
         )
-        hidden = [int(h) for h in meta["hidden"]]
+    check_dtypes(header, p, "policy")
+    try:
         with torch.device("meta"):
+            agents, obs_dim, state_dim, actions = sizes
             policy = MappoPolicy(agents, obs_dim, state_dim, actions, hidden)
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+    except (TypeError, ValueError, RuntimeError) as exc:
         raise ShieldFileError(f"{p}: invalid policy metadata ({exc})") from None
     assign_weights(policy, load_weights(data, p, "policy"), p)
     return policy, meta

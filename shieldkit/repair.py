@@ -47,6 +47,7 @@ from shieldkit.exceptions import ExceptionShield
 from shieldkit.fileio import run_dir_lock
 from shieldkit.shield_meta import Shield
 from shieldkit.table import TableShield
+from shieldkit.untrusted import resolve_path
 
 EXIT_CERTIFIED = 0
 EXIT_NOT_CERTIFIED = 1
@@ -455,7 +456,7 @@ def save_certified(
     from shieldkit.verify.command import load_for_verify, verify_shield
 
     # One writer at a time in the output's folder (a run directory, say).
-    with run_dir_lock(out.resolve().parent):
+    with run_dir_lock(resolve_path(out).parent):
         if isinstance(outcome.shield, TableShield):
             outcome.shield.save(out)
         else:
@@ -493,7 +494,7 @@ def run_repair_command(args: argparse.Namespace) -> int:
     source = Path(args.path)
     out = Path(args.out)
     shield = load_for_verify(source)
-    if out.resolve() == cert_mod.shield_file(source).resolve():
+    if resolve_path(out) == resolve_path(cert_mod.shield_file(source)):
         raise ShieldkitError(f"--out {out} is the input shield: write the repair elsewhere")
     if out.is_dir():
         raise ShieldkitError(f"--out {out} is a directory: give a file name")

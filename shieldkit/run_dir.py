@@ -19,8 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from shieldkit.errors import ShieldkitError
+from shieldkit.errors import ShieldFileError
 from shieldkit.shield_meta import SHIELD_FILENAME
+from shieldkit.untrusted import read_json
 
 CONFIG_FILE = "config.json"
 """Every resolved value of the run's ``TrainConfig`` (``config.config_to_dict``)."""
@@ -117,14 +118,15 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
 
 
 def read_config(run_dir: Path) -> dict[str, Any] | None:
-    """The run's ``config.json`` (None when it has none); ShieldkitError when it is not JSON."""
+    """The run's ``config.json`` (None when it has none); ShieldFileError naming the file when
+    it is not a JSON object."""
     path = run_dir / CONFIG_FILE
     if not path.is_file():
         return None
-    try:
-        config: dict[str, Any] = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ShieldkitError(f"{path}: not valid JSON") from None
+    # A resolved config may hold Infinity (an Overcooked bonus order that pays inf).
+    config = read_json(path, "run config", allow_nonfinite=True)
+    if not isinstance(config, dict):
+        raise ShieldFileError(f"{path}: not a run config (not a JSON object)")
     return config
 
 

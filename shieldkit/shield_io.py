@@ -8,7 +8,6 @@ header and the raw tensors and never unpickles anything. A table shield is a JSO
 
 from __future__ import annotations
 
-import json
 import os
 import struct
 from pathlib import Path
@@ -17,8 +16,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
+from shieldkit.exceptions import EXCEPTION_DTYPES, ExceptionShield, split_exception_tensors
 from shieldkit.exceptions import METADATA_KEY as EXCEPTIONS_KEY
-from shieldkit.exceptions import ExceptionShield, split_exception_tensors
 from shieldkit.fileio import atomic_write_bytes
 from shieldkit.shield_meta import (
     SHIELD_FILENAME,
@@ -27,6 +26,14 @@ from shieldkit.shield_meta import (
     Shield,
     ShieldMeta,
     fit_problems,
+)
+from shieldkit.untrusted import (
+    MAX_HEADER_BYTES,
+    MAX_TABLE_BYTES,
+    MAX_WEIGHTS_BYTES,
+    parse_json,
+    read_bytes,
+    small_int,
 )
 
 __all__ = [
@@ -37,8 +44,10 @@ __all__ = [
     "ShieldMeta",
     "assign_weights",
     "check_compatible",
+    "check_dtypes",
     "load_shield",
     "load_weights",
+    "locate_file",
     "read_file",
     "read_safetensors_header",
     "save_shield",
@@ -50,7 +59,9 @@ if TYPE_CHECKING:
     from shieldkit.shield import LearnedShield
 
 _METADATA_KEY = "shieldkit"
-_MAX_HEADER_BYTES = 100_000_000
+
+NETWORK_DTYPE = "F32"
+"""The safetensors dtype of every network weight (shields and policies are float32)."""
 
 
 def save_shield(shield: LearnedShield | ExceptionShield, path: str | os.PathLike[str]) -> Path:
@@ -81,9 +92,9 @@ def save_shield(shield: LearnedShield | ExceptionShield, path: str | os.PathLike
         raise ShieldFileError(f"cannot write shield file {target}: {exc.strerror}") from None
 
 
-def read_file(path: str | os.PathLike[str], filename: str, what: str) -> tuple[Path, bytes]:
-    """The bytes of the ``what`` file at ``path``, or of ``filename`` inside ``path`` when it is
-    a run directory; ShieldFileError with one clear line when it is missing or unreadable."""
+def locate_file(path: str | os.PathLike[str], filename: str, what: str) -> Path:
+    """The ``what`` file at ``path``, or ``filename`` inside ``path`` when it is a run
+    directory; ShieldFileError with one clear line when it is missing."""
     p = Path(path)
     if p.is_dir():
         p = p / filename
@@ -91,10 +102,14 @@ def read_file(path: str | os.PathLike[str], filename: str, what: str) -> tuple[P
             raise ShieldFileError(f"run directory {path} has no {filename}")
     if not p.is_file():
         raise ShieldFileError(f"{what} file not found: {p}")
-    try:
-        return p, p.read_bytes()
-    except OSError as exc:
-        raise ShieldFileError(f"cannot read {what} file {p}: {exc.strerror}") from None
+    return p
+
+
+def read_file(path: str | os.PathLike[str], filename: str, what: str) -> tuple[Path, bytes]:
+    """The bytes of ``locate_file(path, filename, what)`` (at most ``MAX_WEIGHTS_BYTES``);
+    ShieldFileError with one clear line when it is missing, too large or unreadable."""
+    p = locate_file(path, filename, what)
+    return p, read_bytes(p, what, MAX_WEIGHTS_BYTES)
 
 
 def load_shield(path: str | os.PathLike[str]) -> Shield:
@@ -104,25 +119,29 @@ def load_shield(path: str | os.PathLike[str]) -> Shield:
     a run directory holding ``shield.safetensors``. Raises ShieldFileError with one clear line
     for a missing, truncated, corrupted or foreign file, or weights that do not fit the metadata.
     """
-    p, data = read_file(path, SHIELD_FILENAME, "shield")
-    if not _looks_like_safetensors(data) and data.lstrip()[:1] == b"{":
-        return _load_json_shield(p, data)
-    return _load_learned_shield(p, data)
+    p = locate_file(path, SHIELD_FILENAME, "shield")
+    # The kind decides the size limit, so it is told from the first bytes and the size.
+    head = read_bytes(p, "shield", MAX_WEIGHTS_BYTES, prefix=_HEAD_BYTES)
+    if not _looks_like_safetensors(head, p.stat().st_size) and head.lstrip()[:1] == b"{":
+        return _load_json_shield(p, read_bytes(p, "table shield", MAX_TABLE_BYTES))
+    return _load_learned_shield(p, read_bytes(p, "shield", MAX_WEIGHTS_BYTES))
 
 
-def _looks_like_safetensors(data: bytes) -> bool:
-    """An 8-byte little-endian header size that fits the file, then a JSON object."""
-    if len(data) < 9:
+_HEAD_BYTES = 4096
+"""Bytes of a shield file read to tell a safetensors file from a JSON table."""
+
+
+def _looks_like_safetensors(head: bytes, size: int) -> bool:
+    """An 8-byte little-endian header size that fits the file of ``size`` bytes, then a JSON
+    object (``head``: the file's first bytes)."""
+    if len(head) < 9:
         return False
-    (size,) = struct.unpack("<Q", data[:8])
-    return 8 + size <= len(data) and data[8:9] == b"{"
+    (header,) = struct.unpack("<Q", head[:8])
+    return 8 + header <= size and head[8:9] == b"{"
 
 
 def _load_json_shield(path: Path, data: bytes) -> Shield:
-    try:
-        raw = json.loads(data)
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ShieldFileError(f"{path}: not a shield file (invalid JSON)") from None
+    raw = parse_json(data, str(path), "shield file")
     fmt = raw.get("format") if isinstance(raw, dict) else None
     if fmt != TABLE_FORMAT:
         raise ShieldFileError(
@@ -142,26 +161,48 @@ def read_safetensors_header(path: Path, data: bytes, what: str = "shield") -> di
     if len(data) < 8:
         raise ShieldFileError(f"{path}: not a {what} file (too short for safetensors)")
     (size,) = struct.unpack("<Q", data[:8])
-    if size > _MAX_HEADER_BYTES or 8 + size > len(data):
+    if size > MAX_HEADER_BYTES or 8 + size > len(data):
         raise ShieldFileError(f"{path}: not a {what} file (truncated or not safetensors)")
     corrupted = f"{path}: not a {what} file (corrupted safetensors header)"
-    try:
-        header = json.loads(data[8 : 8 + size])
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ShieldFileError(corrupted) from None
+    header = parse_json(data[8 : 8 + size], str(path), f"{what} file", part="safetensors header")
     if not isinstance(header, dict):
         raise ShieldFileError(corrupted)
-    try:
-        end = max(
-            (int(v["data_offsets"][1]) for k, v in header.items() if k != "__metadata__"),
-            default=0,
-        )
-    except (TypeError, KeyError, IndexError, ValueError):
-        raise ShieldFileError(corrupted) from None
+    metadata = header.get("__metadata__", {})
+    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
+        raise ShieldFileError(f"{path}: not a {what} file (safetensors metadata must map to text)")
+    entries = {k: v for k, v in header.items() if k != "__metadata__"}
+    for entry in entries.values():
+        if (
+            not isinstance(entry, dict)
+            or not isinstance(entry.get("dtype"), str)
+            or not isinstance(entry.get("shape"), list)
+            or not all(small_int(n, 2**62) and n >= 0 for n in entry["shape"])
+            or not isinstance(entry.get("data_offsets"), list)
+            or len(entry["data_offsets"]) != 2
+            or not all(small_int(n, 2**62) and n >= 0 for n in entry["data_offsets"])
+        ):
+            raise ShieldFileError(corrupted)
+    end = max((int(v["data_offsets"][1]) for v in entries.values()), default=0)
     if 8 + size + end != len(data):
         state = "truncated" if 8 + size + end > len(data) else "has trailing bytes"
         raise ShieldFileError(f"{path}: corrupted {what} file ({state})")
     return header
+
+
+def check_dtypes(
+    header: dict[str, Any], path: Path, what: str, special: dict[str, str] | None = None
+) -> None:
+    """ShieldFileError unless every tensor of ``header`` has the safetensors dtype the network
+    expects: ``NETWORK_DTYPE`` (float32), or ``special[name]`` for the tensors named there."""
+    expected = special or {}
+    for name, entry in header.items():
+        if name == "__metadata__":
+            continue
+        want = expected.get(name, NETWORK_DTYPE)
+        if entry["dtype"] != want:
+            raise ShieldFileError(
+                f"{path}: {what} tensor {name} is {entry['dtype']}; it must be {want}"
+            )
 
 
 def _load_learned_shield(path: Path, data: bytes) -> LearnedShield | ExceptionShield:
@@ -173,6 +214,7 @@ def _load_learned_shield(path: Path, data: bytes) -> LearnedShield | ExceptionSh
     metadata = header.get("__metadata__")
     if not isinstance(metadata, dict) or _METADATA_KEY not in metadata:
         raise ShieldFileError(f"{path}: a safetensors file without shieldkit metadata")
+    check_dtypes(header, path, "shield", EXCEPTION_DTYPES)
     meta = ShieldMeta.from_json(metadata[_METADATA_KEY], source=str(path))
     tensors, table = split_exception_tensors(
         load_weights(data, path, "shield"), metadata, str(path)
@@ -214,7 +256,9 @@ def load_weights(data: bytes, path: Path, what: str) -> dict[str, torch.Tensor]:
 def assign_weights(module: torch.nn.Module, tensors: dict[str, torch.Tensor], path: Path) -> None:
     """Load ``tensors`` (read from ``path``) into ``module``, built on the meta device from the
     file's metadata, and put it in eval mode; ShieldFileError unless they are exactly its
-    parameters, by name and shape, floating point and finite."""
+    parameters, by name and shape, float32 and finite."""
+    import torch
+
     expected = {name: tuple(t.shape) for name, t in module.state_dict().items()}
     found = {name: tuple(t.shape) for name, t in tensors.items()}
     if expected.keys() != found.keys():
@@ -230,8 +274,9 @@ def assign_weights(module: torch.nn.Module, tensors: dict[str, torch.Tensor], pa
                 f"{path}: weights do not match the metadata ({name} has shape "
                 f"{list(found[name])}, expected {list(shape)})"
             )
-        if not tensor.is_floating_point():
-            raise ShieldFileError(f"{path}: weight {name} is not floating point")
+        if tensor.dtype != torch.float32:
+            dtype = str(tensor.dtype).removeprefix("torch.")
+            raise ShieldFileError(f"{path}: weight {name} is {dtype}; weights must be float32")
         # numpy's isfinite is ~300x faster than torch's on the CPU for these sizes.
         if not np.isfinite(tensor.detach().float().numpy()).all():
             raise ShieldFileError(f"{path}: weight {name} has non-finite values")

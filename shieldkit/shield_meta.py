@@ -17,6 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
+from shieldkit.untrusted import parse_json, small_int
 
 PAPER_HIDDEN: tuple[int, ...] = (1024, 1024, 256)
 """Hidden layer sizes of every network in the paper (Hyperparameters appendix); here, where no
@@ -82,10 +83,8 @@ class ShieldMeta:
     @classmethod
     def from_json(cls, text: str, source: str = "shield metadata") -> ShieldMeta:
         """Parse and validate metadata written by ``to_json`` (ShieldFileError if invalid)."""
-        try:
-            raw = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ShieldFileError(f"{source}: metadata is not valid JSON ({exc})") from None
+        # Overcooked env configs may hold Infinity (a bonus order that pays inf).
+        raw = parse_json(text, source, "shield file", part="metadata", allow_nonfinite=True)
         if not isinstance(raw, dict):
             raise ShieldFileError(f"{source}: metadata is not a JSON object")
         return cls.from_dict(raw, source)
@@ -118,6 +117,9 @@ class ShieldMeta:
             value = raw[name]
             if not isinstance(value, types) or isinstance(value, bool):
                 raise ShieldFileError(f"{source}: metadata field {name} has a wrong type")
+        for name in ("agents", "num_actions", "obs_dim", "state_dim"):
+            if not small_int(raw[name]):
+                raise ShieldFileError(f"{source}: metadata field {name} is too large")
         for name in ("agents", "num_actions", "obs_dim"):
             if raw[name] <= 0:
                 raise ShieldFileError(f"{source}: metadata field {name} must be positive")
@@ -127,7 +129,7 @@ class ShieldMeta:
         if (
             not isinstance(hidden, list)
             or not hidden
-            or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)
+            or not all(small_int(h) and h > 0 for h in hidden)
         ):
             raise ShieldFileError(f"{source}: metadata architecture.hidden must list layer sizes")
         if raw["architecture"].get("posact") != "softplus":

@@ -35,6 +35,7 @@ from shieldkit.envs.gridworld import (
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.fileio import atomic_write_text
 from shieldkit.shield_meta import TABLE_FORMAT, ShieldMeta
+from shieldkit.untrusted import MAX_TABLE_BYTES, MAX_TABLE_STATES, read_json
 
 AllowedFn = Callable[[np.ndarray], Any]
 """``positions int [K, 2] -> allowed``: a bool ``[K, A]`` mask or K lists of actions."""
@@ -89,12 +90,14 @@ def check_state(layout: Layout, positions: Any, agents: int, where: str) -> np.n
         )
     ):
         raise ShieldFileError(f"{where}: positions must be {agents} [row, col] pairs of integers")
-    pos = np.asarray(positions, dtype=np.int64).reshape(agents, 2)
-    for i, (r, c) in enumerate(pos):
+    # Bounded before numpy sees them: 10**20 does not fit an int64.
+    for i, (r, c) in enumerate(positions):
         if not (0 <= r < layout.height and 0 <= c < layout.width):
             raise ShieldFileError(
                 f"{where}: agent {i} at ({r}, {c}) is off the {layout.height}x{layout.width} grid"
             )
+    pos = np.asarray(positions, dtype=np.int64).reshape(agents, 2)
+    for i, (r, c) in enumerate(pos):
         if layout.walls[r, c]:
             raise ShieldFileError(f"{where}: agent {i} at ({r}, {c}) is on a wall")
     cells = {(int(r), int(c)) for r, c in pos}
@@ -273,6 +276,11 @@ def table_shield_from_dict(raw: Mapping[str, Any], source: str = "table shield")
     entries = raw["states"]
     if not isinstance(entries, list):
         raise ShieldFileError(f"{source}: states must be a list")
+    if len(entries) > MAX_TABLE_STATES:
+        raise ShieldFileError(
+            f"{source}: lists {len(entries):,} states; a table shield may list at most "
+            f"{MAX_TABLE_STATES:,}"
+        )
     states = np.zeros((len(entries), agents, 2), dtype=np.int64)
     masks = np.zeros((len(entries), agents, NUM_ACTIONS), dtype=bool)
     for n, entry in enumerate(entries):
@@ -295,14 +303,7 @@ def table_shield_from_dict(raw: Mapping[str, Any], source: str = "table shield")
 def load_table_shield(path: str | Path) -> TableShield:
     """Read a table shield file (format ``shieldkit.table/1``); ShieldFileError on bad input."""
     p = Path(path)
-    if not p.is_file():
-        raise ShieldFileError(f"table shield file not found: {p}")
-    try:
-        raw = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ShieldFileError(f"{p}: not a table shield (invalid JSON: {exc})") from None
-    except OSError as exc:
-        raise ShieldFileError(f"cannot read {p}: {exc.strerror}") from None
+    raw = read_json(p, "table shield", max_bytes=MAX_TABLE_BYTES)
     return table_shield_from_dict(raw, str(p))
 
 

@@ -90,8 +90,10 @@ from shieldkit.run_dir import (
     config_additions,
     config_changes,
     metric_columns,
+    read_config,
 )
 from shieldkit.shield import allowed_actions
+from shieldkit.untrusted import parse_json
 
 DIAGNOSTICS_EVERY = 10
 """Shield rounds between two rows of ``shield_diagnostics.csv`` (round 0 is the first)."""
@@ -379,9 +381,9 @@ class Trainer:
         """Refuse a resume whose config differs from ``saved`` (the config stored in the
         checkpoint) or, when there is none, from ``config_path`` (config.json)."""
         if saved is None:
-            if not config_path.exists():
+            saved = read_config(config_path.parent)
+            if saved is None:
                 return
-            saved = json.loads(config_path.read_text())
             where = str(config_path.parent)
         else:
             where = str(config_path.parent / CHECKPOINT_FILE)
@@ -523,7 +525,12 @@ class Trainer:
                 "unchecked (the next checkpoint writes one)"
             )
         if "config" in data:
-            self._check_resumable(out / CONFIG_FILE, resolved, json.loads(data["config"]))
+            saved = parse_json(
+                str(data["config"]), str(path), "checkpoint", part="config", allow_nonfinite=True
+            )
+            if not isinstance(saved, dict):
+                raise ShieldkitError(f"{path}: the checkpoint's config is not a JSON object")
+            self._check_resumable(out / CONFIG_FILE, resolved, saved)
         self._record_now = record
         self.env_steps = int(data["env_steps"])
         self.episodes = int(data["episodes"])

@@ -26,6 +26,7 @@ from typing import Any
 from shieldkit.errors import ShieldFileError
 from shieldkit.fileio import atomic_write_text
 from shieldkit.shield_io import SHIELD_FILENAME, Shield
+from shieldkit.untrusted import read_json
 from shieldkit.verify.results import VerificationResult
 
 CERTIFICATE_FORMAT = "shieldkit.certificate/1"
@@ -142,17 +143,15 @@ def load_certificate(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise ShieldFileError(f"certificate file not found: {p}")
-    try:
-        raw = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ShieldFileError(f"{p}: not a certificate (invalid JSON)") from None
+    raw = read_json(p, "certificate")
     if not isinstance(raw, dict) or raw.get("format") != CERTIFICATE_FORMAT:
         raise ShieldFileError(f"{p}: not a certificate (format must be {CERTIFICATE_FORMAT!r})")
     shield = raw.get("shield")
     if not isinstance(shield, dict) or not isinstance(shield.get("sha256"), str):
         raise ShieldFileError(f"{p}: certificate lacks shield.sha256")
-    if not isinstance(raw.get("methods"), list) or not raw["methods"]:
-        raise ShieldFileError(f"{p}: certificate lacks its methods")
+    methods = raw.get("methods")
+    if not isinstance(methods, list) or not methods or not all(isinstance(m, str) for m in methods):
+        raise ShieldFileError(f"{p}: certificate lacks its methods (a list of method names)")
     return raw
 
 

@@ -28,8 +28,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
-from shieldkit.run_dir import CONFIG_FILE
+from shieldkit.run_dir import read_config
 from shieldkit.shield_io import Shield, load_shield
+from shieldkit.verify.evaluation import check_shield_fits, shield_layout
 from shieldkit.verify.results import (
     VerificationResult,
     by_state,
@@ -60,15 +61,9 @@ DEFAULT_MAX_VIOLATIONS = 1000
 
 def _check_run_config(run_dir: Path, shield: Shield) -> None:
     """ShieldFileError when the run's config.json names another env, layout or agent count."""
-    cfg_path = run_dir / CONFIG_FILE
-    if not cfg_path.is_file():
+    cfg = read_config(run_dir)
+    if cfg is None:
         return
-    try:
-        cfg = json.loads(cfg_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ShieldFileError(f"{cfg_path}: not valid JSON") from None
-    if not isinstance(cfg, dict):
-        raise ShieldFileError(f"{cfg_path}: not a JSON object")
     meta = shield.meta
     problems = []
     if cfg.get("env") not in (None, meta.env_id):
@@ -89,6 +84,15 @@ def load_for_verify(path: str | Path) -> Shield:
     shield = load_shield(p)
     if p.is_dir():
         _check_run_config(p, shield)
+    # What the file says about its environment is input too: a problem names the file.
+    env = shield.meta.env_id
+    if env not in ("gridworld", "overcooked"):
+        raise ShieldFileError(f"{p}: cannot verify a shield for environment {env!r}")
+    if env == "gridworld":
+        try:
+            check_shield_fits(shield, shield_layout(shield))
+        except ShieldkitError as exc:
+            raise ShieldFileError(f"{p}: {exc}") from None
     return shield
 
 
@@ -401,11 +405,14 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
     from shieldkit.verify import certificate as cert_mod
 
     cert = cert_mod.load_certificate(args.certificate)
+    # Before the file is parsed: any changed byte is "does not match" (exit 1), even one
+    # that leaves the file unloadable. A missing file is left to load_for_verify (exit 2).
+    if cert_mod.shield_file(args.path).is_file():
+        mismatch = cert_mod.hash_mismatch(cert, args.path)
+        if mismatch:
+            sys.stderr.write(f"shieldkit: {mismatch}\n")
+            return EXIT_VIOLATION
     shield = load_for_verify(args.path)
-    mismatch = cert_mod.hash_mismatch(cert, args.path)
-    if mismatch:
-        sys.stderr.write(f"shieldkit: {mismatch}\n")
-        return EXIT_VIOLATION
     result = verify_shield(
         shield,
         cert_mod.certificate_method(cert),

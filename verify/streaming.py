@@ -43,6 +43,7 @@ from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, encode_obs, obs_dim
 from shieldkit.errors import ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_text
 from shieldkit.shield_io import Shield
+from shieldkit.untrusted import read_json
 from shieldkit.verify.evaluation import (
     ShieldEvaluation,
     check_shield_fits,
@@ -414,10 +415,9 @@ def open_work_dir(path: Path, plan: ChunkPlan, options: StreamOptions) -> None:
     manifest = path / "manifest.json"
     mine = _manifest(plan, options)
     if manifest.is_file():
-        try:
-            theirs = json.loads(manifest.read_text())
-        except (OSError, json.JSONDecodeError):
-            raise ShieldkitError(f"{manifest}: not a readable work-directory manifest") from None
+        theirs = read_json(manifest, "work-directory manifest")
+        if not isinstance(theirs, dict):
+            raise ShieldkitError(f"{manifest}: not a work-directory manifest (not a JSON object)")
         differ = [k for k in mine if theirs.get(k) != mine[k]]
         if differ:
             raise ShieldkitError(

@@ -4,7 +4,6 @@ handler and its exit code."""
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from collections.abc import Sequence
@@ -14,7 +13,7 @@ from shieldkit.config import METHODS
 from shieldkit.errors import ShieldkitError
 from shieldkit.experiment.grid import DOMAINS, Domain, TrialResult, check_trial_matches, make_specs
 from shieldkit.experiment.report import write_report
-from shieldkit.experiment.trials import run_local, run_ray
+from shieldkit.experiment.trials import read_trial, run_local, run_ray
 from shieldkit.run_dir import TRIAL_FILE
 
 
@@ -49,9 +48,7 @@ def run_experiment(
         finished = [s for s in specs if s.name in done_already]
         if not finished:
             raise ShieldkitError(f"no finished trial under {out / 'runs'} to report on")
-        results = [
-            TrialResult(**json.loads((Path(s.run_dir) / TRIAL_FILE).read_text())) for s in finished
-        ]
+        results = [read_trial(Path(s.run_dir) / TRIAL_FILE) for s in finished]
         unfinished = [s.name for s in specs if s.name not in done_already]
         return write_report(out, finished, results, argv, 0.0, unfinished), results
     t0 = time.perf_counter()

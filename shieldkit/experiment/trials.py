@@ -14,10 +14,11 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from shieldkit.errors import ShieldkitError, guarded
+from shieldkit.errors import ShieldFileError, ShieldkitError, guarded
 from shieldkit.experiment.grid import TrialResult, TrialSpec
 from shieldkit.fileio import atomic_write_text, exclusive_lock
 from shieldkit.run_dir import METRICS_FILE, SHIELD_FILENAME, TRIAL_FILE, VERIFICATION_FILE
+from shieldkit.untrusted import read_json
 
 if TYPE_CHECKING:
     from shieldkit.verify.results import VerificationResult
@@ -29,6 +30,18 @@ queued it is gone (what the trial would exit with had SIGTERM stopped it: 128 + 
 
 _parent_pid: int | None = None
 """In a local pool worker: the experiment process's pid (``_die_with_parent``)."""
+
+
+def read_trial(path: Path) -> TrialResult:
+    """The ``TrialResult`` recorded in a trial's ``trial.json``; ShieldFileError naming the
+    file when it is not one."""
+    data = read_json(path, "trial record")
+    try:
+        return TrialResult(**data)
+    except TypeError:  # not an object, or its fields are not TrialResult's
+        raise ShieldFileError(
+            f"{path}: not a trial record (its fields are not a trial's)"
+        ) from None
 
 
 def run_trial(spec: TrialSpec) -> TrialResult:
@@ -76,8 +89,7 @@ def _run_trial_locked(spec: TrialSpec) -> TrialResult:
     run_dir = Path(spec.run_dir)
     marker = run_dir / TRIAL_FILE
     if marker.exists():
-        data = json.loads(marker.read_text())
-        return TrialResult(**data)
+        return read_trial(marker)
     resumed = (run_dir / METRICS_FILE).exists()
     t0 = time.perf_counter()
     # What ``shieldkit train`` prints and exits with, errors included.
