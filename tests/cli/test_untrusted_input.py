@@ -6,7 +6,7 @@ metadata, a run's config.json, a layout file, a work directory's manifest) start
 file and is mutated the ways a careless or hostile writer would: values replaced by deep
 nesting, wrong types, huge numbers, NaN/Infinity literals or other dtypes and dimensions,
 and bytes truncated, flipped or inserted. The CLI runs in-process (``shieldkit.cli.main``).
-``SHIELDKIT_FUZZ_EXAMPLES`` (default 12) sets the examples per kind; the hypothesis deadline
+``SHIELDKIT_FUZZ_EXAMPLES`` (default 50) sets the examples per kind; the hypothesis deadline
 bounds each example's time.
 """
 
@@ -43,7 +43,7 @@ FIXTURES = Path(__file__).resolve().parent.parent / "fixtures"
 
 FUZZ = settings(
     settings.default,
-    max_examples=int(os.environ.get("SHIELDKIT_FUZZ_EXAMPLES", "12")),
+    max_examples=int(os.environ.get("SHIELDKIT_FUZZ_EXAMPLES", "50")),
     deadline=timedelta(seconds=2),
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )

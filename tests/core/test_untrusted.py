@@ -238,3 +238,13 @@ def test_guarded_reports_a_bug_as_an_internal_error_not_a_verdict_or_bad_input(
     monkeypatch.setenv("SHIELDKIT_TRACEBACK", "1")
     assert guarded(bug) == EXIT_INTERNAL
     assert "Traceback (most recent call last)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text", ['["not", "a", "record"]', '{"name": "t", "bogus": 1}', "{"])
+def test_a_trial_record_that_is_not_one_is_refused_naming_it(tmp_path: Path, text: str) -> None:
+    from shieldkit.experiment.trials import read_trial
+
+    path = tmp_path / "trial.json"
+    path.write_text(text)
+    with pytest.raises(ShieldFileError, match=f"^{path}: not a trial record"):
+        read_trial(path)
