@@ -49,6 +49,7 @@ from shieldkit.exceptions import ExceptionShield
 from shieldkit.fileio import atomic_write_text, check_outputs, fsync_dir, run_dir_lock
 from shieldkit.shield_meta import Shield
 from shieldkit.table import TableShield
+from shieldkit.untrusted import resolve_path
 
 EXIT_CERTIFIED = 0
 EXIT_NOT_CERTIFIED = 1
@@ -522,7 +523,7 @@ def save_certified(
     from shieldkit.verify.command import load_for_verify, verify_shield
 
     # One writer at a time in the output's folder (a run directory, say).
-    with run_dir_lock(out.resolve().parent):
+    with run_dir_lock(resolve_path(out).parent):
         remove_certificate(out)
         if isinstance(outcome.shield, TableShield):
             outcome.shield.save(out)

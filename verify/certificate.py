@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 from shieldkit.errors import ShieldFileError
 from shieldkit.fileio import atomic_write_text
 from shieldkit.shield_io import SHIELD_FILENAME, Shield, ShieldMeta
+from shieldkit.untrusted import read_json
 from shieldkit.verify.results import VerificationResult
 
 if TYPE_CHECKING:
@@ -267,10 +268,7 @@ def load_certificate(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise ShieldFileError(f"certificate file not found: {p}")
-    try:
-        raw = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ShieldFileError(f"{p}: not a certificate (invalid JSON)") from None
+    raw = read_json(p, "certificate")
     if not isinstance(raw, dict) or raw.get("format") != CERTIFICATE_FORMAT:
         raise ShieldFileError(f"{p}: not a certificate (format must be {CERTIFICATE_FORMAT!r})")
     shield = raw.get("shield")

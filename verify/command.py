@@ -28,8 +28,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
-from shieldkit.run_dir import CONFIG_FILE
+from shieldkit.run_dir import CONFIG_FILE, read_config
 from shieldkit.shield_io import Shield, load_shield
+from shieldkit.verify.evaluation import check_shield_fits, shield_layout
 from shieldkit.verify.results import (
     VerificationResult,
     by_state,
@@ -64,15 +65,9 @@ DEFAULT_MAX_VIOLATIONS = 1000
 
 def _check_run_config(run_dir: Path, shield: Shield) -> None:
     """ShieldFileError when the run's config.json names another env, layout or agent count."""
-    cfg_path = run_dir / CONFIG_FILE
-    if not cfg_path.is_file():
+    cfg = read_config(run_dir)
+    if cfg is None:
         return
-    try:
-        cfg = json.loads(cfg_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ShieldFileError(f"{cfg_path}: not valid JSON") from None
-    if not isinstance(cfg, dict):
-        raise ShieldFileError(f"{cfg_path}: not a JSON object")
     meta = shield.meta
     problems = []
     if cfg.get("env") not in (None, meta.env_id):
@@ -104,6 +99,19 @@ def load_for_verify(path: str | Path, runtime: str | None = None) -> Shield:
     shield = load_shield(p)
     if p.is_dir():
         _check_run_config(p, shield)
+    from shieldkit.local_shield import LocalShield
+
+    if isinstance(shield, LocalShield):
+        return shield  # it reads any K on any map: the map and K come with the check
+    # What the file says about its environment is input too: a problem names the file.
+    env = shield.meta.env_id
+    if env not in ("gridworld", "overcooked"):
+        raise ShieldFileError(f"{p}: cannot verify a shield for environment {env!r}")
+    if env == "gridworld":
+        try:
+            check_shield_fits(shield, shield_layout(shield))
+        except ShieldkitError as exc:
+            raise ShieldFileError(f"{p}: {exc}") from None
     return shield
 
 
@@ -475,6 +483,13 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
 
     source = str(args.certificate)
     cert = cert_mod.load_certificate(source)
+    # Before the file is parsed: any changed byte is "does not match" (exit 1), even one
+    # that leaves the file unloadable. A missing file is left to load_for_verify (exit 2).
+    if verified_file(args.path).is_file():
+        mismatch = cert_mod.hash_mismatch(cert, verified_file(args.path))
+        if mismatch:
+            sys.stderr.write(f"shieldkit: {mismatch}\n")
+            return EXIT_VIOLATION
     shield = load_for_verify(args.path, getattr(args, "runtime", None))
     from shieldkit.local_shield import LocalShield
 
@@ -486,10 +501,6 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
         from shieldkit.verify.compositional import bind_for_certificate
 
         shield = bind_for_certificate(shield, cert)
-    mismatch = cert_mod.hash_mismatch(cert, verified_file(args.path))
-    if mismatch:
-        sys.stderr.write(f"shieldkit: {mismatch}\n")
-        return EXIT_VIOLATION
     method = cert_mod.certificate_method(cert)
     z3_query = str(getattr(args, "z3_query", None) or "auto")
     stated = cert_mod.stated_shield(cert, shield)
