@@ -452,12 +452,16 @@ class LearnedLocalShield(LocalShield):
         seed: int | None = None,
         layout_ref: str | None = None,
         device: str | None = None,
+        exceptions: dict[int, int] | None = None,
     ) -> None:
         import torch
 
         from shieldkit.nets import mlp
 
         super().__init__(spec or ViewSpec(), threshold, layout, freeze_on_goal, layout_ref)
+        self.exceptions: dict[int, int] = dict(exceptions or {})
+        """The exception table: view code -> 5-bit mask of the actions allowed there, which
+        replaces the network's set (F = 1 on the listed actions, 0 on the others)."""
         self.hidden = tuple(int(h) for h in hidden)
         if not self.hidden or min(self.hidden) <= 0:
             raise ShieldkitError(f"hidden layer sizes must be positive, got {list(hidden)}")
@@ -497,11 +501,23 @@ class LearnedLocalShield(LocalShield):
                 if torch.isnan(logits).any():
                     raise NonFiniteError("local shield logits are NaN")
                 out[lo : lo + batch_size] = normalized_safety(logits).cpu().numpy()
+        if self.exceptions:
+            keys = np.fromiter(self.exceptions, dtype=np.int64, count=len(self.exceptions))
+            vals = np.array([self.exceptions[int(k)] for k in keys], dtype=np.int64)
+            order = np.argsort(keys)
+            keys, vals = keys[order], vals[order]
+            at = np.minimum(np.searchsorted(keys, codes), len(keys) - 1)
+            hit = keys[at] == codes
+            bits = (vals[at[hit], None] >> np.arange(NUM_ACTIONS)) & 1
+            out[hit] = bits.astype(np.float32)
         return out
 
     def architecture(self) -> dict[str, Any]:
-        """Kind, view, hidden sizes and POSACT."""
-        return {**super().architecture(), "hidden": list(self.hidden), "posact": "softplus"}
+        """Kind, view, hidden sizes, POSACT and (when there is one) the exception count."""
+        out = {**super().architecture(), "hidden": list(self.hidden), "posact": "softplus"}
+        if self.exceptions:
+            out["exceptions"] = len(self.exceptions)
+        return out
 
     def metadata(self) -> dict[str, Any]:
         """The JSON metadata of the file."""
@@ -516,6 +532,7 @@ class LearnedLocalShield(LocalShield):
             "layout": self.layout_ref,
             "layout_text": None if lay is None else lay.text,
             "env_config": {"freeze_on_goal": self.freeze_on_goal},
+            **({"exceptions": exceptions_to_json(self.exceptions)} if self.exceptions else {}),
         }
 
     def save(self, path: str | Path) -> Path:
@@ -528,6 +545,36 @@ class LearnedLocalShield(LocalShield):
             return atomic_write_bytes(Path(path), data)
         except OSError as exc:
             raise ShieldFileError(f"cannot write shield file {path}: {exc.strerror}") from None
+
+
+def exceptions_to_json(table: dict[int, int]) -> dict[str, Any]:
+    """An exception table as the metadata records it: sorted codes and their action lists."""
+    codes = sorted(table)
+    return {"codes": codes, "allowed": [_mask_list(table[c]) for c in codes]}
+
+
+def exceptions_from_json(raw: Any, spec: ViewSpec, source: str) -> dict[int, int]:
+    """Validate a recorded exception table (ShieldFileError naming the problem)."""
+    if not isinstance(raw, dict) or not isinstance(raw.get("codes"), list):
+        raise ShieldFileError(f"{source}: metadata exceptions must hold lists codes and allowed")
+    codes, allowed = raw["codes"], raw.get("allowed")
+    if not isinstance(allowed, list) or len(allowed) != len(codes):
+        raise ShieldFileError(f"{source}: metadata exceptions: one allowed list per code")
+    table: dict[int, int] = {}
+    for code, acts in zip(codes, allowed):
+        if not isinstance(code, int) or isinstance(code, bool) or not 0 <= code < spec.num_codes:
+            raise ShieldFileError(
+                f"{source}: metadata exceptions: view code {code!r} is not a code of the view"
+            )
+        if code in table:
+            raise ShieldFileError(f"{source}: metadata exceptions: view code {code} twice")
+        mask = _action_mask(acts, f"{source}: metadata exceptions of view {code}")
+        if mask == 0:
+            raise ShieldFileError(
+                f"{source}: metadata exceptions: view {code} allows no action (property (2))"
+            )
+        table[code] = mask
+    return table
 
 
 def learned_local_from_header(path: Path, header: dict[str, Any]) -> LearnedLocalShield:
@@ -566,8 +613,15 @@ def learned_local_from_header(path: Path, header: dict[str, Any]) -> LearnedLoca
     if not isinstance(freeze, bool):
         raise ShieldFileError(f"{source}: env_config.freeze_on_goal must be true or false")
     layout = _layout_of(raw.get("layout"), raw.get("layout_text"), source)
+    table = exceptions_from_json(raw["exceptions"], spec, source) if "exceptions" in raw else None
     with torch.device("meta"):
         shield = LearnedLocalShield(
-            spec, hidden, float(threshold), layout, freeze, layout_ref=raw.get("layout")
+            spec,
+            hidden,
+            float(threshold),
+            layout,
+            freeze,
+            layout_ref=raw.get("layout"),
+            exceptions=table,
         )
     return shield
