@@ -337,12 +337,13 @@ def compositional_counterexamples(
     spec = plan.spec
     f_spec, l_spec = bool(spec.bit("frozen")), bool(spec.bit("lower_id"))
     side_cache: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
-    safety_cache: dict[int, np.ndarray] = {}
 
     def side(cls: int, di: int, s: int) -> tuple[np.ndarray, np.ndarray]:
         if (cls, di, s) not in side_cache:
             side_cache[cls, di, s] = side_keys(spec, plan.codes[cls], POSITIVE[di], s)
         return side_cache[cls, di, s]
+
+    safety_cache: dict[int, np.ndarray] = {}
 
     def safety(cls: int) -> np.ndarray:
         if cls not in safety_cache:
@@ -350,29 +351,32 @@ def compositional_counterexamples(
         return safety_cache[cls]
 
     def matching(
-        cls: int, di: int, s: int, keys: np.ndarray, acts: np.ndarray
+        cls: int, di: int, s: int, keys: np.ndarray, acts: np.ndarray, strength: bool
     ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
-        """The views realizing each (key, action) and, per hit, the largest F among them."""
+        """The views realizing each (key, action) and, with ``strength``, per hit the largest
+        F(view, action) among them."""
         all_keys, valid = side(cls, di, s)
-        masks, f = plan.masks[cls], safety(cls)
-        strength = np.zeros(len(keys))
+        masks = plan.masks[cls]
+        top_f = np.zeros(len(keys))
         codes_out, acts_out = [], []
         for a in np.unique(acts):
             sel = np.flatnonzero(valid & (((masks >> a) & 1) == 1))
             want = acts == a
-            ok = np.isin(all_keys[sel], keys[want])
-            codes_out.append(plan.codes[cls][sel[ok]])
-            acts_out.append(np.full(int(ok.sum()), a, dtype=np.int64))
+            sel = sel[np.isin(all_keys[sel], keys[want])]
+            codes_out.append(plan.codes[cls][sel])
+            acts_out.append(np.full(sel.size, a, dtype=np.int64))
+            if not strength or not sel.size:
+                continue
             # The largest F(view, a) per key, looked up for each hit.
-            k_sel, f_sel = all_keys[sel[ok]], f[sel[ok], a]
+            f_sel = safety(cls)[sel, a]
+            k_sel = all_keys[sel]
             order = np.argsort(k_sel, kind="stable")
             k_sorted, f_sorted = k_sel[order], f_sel[order]
-            if k_sorted.size:
-                starts = np.flatnonzero(np.r_[True, k_sorted[1:] != k_sorted[:-1]])
-                top = np.maximum.reduceat(f_sorted, starts)
-                at = np.searchsorted(k_sorted[starts], keys[want])
-                strength[want] = top[np.minimum(at, len(starts) - 1)]
-        return codes_out, acts_out, strength
+            starts = np.flatnonzero(np.r_[True, k_sorted[1:] != k_sorted[:-1]])
+            top = np.maximum.reduceat(f_sorted, starts)
+            at = np.searchsorted(k_sorted[starts], keys[want])
+            top_f[want] = top[np.minimum(at, len(starts) - 1)]
+        return codes_out, acts_out, top_f
 
     codes: list[np.ndarray] = []
     actions: list[np.ndarray] = []
@@ -394,16 +398,20 @@ def compositional_counterexamples(
         frozen_q = (h.fq == 1) & plan.freeze
         moves_p = ~frozen_p & (h.a_p != STAY)
         moves_q = ~frozen_q & (h.a_q != STAY)
-        _, _, strength_p = matching(cp, di, 0, key_p, h.a_p)
-        _, _, strength_q = matching(cq, di, 1, key_q, h.a_q)
-        block_p = moves_p & (~moves_q | (strength_p <= strength_q))
+        both = np.flatnonzero(moves_p & moves_q)
+        weaker_p = np.zeros(n, dtype=bool)
+        if both.size:
+            _, _, strength_p = matching(cp, di, 0, key_p[both], h.a_p[both], True)
+            _, _, strength_q = matching(cq, di, 1, key_q[both], h.a_q[both], True)
+            weaker_p[both] = strength_p <= strength_q
+        block_p = moves_p & (~moves_q | weaker_p)
         block_q = moves_q & ~block_p
         for s, cls, keys, acts, chosen in (
             (0, cp, key_p, h.a_p, block_p),
             (1, cq, key_q, h.a_q, block_q),
         ):
             if chosen.any():
-                c, a, _ = matching(cls, di, s, keys[chosen], acts[chosen])
+                c, a, _ = matching(cls, di, s, keys[chosen], acts[chosen], False)
                 codes.extend(c)
                 actions.extend(a)
     if not codes:
