@@ -70,7 +70,8 @@ def main() -> None:
         f"rows, {int(data.unsafe.sum()):,} unsafe, {time.perf_counter() - t0:.1f} s"
     )
     grid = load_map(args.map)
-    warehouse = Layout.parse(grid.to_text(), grid.name)
+    # A gridworld layout needs a goal digit; the check enumerates every frozen flag anyway.
+    warehouse = Layout.parse(grid.to_text().replace(".", "0", 1), grid.name)
     result = learn_local_shield(
         data, [warehouse], LocalLearnConfig(rounds=args.rounds, seed=args.seed)
     )
