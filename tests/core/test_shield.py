@@ -93,7 +93,9 @@ def test_normalized_safety_equals_softplus_over_its_max_where_softplus_is_repres
     x = torch.from_numpy(logits)
     p = torch.nn.functional.softplus(x)
     naive = p / p.max(dim=-1, keepdim=True).values
-    torch.testing.assert_close(normalized_safety(x), naive, rtol=1e-10, atol=1e-12)
+    # Below -20, log softplus(x) is taken as x; the relative error of that is
+    # -log(log1p(e^x) / e^x) <= e^x / 2 < 1.1e-9, so the ratio agrees to 2.2e-9.
+    torch.testing.assert_close(normalized_safety(x), naive, rtol=2.5e-9, atol=1e-12)
 
 
 def test_normalized_safety_keeps_the_ratio_when_softplus_underflows_to_zero() -> None:

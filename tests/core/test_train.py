@@ -505,6 +505,7 @@ def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_re
         "act_with_clean": False,
         "final_repair": 0,
         "pose_configurations": 0,
+        "min_margin": 0.001,
     }
     with pytest.raises(ShieldkitError, match=r"counterexamples\.every"):
         train(apply_overrides(CEGIS, ["counterexamples.every=3"]), tmp_path)
