@@ -380,6 +380,13 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         REPAIR_METHODS,
     )
+    p.add_argument(
+        "--permissive",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="give back the blocked safe actions: every state gets a largest safe box where "
+        "liveness allows it (default; --no-permissive: only remove actions)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of the fine-tuning")
     p.add_argument(
         "--threads",

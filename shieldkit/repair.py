@@ -83,6 +83,11 @@ class RepairConfig:
     the others as retention (all of them when the layout has at most this many: ISR K = 2)."""
     seed: int = 0
     """Seed of torch and of the retention draws during fine-tuning."""
+    permissive: bool = True
+    """After making the sets certified, give back the blocked safe actions: every state's
+    target is a largest safe box (``permissive_targets``), so the result blocks the bound of
+    ``verify.permissive.most_permissive_blocked`` wherever liveness allows it (False: only
+    remove actions, the nearest certified sets of ``certified_targets``)."""
 
     def __post_init__(self) -> None:
         if self.rounds < 0 or self.steps_per_round <= 0 or self.lr <= 0:
@@ -110,6 +115,7 @@ def _boxes(
     bad: np.ndarray,
     within: np.ndarray | None = None,
     contain: np.ndarray | None = None,
+    prefer: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``verify.permissive.best_boxes`` in chunks that bound its memory."""
     from shieldkit.verify.permissive import MAX_BOXES_PER_CHUNK, SUBSETS, best_boxes
@@ -124,6 +130,7 @@ def _boxes(
             bad[sl],
             None if within is None else within[sl],
             None if contain is None else contain[sl],
+            prefer=None if prefer is None else prefer[sl],
         )
     return masks, size
 
@@ -162,6 +169,55 @@ def certified_targets(
             break
         target[dead], _ = _boxes(bad[dead], contain=joint)
     return target
+
+
+def permissive_targets(
+    layout: Layout,
+    states: np.ndarray,
+    allowed: np.ndarray,
+    certified: np.ndarray,
+    freeze_on_goal: bool = True,
+) -> np.ndarray:
+    """The most permissive certified sets near the shield's: bool ``[N, K, A]``.
+
+    ``states`` int ``[N, K, 2]`` (every state of the layout), ``allowed`` bool ``[N, K, A]``
+    (the shield's sets), ``certified`` (their ``certified_targets``). Every state gets a
+    largest safe box (every action where no pair can collide); of several, the one that keeps
+    the most joint actions of ``allowed`` (the least change), then the first in subset-code
+    order (``verify.permissive.best_boxes``). While some state is deadlocked, it gets the
+    largest safe box that keeps a joint action towards the goal (as in ``certified_targets``);
+    if that does not make every state live, ``certified`` is returned.
+    """
+    from shieldkit.verify.liveness import check_liveness, progress_joint_actions
+
+    n, k = states.shape[:2]
+    same, swap = pair_unsafe_tables(layout, states, freeze_on_goal)
+    bad = same | swap
+    target = np.ones_like(allowed, dtype=bool)
+    conflicted = np.flatnonzero(bad.any(axis=(1, 2, 3, 4)))
+    target[conflicted], _ = _boxes(bad[conflicted], prefer=allowed[conflicted])
+    for _ in range(n):
+        sets = _Sets(layout, k, states, target, freeze_on_goal)
+        dead, joint = progress_joint_actions(sets, check_liveness(sets))
+        if not len(dead):
+            return target
+        target[dead], _ = _boxes(bad[dead], contain=joint, prefer=allowed[dead])
+    return certified
+
+
+def repair_targets(
+    layout: Layout,
+    states: np.ndarray,
+    allowed: np.ndarray,
+    freeze_on_goal: bool = True,
+    permissive: bool = True,
+) -> np.ndarray:
+    """What ``repair`` trains towards: ``certified_targets``, then (``permissive``) the
+    ``permissive_targets`` built on them."""
+    targets = certified_targets(layout, states, allowed, freeze_on_goal)
+    if permissive:
+        targets = permissive_targets(layout, states, allowed, targets, freeze_on_goal)
+    return targets
 
 
 @dataclass(frozen=True)
@@ -278,12 +334,19 @@ def finetune(
 
 
 def finetune_until_certified(
-    shield: Any, layout: Layout, states: np.ndarray, targets: np.ndarray, config: RepairConfig
+    shield: Any,
+    layout: Layout,
+    states: np.ndarray,
+    targets: np.ndarray,
+    config: RepairConfig,
+    reach_targets: bool = False,
 ) -> tuple[Any, int, bool, float]:
     """Fine-tune a copy of the learned ``shield`` towards ``targets`` bool ``[N, K, A]`` on
     ``states`` (``finetune``), ``config.rounds`` rounds at most, each followed by an exhaustive
-    verification, until one certifies. Returns (the copy, rounds run, certified, the weight
-    change ||theta' - theta|| / ||theta|| of its F_i networks); ``shield`` is not modified."""
+    verification, until one certifies (``reach_targets``: and its sets are the targets, as a
+    certified shield may still block more than they do). Returns (the copy, rounds run,
+    certified, the weight change ||theta' - theta|| / ||theta|| of its F_i networks);
+    ``shield`` is not modified."""
     from shieldkit.verify.command import verify_shield
 
     tuned = copy.deepcopy(shield)
@@ -292,7 +355,10 @@ def finetune_until_certified(
     while rounds < config.rounds and not certified:
         rounds += 1
         finetune(tuned, layout, states, targets, config, config.steps_per_round)
-        certified = wide_enough(verify_shield(tuned, "exhaustive"), config.min_margin)
+        result = verify_shield(tuned, "exhaustive")
+        certified = wide_enough(result, config.min_margin)
+        if reach_targets and certified:
+            certified = not len(_changed(result.extra["evaluation"].allowed, targets))
     change = _weight_change(start_params, [p.detach() for p in _individual_params(tuned)])
     return tuned, rounds, certified, change
 
@@ -376,15 +442,18 @@ def repair(
     layout = shield_layout(shield)
     before = verify_shield(shield, "exhaustive")
     ev = before.extra["evaluation"]
-    done = wide_enough(before, cfg.min_margin)
-    targets = certified_targets(layout, ev.states, ev.allowed, ev.freeze_on_goal)
+    targets = repair_targets(layout, ev.states, ev.allowed, ev.freeze_on_goal, cfg.permissive)
+    # A certified input is done, unless it blocks safe actions the targets give back.
+    done = wide_enough(before, cfg.min_margin) and not (
+        cfg.permissive and len(_changed(ev.allowed, targets))
+    )
     candidate: Any = shield
     rounds, tuned_ok = 0, False
     change: float | None = None
     learned = hasattr(shield, "individual") and hasattr(shield, "individual_safety")
     if learned and not done and cfg.rounds > 0:
         tuned, rounds, tuned_ok, change = finetune_until_certified(
-            shield, layout, ev.states, targets, cfg
+            shield, layout, ev.states, targets, cfg, reach_targets=cfg.permissive
         )
         # Keep the fine-tuned networks only if they need no larger a table than the input.
         tuned_sets = evaluate_shield(tuned).allowed
@@ -582,6 +651,7 @@ def run_repair_command(args: argparse.Namespace) -> int:
         steps_per_round=args.steps,
         seed=args.seed,
         min_margin=MIN_MARGIN if thin is None else float(thin),
+        permissive=getattr(args, "permissive", True),
     )
     check_repairable(shield)
     method = after_method(shield, args.method)

@@ -98,6 +98,7 @@ def best_boxes(
     within: np.ndarray | None = None,
     contain: np.ndarray | None = None,
     priority: bool = False,
+    prefer: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The largest safe nonempty box of each state: ``(masks bool [n, K, A], size int [n])``.
 
@@ -107,7 +108,9 @@ def best_boxes(
     qualifies, size is 0 and the masks are all False. Ties go to the first box in subset-code
     order. Exact: every combination of nonempty subsets is tried (31^K per state).
     ``priority``: instead of the largest box, the one with the largest H_0, then among those
-    the largest H_1, and so on (agent 0 moves most freely, the others yield).
+    the largest H_1, and so on (agent 0 moves most freely, the others yield). ``prefer`` bool
+    ``[n, K, A]``: among the largest boxes, the one that keeps the most joint actions of the
+    box of these sets (the product of |H_i & prefer_i|), then the first in subset-code order.
     """
     n, k = bad.shape[:2]
     n_sub = len(SUBSETS)
@@ -135,7 +138,18 @@ def best_boxes(
             view = [n] + [1] * k
             view[1 + i], view[1 + j] = n_sub, n_sub
             valid &= pair_ok.reshape(view)
-    scored = np.where(valid, rank if priority else size, 0).reshape(n, -1)
+    score = rank if priority else size
+    if prefer is not None:
+        # size first, then the kept joint actions (at most size, so never past the next size).
+        ones = np.array([bin(c).count("1") for c in range(1 << NUM_ACTIONS)], dtype=np.int64)
+        common = ones[SUBSETS[None, None, :] & mask_codes(prefer)[:, :, None]]  # [n, K, 31]
+        kept = np.ones((n,) + (1,) * k, dtype=np.int64)
+        for i in range(k):
+            view = [n] + [1] * k
+            view[1 + i] = n_sub
+            kept = kept * common[:, i].reshape(view)
+        score = score * (NUM_ACTIONS**k + 1) + kept
+    scored = np.where(valid, score, 0).reshape(n, -1)
     best = scored.argmax(axis=1)
     best_size = np.where(valid, size, 0).reshape(n, -1)[np.arange(n), best]
     picks = np.stack(np.unravel_index(best, (n_sub,) * k), axis=1)  # [n, K] subset positions

@@ -73,15 +73,20 @@ def test_a_repaired_learned_shield_is_certified_and_round_trips_through_its_file
     assert np.array_equal(evaluate_shield(loaded).allowed, ev.allowed)
 
 
-def test_only_the_exception_table_changes_the_sets_of_the_states_it_lists() -> None:
+@pytest.mark.parametrize("permissive", [True, False])
+def test_only_the_exception_table_changes_the_sets_of_the_states_it_lists(
+    permissive: bool,
+) -> None:
     shield = learned(SMALL, seed=1)
-    outcome = repair(shield, RepairConfig(rounds=0))
+    outcome = repair(shield, RepairConfig(rounds=0, permissive=permissive))
     assert isinstance(outcome.shield, ExceptionShield) and outcome.weight_change is None
     before, after = evaluate_shield(shield), evaluate_shield(outcome.shield)
     changed = (before.allowed != after.allowed).any(axis=(1, 2))
     listed = {tuple(map(tuple, s)) for s in outcome.shield.states}
     assert {tuple(map(tuple, s)) for s in before.states[changed]} <= listed
-    # In violating states actions are only removed.
+    if permissive:
+        return
+    # Without the permissive step, in violating states actions are only removed.
     violating = {v.positions for v in outcome.before.violations}
     for n, s in enumerate(before.states):
         if tuple(map(tuple, s)) in violating:
@@ -194,3 +199,69 @@ def test_a_shield_with_more_states_than_repair_holds_is_refused_in_one_line(
     assert main(["repair", str(path), "--out", str(tmp_path / "o.json")]) == 2
     err = capsys.readouterr().err
     assert "2,961,840" in err and err.count("\n") == 1
+
+
+ISR_BOUND = 807
+"""The fewest safe joint actions a certified decentralized shield blocks on ISR with K = 2."""
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_repaired_isr_shield_is_certified_by_both_methods_within_a_tenth_of_the_bound(
+    seed: int,
+) -> None:
+    outcome = repair(learned(ISR, seed), RepairConfig(rounds=0), method="both")
+    after = outcome.after
+    assert after.certified and after.agreement is not None and after.agreement.agree
+    assert after.liveness is not None and after.liveness.holds
+    assert after.numerics is not None and after.numerics.within_error == 0
+    assert after.most_permissive_count == ISR_BOUND
+    assert after.conservativeness_count <= 1.1 * ISR_BOUND
+
+
+def test_a_certified_table_that_blocks_more_than_it_must_gets_its_safe_actions_back() -> None:
+    ev = evaluate_shield(stay_only(ISR, 2))
+    strict = TableShield(
+        ISR, 2, ev.states, certified_targets(ISR, ev.states, ev.allowed), np.zeros((2, 5), bool)
+    )
+    assert verify_exhaustive(strict).certified
+    assert verify_exhaustive(strict).conservativeness_count > 1.1 * ISR_BOUND
+    kept = repair(strict, RepairConfig(permissive=False), method="exhaustive")
+    assert kept.after.conservativeness_count == verify_exhaustive(strict).conservativeness_count
+    wider = repair(strict, method="exhaustive")
+    assert wider.certified and wider.after.conservativeness_count == ISR_BOUND
+    # Where the shield already allows a largest box it keeps it: the result is a fixed point.
+    again = repair(wider.shield, method="exhaustive")
+    assert np.array_equal(
+        evaluate_shield(again.shield).allowed, evaluate_shield(wider.shield).allowed
+    )
+
+
+def test_fine_tuned_networks_are_kept_only_once_their_sets_are_the_permissive_targets() -> None:
+    from shieldkit.verify.permissive import most_permissive_blocked
+
+    shield = learned(SMALL, seed=4)
+    outcome = repair(shield, RepairConfig(rounds=2, steps_per_round=30))
+    assert outcome.certified
+    ev = evaluate_shield(shield)
+    bound, _ = most_permissive_blocked(SMALL, ev.states)
+    assert outcome.after.conservativeness_count == bound
+    if outcome.finetune_certified:
+        assert outcome.exception_states == 0
+
+
+@pytest.mark.parametrize("flag, blocked", [([], "bound"), (["--no-permissive"], "more")])
+def test_the_repair_command_is_permissive_unless_told_no_permissive(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: list[str], blocked: str
+) -> None:
+    source = stay_only(ISR, 2).save(tmp_path / "stay.json")
+    report = tmp_path / "repair.json"
+    out = tmp_path / "out.json"
+    args = ["repair", str(source), "--out", str(out), "--json", str(report), *flag]
+    assert main(args) == 0
+    after = json.loads(report.read_text())["after"]
+    assert after["certified"] and after["most_permissive_blocked"] == ISR_BOUND
+    if blocked == "bound":
+        assert after["safe_joint_actions_blocked"] == ISR_BOUND
+    else:
+        assert after["safe_joint_actions_blocked"] > 1.1 * ISR_BOUND
+    capsys.readouterr()

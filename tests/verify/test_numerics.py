@@ -198,7 +198,8 @@ def test_repair_hands_a_decision_within_the_float_error_to_the_exception_table()
 def test_repair_also_takes_over_decisions_thinner_than_min_margin() -> None:
     shield, _ = near_threshold_shield(1e-4)
     assert verify_shield(shield, "exhaustive").certified
-    kept = repair(shield, RepairConfig(min_margin=0.0), method="exhaustive")
+    # Not permissive: a certified shield is then kept as it is unless its margins are thin.
+    kept = repair(shield, RepairConfig(min_margin=0.0, permissive=False), method="exhaustive")
     assert kept.exception_states == 0 and kept.shield is shield
     wide = repair(shield, RepairConfig(min_margin=1e-3), method="exhaustive")
     assert wide.certified and wide.after.margin >= 1e-3

@@ -175,3 +175,35 @@ def test_the_streaming_check_reports_the_isr_bound_for_four_agents() -> None:
     result = verify_streaming(everything, StreamOptions(max_listed=1, liveness=False))
     assert result.most_permissive_count == 171_334_707
     assert result.safe_joint_actions == 1_692_007_568
+
+
+def preferred_box_by_enumeration(bad: np.ndarray, prefer: np.ndarray) -> tuple[int, int, int]:
+    """For one K = 2 state: the (S_0, S_1) subset codes and size of the largest safe box that
+    keeps the most joint actions of ``prefer``, the first such in subset-code order."""
+    best, pick = (0, 0), (0, 0)
+    keep = mask_codes(prefer)
+    for s0, s1 in itertools.product(SUBSETS.tolist(), repeat=2):
+        masks = [(s >> np.arange(NUM_ACTIONS)) & 1 == 1 for s in (s0, s1)]
+        if (bad[0, 1] & np.outer(masks[0], masks[1])).any():
+            continue
+        score = (bin(s0).count("1") * bin(s1).count("1"),
+                 bin(s0 & keep[0]).count("1") * bin(s1 & keep[1]).count("1"))  # fmt: skip
+        if score > best:
+            best, pick = score, (s0, s1)
+    return pick[0], pick[1], best[0]
+
+
+@settings(max_examples=40, deadline=None)
+@given(SEEDS, st.floats(min_value=0.0, max_value=0.6), st.floats(min_value=0.0, max_value=1.0))
+def test_of_the_largest_boxes_the_one_kept_keeps_the_most_of_the_preferred_sets(
+    seed: int, density: float, fill: float
+) -> None:
+    bad = random_pair_tables(seed, 3, 2, 1.0, density)
+    prefer = np.random.default_rng(seed + 1).random((3, 2, NUM_ACTIONS)) < fill
+    masks, size = best_boxes(bad, prefer=prefer)
+    assert np.array_equal(size, best_boxes(bad)[1])  # the preference never costs size
+    for n in range(3):
+        s0, s1, want = preferred_box_by_enumeration(bad[n], prefer[n])
+        assert size[n] == want
+        if want:
+            assert mask_codes(masks[n]).tolist() == [s0, s1]
