@@ -265,3 +265,19 @@ def test_the_repair_command_is_permissive_unless_told_no_permissive(
     else:
         assert after["safe_joint_actions_blocked"] > 1.1 * ISR_BOUND
     capsys.readouterr()
+
+
+def test_where_a_largest_box_would_deadlock_a_state_the_permissive_targets_stay_live() -> None:
+    from shieldkit.repair import permissive_targets
+    from shieldkit.verify.permissive import most_permissive_table
+
+    square = Layout.parse("0.\n.1\n", "square")  # 12 states
+    largest = verify_exhaustive(most_permissive_table(square, 2))
+    assert largest.liveness is not None and not largest.liveness.holds
+    ev = evaluate_shield(allow_everything(square))
+    certified = certified_targets(square, ev.states, ev.allowed)
+    targets = permissive_targets(square, ev.states, ev.allowed, certified)
+    assert targets is not certified  # live by the boxes with a way to the goal, no fallback
+    result = verify_exhaustive(TableShield(square, 2, ev.states, targets, np.zeros((2, 5), bool)))
+    assert result.certified and result.liveness is not None and result.liveness.holds
+    assert result.conservativeness_count >= largest.conservativeness_count
