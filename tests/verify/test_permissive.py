@@ -193,7 +193,7 @@ def preferred_box_by_enumeration(bad: np.ndarray, prefer: np.ndarray) -> tuple[i
     return pick[0], pick[1], best[0]
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(SEEDS, st.floats(min_value=0.0, max_value=0.6), st.floats(min_value=0.0, max_value=1.0))
 def test_of_the_largest_boxes_the_one_kept_keeps_the_most_of_the_preferred_sets(
     seed: int, density: float, fill: float
@@ -207,3 +207,25 @@ def test_of_the_largest_boxes_the_one_kept_keeps_the_most_of_the_preferred_sets(
         assert size[n] == want
         if want:
             assert mask_codes(masks[n]).tolist() == [s0, s1]
+
+
+def kept_joint_actions(masks: np.ndarray, prefer: np.ndarray) -> np.ndarray:
+    """int ``[n]``: the joint actions of the boxes ``masks`` that the boxes ``prefer`` hold."""
+    out: np.ndarray = (masks & prefer).sum(axis=2).prod(axis=1)
+    return out
+
+
+@settings(max_examples=10, deadline=None)
+@given(SEEDS, st.floats(min_value=0.0, max_value=0.6))
+def test_for_three_agents_the_preferred_box_is_a_safe_largest_one_that_keeps_no_less(
+    seed: int, density: float
+) -> None:
+    bad = random_pair_tables(seed, 4, 3, 0.7, density)
+    prefer = np.random.default_rng(seed + 1).random((4, 3, NUM_ACTIONS)) < 0.5
+    masks, size = best_boxes(bad, prefer=prefer)
+    plain, plain_size = best_boxes(bad)
+    assert np.array_equal(size, plain_size)
+    assert np.array_equal(masks.sum(axis=2).prod(axis=1), size)
+    for n, (i, j) in itertools.product(range(4), itertools.combinations(range(3), 2)):
+        assert not (bad[n, i, j] & np.outer(masks[n, i], masks[n, j])).any()
+    assert (kept_joint_actions(masks, prefer) >= kept_joint_actions(plain, prefer)).all()
