@@ -8,7 +8,10 @@ state the agents never tried it in. Verification finds every such state; repair 
    (only actions are removed, the fewest allowed joint actions are lost: exact, by trying
    every box, ``verify.permissive.best_boxes``); then, while some state is deadlocked
    (property (3)), the largest safe box that keeps a joint action leading towards the goal
-   (``verify.liveness.progress_joint_actions``). Every other state keeps its sets.
+   (``verify.liveness.progress_joint_actions``). Every other state keeps its sets. Then, with
+   ``RepairConfig.permissive``, the blocked safe actions are given back: every state's target
+   becomes a largest safe box, the one closest to the shield's sets (``permissive_targets``),
+   so the result blocks the bound of ``verify.permissive`` wherever liveness allows.
 2. **Fine-tuning** (learned shields): the F_i networks are trained towards the targets on
    every state at once, the violations as unsafe targets and every other decision as a
    retention target, with a margin around the threshold (a squared hinge), then verified;
