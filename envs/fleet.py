@@ -25,9 +25,9 @@ any map):
   (``unsafe_reward`` instead on a terminating unsafe step). Under freeze the episode terminates
   when every agent is on its goal; ``horizon`` steps truncate.
 - Observation per agent (``obs``): ``"window"``, POGEMA's (2r + 1)^2 window of obstacles,
-  other agents and the own goal, then 4 goal-direction bits; or ``"local"``, the 49 bits of the
-  distance-2 local view (``shieldkit.envs.views``). The state is the agent and goal occupancy
-  planes of the map, ``2 * H * W``.
+  other agents and the own goal, then 4 goal-direction bits; or ``"local"``, the one-hot safety
+  view with both features (``shieldkit.envs.local_view``, ``LOCAL_OBS_VIEW``). The state is
+  the agent and goal occupancy planes of the map, ``2 * H * W``.
 
 Internally positions are flat cell indices and each step is O(B * K): table lookups for the
 moves, and occupancy grids (one per env) for collisions and views.
@@ -43,8 +43,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from shieldkit.envs.base import StepResult, check_actions
+from shieldkit.envs.local_view import FEATURES, ViewSpec, feature_dim, view_features, views
 from shieldkit.envs.maps import GridMap, Scenario, load_map, read_scen
-from shieldkit.envs.views import SquareWindow, encode_local, local_view
+from shieldkit.envs.views import SquareWindow
 
 MOVES = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
 """Displacement ``(d_row, d_col)`` of each action (0 stay, 1 up, 2 down, 3 left, 4 right)."""
@@ -53,6 +54,8 @@ ON_GOAL = ("freeze", "restart")
 COLLISIONS = ("block", "terminate")
 OBSERVATIONS = ("window", "local")
 DEFAULT_MAP = "warehouse-10-20-10-2-1"
+LOCAL_OBS_VIEW = ViewSpec(FEATURES)
+"""The safety view that ``obs="local"`` shows: every feature (frozen, lower id)."""
 UNSAFE_GRID_CELLS = 1 << 22
 """Cells of the occupancy grids ``unsafe`` builds at once (it walks a large batch in chunks)."""
 
@@ -68,8 +71,8 @@ class FleetConfig:
     """``"block"``: colliding agents stay in place, the episode goes on; ``"terminate"``:
     an unsafe step gives ``unsafe_reward`` and ends the episode (the paper's rule)."""
     obs: str = "window"
-    """``"window"`` (POGEMA's square window and goal direction) or ``"local"`` (the distance-2
-    local view's 49 bits)."""
+    """``"window"`` (POGEMA's square window and goal direction) or ``"local"`` (the one-hot
+    safety view ``local_view.view_features`` of ``LOCAL_OBS_VIEW``, 73 values)."""
     obs_radius: int = 5
     """r of the square window, (2r + 1) cells a side (POGEMA's default is 5)."""
     horizon: int = 500
@@ -251,7 +254,7 @@ class FleetVecEnv:
                 f"agents need at least {agents + 1}"
             )
         self._window = SquareWindow(grid.walls, cfg.obs_radius)
-        self.obs_dim = self._window.obs_dim if cfg.obs == "window" else 49
+        self.obs_dim = self._window.obs_dim if cfg.obs == "window" else feature_dim(LOCAL_OBS_VIEW)
         self.state_dim = 2 * self._num_cells
         self._target, self._bump = transition_tables(grid.walls)
         self._rng = np.random.default_rng(seed)
@@ -362,13 +365,14 @@ class FleetVecEnv:
                 return self._window(self._cells, self._goals)
             return self._window(self._cells[rows], self._goals[rows])
         pos = np.stack(np.divmod(self._cells[rows], self.grid.width), axis=-1)
-        view = local_view(self.grid.walls, pos, self.frozen[rows])
-        bits = view.cells[:, :, 1:, :].reshape(len(rows), self.num_agents, -1)
-        return np.concatenate([view.own_frozen[..., None], bits], axis=-1).astype(np.uint8)
+        codes = views(self.grid.walls, pos, self.frozen[rows], None, LOCAL_OBS_VIEW)
+        feats = view_features(codes.ravel(), LOCAL_OBS_VIEW)
+        return feats.reshape(len(rows), self.num_agents, -1).astype(np.uint8)
 
-    def local_codes(self) -> np.ndarray:
-        """int64 ``[B, K]``: every agent's distance-2 local view, encoded."""
-        return encode_local(local_view(self.grid.walls, self.positions, self.frozen))
+    def local_codes(self, spec: ViewSpec | None = None) -> np.ndarray:
+        """int64 ``[B, K]``: every agent's safety view (``local_view.views``; ids = agent
+        indices, frozen = on its goal under ``on_goal="freeze"``), in one O(B * K) pass."""
+        return views(self.grid.walls, self.positions, self.frozen, None, spec or ViewSpec())
 
     def state(self) -> np.ndarray:
         """Global state ``[B, 2 * H * W]`` uint8: agent occupancy, then goal occupancy."""

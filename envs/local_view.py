@@ -185,8 +185,12 @@ def views(
 
 
 def decode(codes: np.ndarray, spec: ViewSpec = ViewSpec()) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of the encoding: int64 ``[N]`` -> (own frozen bool ``[N]``, values int ``[N, 12]``)."""
+    """Inverse of the encoding: int64 ``[N]`` -> (own frozen bool ``[N]``, values int ``[N, 12]``);
+    ValueError for a code outside ``[0, spec.num_codes)``."""
     codes = np.asarray(codes, dtype=np.int64)
+    if codes.size and (codes.min() < 0 or codes.max() >= spec.num_codes):
+        bad = codes[(codes < 0) | (codes >= spec.num_codes)]
+        raise ValueError(f"not a view code of this view: {int(bad.flat[0])}")
     own = (codes % spec.own_values).astype(bool)
     rest = codes // spec.own_values
     powers = spec.radix ** np.arange(NUM_CELLS, dtype=np.int64)

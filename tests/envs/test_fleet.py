@@ -12,8 +12,9 @@ from hypothesis import strategies as st
 from shieldkit.envs import VecEnv, fleet, make, parallel_env
 from shieldkit.envs import gridworld as gw
 from shieldkit.envs.fleet import FleetConfig, FleetVecEnv, unsafe
+from shieldkit.envs.local_view import ViewSpec, view_features, views
 from shieldkit.envs.maps import GridMap, parse_map, random_map
-from shieldkit.envs.views import encode_local, goal_direction, local_view, square_window
+from shieldkit.envs.views import goal_direction, square_window
 from tests.strategies import SEEDS
 
 ISR = gw.load_layout("isr")
@@ -250,16 +251,16 @@ def test_the_window_observation_is_the_square_window_and_the_goal_direction() ->
     assert np.array_equal(obs, expected)
 
 
-def test_the_local_observation_is_the_bits_of_the_local_view_code() -> None:
+def test_the_local_observation_is_the_one_hot_safety_view_with_both_features() -> None:
     env = make("fleet", layout="random-12-12-25", agents=9, num_envs=2, seed=0, obs="local")
     obs, _ = env.reset(seed=0)
-    assert isinstance(env, FleetVecEnv) and obs.shape == (2, 9, 49)
-    codes = env.local_codes()
-    assert np.array_equal(
-        codes, encode_local(local_view(env.grid.walls, env.positions, env.frozen))
-    )
-    weights = 1 << np.arange(49, dtype=np.int64)
-    assert np.array_equal(obs.astype(np.int64) @ weights, codes)
+    assert isinstance(env, FleetVecEnv) and obs.shape == (2, 9, 73)
+    both = ViewSpec(("frozen", "lower_id"))
+    codes = env.local_codes(both)
+    assert np.array_equal(codes, views(env.grid.walls, env.positions, env.frozen, None, both))
+    assert np.array_equal(obs.reshape(18, -1), view_features(codes.ravel(), both))
+    # The default safety view is occupancy + frozen.
+    assert np.array_equal(env.local_codes(), views(env.grid.walls, env.positions, env.frozen))
 
 
 def test_a_scenario_gives_every_episode_its_starts_and_goals(tmp_path: Path) -> None:

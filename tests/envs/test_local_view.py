@@ -15,6 +15,7 @@ from shieldkit.envs.local_view import (
     decode,
     encode,
     parse_picture,
+    picture,
     views,
 )
 from tests.strategies import SEEDS
@@ -36,6 +37,59 @@ def test_the_window_is_the_twelve_cells_at_distance_one_or_two_in_order() -> Non
     assert all(1 <= abs(r) + abs(c) <= 2 for r, c in OFFSETS)
     keys = [(abs(r) + abs(c), r, c) for r, c in OFFSETS]
     assert keys == sorted(keys)
+    assert OFFSETS == (
+        (-1, 0), (0, -1), (0, 1), (1, 0),
+        (-2, 0), (-1, -1), (-1, 1), (0, -2), (0, 2), (1, -1), (1, 1), (2, 0),
+    )  # fmt: skip
+
+
+BOTH = ViewSpec(("frozen", "lower_id"))
+
+
+def test_a_hand_drawn_neighbourhood_gives_its_picture() -> None:
+    walls = np.zeros((5, 6), dtype=bool)
+    walls[1, 1] = walls[3, 2] = True
+    # Me (id 3) at (2, 2); id 5 at (0, 2); id 1 frozen at (3, 3); id 0 at (2, 4); id 2 at
+    # (4, 5), outside the window; id 4 frozen at (1, 2).
+    pos = np.array([[[2, 2], [0, 2], [3, 3], [2, 4], [4, 5], [1, 2]]])
+    ids = np.array([[3, 5, 1, 0, 2, 4]])
+    frozen = np.array([[False, False, True, False, False, True]])
+    codes = views(walls, pos, frozen, ids, BOTH)[0]
+    assert picture(int(codes[0]), BOTH) == [
+        "  A  ",
+        " #F. ",
+        "..@.a",
+        " .#f ",
+        "  .  ",
+    ]
+    assert picture(int(codes[2]), BOTH)[2][2] == "&"
+
+
+def test_cells_off_the_map_count_as_walls() -> None:
+    code = views(np.zeros((3, 3), dtype=bool), np.array([[[0, 0]]]))[0, 0]
+    assert picture(int(code)) == ["  #  ", " ### ", "##@..", " #.. ", "  .  "]
+
+
+def test_renumbering_flips_the_lower_id_bit_of_a_neighbour() -> None:
+    walls = np.zeros((3, 3), dtype=bool)
+    pos = np.array([[[1, 1], [1, 2]]])
+    first = views(walls, pos, spec=BOTH)[0, 1]
+    second = views(walls, pos[:, ::-1], spec=BOTH)[0, 0]
+    assert picture(int(first), BOTH)[2][1] == "a"
+    assert picture(int(second), BOTH)[2][1] == "A"
+
+
+def test_each_window_cell_is_one_digit_of_the_code() -> None:
+    spec = ViewSpec(("frozen",))
+    values = np.zeros((1, NUM_CELLS), dtype=np.int64)
+    values[0, OFFSETS.index((0, 2))] = 2  # an agent that is not frozen, cell 8
+    assert encode(np.array([True]), values, spec)[0] == 1 + 2 * (2 * 4**8)
+
+
+@pytest.mark.parametrize("code", [-1, ViewSpec().num_codes])
+def test_a_code_outside_the_view_is_refused_by_decode(code: int) -> None:
+    with pytest.raises(ValueError, match=f"not a view code of this view: {code}"):
+        decode(np.array([0, code]))
 
 
 @given(spec=SPECS, seed=SEEDS)
@@ -46,6 +100,11 @@ def test_decoding_a_code_gives_back_its_own_flag_and_cell_values(spec: ViewSpec,
     got_own, got_values = decode(encode(own, values, spec), spec)
     assert np.array_equal(got_values, values)
     assert np.array_equal(got_own, own if spec.own_values == 2 else np.zeros(50, bool))
+    # The codes of real views round trip too.
+    pos, frozen = random_state(seed, 6)
+    codes = views(ISR.walls, pos, frozen, None, spec)[0]
+    assert codes.dtype == np.int64
+    assert np.array_equal(encode(*decode(codes, spec), spec), codes)
 
 
 @settings(max_examples=40)
@@ -93,6 +152,10 @@ def test_two_agents_on_one_cell_or_on_a_wall_are_refused() -> None:
         views(ISR.walls, np.array([[[0, 0], [1, 1]]]))
     with pytest.raises(ValueError, match="off the map"):
         views(ISR.walls, np.array([[[-1, 0]]]))
+    with pytest.raises(ValueError, match="positions must have shape"):
+        views(ISR.walls, np.zeros((2, 2), dtype=np.int64))
+    with pytest.raises(ValueError, match="frozen and ids must have shape"):
+        views(ISR.walls, np.array([[[1, 1]]]), frozen=np.zeros((1, 2), bool))
 
 
 def test_a_pattern_names_the_row_and_column_of_a_bad_character() -> None:
