@@ -370,10 +370,10 @@ def parse_picture(rows: Any, spec: ViewSpec = ViewSpec()) -> tuple[np.ndarray, n
 
 
 def matches(
-    codes: np.ndarray, own: np.ndarray, cells: np.ndarray, spec: ViewSpec = ViewSpec()
+    flags: np.ndarray, values: np.ndarray, own: np.ndarray, cells: np.ndarray, spec: ViewSpec
 ) -> np.ndarray:
-    """Which views a parsed pattern admits: int64 ``[N]`` -> bool ``[N]``."""
-    flags, values = decode(codes, spec)
+    """Which decoded views (``decode``'s own flags ``[N]`` and values ``[N, 12]``; one decode
+    serves many patterns) a parsed pattern admits -> bool ``[N]``."""
     ok = own[flags.astype(np.int64)] if spec.own_values == 2 else np.ones(len(values), bool)
     for j in range(NUM_CELLS):
         ok &= cells[j, values[:, j]]

@@ -26,7 +26,8 @@ fleet environment call) and the ``Shield`` protocol's ``allowed`` / ``safety`` o
 observations of ANY K: positions decoded from the one-hot observation, frozen flags from the
 layout's goals and ``freeze_on_goal``, ids = agent indices. ``bind(layout, K)`` presents the
 shield as a K-agent ``Shield`` (``BoundLocalShield``), which the exhaustive verifier and the
-PettingZoo wrapper take as any other shield.
+PettingZoo wrapper take as any other shield; on the fleet env ``bind_env`` gives a
+``FleetBoundLocalShield`` and ``fleet_allowed(env, shield)`` every agent's H_i in one pass.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from shieldkit.envs.gridworld import (
 )
 from shieldkit.envs.local_view import (
     ViewSpec,
+    decode,
     feature_dim,
     frozen_flags,
     matches,
@@ -62,6 +64,8 @@ from shieldkit.shield_meta import ShieldMeta
 
 if TYPE_CHECKING:
     import torch
+
+    from shieldkit.envs.fleet import FleetVecEnv
 
 LOCAL_SHIELD_FORMAT = "shieldkit.local-shield/1"
 """Format of learned local shield files (safetensors + metadata)."""
@@ -213,30 +217,81 @@ class LocalShield:
         freeze = self.freeze_on_goal if freeze_on_goal is None else freeze_on_goal
         return BoundLocalShield(self, lay, agents, freeze)
 
-    def bind_env(self, env: Any) -> BoundLocalShield:
-        """This shield as a ``Shield`` for a shieldkit gridworld PettingZoo env (its layout,
-        K and freeze_on_goal); ShieldFileError for any other environment."""
-        vec = getattr(env, "vec_env", None)
+    def bind_env(self, env: Any) -> BoundLocalShield | FleetBoundLocalShield:
+        """This shield as a ``Shield`` for a shieldkit env: a gridworld (its layout, K and
+        freeze_on_goal) or a fleet (``FleetBoundLocalShield``), given as the batched env or its
+        PettingZoo view; ShieldFileError for any other environment."""
+        vec = getattr(env, "vec_env", env)
+        env_id = getattr(vec, "env_id", None)
+        if env_id == "fleet":
+            return FleetBoundLocalShield(self, vec)
         layout = getattr(vec, "layout", None)
-        if vec is None or vec.env_id != "gridworld" or not isinstance(layout, Layout):
+        if env_id != "gridworld" or not isinstance(layout, Layout):
             raise ShieldFileError(
-                "a local-view shield reads gridworld maps: it needs a shieldkit gridworld env"
+                "a local-view shield reads gridworld maps: it needs a shieldkit gridworld or "
+                "fleet env"
             )
         freeze = bool(getattr(vec.config, "freeze_on_goal", True))
         return self.bind(layout, int(vec.num_agents), freeze)
 
 
-class BoundLocalShield:
+def fleet_allowed(env: FleetVecEnv, shield: LocalShield) -> np.ndarray:
+    """H_i of every agent of a fleet env now: bool ``[B, K, A]``. One O(B * K) pass computes
+    the view codes (``env.local_codes``), and ``allowed_for_views`` runs once, on the
+    distinct views."""
+    return _per_view(env, shield.spec, shield.allowed_for_views)
+
+
+def fleet_safety(env: FleetVecEnv, shield: LocalShield) -> np.ndarray:
+    """F_i of every agent of a fleet env now: float32 ``[B, K, A]`` (as ``fleet_allowed``)."""
+    return _per_view(env, shield.spec, shield.safety_for_views).astype(np.float32)
+
+
+def _per_view(env: FleetVecEnv, spec: ViewSpec, fn: Any) -> np.ndarray:
+    """``fn`` of every agent's view code ``[B, K]`` -> ``[B, K, A]``, evaluated per distinct
+    view."""
+    codes = env.local_codes(spec)
+    uniq, inverse = np.unique(codes.ravel(), return_inverse=True)
+    out = np.asarray(fn(uniq))[inverse.ravel()]
+    return out.reshape(*codes.shape, NUM_ACTIONS)
+
+
+class _BoundShield:
+    """What both adapters share: the local shield, the K-agent meta, H = F > t."""
+
+    def __init__(self, local: LocalShield, meta: ShieldMeta) -> None:
+        self.local = local
+        self._meta = meta
+
+    @property
+    def meta(self) -> ShieldMeta:
+        """K agents of the bound environment, the local shield's format and architecture."""
+        return self._meta
+
+    def safety(self, obs: np.ndarray) -> np.ndarray:
+        """F_i -> float32 ``[B, K, A]``."""
+        raise NotImplementedError
+
+    def allowed(self, obs: np.ndarray) -> np.ndarray:
+        """H_i of ``[B, K, obs_dim]`` observations -> bool ``[B, K, A]``."""
+        return np.asarray(self.safety(obs) > self.local.threshold)
+
+    def parameters(self) -> Any:
+        """The learned network's parameters (so certificates record its dtype); none for a table."""
+        params = getattr(self.local, "parameters", None)
+        return params() if callable(params) else iter(())
+
+
+class BoundLocalShield(_BoundShield):
     """A local shield presented as a K-agent ``Shield`` on one layout (the adapter the
     exhaustive verifier, certificates and ``ShieldedParallelEnv`` use)."""
 
     def __init__(self, local: LocalShield, layout: Layout, agents: int, freeze: bool) -> None:
-        self.local = local
         self.layout = layout
         self.agents = agents
         self.freeze_on_goal = freeze
         dim = obs_dim(layout, agents)
-        self._meta = ShieldMeta(
+        meta = ShieldMeta(
             env_id="gridworld",
             layout=layout.name,
             layout_text=layout.text,
@@ -249,11 +304,7 @@ class BoundLocalShield:
             architecture=local.architecture(),
             format=local.format,
         )
-
-    @property
-    def meta(self) -> ShieldMeta:
-        """K agents on the bound layout, the local shield's format and architecture."""
-        return self._meta
+        super().__init__(local, meta)
 
     def safety(self, obs: np.ndarray) -> np.ndarray:
         """F_i of ``[B, K, obs_dim]`` observations -> float32 ``[B, K, A]``."""
@@ -265,14 +316,43 @@ class BoundLocalShield:
             )
         return self.local.safety_on(self.layout, obs, self.freeze_on_goal)
 
-    def allowed(self, obs: np.ndarray) -> np.ndarray:
-        """H_i of ``[B, K, obs_dim]`` observations -> bool ``[B, K, A]``."""
-        return np.asarray(self.safety(obs) > self.local.threshold)
 
-    def parameters(self) -> Any:
-        """The learned network's parameters (so certificates record its dtype); none for a table."""
-        params = getattr(self.local, "parameters", None)
-        return params() if callable(params) else iter(())
+class FleetBoundLocalShield(_BoundShield):
+    """A local shield presented as a K-agent ``Shield`` of one fleet env (what
+    ``ShieldedParallelEnv`` and ``ShieldedVecEnv`` use on ``fleet``).
+
+    The fleet's observations do not hold the safety view (the square window shows no other
+    agent's frozen flag or id), so ``safety(obs)`` reads the bound env's current state:
+    ``obs`` must be that env's current observation ``[B, K, obs_dim]`` (only its shape is
+    read), as it is when a wrapper masks the observation it has just received.
+    """
+
+    def __init__(self, local: LocalShield, env: FleetVecEnv) -> None:
+        self.env = env
+        meta = ShieldMeta(
+            env_id="fleet",
+            layout=env.layout_name,
+            layout_text=None,
+            agents=int(env.num_agents),
+            num_actions=NUM_ACTIONS,
+            obs_dim=int(env.obs_dim),
+            state_dim=int(env.state_dim),
+            threshold=local.threshold,
+            env_config={"on_goal": env.config.on_goal},
+            architecture=local.architecture(),
+            format=local.format,
+        )
+        super().__init__(local, meta)
+
+    def safety(self, obs: np.ndarray) -> np.ndarray:
+        """F_i of the bound env's agents now -> float32 ``[B, K, A]``."""
+        shape = (self.env.num_envs, self.env.num_agents, self._meta.obs_dim)
+        if np.shape(obs) != shape:
+            raise ShieldkitError(
+                f"a fleet-bound local shield takes its env's current observations {list(shape)}"
+                f", got {list(np.shape(obs))}"
+            )
+        return fleet_safety(self.env, self.local)
 
 
 # -- the local table ---------------------------------------------------------------------------
@@ -336,8 +416,9 @@ class LocalTableShield(LocalShield):
         """H(view) as 5-bit masks: int64 ``[N]`` -> uint8 ``[N]``."""
         codes = np.asarray(codes, dtype=np.int64)
         out = np.full(len(codes), self.default, dtype=np.uint8)
+        flags, values = decode(codes, self.spec)
         for rule in self.rules:
-            hit = matches(codes, rule.own, rule.cells, self.spec)
+            hit = matches(flags, values, rule.own, rule.cells, self.spec)
             out[hit] &= np.uint8(rule.allowed)
         return out
 

@@ -55,6 +55,10 @@ class ShieldedVecEnv(VectorEnv):
             from shieldkit.envs import parallel_env
             from shieldkit.masking import check_shield_fits_env
 
+            # A local-view shield reads any K: present it as this batch's K-agent shield.
+            bind_env = getattr(shield, "bind_env", None)
+            if callable(bind_env):
+                shield = bind_env(self.vec_env)
             check_shield_fits_env(shield, parallel_env(env_id, **kwargs))
         self.shield = shield
         self.enforce = enforce

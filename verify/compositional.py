@@ -820,7 +820,8 @@ def summary_lines(result: CompositionalResult) -> list[str]:
 
 # -- the command -------------------------------------------------------------------------------
 def layout_for(shield: LocalShield, ref: str | None) -> Layout:
-    """The map of ``--layout`` (a name or file), else the one the shield records."""
+    """The map of ``--layout`` (a gridworld layout or a fleet map, by name or file), else the
+    one the shield records."""
     from shieldkit.envs.gridworld import load_layout
 
     if ref is None:
@@ -830,10 +831,35 @@ def layout_for(shield: LocalShield, ref: str | None) -> Layout:
                 "or file)"
             )
         return shield.layout
+    if str(ref).endswith(".map"):
+        try:
+            return map_layout(ref)
+        except ValueError as exc:
+            raise ShieldkitError(str(exc)) from None
     try:
         return load_layout(ref)
     except ValueError as exc:
-        raise ShieldkitError(str(exc)) from None
+        try:
+            return map_layout(ref)
+        except ValueError:
+            raise ShieldkitError(
+                f"{exc}; nor is it a fleet map (a shipped map, warehouse-L-R-N-h-a, "
+                "random-H-W-D[-sSEED] or a MovingAI .map file)"
+            ) from None
+
+
+def map_layout(ref: str) -> Layout:
+    """A fleet map (``envs.maps.load_map``) as a layout for the check: its walls, and one goal
+    digit on the first free cell, since a layout needs one and the check reads no goals."""
+    from shieldkit.envs.maps import load_map
+
+    grid = load_map(ref)
+    free = np.argwhere(~grid.walls)
+    if not len(free):
+        raise ValueError(f"map {ref!r} has no free cell")
+    rows = [["#" if wall else "." for wall in row] for row in grid.walls.tolist()]
+    rows[int(free[0, 0])][int(free[0, 1])] = "0"
+    return Layout.parse("\n".join("".join(r) for r in rows), grid.name)
 
 
 def recorded_layout(cert: dict[str, Any]) -> Layout:
