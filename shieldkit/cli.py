@@ -330,6 +330,28 @@ def build_parser() -> argparse.ArgumentParser:
         "included) instead of the compositional check for every K",
     )
     p.add_argument(
+        "--audit-agents",
+        type=int,
+        default=None,
+        metavar="K",
+        help="local-view shields: instead, the statistical liveness audit of K agents on the "
+        "fleet env of map L (shielded random episodes; a sample, not a proof)",
+    )
+    p.add_argument(
+        "--audit-episodes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="episodes of the liveness audit (default 100)",
+    )
+    p.add_argument(
+        "--audit-steps",
+        type=int,
+        default=None,
+        metavar="T",
+        help="step limit of each audit episode (default 500)",
+    )
+    p.add_argument(
         "--runtime",
         choices=["numpy", "onnx"],
         default=None,

@@ -577,10 +577,12 @@ def run_verify_command(args: argparse.Namespace) -> int:
     shield = load_for_verify(args.path, getattr(args, "runtime", None))
     if isinstance(shield, LocalShield):
         from shieldkit.verify.compositional import layout_for
+        from shieldkit.verify.fleet_audit import AUDIT_FLAGS
         from shieldkit.verify.local_command import run_local_verify
 
         agents = getattr(args, "agents", None)
-        if agents is None or method == "compositional":
+        audit = any(getattr(args, f, None) is not None for f in AUDIT_FLAGS)
+        if agents is None or method == "compositional" or audit:
             return run_local_verify(args, shield)
         # --agents K: every state of K agents, through the adapter that presents it as a
         # K-agent shield; the certificate's scope is then "K agents on this map".
@@ -588,10 +590,13 @@ def run_verify_command(args: argparse.Namespace) -> int:
     elif method == "compositional":
         raise ShieldkitError("--method compositional is for local-view shields")
     else:
-        for flag in ("layout", "agents"):
+        from shieldkit.verify.fleet_audit import AUDIT_FLAGS
+
+        for flag in ("layout", "agents", *AUDIT_FLAGS):
             if getattr(args, flag, None) is not None:
                 raise ShieldkitError(
-                    f"--{flag} is for local-view shields; this shield records its own"
+                    f"--{flag.replace('_', '-')} is for local-view shields; this shield "
+                    "records its own map and K"
                 )
     stream = stream_options(args, args.path)
     check_verify_outputs(args, stream)

@@ -14,6 +14,7 @@ from shieldkit.verify.compositional import (
     summary_lines,
     verify_compositional,
 )
+from shieldkit.verify.fleet_audit import AUDIT_FLAGS
 
 _EXHAUSTIVE_ONLY = (
     ("episodes", None, "--episodes"),
@@ -42,6 +43,8 @@ def run_local_verify(args: Any, shield: LocalShield) -> int:
             raise ShieldkitError(f"{flag} is not an option of the compositional check")
     if getattr(args, "backend", "local") not in (None, "local"):
         raise ShieldkitError("--backend ray shards the exhaustive check, not the compositional one")
+    if any(getattr(args, f, None) is not None for f in AUDIT_FLAGS):
+        return run_fleet_audit(args, shield)
     layout = layout_for(shield, getattr(args, "layout", None))
     limit = getattr(args, "max_violations", 1000)
     result = verify_compositional(shield, layout, max_listed=limit)
@@ -58,6 +61,47 @@ def run_local_verify(args: Any, shield: LocalShield) -> int:
         )
         print(f"certificate {written}")
     return 0 if result.holds else 1
+
+
+def run_fleet_audit(args: Any, shield: LocalShield) -> int:
+    """``shieldkit verify LOCAL --audit-agents K [--audit-episodes N] [--audit-steps T]``:
+    the statistical liveness audit on the fleet env of ``--layout`` (``verify.fleet_audit``);
+    exit 1 when it finds a deadlock or an unsafe step, else 0 (a sample, not a proof)."""
+    from shieldkit.envs.maps import GridMap
+    from shieldkit.verify.fleet_audit import MAX_LISTED, audit_fleet, audit_lines
+
+    agents = getattr(args, "audit_agents", None)
+    if agents is None:
+        raise ShieldkitError("--audit-episodes and --audit-steps need --audit-agents K")
+    for flag, value in (
+        ("--agents", getattr(args, "agents", None)),
+        ("--certificate-out", getattr(args, "certificate_out", None)),
+    ):
+        if value is not None:
+            raise ShieldkitError(
+                f"{flag} is not an option of the liveness audit (a sample writes no certificate "
+                "and checks its own K)"
+            )
+    layout = layout_for(shield, getattr(args, "layout", None))
+    episodes = getattr(args, "audit_episodes", None)
+    steps = getattr(args, "audit_steps", None)
+    try:
+        audit = audit_fleet(
+            shield,
+            GridMap(layout.name, layout.walls),
+            int(agents),
+            100 if episodes is None else int(episodes),
+            500 if steps is None else int(steps),
+            seed=int(getattr(args, "seed", 0) or 0),
+            max_listed=min(MAX_LISTED, max(0, int(getattr(args, "max_violations", 0) or 0))),
+        )
+    except ValueError as exc:
+        raise ShieldkitError(str(exc)) from None
+    print("\n".join(audit_lines(audit)))
+    json_path = getattr(args, "json", None)
+    if json_path:
+        audit.write_json(json_path)
+    return 0 if audit.holds else 1
 
 
 def recheck_local_certificate(args: Any, cert: dict[str, Any], shield: Any) -> int:
