@@ -493,11 +493,41 @@ def region_picture(layout: Layout, realized: Realized, i: int, j: int) -> list[s
     return ["".join(row) for row in grid]
 
 
-def realize_violation(
-    plan: Plan, shield: LocalShield, pair: int, hits: TripleHits, n: int
-) -> dict[str, Any]:
-    """One realizing state of violation ``n`` of ``hits`` at the cell pair ``pair``,
-    re-checked with the env's ``unsafe``; its JSON entry."""
+@dataclass(frozen=True)
+class _Staged:
+    """A violation's realizing state and its agents' views, before the shield re-check."""
+
+    real: Realized
+    """The realizing state."""
+    views: np.ndarray
+    """int64 ``[K]``: every agent's view in it (p's and q's are the violation's)."""
+    i: int
+    """The agent on p."""
+    j: int
+    """The agent on q."""
+    entry: dict[str, Any]
+    """The JSON entry without ``state``."""
+
+
+def realize_violations(
+    plan: Plan, shield: LocalShield, items: Sequence[tuple[int, TripleHits, int]]
+) -> list[dict[str, Any]]:
+    """The JSON entries of violations ``(pair, hits, n)``: one realizing state each,
+    re-checked with the shield (evaluated once on all their views) and the env's ``unsafe``."""
+    staged = [_stage_violation(plan, pair, hits, n) for pair, hits, n in items]
+    if not staged:
+        return []
+    allowed = shield.allowed_for_views(np.concatenate([st.views for st in staged]))
+    out, lo = [], 0
+    for st in staged:
+        hi = lo + len(st.views)
+        out.append(_replay_violation(plan, st, allowed[lo:hi]))
+        lo = hi
+    return out
+
+
+def _stage_violation(plan: Plan, pair: int, hits: TripleHits, n: int) -> _Staged:
+    """The realizing state of violation ``n`` of ``hits`` at the cell pair ``pair``."""
     spec = plan.spec
     w = plan.layout.width
     p, q, di = (int(x) for x in plan.pairs[pair])
@@ -541,7 +571,22 @@ def realize_violation(
     got = views(plan.layout.walls, real.positions[None], real.frozen[None], None, spec)[0]
     if got[i] != code_p or got[j] != code_q:
         raise AssertionError("the realizing state does not reproduce the pair's views")
-    allowed = shield.allowed_for_views(got)
+    entry = {
+        "cells": [list(pc), list(qc)],
+        "actions": [a_p, a_q],
+        "kind": UNSAFE_KINDS[int(hits.kind[n])],
+        "frozen": [bool(fp), bool(fq)],
+        "p_lower_id": bool(pl) if l_spec else None,
+        "views": [picture(code_p, spec), picture(code_q, spec)],
+    }
+    return _Staged(real, got, i, j, entry)
+
+
+def _replay_violation(plan: Plan, st: _Staged, allowed: np.ndarray) -> dict[str, Any]:
+    """Re-check a staged violation with the shield's sets ``allowed`` [K, A] of its views and
+    the env's ``unsafe``; its JSON entry."""
+    real, i, j = st.real, st.i, st.j
+    a_p, a_q = st.entry["actions"]
     if not (allowed[i, a_p] and allowed[j, a_q]):
         raise AssertionError("the realizing state's shield does not allow the pair's actions")
     joint = np.where(allowed.any(axis=1), allowed.argmax(axis=1), 0).astype(np.int64)
@@ -551,12 +596,7 @@ def realize_violation(
     if not (res.unsafe[0] and (same | swap)[0, i, j, a_p, a_q]):
         raise AssertionError("a compositional violation does not replay with unsafe()")
     return {
-        "cells": [list(pc), list(qc)],
-        "actions": [a_p, a_q],
-        "kind": UNSAFE_KINDS[int(hits.kind[n])],
-        "frozen": [bool(fp), bool(fq)],
-        "p_lower_id": bool(pl) if l_spec else None,
-        "views": [picture(code_p, spec), picture(code_q, spec)],
+        **st.entry,
         "state": {
             "positions": real.positions.tolist(),
             "frozen": real.frozen.tolist(),
@@ -736,7 +776,7 @@ def verify_compositional(
     limit = None if max_listed is None or max_listed < 0 else max_listed
     rows: list[np.ndarray] = []
     kinds: list[np.ndarray] = []
-    listed: list[dict[str, Any]] = []
+    todo: list[tuple[int, TripleHits, int]] = []
     by_triple = {h.triple: h for h in hits if len(h.a_p)}
     for pair in range(len(plan.pairs)):
         h = by_triple.get(int(plan.pair_triple[pair]))
@@ -748,8 +788,9 @@ def verify_compositional(
         rows.append(np.concatenate([np.tile([p, q], (len(uniq), 1)), uniq], axis=1))
         kinds.append(h.kind[first])
         for n in first:
-            if limit is None or len(listed) < limit:
-                listed.append(realize_violation(plan, shield, pair, h, int(n)))
+            if limit is None or len(todo) < limit:
+                todo.append((pair, h, int(n)))
+    listed = realize_violations(plan, shield, todo)
     empty: list[dict[str, Any]] = []
     empty_total = 0
     for cls in range(len(plan.codes)):
