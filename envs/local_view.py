@@ -164,24 +164,24 @@ def views(
     occ[rows, r + RADIUS, c + RADIUS] = agent
     if (occ[rows, r + RADIUS, c + RADIUS] != agent).any():
         raise ValueError("two agents on one cell")
-    code = fro.astype(np.int64) if spec.own_values == 2 else np.zeros((b, k), dtype=np.int64)
-    scale = spec.own_values
+    # All 12 window cells of every agent at once: [B, K, 12] gathers.
+    off = np.asarray(OFFSETS, dtype=np.int64)
+    nr = (r + RADIUS)[..., None] + off[:, 0]
+    nc = (c + RADIUS)[..., None] + off[:, 1]
+    env = np.broadcast_to(np.arange(b)[:, None, None], nr.shape)
+    other = occ[env, nr, nc]
+    there = other >= 0
+    safe = np.where(there, other, 0)
+    bits = np.zeros(nr.shape, dtype=np.int64)
     f_bit, l_bit = spec.bit("frozen"), spec.bit("lower_id")
-    for dr, dc in OFFSETS:
-        nr, nc = r + RADIUS + dr, c + RADIUS + dc
-        other = occ[rows, nr, nc]
-        there = other >= 0
-        safe = np.where(there, other, 0)
-        value = np.where(pad[nr, nc], WALL, EMPTY)
-        bits = np.zeros((b, k), dtype=np.int64)
-        if f_bit:
-            bits |= np.where(np.take_along_axis(fro, safe, 1), f_bit, 0)
-        if l_bit:
-            bits |= np.where(np.take_along_axis(pri, safe, 1) < pri, l_bit, 0)
-        value = np.where(there, AGENT + bits, value)
-        code += value * scale
-        scale *= spec.radix
-    return code
+    if f_bit:
+        bits |= np.where(fro[env, safe], f_bit, 0)
+    if l_bit:
+        bits |= np.where(pri[env, safe] < pri[..., None], l_bit, 0)
+    value = np.where(there, AGENT + bits, np.where(pad[nr, nc], WALL, EMPTY))
+    powers = spec.own_values * spec.radix ** np.arange(NUM_CELLS, dtype=np.int64)
+    own = fro.astype(np.int64) if spec.own_values == 2 else np.zeros((b, k), dtype=np.int64)
+    return np.asarray(own + (value * powers).sum(axis=-1), dtype=np.int64)
 
 
 def decode(codes: np.ndarray, spec: ViewSpec = ViewSpec()) -> tuple[np.ndarray, np.ndarray]:
@@ -375,6 +375,4 @@ def matches(
     """Which decoded views (``decode``'s own flags ``[N]`` and values ``[N, 12]``; one decode
     serves many patterns) a parsed pattern admits -> bool ``[N]``."""
     ok = own[flags.astype(np.int64)] if spec.own_values == 2 else np.ones(len(values), bool)
-    for j in range(NUM_CELLS):
-        ok &= cells[j, values[:, j]]
-    return np.asarray(ok)
+    return np.asarray(ok & cells[np.arange(NUM_CELLS), values].all(axis=-1))
