@@ -318,8 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--layout",
         default=None,
         metavar="L",
-        help="local-view shields: the map to check on (a layout name or file; default: the "
-        "one the shield records)",
+        help="local-view shields: the map to check on (a gridworld layout or a fleet map, by "
+        "name or file; default: the one the shield records)",
     )
     p.add_argument(
         "--agents",
