@@ -18,6 +18,7 @@ from shieldkit.errors import ShieldkitError
 from shieldkit.local_shield import (
     LearnedLocalShield,
     LocalShield,
+    LocalTableShield,
     fleet_allowed,
     load_local_table,
     local_table_from_dict,
@@ -34,7 +35,7 @@ def rule() -> LocalShield:
     return load_local_table(RULE_FILE)
 
 
-def planted() -> LocalShield:
+def planted() -> LocalTableShield:
     """The rule without 'an agent two cells to my right / left': two agents two cells apart
     in a row may both step into the cell between them."""
     raw = json.loads(RULE_FILE.read_text())
@@ -152,7 +153,7 @@ def test_verify_checks_a_local_shield_on_a_movingai_map(
     path = table
     if path is None:
         path = tmp_path / "planted.json"
-        path.write_text(json.dumps(planted().to_json()))  # type: ignore[attr-defined]
+        planted().save(path)
     (tmp_path / "shelves.map").write_text(SHELVES)
     out = tmp_path / "result.json"
     args = [
@@ -188,3 +189,10 @@ def test_a_broken_movingai_map_is_exit_two_naming_its_problem(
     assert main(["verify", str(RULE_FILE), "--layout", str(tmp_path / "bad.map")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.map" in err[0] and "octile" not in err[0].split(":")[0]
+
+
+def test_a_local_shield_refuses_an_environment_without_a_grid_map() -> None:
+    from shieldkit.errors import ShieldFileError
+
+    with pytest.raises(ShieldFileError, match="gridworld or fleet env"):
+        ShieldedParallelEnv(parallel_env("overcooked", layout="cramped_room"), rule())
