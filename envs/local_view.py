@@ -164,29 +164,33 @@ def views(
     occ[rows, r + RADIUS, c + RADIUS] = agent
     if (occ[rows, r + RADIUS, c + RADIUS] != agent).any():
         raise ValueError("two agents on one cell")
-    code = fro.astype(np.int64) if spec.own_values == 2 else np.zeros((b, k), dtype=np.int64)
-    scale = spec.own_values
+    # All 12 window cells of every agent at once: [B, K, 12] gathers.
+    off = np.asarray(OFFSETS, dtype=np.int64)
+    nr = (r + RADIUS)[..., None] + off[:, 0]
+    nc = (c + RADIUS)[..., None] + off[:, 1]
+    env = np.broadcast_to(np.arange(b)[:, None, None], nr.shape)
+    other = occ[env, nr, nc]
+    there = other >= 0
+    safe = np.where(there, other, 0)
+    bits = np.zeros(nr.shape, dtype=np.int64)
     f_bit, l_bit = spec.bit("frozen"), spec.bit("lower_id")
-    for dr, dc in OFFSETS:
-        nr, nc = r + RADIUS + dr, c + RADIUS + dc
-        other = occ[rows, nr, nc]
-        there = other >= 0
-        safe = np.where(there, other, 0)
-        value = np.where(pad[nr, nc], WALL, EMPTY)
-        bits = np.zeros((b, k), dtype=np.int64)
-        if f_bit:
-            bits |= np.where(np.take_along_axis(fro, safe, 1), f_bit, 0)
-        if l_bit:
-            bits |= np.where(np.take_along_axis(pri, safe, 1) < pri, l_bit, 0)
-        value = np.where(there, AGENT + bits, value)
-        code += value * scale
-        scale *= spec.radix
-    return code
+    if f_bit:
+        bits |= np.where(fro[env, safe], f_bit, 0)
+    if l_bit:
+        bits |= np.where(pri[env, safe] < pri[..., None], l_bit, 0)
+    value = np.where(there, AGENT + bits, np.where(pad[nr, nc], WALL, EMPTY))
+    powers = spec.own_values * spec.radix ** np.arange(NUM_CELLS, dtype=np.int64)
+    own = fro.astype(np.int64) if spec.own_values == 2 else np.zeros((b, k), dtype=np.int64)
+    return np.asarray(own + (value * powers).sum(axis=-1), dtype=np.int64)
 
 
 def decode(codes: np.ndarray, spec: ViewSpec = ViewSpec()) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of the encoding: int64 ``[N]`` -> (own frozen bool ``[N]``, values int ``[N, 12]``)."""
+    """Inverse of the encoding: int64 ``[N]`` -> (own frozen bool ``[N]``, values int ``[N, 12]``);
+    ValueError for a code outside ``[0, spec.num_codes)``."""
     codes = np.asarray(codes, dtype=np.int64)
+    if codes.size and (codes.min() < 0 or codes.max() >= spec.num_codes):
+        bad = codes[(codes < 0) | (codes >= spec.num_codes)]
+        raise ValueError(f"not a view code of this view: {int(bad.flat[0])}")
     own = (codes % spec.own_values).astype(bool)
     rest = codes // spec.own_values
     powers = spec.radix ** np.arange(NUM_CELLS, dtype=np.int64)
@@ -366,11 +370,9 @@ def parse_picture(rows: Any, spec: ViewSpec = ViewSpec()) -> tuple[np.ndarray, n
 
 
 def matches(
-    codes: np.ndarray, own: np.ndarray, cells: np.ndarray, spec: ViewSpec = ViewSpec()
+    flags: np.ndarray, values: np.ndarray, own: np.ndarray, cells: np.ndarray, spec: ViewSpec
 ) -> np.ndarray:
-    """Which views a parsed pattern admits: int64 ``[N]`` -> bool ``[N]``."""
-    flags, values = decode(codes, spec)
+    """Which decoded views (``decode``'s own flags ``[N]`` and values ``[N, 12]``; one decode
+    serves many patterns) a parsed pattern admits -> bool ``[N]``."""
     ok = own[flags.astype(np.int64)] if spec.own_values == 2 else np.ones(len(values), bool)
-    for j in range(NUM_CELLS):
-        ok &= cells[j, values[:, j]]
-    return np.asarray(ok)
+    return np.asarray(ok & cells[np.arange(NUM_CELLS), values].all(axis=-1))
