@@ -1,6 +1,6 @@
 """The gridworld-collision domain of the paper (Section 5), vectorized over B environments.
 
-Rules (DESIGN.md, "Gridworld-collision rules"; every number is a ``GridworldConfig`` field):
+Rules (docs/design.md, "Gridworld-collision rules"; every number is a ``GridworldConfig`` field):
 
 - Each episode starts the K agents on distinct random floor cells, none on its own goal.
 - A move into a wall or off the grid leaves the agent in place (a wall bump). An agent standing

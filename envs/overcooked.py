@@ -1,6 +1,6 @@
 """Overcooked for two chefs (the paper's second domain, Section 5), vectorized over B kitchens.
 
-Dynamics are those of the reference ``overcooked-ai`` package (``reference/overcooked.md``),
+Dynamics are those of the reference ``overcooked-ai`` package (``overcooked_ai_py.mdp``),
 proven step for step against ``overcooked-ai==1.1.0`` by ``tests/envs/test_overcooked_fidelity``:
 
 1. Interacts first, from the positions and orientations before movement, player 0 before
@@ -130,8 +130,9 @@ class OvercookedConfig:
     recipe cooks for the layout's time (the reference's rule; 20 unless the layout sets times,
     see ``overcooked_layout``)."""
     auto_cook: bool = True
-    """True: cooking starts when the third ingredient goes in (the 2019 dynamics, DESIGN.md
-    default). False: the reference 1.1.0 rule, interact with empty hands to cook 1-3 items."""
+    """True: cooking starts when the third ingredient goes in (the 2019 dynamics, the default
+    of docs/design.md, "Overcooked rules"). False: the reference 1.1.0 rule, interact with
+    empty hands to cook 1-3 items."""
     placement_in_pot_reward: float = 3.0
     """Shaped reward for putting an ingredient in a pot (PLACEMENT_IN_POT_REW)."""
     dish_pickup_reward: float = 3.0

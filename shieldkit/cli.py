@@ -12,11 +12,17 @@ import importlib
 import sys
 from collections.abc import Callable, Collection, Iterator, Sequence
 
-from shieldkit.errors import EXIT_BAD_INPUT, guarded
-
-EXIT_OK = 0
-EXIT_VIOLATION = 1
-
+from shieldkit.contract import (
+    DEFAULT_CHUNK_SIZE,
+    DEFAULT_CONFIGURATIONS,
+    DEFAULT_EPISODES,
+    DEFAULT_MAX_STATES,
+    DEFAULT_MAX_VIOLATIONS,
+    EXIT_BAD_INPUT,
+    EXIT_OK,
+    MIN_MARGIN,
+)
+from shieldkit.errors import guarded
 
 DESCRIPTION = (
     "Learn decentralized safety shields for multi-agent RL, train MAPPO under them, and "
@@ -82,12 +88,11 @@ def _choices(action: argparse.Action, choices: _Choices) -> None:
 
 
 def _max_violations_flag(parser: argparse.ArgumentParser, where: str) -> None:
-    """``--max-violations N`` of ``verify`` and ``report``; its default is
-    ``shieldkit.verify.command.DEFAULT_MAX_VIOLATIONS`` (not imported: it loads torch)."""
+    """``--max-violations N`` of ``verify`` and ``report``."""
     parser.add_argument(
         "--max-violations",
         type=int,
-        default=1000,
+        default=DEFAULT_MAX_VIOLATIONS,
         metavar="N",
         help=f"list the first N entries of each list {where} (-1: all); the counts stay exact",
     )
@@ -240,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="N",
-        help="states per chunk of the streaming exhaustive check (default 131072)",
+        help=f"states per chunk of the streaming exhaustive check (default {DEFAULT_CHUNK_SIZE})",
     )
     _max_violations_flag(p, "in the JSON and report")
     p.add_argument(
@@ -256,11 +261,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep each finished chunk in DIR; a killed check rerun with it resumes there (a "
         "chunk that is not this check's, or is damaged, is recomputed)",
     )
-    # The default is shieldkit.verify.cost.DEFAULT_MAX_STATES (a test checks they agree).
     p.add_argument(
         "--max-states",
         type=int,
-        default=50_000_000,
+        default=DEFAULT_MAX_STATES,
         metavar="N",
         help="refuse (exit 2) a check of more than N states, counted before enumerating; one "
         "that needs more memory than is available is refused too",
@@ -275,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--configurations",
         type=int,
-        default=64,
+        default=DEFAULT_CONFIGURATIONS,
         metavar="M",
         help="--method position: object configurations per chef placement",
     )
@@ -284,8 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes",
         type=int,
         default=None,
-        help="rollout episodes of the Overcooked audits (default: 20; refused on a gridworld "
-        "shield, which is checked on every state)",
+        help=f"rollout episodes of the Overcooked audits (default: {DEFAULT_EPISODES}; refused on a "
+        "gridworld shield, which is checked on every state)",
     )
     p.add_argument(
         "--policy",
@@ -369,7 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="M",
         help="smallest |F_i - t| the repaired networks may decide with, and beyond each "
-        "entry's float error bound (default 1e-3); closer states get exact exception entries",
+        f"entry's float error bound (default {MIN_MARGIN:g}); closer states get exact exception "
+        "entries",
     )
     _choices(
         p.add_argument(

@@ -15,6 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Union
 
+from shieldkit.contract import MIN_MARGIN
 from shieldkit.envs.gridworld import GridworldConfig
 from shieldkit.envs.overcooked import OvercookedConfig
 from shieldkit.errors import ShieldkitError
@@ -114,13 +115,6 @@ class MappoConfig:
                 f"mappo.advantage_scope must be one of {', '.join(ADVANTAGE_SCOPES)}, "
                 f"got {self.advantage_scope!r}"
             )
-
-
-MIN_MARGIN = 1e-3
-"""Default smallest |F_i - t| that ``shieldkit repair`` and the ``cegis`` method's final repair
-aim for (``RepairConfig.min_margin``, ``CounterexampleConfig.min_margin``): 15-20x the float
-error bound of the ci and quick shields on ISR (``verify.numerics``: 4.5e-5 to 6.5e-5), so a
-decision that passes it is also robust to arithmetic somewhat sloppier than binary32's."""
 
 
 @dataclass(frozen=True)

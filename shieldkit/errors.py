@@ -25,14 +25,7 @@ import sys
 import traceback
 from collections.abc import Callable
 
-EXIT_BAD_INPUT = 2
-"""Exit code of bad input or usage (and of a run stopped by a non-finite value)."""
-
-EXIT_INTERNAL = 70
-"""Exit code of an unexpected exception: a bug in shieldkit (sysexits' EX_SOFTWARE)."""
-
-EXIT_INTERRUPTED = 130
-"""Exit code of a command stopped by Ctrl-C outside a training run's own handler."""
+from shieldkit.contract import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED
 
 TRACEBACK_ENV = "SHIELDKIT_TRACEBACK"
 """Set to 1 to print the traceback of an internal error after its line."""

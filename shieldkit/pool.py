@@ -2,8 +2,8 @@
 
 ``WorkerPool`` is a ``ProcessPoolExecutor`` with spawned workers (no forked torch state) that
 exit when the process that made the pool dies, even by SIGKILL, and take the multiprocessing
-resource tracker with them. Only the standard library is imported here, so a worker starts
-without importing torch before its first call needs it.
+resource tracker with them. Only the standard library and ``shieldkit.contract``'s constants
+are imported here, so a worker starts without importing torch before its first call needs it.
 """
 
 from __future__ import annotations
@@ -17,7 +17,9 @@ from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import ParamSpec, TypeVar
 
-ORPHANED_EXIT = 143
+from shieldkit.contract import EXIT_SIGNAL_BASE
+
+ORPHANED_EXIT = EXIT_SIGNAL_BASE + signal.SIGTERM
 """A pool worker's result for a trial it did not start because the experiment process that
 queued it is gone (what the trial would exit with had SIGTERM stopped it: 128 + 15)."""
 

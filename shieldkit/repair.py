@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from shieldkit.config import MIN_MARGIN
+from shieldkit.contract import EXIT_OK, EXIT_VIOLATION, MIN_MARGIN
 from shieldkit.envs.gridworld import (
     NUM_ACTIONS,
     Layout,
@@ -50,9 +50,6 @@ from shieldkit.fileio import atomic_write_text, check_outputs, fsync_dir, run_di
 from shieldkit.shield_meta import Shield
 from shieldkit.table import TableShield
 from shieldkit.untrusted import resolve_path
-
-EXIT_CERTIFIED = 0
-EXIT_NOT_CERTIFIED = 1
 
 REPAIR_METHODS = ("auto", "exhaustive", "both")
 """How a repaired file is verified (``after_method``): ``auto`` picks ``both`` where z3's
@@ -77,7 +74,7 @@ class RepairConfig:
     """The repaired shield's networks decide every entry they decide at least this far from
     t (and farther than its float error bound, ``verify.numerics``): fine-tuning counts as
     certified only then, and the states where the networks stay closer get exception-table
-    entries, which decide exactly (``shieldkit.config.MIN_MARGIN``; 0: only the bound)."""
+    entries, which decide exactly (``shieldkit.contract.MIN_MARGIN``; 0: only the bound)."""
     batch_states: int = 8192
     """States per fine-tuning step: every state whose sets must change, then a random draw of
     the others as retention (all of them when the layout has at most this many: ISR K = 2)."""
@@ -603,4 +600,4 @@ def run_repair_command(args: argparse.Namespace) -> int:
         }
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
-    return EXIT_CERTIFIED if outcome.certified else EXIT_NOT_CERTIFIED
+    return EXIT_OK if outcome.certified else EXIT_VIOLATION

@@ -3,7 +3,7 @@
 A learned shield file is a safetensors file: the weights of a LearnedShield, plus its
 ShieldMeta as JSON in the header's ``__metadata__`` (key ``shieldkit``). Loading parses the
 header and the raw tensors and never unpickles anything. A table shield is a JSON file
-(format ``shieldkit.table/1``, see DESIGN.md) read by ``shieldkit.table``.
+(format ``shieldkit.table/1``, see docs/design.md) read by ``shieldkit.table``.
 """
 
 from __future__ import annotations

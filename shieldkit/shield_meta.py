@@ -28,7 +28,7 @@ SHIELD_FORMAT = "shieldkit.shield/1"
 """Format version of learned shield files (``ShieldMeta.format``)."""
 
 TABLE_FORMAT = "shieldkit.table/1"
-"""Format version of table shield files (DESIGN.md)."""
+"""Format version of table shield files (docs/design.md)."""
 
 SHIELD_FILENAME = "shield.safetensors"
 """The learned shield's file name inside a run directory."""

@@ -1,6 +1,6 @@
 """Table shields: hand-written or exported allowed sets, one entry per gridworld state.
 
-File format ``shieldkit.table/1`` (DESIGN.md)::
+File format ``shieldkit.table/1`` (docs/design.md)::
 
     {"format": "shieldkit.table/1", "env": "gridworld", "layout": "isr" or a layout path,
      "agents": 2, "env_config": {"freeze_on_goal": true} (optional),

@@ -71,6 +71,7 @@ from shieldkit.config import (
     config_to_dict,
     preset_config,
 )
+from shieldkit.contract import EXIT_SIGNAL_BASE
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_text, run_dir_lock
 from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
@@ -120,10 +121,6 @@ joint action, those joint actions (rows labelled unsafe), deadlocked states and 
 joint actions (rows labelled safe), blocked actions that could be allowed without a violation
 (rows labelled safe, ``counterexamples.permissive``), rows new to the store, rows the store
 then held."""
-
-EXIT_SIGNAL_BASE = 128
-"""A run stopped by SIGTERM or SIGINT exits with ``EXIT_SIGNAL_BASE`` + the signal number (143,
-130) after writing a checkpoint, as shells report a process stopped by that signal."""
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,15 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from shieldkit.contract import (
+    DEFAULT_CHUNK_SIZE,
+    DEFAULT_CONFIGURATIONS,
+    DEFAULT_EPISODES,
+    DEFAULT_MAX_STATES,
+    DEFAULT_MAX_VIOLATIONS,
+    EXIT_OK,
+    EXIT_VIOLATION,
+)
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.run_dir import CONFIG_FILE, read_config
 from shieldkit.shield_io import Shield, load_shield
@@ -42,9 +51,6 @@ from shieldkit.verify.streaming import StreamOptions
 if TYPE_CHECKING:
     from shieldkit.verify.sampled import Policy
 
-EXIT_OK = 0
-EXIT_VIOLATION = 1
-
 METHODS = ("exhaustive", "z3", "both")
 """Methods for gridworld shields (every state)."""
 
@@ -58,9 +64,6 @@ LOCAL_METHODS = ("compositional",)
 ALL_METHODS = (*METHODS, *OVERCOOKED_METHODS, *LOCAL_METHODS)
 """Values of ``--method`` (default: ``exhaustive`` for gridworld, ``sampled`` for Overcooked,
 ``compositional`` for a local-view shield without ``--agents``)."""
-
-DEFAULT_MAX_VIOLATIONS = 1000
-"""``--max-violations`` default: entries listed per list of the JSON and report."""
 
 
 def _check_run_config(run_dir: Path, shield: Shield) -> None:
@@ -147,10 +150,6 @@ def _rollout_policy(path: str | Path, shield: Shield, seed: int) -> Policy:
     return shielded_sampler(policy, shield, seed)
 
 
-DEFAULT_EPISODES = 20
-"""Rollout episodes of an Overcooked audit when ``--episodes`` is not given."""
-
-
 def verify_shield(
     shield: Shield,
     method: str | None = "exhaustive",
@@ -160,7 +159,7 @@ def verify_shield(
     z3_query: str = "auto",
     policy: str | Path | None = None,
     stream: StreamOptions | None = None,
-    configurations: int = 64,
+    configurations: int = DEFAULT_CONFIGURATIONS,
 ) -> VerificationResult:
     """Verify any shield: gridworld -> exhaustive / z3 / both, Overcooked -> sampled /
     position / ibp (``method`` None: ``exhaustive`` or ``sampled``, by the shield's env).
@@ -172,7 +171,8 @@ def verify_shield(
     sets, chooses the rollout actions of the Overcooked audits (None: random actions); a
     gridworld check enumerates every state and takes no policy. ``configurations``: object
     configurations per chef placement in the position-complete audit. ``episodes``: rollout
-    episodes of the Overcooked audits (None: 20); a gridworld check refuses it."""
+    episodes of the Overcooked audits (None: ``DEFAULT_EPISODES``); a gridworld check refuses
+    it."""
     env = shield.meta.env_id
     if method is None:
         method = "sampled" if env == "overcooked" else "exhaustive"
@@ -234,7 +234,7 @@ def verify_shield(
 
             return verify_streaming(shield, opts, runner=ray_runner(opts.address))
         return verify_exhaustive(shield, options=opts)
-    from shieldkit.verify.cost import DEFAULT_MAX_STATES, check_feasible
+    from shieldkit.verify.cost import check_feasible
     from shieldkit.verify.evaluation import check_shield_fits, shield_layout
 
     # z3 and both evaluate every state at once: refuse what cannot fit before enumerating.
@@ -446,7 +446,6 @@ def position_lines(audit: dict[str, Any]) -> list[str]:
 def stream_options(args: argparse.Namespace, path: str | Path) -> StreamOptions:
     """The ``StreamOptions`` of the verify flags."""
     from shieldkit.verify.certificate import sha256_file
-    from shieldkit.verify.streaming import DEFAULT_CHUNK_SIZE
 
     work = getattr(args, "work_dir", None)
     sha = None
@@ -617,7 +616,7 @@ def run_verify_command(args: argparse.Namespace) -> int:
         z3_query=str(getattr(args, "z3_query", None) or "auto"),
         policy=getattr(args, "policy", None),
         stream=stream,
-        configurations=int(getattr(args, "configurations", 64)),
+        configurations=int(getattr(args, "configurations", DEFAULT_CONFIGURATIONS)),
     )
     print("\n".join(summary_lines(result)))
     json_path: Any = getattr(args, "json", None)

@@ -21,12 +21,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from shieldkit.contract import DEFAULT_MAX_STATES
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, check_agents
 from shieldkit.errors import ShieldkitError
-
-DEFAULT_MAX_STATES = 50_000_000
-"""``--max-states`` default: the largest checks run today fit below it (ISR K = 4, 2.96
-million states; a SUNY-sized 74-cell map with K = 4, 27.6 million states, 7 minutes)."""
 
 STREAM_STATES_PER_SECOND = 50_000
 """States per second of the streaming exhaustive check, on the low side: 66,000 for the

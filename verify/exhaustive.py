@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from shieldkit.contract import DEFAULT_CHUNK_SIZE
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout
 from shieldkit.shield_io import Shield
 from shieldkit.verify.evaluation import (
@@ -55,7 +56,6 @@ from shieldkit.verify.numerics import ChunkNumerics, Numerics, reduce_numerics
 from shieldkit.verify.results import EmptySet, VerificationResult, Violation
 from shieldkit.verify.statespace import tables_for
 from shieldkit.verify.streaming import (
-    DEFAULT_CHUNK_SIZE,
     ChunkPlan,
     StreamOptions,
     bound_total,

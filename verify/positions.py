@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from shieldkit.contract import DEFAULT_CONFIGURATIONS, DEFAULT_EPISODES, DEFAULT_MAX_VIOLATIONS
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield_io import Shield
 from shieldkit.verify.results import EmptySet, VerificationResult, Violation, positions_key
@@ -157,14 +158,14 @@ def blocked_everywhere(shield: Shield, lo: np.ndarray, hi: np.ndarray) -> np.nda
 
 def verify_positions(
     shield: Shield,
-    episodes: int = 20,
-    configurations: int = 64,
+    episodes: int = DEFAULT_EPISODES,
+    configurations: int = DEFAULT_CONFIGURATIONS,
     seed: int = 0,
     policy: Policy | None = None,
     policy_name: str | None = None,
     audit: bool = True,
     batch_size: int = 4096,
-    max_listed: int = 1000,
+    max_listed: int = DEFAULT_MAX_VIOLATIONS,
 ) -> VerificationResult:
     """Position-complete audit (``audit``) and bound propagation of an Overcooked shield;
     ``method`` is ``position`` or ``ibp`` (module docstring)."""

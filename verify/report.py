@@ -2,7 +2,7 @@
 
 ``write_report(result, DIR)`` (``shieldkit verify --report DIR``) writes
 
-- ``verification.json``: the DESIGN.md JSON,
+- ``verification.json``: the docs/design.md JSON,
 - ``violations.png``: the first 50 violating states drawn on the grid, agents and an
   offending joint action (arrows; a ring for "stay"), numbered like the table's rows; every
   violation is listed in the text, one row per state,

@@ -1,4 +1,4 @@
-"""The verification result and its JSON form (``shieldkit verify --json``, DESIGN.md).
+"""The verification result and its JSON form (``shieldkit verify --json``, docs/design.md).
 
 JSON fields, exactly: ``env``, ``layout``, ``agents``, ``method``, ``states_checked``,
 ``joint_actions_checked``, ``seconds``, ``constraint1: {holds, violations: [{positions,
@@ -76,7 +76,7 @@ class Violation:
         return (self.positions, json.dumps(self.state, sort_keys=True))
 
     def to_json(self) -> dict[str, Any]:
-        """The DESIGN.md form."""
+        """The docs/design.md form."""
         out: dict[str, Any] = {
             "positions": [list(p) for p in self.positions],
             "joint_action": list(self.joint_action),
@@ -100,7 +100,7 @@ class EmptySet:
     """The agent i with H_i(s) empty."""
 
     def to_json(self) -> dict[str, Any]:
-        """The DESIGN.md form."""
+        """The docs/design.md form."""
         return {"positions": [list(p) for p in self.positions], "agent": self.agent}
 
 
@@ -434,7 +434,7 @@ class VerificationResult:
         return self.most_permissive_count / self.safe_joint_actions
 
     def to_json(self) -> dict[str, Any]:
-        """The verification JSON of DESIGN.md."""
+        """The verification JSON of docs/design.md."""
         out: dict[str, Any] = {
             "env": self.env,
             "layout": self.layout,

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from shieldkit.contract import DEFAULT_EPISODES
 from shieldkit.envs.overcooked import OvercookedState, OvercookedVecEnv
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield_io import Shield
@@ -157,7 +158,7 @@ def state_record(states: OvercookedState, index: int) -> dict[str, Any]:
 
 def verify_sampled(
     shield: Shield,
-    episodes: int = 20,
+    episodes: int = DEFAULT_EPISODES,
     seed: int = 0,
     policy: Policy | None = None,
     batch_size: int = 4096,

@@ -1,7 +1,7 @@
 """z3 verification of a gridworld shield's allowed sets (the only verifier module importing z3).
 
 The gridworld's safety specification is encoded declaratively here, from the rules of
-DESIGN.md ("Gridworld-collision rules"), *not* by calling the simulator: only the layout's
+docs/design.md ("Gridworld-collision rules"), *not* by calling the simulator: only the layout's
 data (walls, goals, size) is shared. Agent i at (r, c) taking action a aims at
 (r + dr(a), c + dc(a)) with 0 stay, 1 up (-1, 0), 2 down (+1, 0), 3 left (0, -1),
 4 right (0, +1); it stays where it is when that cell is off the grid or a wall, or when it

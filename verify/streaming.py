@@ -52,12 +52,13 @@ from typing import Any
 
 import numpy as np
 
+from shieldkit.contract import DEFAULT_CHUNK_SIZE, DEFAULT_MAX_STATES
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, encode_obs, obs_dim
 from shieldkit.errors import ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_chunks, atomic_write_text
 from shieldkit.shield_io import Shield
 from shieldkit.untrusted import read_json
-from shieldkit.verify.cost import DEFAULT_MAX_STATES, available_memory, check_feasible
+from shieldkit.verify.cost import available_memory, check_feasible
 from shieldkit.verify.evaluation import (
     ShieldEvaluation,
     check_shield_fits,
@@ -92,9 +93,6 @@ from shieldkit.verify.statespace import (
     to_words,
     word_masks,
 )
-
-DEFAULT_CHUNK_SIZE = 131_072
-"""States per chunk unless ``--chunk-size`` says otherwise (about 0.1-0.3 GB per chunk)."""
 
 KEEP_EVALUATION_UP_TO = 131_072
 """A check of at most this many states also keeps the whole ``ShieldEvaluation`` in
@@ -147,7 +145,7 @@ class StreamOptions:
     """Decide property (3) (needs every state)."""
     max_states: int | None = None
     """Refuse a check of more states than this (``--max-states``; None: the default,
-    ``verify.cost.DEFAULT_MAX_STATES``)."""
+    ``shieldkit.contract.DEFAULT_MAX_STATES``)."""
 
 
 @dataclass(frozen=True)

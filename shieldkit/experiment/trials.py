@@ -12,6 +12,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from shieldkit.contract import DEFAULT_MAX_VIOLATIONS
 from shieldkit.errors import ShieldFileError, ShieldkitError, guarded
 from shieldkit.experiment.grid import TrialResult, TrialSpec
 from shieldkit.fileio import atomic_write_text, exclusive_lock
@@ -97,7 +98,6 @@ def _verify_trial(run_dir: Path, checked: list[VerificationResult]) -> int:
     shield; appends the result to ``checked``."""
     from shieldkit.verify import certificate as cert_mod
     from shieldkit.verify.command import (
-        DEFAULT_MAX_VIOLATIONS,
         exit_code,
         load_for_verify,
         summary_lines,

@@ -66,11 +66,3 @@ def test_every_option_with_a_default_says_it_in_its_help(
             continue
         out = " ".join(help_text(capsys, command).split())
         assert f"(default: {default})" in out, f"{command} {action.option_strings[0]}"
-
-
-def test_verify_and_report_list_the_verifiers_default_number_of_violations() -> None:
-    from shieldkit.verify.command import DEFAULT_MAX_VIOLATIONS
-
-    parser = build_parser()
-    for argv in (["verify", "shield.json"], ["report", "run", "--out", "r"]):
-        assert parser.parse_args(argv).max_violations == DEFAULT_MAX_VIOLATIONS

@@ -22,6 +22,19 @@ def test_importing_shieldkit_loads_neither_torch_nor_z3_nor_pettingzoo() -> None
     assert out.strip() == "[]"
 
 
+def test_the_exit_codes_and_the_parsers_defaults_load_neither_torch_nor_z3() -> None:
+    code = (
+        "import sys, shieldkit.contract, shieldkit.cli as c; "
+        "args = c.build_parser().parse_args(['verify', 'shield.json']); "
+        "assert args.max_states == shieldkit.contract.DEFAULT_MAX_STATES; "
+        "print(sorted(m for m in ('torch', 'z3') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip() == "[]"
+
+
 @pytest.mark.parametrize("name", [n for n in shieldkit.__all__ if n != "__version__"])
 def test_every_exported_name_resolves_to_its_modules_object(name: str) -> None:
     value = getattr(shieldkit, name)

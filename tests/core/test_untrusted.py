@@ -14,9 +14,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from shieldkit import untrusted
+from shieldkit.contract import EXIT_BAD_INPUT, EXIT_INTERNAL
 from shieldkit.envs.gridworld import Layout, load_layout
 from shieldkit.envs.overcooked_layout import load_overcooked_layout
-from shieldkit.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, ShieldFileError, guarded
+from shieldkit.errors import ShieldFileError, guarded
 from shieldkit.untrusted import (
     MAX_JSON_BYTES,
     MAX_JSON_DEPTH,

@@ -1,4 +1,4 @@
-"""The gridworld-collision rules of DESIGN.md, the shared safety predicate, and the APIs."""
+"""The gridworld-collision rules of docs/design.md, the shared safety predicate, and the APIs."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Table shields: the file format of DESIGN.md, lookups through observations, bad input."""
+"""Table shields: the file format of docs/design.md, lookups through observations, bad input."""
 
 from __future__ import annotations
 

@@ -17,12 +17,13 @@ import pytest
 import torch
 
 from shieldkit.cli import main
+from shieldkit.contract import DEFAULT_MAX_STATES
 from shieldkit.envs.gridworld import Layout, load_layout, obs_dim
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.table import TableShield, stay_only
-from shieldkit.verify.cost import DEFAULT_MAX_STATES, check_feasible, estimate_check
+from shieldkit.verify.cost import check_feasible, estimate_check
 from shieldkit.verify.permissive import most_permissive_table
 from shieldkit.verify.statespace import StateSpace
 from shieldkit.verify.streaming import (
@@ -374,12 +375,6 @@ def test_a_max_states_that_is_not_positive_is_exit_two_with_one_line(
     good, _ = shield_files
     assert main(["verify", str(good), "--max-states", value]) == 2
     assert "--max-states must be a positive number" in one_line_error(capsys)
-
-
-def test_the_cli_default_of_max_states_is_the_verifiers() -> None:
-    from shieldkit.cli import build_parser
-
-    assert build_parser().parse_args(["verify", "s.json"]).max_states == DEFAULT_MAX_STATES
 
 
 def test_the_default_limit_lets_todays_largest_checks_run_and_refuses_more_memory_than_there_is() -> (
