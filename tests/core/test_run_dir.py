@@ -66,20 +66,17 @@ def test_a_second_writer_exits_2_naming_the_pid_that_holds_the_run_directory(
     tmp_path: Path,
 ) -> None:
     out = tmp_path / "run"
-    first = _start(out, 400_000)
-    try:
-        _wait_for(lambda: _has_rows(out), first)
-        second = subprocess.run(
-            [*CLI, "--steps", "400000", "--out", str(out)], capture_output=True, text=True
-        )
-        assert second.returncode == 2
-        assert f"PID {first.pid}" in _one_line(second.stderr)
-        assert first.poll() is None  # the first writer goes on
-        # A reader does not take the lock and is not blocked by it.
-        assert (out / "metrics.csv").read_bytes().startswith(b"env_steps")
-    finally:
-        first.kill()
-        first.wait()
+    # The first writer is a trainer of this process that holds the lock from its construction:
+    # a training subprocess beside the second would only compete with it for the cores.
+    first = Trainer(SMALL, out)
+    second = subprocess.run(
+        [*CLI, "--steps", "1200", "--out", str(out)], capture_output=True, text=True
+    )
+    assert second.returncode == 2
+    assert f"PID {os.getpid()}" in _one_line(second.stderr)
+    # A reader does not take the lock and is not blocked by it.
+    assert (out / "metrics.csv").read_bytes().startswith(b"env_steps")
+    assert first.run().finished  # the first writer goes on
 
 
 def test_the_lock_is_released_when_the_writer_ends_and_refuses_a_second_trainer_in_process(
@@ -349,9 +346,10 @@ def test_sigterm_and_sigint_write_a_checkpoint_say_so_and_exit_128_plus_the_sign
     assert f"{sig.name} received: checkpoint written at step" in _one_line(err)
     stopped_at = int(torch.load(out / "checkpoint.pt", weights_only=True)["env_steps"])
     assert 0 < stopped_at < 400_000
-    if sig == signal.SIGTERM and stopped_at < 12_000:
+    if sig == signal.SIGTERM:
         # The work up to the signal is kept, and resuming gives the uninterrupted run's file.
-        args = ["--steps", "12000", *extra]
+        # A few batches past the signal: every step trained here is trained twice.
+        args = ["--steps", str(stopped_at + 1_000), *extra]
         assert main([*CLI[3:], *args, "--out", str(out)]) == 0
         assert main([*CLI[3:], *args, "--out", str(tmp_path / "full")]) == 0
         full = (tmp_path / "full" / "metrics.csv").read_bytes()

@@ -70,7 +70,8 @@ def train_and_audit(
     return example.audit_shield(shield, layout, 2)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+# Seed 1 repeats seed 0's 150 training rounds for the same contract; it runs with -m slow.
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_shield_trained_on_random_play_in_a_small_room_permits_no_unsafe_joint_action(
     tmp_path: Path, one_thread: None, seed: int
 ) -> None:

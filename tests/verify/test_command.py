@@ -173,7 +173,10 @@ def test_a_learned_shield_from_a_ci_training_run_round_trips_through_both_method
     run = tmp_path / "run"
     assert main(["train", "gridworld", "--preset", "ci", "--out", str(run), "--no-progress"]) == 0
     results = {}
-    for target, method in ((run, "both"), (run, "z3"), (run / "shield.safetensors", "exhaustive")):
+    # ``both`` runs z3 and the exhaustive check and records their agreement, so a third run of
+    # z3 alone would repeat its z3 query (z3 alone against the exhaustive lists:
+    # test_z3_lists_the_first_max_violations_with_the_exact_counts_of_the_exhaustive_check).
+    for target, method in ((run, "both"), (run / "shield.safetensors", "exhaustive")):
         out = tmp_path / f"{method}.json"
         code = main(["verify", str(target), "--method", method, "--json", str(out)])
         data = json.loads(out.read_text())
@@ -181,7 +184,7 @@ def test_a_learned_shield_from_a_ci_training_run_round_trips_through_both_method
         assert code == (0 if holds else 1)
         results[method] = data
     keys = lambda d: sorted(map(str, d["constraint1"]["violations"]))  # noqa: E731
-    assert keys(results["exhaustive"]) == keys(results["z3"]) == keys(results["both"])
+    assert keys(results["exhaustive"]) == keys(results["both"])
     assert results["both"]["agreement"]["agree"] is True
     assert 0.0 <= results["both"]["margin"] <= 0.5
     capsys.readouterr()
@@ -266,7 +269,11 @@ def test_the_handler_accepts_a_z3_query_choice(
 
     from shieldkit.verify.command import run_verify_command
 
-    path = most_permissive_table(ISR, 2).save(tmp_path / "best.json")
+    # An 11-cell map (110 states): z3's per-state query on ISR's 1,806 states takes seconds.
+    (tmp_path / "small.txt").write_text("0.1.\n.#..\n..2.\n")
+    path = most_permissive_table(load_layout(str(tmp_path / "small.txt")), 2).save(
+        tmp_path / "best.json"
+    )
     out = tmp_path / "v.json"
     args = argparse.Namespace(
         path=str(path), method="z3", json=str(out), report=None, episodes=None, seed=0,
