@@ -9,6 +9,9 @@ BIN := $(VENV)/bin
 CONSTRAINTS ?= constraints/cpu.txt
 PIP_C := $(if $(CONSTRAINTS),-c $(CONSTRAINTS),)
 STAMP := $(VENV)/.installed
+# `make test` runs the suite in this many pytest-xdist workers, one test file per worker at a
+# time (--dist loadfile: a module's shared fixtures are built once); 0 runs it in one process.
+TEST_WORKERS ?= 2
 
 .PHONY: setup demo test lint typecheck bench clean
 
@@ -31,7 +34,7 @@ typecheck: setup
 	$(BIN)/python tools/typecheck.py
 
 test: setup lint typecheck
-	$(BIN)/python -m pytest -q -p no:cacheprovider
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile
 
 bench: setup
 	$(BIN)/python benchmarks/run_all.py
