@@ -11,7 +11,7 @@ measures, on ISR with K = 2 and random agents that pick uniformly among their al
 - ``ShieldedParallelEnv`` over ``parallel_env`` (one env, one shield call per step), shielded
   and with an allow-everything table, for the per-env comparison the issue measured.
 
-Every number is the median over ``--repeats`` timed blocks, with torch on one thread. Run:
+Every number is the median over ``--repeats`` rounds that time one block of each arm in turn\n(interleaved, so a change of load reaches every arm alike), with torch and BLAS on one thread. Run:
 ``.venv/bin/python benchmarks/bench_shielded_vec.py [--repeats 7] [--envs 64]``
 """
 
@@ -59,15 +59,33 @@ def quick_shield(agents: int = 2) -> LearnedShield:
     return LearnedShield(meta, config)
 
 
-def median_rate(run: Callable[[], int], repeats: int) -> dict[str, float]:
-    """Steps per second of ``run`` (which returns its steps): median, min, max over repeats."""
-    run()
-    rates = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        steps = run()
-        rates.append(steps / (time.perf_counter() - start))
-    return {"median": statistics.median(rates), "low": min(rates), "high": max(rates)}
+def interleaved_rates(
+    runs: dict[str, Callable[[], int]], repeats: int
+) -> tuple[dict[str, dict[str, float]], list[dict[str, float]]]:
+    """Steps per second of each of ``runs`` (each returns its steps), timed in ``repeats``
+    rounds of one block per arm, the arms' order rotated each round, so that a change of the
+    machine's load reaches every arm alike. Returns each arm's median, min and max over the
+    rounds, and every round's rates (for per-round ratios)."""
+    names = list(runs)
+    for run in runs.values():
+        run()
+    rounds: list[dict[str, float]] = []
+    for r in range(repeats):
+        rates: dict[str, float] = {}
+        for name in names[r % len(names) :] + names[: r % len(names)]:
+            start = time.perf_counter()
+            steps = runs[name]()
+            rates[name] = steps / (time.perf_counter() - start)
+        rounds.append(rates)
+    summary = {
+        name: {
+            "median": statistics.median(x[name] for x in rounds),
+            "low": min(x[name] for x in rounds),
+            "high": max(x[name] for x in rounds),
+        }
+        for name in names
+    }
+    return summary, rounds
 
 
 def vec_block(env: ShieldedVecEnv, steps: int, seed: int = 0) -> Callable[[], int]:
@@ -119,37 +137,41 @@ def main() -> None:
         export_shield(source, Path(tmp) / "numpy", "numpy")
         deployed = ArtifactShield(Path(tmp) / "numpy")
         b, steps = args.envs, args.steps
-        results = {
-            "vec_unshielded": median_rate(
-                vec_block(ShieldedVecEnv("gridworld", None, b, seed=0), steps), args.repeats
-            ),
-            "vec_shielded_torch": median_rate(
-                vec_block(ShieldedVecEnv("gridworld", shield, b, seed=0), steps), args.repeats
-            ),
-            "vec_shielded_numpy_runtime": median_rate(
-                vec_block(ShieldedVecEnv("gridworld", deployed, b, seed=0), steps), args.repeats
-            ),
-        }
         everything = TableShield(
             load_layout("isr"), 2, np.zeros((0, 2, 2)), np.zeros((0, 2, 5)), np.ones((2, 5), bool)
         )
         one = steps * 4
-        results["parallel_unshielded"] = median_rate(
-            parallel_block(ShieldedParallelEnv(parallel_env("gridworld"), everything), one),
-            args.repeats,
-        )
-        results["parallel_shielded_torch"] = median_rate(
-            parallel_block(ShieldedParallelEnv(parallel_env("gridworld"), shield), one),
-            args.repeats,
-        )
+        runs = {
+            "vec_unshielded": vec_block(ShieldedVecEnv("gridworld", None, b, seed=0), steps),
+            "vec_shielded_torch": vec_block(ShieldedVecEnv("gridworld", shield, b, seed=0), steps),
+            "vec_shielded_numpy_runtime": vec_block(
+                ShieldedVecEnv("gridworld", deployed, b, seed=0), steps
+            ),
+            "parallel_unshielded": parallel_block(
+                ShieldedParallelEnv(parallel_env("gridworld"), everything), one
+            ),
+            "parallel_shielded_torch": parallel_block(
+                ShieldedParallelEnv(parallel_env("gridworld"), shield), one
+            ),
+        }
+        results, rounds = interleaved_rates(runs, args.repeats)
     base = results["vec_unshielded"]["median"]
+    arms = {"torch": "vec_shielded_torch", "numpy_runtime": "vec_shielded_numpy_runtime"}
     report = {
         "envs": b,
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+        "repeats": args.repeats,
+        "machine": {
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+            "load_average": os.getloadavg(),
+        },
         "steps_per_second": results,
         "ratio_shielded_over_unshielded": {
-            "torch": results["vec_shielded_torch"]["median"] / base,
-            "numpy_runtime": results["vec_shielded_numpy_runtime"]["median"] / base,
+            name: results[arm]["median"] / base for name, arm in arms.items()
+        },
+        "ratio_per_round_median": {
+            name: statistics.median(x[arm] / x["vec_unshielded"] for x in rounds)
+            for name, arm in arms.items()
         },
     }
     for name, rate in results.items():
@@ -157,7 +179,12 @@ def main() -> None:
             f"{name:28s} {rate['median']:>12,.0f} env steps/s  ({rate['low']:,.0f}-{rate['high']:,.0f})"
         )
     for name, ratio in report["ratio_shielded_over_unshielded"].items():
-        print(f"shielded / unshielded at B={b} ({name}): {ratio:.2f}")
+        per_round = report["ratio_per_round_median"][name]
+        print(
+            f"shielded / unshielded at B={b} ({name}): {ratio:.2f} of the medians, "
+            f"{per_round:.2f} median of the rounds' ratios"
+        )
+    print(f"load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())}")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
 

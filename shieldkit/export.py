@@ -39,6 +39,7 @@ from shieldkit.runtime import (
     load_agent,
     read_manifest,
     sha256_bytes,
+    stack_agents,
 )
 from shieldkit.shield_meta import SHIELD_FORMAT, ShieldMeta
 
@@ -326,6 +327,8 @@ class ArtifactShield:
             raise ShieldFileError(str(exc)) from None
         self.manifest = manifest
         """The artifact's manifest."""
+        self.stacked = stack_agents(self.agents)
+        """All K numpy networks as one batched evaluation (None: ONNX, evaluated per agent)."""
         self.runtime = runtime or str(manifest["runtime"])
         """The runtime that evaluates it (``numpy`` or ``onnx``)."""
 
@@ -352,7 +355,13 @@ class ArtifactShield:
                 f"shield expects observations of shape [B, {expected[0]}, {expected[1]}], "
                 f"got {list(obs.shape)}"
             )
+        if self.stacked is not None and not (
+            np.issubdtype(obs.dtype, np.number) or obs.dtype == np.bool_
+        ):
+            raise ShieldkitError(f"observations must be numeric, got dtype {obs.dtype}")
         try:
+            if self.stacked is not None:
+                return self.stacked.safety(obs)
             return np.stack([a.safety(obs[:, i]) for i, a in enumerate(self.agents)], axis=1)
         except ArtifactError as exc:
             raise ShieldkitError(str(exc)) from None

@@ -60,9 +60,12 @@ class GroupedMLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``x``: [B, K, in] -> [B, K, out]."""
         h = x.transpose(0, 1).contiguous()
+        last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            h = layer(h)
-            if i < len(self.layers) - 1:
+            # GroupedLinear.forward without nn.Module's call machinery (no hooks are used):
+            # at B = 64 that machinery cost as much as the three matmuls' dispatch.
+            h = layer.forward(h)
+            if i < last:
                 h = torch.relu(h)
         return h.transpose(0, 1)
 

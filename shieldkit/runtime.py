@@ -53,10 +53,9 @@ class ArtifactError(ValueError):
 def log_posact(logits: np.ndarray) -> np.ndarray:
     """log(softplus(x)) in float32 without underflow: ``x`` itself below ``LINEAR_BELOW``."""
     x = np.asarray(logits, dtype=np.float32)
-    safe = np.maximum(x, np.float32(LINEAR_BELOW))
-    with np.errstate(divide="ignore"):
-        logged = np.log(np.logaddexp(np.float32(0.0), safe))
-    out: np.ndarray = np.where(x < LINEAR_BELOW, x, logged).astype(np.float32)
+    # softplus(max(x, -20)) >= 2e-9 > 0, so the log never sees 0 (no errstate needed).
+    logged = np.log(np.logaddexp(np.float32(0.0), np.maximum(x, np.float32(LINEAR_BELOW))))
+    out: np.ndarray = np.where(x < LINEAR_BELOW, x, logged)
     return out
 
 
@@ -66,17 +65,25 @@ def normalized_safety(logits: np.ndarray) -> np.ndarray:
     The entry of the largest logit is exp(0) = 1.0 exactly for every finite input, so H_i is
     never empty for t < 1; +-inf saturate to the largest finite float32. NaN logits raise
     ArtifactError (a silent number would be a wrong mask).
+
+    Only ufuncs on whole arrays (no clip, no take_along_axis: their Python wrappers cost more
+    than the arithmetic on the [B, K, A] arrays of one vectorised step).
     """
-    x = np.clip(np.asarray(logits, dtype=np.float32), -_FLOAT32_MAX, _FLOAT32_MAX)
-    if np.isnan(x).any():
+    x = np.asarray(logits, dtype=np.float32)
+    # A row's max is NaN exactly when the row holds a NaN (np.max propagates it).
+    x_max = x.max(axis=-1, keepdims=True)
+    if np.isnan(x_max).any():
         raise ArtifactError("shield logits F_i* are NaN")
+    # clip() for non-NaN input as two ufuncs; clipping commutes with the row max.
+    low, high = np.float32(-_FLOAT32_MAX), np.float32(_FLOAT32_MAX)
+    x = np.minimum(np.maximum(x, low), high)
     log_p = log_posact(x)
-    top = np.argmax(x, axis=-1)[..., None]
-    log_max = np.take_along_axis(log_p, top, axis=-1)
+    is_top = x == np.minimum(np.maximum(x_max, low), high)
+    # log POSACT at the largest logit: every tie of it has the same x, so the same log_p.
+    log_max = np.where(is_top, log_p, np.float32(-np.inf)).max(axis=-1, keepdims=True)
     ratio = np.exp(np.minimum(log_p - log_max, np.float32(0.0)))
     # Ties of the largest logit are 1.0 by construction, whatever a vectorised log rounds to.
-    is_top = x == np.take_along_axis(x, top, axis=-1)
-    out: np.ndarray = np.where(is_top, np.float32(1.0), ratio).astype(np.float32)
+    out: np.ndarray = np.where(is_top, np.float32(1.0), ratio)
     return out
 
 
@@ -235,6 +242,64 @@ class AgentShield:
         """H_i(s) = F_i(s, .) > t: bool [A] or [B, A]."""
         out: np.ndarray = self.safety(obs) > self.threshold
         return out
+
+
+class StackedAgents:
+    """The numpy shields of all K agents evaluated together, ``[B, K, obs_dim] -> [B, K, A]``,
+    with one matmul per layer over ``[K, B, in] x [K, in, out]`` and one normalisation for all.
+
+    numpy's stacked matmul makes the same BLAS call per agent as ``AgentShield`` does on its
+    own ``[B, in]`` rows, and the normalisation is elementwise, so every F_i is bit for bit
+    ``agents[i].safety(obs[:, i])``; exception columns are applied per agent afterwards.
+    """
+
+    def __init__(self, agents: list[AgentShield]) -> None:
+        """``agents``: agent i's numpy shield at index i, all with the same layer shapes
+        (``stack_agents`` checks that)."""
+        first = agents[0].layers or []
+        self.obs_dim = agents[0].obs_dim
+        """Length of each agent's observation."""
+        self.layers: list[tuple[np.ndarray, np.ndarray]] = [
+            (
+                np.stack([(a.layers or [])[j][0] for a in agents]),
+                np.stack([(a.layers or [])[j][1] for a in agents])[:, None, :],
+            )
+            for j in range(len(first))
+        ]
+        """Layer j as (weight [K, in, out], bias [K, 1, out]), float32."""
+        self.exceptions = [
+            (i, a.exceptions)
+            for i, a in enumerate(agents)
+            if a.exceptions is not None and len(a.exceptions.keys)
+        ]
+        """(agent, its exception column) for each agent that has a non-empty one."""
+
+    def safety(self, obs: np.ndarray) -> np.ndarray:
+        """F_i(s, .) of every agent: ``obs`` [B, K, obs_dim] (numeric) -> float32 [B, K, A].
+        ArtifactError on NaN logits or an observation an exception table cannot read."""
+        h = np.ascontiguousarray(obs.transpose(1, 0, 2), dtype=np.float32)
+        last = len(self.layers) - 1
+        for j, (weight, bias) in enumerate(self.layers):
+            h = np.matmul(h, weight)
+            h += bias
+            if j < last:
+                np.maximum(h, np.float32(0.0), out=h)
+        out = np.ascontiguousarray(normalized_safety(h).transpose(1, 0, 2))
+        if self.exceptions:
+            for i, column in self.exceptions:
+                out[:, i] = column.apply(obs[:, i], out[:, i])
+        return out
+
+
+def stack_agents(agents: list[AgentShield]) -> StackedAgents | None:
+    """``StackedAgents(agents)`` when every agent runs on numpy with the same layer shapes;
+    None otherwise (an ONNX artifact, or networks of different sizes: evaluate per agent)."""
+    if not agents or any(a.layers is None for a in agents):
+        return None
+    shapes = {tuple(w.shape for pair in a.layers or [] for w in pair) for a in agents}
+    if len(shapes) != 1 or len({a.obs_dim for a in agents}) != 1:
+        return None
+    return StackedAgents(agents)
 
 
 def read_manifest(directory: str | Path) -> dict[str, Any]:

@@ -11,7 +11,7 @@ Shapes: B states (or envs), K agents, A actions per agent, S state features.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import numpy as np
 import torch
@@ -19,7 +19,7 @@ from torch import nn
 from torch.nn import functional as F_nn
 
 from shieldkit.errors import NonFiniteError, ShieldkitError
-from shieldkit.nets import PAPER_HIDDEN, GroupedMLP, mlp
+from shieldkit.nets import PAPER_HIDDEN, GroupedLinear, GroupedMLP, mlp
 from shieldkit.shield_meta import ShieldMeta
 
 ArrayT = TypeVar("ArrayT", torch.Tensor, np.ndarray)
@@ -399,7 +399,8 @@ class LearnedShield(nn.Module):
         if not (np.issubdtype(obs.dtype, np.number) or obs.dtype == np.bool_):
             raise ShieldkitError(f"shield observations must be numeric, got dtype {obs.dtype}")
         out = np.empty((obs.shape[0], self.meta.agents, self.meta.num_actions), np.float32)
-        device = self.device
+        # One parameter's device (``self.device`` walks every module: slow at small B).
+        device = cast(GroupedLinear, self.individual.layers[0]).bias.device
         with torch.inference_mode():
             for start in range(0, obs.shape[0], batch_size):
                 chunk = torch.from_numpy(obs[start : start + batch_size].astype(np.float32))
