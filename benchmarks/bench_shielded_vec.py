@@ -11,8 +11,10 @@ measures, on ISR with K = 2 and random agents that pick uniformly among their al
 - ``ShieldedParallelEnv`` over ``parallel_env`` (one env, one shield call per step), shielded
   and with an allow-everything table, for the per-env comparison the issue measured.
 
-Every number is the median over ``--repeats`` rounds that time one block of each arm in turn\n(interleaved, so a change of load reaches every arm alike), with torch and BLAS on one thread. Run:
-``.venv/bin/python benchmarks/bench_shielded_vec.py [--repeats 7] [--envs 64]``
+Every number is the median over ``--repeats`` rounds that time one block of each arm in turn
+(interleaved, so that a change of load reaches every arm alike), torch and BLAS on one
+thread. Run:
+``.venv/bin/python benchmarks/bench_shielded_vec.py [--repeats 11] [--envs 64]``
 """
 
 from __future__ import annotations
@@ -125,9 +127,9 @@ def parallel_block(env: ShieldedParallelEnv, steps: int, seed: int = 0) -> Calla
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=11)
     parser.add_argument("--envs", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=300, help="vector steps per timed block")
+    parser.add_argument("--steps", type=int, default=1000, help="vector steps per timed block")
     parser.add_argument("--json", default=None, help="also write the results here")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -140,7 +142,7 @@ def main() -> None:
         everything = TableShield(
             load_layout("isr"), 2, np.zeros((0, 2, 2)), np.zeros((0, 2, 5)), np.ones((2, 5), bool)
         )
-        one = steps * 4
+        one = steps  # PettingZoo steps per block (one env each)
         runs = {
             "vec_unshielded": vec_block(ShieldedVecEnv("gridworld", None, b, seed=0), steps),
             "vec_shielded_torch": vec_block(ShieldedVecEnv("gridworld", shield, b, seed=0), steps),
