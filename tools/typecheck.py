@@ -41,7 +41,13 @@ def stage() -> list[Path]:
 
 def main() -> int:
     packages = [str(p) for p in stage()]
-    cmd = [sys.executable, "-m", "mypy", "--config-file", str(ROOT / "pyproject.toml"), *packages]
+    # The cache lives outside the stage, which is rebuilt on every run: a warm run rechecks
+    # only the modules that changed (47 s cold, a few seconds warm, on 2 cores).
+    cache = str(ROOT / ".mypy_cache")
+    cmd = [
+        sys.executable, "-m", "mypy", "--config-file", str(ROOT / "pyproject.toml"),
+        "--cache-dir", cache, *packages,
+    ]  # fmt: skip
     return subprocess.call(cmd, cwd=STAGE)
 
 
