@@ -121,6 +121,18 @@ def shield_dtype(shield: Shield) -> str:
     return "table"
 
 
+def shield_entry(shield: Shield, file: Path) -> dict[str, Any]:
+    """A certificate's ``shield`` field: which file (name and SHA-256) and what it holds."""
+    meta = shield.meta
+    return {
+        "file": file.name,
+        "sha256": sha256_file(file),
+        "format": meta.format,
+        "architecture": meta.architecture,
+        "dtype": shield_dtype(shield),
+    }
+
+
 def _methods(result: VerificationResult) -> list[str]:
     return {"both": ["exhaustive", "z3"]}.get(result.method, [result.method])
 
@@ -157,13 +169,7 @@ def derive_certificate(
         "format": CERTIFICATE_FORMAT,
         "verdict": CERTIFIED if result.certified else "NOT certified",
         "scope": SCOPE_K,
-        "shield": {
-            "file": file.name,
-            "sha256": sha256_file(file),
-            "format": meta.format,
-            "architecture": meta.architecture,
-            "dtype": shield_dtype(shield),
-        },
+        "shield": shield_entry(shield, file),
         "env": meta.env_id,
         "layout": meta.layout,
         "layout_text": meta.layout_text,
@@ -213,13 +219,7 @@ def local_certificate(
         "format": CERTIFICATE_FORMAT,
         "verdict": CERTIFIED if result.holds else "NOT certified",
         "scope": SCOPE_ANY_K,
-        "shield": {
-            "file": file.name,
-            "sha256": sha256_file(file),
-            "format": meta.format,
-            "architecture": meta.architecture,
-            "dtype": shield_dtype(shield),
-        },
+        "shield": shield_entry(shield, file),
         "env": "gridworld",
         "layout": result.layout.name,
         "layout_text": result.layout.text,
