@@ -11,14 +11,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-import torch
 
 from shieldkit.cli import main
-from shieldkit.envs.gridworld import load_layout, obs_dim
+from shieldkit.envs.gridworld import load_layout
 from shieldkit.errors import ShieldkitError
 from shieldkit.fileio import check_outputs
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.shield_io import save_shield
+from tests.helpers import isr_learned_shield
 
 ISR = load_layout("isr")
 RUN_FILES = ("shield.safetensors", "policy.safetensors", "checkpoint.pt", "config.json",
@@ -29,15 +28,7 @@ def _run_dir(root: Path) -> Path:
     """A run directory with a small random ISR shield (not certified) and its other files."""
     run = root / "run"
     run.mkdir()
-    config = ShieldConfig(hidden=(16, 16))
-    d = obs_dim(ISR, 2)
-    meta = ShieldMeta(
-        env_id="gridworld", layout="isr", layout_text=ISR.text, agents=2, num_actions=5,
-        obs_dim=d, state_dim=d, env_config={"freeze_on_goal": True},
-        architecture=shield_architecture(config),
-    )  # fmt: skip
-    torch.manual_seed(0)
-    save_shield(LearnedShield(meta, config), run / "shield.safetensors")
+    save_shield(isr_learned_shield((16, 16)), run / "shield.safetensors")
     (run / "config.json").write_text(json.dumps({"env": "gridworld", "layout": "isr", "agents": 2}))
     for name in ("policy.safetensors", "checkpoint.pt", "metrics.csv", "certificate.json"):
         (run / name).write_bytes(f"the run's {name}".encode())

@@ -33,11 +33,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from shieldkit.cli import main
-from shieldkit.envs.gridworld import Layout, load_layout, obs_dim
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.envs.gridworld import Layout, load_layout
+from shieldkit.shield_io import save_shield
 from shieldkit.untrusted import MAX_LAYOUT_CELLS, MAX_TABLE_BYTES
 from shieldkit.verify.permissive import most_permissive_table
+from tests.helpers import isr_learned_shield
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures"
 
@@ -226,19 +226,6 @@ class Inputs:
     """The work directory of the table's streaming check (its manifest and chunks)."""
 
 
-def _learned_shield() -> LearnedShield:
-    isr = load_layout("isr")
-    config = ShieldConfig(hidden=(8, 8))
-    dim = obs_dim(isr, 2)
-    meta = ShieldMeta(
-        env_id="gridworld", layout="isr", layout_text=isr.text, agents=2, num_actions=5,
-        obs_dim=dim, state_dim=dim, env_config={"freeze_on_goal": True},
-        architecture=shield_architecture(config),
-    )  # fmt: skip
-    torch.manual_seed(0)
-    return LearnedShield(meta, config)
-
-
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory: pytest.TempPathFactory) -> Inputs:
     root = tmp_path_factory.mktemp("untrusted")
@@ -246,7 +233,7 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> Inputs:
     assert run_cli(["verify", str(table)]).code == 0
     run = root / "run"
     run.mkdir()
-    shield = save_shield(_learned_shield(), run / "shield.safetensors")
+    shield = save_shield(isr_learned_shield((8, 8)), run / "shield.safetensors")
     shutil.copy(FIXTURES / "runs" / "ci-isr-shielded-config.json", run / "config.json")
     layout = root / "small.txt"
     layout.write_text(SMALL_LAYOUT)

@@ -26,6 +26,7 @@ from shieldkit.repair import RepairConfig, repair
 from shieldkit.shield import LearnedShield, ShieldConfig, normalized_safety, shield_architecture
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.verify.permissive import most_permissive_table
+from tests.helpers import one_line_error
 from tests.strategies import logits_arrays, uniform_rows
 
 ISR = load_layout("isr")
@@ -53,12 +54,6 @@ def with_exceptions(shield: LearnedShield, layout: Layout, count: int = 25) -> E
     allowed = rng.random((count, shield.meta.agents, 5)) < 0.5
     allowed[..., 0] = True
     return ExceptionShield(shield, layout, listed, allowed)
-
-
-def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err
-    assert err.startswith("shieldkit: error: ") and err.count("\n") == 1, err
-    return err
 
 
 @pytest.mark.parametrize("agents", [2, 3])

@@ -10,32 +10,13 @@ import pytest
 import torch
 
 from shieldkit.cli import main
-from shieldkit.envs.gridworld import load_layout, obs_dim
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.envs.gridworld import load_layout
+from shieldkit.shield_io import save_shield
 from shieldkit.table import TableShield, stay_only
 from shieldkit.verify.permissive import most_permissive_table
+from tests.helpers import isr_learned_shield, one_line_error
 
 ISR = load_layout("isr")
-
-
-def learned_isr_shield(agents: int = 2, seed: int = 0, dim: int | None = None) -> LearnedShield:
-    """A small random LearnedShield for ISR (hidden 32-32)."""
-    config = ShieldConfig(hidden=(32, 32))
-    d = obs_dim(ISR, agents) if dim is None else dim
-    meta = ShieldMeta(
-        env_id="gridworld", layout="isr", layout_text=ISR.text, agents=agents, num_actions=5,
-        obs_dim=d, state_dim=d, env_config={"freeze_on_goal": True},
-        architecture=shield_architecture(config),
-    )  # fmt: skip
-    torch.manual_seed(seed)
-    return LearnedShield(meta, config)
-
-
-def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err
-    assert err.startswith("shieldkit: error: ") and err.count("\n") == 1, err
-    return err
 
 
 def test_a_certified_table_shield_exits_zero_with_every_method(
@@ -103,7 +84,7 @@ def test_a_certificate_of_a_learned_shield_records_its_dtype(
     assert cert["methods"] == ["exhaustive"] and cert["agreement"] is None
     with pytest.raises(ValueError, match="certified"):
         build_certificate(verify_shield(stay_only(ISR, 2)), stay_only(ISR, 2), path)
-    learned = learned_isr_shield()
+    learned = isr_learned_shield()
     assert next(learned.parameters()).dtype == torch.float32
     from shieldkit.verify.certificate import shield_dtype
 
@@ -150,7 +131,7 @@ def test_a_violating_table_shield_exits_one_and_lists_the_violation(
 def test_z3_lists_the_first_max_violations_with_the_exact_counts_of_the_exhaustive_check(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = save_shield(learned_isr_shield(), tmp_path / "s.safetensors")
+    path = save_shield(isr_learned_shield(), tmp_path / "s.safetensors")
     full, cut, every = tmp_path / "full.json", tmp_path / "cut.json", tmp_path / "every.jsonl"
     assert main(["verify", str(path), "--max-violations", "-1", "--json", str(full)]) == 1
     args = ["verify", str(path), "--method", "z3", "--max-violations", "2", "--json", str(cut),
@@ -193,7 +174,7 @@ def test_a_learned_shield_from_a_ci_training_run_round_trips_through_both_method
 def test_a_saved_learned_shield_verifies_the_same_as_in_memory(tmp_path: Path) -> None:
     from shieldkit.verify.command import verify_shield
 
-    shield = learned_isr_shield(seed=3)
+    shield = isr_learned_shield(seed=3)
     path = save_shield(shield, tmp_path / "s.safetensors")
     out = tmp_path / "v.json"
     code = main(["verify", str(path), "--json", str(out)])
@@ -214,7 +195,7 @@ def test_a_missing_path_is_exit_two_with_one_line(
 def test_a_corrupted_shield_file_is_exit_two_with_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = save_shield(learned_isr_shield(), tmp_path / "shield.safetensors")
+    path = save_shield(isr_learned_shield(), tmp_path / "shield.safetensors")
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     assert main(["verify", str(path)]) == 2
@@ -250,13 +231,13 @@ def test_a_shield_whose_environment_does_not_match_is_exit_two(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     # Observation size that does not fit ISR with two agents.
-    path = save_shield(learned_isr_shield(dim=30), tmp_path / "odd.safetensors")
+    path = save_shield(isr_learned_shield(dim=30), tmp_path / "odd.safetensors")
     assert main(["verify", str(path)]) == 2
     assert "observation size 30" in one_line_error(capsys)
     # A run directory whose config.json names another environment.
     run = tmp_path / "run"
     run.mkdir()
-    save_shield(learned_isr_shield(), run / "shield.safetensors")
+    save_shield(isr_learned_shield(), run / "shield.safetensors")
     (run / "config.json").write_text(json.dumps({"env": "overcooked", "agents": 2}))
     assert main(["verify", str(run)]) == 2
     assert "env 'overcooked'" in one_line_error(capsys)

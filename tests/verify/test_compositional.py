@@ -22,6 +22,7 @@ from shieldkit.local_shield import (
 from shieldkit.shield_io import load_shield
 from shieldkit.verify.compositional import CompositionalResult, verify_compositional
 from shieldkit.verify.exhaustive import verify_exhaustive
+from tests.helpers import one_line
 
 ISR = load_layout("isr")
 RULE_FILE = Path(__file__).parents[2] / "examples" / "local_rules" / "yield_contested_cells.json"
@@ -168,12 +169,6 @@ def test_a_local_shield_masks_a_pettingzoo_gridworld_at_any_k() -> None:
         assert all(o["action_mask"][0] == 1 for o in obs.values())
 
 
-def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "Traceback" not in err
-    return err
-
-
 def test_verify_certifies_the_rule_for_any_k_and_writes_a_scoped_certificate(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -221,7 +216,7 @@ def test_bad_local_verify_input_is_exit_two_with_one_line(
     extra: list[str], needle: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert main(["verify", str(RULE_FILE), *extra]) == 2
-    assert needle in one_line_error(capsys)
+    assert needle in one_line(capsys)
 
 
 def test_a_local_table_with_a_bad_pattern_is_exit_two_naming_the_rule(
@@ -232,7 +227,7 @@ def test_a_local_table_with_a_bad_pattern_is_exit_two_naming_the_rule(
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(raw))
     assert main(["verify", str(path), "--layout", "isr"]) == 2
-    assert "rule 3: pattern row 2, column 3" in one_line_error(capsys)
+    assert "rule 3: pattern row 2, column 3" in one_line(capsys)
 
 
 def test_layout_on_a_joint_state_shield_is_refused(
@@ -243,7 +238,7 @@ def test_layout_on_a_joint_state_shield_is_refused(
     path = tmp_path / "stay.json"
     stay_only("isr", 2).save(path)
     assert main(["verify", str(path), "--layout", "isr"]) == 2
-    assert "local-view shields" in one_line_error(capsys)
+    assert "local-view shields" in one_line(capsys)
 
 
 @pytest.mark.parametrize(
@@ -271,4 +266,4 @@ def test_every_field_of_an_any_k_certificate_is_re_derived(
     cert_path.write_text(json.dumps(cert))
     capsys.readouterr()
     assert main(["verify", str(target), "--certificate", str(cert_path)]) == 1
-    assert field in one_line_error(capsys)
+    assert field in one_line(capsys)

@@ -17,6 +17,7 @@ from shieldkit.envs.local_view import views
 from shieldkit.envs.maps import GridMap
 from shieldkit.local_shield import LocalShield, load_local_table, local_table_from_dict
 from shieldkit.verify.fleet_audit import KIND, audit_fleet, wilson_interval
+from tests.helpers import one_line
 
 RULE_FILE = Path(__file__).parents[2] / "examples" / "local_rules" / "yield_contested_cells.json"
 ISR = load_layout("isr")
@@ -31,12 +32,6 @@ def table(default: object) -> LocalShield:
     """A rule-less local table: every view gets ``default``."""
     raw = {"format": "shieldkit.local-table/1", "default": default, "rules": []}
     return local_table_from_dict(raw, "test")
-
-
-def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "Traceback" not in err
-    return err
 
 
 def test_the_wilson_interval_of_nine_in_fifty_is_the_textbook_one() -> None:
@@ -127,7 +122,7 @@ def test_bad_audit_input_is_exit_two_with_one_line(
     extra: list[str], needle: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert main(["verify", str(RULE_FILE), "--layout", "isr", *extra]) == 2
-    assert needle in one_line_error(capsys)
+    assert needle in one_line(capsys)
 
 
 def test_the_audit_on_a_joint_state_shield_is_refused(
@@ -138,4 +133,4 @@ def test_the_audit_on_a_joint_state_shield_is_refused(
     path = tmp_path / "stay.json"
     stay_only("isr", 2).save(path)
     assert main(["verify", str(path), "--audit-agents", "2"]) == 2
-    assert "--audit-agents is for local-view shields" in one_line_error(capsys)
+    assert "--audit-agents is for local-view shields" in one_line(capsys)

@@ -14,15 +14,16 @@ from hypothesis import strategies as st
 
 from shieldkit.cli import main
 from shieldkit.config import CounterexampleConfig
-from shieldkit.envs.gridworld import encode_obs, enumerate_states, load_layout, obs_dim
+from shieldkit.envs.gridworld import encode_obs, enumerate_states, load_layout
 from shieldkit.errors import ShieldkitError
 from shieldkit.exceptions import ExceptionShield
 from shieldkit.repair import RepairConfig, certified_targets, repair
-from shieldkit.shield import LearnedShield, ShieldConfig, normalized_safety, shield_architecture
-from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.shield import LearnedShield, normalized_safety
+from shieldkit.shield_io import save_shield
 from shieldkit.table import stay_only
 from shieldkit.verify.command import verify_shield
 from shieldkit.verify.numerics import gamma, safety_error_bound
+from tests.helpers import isr_learned_shield
 
 ISR = load_layout("isr")
 STATES = enumerate_states(ISR, 2)
@@ -31,15 +32,7 @@ OBS = encode_obs(ISR, STATES)
 
 def random_shield(hidden: tuple[int, ...], seed: int, scale: float = 1.0) -> LearnedShield:
     """A LearnedShield for ISR K = 2 with random weights, scaled by ``scale``."""
-    config = ShieldConfig(hidden=hidden)
-    d = obs_dim(ISR, 2)
-    meta = ShieldMeta(
-        env_id="gridworld", layout="isr", layout_text=ISR.text, agents=2, num_actions=5,
-        obs_dim=d, state_dim=d, env_config={"freeze_on_goal": True},
-        architecture=shield_architecture(config),
-    )  # fmt: skip
-    torch.manual_seed(seed)
-    shield = LearnedShield(meta, config)
+    shield = isr_learned_shield(hidden, seed=seed)
     with torch.no_grad():
         for layer in shield.individual.layers:
             layer.weight.mul_(scale)

@@ -35,6 +35,7 @@ from shieldkit.verify.streaming import (
     shield_digest,
     verify_streaming,
 )
+from tests.helpers import isr_learned_shield, one_line_error
 
 ISR = load_layout("isr")
 TEN_GOALS = "............\n.0.1.2.3.4..\n............\n.5.6.7.8.9..\n............\n............\n"
@@ -48,12 +49,6 @@ def allow_everything(layout: Layout, k: int) -> TableShield:
 def without_seconds(data: dict) -> dict:
     data["seconds"] = 0
     return data
-
-
-def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err
-    assert err.startswith("shieldkit: error: ") and err.count("\n") == 1, err
-    return err
 
 
 def chunk_files(work: Path) -> list[Path]:
@@ -260,14 +255,7 @@ def test_a_shield_object_is_bound_by_its_contents_and_one_without_any_refuses_a_
 ) -> None:
     assert shield_digest(allow_everything(ISR, 2)) == shield_digest(allow_everything(ISR, 2))
     assert shield_digest(allow_everything(ISR, 2)) != shield_digest(stay_only(ISR, 2))
-    config = ShieldConfig(hidden=(8,))
-    d = obs_dim(ISR, 2)
-    meta = ShieldMeta(
-        env_id="gridworld", layout="isr", layout_text=ISR.text, agents=2, num_actions=5,
-        obs_dim=d, state_dim=d, env_config={"freeze_on_goal": True},
-        architecture=shield_architecture(config),
-    )  # fmt: skip
-    learned = LearnedShield(meta, config)
+    learned = isr_learned_shield((8,))
     before = shield_digest(learned)
     with torch.no_grad():
         next(learned.parameters()).view(-1)[0] += 1e-3

@@ -1,0 +1,43 @@
+"""Shared test helpers: a small random learned ISR shield, and the one-line stderr checks of
+the CLI's contract (no traceback, one line)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from shieldkit.envs.gridworld import load_layout, obs_dim
+from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield_meta import ShieldMeta
+
+
+def isr_learned_shield(
+    hidden: tuple[int, ...] = (32, 32), agents: int = 2, seed: int = 0, dim: int | None = None
+) -> LearnedShield:
+    """A LearnedShield for ISR with K = ``agents``, random weights from ``seed`` (observation
+    size ``dim``, default the layout's), ``freeze_on_goal`` on."""
+    isr = load_layout("isr")
+    config = ShieldConfig(hidden=hidden)
+    d = obs_dim(isr, agents) if dim is None else dim
+    meta = ShieldMeta(
+        env_id="gridworld", layout="isr", layout_text=isr.text, agents=agents, num_actions=5,
+        obs_dim=d, state_dim=d, env_config={"freeze_on_goal": True},
+        architecture=shield_architecture(config),
+    )  # fmt: skip
+    torch.manual_seed(seed)
+    return LearnedShield(meta, config)
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    """The captured stderr, asserted to be exactly one ``shieldkit: error:`` line (exit 2)."""
+    err = capsys.readouterr().err
+    assert err.startswith("shieldkit: error: ") and err.count("\n") == 1, err
+    return err
+
+
+def one_line(capsys: pytest.CaptureFixture[str]) -> str:
+    """The captured stderr, asserted to be one line of any kind (a refusal or a verdict's
+    reason) and no traceback."""
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "Traceback" not in err, err
+    return err
