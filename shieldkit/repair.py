@@ -135,19 +135,52 @@ def _boxes(
     return masks, size
 
 
+def _conflicts(layout: Layout, states: np.ndarray, freeze_on_goal: bool) -> np.ndarray:
+    """bool ``[N, K, K, A, A]``: which action pairs of which agent pairs collide, per state."""
+    same, swap = pair_unsafe_tables(layout, states, freeze_on_goal)
+    return np.asarray(same | swap)
+
+
+def _make_live(
+    layout: Layout,
+    states: np.ndarray,
+    target: np.ndarray,
+    bad: np.ndarray,
+    freeze_on_goal: bool,
+    prefer: np.ndarray | None = None,
+) -> bool:
+    """Give each deadlocked state of ``target`` (changed in place) the largest safe box that
+    keeps a joint action towards the goal, until no state is deadlocked or N rounds have
+    run; whether every state is live."""
+    from shieldkit.verify.liveness import check_liveness, progress_joint_actions
+
+    n, k = states.shape[:2]
+    for _ in range(n):
+        sets = _Sets(layout, k, states, target, freeze_on_goal)
+        dead, joint = progress_joint_actions(sets, check_liveness(sets))
+        if not len(dead):
+            return True
+        target[dead], _ = _boxes(
+            bad[dead], contain=joint, prefer=None if prefer is None else prefer[dead]
+        )
+    return False
+
+
 def certified_targets(
-    layout: Layout, states: np.ndarray, allowed: np.ndarray, freeze_on_goal: bool = True
+    layout: Layout,
+    states: np.ndarray,
+    allowed: np.ndarray,
+    freeze_on_goal: bool = True,
+    bad: np.ndarray | None = None,
 ) -> np.ndarray:
     """The nearest allowed sets that satisfy (1), (2) and (3): bool ``[N, K, A]``.
 
     ``states`` int ``[N, K, 2]`` (every state of the layout), ``allowed`` bool ``[N, K, A]``
-    (the shield's sets). See the module docstring for the rule.
+    (the shield's sets); ``bad``: their ``_conflicts``, when the caller has them. See the
+    module docstring for the rule.
     """
-    from shieldkit.verify.liveness import check_liveness, progress_joint_actions
-
-    n, k = states.shape[:2]
-    same, swap = pair_unsafe_tables(layout, states, freeze_on_goal)
-    bad = same | swap
+    n = states.shape[0]
+    bad = _conflicts(layout, states, freeze_on_goal) if bad is None else bad
     target = allowed.copy()
     empty = np.logical_not(np.any(allowed, axis=-1))  # [N, K]
     both = allowed[:, :, None, :, None] & allowed[:, None, :, None, :]
@@ -161,13 +194,7 @@ def certified_targets(
         if fallback.any():
             masks[fallback], _ = _boxes(bad[fix][fallback])
         target[fix] = masks
-    for _ in range(n):
-        sets = _Sets(layout, k, states, target, freeze_on_goal)
-        found = check_liveness(sets)
-        dead, joint = progress_joint_actions(sets, found)
-        if not len(dead):
-            break
-        target[dead], _ = _boxes(bad[dead], contain=joint)
+    _make_live(layout, states, target, bad, freeze_on_goal)
     return target
 
 
@@ -177,6 +204,7 @@ def permissive_targets(
     allowed: np.ndarray,
     certified: np.ndarray,
     freeze_on_goal: bool = True,
+    bad: np.ndarray | None = None,
 ) -> np.ndarray:
     """The most permissive certified sets near the shield's: bool ``[N, K, A]``.
 
@@ -186,22 +214,15 @@ def permissive_targets(
     the most joint actions of ``allowed`` (the least change), then the first in subset-code
     order (``verify.permissive.best_boxes``). While some state is deadlocked, it gets the
     largest safe box that keeps a joint action towards the goal (as in ``certified_targets``);
-    if that does not make every state live, ``certified`` is returned.
+    if that does not make every state live, ``certified`` is returned. ``bad``: the states'
+    ``_conflicts``, when the caller has them.
     """
-    from shieldkit.verify.liveness import check_liveness, progress_joint_actions
-
-    n, k = states.shape[:2]
-    same, swap = pair_unsafe_tables(layout, states, freeze_on_goal)
-    bad = same | swap
+    bad = _conflicts(layout, states, freeze_on_goal) if bad is None else bad
     target = np.ones_like(allowed, dtype=bool)
     conflicted = np.flatnonzero(bad.any(axis=(1, 2, 3, 4)))
     target[conflicted], _ = _boxes(bad[conflicted], prefer=allowed[conflicted])
-    for _ in range(n):
-        sets = _Sets(layout, k, states, target, freeze_on_goal)
-        dead, joint = progress_joint_actions(sets, check_liveness(sets))
-        if not len(dead):
-            return target
-        target[dead], _ = _boxes(bad[dead], contain=joint, prefer=allowed[dead])
+    if _make_live(layout, states, target, bad, freeze_on_goal, prefer=allowed):
+        return target
     return certified
 
 
@@ -214,9 +235,10 @@ def repair_targets(
 ) -> np.ndarray:
     """What ``repair`` trains towards: ``certified_targets``, then (``permissive``) the
     ``permissive_targets`` built on them."""
-    targets = certified_targets(layout, states, allowed, freeze_on_goal)
+    bad = _conflicts(layout, states, freeze_on_goal)  # once, for both
+    targets = certified_targets(layout, states, allowed, freeze_on_goal, bad)
     if permissive:
-        targets = permissive_targets(layout, states, allowed, targets, freeze_on_goal)
+        targets = permissive_targets(layout, states, allowed, targets, freeze_on_goal, bad)
     return targets
 
 
