@@ -105,19 +105,16 @@ def run_fleet_audit(args: Any, shield: LocalShield) -> int:
 
 
 def recheck_local_certificate(args: Any, cert: dict[str, Any], shield: Any) -> int:
-    """``verify LOCAL --certificate CERT`` of an "any K on this map" certificate: the hash,
-    then the compositional check again on the map and under the goal rule the certificate
-    states, re-derived into a certificate (``certificate.local_certificate``) and compared
-    field by field, as an exhaustive certificate is."""
+    """``verify LOCAL --certificate CERT`` of an "any K on this map" certificate whose hash
+    ``verify.command`` has compared: the compositional check again on the map and under the
+    goal rule the certificate states, re-derived into a certificate
+    (``certificate.local_certificate``) and compared field by field, as an exhaustive
+    certificate is."""
     import sys
 
     from shieldkit.verify import certificate as cert_mod
 
     source = str(args.certificate)
-    mismatch = cert_mod.hash_mismatch(cert, args.path)
-    if mismatch:
-        sys.stderr.write(f"shieldkit: {mismatch}\n")
-        return 1
     if not isinstance(shield, LocalShield):
         raise ShieldkitError("an 'any K on this map' certificate is for a local-view shield")
     layout = recorded_layout(cert)
