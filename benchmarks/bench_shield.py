@@ -19,7 +19,7 @@ import torch
 
 from shieldkit.nets import PAPER_HIDDEN, mlp
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta
+from shieldkit.shield_meta import ShieldMeta
 
 OBS_DIM = 38  # ISR with K = 2: K * (H + W) = 2 * 19
 NUM_ACTIONS = 5

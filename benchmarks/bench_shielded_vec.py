@@ -43,7 +43,8 @@ from shieldkit.envs.gridworld import load_layout, obs_dim
 from shieldkit.export import ArtifactShield, export_shield
 from shieldkit.masking import ShieldedParallelEnv
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.shield_io import save_shield
+from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield
 from shieldkit.vector import ShieldedVecEnv
 

@@ -28,7 +28,8 @@ import torch
 from shieldkit.envs.gridworld import load_layout, obs_dim
 from shieldkit.nets import PAPER_HIDDEN
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta, load_shield, save_shield
+from shieldkit.shield_io import load_shield, save_shield
+from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield
 from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
 from shieldkit.verify.liveness import check_liveness

@@ -60,7 +60,8 @@ def gridworld_shield(layout_path: str, agents: int, hidden: tuple[int, ...], fol
     """A random LearnedShield for a gridworld layout, saved to ``folder``."""
     from shieldkit.envs.gridworld import load_layout, obs_dim
     from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-    from shieldkit.shield_io import ShieldMeta, save_shield
+    from shieldkit.shield_io import save_shield
+    from shieldkit.shield_meta import ShieldMeta
 
     layout = load_layout(layout_path)
     config = ShieldConfig(hidden=hidden)
@@ -152,7 +153,7 @@ def run_case(name: str, threads: int = 0) -> dict[str, Any]:
         elif name == "cramped-position":
             from shieldkit.envs import make
             from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-            from shieldkit.shield_io import ShieldMeta
+            from shieldkit.shield_meta import ShieldMeta
             from shieldkit.verify.positions import verify_positions
 
             env = make("overcooked", layout="cramped_room", agents=2, num_envs=1)

@@ -40,9 +40,9 @@ from shieldkit.envs.gridworld import (
 )
 from shieldkit.replay import ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.shield_io import save_shield
 from shieldkit.shield_losses import make_shield_optimizer, shield_update
-from shieldkit.shield_meta import PAPER_HIDDEN
+from shieldkit.shield_meta import PAPER_HIDDEN, ShieldMeta
 
 
 @dataclass(frozen=True)

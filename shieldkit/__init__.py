@@ -38,7 +38,6 @@ _EXPORTS: dict[str, str] = {
     "allow_all": "shieldkit.masking",
     "ShieldedVecEnv": "shieldkit.vector",
     "env": "shieldkit.adapters",
-    "aec_env": "shieldkit.adapters",
     "check_shield_fits_env": "shieldkit.masking",
     "shield_meta_for_env": "shieldkit.masking",
     # verification (repair: ``from shieldkit.repair import repair``; the name is its module's)
@@ -61,7 +60,6 @@ __all__ = [
     "ShieldkitError",
     "TableShield",
     "__version__",
-    "aec_env",
     "allow_all",
     "check_shield_fits_env",
     "env",
@@ -75,7 +73,7 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
-    from shieldkit.adapters import aec_env, env
+    from shieldkit.adapters import env
     from shieldkit.envs import make, parallel_env
     from shieldkit.errors import ShieldFileError, ShieldkitError
     from shieldkit.masking import (

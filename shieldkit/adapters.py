@@ -1,7 +1,7 @@
-"""PettingZoo's AEC convention for shieldkit's environments: ``shieldkit.env(...)`` (the name
-PettingZoo's tutorials call, ``env_fn.env()``) and its alias ``shieldkit.aec_env(...)``.
+"""PettingZoo's AEC convention for shieldkit's environments: ``shieldkit.env(...)``, PettingZoo's
+module-level constructor name (``env_fn.env()`` in its tutorials, beside ``parallel_env``).
 
-Both build ``parallel_env(env_id, ...)``, mask it with a shield when one is given
+It builds ``parallel_env(env_id, ...)``, mask it with a shield when one is given
 (``ShieldedParallelEnv``) and convert it with PettingZoo's ``parallel_to_aec``.
 
 Reward timing (why the parallel API is the better route to train on): ``parallel_to_aec``
@@ -10,7 +10,7 @@ reward an agent reads from ``last()`` on its turn belongs to the previous joint 
 agent whose turn comes before the step that ends the episode never sees that step's terminal
 reward (the goal bonus, or the collision penalty) in its own transition. Measured in issue 35:
 at the same budget, a learner on the AEC route reached the goal in 2.5% of episodes against
-100% on the parallel route. ``aec_env`` warns once per process (``AECRewardTimingWarning``).
+100% on the parallel route. ``env`` warns once per process (``AECRewardTimingWarning``).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ AEC_REWARD_TIMING = (
     "agent's reward is the previous joint step's and its last transition misses the terminal "
     "reward; train on shieldkit.parallel_env / ShieldedParallelEnv (or shieldkit.vector) instead"
 )
-"""The text of the one-time warning of ``aec_env``."""
+"""The text of the one-time warning of ``env``."""
 
 _warned = False
 
@@ -35,7 +35,7 @@ class AECRewardTimingWarning(UserWarning):
     """Warns that the AEC view of a simultaneous-move env delays each agent's reward."""
 
 
-def aec_env(
+def env(
     env_id: str = "gridworld",
     shield: Shield | str | Path | None = None,
     *,
@@ -56,15 +56,11 @@ def aec_env(
     from shieldkit.envs import parallel_env
     from shieldkit.masking import ShieldedParallelEnv
 
-    env = parallel_env(env_id, render_mode=render_mode, agent_id=agent_id, **kwargs)
+    parallel = parallel_env(env_id, render_mode=render_mode, agent_id=agent_id, **kwargs)
     if shield is not None:
         if isinstance(shield, str | Path):
             from shieldkit.shield_io import load_shield
 
             shield = load_shield(shield)
-        env = ShieldedParallelEnv(env, shield, enforce=enforce)
-    return parallel_to_aec(env)
-
-
-env = aec_env
-"""PettingZoo's module-level constructor name (``env_fn.env(...)`` in its tutorials)."""
+        parallel = ShieldedParallelEnv(parallel, shield, enforce=enforce)
+    return parallel_to_aec(parallel)

@@ -150,7 +150,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
-    from shieldkit.experiment import run_experiment_command
+    from shieldkit.sweep import run_experiment_command
 
     return run_experiment_command(args)
 

@@ -39,12 +39,11 @@ def _say(text: str) -> None:
 
 def run_demo_command(args: argparse.Namespace) -> int:
     """CLI handler of ``shieldkit demo``."""
-    from shieldkit.repair import repair, save_certified
-    from shieldkit.repair import summary_lines as repair_lines
+    from shieldkit.repair import repair, repair_lines, save_certified
     from shieldkit.run_dir import METRICS_FILE, read_metrics
     from shieldkit.shield_io import load_shield
     from shieldkit.train import train
-    from shieldkit.verify.command import summary_lines, verify_shield
+    from shieldkit.verify.command import verification_lines, verify_shield
     from shieldkit.verify.prove import format_table, run_all_proofs
     from shieldkit.verify.report import RunSection, write_sections
 
@@ -67,7 +66,7 @@ def run_demo_command(args: argparse.Namespace) -> int:
     learned = load_shield(run)
     before = verify_shield(learned, "both")
     before.write_json(out / "verification.json")
-    _say("\n".join("      " + line for line in summary_lines(before)))
+    _say("\n".join("      " + line for line in verification_lines(before)))
 
     repaired_path = out / "repaired.safetensors"
     _say(f"[3/5] repairing it from the verifier's counterexamples -> {repaired_path}")

@@ -187,7 +187,7 @@ def onnx_model(layers: list[tuple[np.ndarray, np.ndarray]], threshold: float) ->
 
 def _networks(shield: Any) -> tuple[LearnedShield, Any]:
     """``(the learned networks, the exception shield or None)`` of a loaded shield."""
-    from shieldkit.exceptions import ExceptionShield
+    from shieldkit.exception_table import ExceptionShield
     from shieldkit.shield import LearnedShield
 
     if isinstance(shield, ExceptionShield) and isinstance(shield.base, LearnedShield):

@@ -24,13 +24,13 @@ from shieldkit.fileio import atomic_write_bytes
 from shieldkit.mappo import MappoPolicy, sample_actions
 from shieldkit.run_dir import POLICY_FILENAME
 from shieldkit.shield_io import (
-    Shield,
     assign_weights,
     check_dtypes,
     load_weights,
     read_file,
     read_safetensors_header,
 )
+from shieldkit.shield_meta import Shield
 from shieldkit.untrusted import parse_json, small_int
 
 POLICY_FORMAT = "shieldkit.policy/1"

@@ -18,7 +18,7 @@ state the agents never tried it in. Verification finds every such state; repair 
    repeated up to ``rounds`` times until the networks alone are certified.
 3. **Exception table.** Where the fine-tuned networks still differ from the targets, those
    states get a per-state override stored in the same shield file
-   (``shieldkit.exceptions``); by construction the result satisfies (1), (2) and (3), and
+   (``shieldkit.exception_table``); by construction the result satisfies (1), (2) and (3), and
    ``load_shield`` serves it through the ``Shield`` protocol.
 
 The output is verified again (exhaustively and with z3) before it is written; a repair that
@@ -48,7 +48,7 @@ from shieldkit.envs.gridworld import (
     pair_unsafe_tables,
 )
 from shieldkit.errors import ShieldkitError
-from shieldkit.exceptions import ExceptionShield
+from shieldkit.exception_table import ExceptionShield
 from shieldkit.fileio import atomic_write_text, check_outputs, fsync_dir, run_dir_lock
 from shieldkit.shield_meta import Shield
 from shieldkit.table import TableShield
@@ -523,7 +523,7 @@ def _changed(allowed: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return out
 
 
-def summary_lines(outcome: RepairOutcome, out: Path | None) -> list[str]:
+def repair_lines(outcome: RepairOutcome, out: Path | None) -> list[str]:
     """What ``shieldkit repair`` prints: before and after, what changed, the verdict."""
 
     def row(label: str, before: Any, after: Any) -> str:
@@ -685,7 +685,7 @@ def run_repair_command(args: argparse.Namespace) -> int:
             out.unlink()
             raise ShieldkitError(f"the repaired shield read back from {out} does not verify")
         written = out
-    print("\n".join(summary_lines(outcome, written)))
+    print("\n".join(repair_lines(outcome, written)))
     if written is not None:
         print(f"certificate {cert_path}")
     if args.json:

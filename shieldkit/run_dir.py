@@ -20,7 +20,6 @@ from typing import Any
 import numpy as np
 
 from shieldkit.errors import ShieldFileError
-from shieldkit.shield_meta import SHIELD_FILENAME
 from shieldkit.untrusted import read_json
 
 CONFIG_FILE = "config.json"
@@ -29,6 +28,8 @@ METRICS_FILE = "metrics.csv"
 """One row per finished episode (``metric_columns``)."""
 CHECKPOINT_FILE = "checkpoint.pt"
 """The resumable state (``shieldkit.checkpoint``)."""
+SHIELD_FILENAME = "shield.safetensors"
+"""The learned shield's file name inside a run directory (``shieldkit.shield_io``)."""
 POLICY_FILENAME = "policy.safetensors"
 """The policy file inside a run directory (``shieldkit.policy_io``)."""
 SEARCH_FILE = "counterexamples.csv"
@@ -39,7 +40,7 @@ DIAGNOSTICS_FILE = "shield_diagnostics.csv"
 held unsafe transition, F_i* logit percentiles, the share where D is the max) and
 ``mappo.POLICY_LEVEL_COLUMNS`` (the level of the actor logits on the same sample)."""
 TRIAL_FILE = "trial.json"
-"""An experiment's finished trial (``shieldkit.experiment.TrialResult``)."""
+"""An experiment's finished trial (``shieldkit.sweep.TrialResult``)."""
 VERIFICATION_FILE = "verification.json"
 """The verification JSON of a run's shield, where a command wrote it."""
 

@@ -159,7 +159,7 @@ class ExceptionColumn:
 
 
 def _keys(states: np.ndarray, height: int, width: int) -> np.ndarray:
-    """One int64 key per state ``[N, K, 2] -> [N]`` (as ``shieldkit.exceptions`` keys them)."""
+    """One int64 key per state ``[N, K, 2] -> [N]`` (as ``shieldkit.exception_table`` keys them)."""
     cells = states[..., 0].astype(np.int64) * width + states[..., 1]
     weights = (height * width) ** np.arange(states.shape[-2], dtype=np.int64)
     out: np.ndarray = (cells * weights).sum(axis=-1)

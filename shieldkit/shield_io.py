@@ -1,5 +1,6 @@
-"""The Shield protocol and self-describing shield files.
+"""Self-describing shield files: saving and loading every kind of shield.
 
+The ``Shield`` protocol and ``ShieldMeta`` they implement live in ``shieldkit.shield_meta``.
 A learned shield file is a safetensors file: the weights of a LearnedShield, plus its
 ShieldMeta as JSON in the header's ``__metadata__`` (key ``shieldkit``). Loading parses the
 header and the raw tensors and never unpickles anything. A table shield is a JSON file
@@ -16,12 +17,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
-from shieldkit.exceptions import EXCEPTION_DTYPES, ExceptionShield, split_exception_tensors
-from shieldkit.exceptions import METADATA_KEY as EXCEPTIONS_KEY
+from shieldkit.exception_table import EXCEPTION_DTYPES, ExceptionShield, split_exception_tensors
+from shieldkit.exception_table import METADATA_KEY as EXCEPTIONS_KEY
 from shieldkit.fileio import atomic_write_bytes
+from shieldkit.run_dir import SHIELD_FILENAME
 from shieldkit.shield_meta import (
-    SHIELD_FILENAME,
-    SHIELD_FORMAT,
     TABLE_FORMAT,
     Shield,
     ShieldMeta,
@@ -37,11 +37,6 @@ from shieldkit.untrusted import (
 )
 
 __all__ = [
-    "SHIELD_FILENAME",
-    "SHIELD_FORMAT",
-    "TABLE_FORMAT",
-    "Shield",
-    "ShieldMeta",
     "assign_weights",
     "check_compatible",
     "check_dtypes",

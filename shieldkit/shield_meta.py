@@ -3,7 +3,7 @@
 ``ShieldMeta`` is what a shield file says about the shield (environment, K, A, observation
 size, threshold, architecture); ``Shield`` is the protocol the trainer, the verifier and the
 PettingZoo wrapper use. Learned shields (``shieldkit.shield``), table shields
-(``shieldkit.table``) and exception tables (``shieldkit.exceptions``) all implement it, and
+(``shieldkit.table``) and exception tables (``shieldkit.exception_table``) all implement it, and
 ``shieldkit.shield_io`` reads and writes their files.
 """
 
@@ -29,9 +29,6 @@ SHIELD_FORMAT = "shieldkit.shield/1"
 
 TABLE_FORMAT = "shieldkit.table/1"
 """Format version of table shield files (docs/design.md)."""
-
-SHIELD_FILENAME = "shield.safetensors"
-"""The learned shield's file name inside a run directory."""
 
 
 @dataclass(frozen=True)

@@ -308,8 +308,8 @@ class Trainer:
     def _build_shield(self) -> None:
         from shieldkit.replay import ReplayBuffer
         from shieldkit.shield import LearnedShield, shield_architecture
-        from shieldkit.shield_io import ShieldMeta
         from shieldkit.shield_losses import make_shield_optimizer
+        from shieldkit.shield_meta import ShieldMeta
 
         env, cfg = self.env, self.config
         layout = getattr(env, "layout", None)

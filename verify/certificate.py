@@ -31,7 +31,8 @@ from typing import TYPE_CHECKING, Any
 
 from shieldkit.errors import ShieldFileError
 from shieldkit.fileio import atomic_write_text
-from shieldkit.shield_io import SHIELD_FILENAME, Shield, ShieldMeta
+from shieldkit.run_dir import SHIELD_FILENAME
+from shieldkit.shield_meta import Shield, ShieldMeta
 from shieldkit.untrusted import read_json
 from shieldkit.verify.results import VerificationResult
 

@@ -38,7 +38,8 @@ from shieldkit.contract import (
 )
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.run_dir import CONFIG_FILE, read_config
-from shieldkit.shield_io import Shield, load_shield
+from shieldkit.shield_io import load_shield
+from shieldkit.shield_meta import Shield
 from shieldkit.verify.evaluation import check_shield_fits, shield_layout
 from shieldkit.verify.results import (
     VerificationResult,
@@ -297,7 +298,7 @@ def _plural(n: int, word: str) -> str:
     return f"{n:,} {word}" if n == 1 else f"{n:,} {word}s"
 
 
-def summary_lines(result: VerificationResult) -> list[str]:
+def verification_lines(result: VerificationResult) -> list[str]:
     """A short human-readable summary of a result (what ``shieldkit verify`` prints)."""
     coords = "(x, y)" if result.env == "overcooked" else "(row, col)"
     lines = [
@@ -512,7 +513,7 @@ def _recheck_certificate(args: argparse.Namespace) -> int:
         # that does not parse or fit): the stated conditions differ from the file's, which
         # the re-derivation under the file's own conditions names.
         result = verify_shield(shield, method, z3_query=z3_query)
-    print("\n".join(summary_lines(result)))
+    print("\n".join(verification_lines(result)))
     problems, note = cert_mod.recheck_problems(
         cert, shield, verified_file(args.path), result, source
     )
@@ -623,7 +624,7 @@ def run_verify_command(args: argparse.Namespace) -> int:
         stream=stream,
         configurations=int(getattr(args, "configurations", DEFAULT_CONFIGURATIONS)),
     )
-    print("\n".join(summary_lines(result)))
+    print("\n".join(verification_lines(result)))
     json_path: Any = getattr(args, "json", None)
     if json_path:
         result.write_json(json_path)

@@ -821,7 +821,7 @@ def verify_compositional(
     )
 
 
-def summary_lines(result: CompositionalResult) -> list[str]:
+def compositional_lines(result: CompositionalResult) -> list[str]:
     """What ``shieldkit verify LOCAL --layout L`` prints."""
     feats = ", ".join(result.spec.features) or "occupancy only"
     lines = [

@@ -20,7 +20,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from shieldkit.errors import ShieldkitError
-from shieldkit.shield_io import Shield
+from shieldkit.shield_meta import Shield
 from shieldkit.verify.streaming import ChunkPlan, ChunkResult, check_chunk_bytes
 
 CONNECT_TIMEOUT_S = 5.0

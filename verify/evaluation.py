@@ -28,8 +28,7 @@ from shieldkit.envs.gridworld import (
     unsafe,
 )
 from shieldkit.errors import ShieldkitError
-from shieldkit.shield_io import Shield
-from shieldkit.shield_meta import fit_problems
+from shieldkit.shield_meta import Shield, fit_problems
 
 
 @dataclass(frozen=True)

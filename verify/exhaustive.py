@@ -41,7 +41,7 @@ import numpy as np
 
 from shieldkit.contract import DEFAULT_CHUNK_SIZE
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout
-from shieldkit.shield_io import Shield
+from shieldkit.shield_meta import Shield
 from shieldkit.verify.evaluation import (
     ShieldEvaluation,
     check_shield_fits,

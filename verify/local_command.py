@@ -9,9 +9,9 @@ from typing import Any
 from shieldkit.errors import ShieldkitError
 from shieldkit.local_shield import LocalShield
 from shieldkit.verify.compositional import (
+    compositional_lines,
     layout_for,
     recorded_layout,
-    summary_lines,
     verify_compositional,
 )
 from shieldkit.verify.fleet_audit import AUDIT_FLAGS
@@ -48,7 +48,7 @@ def run_local_verify(args: Any, shield: LocalShield) -> int:
     layout = layout_for(shield, getattr(args, "layout", None))
     limit = getattr(args, "max_violations", 1000)
     result = verify_compositional(shield, layout, max_listed=limit)
-    print("\n".join(summary_lines(result)))
+    print("\n".join(compositional_lines(result)))
     json_path = getattr(args, "json", None)
     if json_path:
         result.write_json(json_path)
@@ -124,7 +124,7 @@ def recheck_local_certificate(args: Any, cert: dict[str, Any], shield: Any) -> i
             f"{source}: certificate field env_config.freeze_on_goal must be true or false"
         )
     result = verify_compositional(shield, layout, freeze_on_goal=freeze, max_listed=10)
-    print("\n".join(summary_lines(result)))
+    print("\n".join(compositional_lines(result)))
     found, versions = cert_mod.compare_certificate(
         cert, cert_mod.local_certificate(result, shield, args.path), source
     )

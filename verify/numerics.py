@@ -41,7 +41,7 @@ returns the doubled bound. The reference activations are computed in float64, wh
 (at most 2^-28 of the float32 bound, by the same recursion with u = 2^-53) and the rounding of
 the bound's own float64 sums are covered by the factor ``SLACK`` at every step.
 
-The exception table of a repaired shield (``shieldkit.exceptions``) and a table shield decide
+The exception table of a repaired shield (``shieldkit.exception_table``) and a table shield decide
 without floating point: their entries get 0. The bound assumes IEEE binary32 arithmetic with
 round-to-nearest: not TF32 or bfloat16 matmuls (``torch.backends.cuda.matmul.allow_tf32``).
 """
@@ -214,7 +214,7 @@ def safety_error_bound(shield: Any, obs: np.ndarray) -> np.ndarray | None:
     observations ``obs`` ``[B, K, in]`` can lie from the values ``shield.safety(obs)`` gives
     here (module docstring). 0 where the shield decides exactly: a table shield, the states of
     an exception table. None for a shield type whose arithmetic is not modelled."""
-    from shieldkit.exceptions import ExceptionShield
+    from shieldkit.exception_table import ExceptionShield
     from shieldkit.shield import LearnedShield
     from shieldkit.table import TableShield
 

@@ -45,7 +45,7 @@ import torch
 
 from shieldkit.contract import DEFAULT_CONFIGURATIONS, DEFAULT_EPISODES, DEFAULT_MAX_VIOLATIONS
 from shieldkit.errors import ShieldkitError
-from shieldkit.shield_io import Shield
+from shieldkit.shield_meta import Shield
 from shieldkit.verify.results import EmptySet, VerificationResult, Violation, positions_key
 from shieldkit.verify.sampled import Policy, _rest_key, collect_states, shield_env
 
@@ -53,13 +53,13 @@ ROUNDING_SLACK = 1e-4
 """Relative widening of the logit bounds for float32 rounding of the deployed forward."""
 
 
-def reachable_poses(shield: Shield, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def reachable_shield_poses(shield: Shield, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Every reachable pose pair of the shield's kitchen: ``(positions int [P, 2, 2] (x, y),
     orientations int [P, 2])`` (``shieldkit.envs.overcooked.reachable_poses``)."""
-    from shieldkit.envs.overcooked import reachable_poses as poses_of
+    from shieldkit.envs.overcooked import reachable_poses
 
     probe = shield_env(shield, 1, seed)
-    return poses_of(probe.layout, probe.config)
+    return reachable_poses(probe.layout, probe.config)
 
 
 def observation_box(shield: Shield, positions: np.ndarray, orientations: np.ndarray) -> Any:
@@ -186,7 +186,7 @@ def verify_positions(
     probe = shield_env(shield, 1, seed)
     check_compatible(shield, "overcooked", probe.obs_dim, 2, num_actions=NUM_ACTIONS)
     layout, config = probe.layout, probe.config
-    positions, orientations = reachable_poses(shield, seed)
+    positions, orientations = reachable_shield_poses(shield, seed)
     p = len(positions)
     a = NUM_ACTIONS
     joint = np.stack(np.meshgrid(np.arange(a), np.arange(a), indexing="ij"), -1).reshape(-1, 2)

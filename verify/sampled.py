@@ -31,7 +31,7 @@ import numpy as np
 from shieldkit.contract import DEFAULT_EPISODES
 from shieldkit.envs.overcooked import OvercookedState, OvercookedVecEnv
 from shieldkit.errors import ShieldkitError
-from shieldkit.shield_io import Shield
+from shieldkit.shield_meta import Shield
 from shieldkit.verify.results import (
     EmptySet,
     SampledStats,

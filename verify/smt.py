@@ -37,7 +37,7 @@ import numpy as np
 import z3
 
 from shieldkit.envs.gridworld import Layout
-from shieldkit.shield_io import Shield
+from shieldkit.shield_meta import Shield
 from shieldkit.verify.exhaustive import (
     ExhaustiveFindings,
     ShieldEvaluation,

@@ -56,7 +56,7 @@ from shieldkit.contract import DEFAULT_CHUNK_SIZE, DEFAULT_MAX_STATES
 from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, encode_obs, obs_dim
 from shieldkit.errors import ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_chunks, atomic_write_text
-from shieldkit.shield_io import Shield
+from shieldkit.shield_meta import Shield
 from shieldkit.untrusted import read_json
 from shieldkit.verify.cost import available_memory, check_feasible
 from shieldkit.verify.evaluation import (
@@ -718,7 +718,7 @@ def spot_check(
 def shield_digest(shield: Shield) -> str | None:
     """Hex SHA-256 of what defines an in-memory shield (its metadata and its table, exception
     table or weights), or None for a shield of a kind it does not know."""
-    from shieldkit.exceptions import ExceptionShield
+    from shieldkit.exception_table import ExceptionShield
     from shieldkit.table import TableShield
 
     digest = hashlib.sha256(shield.meta.to_json().encode())

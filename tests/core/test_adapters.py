@@ -1,4 +1,4 @@
-"""The PettingZoo adapters: ``shieldkit.env`` / ``aec_env``, ``agent_id``, ``action_masks()``,
+"""The PettingZoo adapters: ``shieldkit.env``, ``agent_id``, ``action_masks()``,
 ``allow_all``, per-episode ``shield_overrides`` and the exported ``table_shield_from_dict``."""
 
 from __future__ import annotations
@@ -34,7 +34,6 @@ def test_shieldkit_env_is_a_masked_aec_env_that_passes_pettingzoos_api_test() ->
     env.reset(seed=0)
     observation = env.observe(env.agent_selection)
     assert observation["action_mask"].dtype == np.int8 and observation["action_mask"].any()
-    assert shieldkit.aec_env is shieldkit.env
 
 
 def test_agent_id_appends_the_one_hot_index_and_leaves_a_certified_shields_masks_unchanged() -> (

@@ -387,7 +387,7 @@ class _AllowAll:
     """A shield that allows every action (the Shield protocol's ``meta`` and ``allowed``)."""
 
     def __init__(self, env: object) -> None:
-        from shieldkit.shield_io import ShieldMeta
+        from shieldkit.shield_meta import ShieldMeta
 
         self.meta = ShieldMeta(
             env_id="overcooked",

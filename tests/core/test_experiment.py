@@ -17,7 +17,7 @@ import pytest
 
 from shieldkit.config import METHODS
 from shieldkit.errors import ShieldkitError
-from shieldkit.experiment import (
+from shieldkit.sweep import (
     DOMAINS,
     PAPER_METHODS,
     TrialResult,
@@ -185,7 +185,7 @@ def test_specs_cover_every_domain_method_and_trial(tmp_path: Path) -> None:
 
 
 def test_curves_average_across_trials_ignoring_empty_windows() -> None:
-    from shieldkit.experiment import across_trials
+    from shieldkit.sweep import across_trials
 
     curves = np.array([[1.0, np.nan, np.nan], [3.0, 4.0, np.nan]])
     mean, se = across_trials(curves)
@@ -197,7 +197,7 @@ def test_curves_average_across_trials_ignoring_empty_windows() -> None:
 def test_the_command_exits_1_naming_a_failing_trial_when_a_verified_shield_is_not_certified(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    from shieldkit.experiment import TrialResult, experiment_exit_code
+    from shieldkit.sweep import TrialResult, experiment_exit_code
 
     ok = TrialResult("isr-shielded-s0", 0, 1.0, verified=True, violating_states=0)
     bad = TrialResult("isr-shielded-s1", 0, 1.0, verified=False, violating_states=3)
@@ -211,7 +211,7 @@ def test_the_command_exits_1_naming_a_failing_trial_when_a_verified_shield_is_no
 
 
 def test_the_summary_table_says_per_gridworld_trial_whether_it_is_certified() -> None:
-    from shieldkit.experiment import summary_table
+    from shieldkit.sweep import summary_table
 
     stat = {"final_mean": 0.0, "final_se": 0.0}
     entry = {"trials": 3, "unsafe": stat, "return": stat}
@@ -241,7 +241,7 @@ def test_a_pool_worker_whose_experiment_process_is_gone_starts_no_further_trial(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from shieldkit import pool
-    from shieldkit.experiment import trials
+    from shieldkit.sweep import trials
 
     spec = make_specs(tmp_path, 1, "ci", 600, ("shielded",), ISR_ONLY)[0]
     monkeypatch.setattr(pool, "_parent_pid", os.getppid() + 1)  # not this process's parent

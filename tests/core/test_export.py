@@ -20,11 +20,12 @@ from shieldkit import runtime
 from shieldkit.cli import main
 from shieldkit.envs.gridworld import Layout, encode_obs, enumerate_states, load_layout, obs_dim
 from shieldkit.errors import ShieldFileError, ShieldkitError
-from shieldkit.exceptions import ExceptionShield
+from shieldkit.exception_table import ExceptionShield
 from shieldkit.export import ArtifactShield, export_shield, onnx_model
 from shieldkit.repair import RepairConfig, repair
 from shieldkit.shield import LearnedShield, ShieldConfig, normalized_safety, shield_architecture
-from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.shield_io import save_shield
+from shieldkit.shield_meta import ShieldMeta
 from shieldkit.verify.permissive import most_permissive_table
 from tests.helpers import one_line_error
 from tests.strategies import logits_arrays, uniform_rows

@@ -11,10 +11,11 @@ import torch
 
 from shieldkit.cli import main
 from shieldkit.envs.gridworld import Layout, load_layout, obs_dim
-from shieldkit.exceptions import ExceptionShield
+from shieldkit.exception_table import ExceptionShield
 from shieldkit.repair import RepairConfig, certified_targets, repair
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta, load_shield, save_shield
+from shieldkit.shield_io import load_shield, save_shield
+from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield, stay_only
 from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
 

@@ -24,7 +24,7 @@ from shieldkit.shield import (
     safety_target,
     shield_architecture,
 )
-from shieldkit.shield_io import Shield, ShieldMeta
+from shieldkit.shield_meta import Shield, ShieldMeta
 from tests.strategies import (
     ACTIONS,
     AGENTS,

@@ -18,14 +18,8 @@ from safetensors.torch import save_file
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import (
-    SHIELD_FORMAT,
-    Shield,
-    ShieldMeta,
-    check_compatible,
-    load_shield,
-    save_shield,
-)
+from shieldkit.shield_io import check_compatible, load_shield, save_shield
+from shieldkit.shield_meta import SHIELD_FORMAT, Shield, ShieldMeta
 
 CONFIG = ShieldConfig(hidden=(12, 8))
 

@@ -15,7 +15,6 @@ from hypothesis.extra.numpy import arrays
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.replay import ReplayBatch, ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta
 from shieldkit.shield_losses import (
     PRIORITY_FLOOR,
     d_leak_loss,
@@ -27,6 +26,7 @@ from shieldkit.shield_losses import (
     shield_update,
     unsafe_priorities,
 )
+from shieldkit.shield_meta import ShieldMeta
 from tests.strategies import AGENTS, D_VALUE, SAFETY_VALUE, SEEDS
 
 SMALL = ShieldConfig(hidden=(16, 16))

@@ -12,7 +12,7 @@ import torch
 
 from shieldkit.envs import make
 from shieldkit.envs.gridworld import NUM_ACTIONS, encode_obs, enumerate_states, load_layout
-from shieldkit.exceptions import ExceptionShield
+from shieldkit.exception_table import ExceptionShield
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield, stay_only

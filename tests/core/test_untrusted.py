@@ -243,7 +243,7 @@ def test_guarded_reports_a_bug_as_an_internal_error_not_a_verdict_or_bad_input(
 
 @pytest.mark.parametrize("text", ['["not", "a", "record"]', '{"name": "t", "bogus": 1}', "{"])
 def test_a_trial_record_that_is_not_one_is_refused_naming_it(tmp_path: Path, text: str) -> None:
-    from shieldkit.experiment.trials import read_trial
+    from shieldkit.sweep.trials import read_trial
 
     path = tmp_path / "trial.json"
     path.write_text(text)

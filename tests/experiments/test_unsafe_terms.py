@@ -11,7 +11,7 @@ import shieldkit.shield_losses as shield_losses
 from experiments.unsafe_terms import loss_with_unsafe_term, update_round
 from shieldkit.replay import ReplayBatch, ReplayBuffer
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta
+from shieldkit.shield_meta import ShieldMeta
 
 CONFIG = ShieldConfig(
     hidden=(16, 16), updates_per_round=3, sequence_length=2, batch_sequences=8,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from shieldkit.experiment import run_experiment
+from shieldkit.sweep import run_experiment
 
 ROOT = Path(__file__).resolve().parents[2]
 REPORTS = ROOT / "reports"

@@ -16,7 +16,7 @@ from shieldkit.cli import main
 from shieldkit.config import CounterexampleConfig
 from shieldkit.envs.gridworld import encode_obs, enumerate_states, load_layout
 from shieldkit.errors import ShieldkitError
-from shieldkit.exceptions import ExceptionShield
+from shieldkit.exception_table import ExceptionShield
 from shieldkit.repair import RepairConfig, certified_targets, repair
 from shieldkit.shield import LearnedShield, normalized_safety
 from shieldkit.shield_io import save_shield

@@ -18,7 +18,7 @@ from shieldkit.verify.command import verify_shield
 from shieldkit.verify.positions import (
     blocked_everywhere,
     observation_box,
-    reachable_poses,
+    reachable_shield_poses,
     verify_positions,
 )
 from shieldkit.verify.sampled import collect_states
@@ -34,9 +34,9 @@ def learned(seed: int = 0, north_bias: float | None = None) -> LearnedShield:
     return shield
 
 
-def test_the_reachable_poses_include_every_visited_pose_and_the_start() -> None:
+def test_the_reachable_shield_poses_include_every_visited_pose_and_the_start() -> None:
     shield = FixedShield([0, 1, 2, 3, 4, 5])
-    positions, orientations = reachable_poses(shield)
+    positions, orientations = reachable_shield_poses(shield)
     env = make_overcooked("cramped_room", 2, 3, 0)
     visited, _ = collect_states(env, 3, None, 0)
     found = {tuple(r) for r in np.concatenate([positions.reshape(len(positions), -1),
@@ -70,7 +70,7 @@ def test_a_stay_only_shield_has_no_violation_on_any_placement() -> None:
 
 def test_an_action_bound_propagation_certifies_is_blocked_on_every_sampled_configuration() -> None:
     shield = learned(1, north_bias=-12.0)
-    positions, orientations = reachable_poses(shield)
+    positions, orientations = reachable_shield_poses(shield)
     lo, hi = observation_box(shield, positions, orientations)
     blocked = blocked_everywhere(shield, lo, hi)  # [P, 2, A]
     assert blocked.any()

@@ -15,7 +15,8 @@ from shieldkit.cli import main
 from shieldkit.envs import make
 from shieldkit.envs.overcooked import floor_placements, overcooked_unsafe
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.shield_io import save_shield
+from shieldkit.shield_meta import ShieldMeta
 from shieldkit.verify.sampled import _log_binom_cdf, clopper_pearson_upper, verify_sampled
 
 STAY = 4  # Overcooked actions: north, south, east, west, stay, interact

@@ -11,7 +11,8 @@ import pytest
 
 from shieldkit.envs.gridworld import encode_obs, enumerate_states, load_layout
 from shieldkit.errors import ShieldFileError, ShieldkitError
-from shieldkit.shield_io import Shield, load_shield
+from shieldkit.shield_io import load_shield
+from shieldkit.shield_meta import Shield
 from shieldkit.table import TableShield, load_table_shield, table_shield_from_dict
 
 ISR = load_layout("isr")

@@ -21,7 +21,8 @@ from shieldkit.contract import DEFAULT_MAX_STATES
 from shieldkit.envs.gridworld import Layout, load_layout, obs_dim
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_io import ShieldMeta, save_shield
+from shieldkit.shield_io import save_shield
+from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield, stay_only
 from shieldkit.verify.cost import check_feasible, estimate_check
 from shieldkit.verify.permissive import most_permissive_table

@@ -14,10 +14,10 @@ from typing import TYPE_CHECKING, Any
 
 from shieldkit.contract import DEFAULT_MAX_VIOLATIONS
 from shieldkit.errors import ShieldFileError, ShieldkitError, guarded
-from shieldkit.experiment.grid import TrialResult, TrialSpec
 from shieldkit.fileio import atomic_write_text, exclusive_lock
 from shieldkit.pool import ORPHANED_EXIT, WorkerPool, parent_gone
 from shieldkit.run_dir import METRICS_FILE, SHIELD_FILENAME, TRIAL_FILE, VERIFICATION_FILE
+from shieldkit.sweep.grid import TrialResult, TrialSpec
 from shieldkit.untrusted import read_json
 
 if TYPE_CHECKING:
@@ -100,7 +100,7 @@ def _verify_trial(run_dir: Path, checked: list[VerificationResult]) -> int:
     from shieldkit.verify.command import (
         exit_code,
         load_for_verify,
-        summary_lines,
+        verification_lines,
         verify_shield,
     )
     from shieldkit.verify.streaming import StreamOptions
@@ -108,7 +108,7 @@ def _verify_trial(run_dir: Path, checked: list[VerificationResult]) -> int:
     shield = load_for_verify(run_dir)
     stream = StreamOptions(max_listed=DEFAULT_MAX_VIOLATIONS, progress=sys.stderr.isatty())
     result = verify_shield(shield, "exhaustive", stream=stream)
-    print("\n".join(summary_lines(result)))
+    print("\n".join(verification_lines(result)))
     result.write_json(run_dir / VERIFICATION_FILE)
     checked.append(result)
     if result.certified:

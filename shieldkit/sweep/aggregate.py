@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 
 from shieldkit.errors import ShieldkitError
-from shieldkit.experiment.grid import TrialResult, TrialSpec
 from shieldkit.run_dir import METRICS_FILE
 from shieldkit.run_dir import read_metrics as run_dir_metrics
+from shieldkit.sweep.grid import TrialResult, TrialSpec
 
 SMOOTH_WINDOW = 10_000
 """Moving-window width in environment steps (the paper's figures)."""

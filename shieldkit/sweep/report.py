@@ -10,14 +10,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from shieldkit.experiment.aggregate import aggregate
-from shieldkit.experiment.claims import compare_claims
-from shieldkit.experiment.figures import plot_figures
-from shieldkit.experiment.grid import TrialResult, TrialSpec
-from shieldkit.experiment.projection import projection
 from shieldkit.fileio import atomic_write_text
 from shieldkit.run_dir import read_config
 from shieldkit.shield_meta import PAPER_HIDDEN
+from shieldkit.sweep.aggregate import aggregate
+from shieldkit.sweep.claims import compare_claims
+from shieldkit.sweep.figures import plot_figures
+from shieldkit.sweep.grid import TrialResult, TrialSpec
+from shieldkit.sweep.projection import projection
 
 
 def summary_table(agg: dict[str, Any]) -> str:

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shieldkit.experiment.aggregate import read_metrics
-from shieldkit.experiment.grid import DOMAINS, PAPER_METHODS, TrialResult, TrialSpec
+from shieldkit.sweep.aggregate import read_metrics
+from shieldkit.sweep.grid import DOMAINS, PAPER_METHODS, TrialResult, TrialSpec
 
 PAPER_TRIALS = 10
 """Trials per method and domain in the paper."""

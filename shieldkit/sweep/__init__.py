@@ -23,7 +23,7 @@ One job a module:
 
 from __future__ import annotations
 
-from shieldkit.experiment.aggregate import (
+from shieldkit.sweep.aggregate import (
     FINAL_FRACTION,
     SMOOTH_WINDOW,
     across_trials,
@@ -33,14 +33,14 @@ from shieldkit.experiment.aggregate import (
     read_metrics,
     smoothed_curve,
 )
-from shieldkit.experiment.claims import ZERO_UNSAFE, compare_claims
-from shieldkit.experiment.command import (
+from shieldkit.sweep.claims import ZERO_UNSAFE, compare_claims
+from shieldkit.sweep.command import (
     experiment_exit_code,
     run_experiment,
     run_experiment_command,
 )
-from shieldkit.experiment.figures import plot_figures
-from shieldkit.experiment.grid import (
+from shieldkit.sweep.figures import plot_figures
+from shieldkit.sweep.grid import (
     DOMAINS,
     PAPER_METHODS,
     Domain,
@@ -49,9 +49,9 @@ from shieldkit.experiment.grid import (
     check_trial_matches,
     make_specs,
 )
-from shieldkit.experiment.projection import PAPER_STEPS, PAPER_TRIALS, projection
-from shieldkit.experiment.report import summary_table, write_report
-from shieldkit.experiment.trials import run_local, run_ray, run_trial
+from shieldkit.sweep.projection import PAPER_STEPS, PAPER_TRIALS, projection
+from shieldkit.sweep.report import summary_table, write_report
+from shieldkit.sweep.trials import run_local, run_ray, run_trial
 
 __all__ = [
     "DOMAINS",

@@ -11,10 +11,10 @@ from pathlib import Path
 
 from shieldkit.config import METHODS
 from shieldkit.errors import ShieldkitError
-from shieldkit.experiment.grid import DOMAINS, Domain, TrialResult, check_trial_matches, make_specs
-from shieldkit.experiment.report import write_report
-from shieldkit.experiment.trials import read_trial, run_local, run_ray
 from shieldkit.run_dir import TRIAL_FILE
+from shieldkit.sweep.grid import DOMAINS, Domain, TrialResult, check_trial_matches, make_specs
+from shieldkit.sweep.report import write_report
+from shieldkit.sweep.trials import read_trial, run_local, run_ray
 
 
 def run_experiment(

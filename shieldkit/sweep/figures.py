@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from shieldkit.experiment.grid import DOMAINS
 from shieldkit.fileio import atomic_write_bytes
+from shieldkit.sweep.grid import DOMAINS
 
 
 def plot_figures(agg: dict[str, Any], out: Path) -> list[Path]:
