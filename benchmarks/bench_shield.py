@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from shieldkit.nets import PAPER_HIDDEN, mlp
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta
 
 OBS_DIM = 38  # ISR with K = 2: K * (H + W) = 2 * 19
@@ -45,7 +45,7 @@ def bench(agents: int, batch: int, repeats: int, hidden: tuple[int, ...]) -> dic
     """Median seconds of the plain MLP, the shield's tensor path and its numpy Shield path."""
     torch.manual_seed(0)
     obs_dim = OBS_DIM * agents // 2
-    config = ShieldConfig(hidden=hidden)
+    config = ShieldConfig(network=ShieldNetConfig(hidden=hidden))
     meta = ShieldMeta(
         env_id="gridworld", layout="bench", layout_text=None, agents=agents,
         num_actions=NUM_ACTIONS, obs_dim=obs_dim, state_dim=obs_dim,

@@ -42,7 +42,7 @@ from shieldkit.envs import parallel_env
 from shieldkit.envs.gridworld import load_layout, obs_dim
 from shieldkit.export import ArtifactShield, export_shield
 from shieldkit.masking import ShieldedParallelEnv
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.table import TableShield
 from shieldkit.vector import ShieldedVecEnv
@@ -51,7 +51,7 @@ from shieldkit.vector import ShieldedVecEnv
 def quick_shield(agents: int = 2) -> LearnedShield:
     """A learned ISR shield of the quick preset's size (random weights: the cost is the same)."""
     layout = load_layout("isr")
-    config = ShieldConfig(hidden=(128, 128))
+    config = ShieldConfig(network=ShieldNetConfig(hidden=(128, 128)))
     d = obs_dim(layout, agents)
     meta = ShieldMeta(
         env_id="gridworld", layout="isr", layout_text=layout.text, agents=agents,

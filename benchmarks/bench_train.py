@@ -74,8 +74,8 @@ def loop_flops(trainer: Trainer) -> dict[str, float]:
     k, a = env.num_agents, env.num_actions
     actor = mlp_flops([env.obs_dim, *cfg.mappo.hidden, a]) * k
     critic = mlp_flops([env.state_dim, *cfg.mappo.hidden, 1])
-    f_i = mlp_flops([env.obs_dim, *cfg.shield.hidden, a]) * k
-    d = mlp_flops([env.state_dim + k * a, *cfg.shield.hidden, 1])
+    f_i = mlp_flops([env.obs_dim, *cfg.shield.network.hidden, a]) * k
+    d = mlp_flops([env.state_dim + k * a, *cfg.shield.network.hidden, 1])
     c = trainer.counts
     rollout = c["rollout_rows"] * (actor + (f_i if trainer.shielded else 0))
     # shield_loss trains F_i and D (its allowed-fraction statistic reuses the F_i forward).

@@ -27,7 +27,7 @@ import torch
 
 from shieldkit.envs.gridworld import load_layout, obs_dim
 from shieldkit.nets import PAPER_HIDDEN
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, load_shield, save_shield
 from shieldkit.table import TableShield
 from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
@@ -61,7 +61,7 @@ def timed(fn: Callable[[], object], repeats: int = 1) -> float:
 def paper_shield_file(agents: int, folder: Path) -> Path:
     """A paper-size random LearnedShield for ISR with ``agents`` agents, saved to ``folder``."""
     layout = load_layout("isr")
-    config = ShieldConfig(hidden=PAPER_HIDDEN)
+    config = ShieldConfig(network=ShieldNetConfig(hidden=PAPER_HIDDEN))
     dim = obs_dim(layout, agents)
     meta = ShieldMeta(
         env_id="gridworld", layout="isr", layout_text=layout.text, agents=agents, num_actions=5,

@@ -59,11 +59,11 @@ TARGETS: dict[str, tuple[float | None, float | None]] = {
 def gridworld_shield(layout_path: str, agents: int, hidden: tuple[int, ...], folder: Path) -> Path:
     """A random LearnedShield for a gridworld layout, saved to ``folder``."""
     from shieldkit.envs.gridworld import load_layout, obs_dim
-    from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+    from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
     from shieldkit.shield_io import ShieldMeta, save_shield
 
     layout = load_layout(layout_path)
-    config = ShieldConfig(hidden=hidden)
+    config = ShieldConfig(network=ShieldNetConfig(hidden=hidden))
     dim = obs_dim(layout, agents)
     meta = ShieldMeta(
         env_id="gridworld", layout=layout.name, layout_text=layout.text, agents=agents,

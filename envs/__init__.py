@@ -2,7 +2,8 @@
 
 ``make(env_id, layout=..., agents=K, num_envs=B, seed=...)`` builds a batched ``VecEnv``
 (see ``shieldkit.envs.base`` for the contract and the auto-reset semantics);
-``parallel_env(...)`` gives a PettingZoo ``ParallelEnv`` view of one environment.
+``parallel_env(...)`` gives a PettingZoo ``ParallelEnv`` view of one environment;
+``ENV_SPECS`` (``shieldkit.envs.spec``) holds one ``EnvSpec`` record per environment.
 """
 
 from __future__ import annotations
@@ -10,7 +11,8 @@ from __future__ import annotations
 from typing import Any
 
 from shieldkit.envs.base import VecEnv
-from shieldkit.envs.registry import ENV_IDS, make
+from shieldkit.envs.registry import make
+from shieldkit.envs.spec import ENV_IDS, ENV_SPECS, EnvSpec, env_spec
 
 
 def parallel_env(env_id: str, render_mode: str | None = None, **kwargs: Any) -> Any:
@@ -64,4 +66,13 @@ def describe_envs() -> str:
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
 
 
-__all__ = ["ENV_IDS", "VecEnv", "describe_envs", "make", "parallel_env"]
+__all__ = [
+    "ENV_IDS",
+    "ENV_SPECS",
+    "EnvSpec",
+    "VecEnv",
+    "describe_envs",
+    "env_spec",
+    "make",
+    "parallel_env",
+]

@@ -80,3 +80,11 @@ def check_actions(actions: Any, num_envs: int, num_agents: int, num_actions: int
         bad = arr[(arr < 0) | (arr >= num_actions)].flat[0]
         raise ValueError(f"action {bad} out of range: actions are integers in [0, {num_actions})")
     return arr
+
+
+def joint_action_grid(num_actions: int, agents: int) -> np.ndarray:
+    """Every joint action of K = ``agents`` agents with A = ``num_actions`` actions each:
+    int64 [A^K, K], agent 0's action major (row j is ``np.unravel_index(j, (A,) * K)``).
+    ``EnvSpec.joint_actions`` gives an environment's."""
+    axes = np.meshgrid(*[np.arange(num_actions)] * agents, indexing="ij")
+    return np.stack(axes, axis=-1).reshape(-1, agents).astype(np.int64)

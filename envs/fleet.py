@@ -43,17 +43,20 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from shieldkit.envs.base import StepResult, check_actions
+from shieldkit.envs.gridworld import ACTION_NAMES, MOVES
 from shieldkit.envs.local_view import FEATURES, ViewSpec, feature_dim, view_features, views
 from shieldkit.envs.maps import GridMap, Scenario, load_map, read_scen
 from shieldkit.envs.views import SquareWindow
 
-MOVES = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
-"""Displacement ``(d_row, d_col)`` of each action (0 stay, 1 up, 2 down, 3 left, 4 right)."""
-NUM_ACTIONS = len(MOVES)
+NUM_ACTIONS = len(ACTION_NAMES)
+"""A: the gridworld's five moves (``MOVES``: 0 stay, 1 up, 2 down, 3 left, 4 right)."""
 ON_GOAL = ("freeze", "restart")
 COLLISIONS = ("block", "terminate")
 OBSERVATIONS = ("window", "local")
 DEFAULT_MAP = "warehouse-10-20-10-2-1"
+"""The map ``make_fleet`` reads when none is given."""
+DEFAULT_AGENTS = 100
+"""K when none is given."""
 LOCAL_OBS_VIEW = ViewSpec(FEATURES)
 """The safety view that ``obs="local"`` shows: every feature (frozen, lower id)."""
 UNSAFE_GRID_CELLS = 1 << 22
@@ -502,5 +505,9 @@ def make_fleet(
             f"unknown fleet option {unknown[0]!r}; options: {', '.join(sorted(fields))}"
         )
     return FleetVecEnv(
-        grid, agents if agents is not None else 100, num_envs, seed, FleetConfig(**overrides)
+        grid,
+        agents if agents is not None else DEFAULT_AGENTS,
+        num_envs,
+        seed,
+        FleetConfig(**overrides),
     )

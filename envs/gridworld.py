@@ -45,6 +45,8 @@ UNSAFE_KINDS = ("none", "same_cell", "swap")
 """Names of the unsafe kinds, indexed by the ``kind`` codes above."""
 
 BUILTIN_LAYOUTS = ("isr",)
+DEFAULT_LAYOUT = "isr"
+"""The layout ``make_gridworld`` reads when none is given (the paper's ISR map)."""
 _LAYOUT_CHARS = "#.0123456789"
 
 
@@ -542,7 +544,7 @@ def make_gridworld(
     **overrides: Any,
 ) -> GridworldVecEnv:
     """Build a ``GridworldVecEnv``; ``overrides`` are ``GridworldConfig`` fields."""
-    lay = load_layout(layout if layout is not None else "isr")
+    lay = load_layout(layout if layout is not None else DEFAULT_LAYOUT)
     fields = {f.name for f in dataclasses.fields(GridworldConfig)}
     unknown = sorted(set(overrides) - fields)
     if unknown:

@@ -71,7 +71,7 @@ from typing import Any
 
 import numpy as np
 
-from shieldkit.envs.base import StepResult, check_actions
+from shieldkit.envs.base import StepResult, check_actions, joint_action_grid
 from shieldkit.envs.overcooked_layout import (
     BUILTIN_LAYOUTS,
     COUNTER,
@@ -98,7 +98,9 @@ from shieldkit.envs.overcooked_layout import (
 
 ACTION_NAMES = ("north", "south", "east", "west", "stay", "interact")
 """Action index order of the reference: 0 north, 1 south, 2 east, 3 west, 4 stay, 5 interact."""
-NUM_ACTIONS = 6
+NUM_ACTIONS = len(ACTION_NAMES)
+DEFAULT_LAYOUT = "cramped_room"
+"""The layout ``make_overcooked`` reads when none is given."""
 STAY, INTERACT = 4, 5
 NUM_PLANES = 26
 """Planes of the lossless encoding."""
@@ -914,9 +916,7 @@ def reachable_poses(
     ``OvercookedVecEnv`` itself, so with its movement and collision rules (which depend on the
     chefs' poses alone, not on objects or time; every frontier is stepped at timestep 0).
     """
-    joint = np.stack(
-        np.meshgrid(np.arange(NUM_ACTIONS), np.arange(NUM_ACTIONS), indexing="ij"), -1
-    ).reshape(-1, 2)
+    joint = joint_action_grid(NUM_ACTIONS, 2)
 
     def keys(state: OvercookedState) -> np.ndarray:
         return np.concatenate([state.positions.reshape(len(state), -1), state.orientations], 1)
@@ -941,10 +941,10 @@ def reachable_poses(
 
 
 def make_overcooked(
-    layout: str | Path,
-    agents: int,
-    num_envs: int,
-    seed: int | None,
+    layout: str | Path = DEFAULT_LAYOUT,
+    agents: int = 2,
+    num_envs: int = 1,
+    seed: int | None = None,
     **overrides: Any,
 ) -> OvercookedVecEnv:
     """``OvercookedVecEnv`` for a built-in layout name or a ``.layout`` path.
@@ -973,6 +973,7 @@ __all__ = [
     "ACTION_NAMES",
     "BUILTIN_LAYOUTS",
     "COLLISION_KINDS",
+    "DEFAULT_LAYOUT",
     "NUM_ACTIONS",
     "NUM_PLANES",
     "SOUP_BASE",

@@ -24,6 +24,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from shieldkit.envs.registry import make
+from shieldkit.envs.spec import env_spec
 
 
 class VecParallelEnv(ParallelEnv):
@@ -53,7 +54,7 @@ class VecParallelEnv(ParallelEnv):
         self.agent_id_size = self._env.num_agents if agent_id else 0
         """Trailing observation entries that are the agent index, not the environment's."""
         self._ids = np.eye(self._env.num_agents, dtype=np.uint8)
-        high = 255 if env_id == "overcooked" else 1
+        high = env_spec(env_id).obs_high
         width = self._env.obs_dim + self.agent_id_size
         self._obs_space = spaces.Box(0, high, (width,), dtype=np.uint8)
         self._act_space = spaces.Discrete(self._env.num_actions)

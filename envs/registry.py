@@ -1,7 +1,8 @@
 """The environment factory: ``make(env_id, ...)`` builds a batched ``VecEnv``.
 
 Its own module so that the PettingZoo view (``shieldkit.envs.pettingzoo_env``) can import it
-without importing the package that re-exports both.
+without importing the package that re-exports both. What ``make`` knows about each
+environment is its ``EnvSpec`` (``shieldkit.envs.spec``).
 """
 
 from __future__ import annotations
@@ -10,9 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from shieldkit.envs.base import VecEnv
+from shieldkit.envs.spec import ENV_IDS, env_spec
 
-ENV_IDS = ("gridworld", "overcooked", "fleet")
-"""The environment ids ``make`` knows."""
+__all__ = ["ENV_IDS", "make"]
 
 
 def make(
@@ -28,22 +29,4 @@ def make(
     Raises ``ValueError`` for an unknown env or layout (naming the known ones), too many agents
     for the layout, or an unknown option.
     """
-    if env_id == "gridworld":
-        from shieldkit.envs.gridworld import make_gridworld
-
-        return make_gridworld(layout, agents, num_envs, seed, **overrides)
-    if env_id == "overcooked":
-        from shieldkit.envs.overcooked import make_overcooked
-
-        return make_overcooked(
-            str(layout) if layout is not None else "cramped_room",
-            agents if agents is not None else 2,
-            num_envs,
-            seed,
-            **overrides,
-        )
-    if env_id == "fleet":
-        from shieldkit.envs.fleet import make_fleet
-
-        return make_fleet(layout, agents, num_envs, seed, **overrides)
-    raise ValueError(f"unknown environment {env_id!r}: known environments are {', '.join(ENV_IDS)}")
+    return env_spec(env_id).make(layout, agents, num_envs, seed, **overrides)

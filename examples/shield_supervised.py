@@ -39,7 +39,7 @@ from shieldkit.envs.gridworld import (
     pair_unsafe_tables,
 )
 from shieldkit.replay import ReplayBuffer
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.shield_losses import make_shield_optimizer, shield_update
 from shieldkit.shield_meta import PAPER_HIDDEN
@@ -124,7 +124,7 @@ def train_shield(
     """
     torch.manual_seed(seed)
     meta = dataclasses.replace(
-        meta, threshold=config.threshold, architecture=shield_architecture(config)
+        meta, threshold=config.network.threshold, architecture=shield_architecture(config)
     )
     shield = LearnedShield(meta, config)
     optimizer = make_shield_optimizer(shield, config)
@@ -233,13 +233,14 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     config = ShieldConfig(
-        hidden=tuple(args.hidden),
+        network=ShieldNetConfig(
+            hidden=tuple(args.hidden), stopgrad_denominator=not args.no_stopgrad
+        ),
         lr=args.lr,
         updates_per_round=args.updates_per_round,
         batch_sequences=args.batch_sequences,
         sequence_length=args.sequence_length,
         unsafe_fraction=args.unsafe_fraction,
-        stopgrad_denominator=not args.no_stopgrad,
     )
     start = time.perf_counter()
     buffer, meta, unsafe_fraction = collect_random_transitions(
@@ -320,7 +321,7 @@ def write_markdown(
             f"Data: {transitions} transitions of a uniformly random joint policy in "
             f"`{args.layout}` with K = {args.agents} ({100 * unsafe_fraction:.2f}% unsafe), "
             f"collected in {collected:.1f} s.",
-            f"Shield: hidden {'-'.join(map(str, config.hidden))}, Adam lr {config.lr}, minibatch "
+            f"Shield: hidden {'-'.join(map(str, config.network.hidden))}, Adam lr {config.lr}, minibatch "
             f"{config.batch_sequences} x {config.sequence_length} with "
             f"{config.unsafe_fraction:.0%} of the sequences drawn around unsafe transitions, "
             f"{config.updates_per_round} "
@@ -328,7 +329,7 @@ def write_markdown(
             "t = 0.5), "
             + (
                 "stop-gradient on the normalisation's denominator (paper)."
-                if config.stopgrad_denominator
+                if config.network.stopgrad_denominator
                 else "true gradient of the normalisation (no stop-gradient)."
             ),
             "",

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from shieldkit.checkpoint import load_checkpoint
+from shieldkit.envs.base import joint_action_grid
 from shieldkit.envs.gridworld import (
     NUM_ACTIONS,
     Layout,
@@ -37,7 +38,7 @@ from shieldkit.shield_io import load_shield
 def pair_kinds(layout: Layout, states: np.ndarray) -> np.ndarray:
     """Kind of every (state, a_1, a_2): str ``[N, A, A]``, e.g. ``move+stay``, ``swap``."""
     n, a = len(states), NUM_ACTIONS
-    joint = np.stack(np.meshgrid(np.arange(a), np.arange(a), indexing="ij"), -1).reshape(-1, 2)
+    joint = joint_action_grid(a, 2)
     pos = np.repeat(states[:, None], a * a, axis=1)
     nxt, bumped = next_positions(layout, pos, np.broadcast_to(joint, (n, a * a, 2)))
     moved = (nxt != pos).any(-1)

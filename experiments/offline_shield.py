@@ -65,7 +65,9 @@ def retrain(run: Path, variant: str) -> LearnedShield:
     stored = load_checkpoint(run / "checkpoint.pt")["buffer"]
     capacity, envs, agents, obs_dim, state_dim = (int(v) for v in stored["sizes"])
     meta = dataclasses.replace(
-        load_shield(run).meta, architecture=shield_architecture(cfg), threshold=cfg.threshold
+        load_shield(run).meta,
+        architecture=shield_architecture(cfg),
+        threshold=cfg.network.threshold,
     )
     loss: ShieldLoss = shield_loss
     for kind, weight in terms:

@@ -18,6 +18,9 @@ from shieldkit.contract import (
     DEFAULT_EPISODES,
     DEFAULT_MAX_STATES,
     DEFAULT_MAX_VIOLATIONS,
+    DEFAULT_PRESET,
+    DEFAULT_REPAIR_ROUNDS,
+    DEFAULT_REPAIR_STEPS,
     EXIT_BAD_INPUT,
     EXIT_OK,
     MIN_MARGIN,
@@ -198,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     _choices(
         p.add_argument(
             "--preset",
-            default="quick",
+            default=DEFAULT_PRESET,
             help="hyperparameters: paper (the paper's sizes, 2e6 steps, hours per run), quick "
             "(smaller networks, 3e5 steps, minutes per run), ci (3,000 steps, for tests)",
         ),
@@ -385,10 +388,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--rounds",
         type=int,
-        default=5,
+        default=DEFAULT_REPAIR_ROUNDS,
         help="fine-tuning rounds before the exception table (0: exception table only)",
     )
-    p.add_argument("--steps", type=int, default=100, help="Adam steps per fine-tuning round")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=DEFAULT_REPAIR_STEPS,
+        help="Adam steps per fine-tuning round",
+    )
     p.add_argument(
         "--min-margin",
         type=float,
@@ -437,9 +445,9 @@ def build_parser() -> argparse.ArgumentParser:
     _choices(
         p.add_argument(
             "--preset",
-            default="paper",
+            default=DEFAULT_PRESET,
             help="hyperparameters of every trial; the paper's grid at the paper preset takes "
-            "hours per trial, quick minutes (train defaults to quick)",
+            "hours per trial, quick minutes (--preset paper for the paper's sizes)",
         ),
         PRESET_NAMES,
     )

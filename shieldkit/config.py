@@ -1,10 +1,15 @@
 """Training configuration: frozen dataclasses with the paper's hyperparameters as defaults.
 
-``TrainConfig`` holds everything a run needs; ``PRESETS`` are named instances (``paper`` is the
-Hyperparameters appendix exactly, ``quick`` a few minutes on 2 CPU cores, ``ci`` seconds).
-``apply_overrides`` maps ``--set key=value`` strings (dotted for nested fields, e.g.
-``shield.lr=3e-4``; ``env.FIELD`` for a field of the environment's own config) onto a config,
-with type checking.
+``TrainConfig`` holds everything a run needs (``TrainConfig()`` is the paper's
+Hyperparameters appendix); ``PRESETS`` are named, typed ``Preset`` values (``paper``,
+``paper-regime``, ``quick``, ``ci``), each one ``TrainConfig`` plus the typed variants it takes
+in one domain or for one method there; ``--preset`` defaults to ``DEFAULT_PRESET``
+(``quick``). What each preset sets and why: docs/presets.md. ``apply_overrides`` maps
+``--set key=value`` strings (dotted for nested fields, e.g. ``shield.lr=3e-4`` or
+``shield.network.hidden=64,64``; ``env.FIELD`` for a field of the environment's own config) onto
+a config, with type checking; the keys of older configs (``shield.hidden``, ...) are
+accepted through ``run_dir.MOVED_CONFIG_KEYS``, the one table that also upgrades an old
+``config.json`` (``run_dir.upgrade_config``).
 """
 
 from __future__ import annotations
@@ -12,15 +17,16 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Union
 
-from shieldkit.contract import MIN_MARGIN
-from shieldkit.envs.gridworld import GridworldConfig
-from shieldkit.envs.overcooked import OvercookedConfig
+from shieldkit.contract import DEFAULT_PRESET, MIN_MARGIN
+from shieldkit.envs.spec import ENV_SPECS, TRAINABLE_ENV_IDS
 from shieldkit.errors import ShieldkitError
 from shieldkit.nets import PAPER_HIDDEN
-from shieldkit.shield import ShieldConfig
+from shieldkit.run_dir import MOVED_CONFIG_KEYS, upgrade_config
+from shieldkit.shield import ShieldConfig, ShieldNetConfig
 
 METHODS = ("shielded", "unshielded", "reward-aug", "cegis")
 """Training methods: the learned shield pre-posed (the paper's method), plain MAPPO, MAPPO with
@@ -32,12 +38,6 @@ SHIELDED_METHODS = ("shielded", "cegis")
 
 ADVANTAGE_SCOPES = ("segment", "minibatch")
 """Where MAPPO standardises the advantages (``MappoConfig.advantage_scope``)."""
-
-DEFAULT_LAYOUTS = {"gridworld": "isr", "overcooked": "cramped_room"}
-"""The layout used when none is given."""
-
-ENV_CONFIGS: dict[str, type] = {"gridworld": GridworldConfig, "overcooked": OvercookedConfig}
-"""Each domain's environment config dataclass, whose fields ``--set env.FIELD=VALUE`` sets."""
 
 
 @dataclass(frozen=True)
@@ -159,17 +159,15 @@ class CounterexampleConfig:
     """Gridworlds with ``liveness``: at most this many progress rows per search, from the
     deadlocked states nearest the goal (by their distance over every safe joint action); 0:
     one for every deadlocked state. A shield that blocks the last steps to the goal deadlocks
-    nearly every state at once (ISR K = 3: 72,000 of 74,046), and a row for each would evict
-    the unsafe rows from the store while only those next to the live region can help."""
+    nearly every state at once, and a row for each would evict the unsafe rows from the store
+    while only those next to the live region can help (docs/presets.md)."""
 
     permissive: int = 500
     """Gridworlds: also add, labelled safe, up to this many blocked actions per search that
     the shield could allow without a violation (an action of agent i unsafe with no allowed
     action of another agent: ``counterexamples.gridworld_overblocked``), against the
-    conservativeness that the unsafe rows spread; 0 adds none. Measured on ISR seed 0 at the
-    quick preset: without them the final shield was certified but blocked 37.9% of the safe
-    joint actions (the unsafe rows' push on the F_i generalises to states far from any
-    collision); with 500, 2.4% (the most permissive certified shield blocks 1.8%)."""
+    conservativeness that the unsafe rows spread; 0 adds none (the measurement behind 500:
+    docs/presets.md)."""
 
     final_rounds: int = 20
     """After the last environment step, up to this many more search + shield update rounds,
@@ -181,8 +179,8 @@ class CounterexampleConfig:
     balanced: bool = False
     """Draw the store's rows half from those labelled unsafe and half from those labelled safe
     (progress and over-blocked joint actions) instead of uniformly over all rows. Where one
-    label outnumbers the other (ISR K = 3: tens of thousands of unsafe rows against a few
-    hundred safe ones per search) uniform draws push the shield towards blocking everything."""
+    label outnumbers the other by far, uniform draws push the shield towards blocking
+    everything."""
 
     certify_rounds: int = 0
     """At every search during training that finds something, up to this many extra rounds of
@@ -193,8 +191,8 @@ class CounterexampleConfig:
     certify_deadlocks: bool = False
     """In the certify and final rounds after a search that found deadlocked states, draw the
     store as the regular rounds do (``balanced`` or uniform) instead of its unsafe rows alone,
-    so that those rounds also open the ways out of the deadlocks (ISR K = 3: with unsafe rows
-    alone the rounds that removed the last violations kept 72,000 states deadlocked)."""
+    so that those rounds also open the ways out of the deadlocks (with unsafe rows alone they
+    can remove the last violations and keep the deadlocks: docs/presets.md)."""
 
     act_with_clean: bool = False
     """Mask the policy with the last shield a search found clean (no allowed unsafe joint
@@ -209,8 +207,7 @@ class CounterexampleConfig:
     """Gridworlds: when the final rounds end without a clean search, up to this many rounds of
     ``shieldkit repair``'s fine-tuning of the F_i networks (towards the nearest certified
     sets, every state, each round verified exhaustively; no exception table), kept only if
-    they certify; a search then logs the result (``phase = repair``). 0: none. The last rounds
-    of a K = 3 run leave a handful of violating states that these rounds remove."""
+    they certify; a search then logs the result (``phase = repair``). 0: none."""
 
     min_margin: float = MIN_MARGIN
     """Gridworlds: the final shield should decide every entry at least this far from t and
@@ -221,11 +218,10 @@ class CounterexampleConfig:
     """Overcooked: at every search also this many object configurations of the window's states
     (what the chefs hold, pots, counters, urgency; evenly spaced over the distinct ones) with
     the chefs moved to every reachable pose pair in which some joint action collides
-    (``counterexamples.posed_configurations``; cramped_room has 376 such pairs,
-    coordination_ring 472), searched for allowed unsafe joint actions like the window's
-    states. The window holds only the poses the policy took; these are the collisions of
-    every other chef placement in the same kitchens, which the window search finds only after
-    the policy gets there. 0: the window alone."""
+    (``counterexamples.posed_configurations``), searched for allowed unsafe joint actions like
+    the window's states. The window holds only the poses the policy took; these are the
+    collisions of every other chef placement in the same kitchens, which the window search
+    finds only after the policy gets there. 0: the window alone."""
 
     def __post_init__(self) -> None:
         if self.pose_configurations < 0:
@@ -266,10 +262,11 @@ class TrainConfig:
     """Everything one training run needs; ``config.json`` records it resolved."""
 
     env: str = "gridworld"
-    """Environment id: ``gridworld`` or ``overcooked``."""
+    """Environment id: one of ``envs.spec.TRAINABLE_ENV_IDS`` (``gridworld``, ``overcooked``)."""
 
     layout: str | None = None
-    """Layout name or file; None = the environment's default (isr, cramped_room)."""
+    """Layout name or file; None = the environment's ``EnvSpec.default_layout`` (isr,
+    cramped_room)."""
 
     agents: int = 2
     """K, the number of agents."""
@@ -323,21 +320,22 @@ class TrainConfig:
     """Also write TensorBoard event files to ``<run>/tensorboard``."""
 
     preset: str = "paper"
-    """Name of the preset this config started from (informational)."""
+    """Name of the preset this config started from (informational; ``TrainConfig()`` is the
+    ``paper`` preset's base)."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ShieldkitError(f"unknown method {self.method!r}; methods: {', '.join(METHODS)}")
-        if self.env not in DEFAULT_LAYOUTS:
+        if self.env not in TRAINABLE_ENV_IDS:
             raise ShieldkitError(
-                f"unknown environment {self.env!r}; environments: {', '.join(DEFAULT_LAYOUTS)}"
+                f"unknown environment {self.env!r}; environments: {', '.join(TRAINABLE_ENV_IDS)}"
             )
         _positive(self, "agents", "total_steps", "num_envs", "checkpoint_every")
         if self.horizon is not None and self.horizon <= 0:
             raise ShieldkitError(f"horizon must be positive, got {self.horizon}")
         if self.torch_threads < 0:
             raise ShieldkitError("torch_threads must be >= 0")
-        env_class = ENV_CONFIGS[self.env]
+        env_class = ENV_SPECS[self.env].config_class
         known = {f.name for f in dataclasses.fields(env_class)} - {"horizon"}
         unknown = sorted(set(self.env_config) - known)
         if unknown:
@@ -353,7 +351,7 @@ class TrainConfig:
     @property
     def resolved_layout(self) -> str:
         """The layout actually used (the environment's default when ``layout`` is None)."""
-        return self.layout if self.layout is not None else DEFAULT_LAYOUTS[self.env]
+        return self.layout if self.layout is not None else ENV_SPECS[self.env].default_layout
 
 
 def _positive(obj: object, *names: str) -> None:
@@ -362,19 +360,56 @@ def _positive(obj: object, *names: str) -> None:
             raise ShieldkitError(f"{name} must be positive, got {getattr(obj, name)}")
 
 
+@dataclass(frozen=True)
+class Preset:
+    """A named starting point of ``shieldkit train --preset NAME`` (and ``experiment``): one
+    ``TrainConfig``, and the typed variants it takes in one domain or for one method there
+    (what each sets and why: docs/presets.md)."""
+
+    name: str
+    """``--preset NAME``; also each config's ``preset`` field."""
+
+    config: TrainConfig
+    """The preset in every domain and method without a variant below."""
+
+    domains: Mapping[str, TrainConfig] = field(default_factory=dict)
+    """Env id -> the preset in that domain (for every method without a ``methods`` variant)."""
+
+    methods: Mapping[tuple[str, str], TrainConfig] = field(default_factory=dict)
+    """(env id, method) -> the preset for that method in that domain."""
+
+    def __post_init__(self) -> None:
+        variants = [self.config, *self.domains.values(), *self.methods.values()]
+        if any(v.preset != self.name for v in variants):
+            raise ShieldkitError(f"preset {self.name!r} holds a config of another preset")
+        if any(v.env != env for env, v in self.domains.items()) or any(
+            (v.env, v.method) != key for key, v in self.methods.items()
+        ):
+            raise ShieldkitError(f"preset {self.name!r} files a variant under another key")
+
+    def resolve(self, env: str, method: str | None = None) -> TrainConfig:
+        """The preset for domain ``env`` (and ``method``, when given; None keeps the preset's
+        own, ``shielded``)."""
+        config = self.domains.get(env, self.config)
+        if method is None:
+            return dataclasses.replace(config, env=env)
+        config = self.methods.get((env, method), config)
+        return dataclasses.replace(config, env=env, method=method)
+
+
 PAPER = TrainConfig(preset="paper")
 """The Hyperparameters appendix exactly (B = 16 parallel envs; the paper gives no B)."""
 
 PAPER_REGIME = TrainConfig(
     preset="paper-regime",
     mappo=MappoConfig(center_coef=0.01),
-    shield=ShieldConfig(unsafe_fraction=0.5, stopgrad_denominator=False),
+    shield=ShieldConfig(
+        network=ShieldNetConfig(stopgrad_denominator=False),
+        unsafe_fraction=0.5,
+    ),
 )
-"""The paper's preset with two readings of details it leaves open (half of the shield's
-sequences drawn around unsafe transitions; the true gradient through the max of the F_i
-normalisation, not footnote 2's stop-gradient) and one loss it does not have
-(``mappo.center_coef``, against the policy collapse those two readings cause): the closest to
-the paper's claims that its sizes reach here (reports/paper_regime/, docs/presets.md)."""
+"""The paper's preset with two readings of details it leaves open and one loss it does not
+have (docs/presets.md, "paper-regime")."""
 
 QUICK = TrainConfig(
     preset="quick",
@@ -383,14 +418,14 @@ QUICK = TrainConfig(
     checkpoint_every=50_000,
     mappo=MappoConfig(hidden=(128, 128), center_coef=0.01),
     shield=ShieldConfig(
-        hidden=(128, 128),
+        network=ShieldNetConfig(
+            hidden=(128, 128), stopgrad_denominator=False, argmax_gradient=True
+        ),
         lr=5e-4,
         updates_per_round=50,
         unsafe_fraction=0.5,
         unsafe_priority=2.0,
         d_leak=0.02,
-        stopgrad_denominator=False,
-        argmax_gradient=True,
     ),
     counterexamples=CounterexampleConfig(
         every=5,
@@ -404,11 +439,32 @@ QUICK = TrainConfig(
         act_with_clean=True,
     ),
 )
-"""A few minutes on 2 CPU cores: 128-128 networks, 3e5 steps, and a shield trained harder
-(lr, updates per round, draws around unsafe transitions, ``d_leak``, the true gradient of the
-normalisation) plus ``mappo.center_coef``, and the ``cegis`` search certifying at every
-search; each difference and its measured reason is in docs/presets.md."""
+"""A few minutes on 2 CPU cores: 128-128 networks, 3e5 steps, a shield trained harder and the
+``cegis`` search certifying at every search (docs/presets.md, "quick")."""
 
+QUICK_OVERCOOKED = dataclasses.replace(
+    QUICK, env="overcooked", shield=dataclasses.replace(QUICK.shield, unsafe_fraction=1.0)
+)
+"""``quick`` on Overcooked: every shield sequence drawn around an unsafe transition."""
+
+QUICK_GRIDWORLD_CEGIS = dataclasses.replace(
+    QUICK,
+    method="cegis",
+    counterexamples=dataclasses.replace(QUICK.counterexamples, final_repair=5),
+)
+"""``quick`` ``cegis`` on a gridworld: up to 5 rounds of repair's fine-tuning at the end."""
+
+QUICK_OVERCOOKED_CEGIS = dataclasses.replace(
+    QUICK_OVERCOOKED,
+    method="cegis",
+    counterexamples=dataclasses.replace(QUICK_OVERCOOKED.counterexamples, pose_configurations=8),
+    shield=dataclasses.replace(
+        QUICK_OVERCOOKED.shield,
+        network=dataclasses.replace(QUICK_OVERCOOKED.shield.network, min_gradient="split"),
+    ),
+)
+"""``quick`` ``cegis`` on Overcooked: 8 posed object configurations per search, and a tie in
+min_i F_i shares its gradient."""
 
 CI = TrainConfig(
     preset="ci",
@@ -417,56 +473,40 @@ CI = TrainConfig(
     horizon=50,
     checkpoint_every=1_000,
     mappo=MappoConfig(hidden=(32, 32), updates=4, batch_sequences=8, episodes_per_update=8),
-    shield=ShieldConfig(hidden=(32, 32), updates_per_round=2, batch_sequences=8),
+    shield=ShieldConfig(
+        network=ShieldNetConfig(hidden=(32, 32)), updates_per_round=2, batch_sequences=8
+    ),
     counterexamples=CounterexampleConfig(
         every=1, fraction=0.25, capacity=2_000, window=500, permissive=100, final_rounds=2
     ),
 )
 """Seconds: tiny networks, few updates, horizon 50, 3,000 steps; for tests and smoke runs."""
 
-PRESETS: dict[str, TrainConfig] = {
-    "paper": PAPER,
-    "paper-regime": PAPER_REGIME,
-    "quick": QUICK,
-    "ci": CI,
-}
-"""Named presets selectable with ``--preset``."""
-
-DOMAIN_OVERRIDES: dict[tuple[str, str], tuple[str, ...]] = {
-    ("quick", "overcooked"): ("shield.unsafe_fraction=1.0",),
-}
-"""``--set`` items that a preset applies in one domain, keyed by (preset, env): quick on
-Overcooked draws every shield sequence around an unsafe transition (why: docs/presets.md)."""
-
-METHOD_OVERRIDES: dict[tuple[str, str, str], tuple[str, ...]] = {
-    ("quick", "gridworld", "cegis"): ("counterexamples.final_repair=5",),
-    ("quick", "overcooked", "cegis"): (
-        "counterexamples.pose_configurations=8",
-        "shield.min_gradient=split",
+PRESETS: dict[str, Preset] = {
+    "paper": Preset("paper", PAPER),
+    "paper-regime": Preset("paper-regime", PAPER_REGIME),
+    "quick": Preset(
+        "quick",
+        QUICK,
+        domains={"overcooked": QUICK_OVERCOOKED},
+        methods={
+            ("gridworld", "cegis"): QUICK_GRIDWORLD_CEGIS,
+            ("overcooked", "cegis"): QUICK_OVERCOOKED_CEGIS,
+        },
     ),
+    "ci": Preset("ci", CI),
 }
-"""``--set`` items that a preset applies to one method in one domain, keyed by (preset, env,
-method), after DOMAIN_OVERRIDES. Quick ``cegis`` on a gridworld ends, when its final rounds
-leave the shield uncertified, with up to 5 rounds of ``shieldkit repair``'s fine-tuning (ISR
-K = 2 runs end certified without them; K = 3 runs need them). Quick ``cegis`` on Overcooked
-also searches 8 object configurations of the window with the chefs at every near-collision
-pose pair, and shares the gradient of a tie in min_i F_i, without which the many posed unsafe
-rows lowered chef 0 alone until it had one action left (why: docs/presets.md; the paper's
-``shielded`` method keeps ``first``)."""
+"""Named presets selectable with ``--preset`` (default ``DEFAULT_PRESET``)."""
 
 
-def preset_config(name: str, env: str, method: str | None = None) -> TrainConfig:
-    """Preset ``name`` for domain ``env`` (and ``method``, when given): PRESETS[name] with
-    ``env`` (and ``method``) set, then the preset's DOMAIN_OVERRIDES for that domain and its
-    METHOD_OVERRIDES for that method. ShieldkitError for an unknown preset."""
+def preset_config(
+    name: str = DEFAULT_PRESET, env: str = "gridworld", method: str | None = None
+) -> TrainConfig:
+    """Preset ``name`` (default ``DEFAULT_PRESET``) for domain ``env`` (and ``method``, when
+    given): ``Preset.resolve``. ShieldkitError for an unknown preset."""
     if name not in PRESETS:
         raise ShieldkitError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
-    config = dataclasses.replace(PRESETS[name], env=env)
-    items = list(DOMAIN_OVERRIDES.get((name, env), ()))
-    if method is not None:
-        config = dataclasses.replace(config, method=method)
-        items += METHOD_OVERRIDES.get((name, env, method), ())
-    return apply_overrides(config, items)
+    return PRESETS[name].resolve(env, method)
 
 
 # -- --set KEY=VALUE ------------------------------------------------------------------------
@@ -484,6 +524,38 @@ def config_to_dict(config: Any) -> dict[str, Any]:
         else:
             out[f.name] = value
     return out
+
+
+def config_from_dict(data: dict[str, Any]) -> TrainConfig:
+    """The ``TrainConfig`` of a ``config_to_dict`` dict (a run's ``config.json``), old keys
+    moved first (``run_dir.upgrade_config``); a field the dict lacks keeps its default.
+    ShieldkitError for an unknown key or a value the config rejects (lists become tuples; the
+    values are not otherwise converted)."""
+    return _from_dict(TrainConfig, upgrade_config(data), "")
+
+
+def _from_dict(cls: type, data: Any, prefix: str) -> Any:
+    where = prefix.rstrip(".") or "config"
+    if not isinstance(data, dict):
+        raise ShieldkitError(f"config key {where!r} must be an object")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ShieldkitError(f"unknown config key {prefix + unknown[0]!r}")
+    values: dict[str, Any] = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            values[name] = _from_dict(typing.cast(type, hint), value, f"{prefix}{name}.")
+        elif isinstance(value, list):
+            values[name] = tuple(value)
+        else:
+            values[name] = value
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise ShieldkitError(f"bad config {where}: {exc}") from None
 
 
 def _parse_bool(text: str) -> bool:
@@ -522,7 +594,7 @@ def _parse_value(text: str, hint: Any) -> Any:
 def _set_env_field(config: TrainConfig, name: str, text: str, full: str) -> TrainConfig:
     """``env.FIELD=VALUE``: parse VALUE as that field of the domain's environment config and
     record it in ``TrainConfig.env_config`` (validated by TrainConfig itself)."""
-    env_class = ENV_CONFIGS[config.env]
+    env_class = ENV_SPECS[config.env].config_class
     hints = typing.get_type_hints(env_class)
     if name not in hints or name == "horizon":
         known = ", ".join(sorted(set(hints) - {"horizon"}))
@@ -561,7 +633,8 @@ def _set_path(config: Any, path: list[str], text: str, full: str) -> Any:
 
 
 def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """Apply ``KEY=VALUE`` strings in order; nested keys are dotted (``mappo.lr=3e-4``).
+    """Apply ``KEY=VALUE`` strings in order; nested keys are dotted (``mappo.lr=3e-4``), and a
+    key of an older config (``shield.hidden``) means its new place (``MOVED_CONFIG_KEYS``).
 
     Raises ShieldkitError for a malformed item, an unknown key (listing the known ones), a
     value of the wrong type, or a value the config rejects.
@@ -570,5 +643,6 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
         key, sep, text = item.partition("=")
         if not sep or not key.strip():
             raise ShieldkitError(f"--set expects KEY=VALUE, got {item!r}")
-        config = _set_path(config, key.strip().split("."), text, key.strip())
+        key = key.strip()
+        config = _set_path(config, MOVED_CONFIG_KEYS.get(key, key).split("."), text, key)
     return config

@@ -43,9 +43,22 @@ DEFAULT_CONFIGURATIONS = 64
 """``--configurations`` of ``verify --method position``: object configurations per chef
 placement."""
 
+DEFAULT_REPAIR_ROUNDS = 5
+"""``--rounds`` of ``repair``: fine-tuning rounds before the exception table
+(``RepairConfig.rounds``)."""
+
+DEFAULT_REPAIR_STEPS = 100
+"""``--steps`` of ``repair``: Adam steps per fine-tuning round
+(``RepairConfig.steps_per_round``)."""
+
 MIN_MARGIN = 1e-3
 """``--min-margin`` of ``repair``: the smallest |F_i - t| that ``shieldkit repair`` and the
 ``cegis`` method's final repair aim for (``RepairConfig.min_margin``,
 ``CounterexampleConfig.min_margin``): 15-20x the float error bound of the ci and quick shields
 on ISR (``verify.numerics``: 4.5e-5 to 6.5e-5), so a decision that passes it is also robust to
 arithmetic somewhat sloppier than binary32's."""
+
+DEFAULT_PRESET = "quick"
+"""``--preset`` of ``train`` and ``experiment`` (and the demo's): the one default preset
+(docs/presets.md says why; ``TrainConfig()`` itself holds the paper's values, the ``paper``
+preset)."""

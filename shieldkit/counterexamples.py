@@ -606,10 +606,9 @@ def overcooked_positions(layout: Any, state: np.ndarray) -> np.ndarray:
 
 def overcooked_joint_actions() -> np.ndarray:
     """Every joint action of the two chefs, int64 [A^2, 2], chef 0's action major."""
-    from shieldkit.envs.overcooked import NUM_ACTIONS
+    from shieldkit.envs.spec import env_spec
 
-    grid = np.meshgrid(np.arange(NUM_ACTIONS), np.arange(NUM_ACTIONS), indexing="ij")
-    return np.stack(grid, axis=-1).reshape(-1, 2).astype(np.int64)
+    return env_spec("overcooked").joint_actions(2)
 
 
 def _colliding_joint_actions(layout: Any, positions: np.ndarray) -> np.ndarray:

@@ -26,11 +26,13 @@ from dataclasses import asdict
 from pathlib import Path
 
 from shieldkit.config import preset_config
+from shieldkit.contract import DEFAULT_PRESET
 from shieldkit.errors import ShieldkitError
 from shieldkit.fileio import atomic_write_text
 
-DEMO_PRESET = "quick"
-"""The preset the demo trains with (3e5 steps: about 2.5 minutes here)."""
+DEMO_PRESET = DEFAULT_PRESET
+"""The preset the demo trains with, the default one (quick: 3e5 steps, about 2.5 minutes
+here)."""
 
 
 def _say(text: str) -> None:

@@ -40,7 +40,13 @@ from typing import Any
 
 import numpy as np
 
-from shieldkit.contract import EXIT_OK, EXIT_VIOLATION, MIN_MARGIN
+from shieldkit.contract import (
+    DEFAULT_REPAIR_ROUNDS,
+    DEFAULT_REPAIR_STEPS,
+    EXIT_OK,
+    EXIT_VIOLATION,
+    MIN_MARGIN,
+)
 from shieldkit.envs.gridworld import (
     NUM_ACTIONS,
     Layout,
@@ -63,10 +69,10 @@ whole-space query applies, else ``exhaustive``."""
 class RepairConfig:
     """How ``repair`` fine-tunes a learned shield before it falls back to exceptions."""
 
-    rounds: int = 5
+    rounds: int = DEFAULT_REPAIR_ROUNDS
     """Fine-tuning rounds, each followed by an exhaustive verification (0: no fine-tuning,
     straight to the exception table)."""
-    steps_per_round: int = 100
+    steps_per_round: int = DEFAULT_REPAIR_STEPS
     """Full-batch Adam steps per round (every state of the layout in each step)."""
     lr: float = 3e-4
     """Adam learning rate of the fine-tuning."""

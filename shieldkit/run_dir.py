@@ -12,6 +12,7 @@ episode, ``metric_columns``), ``checkpoint.pt`` and ``manifest.json`` (resumable
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 from pathlib import Path
@@ -48,6 +49,7 @@ __all__ = [
     "CONFIG_FILE",
     "DIAGNOSTICS_FILE",
     "METRICS_FILE",
+    "MOVED_CONFIG_KEYS",
     "POLICY_COLUMNS",
     "POLICY_FILENAME",
     "RESUMABLE_CHANGES",
@@ -62,6 +64,7 @@ __all__ = [
     "metric_columns",
     "read_config",
     "read_metrics",
+    "upgrade_config",
 ]
 
 POLICY_COLUMNS = ("loss_policy", "loss_ppo", "entropy", "loss_value", "loss_us")
@@ -83,6 +86,39 @@ RESUMABLE_CHANGES = frozenset({"total_steps", "stop_at_steps", "progress", "tens
 WHOLE_VALUE_FIELDS = frozenset({"env_config"})
 """Dict-valued config fields compared as a whole on resume: a key one side lacks is a change
 (an environment override added or dropped), not a field added to the code since."""
+
+
+MOVED_CONFIG_KEYS: dict[str, str] = {
+    f"shield.{name}": f"shield.network.{name}"
+    for name in ("hidden", "threshold", "stopgrad_denominator", "argmax_gradient", "min_gradient")
+}
+"""Dotted config keys that moved: old key -> new key. A ``config.json`` (or a checkpoint's
+config) written before ``ShieldConfig.network`` existed holds ``shield.hidden`` and the other
+network fields flat in ``shield``; ``upgrade_config`` moves them, and ``--set`` accepts the old
+keys (``config.apply_overrides``). The one table of both."""
+
+
+def upgrade_config(saved: dict[str, Any]) -> dict[str, Any]:
+    """A saved config dict (``config.json``, a checkpoint's config) with every key of
+    ``MOVED_CONFIG_KEYS`` moved to its new place (a copy; a config already in today's shape
+    comes back equal). The one compatibility path of old run directories."""
+    out = copy.deepcopy(saved)
+    for old, new in MOVED_CONFIG_KEYS.items():
+        *old_path, old_name = old.split(".")
+        parent: Any = out
+        for key in old_path:
+            parent = parent.get(key) if isinstance(parent, dict) else None
+        if not isinstance(parent, dict) or old_name not in parent:
+            continue
+        value = parent.pop(old_name)
+        *new_path, new_name = new.split(".")
+        target: Any = out
+        for key in new_path:
+            target = target.setdefault(key, {})
+            if not isinstance(target, dict):
+                raise ShieldFileError(f"config key {key!r} is not an object; cannot move {old}")
+        target.setdefault(new_name, value)
+    return out
 
 
 def metric_columns(agents: int) -> list[str]:
@@ -118,8 +154,8 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
 
 
 def read_config(run_dir: Path) -> dict[str, Any] | None:
-    """The run's ``config.json`` (None when it has none); ShieldFileError naming the file when
-    it is not a JSON object."""
+    """The run's ``config.json`` in today's shape (``upgrade_config``; None when it has none);
+    ShieldFileError naming the file when it is not a JSON object."""
     path = run_dir / CONFIG_FILE
     if not path.is_file():
         return None
@@ -127,7 +163,10 @@ def read_config(run_dir: Path) -> dict[str, Any] | None:
     config = read_json(path, "run config", allow_nonfinite=True)
     if not isinstance(config, dict):
         raise ShieldFileError(f"{path}: not a run config (not a JSON object)")
-    return config
+    try:
+        return upgrade_config(config)
+    except ShieldFileError as exc:
+        raise ShieldFileError(f"{path}: {exc}") from None
 
 
 def config_additions(

@@ -10,7 +10,7 @@ Shapes: B states (or envs), K agents, A actions per agent, S state features.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar, cast
 
 import numpy as np
@@ -44,25 +44,33 @@ MIN_GRADIENTS = ("first", "split")
 class ShieldNetConfig:
     """The network of a learned shield: what ``LearnedShield`` needs to build and evaluate it
     (a shield file records ``hidden`` and ``threshold``; the gradient flags change only how it
-    trains, never its values)."""
+    trains, never its values). ``ShieldConfig.network`` (``--set shield.network.FIELD=...``)."""
 
     hidden: tuple[int, ...] = PAPER_HIDDEN
     """Hidden layer sizes of F_i* and D (paper: 1024-1024-256, ReLU, Xavier normal)."""
 
     threshold: float = 0.5
-    """t in H_i(s) = {a_i : F_i(s, a_i) > t} (Section 3.1, t = 0.5)."""
+    """t in H_i(s) = {a_i : F_i(s, a_i) > t}; must lie in (eps_f, 1) (Section 3.1, t = 0.5)."""
 
     stopgrad_denominator: bool = True
-    """No gradient through the max of the normalisation (footnote 2 of Section 3.1.2);
-    ``ShieldConfig.stopgrad_denominator``."""
+    """No gradient through the max of the normalisation (footnote 2 of Section 3.1.2). With it,
+    the pseudo-gradient keeps pushing the argmax logit although its F_i stays exactly 1, and
+    the logits drift (docs/presets.md); False trains the same function with its true gradient.
+    Values are identical either way."""
 
     argmax_gradient: bool = False
-    """With ``stopgrad_denominator`` False, the paper's gradient at the largest logit's entry;
-    ``ShieldConfig.argmax_gradient``."""
+    """With ``stopgrad_denominator`` False: give the entry of the largest logit the paper's
+    gradient (its denominator stopped). Its true gradient is exactly 0 (F_i = x_max / x_max),
+    so when every agent's most-safe action collides jointly, the unsafe target reaches no
+    parameter and the shield keeps permitting the collision. False: the true gradient."""
 
     min_gradient: str = "first"
-    """Which agents of a tie in min_i F_i(s, a_i) receive its gradient;
-    ``ShieldConfig.min_gradient``."""
+    """Where the gradient of min_i F_i(s, a_i) goes when several agents tie for the min (the
+    paper does not say): ``first``, all of it to the first of them (torch.min's rule, what
+    shieldkit always did); ``split``, evenly to all of them (torch.amin's rule). Ties are the
+    common case, not an edge: each agent's most-safe action has F_i = 1.0 exactly, so an unsafe
+    joint action of most-safe actions ties all K agents at 1.0, and under ``first`` its unsafe
+    target only ever lowers agent 0's F_0. Values are identical either way."""
 
     def __post_init__(self) -> None:
         if self.min_gradient not in MIN_GRADIENTS:
@@ -80,13 +88,10 @@ class ShieldNetConfig:
 class ShieldConfig:
     """Hyperparameters of the learned shield (paper defaults, Section 4.1 and Hyperparameters):
     its network (``network``: hidden sizes, threshold, gradient flags) and its training (the
-    rest). One flat dataclass, so that ``config.json`` keeps its keys (``shield.hidden``, ...)."""
+    rest)."""
 
-    hidden: tuple[int, ...] = PAPER_HIDDEN
-    """Hidden layer sizes of F_i* and D (paper: 1024-1024-256, ReLU, Xavier normal)."""
-
-    threshold: float = 0.5
-    """t in H_i(s) = {a_i : F_i(s, a_i) > t}; must lie in (eps_f, 1) (Section 3.1, t = 0.5)."""
+    network: ShieldNetConfig = field(default_factory=ShieldNetConfig)
+    """The network F_i*, D and its threshold t (what ``LearnedShield`` takes)."""
 
     eps_f: float = 0.01
     """Training target of F for unsafe joint actions instead of 0 (Section 4.1)."""
@@ -122,26 +127,6 @@ class ShieldConfig:
     buffer_capacity: int = 2_000_000
     """Transitions kept in the replay buffer; the newest are kept when it is full."""
 
-    stopgrad_denominator: bool = True
-    """No gradient through the max of the normalisation (footnote 2 of Section 3.1.2). With it,
-    the pseudo-gradient keeps pushing the argmax logit although its F_i stays exactly 1, and
-    the logits drift (we measured |F_i*| in the thousands on the supervised check); False
-    trains the same function with its true gradient. Values are identical either way."""
-
-    argmax_gradient: bool = False
-    """With ``stopgrad_denominator`` False: give the entry of the largest logit the paper's
-    gradient (its denominator stopped). Its true gradient is exactly 0 (F_i = x_max / x_max),
-    so when every agent's most-safe action collides jointly, the unsafe target reaches no
-    parameter and the shield keeps permitting the collision. False: the true gradient."""
-
-    min_gradient: str = "first"
-    """Where the gradient of min_i F_i(s, a_i) goes when several agents tie for the min (the
-    paper does not say): ``first``, all of it to the first of them (torch.min's rule, what
-    shieldkit always did); ``split``, evenly to all of them (torch.amin's rule). Ties are the
-    common case, not an edge: each agent's most-safe action has F_i = 1.0 exactly, so an unsafe
-    joint action of most-safe actions ties all K agents at 1.0, and under ``first`` its unsafe
-    target only ever lowers agent 0's F_0. Values are identical either way."""
-
     unsafe_fraction: float = 0.0
     """Fraction of each minibatch's sequences drawn around an unsafe transition; 0 samples
     uniformly, as the paper does. Not in the paper: it helps when unsafe transitions are rare
@@ -164,24 +149,13 @@ class ShieldConfig:
     min_i F_i on every sample early in training and never receives a gradient again, like a
     dead ReLU. Too large a coefficient blocks the agents in (docs/presets.md)."""
 
-    @property
-    def network(self) -> ShieldNetConfig:
-        """The network part: what ``LearnedShield`` takes."""
-        return ShieldNetConfig(
-            hidden=self.hidden,
-            threshold=self.threshold,
-            stopgrad_denominator=self.stopgrad_denominator,
-            argmax_gradient=self.argmax_gradient,
-            min_gradient=self.min_gradient,
-        )
-
     def __post_init__(self) -> None:
         if self.d_leak < 0.0:
             raise ShieldkitError(f"shield d_leak must be >= 0, got {self.d_leak}")
-        if not 0.0 <= self.eps_f < self.threshold < 1.0:
+        if not 0.0 <= self.eps_f < self.network.threshold < 1.0:
             raise ShieldkitError(
                 f"shield config needs 0 <= eps_f < threshold < 1, got eps_f={self.eps_f}, "
-                f"threshold={self.threshold}"
+                f"threshold={self.network.threshold}"
             )
         if self.update_unit not in SHIELD_UPDATE_UNITS:
             raise ShieldkitError(
@@ -194,7 +168,6 @@ class ShieldConfig:
             )
         if self.unsafe_priority < 0.0:
             raise ShieldkitError(f"shield unsafe_priority must be >= 0, got {self.unsafe_priority}")
-        _ = self.network  # builds the network part, which checks the hidden sizes
         for name in (
             "update_every",
             "updates_per_round",
@@ -213,7 +186,7 @@ def network_config(config: ShieldNetConfig | ShieldConfig) -> ShieldNetConfig:
 
 def shield_architecture(config: ShieldNetConfig | ShieldConfig) -> dict[str, Any]:
     """The ``architecture`` entry of a ShieldMeta for a LearnedShield built with ``config``."""
-    return {"hidden": list(config.hidden), "posact": POSACT}
+    return {"hidden": list(network_config(config).hidden), "posact": POSACT}
 
 
 def log_posact(logits: torch.Tensor) -> torch.Tensor:

@@ -119,22 +119,22 @@ def shield_loss(
         # The other agents' F_i can never be the min (F_i <= 1 < 2): the target reaches only
         # the named agents.
         f_fit = torch.where(batch.target_agents, f_taken, torch.full_like(f_taken, 2.0))
-        fitted = mix_safety(d, f_fit, config.min_gradient)
+        fitted = mix_safety(d, f_fit, config.network.min_gradient)
     leak_excluded = batch.unsafe
     if batch.allow is not None:
-        fitted = torch.where(batch.allow, least_safety(f_fit, config.min_gradient), fitted)
+        fitted = torch.where(batch.allow, least_safety(f_fit, config.network.min_gradient), fitted)
         leak_excluded = batch.unsafe | batch.allow
     loss_f = mse_safety_loss(fitted, target)
-    loss_det = determinism_loss(f_taken, config.threshold, config.eps_f)
+    loss_det = determinism_loss(f_taken, config.network.threshold, config.eps_f)
     loss_nr = nonredundancy_loss(f_taken, d)
     loss = loss_f + config.alpha_det * loss_det + config.alpha_nr * loss_nr
     if config.d_leak:
         loss = loss + config.d_leak * d_leak_loss(F, f_taken, d, leak_excluded)
     with torch.no_grad():
-        predicted_safe = F > config.threshold
+        predicted_safe = F > config.network.threshold
         unsafe = batch.unsafe
         safe = ~unsafe
-        allowed = safety > config.threshold
+        allowed = safety > config.network.threshold
         stats = {
             "shield_loss": float(loss.detach()),
             "shield_loss_f": float(loss_f.detach()),
@@ -351,7 +351,7 @@ def shield_diagnostics(
             rows = slice(start, start + chunk)
             batch = buffer.gather(envs[rows], steps[rows]).to(shield.device)
             F, _, _ = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
-            false_safe += int((F > config.threshold).sum())
+            false_safe += int((F > config.network.threshold).sum())
         held = len(buffer)
         out = {"unsafe_held": float(envs.size), "false_safe_held": _ratio(false_safe, envs.size)}
         if held == 0:

@@ -92,6 +92,7 @@ from shieldkit.run_dir import (
     config_changes,
     metric_columns,
     read_config,
+    upgrade_config,
 )
 from shieldkit.shield import allowed_actions
 from shieldkit.untrusted import parse_json
@@ -321,7 +322,7 @@ class Trainer:
             num_actions=env.num_actions,
             obs_dim=env.obs_dim,
             state_dim=env.state_dim,
-            threshold=cfg.shield.threshold,
+            threshold=cfg.shield.network.threshold,
             env_config=_env_config_dict(env),
             architecture=shield_architecture(cfg.shield),
         )
@@ -384,6 +385,7 @@ class Trainer:
             where = str(config_path.parent)
         else:
             where = str(config_path.parent / CHECKPOINT_FILE)
+            saved = upgrade_config(saved)
         changed = config_changes(saved, resolved)
         if changed:
             raise ShieldkitError(

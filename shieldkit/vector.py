@@ -27,6 +27,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from shieldkit.envs.registry import make
+from shieldkit.envs.spec import env_spec
 from shieldkit.shield_meta import Shield
 
 
@@ -67,7 +68,7 @@ class ShieldedVecEnv(VectorEnv):
         self.envs, self.agents = vec.num_envs, vec.num_agents
         self.num_envs = self.envs * self.agents
         self._threshold = 0.5 if shield is None else float(shield.meta.threshold)
-        high = 255 if env_id == "overcooked" else 1
+        high = env_spec(env_id).obs_high
         width = vec.obs_dim + (self.agents if agent_id else 0)
         self.single_observation_space = spaces.Box(0, high, (width,), dtype=np.uint8)
         self.single_action_space = spaces.Discrete(vec.num_actions)

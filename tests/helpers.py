@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from shieldkit.envs.gridworld import load_layout, obs_dim
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_meta import ShieldMeta
 
 
@@ -17,7 +17,7 @@ def isr_learned_shield(
     """A LearnedShield for ISR with K = ``agents``, random weights from ``seed`` (observation
     size ``dim``, default the layout's), ``freeze_on_goal`` on."""
     isr = load_layout("isr")
-    config = ShieldConfig(hidden=hidden)
+    config = ShieldConfig(network=ShieldNetConfig(hidden=hidden))
     d = obs_dim(isr, agents) if dim is None else dim
     meta = ShieldMeta(
         env_id="gridworld", layout="isr", layout_text=isr.text, agents=agents, num_actions=5,

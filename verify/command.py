@@ -36,6 +36,7 @@ from shieldkit.contract import (
     EXIT_OK,
     EXIT_VIOLATION,
 )
+from shieldkit.envs.spec import ENV_SPECS
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.run_dir import CONFIG_FILE, read_config
 from shieldkit.shield_io import Shield, load_shield
@@ -43,6 +44,7 @@ from shieldkit.verify.evaluation import check_shield_fits, shield_layout
 from shieldkit.verify.results import (
     VerificationResult,
     by_state,
+    coordinates,
     describe_joint_action,
     verdict,
 )
@@ -108,7 +110,8 @@ def load_for_verify(path: str | Path, runtime: str | None = None) -> Shield:
         return shield  # it reads any K on any map: the map and K come with the check
     # What the file says about its environment is input too: a problem names the file.
     env = shield.meta.env_id
-    if env not in ("gridworld", "overcooked"):
+    spec = ENV_SPECS.get(env)
+    if spec is None or spec.verify_method == "compositional":
         raise ShieldFileError(f"{p}: cannot verify a shield for environment {env!r}")
     if env == "gridworld":
         try:
@@ -175,7 +178,8 @@ def verify_shield(
     it."""
     env = shield.meta.env_id
     if method is None:
-        method = "sampled" if env == "overcooked" else "exhaustive"
+        spec = ENV_SPECS.get(env)
+        method = spec.verify_method if spec is not None else "exhaustive"
     if method not in ALL_METHODS:
         raise ShieldkitError(f"unknown method {method!r}: use one of {', '.join(ALL_METHODS)}")
     if env == "overcooked":
@@ -299,7 +303,7 @@ def _plural(n: int, word: str) -> str:
 
 def summary_lines(result: VerificationResult) -> list[str]:
     """A short human-readable summary of a result (what ``shieldkit verify`` prints)."""
-    coords = "(x, y)" if result.env == "overcooked" else "(row, col)"
+    coords = coordinates(result.env)
     lines = [
         f"shield      {result.env} / {result.layout} / K={result.agents}, method {result.method}",
         f"states      {result.states_checked:,} checked, {result.joint_actions_checked:,} joint "

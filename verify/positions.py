@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from shieldkit.contract import DEFAULT_CONFIGURATIONS, DEFAULT_EPISODES, DEFAULT_MAX_VIOLATIONS
+from shieldkit.envs.base import joint_action_grid
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield_io import Shield
 from shieldkit.verify.results import EmptySet, VerificationResult, Violation, positions_key
@@ -189,7 +190,7 @@ def verify_positions(
     positions, orientations = reachable_poses(shield, seed)
     p = len(positions)
     a = NUM_ACTIONS
-    joint = np.stack(np.meshgrid(np.arange(a), np.arange(a), indexing="ij"), -1).reshape(-1, 2)
+    joint = joint_action_grid(a, 2)
     kind = collision_kind(
         layout,
         np.repeat(positions[:, None], len(joint), axis=1),

@@ -35,6 +35,7 @@ from shieldkit.verify.results import (
     VerificationResult,
     action_names,
     by_state,
+    coordinates,
     describe_joint_action,
     verdict,
 )
@@ -490,7 +491,7 @@ def listed_note(result: VerificationResult) -> list[str]:
 def legend_line(result: VerificationResult) -> str:
     """How to read positions and actions."""
     names = ", ".join(f"{i} {name}" for i, name in enumerate(action_names(result.env)))
-    coords = "(x, y)" if result.env == "overcooked" else "(row, col)"
+    coords = coordinates(result.env)
     return f"Positions are {coords} of agent 0, 1, ...; actions: {names}."
 
 

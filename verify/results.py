@@ -40,6 +40,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from shieldkit.envs.spec import ENV_SPECS
 from shieldkit.verify.numerics import Numerics
 
 Positions = tuple[tuple[int, int], ...]
@@ -491,16 +492,18 @@ class VerificationResult:
         return atomic_write_text(target, json.dumps(self.to_json(), indent=2) + "\n")
 
 
-GRIDWORLD_ACTIONS = ("stay", "up", "down", "left", "right")
-"""Gridworld action names (0..4); positions are (row, col)."""
-
-OVERCOOKED_ACTIONS = ("north", "south", "east", "west", "stay", "interact")
-"""Overcooked action names (0..5); positions are (x, y)."""
-
-
 def action_names(env: str) -> tuple[str, ...]:
-    """The action names of an environment, by action index."""
-    return OVERCOOKED_ACTIONS if env == "overcooked" else GRIDWORLD_ACTIONS
+    """The action names of an environment, by action index (its ``EnvSpec``; none for an
+    environment shieldkit does not know, whose actions are then written as numbers)."""
+    spec = ENV_SPECS.get(env)
+    return spec.action_names if spec is not None else ()
+
+
+def coordinates(env: str) -> str:
+    """How the reports write a position of ``env``: ``(row, col)`` or ``(x, y)`` (its
+    ``EnvSpec``; ``(row, col)`` for an environment shieldkit does not know)."""
+    spec = ENV_SPECS.get(env)
+    return spec.coordinates if spec is not None else "(row, col)"
 
 
 def describe_joint_action(env: str, joint_action: Any) -> str:

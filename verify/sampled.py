@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from shieldkit.contract import DEFAULT_EPISODES
+from shieldkit.envs.base import joint_action_grid
 from shieldkit.envs.overcooked import OvercookedState, OvercookedVecEnv
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield_io import Shield
@@ -203,7 +204,7 @@ def verify_sampled(
 
     t = float(meta.threshold)
     a = NUM_ACTIONS
-    joint = np.stack(np.meshgrid(np.arange(a), np.arange(a), indexing="ij"), -1).reshape(-1, 2)
+    joint = joint_action_grid(a, 2)
     n = len(states)
     violations: list[Violation] = []
     empties: list[EmptySet] = []

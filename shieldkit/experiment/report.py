@@ -141,8 +141,9 @@ def write_report(
 def _hidden_summary(configs: dict[str, Any]) -> str:
     found = set()
     for cfg in configs.values():
-        for key in ("policy", "shield"):
-            sub = cfg.get(key, {})
+        shield = cfg.get("shield", {})
+        network = shield.get("network", {}) if isinstance(shield, dict) else {}
+        for sub in (cfg.get("policy", {}), network):
             if isinstance(sub, dict) and "hidden" in sub:
                 found.add("-".join(str(h) for h in sub["hidden"]))
         if "hidden" in cfg:

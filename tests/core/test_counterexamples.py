@@ -24,7 +24,7 @@ from shieldkit.counterexamples import (
 from shieldkit.envs.gridworld import NUM_ACTIONS, enumerate_states, load_layout, unsafe
 from shieldkit.errors import ShieldkitError
 from shieldkit.replay import ReplayBuffer
-from shieldkit.shield import ShieldConfig
+from shieldkit.shield import ShieldConfig, ShieldNetConfig
 from shieldkit.shield_losses import sample_minibatch, store_sequences
 from shieldkit.table import TableShield, stay_only
 
@@ -177,7 +177,9 @@ def _filled_buffer(steps: int = 40, envs: int = 4) -> ReplayBuffer:
 def test_minibatches_draw_the_configured_fraction_from_the_store(
     fraction: float, sequences: int
 ) -> None:
-    config = ShieldConfig(hidden=(8,), batch_sequences=sequences, sequence_length=5)
+    config = ShieldConfig(
+        network=ShieldNetConfig(hidden=(8,)), batch_sequences=sequences, sequence_length=5
+    )
     store = CounterexampleStore(50, K, OBS, S)
     store.add(_rows(list(range(30))), found=0)
     batch = sample_minibatch(
@@ -189,7 +191,12 @@ def test_minibatches_draw_the_configured_fraction_from_the_store(
 
 
 def test_without_store_rows_the_minibatch_is_exactly_the_papers() -> None:
-    config = ShieldConfig(hidden=(8,), batch_sequences=6, sequence_length=5, unsafe_fraction=0.5)
+    config = ShieldConfig(
+        network=ShieldNetConfig(hidden=(8,)),
+        batch_sequences=6,
+        sequence_length=5,
+        unsafe_fraction=0.5,
+    )
     buffer = _filled_buffer()
     empty = CounterexampleStore(50, K, OBS, S)
     a = sample_minibatch(buffer, config, np.random.default_rng(7), store=empty, store_fraction=0.5)

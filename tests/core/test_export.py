@@ -23,7 +23,13 @@ from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.exceptions import ExceptionShield
 from shieldkit.export import ArtifactShield, export_shield, onnx_model
 from shieldkit.repair import RepairConfig, repair
-from shieldkit.shield import LearnedShield, ShieldConfig, normalized_safety, shield_architecture
+from shieldkit.shield import (
+    LearnedShield,
+    ShieldConfig,
+    ShieldNetConfig,
+    normalized_safety,
+    shield_architecture,
+)
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.verify.permissive import most_permissive_table
 from tests.helpers import one_line_error
@@ -35,7 +41,7 @@ SMALL = Layout.parse("0.1.\n.#..\n..2.\n", "small")  # 110 states for K = 2
 
 def learned(layout: Layout, agents: int, seed: int = 0) -> LearnedShield:
     """A small random LearnedShield (hidden 32-32)."""
-    config = ShieldConfig(hidden=(32, 32))
+    config = ShieldConfig(network=ShieldNetConfig(hidden=(32, 32)))
     d = obs_dim(layout, agents)
     meta = ShieldMeta(
         env_id="gridworld", layout=layout.name, layout_text=layout.text, agents=agents,

@@ -13,7 +13,7 @@ from shieldkit.cli import main
 from shieldkit.envs.gridworld import Layout, load_layout, obs_dim
 from shieldkit.exceptions import ExceptionShield
 from shieldkit.repair import RepairConfig, certified_targets, repair
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, load_shield, save_shield
 from shieldkit.table import TableShield, stay_only
 from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
@@ -28,7 +28,7 @@ def allow_everything(layout: Layout = ISR) -> TableShield:
 
 def learned(layout: Layout, seed: int = 0) -> LearnedShield:
     """A small random LearnedShield (hidden 32-32): it permits many collisions."""
-    config = ShieldConfig(hidden=(32, 32))
+    config = ShieldConfig(network=ShieldNetConfig(hidden=(32, 32)))
     d = obs_dim(layout, 2)
     meta = ShieldMeta(
         env_id="gridworld", layout=layout.name, layout_text=layout.text, agents=2,
@@ -180,7 +180,7 @@ def test_an_overcooked_shield_cannot_be_repaired_and_says_so(
     from shieldkit.envs import make
 
     env = make("overcooked", layout="cramped_room", num_envs=1, seed=0)
-    config = ShieldConfig(hidden=(16,))
+    config = ShieldConfig(network=ShieldNetConfig(hidden=(16,)))
     dim = int(env.obs_dim)
     meta = ShieldMeta(
         env_id="overcooked", layout="cramped_room", layout_text=None, agents=2,

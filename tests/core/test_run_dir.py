@@ -22,6 +22,7 @@ from shieldkit import fileio
 from shieldkit.cli import main
 from shieldkit.config import CI
 from shieldkit.errors import NonFiniteError, ShieldkitError
+from shieldkit.run_dir import upgrade_config
 from shieldkit.train import Trainer, train
 
 SMALL = dataclasses.replace(CI, total_steps=1_200, checkpoint_every=400, progress=False)
@@ -356,11 +357,11 @@ def test_sigterm_and_sigint_write_a_checkpoint_say_so_and_exit_128_plus_the_sign
         assert full == (out / "metrics.csv").read_bytes()
 
 
-def test_a_config_json_written_before_shield_config_had_a_network_part_still_resumes(
+def test_a_config_json_written_before_shield_config_had_a_network_field_still_resumes(
     tmp_path: Path,
 ) -> None:
     # config.json of a ci ISR run written by shieldkit before ShieldConfig.network existed:
-    # its keys (shield.hidden, shield.threshold, ...) are those of today's config.json.
+    # its network keys (shield.hidden, shield.threshold, ...) are flat in shield.
     old = Path(__file__).resolve().parents[1] / "fixtures" / "runs" / "ci-isr-shielded-config.json"
     config = dataclasses.replace(CI, layout="isr", total_steps=600, progress=False)
     out = tmp_path / "run"
@@ -380,6 +381,8 @@ def test_a_config_json_written_before_shield_config_had_a_network_part_still_res
                 out[prefix + key] = value
         return out
 
-    # Every saved key path keeps its value; fields added to the code since may join them.
-    assert flat(saved).items() <= flat(written).items()
+    # Every saved key path keeps its value at its place today (the network fields moved to
+    # shield.network); fields added to the code since may join them.
+    assert flat(upgrade_config(saved)).items() <= flat(written).items()
     assert {"shield.hidden", "shield.threshold", "shield.lr"} <= set(flat(saved))
+    assert {"shield.network.hidden", "shield.network.threshold"} <= set(flat(written))

@@ -17,6 +17,7 @@ from shieldkit.nets import GroupedLinear
 from shieldkit.shield import (
     LearnedShield,
     ShieldConfig,
+    ShieldNetConfig,
     allowed_actions,
     mix_safety,
     normalized_safety,
@@ -36,7 +37,7 @@ from tests.strategies import (
     uniform_rows,
 )
 
-SMALL = ShieldConfig(hidden=(16, 16))
+SMALL = ShieldConfig(network=ShieldNetConfig(hidden=(16, 16)))
 
 
 def make_shield(
@@ -45,7 +46,7 @@ def make_shield(
     torch.manual_seed(seed)
     meta = ShieldMeta(
         env_id="test", layout=None, layout_text=None, agents=agents, num_actions=actions,
-        obs_dim=obs_dim, state_dim=obs_dim, threshold=config.threshold,
+        obs_dim=obs_dim, state_dim=obs_dim, threshold=config.network.threshold,
         architecture=shield_architecture(config),
     )  # fmt: skip
     return LearnedShield(meta, config)
@@ -220,7 +221,7 @@ def test_a_tie_for_the_min_sends_the_gradient_where_min_gradient_says(
 
 def test_shield_config_refuses_an_unknown_min_gradient_rule() -> None:
     with pytest.raises(ShieldkitError, match="min_gradient"):
-        ShieldConfig(min_gradient="random")
+        ShieldConfig(network=ShieldNetConfig(min_gradient="random"))
 
 
 # --- Theorem 1 on finite tables ------------------------------------------------------------------
@@ -306,8 +307,14 @@ def test_round_sends_values_above_threshold_to_one_and_the_rest_to_eps_f() -> No
 
 def test_shield_config_defaults_are_the_paper_hyperparameters() -> None:
     c = ShieldConfig()
-    assert c.hidden == (1024, 1024, 256)
-    assert (c.threshold, c.eps_f, c.alpha_det, c.alpha_nr, c.lr) == (0.5, 0.01, 0.01, 0.01, 1e-4)
+    assert c.network.hidden == (1024, 1024, 256)
+    assert (c.network.threshold, c.eps_f, c.alpha_det, c.alpha_nr, c.lr) == (
+        0.5,
+        0.01,
+        0.01,
+        0.01,
+        1e-4,
+    )
     assert (c.update_every, c.updates_per_round) == (1000, 10)
     assert (c.batch_sequences, c.sequence_length, c.buffer_capacity) == (16, 10, 2_000_000)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -315,19 +322,21 @@ def test_shield_config_defaults_are_the_paper_hyperparameters() -> None:
 
 
 @pytest.mark.parametrize(
-    "overrides",
+    ("network", "overrides"),
     [
-        {"threshold": 0.005},
-        {"threshold": 1.0},
-        {"hidden": ()},
-        {"update_every": 0},
-        {"unsafe_fraction": 1.5},
-        {"unsafe_priority": -1.0},
+        ({"threshold": 0.005}, {}),
+        ({"threshold": 1.0}, {}),
+        ({"hidden": ()}, {}),
+        ({}, {"update_every": 0}),
+        ({}, {"unsafe_fraction": 1.5}),
+        ({}, {"unsafe_priority": -1.0}),
     ],
 )
-def test_shield_config_rejects_invalid_values(overrides: dict[str, object]) -> None:
+def test_shield_config_rejects_invalid_values(
+    network: dict[str, object], overrides: dict[str, object]
+) -> None:
     with pytest.raises(ShieldkitError):
-        ShieldConfig(**overrides)  # type: ignore[arg-type]
+        ShieldConfig(network=ShieldNetConfig(**network), **overrides)  # type: ignore[arg-type]
 
 
 def test_learned_shield_rejects_metadata_that_disagrees_with_its_config() -> None:
@@ -335,15 +344,14 @@ def test_learned_shield_rejects_metadata_that_disagrees_with_its_config() -> Non
     with pytest.raises(ShieldkitError, match="threshold"):
         LearnedShield(dataclasses.replace(shield.meta, threshold=0.6), SMALL)
     with pytest.raises(ShieldkitError, match="architecture"):
-        LearnedShield(shield.meta, ShieldConfig(hidden=(8,)))
+        LearnedShield(shield.meta, ShieldConfig(network=ShieldNetConfig(hidden=(8,))))
 
 
 def test_the_network_part_is_what_the_shield_keeps_and_gives_the_same_shield() -> None:
-    from shieldkit.shield import ShieldNetConfig
-
-    full = dataclasses.replace(SMALL, lr=3e-3, d_leak=0.5, argmax_gradient=True)
+    network = dataclasses.replace(SMALL.network, argmax_gradient=True)
+    full = dataclasses.replace(SMALL, network=network, lr=3e-3, d_leak=0.5)
     assert full.network == ShieldNetConfig(
-        hidden=SMALL.hidden, threshold=0.5, stopgrad_denominator=True, argmax_gradient=True
+        hidden=(16, 16), threshold=0.5, stopgrad_denominator=True, argmax_gradient=True
     )
     shield = make_shield(2, 5, 8, 0)
     torch.manual_seed(0)
@@ -496,7 +504,10 @@ def test_argmax_gradient_lets_an_unsafe_target_lower_a_shields_most_safe_action(
     obs = torch.ones(1, 1, 3)
     moved = {}
     for argmax in (False, True):
-        cfg = dataclasses.replace(SMALL, stopgrad_denominator=False, argmax_gradient=argmax)
+        network = dataclasses.replace(
+            SMALL.network, stopgrad_denominator=False, argmax_gradient=argmax
+        )
+        cfg = dataclasses.replace(SMALL, network=network)
         shield = make_shield(1, 4, 3, seed=0, config=cfg)
         logits = shield.individual_logits(obs)
         top = int(logits.argmax())

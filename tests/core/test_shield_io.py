@@ -17,7 +17,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import (
     SHIELD_FORMAT,
     Shield,
@@ -27,7 +27,7 @@ from shieldkit.shield_io import (
     save_shield,
 )
 
-CONFIG = ShieldConfig(hidden=(12, 8))
+CONFIG = ShieldConfig(network=ShieldNetConfig(hidden=(12, 8)))
 
 
 def make_shield(obs_dim: int = 6, seed: int = 0) -> LearnedShield:

@@ -14,7 +14,7 @@ from hypothesis.extra.numpy import arrays
 
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.replay import ReplayBatch, ReplayBuffer
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta
 from shieldkit.shield_losses import (
     PRIORITY_FLOOR,
@@ -29,7 +29,7 @@ from shieldkit.shield_losses import (
 )
 from tests.strategies import AGENTS, D_VALUE, SAFETY_VALUE, SEEDS
 
-SMALL = ShieldConfig(hidden=(16, 16))
+SMALL = ShieldConfig(network=ShieldNetConfig(hidden=(16, 16)))
 
 
 def make_shield(agents: int, actions: int, obs_dim: int, seed: int) -> LearnedShield:
@@ -123,13 +123,13 @@ def test_complete_shield_loss_equals_its_equation_on_a_random_shield(
         row = [float(x) for x in f_taken[n]]
         total += (
             scalar_l_f(float(mixed[n]), bool(batch.unsafe[n]), SMALL.eps_f)
-            + SMALL.alpha_det * scalar_l_det(row, SMALL.threshold, SMALL.eps_f)
+            + SMALL.alpha_det * scalar_l_det(row, SMALL.network.threshold, SMALL.eps_f)
             + SMALL.alpha_nr * scalar_l_nr(row, float(d[n]))
         )
     assert float(loss.detach()) == pytest.approx(total / 12, rel=1e-5, abs=1e-7)
     assert stats["shield_loss"] == pytest.approx(float(loss.detach()))
     assert stats["shield_labelled_unsafe"] == pytest.approx(float(batch.unsafe.float().mean()))
-    predicted_safe = float((mixed > SMALL.threshold).float().mean())
+    predicted_safe = float((mixed > SMALL.network.threshold).float().mean())
     assert stats["shield_predicted_safe"] == pytest.approx(predicted_safe)
     assert 0.0 < stats["shield_allowed_fraction"] <= 1.0
 
@@ -160,7 +160,9 @@ def test_d_leak_adds_its_coefficient_times_d_leak_loss_to_the_papers_complete_lo
     shield = make_shield(2, 5, 5, 0)
     batch = random_batch(12, 2, 5, 5, 0)
     paper, _ = shield_loss(shield, batch, SMALL)
-    leaky, _ = shield_loss(shield, batch, ShieldConfig(hidden=(16, 16), d_leak=0.5))
+    leaky, _ = shield_loss(
+        shield, batch, ShieldConfig(network=ShieldNetConfig(hidden=(16, 16)), d_leak=0.5)
+    )
     with torch.no_grad():
         mixed, f_taken, d = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
         extra = d_leak_loss(mixed, f_taken, d, batch.unsafe)
@@ -215,7 +217,9 @@ def test_an_unsafe_joint_action_of_most_safe_actions_trains_the_agents_min_gradi
 ) -> None:
     """Every agent takes its argmax action, so all three F_i are 1.0 exactly: the paper's loss
     reaches agent 0's network alone under ``first`` and every agent's under ``split``."""
-    config = dataclasses.replace(SMALL, min_gradient=rule)
+    config = dataclasses.replace(
+        SMALL, network=dataclasses.replace(SMALL.network, min_gradient=rule)
+    )
     shield = make_shield(3, 4, 5, 0)
     shield = LearnedShield(shield.meta, config)
     batch = random_batch(1, 3, 4, 5, 0)
@@ -296,8 +300,8 @@ def filled_buffer(seed: int, k: int = 2, a: int = 3, obs_dim: int = 4) -> Replay
 @pytest.mark.parametrize("stopgrad", [True, False])
 def test_shield_update_runs_the_configured_steps_and_lowers_the_loss(stopgrad: bool) -> None:
     config = ShieldConfig(
-        hidden=(32, 32), lr=1e-3, updates_per_round=20, sequence_length=1,
-        batch_sequences=64, unsafe_fraction=0.5, stopgrad_denominator=stopgrad,
+        network=ShieldNetConfig(hidden=(32, 32), stopgrad_denominator=stopgrad), lr=1e-3,
+        updates_per_round=20, sequence_length=1, batch_sequences=64, unsafe_fraction=0.5,
     )  # fmt: skip
     torch.manual_seed(0)
     meta = ShieldMeta(
@@ -320,7 +324,7 @@ def test_shield_update_runs_the_configured_steps_and_lowers_the_loss(stopgrad: b
 
 
 def test_shield_update_raises_non_finite_error_on_a_nan_loss() -> None:
-    config = ShieldConfig(hidden=(8,), updates_per_round=1)
+    config = ShieldConfig(network=ShieldNetConfig(hidden=(8,)), updates_per_round=1)
     meta = ShieldMeta(
         env_id="test", layout=None, layout_text=None, agents=2, num_actions=3, obs_dim=4,
         state_dim=4, architecture=shield_architecture(config),
@@ -336,7 +340,9 @@ def test_shield_update_raises_non_finite_error_on_a_nan_loss() -> None:
 
 
 def test_unsafe_priorities_are_each_held_unsafe_transitions_loss_plus_floor_to_alpha() -> None:
-    config = ShieldConfig(hidden=(16, 16), unsafe_fraction=0.5, unsafe_priority=0.6)
+    config = ShieldConfig(
+        network=ShieldNetConfig(hidden=(16, 16)), unsafe_fraction=0.5, unsafe_priority=0.6
+    )
     shield = make_shield(2, 3, 4, seed=0)
     buffer = filled_buffer(2)
     weights = unsafe_priorities(shield, buffer, config, chunk=7)
@@ -371,7 +377,7 @@ def test_the_false_safe_rate_of_a_batch_with_unsafe_rows_is_their_share_rated_sa
     shield = make_shield(2, 3, 4, seed=0)
     batch = _with_unsafe(random_batch(6, 2, 3, 4, seed=1), [True, True, True, False, False, True])
     F, _, _ = shield.joint_terms(batch.obs, batch.state, batch.joint_actions)
-    rated_safe = int(((F > SMALL.threshold) & batch.unsafe).sum())
+    rated_safe = int(((F > SMALL.network.threshold) & batch.unsafe).sum())
     _, stats = shield_loss(shield, batch, SMALL)
     assert stats["shield_unsafe_rows"] == 4 and stats["shield_false_safe_rows"] == rated_safe
     assert stats["shield_false_safe"] == pytest.approx(rated_safe / 4)
@@ -382,7 +388,7 @@ def test_a_rounds_false_safe_rate_sums_the_counts_instead_of_averaging_minibatch
 ) -> None:
     import shieldkit.shield_losses as losses
 
-    cfg = ShieldConfig(hidden=(16, 16), updates_per_round=2, lr=0.0)
+    cfg = ShieldConfig(network=ShieldNetConfig(hidden=(16, 16)), updates_per_round=2, lr=0.0)
     shield = make_shield(2, 3, 4, seed=0)
     # A shield that rates everything safe: F = max(D, min F_i) with D huge.
     with torch.no_grad():
@@ -411,6 +417,8 @@ def test_the_diagnostics_rate_every_held_unsafe_transition_and_report_logit_perc
     diag = shield_diagnostics(shield, buffer, SMALL, chunk=3)
     assert set(diag) == set(DIAGNOSTIC_COLUMNS)
     assert diag["unsafe_held"] == envs.size > 0
-    assert diag["false_safe_held"] == pytest.approx(float((F > SMALL.threshold).double().mean()))
+    assert diag["false_safe_held"] == pytest.approx(
+        float((F > SMALL.network.threshold).double().mean())
+    )
     assert diag["logit_p01"] <= diag["logit_p50"] <= diag["logit_p99"] <= diag["logit_absmax"]
     assert 0.0 <= diag["d_max_share"] <= 1.0

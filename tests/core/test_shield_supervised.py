@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 import torch
 
-from shieldkit.shield import ShieldConfig
+from shieldkit.shield import ShieldConfig, ShieldNetConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -59,12 +59,11 @@ def train_and_audit(
     buffer, meta, unsafe_fraction = example.collect_random_transitions(layout, 2, steps, 32, seed)
     assert 0.0 < unsafe_fraction < 0.2  # a random policy rarely collides
     config = ShieldConfig(
-        hidden=hidden,
+        network=ShieldNetConfig(hidden=hidden, stopgrad_denominator=stopgrad_denominator),
         lr=1e-3,
         batch_sequences=160,
         sequence_length=1,
         unsafe_fraction=0.5,
-        stopgrad_denominator=stopgrad_denominator,
     )
     shield = example.train_shield(buffer, meta, config, rounds, seed)
     return example.audit_shield(shield, layout, 2)
@@ -99,11 +98,11 @@ def test_paper_size_shield_trained_on_random_play_in_isr_permits_almost_no_unsaf
     example = load_example()
     buffer, meta, _ = example.collect_random_transitions("isr", 2, 2_000_000, 64, 0)
     config = ShieldConfig(
+        network=ShieldNetConfig(stopgrad_denominator=False),
         lr=1e-4,
         batch_sequences=160,
         sequence_length=1,
         unsafe_fraction=0.5,
-        stopgrad_denominator=False,
     )
     shield = example.train_shield(buffer, meta, config, 300, 0)
     audit = example.audit_shield(shield, "isr", 2)

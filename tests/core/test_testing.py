@@ -13,7 +13,7 @@ import torch
 from shieldkit.envs import make
 from shieldkit.envs.gridworld import NUM_ACTIONS, encode_obs, enumerate_states, load_layout
 from shieldkit.exceptions import ExceptionShield
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield, stay_only
 from shieldkit.testing import check_shield, check_vec_env, ground_truth_unsafe
@@ -99,7 +99,7 @@ def test_an_unknown_env_has_no_ground_truth_until_one_is_given() -> None:
 
 
 def _learned(agents: int = 2) -> LearnedShield:
-    config = ShieldConfig(hidden=(16, 16))
+    config = ShieldConfig(network=ShieldNetConfig(hidden=(16, 16)))
     dim = encode_obs(ISR, enumerate_states(ISR, agents)[:1]).shape[-1]
     meta = ShieldMeta(
         env_id="gridworld", layout="isr", layout_text=ISR.text, agents=agents,

@@ -14,17 +14,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from shieldkit.config import (
-    CI,
-    DOMAIN_OVERRIDES,
-    PAPER,
-    PRESETS,
-    QUICK,
-    MappoConfig,
-    TrainConfig,
-    apply_overrides,
-    preset_config,
-)
+from shieldkit.config import CI, apply_overrides
 from shieldkit.errors import NonFiniteError, ShieldkitError
 from shieldkit.shield_io import load_shield
 from shieldkit.train import Trainer, metric_columns, train
@@ -37,78 +27,13 @@ def _rows(run: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def test_paper_preset_holds_the_papers_hyperparameters() -> None:
-    m, s = PAPER.mappo, PAPER.shield
-    assert (m.clip, m.gae_lambda, m.gamma, m.entropy_coef) == (0.1, 0.95, 1.0, 0.1)
-    assert (m.value_coef, m.us_coef, m.lr, m.delta) == (0.01, 0.01, 1e-4, 20.0)
-    assert (m.episodes_per_update, m.updates, m.batch_sequences, m.seq_len) == (16, 32, 32, 10)
-    assert m.hidden == s.hidden == (1024, 1024, 256)
-    assert (s.update_every, s.updates_per_round, s.batch_sequences, s.sequence_length) == (
-        1000,
-        10,
-        16,
-        10,
-    )
-    assert (s.lr, PAPER.total_steps, PAPER.reward_aug_penalty) == (1e-4, 2_000_000, -100.0)
-
-
-def test_the_paper_regime_preset_is_the_paper_with_three_named_changes() -> None:
-    regime = PRESETS["paper-regime"]
-    assert regime.shield.unsafe_fraction == 0.5 and not regime.shield.stopgrad_denominator
-    assert regime.mappo.center_coef == 0.01 and PAPER.mappo.center_coef == 0.0
-    undone = dataclasses.replace(
-        regime,
-        preset="paper",
-        mappo=dataclasses.replace(regime.mappo, center_coef=PAPER.mappo.center_coef),
-        shield=dataclasses.replace(
-            regime.shield,
-            unsafe_fraction=PAPER.shield.unsafe_fraction,
-            stopgrad_denominator=PAPER.shield.stopgrad_denominator,
-        ),
-    )
-    assert undone == PAPER
-
-
-def test_overrides_set_nested_fields_with_their_types() -> None:
-    cfg = apply_overrides(
-        CI, ["shield.lr=3e-4", "mappo.hidden=64,64", "num_envs=8", "mappo.max_grad_norm=none"]
-    )
-    assert cfg.shield.lr == 3e-4 and cfg.mappo.hidden == (64, 64) and cfg.num_envs == 8
-    assert cfg.mappo.max_grad_norm is None
-    assert apply_overrides(CI, ["mappo.normalize_advantages=false"]).mappo.normalize_advantages is (
-        False
-    )
-
-
-@pytest.mark.parametrize(
-    ("item", "message"),
-    [
-        ("mappo.lrr=1", "unknown config key 'mappo.lrr'"),
-        ("nope=1", "unknown config key 'nope'"),
-        ("num_envs=two", "bad value for num_envs"),
-        ("mappo=3", "is a group"),
-        ("seed", "expects KEY=VALUE"),
-        ("method=fast", "unknown method"),
-        ("mappo.clip=2", "mappo.clip"),
-        ("env.horizon=3", "the episode length is --set horizon=N"),
-        ("env.cook_time=3", "GridworldConfig has"),
-        ("env.unsafe_reward=loud", "bad value for env.unsafe_reward"),
-        ("env.unsafe_reward.x=1", "no subfields"),
-        ("shield.update_unit=hours", "update_unit must be one of env, vector"),
-    ],
-)
-def test_bad_overrides_raise_a_clear_error(item: str, message: str) -> None:
-    with pytest.raises(ShieldkitError, match=message):
-        apply_overrides(CI, [item])
-
-
 def test_a_ci_run_writes_config_metrics_checkpoint_policy_and_shield(tmp_path: Path) -> None:
     result = train(SMALL, tmp_path)
     assert result.finished and result.env_steps >= SMALL.total_steps
     for name in ("config.json", "metrics.csv", "checkpoint.pt", "policy.safetensors"):
         assert (tmp_path / name).is_file()
     config = json.loads((tmp_path / "config.json").read_text())
-    assert config["mappo"]["clip"] == 0.1 and config["shield"]["hidden"] == [32, 32]
+    assert config["mappo"]["clip"] == 0.1 and config["shield"]["network"]["hidden"] == [32, 32]
     rows = _rows(tmp_path)
     assert len(rows) == result.episodes > 0
     assert list(rows[0]) == metric_columns(2)
@@ -265,44 +190,6 @@ def test_the_shielded_trainer_samples_only_actions_its_shield_allows(tmp_path: P
         assert np.array_equal(mask, allowed)
         assert mask[np.arange(len(actions))[:, None], np.arange(2)[None, :], actions].all()
         trainer._step()
-
-
-def test_every_preset_is_a_valid_config() -> None:
-    for name, cfg in PRESETS.items():
-        assert isinstance(cfg, TrainConfig) and cfg.preset == name
-        assert isinstance(cfg.mappo, MappoConfig)
-
-
-def test_a_preset_applies_its_domain_overrides_and_nothing_else() -> None:
-    for (name, env), items in DOMAIN_OVERRIDES.items():
-        expected = apply_overrides(dataclasses.replace(PRESETS[name], env=env), list(items))
-        assert preset_config(name, env) == expected != dataclasses.replace(PRESETS[name], env=env)
-    assert preset_config("quick", "overcooked").shield.unsafe_fraction == 1.0
-    assert preset_config("quick", "gridworld") == dataclasses.replace(QUICK, env="gridworld")
-    assert preset_config("paper", "overcooked") == dataclasses.replace(PAPER, env="overcooked")
-
-
-def test_a_preset_applies_its_method_overrides_to_that_method_alone() -> None:
-    from shieldkit.config import METHOD_OVERRIDES
-
-    for (name, env, method), items in METHOD_OVERRIDES.items():
-        base = dataclasses.replace(preset_config(name, env), method=method)
-        assert preset_config(name, env, method) == apply_overrides(base, list(items)) != base
-    cegis = preset_config("quick", "overcooked", "cegis")
-    assert cegis.counterexamples.pose_configurations == 8 and cegis.shield.min_gradient == "split"
-    paper_method = preset_config("quick", "overcooked", "shielded")
-    assert paper_method == dataclasses.replace(
-        preset_config("quick", "overcooked"), method="shielded"
-    )
-    assert paper_method.shield.min_gradient == "first"
-    grid_cegis = preset_config("quick", "gridworld", "cegis").counterexamples
-    assert grid_cegis.pose_configurations == 0 and grid_cegis.final_repair == 5
-    assert preset_config("quick", "gridworld", "shielded").counterexamples.final_repair == 0
-
-
-def test_an_unknown_preset_is_a_clear_error() -> None:
-    with pytest.raises(ShieldkitError, match="unknown preset 'fast'"):
-        preset_config("fast", "gridworld")
 
 
 def test_progress_bar_writes_a_handful_of_redraws_when_stderr_is_a_file(

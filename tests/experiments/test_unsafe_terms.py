@@ -10,12 +10,12 @@ import torch
 import shieldkit.shield_losses as shield_losses
 from experiments.unsafe_terms import loss_with_unsafe_term, update_round
 from shieldkit.replay import ReplayBatch, ReplayBuffer
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta
 
 CONFIG = ShieldConfig(
-    hidden=(16, 16), updates_per_round=3, sequence_length=2, batch_sequences=8,
-    unsafe_fraction=0.5, unsafe_priority=1.0,
+    network=ShieldNetConfig(hidden=(16, 16)), updates_per_round=3, sequence_length=2,
+    batch_sequences=8, unsafe_fraction=0.5, unsafe_priority=1.0,
 )  # fmt: skip
 
 

@@ -12,7 +12,7 @@ import torch
 from shieldkit.cli import main
 from shieldkit.envs.overcooked import collision_kind, encode_obs, make_overcooked
 from shieldkit.errors import ShieldkitError
-from shieldkit.shield import LearnedShield, ShieldConfig
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig
 from shieldkit.shield_io import save_shield
 from shieldkit.verify.command import verify_shield
 from shieldkit.verify.positions import (
@@ -27,7 +27,9 @@ from tests.verify.test_sampled import FixedShield, overcooked_meta
 
 def learned(seed: int = 0, north_bias: float | None = None) -> LearnedShield:
     torch.manual_seed(seed)
-    shield = LearnedShield(overcooked_meta((16, 16)), ShieldConfig(hidden=(16, 16)))
+    shield = LearnedShield(
+        overcooked_meta((16, 16)), ShieldConfig(network=ShieldNetConfig(hidden=(16, 16)))
+    )
     if north_bias is not None:
         with torch.no_grad():
             shield.individual.layers[-1].bias[:, 0] = north_bias

@@ -14,7 +14,7 @@ import torch
 from shieldkit.cli import main
 from shieldkit.envs import make
 from shieldkit.envs.overcooked import floor_placements, overcooked_unsafe
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.verify.sampled import _log_binom_cdf, clopper_pearson_upper, verify_sampled
 
@@ -27,7 +27,7 @@ def overcooked_meta(hidden: tuple[int, ...] = (16,)) -> ShieldMeta:
         env_id="overcooked", layout="cramped_room", layout_text=None, agents=2, num_actions=6,
         obs_dim=env.obs_dim, state_dim=env.state_dim,
         env_config=json.loads(json.dumps(dataclasses.asdict(env.config))),
-        architecture=shield_architecture(ShieldConfig(hidden=hidden)),
+        architecture=shield_architecture(ShieldConfig(network=ShieldNetConfig(hidden=hidden))),
     )  # fmt: skip
 
 
@@ -91,7 +91,7 @@ def test_a_learned_overcooked_shield_file_gets_a_sampled_audit_from_the_cli(
 ) -> None:
     torch.manual_seed(0)
     meta = overcooked_meta()
-    shield = LearnedShield(meta, ShieldConfig(hidden=(16,)))
+    shield = LearnedShield(meta, ShieldConfig(network=ShieldNetConfig(hidden=(16,))))
     path = save_shield(shield, tmp_path / "oc.safetensors")
     out = tmp_path / "v.json"
     code = main(["verify", str(path), "--episodes", "2", "--json", str(out)])

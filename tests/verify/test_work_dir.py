@@ -20,7 +20,7 @@ from shieldkit.cli import main
 from shieldkit.contract import DEFAULT_MAX_STATES
 from shieldkit.envs.gridworld import Layout, load_layout, obs_dim
 from shieldkit.errors import ShieldkitError
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import ShieldMeta, save_shield
 from shieldkit.table import TableShield, stay_only
 from shieldkit.verify.cost import check_feasible, estimate_check
@@ -326,7 +326,7 @@ def test_report_refuses_a_run_whose_state_space_cannot_be_checked(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     layout = Layout.parse(TEN_GOALS, "ten")
-    config = ShieldConfig(hidden=(8,))
+    config = ShieldConfig(network=ShieldNetConfig(hidden=(8,)))
     d = obs_dim(layout, 10)
     meta = ShieldMeta(
         env_id="gridworld", layout="ten", layout_text=layout.text, agents=10, num_actions=5,
