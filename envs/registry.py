@@ -11,9 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from shieldkit.envs.base import VecEnv
-from shieldkit.envs.spec import ENV_IDS, env_spec
+from shieldkit.envs.spec import env_spec
 
-__all__ = ["ENV_IDS", "make"]
+__all__ = ["make"]
 
 
 def make(

@@ -20,7 +20,7 @@ import numpy as np
 from shieldkit.envs import fleet, gridworld, overcooked
 from shieldkit.envs.base import VecEnv, joint_action_grid
 
-__all__ = ["ENV_IDS", "ENV_SPECS", "TRAINABLE_ENV_IDS", "EnvSpec", "env_spec", "joint_action_grid"]
+__all__ = ["ENV_IDS", "ENV_SPECS", "TRAINABLE_ENV_IDS", "EnvSpec", "env_spec"]
 
 
 @dataclass(frozen=True)

@@ -41,12 +41,12 @@ def test_train_help_shows_that_the_preset_defaults_to_quick(
     assert "total environment steps (default: the preset's)" in out
 
 
-def test_experiment_help_shows_the_paper_preset_and_10_trials(
+def test_experiment_help_shows_the_default_quick_preset_and_10_trials(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     out = " ".join(help_text(capsys, "experiment").split())
-    assert "(default: paper)" in out and "(default: 10)" in out
-    assert "train defaults to quick" in out
+    assert "(default: quick)" in out and "(default: 10)" in out
+    assert "--preset paper for the paper's sizes" in out
 
 
 @pytest.mark.parametrize(

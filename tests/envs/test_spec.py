@@ -12,7 +12,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from shieldkit.envs import ENV_IDS, ENV_SPECS, EnvSpec, env_spec, fleet, gridworld, make, overcooked
-from shieldkit.envs.spec import TRAINABLE_ENV_IDS, joint_action_grid
+from shieldkit.envs.base import joint_action_grid
+from shieldkit.envs.spec import TRAINABLE_ENV_IDS
 
 
 @given(st.integers(1, 6), st.integers(1, 4))
