@@ -17,11 +17,11 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
-from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
+from shieldkit.shield import LearnedShield, ShieldConfig, ShieldNetConfig, shield_architecture
 from shieldkit.shield_io import check_compatible, load_shield, save_shield
 from shieldkit.shield_meta import SHIELD_FORMAT, Shield, ShieldMeta
 
-CONFIG = ShieldConfig(hidden=(12, 8))
+CONFIG = ShieldConfig(network=ShieldNetConfig(hidden=(12, 8)))
 
 
 def make_shield(obs_dim: int = 6, seed: int = 0) -> LearnedShield:
