@@ -379,16 +379,27 @@ def build_parser() -> argparse.ArgumentParser:
         _cmd_repair,
         "turn a gridworld shield that fails verification into a certified one",
     )
-    p.add_argument("path", help="run directory, learned shield file, or table shield file")
+    p.add_argument(
+        "path", help="run directory, learned shield file, table shield file, or local-view shield"
+    )
     p.add_argument("--out", required=True, metavar="FILE", help="where the repaired shield goes")
     p.add_argument("--json", default=None, metavar="FILE", help="write the before/after JSON")
     p.add_argument(
+        "--layout",
+        default=None,
+        metavar="L",
+        help="local-view shields: the map to certify on for every K (a gridworld layout or a "
+        "fleet map; default: the one the file records)",
+    )
+    p.add_argument(
         "--rounds",
         type=int,
-        default=5,
-        help="fine-tuning rounds before the exception table (0: exception table only)",
+        default=None,
+        help="fine-tuning rounds before the exception table (default 5; 0: only the table)",
     )
-    p.add_argument("--steps", type=int, default=100, help="Adam steps per fine-tuning round")
+    p.add_argument(
+        "--steps", type=int, default=None, help="Adam steps per fine-tuning round (default 100)"
+    )
     p.add_argument(
         "--min-margin",
         type=float,

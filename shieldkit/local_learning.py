@@ -427,16 +427,37 @@ def counterexample_rows(blocks: Blocks) -> LocalData:
     return LocalData(blocks.codes, blocks.actions, ones, np.zeros(len(blocks.codes)))
 
 
+def fill_empty_views(
+    shield: LocalShield, layouts: Sequence[Layout], freeze_on_goal: bool | None = None
+) -> int:
+    """Give every view that can occur on the maps and has an empty set (a rule table's
+    default "none", say) the exception {stay}: property (2'). Returns the views filled."""
+    from shieldkit.verify.compositional import build_plan
+
+    filled = 0
+    for layout in layouts:
+        plan = build_plan(shield, layout, freeze_on_goal)
+        for codes, masks in zip(plan.codes, plan.masks):
+            empty = codes[masks == 0].tolist()
+            shield.exceptions.update(dict.fromkeys(empty, 1 << STAY))
+            filled += len(empty)
+    return filled
+
+
 def repair_exceptions(
-    shield: LearnedLocalShield,
+    shield: LocalShield,
     layouts: Sequence[Layout],
     freeze_on_goal: bool | None = None,
     max_iterations: int = 100,
 ) -> int:
     """Override the shield's sets in the violating views until the join finds nothing on any
     map: each block removes a move from the view's current set; a set left empty becomes
-    {stay} (stay is never blocked: a violation always has a mover to block). Returns the
-    iterations run; ShieldkitError if ``max_iterations`` do not suffice."""
+    {stay} (stay is never blocked: a violation always has a mover to block). A rule table's
+    empty sets become {stay} first (``fill_empty_views``; a learned shield's never are empty:
+    F = 1 at the argmax). Returns the iterations run; ShieldkitError if ``max_iterations`` do
+    not suffice."""
+    if not isinstance(shield, LearnedLocalShield):
+        fill_empty_views(shield, layouts, freeze_on_goal)
     for it in range(max_iterations):
         found = 0
         for layout in layouts:

@@ -16,10 +16,13 @@ id or the map beyond the window, so one shield serves any number of agents on an
        "default": "all" | "none" | [actions],
        "rules": [{"pattern": ["  ?  ", " ??? ", "??@??", " ?A? ", "  ?  "],
                   "allowed": [0, 1, 3, 4], "note": "..."}, ...],
-       "layout": optional layout name or path, "env_config": {"freeze_on_goal": true}}
+       "layout": optional layout name or path, "env_config": {"freeze_on_goal": true},
+       "exceptions": optional {"codes": [view codes], "allowed": [[actions], ...]}}
 
   H(view) = default minus, for every rule whose pattern matches the view, the actions that
-  rule does not allow (``local_view.parse_picture`` gives the pattern characters).
+  rule does not allow (``local_view.parse_picture`` gives the pattern characters); a view
+  the exception table lists gets its set instead (``shieldkit repair`` writes one, as it does
+  in a learned local shield's metadata).
 
 Both implement ``allowed_for_views(codes) -> bool [N, A]`` (what the compositional check and a
 fleet environment call) and the ``Shield`` protocol's ``allowed`` / ``safety`` on gridworld
@@ -77,6 +80,21 @@ METADATA_KEY = "shieldkit.local-shield"
 ALL_MASK = (1 << NUM_ACTIONS) - 1
 
 
+def exception_lookup(table: dict[int, int], codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which of the view codes int64 ``[N]`` an exception table overrides (bool ``[N]``) and
+    their masks (int64 ``[hits]``), by one sorted search."""
+    codes = np.asarray(codes, dtype=np.int64)
+    if not table or not len(codes):
+        return np.zeros(len(codes), dtype=bool), np.zeros(0, dtype=np.int64)
+    keys = np.fromiter(table, dtype=np.int64, count=len(table))
+    vals = np.array([table[int(k)] for k in keys], dtype=np.int64)
+    order = np.argsort(keys)
+    keys, vals = keys[order], vals[order]
+    at = np.minimum(np.searchsorted(keys, codes), len(keys) - 1)
+    hit = keys[at] == codes
+    return hit, vals[at[hit]]
+
+
 def _layout_of(ref: str | None, text: str | None, source: str) -> Layout | None:
     """The recorded layout (its grid text first), or None when the file records none."""
     if ref is None and text is None:
@@ -112,6 +130,9 @@ class LocalShield:
             layout_ref if layout_ref is not None else (layout.name if layout else None)
         )
         self.freeze_on_goal = bool(freeze_on_goal)
+        self.exceptions: dict[int, int] = {}
+        """The exception table: view code -> 5-bit mask of the actions allowed there, which
+        replaces g's set in that view (what ``shieldkit repair`` of a local shield writes)."""
 
     # -- the view interface ----------------------------------------------------------------
     def safety_for_views(self, codes: np.ndarray) -> np.ndarray:
@@ -407,19 +428,25 @@ class LocalTableShield(LocalShield):
         layout: Layout | None = None,
         freeze_on_goal: bool = True,
         layout_ref: str | None = None,
+        exceptions: dict[int, int] | None = None,
     ) -> None:
         super().__init__(spec, 0.5, layout, freeze_on_goal, layout_ref)
         self.default = int(default)
         self.rules = tuple(rules)
+        self.exceptions = dict(exceptions or {})
 
     def masks_for_views(self, codes: np.ndarray) -> np.ndarray:
-        """H(view) as 5-bit masks: int64 ``[N]`` -> uint8 ``[N]``."""
+        """H(view) as 5-bit masks: int64 ``[N]`` -> uint8 ``[N]`` (the rules, then the
+        exception table, which replaces the rules' set in the views it lists)."""
         codes = np.asarray(codes, dtype=np.int64)
         out = np.full(len(codes), self.default, dtype=np.uint8)
         flags, values = decode(codes, self.spec)
         for rule in self.rules:
             hit = matches(flags, values, rule.own, rule.cells, self.spec)
             out[hit] &= np.uint8(rule.allowed)
+        if self.exceptions:
+            hit, masks = exception_lookup(self.exceptions, codes)
+            out[hit] = masks.astype(np.uint8)
         return out
 
     def allowed_for_views(self, codes: np.ndarray) -> np.ndarray:
@@ -432,8 +459,11 @@ class LocalTableShield(LocalShield):
         return self.allowed_for_views(codes).astype(np.float32)
 
     def architecture(self) -> dict[str, Any]:
-        """Kind, view and the number of rules."""
-        return {**super().architecture(), "rules": len(self.rules)}
+        """Kind, view, the number of rules and (when there is one) the exception count."""
+        out = {**super().architecture(), "rules": len(self.rules)}
+        if self.exceptions:
+            out["exceptions"] = len(self.exceptions)
+        return out
 
     def to_json(self) -> dict[str, Any]:
         """The table file form."""
@@ -447,6 +477,8 @@ class LocalTableShield(LocalShield):
             ],
             "env_config": {"freeze_on_goal": self.freeze_on_goal},
         }
+        if self.exceptions:
+            out["exceptions"] = exceptions_to_json(self.exceptions)
         if self.layout_ref is not None:
             out["layout"] = self.layout_ref
         return out
@@ -501,7 +533,8 @@ def local_table_from_dict(raw: Any, source: str = "local table") -> LocalTableSh
     if not isinstance(freeze, bool):
         raise ShieldFileError(f"{source}: env_config.freeze_on_goal must be true or false")
     layout = _layout_of(ref, None, source)
-    return LocalTableShield(spec, default, rules, layout, freeze, ref)
+    table = exceptions_from_json(raw["exceptions"], spec, source) if "exceptions" in raw else None
+    return LocalTableShield(spec, default, rules, layout, freeze, ref, table)
 
 
 def load_local_table(path: str | Path, data: bytes | None = None) -> LocalTableShield:
@@ -540,9 +573,8 @@ class LearnedLocalShield(LocalShield):
         from shieldkit.nets import mlp
 
         super().__init__(spec or ViewSpec(), threshold, layout, freeze_on_goal, layout_ref)
-        self.exceptions: dict[int, int] = dict(exceptions or {})
-        """The exception table: view code -> 5-bit mask of the actions allowed there, which
-        replaces the network's set (F = 1 on the listed actions, 0 on the others)."""
+        # The exception table replaces the network's set: F = 1 on its actions, 0 elsewhere.
+        self.exceptions = dict(exceptions or {})
         self.hidden = tuple(int(h) for h in hidden)
         if not self.hidden or min(self.hidden) <= 0:
             raise ShieldkitError(f"hidden layer sizes must be positive, got {list(hidden)}")
@@ -583,14 +615,8 @@ class LearnedLocalShield(LocalShield):
                     raise NonFiniteError("local shield logits are NaN")
                 out[lo : lo + batch_size] = normalized_safety(logits).cpu().numpy()
         if self.exceptions:
-            keys = np.fromiter(self.exceptions, dtype=np.int64, count=len(self.exceptions))
-            vals = np.array([self.exceptions[int(k)] for k in keys], dtype=np.int64)
-            order = np.argsort(keys)
-            keys, vals = keys[order], vals[order]
-            at = np.minimum(np.searchsorted(keys, codes), len(keys) - 1)
-            hit = keys[at] == codes
-            bits = (vals[at[hit], None] >> np.arange(NUM_ACTIONS)) & 1
-            out[hit] = bits.astype(np.float32)
+            hit, masks = exception_lookup(self.exceptions, codes)
+            out[hit] = ((masks[:, None] >> np.arange(NUM_ACTIONS)) & 1).astype(np.float32)
         return out
 
     def architecture(self) -> dict[str, Any]:

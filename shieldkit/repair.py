@@ -24,6 +24,12 @@ state the agents never tried it in. Verification finds every such state; repair 
 The output is verified again (exhaustively and with z3) before it is written; a repair that
 does not certify exits 1 and writes nothing, and the input file is never modified. Overcooked
 shields cannot be repaired this way: their states cannot be enumerated.
+
+A local-view shield (``shieldkit.local_shield``) is repaired for every K on one map instead
+(``repair_local``): the compositional check's violations become an exception table keyed by
+view code (``local_learning.repair_exceptions``), checked compositionally again, and written
+with its certificate of scope "any K on this map" through the same pair
+(``write_certified_pair``).
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -613,21 +620,221 @@ def save_certified(
     from shieldkit.verify import certificate as cert_mod
     from shieldkit.verify.command import load_for_verify, verify_shield
 
+    def save(path: Path) -> None:
+        if isinstance(outcome.shield, TableShield):
+            outcome.shield.save(path)
+        else:
+            save_shield(outcome.shield, path)
+
+    def recheck(path: Path) -> tuple[Any, dict[str, Any] | None]:
+        reloaded = load_for_verify(path)
+        final = verify_shield(reloaded, method)
+        cert = cert_mod.build_certificate(final, reloaded, path) if final.certified else None
+        return final, cert
+
+    final, cert_path = write_certified_pair(out, save, recheck)
+    return dataclasses.replace(outcome, after=final), cert_path
+
+
+def write_certified_pair(
+    out: Path,
+    save: Callable[[Path], Any],
+    recheck: Callable[[Path], tuple[Any, dict[str, Any] | None]],
+) -> tuple[Any, Path | None]:
+    """The repaired-shield + certificate pair, for the joint and the local repair alike: under
+    the lock of ``out``'s folder, remove the old certificate (and fsync its folder), ``save``
+    the shield to ``out``, ``recheck`` the file as written (read back and verified once more:
+    its result and certificate, None when it does not certify) and write that certificate
+    beside it last. Returns (the result, the certificate's path or None)."""
+    from shieldkit.verify import certificate as cert_mod
+
     # One writer at a time in the output's folder (a run directory, say).
     with run_dir_lock(resolve_path(out).parent):
         remove_certificate(out)
-        if isinstance(outcome.shield, TableShield):
-            outcome.shield.save(out)
-        else:
-            save_shield(outcome.shield, out)
+        save(out)
         # The certificate is of the file as written and read back, verified once more.
-        reloaded = load_for_verify(out)
-        final = verify_shield(reloaded, method)
+        final, cert = recheck(out)
+        if cert is None:
+            return final, None
+        return final, cert_mod.write_certificate(cert, cert_mod.default_certificate_path(out))
+
+
+# -- local-view shields ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LocalRepairOutcome:
+    """What ``repair_local`` did to a local-view shield, before and after."""
+
+    shield: Any
+    """The repaired ``LocalShield`` (the input's kind, with its exception table)."""
+    before: Any
+    """``CompositionalResult`` of the input on the map."""
+    after: Any
+    """``CompositionalResult`` of the repaired shield on the map."""
+    iterations: int
+    """Rounds of blocking that changed the table (``local_learning.repair_exceptions``)."""
+    exception_views: int
+    """Views the repaired shield's exception table lists (the input's entries included)."""
+    views: int
+    """Views that can occur on the map (every view of every window class)."""
+    allowed_before: int
+    """Allowed (view, action) pairs of the input over those views."""
+    allowed_after: int
+    """Allowed (view, action) pairs of the repaired shield over those views."""
+    seconds: float
+    """Wall-clock time of the repair, both checks included."""
+
+    @property
+    def certified(self) -> bool:
+        """The repaired shield passes the compositional check: (1) and (2) for every K."""
+        return bool(self.after.certified)
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``--json`` form: before/after numbers and what changed."""
+
+        def numbers(r: Any) -> dict[str, Any]:
+            return {
+                "certified": r.certified,
+                "violations": len(r.patterns),
+                "violating_pairs": r.violating_pairs,
+                "empty_views": r.empty_total,
+            }
+
+        return {
+            "certified": self.certified,
+            "scope": self.after.to_json()["scope"],
+            "layout": self.after.layout.name,
+            "before": numbers(self.before) | {"allowed_view_actions": self.allowed_before},
+            "after": numbers(self.after) | {"allowed_view_actions": self.allowed_after},
+            "views": self.views,
+            "iterations": self.iterations,
+            "exception_views": self.exception_views,
+            "seconds": round(self.seconds, 3),
+        }
+
+
+def repair_local(shield: Any, layout: Layout) -> LocalRepairOutcome:
+    """Repair a local-view shield (learned or rule table) for every K on ``layout``; the
+    input is not modified.
+
+    The compositional check's violations become an exception table keyed by view code
+    (``local_learning.repair_exceptions``): in each view that takes part in a violation, only
+    the moves the join needs blocked are removed (one side of each violating pair, the mover;
+    of two movers, the one allowed more weakly), an emptied set keeps {stay}, and a table's
+    empty sets get {stay}; every other view keeps its set. A certified input is returned as it
+    is. The result is checked again (``verify_compositional``)."""
+    from shieldkit.local_learning import repair_exceptions
+    from shieldkit.verify.compositional import build_plan, verify_compositional
+
+    start = time.perf_counter()
+    before = verify_compositional(shield, layout, max_listed=10)
+    repaired = shield
+    iterations = 0
+    if not before.holds:
+        repaired = copy.deepcopy(shield)
+        iterations = repair_exceptions(repaired, [layout])
+    after = verify_compositional(repaired, layout, max_listed=10)
+    plan = build_plan(shield, layout)
+    codes = np.concatenate(plan.codes) if plan.codes else np.zeros(0, dtype=np.int64)
+
+    def allowed(s: Any) -> int:
+        return int(np.asarray(s.allowed_for_views(codes)).sum())
+
+    return LocalRepairOutcome(
+        shield=repaired,
+        before=before,
+        after=after,
+        iterations=iterations,
+        exception_views=len(repaired.exceptions),
+        views=len(codes),
+        allowed_before=allowed(shield),
+        allowed_after=allowed(repaired),
+        seconds=time.perf_counter() - start,
+    )
+
+
+def local_summary_lines(outcome: LocalRepairOutcome, out: Path | None) -> list[str]:
+    """What ``shieldkit repair LOCAL_SHIELD`` prints: before and after, the verdict."""
+    b, a = outcome.before, outcome.after
+
+    def row(label: str, before: Any, after: Any) -> str:
+        return f"{label:<40}{before!s:>12}{after!s:>12}"
+
+    lines = [
+        f"local-view shield on {a.layout.name}: {outcome.views:,} views can occur there",
+        row("", "before", "after"),
+        row("(1') allowed unsafe action pairs", f"{len(b.patterns):,}", f"{len(a.patterns):,}"),
+        row("     at cell pairs", f"{b.violating_pairs:,}", f"{a.violating_pairs:,}"),
+        row("(2') empty views", f"{b.empty_total:,}", f"{a.empty_total:,}"),
+        row(
+            "allowed (view, action) pairs",
+            f"{outcome.allowed_before:,}",
+            f"{outcome.allowed_after:,}",
+        ),
+        f"exception table                         {outcome.exception_views:,} views "
+        f"({outcome.iterations} round(s) of blocking)",
+        f"took                                    {outcome.seconds:.1f} s",
+    ]
+    if outcome.certified:
+        lines.append(
+            f"verdict     CERTIFIED: (1) and (2) hold for any number of agents on "
+            f"{a.layout.name} -> {out} (liveness is not part of it: verify --agents K)"
+        )
+    else:
+        lines.append("verdict     NOT CERTIFIED: nothing written (see the after column)")
+    return lines
+
+
+def run_local_repair(args: argparse.Namespace, shield: Any, source: Path, out: Path) -> int:
+    """``shieldkit repair LOCAL_SHIELD --out FILE [--layout L] [--json FILE]``: the exception
+    table of ``repair_local``, written with its certificate of scope "any K on this map"
+    (``write_certified_pair``)."""
+    from shieldkit.local_shield import LocalShield
+    from shieldkit.verify import certificate as cert_mod
+    from shieldkit.verify.command import load_for_verify
+    from shieldkit.verify.compositional import layout_for, verify_compositional
+
+    for flag, value, default in (
+        ("--rounds", getattr(args, "rounds", None), None),
+        ("--steps", getattr(args, "steps", None), None),
+        ("--min-margin", getattr(args, "min_margin", None), None),
+        ("--method", getattr(args, "method", "auto"), "auto"),
+    ):
+        if value != default:
+            raise ShieldkitError(
+                f"{flag} is for shields of K agents: a local-view shield is repaired with an "
+                "exception table and checked compositionally"
+            )
+    layout = layout_for(shield, getattr(args, "layout", None))
+    outcome = repair_local(shield, layout)
+    written: Path | None = None
+    cert_path: Path | None = None
+    if outcome.certified:
+
+        def recheck(path: Path) -> tuple[Any, dict[str, Any] | None]:
+            reloaded = load_for_verify(path)
+            if not isinstance(reloaded, LocalShield):
+                raise ShieldkitError(f"{path} does not read back as a local-view shield")
+            final = verify_compositional(reloaded, layout, max_listed=10)
+            cert = cert_mod.build_certificate(final, reloaded, path) if final.certified else None
+            return final, cert
+
+        final, cert_path = write_certified_pair(out, outcome.shield.save, recheck)
         outcome = dataclasses.replace(outcome, after=final)
-        if not final.certified:
-            return outcome, None
-        cert = cert_mod.build_certificate(final, reloaded, out)
-        return outcome, cert_mod.write_certificate(cert, cert_mod.default_certificate_path(out))
+        if cert_path is None:
+            out.unlink()
+            raise ShieldkitError(f"the repaired shield read back from {out} does not verify")
+        written = out
+    print("\n".join(local_summary_lines(outcome, written)))
+    if cert_path is not None:
+        print(f"certificate {cert_path}")
+    if args.json:
+        data = outcome.to_json() | {
+            "input": str(source),
+            "output": str(written) if written else None,
+        }
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
+    return EXIT_OK if outcome.certified else EXIT_VIOLATION
 
 
 def set_torch_threads(threads: int) -> None:
@@ -667,10 +874,20 @@ def run_repair_command(args: argparse.Namespace) -> int:
     )
     if out.is_dir():
         raise ShieldkitError(f"--out {out} is a directory: give a file name")
+    from shieldkit.local_shield import LocalShield
+
+    if isinstance(shield, LocalShield):
+        return run_local_repair(args, shield, source, out)
+    if getattr(args, "layout", None) is not None:
+        raise ShieldkitError(
+            "--layout is for local-view shields; this shield records its own map and K"
+        )
     thin = getattr(args, "min_margin", None)
+    defaults = RepairConfig()
+    rounds, steps = getattr(args, "rounds", None), getattr(args, "steps", None)
     cfg = RepairConfig(
-        rounds=args.rounds,
-        steps_per_round=args.steps,
+        rounds=defaults.rounds if rounds is None else rounds,
+        steps_per_round=defaults.steps_per_round if steps is None else steps,
         seed=args.seed,
         min_margin=MIN_MARGIN if thin is None else float(thin),
         permissive=getattr(args, "permissive", True),

@@ -1,12 +1,17 @@
-"""Shared test helpers: a small random learned ISR shield, and the one-line stderr checks of
-the CLI's contract (no traceback, one line)."""
+"""Shared test helpers: a small random learned ISR shield, the local rule tables (the audited
+one and one with planted violations), and the one-line stderr checks of the CLI's contract (no
+traceback, one line)."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import pytest
 import torch
 
 from shieldkit.envs.gridworld import load_layout, obs_dim
+from shieldkit.local_shield import LocalTableShield, load_local_table, local_table_from_dict
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_meta import ShieldMeta
 
@@ -26,6 +31,28 @@ def isr_learned_shield(
     )  # fmt: skip
     torch.manual_seed(seed)
     return LearnedShield(meta, config)
+
+
+RULE_FILE = Path(__file__).parents[1] / "examples" / "local_rules" / "yield_contested_cells.json"
+"""The audited local rule table: never move into a cell another agent could move into."""
+
+
+def rule_table() -> LocalTableShield:
+    """The audited rule (certified for every K on ISR)."""
+    return load_local_table(RULE_FILE)
+
+
+def planted_table() -> LocalTableShield:
+    """The audited rule without its two 'an agent two cells to my right / left' rules: two
+    agents two cells apart in a row, the middle cell empty, may both step into it."""
+    raw = json.loads(RULE_FILE.read_text())
+    raw["rules"] = [
+        r
+        for r in raw["rules"]
+        if not (r["pattern"][2] in ("????A", "A????") and r["note"].startswith("no "))
+    ]
+    assert len(raw["rules"]) == 18
+    return local_table_from_dict(raw, "planted")
 
 
 def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:

@@ -15,35 +15,14 @@ from shieldkit.envs.local_view import ViewSpec
 from shieldkit.local_shield import (
     LearnedLocalShield,
     LocalShield,
-    LocalTableShield,
-    load_local_table,
     local_table_from_dict,
 )
 from shieldkit.shield_io import load_shield
 from shieldkit.verify.compositional import CompositionalResult, verify_compositional
 from shieldkit.verify.exhaustive import verify_exhaustive
-from tests.helpers import one_line
+from tests.helpers import RULE_FILE, one_line, planted_table, rule_table
 
 ISR = load_layout("isr")
-RULE_FILE = Path(__file__).parents[2] / "examples" / "local_rules" / "yield_contested_cells.json"
-
-
-def rule_table() -> LocalTableShield:
-    """The audited rule: never move into a cell another agent could move into."""
-    return load_local_table(RULE_FILE)
-
-
-def planted_table() -> LocalTableShield:
-    """The audited rule without its two 'an agent two cells to my right / left' rules: two
-    agents two cells apart in a row, the middle cell empty, may both step into it."""
-    raw = json.loads(RULE_FILE.read_text())
-    raw["rules"] = [
-        r
-        for r in raw["rules"]
-        if not (r["pattern"][2] in ("????A", "A????") and r["note"].startswith("no "))
-    ]
-    assert len(raw["rules"]) == 18
-    return local_table_from_dict(raw, "planted")
 
 
 @cache
