@@ -245,7 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="N",
-        help=f"states per chunk of the streaming exhaustive check (default {DEFAULT_CHUNK_SIZE})",
+        help=f"states per chunk of the streaming exhaustive check (default {DEFAULT_CHUNK_SIZE}); "
+        "a local-view shield's compositional check: (class, offset, class) triples per chunk "
+        "(default 256)",
     )
     _max_violations_flag(p, "in the JSON and report")
     p.add_argument(
@@ -273,7 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--backend",
         choices=["local", "ray"],
         default="local",
-        help="run the exhaustive check's chunks here or as Ray tasks",
+        help="run the exhaustive (or a local-view shield's compositional) check's chunks here "
+        "or as Ray tasks",
     )
     p.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
     p.add_argument(

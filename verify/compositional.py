@@ -88,6 +88,9 @@ PICTURE_LEGEND = (
     "P, Q: the colliding pair (p, q when frozen); A: another agent (F when frozen); # wall; . floor"
 )
 
+DEFAULT_TRIPLES_PER_CHUNK = 256
+"""Triples per chunk of the check (``--chunk-size`` of a local-view shield's verify)."""
+
 POSITIVE = tuple(o for o in OFFSETS if o[0] > 0 or (o[0] == 0 and o[1] > 0))
 """The 6 offsets q - p of a pair with p before q in row-major order."""
 
@@ -756,13 +759,15 @@ def verify_compositional(
     *,
     freeze_on_goal: bool | None = None,
     max_listed: int | None = 1000,
-    chunk_size: int = 256,
+    chunk_size: int = DEFAULT_TRIPLES_PER_CHUNK,
     runner: Runner | None = None,
+    backend: str = "local",
 ) -> CompositionalResult:
     """(1') and (2') of ``shield`` on ``layout`` (the conditions of the theorem in
     docs/design.md), with a realizing state for each of the first ``max_listed`` violations
     and empty views (None: all). ``chunk_size``: triples per chunk; ``runner`` maps the
-    chunks (default: here, in order; any runner gives the same result)."""
+    chunks (default: here, in order; any runner gives the same result, e.g.
+    ``verify.distributed.compositional_ray_runner``); ``backend`` names it in ``extra``."""
     if chunk_size <= 0:
         raise ShieldkitError(f"chunk size must be a positive number of triples, got {chunk_size}")
     start = time.perf_counter()
@@ -817,7 +822,7 @@ def verify_compositional(
         empty_total=empty_total,
         empty=tuple(empty),
         chunks=len(ranges),
-        extra={"plan_seconds": t_plan, "join_seconds": t_join},
+        extra={"plan_seconds": t_plan, "join_seconds": t_join, "backend": backend},
     )
 
 
@@ -832,6 +837,8 @@ def summary_lines(result: CompositionalResult) -> list[str]:
         f"{result.triples:,} triples, {result.assignments:,} overlap assignments, "
         f"{result.seconds:.2f} s",
     ]
+    if result.extra.get("backend", "local") != "local":
+        lines[-1] += f" ({result.chunks:,} chunks, backend {result.extra['backend']})"
     if result.constraint1_holds:
         c1 = "holds for every K"
     else:

@@ -9,6 +9,7 @@ from typing import Any
 from shieldkit.errors import ShieldkitError
 from shieldkit.local_shield import LocalShield
 from shieldkit.verify.compositional import (
+    DEFAULT_TRIPLES_PER_CHUNK,
     layout_for,
     recorded_layout,
     summary_lines,
@@ -22,8 +23,6 @@ _EXHAUSTIVE_ONLY = (
     ("work_dir", None, "--work-dir"),
     ("all_violations", None, "--all-violations"),
     ("report", None, "--report"),
-    ("chunk_size", None, "--chunk-size"),
-    ("address", None, "--address"),
 )
 
 
@@ -41,13 +40,41 @@ def run_local_verify(args: Any, shield: LocalShield) -> int:
     for name, default, flag in _EXHAUSTIVE_ONLY:
         if getattr(args, name, default) not in (default, False):
             raise ShieldkitError(f"{flag} is not an option of the compositional check")
-    if getattr(args, "backend", "local") not in (None, "local"):
-        raise ShieldkitError("--backend ray shards the exhaustive check, not the compositional one")
+    backend = getattr(args, "backend", None) or "local"
+    address = getattr(args, "address", None)
+    chunk_size = getattr(args, "chunk_size", None)
     if any(getattr(args, f, None) is not None for f in AUDIT_FLAGS):
+        for flag, value in (
+            ("--backend ray", backend != "local"),
+            ("--address", address),
+            ("--chunk-size", chunk_size),
+        ):
+            if value:
+                raise ShieldkitError(f"{flag} is not an option of the liveness audit")
         return run_fleet_audit(args, shield)
+    if backend not in ("local", "ray"):
+        raise ShieldkitError(f"unknown backend {backend!r}: use local or ray")
+    if address and backend != "ray":
+        raise ShieldkitError("--address is for --backend ray")
+    if chunk_size is not None and chunk_size <= 0:
+        raise ShieldkitError(f"--chunk-size must be a positive number of triples, got {chunk_size}")
     layout = layout_for(shield, getattr(args, "layout", None))
     limit = getattr(args, "max_violations", 1000)
-    result = verify_compositional(shield, layout, max_listed=limit)
+    runner = None
+    if backend == "ray":
+        from shieldkit.verify.distributed import check_reachable, compositional_ray_runner
+
+        if address:
+            check_reachable(address)
+        runner = compositional_ray_runner(address)
+    result = verify_compositional(
+        shield,
+        layout,
+        max_listed=limit,
+        chunk_size=DEFAULT_TRIPLES_PER_CHUNK if chunk_size is None else chunk_size,
+        runner=runner,
+        backend=backend,
+    )
     print("\n".join(summary_lines(result)))
     json_path = getattr(args, "json", None)
     if json_path:

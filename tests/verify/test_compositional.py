@@ -246,3 +246,44 @@ def test_every_field_of_an_any_k_certificate_is_re_derived(
     capsys.readouterr()
     assert main(["verify", str(target), "--certificate", str(cert_path)]) == 1
     assert field in one_line(capsys)
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_the_compositional_check_over_ray_gives_the_local_json_field_for_field(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("ray")
+    path = tmp_path / "planted.json"
+    planted_table().save(path)
+    base = ["verify", str(path), "--layout", "isr", "--chunk-size", "16"]
+    assert main([*base, "--json", str(tmp_path / "local.json")]) == 1
+    assert main([*base, "--backend", "ray", "--json", str(tmp_path / "ray.json")]) == 1
+    assert "chunks, backend ray" in capsys.readouterr().out
+    local, sharded = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("local", "ray"))
+    assert local["constraint1"]["count"] > 0 and local["triples"] > 16
+    local["seconds"] = sharded["seconds"] = 0
+    assert local == sharded
+
+
+def test_an_unreachable_ray_address_for_the_compositional_check_is_exit_two(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    args = ["verify", str(RULE_FILE), "--layout", "isr", "--backend", "ray"]
+    assert main([*args, "--address", "127.0.0.1:1"]) == 2
+    assert "cannot reach the Ray cluster at 127.0.0.1:1" in one_line(capsys)
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--chunk-size", "0"], "--chunk-size must be a positive number of triples"),
+        (["--address", "127.0.0.1:1"], "--address is for --backend ray"),
+        (["--audit-agents", "3", "--backend", "ray"], "not an option of the liveness audit"),
+    ],
+)
+def test_bad_sharding_flags_of_the_compositional_check_are_exit_two(
+    extra: list[str], needle: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["verify", str(RULE_FILE), "--layout", "isr", *extra]) == 2
+    assert needle in one_line(capsys)
