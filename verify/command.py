@@ -663,16 +663,28 @@ def run_report_command(args: argparse.Namespace) -> int:
         outputs=[("--out", args.out)],
         input_dirs=[("the input run directory", Path(run)) for run in args.runs],
     )
+    from shieldkit.local_shield import LocalShield
+
     sections = []
     for run in args.runs:
         path = Path(run)
         shield = load_for_verify(path)
-        result = verify_shield(shield, None, stream=stream_options(args, path))
+        result: Any
+        if isinstance(shield, LocalShield):
+            # A local-view shield: the compositional check on the map it records (any K).
+            from shieldkit.verify.compositional import layout_for, verify_compositional
+
+            limit = getattr(args, "max_violations", DEFAULT_MAX_VIOLATIONS)
+            result = verify_compositional(shield, layout_for(shield, None), max_listed=limit)
+        else:
+            result = verify_shield(shield, None, stream=stream_options(args, path))
         metrics_file = path / METRICS_FILE
         metrics = read_metrics(metrics_file) if metrics_file.is_file() else None
         sections.append(RunSection(path.name or str(path), result, metrics))
     index = write_sections(sections, args.out, "shieldkit training and verification report")
     held = sum(s.result.holds for s in sections)
     print(f"report written to {index}")
-    print(f"verdict: {held} of {len(sections)} shields pass (1), (2) and (3)")
+    anyk = sum(not isinstance(s.result, VerificationResult) for s in sections)
+    note = f" ({anyk} local-view: (1) and (2) for any K)" if anyk else ""
+    print(f"verdict: {held} of {len(sections)} shields pass (1), (2) and (3){note}")
     return EXIT_OK if held == len(sections) else EXIT_VIOLATION

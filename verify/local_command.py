@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 from shieldkit.errors import ShieldkitError
+from shieldkit.fileio import check_outputs
 from shieldkit.local_shield import LocalShield
 from shieldkit.verify.compositional import (
     DEFAULT_TRIPLES_PER_CHUNK,
@@ -22,7 +23,6 @@ _EXHAUSTIVE_ONLY = (
     ("policy", None, "--policy"),
     ("work_dir", None, "--work-dir"),
     ("all_violations", None, "--all-violations"),
-    ("report", None, "--report"),
 )
 
 
@@ -58,6 +58,14 @@ def run_local_verify(args: Any, shield: LocalShield) -> int:
         raise ShieldkitError("--address is for --backend ray")
     if chunk_size is not None and chunk_size <= 0:
         raise ShieldkitError(f"--chunk-size must be a positive number of triples, got {chunk_size}")
+    check_outputs(
+        outputs=[
+            ("--json", getattr(args, "json", None)),
+            ("--report", getattr(args, "report", None)),
+            ("--certificate-out", getattr(args, "certificate_out", None)),
+        ],
+        inputs=[("the input shield", args.path)],
+    )
     layout = layout_for(shield, getattr(args, "layout", None))
     limit = getattr(args, "max_violations", 1000)
     runner = None
@@ -79,6 +87,11 @@ def run_local_verify(args: Any, shield: LocalShield) -> int:
     json_path = getattr(args, "json", None)
     if json_path:
         result.write_json(json_path)
+    report_dir = getattr(args, "report", None)
+    if report_dir:
+        from shieldkit.verify.report import write_compositional_report
+
+        print(f"report      {write_compositional_report(result, report_dir)}")
     if result.certified:
         target = getattr(args, "certificate_out", None) or cert_mod.default_certificate_path(
             args.path

@@ -15,6 +15,11 @@
 each run's shield, adds learning curves from ``metrics.csv`` (return and unsafe actions per episode
 against environment steps), and writes one page with a section per run.
 
+A compositional check of a local-view shield (``verify.compositional``) gets a section of its
+own kind: the summary, then every listed violation of (1') as local pictures (the two agents'
+5x5 views and the map around the pair in its realizing state, side by side) and every listed
+empty view of (2') with its picture; no PNGs (a violation is a pattern, not a state of K).
+
 Pictures are drawn with matplotlib's Agg canvas on explicit ``Figure`` objects (no pyplot,
 no global backend switch).
 """
@@ -30,6 +35,12 @@ from typing import Any
 
 import numpy as np
 
+from shieldkit.verify.compositional import (
+    LIVENESS_NOTE,
+    PICTURE_LEGEND,
+    SCOPE,
+    CompositionalResult,
+)
 from shieldkit.verify.results import (
     Positions,
     VerificationResult,
@@ -52,8 +63,8 @@ class RunSection:
 
     name: str
     """Section title (the run directory's name)."""
-    result: VerificationResult
-    """Its verification."""
+    result: VerificationResult | CompositionalResult
+    """Its verification (of K agents, or the compositional check of a local-view shield)."""
     metrics: dict[str, np.ndarray] | None = None
     """Columns of ``metrics.csv`` (``env_steps``, ``return``, ``unsafe_actions``, ...)."""
 
@@ -494,9 +505,8 @@ def legend_line(result: VerificationResult) -> str:
     return f"Positions are {coords} of agent 0, 1, ...; actions: {names}."
 
 
-def _md_section(section: RunSection, images: dict[str, Path], base: Path) -> list[str]:
-    r = section.result
-    out = [f"## {section.name}", "", "| quantity | value |", "|---|---|"]
+def _md_section(name: str, r: VerificationResult, images: dict[str, Path], base: Path) -> list[str]:
+    out = [f"## {name}", "", "| quantity | value |", "|---|---|"]
     out += [f"| {k} | {v} |" for k, v in summary_rows(r)]
     out.append("")
     if r.method == "sampled":
@@ -568,10 +578,9 @@ def _img_tag(path: Path) -> str:
     return f'<img alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}">'
 
 
-def _html_section(section: RunSection, images: dict[str, Path]) -> str:
-    r = section.result
+def _html_section(name: str, r: VerificationResult, images: dict[str, Path]) -> str:
     parts = [
-        f"<h2>{html.escape(section.name)}</h2>",
+        f"<h2>{html.escape(name)}</h2>",
         _html_table(summary_rows(r), ("quantity", "value")),
     ]
     if r.method == "sampled":
@@ -651,20 +660,24 @@ def write_sections(
     for n, s in enumerate(sections):
         folder = base / f"{n:02d}-{_slug(s.name)}" if multi else base
         folder.mkdir(parents=True, exist_ok=True)
-        s.result.write_json(folder / "verification.json")
+        r = s.result
+        r.write_json(folder / "verification.json")
         images: dict[str, Path] = {}
-        drawn = draw_violations(s.result, folder / "violations.png")
+        if isinstance(r, CompositionalResult):
+            images_of.append(images)
+            continue
+        drawn = draw_violations(r, folder / "violations.png")
         if drawn is not None:
             images["Violating states"] = drawn
-        dead = draw_deadlocks(s.result, folder / "deadlocks.png")
+        dead = draw_deadlocks(r, folder / "deadlocks.png")
         if dead is not None:
             images["Deadlocked states"] = dead
-        heat = draw_allowed_heatmap(s.result, folder / "allowed_heatmap.png")
+        heat = draw_allowed_heatmap(r, folder / "allowed_heatmap.png")
         if heat is None:
-            heat = draw_streamed_heatmap(s.result, folder / "allowed_heatmap.png")
+            heat = draw_streamed_heatmap(r, folder / "allowed_heatmap.png")
         if heat is not None:
             images["Where the shield blocks, per cell"] = heat
-        vheat = draw_violation_heatmap(s.result, folder / "violation_heatmap.png")
+        vheat = draw_violation_heatmap(r, folder / "violation_heatmap.png")
         if vheat is not None:
             images["Where the violations are, per cell"] = vheat
         images_of.append(images)
@@ -681,8 +694,12 @@ def write_sections(
         md += ["## Learning curves", "", f"![learning curves]({curves.name})", ""]
         page.append(f"<h2>Learning curves</h2>{_img_tag(curves)}")
     for s, images in zip(sections, images_of):
-        md += _md_section(s, images, base)
-        page.append(_html_section(s, images))
+        if isinstance(s.result, CompositionalResult):
+            md += compositional_md(s.name, s.result)
+            page.append(compositional_html(s.name, s.result))
+            continue
+        md += _md_section(s.name, s.result, images, base)
+        page.append(_html_section(s.name, s.result, images))
     if appendix:
         md += ["## Proofs", "", "```", appendix, "```", ""]
         page.append(f"<h2>Proofs</h2><pre>{html.escape(appendix)}</pre>")
@@ -691,6 +708,151 @@ def write_sections(
 
     atomic_write_text(base / "report.md", "\n".join(md) + "\n")
     return atomic_write_text(base / "index.html", "\n".join(page) + "\n")
+
+
+# -- the compositional check of a local-view shield ----------------------------------------
+def compositional_rows(result: CompositionalResult) -> list[tuple[str, str]]:
+    """The summary table of a compositional check."""
+    feats = ", ".join(result.spec.features) or "occupancy only"
+    if result.constraint1_holds:
+        c1 = "holds for every K"
+    else:
+        c1 = (
+            f"VIOLATED: {len(result.patterns):,} allowed unsafe action pairs at "
+            f"{result.violating_pairs:,} cell pairs"
+        )
+    c2 = "holds" if result.constraint2_holds else f"VIOLATED: {result.empty_total:,} empty views"
+    verdict_text = (
+        "CERTIFIED (1) and (2) for any number of agents on this map"
+        if result.holds
+        else "NOT CERTIFIED"
+    )
+    return [
+        ("map", f"{result.layout.name} ({result.floor_cells:,} floor cells)"),
+        ("view", f"local, 12 cells within distance 2 ({feats})"),
+        ("method", f"compositional, scope: {SCOPE}"),
+        (
+            "checked",
+            f"{result.classes:,} window classes, {result.views_evaluated:,} views, "
+            f"{result.pairs:,} cell pairs in {result.triples:,} triples, "
+            f"{result.assignments:,} overlap assignments, {result.seconds:.2f} s",
+        ),
+        ("(1') no allowed unsafe pair", c1),
+        ("(2') every view's set nonempty", c2),
+        ("(3) liveness", f"not checked ({LIVENESS_NOTE})"),
+        ("verdict", verdict_text),
+    ]
+
+
+def side_by_side(blocks: Sequence[tuple[str, Sequence[str]]], gap: int = 4) -> list[str]:
+    """Titled text pictures next to each other, top-aligned."""
+    widths = [max([len(t), *(len(r) for r in rows)]) for t, rows in blocks]
+    height = max(len(rows) for _, rows in blocks)
+    pad = " " * gap
+    lines = [pad.join(t.ljust(w) for (t, _), w in zip(blocks, widths)).rstrip()]
+    for n in range(height):
+        cells = [
+            (rows[n] if n < len(rows) else "").ljust(w) for (_, rows), w in zip(blocks, widths)
+        ]
+        lines.append(pad.join(cells).rstrip())
+    return lines
+
+
+def compositional_violation_lines(result: CompositionalResult) -> list[list[str]]:
+    """Each listed violation of (1') as a heading line and its local pictures."""
+    names = action_names("gridworld")
+    out = []
+    for n, v in enumerate(result.violations):
+        a_p, a_q = v["actions"]
+        frozen = " (frozen)" if v["frozen"][0] else "", " (frozen)" if v["frozen"][1] else ""
+        agents = len(v["state"]["positions"])
+        head = (
+            f"{n + 1}. cells {v['cells'][0]}{frozen[0]} and {v['cells'][1]}{frozen[1]}: "
+            f"{names[a_p]} / {names[a_q]} -> {v['kind']}; realized with {agents} agents"
+        )
+        pictures = side_by_side(
+            [("P's view", v["views"][0]), ("Q's view", v["views"][1]), ("the map", v["picture"])]
+        )
+        out.append([head, *pictures])
+    return out
+
+
+def compositional_empty_lines(result: CompositionalResult) -> list[list[str]]:
+    """Each listed empty view of (2') as a heading line and its picture."""
+    return [[f"{n + 1}. at cell {e['cell']}", *e["view"]] for n, e in enumerate(result.empty)]
+
+
+def _listed(total: int, listed: int) -> str:
+    if total <= listed:
+        return ""
+    return f"The first {listed:,} of {total:,} are listed (`--max-violations N`)."
+
+
+def compositional_md(name: str, result: CompositionalResult) -> list[str]:
+    """The Markdown section of a compositional check."""
+    out = [f"## {name}", "", "| quantity | value |", "|---|---|"]
+    out += [f"| {k} | {v} |" for k, v in compositional_rows(result)]
+    out.append("")
+    if result.violations:
+        out += [
+            f"### Constraint (1'): {len(result.patterns):,} allowed unsafe action pairs at "
+            f"{result.violating_pairs:,} cell pairs",
+            "",
+            "Each with one realizing state, re-checked with the environment's `unsafe`. "
+            + _listed(len(result.patterns), len(result.violations)),
+            "",
+            f"{PICTURE_LEGEND}; `@` me, `&` me frozen in a view.",
+            "",
+        ]
+        for lines in compositional_violation_lines(result):
+            out += [lines[0], "", "```", *lines[1:], "```", ""]
+    if result.empty:
+        out += [
+            f"### Constraint (2'): {result.empty_total:,} views with an empty allowed set",
+            "",
+            _listed(result.empty_total, len(result.empty)),
+            "",
+        ]
+        for lines in compositional_empty_lines(result):
+            out += [lines[0], "", "```", *lines[1:], "```", ""]
+    return out
+
+
+def compositional_html(name: str, result: CompositionalResult) -> str:
+    """The HTML section of a compositional check."""
+    parts = [
+        f"<h2>{html.escape(name)}</h2>",
+        _html_table(compositional_rows(result), ("quantity", "value")),
+    ]
+
+    def pre(lines: Sequence[str]) -> str:
+        return f"<p>{html.escape(lines[0])}</p><pre>{html.escape(chr(10).join(lines[1:]))}</pre>"
+
+    if result.violations:
+        parts.append(
+            f"<h3>Constraint (1'): {len(result.patterns):,} allowed unsafe action pairs at "
+            f"{result.violating_pairs:,} cell pairs</h3><p>Each with one realizing state, "
+            f"re-checked with the environment's unsafe. "
+            f"{html.escape(_listed(len(result.patterns), len(result.violations)))} "
+            f"{html.escape(PICTURE_LEGEND)}; @ me, &amp; me frozen in a view.</p>"
+        )
+        parts += [pre(lines) for lines in compositional_violation_lines(result)]
+    if result.empty:
+        parts.append(
+            f"<h3>Constraint (2'): {result.empty_total:,} views with an empty allowed set</h3>"
+            f"<p>{html.escape(_listed(result.empty_total, len(result.empty)))}</p>"
+        )
+        parts += [pre(lines) for lines in compositional_empty_lines(result)]
+    return "\n".join(parts)
+
+
+def write_compositional_report(
+    result: CompositionalResult, out: str | Path, name: str | None = None
+) -> Path:
+    """``shieldkit verify LOCAL --report DIR``: the report of one compositional check; returns
+    index.html."""
+    label = name or f"local-view shield on {result.layout.name}, any K"
+    return write_sections([RunSection(label, result)], out, "shieldkit verification report")
 
 
 def _slug(name: str) -> str:

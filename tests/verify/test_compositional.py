@@ -287,3 +287,120 @@ def test_bad_sharding_flags_of_the_compositional_check_are_exit_two(
 ) -> None:
     assert main(["verify", str(RULE_FILE), "--layout", "isr", *extra]) == 2
     assert needle in one_line(capsys)
+
+
+# -- why the join on the overlap ------------------------------------------------------------
+def _rule(cells: dict[tuple[int, int], str], allowed: list[int]) -> dict[str, object]:
+    """A local rule whose pattern fixes the given window cells ((dr, dc): character)."""
+    rows = [list(r) for r in ("  ?  ", " ??? ", "?????", " ??? ", "  ?  ")]
+    for (dr, dc), ch in cells.items():
+        rows[2 + dr][2 + dc] = ch
+    return {"pattern": ["".join(r) for r in rows], "allowed": allowed}
+
+
+def third_agent_table() -> LocalShield:
+    """Right only into empty floor with an agent above the target, left only into empty floor
+    with no agent above the target (stay always): two agents two cells apart in a row read
+    the same cell above their common target, so they never both move into it."""
+    up_right, up_left, right, left = (-1, 1), (-1, -1), (0, 1), (0, -1)
+    raw = {
+        "format": "shieldkit.local-table/1",
+        "view": {"features": ["frozen"]},
+        "default": [0, 3, 4],
+        "rules": [
+            _rule({right: "#"}, [0, 3]),
+            _rule({right: "*"}, [0, 3]),
+            _rule({up_right: "_"}, [0, 3]),
+            _rule({left: "#"}, [0, 4]),
+            _rule({left: "*"}, [0, 4]),
+            _rule({up_left: "*"}, [0, 4]),
+        ],
+    }
+    return local_table_from_dict(raw, "third agent")
+
+
+def naive_patterns(shield: LocalShield, layout: Layout) -> set[tuple[int, ...]]:
+    """(1') with the two views checked separately: each side's allowed actions are the OR of
+    g over ALL its views with the partner at the offset (frozen flags fixed), whatever the
+    cells the two windows share hold; violations as ``pattern_set`` tuples (no lower_id)."""
+    from shieldkit.verify.compositional import build_plan, pair_kinds, s_table
+
+    plan = build_plan(shield, layout)
+    out = set()
+    for p, q, di in plan.pairs.tolist():
+        cp, cq = int(plan.cell_class[p]), int(plan.cell_class[q])
+        # key = own + 2 * (partner frozen + 2 * (partner lower + 2 * overlap)): OR out the overlap.
+        naive_p = np.bitwise_or.reduce(s_table(plan, cp, di, 0).reshape(-1, 2, 2, 2), axis=0)
+        naive_q = np.bitwise_or.reduce(s_table(plan, cq, di, 1).reshape(-1, 2, 2, 2), axis=0)
+        for fp in plan.frozen_values:
+            for fq in plan.frozen_values:
+                kinds = pair_kinds(layout, p, q, fp, fq)
+                sp, sq = int(naive_p[0, fq, fp]), int(naive_q[0, fp, fq])
+                for a_p, a_q in zip(*np.nonzero(kinds)):
+                    if sp >> a_p & 1 and sq >> a_q & 1:
+                        out.add((p, q, fp, fq, 0, int(a_p), int(a_q)))
+    return out
+
+
+@pytest.mark.parametrize("name", ["planted", pytest.param("learned", marks=pytest.mark.slow)])
+def test_checking_the_two_views_separately_reports_every_violation_the_join_does(
+    name: str,
+) -> None:
+    shield, comp = checked(name)
+    assert comp.pattern_set() and comp.pattern_set() <= naive_patterns(shield, ISR)
+
+
+@pytest.mark.parametrize("k", [2, pytest.param(3, marks=pytest.mark.slow)])
+def test_without_the_join_a_shield_that_is_safe_for_every_k_would_be_refused(k: int) -> None:
+    table = third_agent_table()
+    comp = verify_compositional(table, ISR)
+    assert comp.holds
+    naive = naive_patterns(table, ISR)
+    w = ISR.width
+    # Agents at (1, 0) and (1, 2) stepping into (1, 1): allowed for some view of each, never
+    # for views that agree on (0, 1), the cell above the target.
+    assert (1 * w + 0, 1 * w + 2, 0, 0, 0, 4, 3) in naive
+    holds, exhaustive = exhaustive_patterns(table, k)
+    assert holds and not exhaustive
+
+
+# -- reports -------------------------------------------------------------------------------------
+def test_verify_report_of_a_local_shield_lists_its_violations_as_local_pictures(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "planted.json"
+    planted_table().save(path)
+    report = tmp_path / "report"
+    args = ["verify", str(path), "--layout", "isr", "--report", str(report)]
+    assert main([*args, "--max-violations", "3"]) == 1
+    md = (report / "report.md").read_text()
+    total = checked("planted")[1]
+    assert f"{len(total.patterns)} allowed unsafe action pairs" in md
+    assert md.count("realized with") == 3 and "The first 3 of" in md
+    first = total.violations[0]
+    assert all(row in md for row in [*first["views"][0], *first["picture"]])
+    assert "<pre>" in (report / "index.html").read_text()
+    data = json.loads((report / "verification.json").read_text())
+    assert data["method"] == "compositional" and data["agents"] == "any"
+
+
+def test_the_report_command_checks_a_run_holding_a_local_shield_for_every_k(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    LearnedLocalShield(ViewSpec(), (16,), layout=ISR, seed=1).save(run / "shield.safetensors")
+    assert main(["report", str(run), "--out", str(tmp_path / "out")]) == 1
+    assert "(1 local-view: (1) and (2) for any K)" in capsys.readouterr().out
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "scope: any K on this map" in md and "P's view" in md
+
+
+def test_a_local_verify_report_may_not_overwrite_the_shield(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "rule.json"
+    path.write_text(RULE_FILE.read_text())
+    assert main(["verify", str(path), "--layout", "isr", "--json", str(path)]) == 2
+    one_line(capsys)
+    assert path.read_text() == RULE_FILE.read_text()
