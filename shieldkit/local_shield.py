@@ -63,7 +63,7 @@ from shieldkit.envs.local_view import (
 )
 from shieldkit.errors import NonFiniteError, ShieldFileError, ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_text
-from shieldkit.shield_meta import ShieldMeta
+from shieldkit.shield_meta import ANY_AGENTS, ShieldMeta
 
 if TYPE_CHECKING:
     import torch
@@ -210,13 +210,14 @@ class LocalShield:
 
     @property
     def meta(self) -> ShieldMeta:
-        """The recorded environment; ``agents`` is 0 (any K) and ``obs_dim`` 0 (it follows K)."""
+        """The recorded environment; ``agents`` is ``ANY_AGENTS`` (any K, shown as "any") and
+        ``obs_dim`` 0 (it follows K): ``bind(layout, K)`` gives a K-agent meta."""
         lay = self.layout
         return ShieldMeta(
             env_id="gridworld",
             layout=self.layout_ref,
             layout_text=None if lay is None else lay.text,
-            agents=0,
+            agents=ANY_AGENTS,
             num_actions=NUM_ACTIONS,
             obs_dim=0,
             state_dim=0,

@@ -30,6 +30,11 @@ SHIELD_FORMAT = "shieldkit.shield/1"
 TABLE_FORMAT = "shieldkit.table/1"
 """Format version of table shield files (docs/design.md)."""
 
+ANY_AGENTS = 0
+"""``ShieldMeta.agents`` of a shield that serves any number of agents: an unbound local-view
+shield (``shieldkit.local_shield``; ``bind(layout, K)`` gives its K-agent meta). Shown as
+"any" (``ShieldMeta.agents_label``), and it fits every K (``fit_problems``)."""
+
 SHIELD_FILENAME = "shield.safetensors"
 """The learned shield's file name inside a run directory."""
 
@@ -48,7 +53,7 @@ class ShieldMeta:
     """The layout's grid text, so that the file is self-describing (None if not recorded)."""
 
     agents: int
-    """K, the number of agents."""
+    """K, the number of agents (``ANY_AGENTS``, 0: any K, an unbound local-view shield)."""
 
     num_actions: int
     """A, the actions of each agent."""
@@ -72,6 +77,11 @@ class ShieldMeta:
 
     format: str = SHIELD_FORMAT
     """File format version."""
+
+    @property
+    def agents_label(self) -> str:
+        """K as text: "any" for ``ANY_AGENTS``, else the number."""
+        return "any" if self.agents == ANY_AGENTS else str(self.agents)
 
     def to_json(self) -> str:
         """The metadata as one JSON object (ShieldkitError if a field is not JSON)."""
@@ -178,7 +188,7 @@ def fit_problems(
     problems = []
     if env_id is not None and meta.env_id != env_id:
         problems.append(f"environment {meta.env_id!r}, not {env_id!r}")
-    if agents is not None and meta.agents != agents:
+    if agents is not None and meta.agents not in (agents, ANY_AGENTS):
         problems.append(f"{meta.agents} agents, not {agents}")
     if obs_dim is not None and meta.obs_dim != obs_dim:
         problems.append(f"observation size {meta.obs_dim}, not {obs_dim}")

@@ -185,3 +185,13 @@ def test_a_local_repair_may_not_overwrite_its_input(
     assert main(["repair", str(path), "--out", str(path), "--layout", "isr"]) == 2
     one_line(capsys)
     assert sha(path) == digest
+
+
+def test_an_unbound_local_shield_serves_any_number_of_agents_and_says_so() -> None:
+    from shieldkit.shield_meta import ANY_AGENTS, fit_problems
+
+    meta = rule_table().meta
+    assert meta.agents == ANY_AGENTS and meta.agents_label == "any"
+    assert not fit_problems(meta, agents=7, env_id="gridworld")
+    bound = rule_table().bind(ISR, 3).meta
+    assert bound.agents_label == "3" and fit_problems(bound, agents=2) == ["3 agents, not 2"]

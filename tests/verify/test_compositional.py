@@ -20,6 +20,7 @@ from shieldkit.local_shield import (
 from shieldkit.shield_io import load_shield
 from shieldkit.verify.compositional import CompositionalResult, verify_compositional
 from shieldkit.verify.exhaustive import verify_exhaustive
+from shieldkit.verify.streaming import StreamOptions
 from tests.helpers import RULE_FILE, one_line, planted_table, rule_table
 
 ISR = load_layout("isr")
@@ -35,23 +36,33 @@ def checked(name: str) -> tuple[LocalShield, CompositionalResult]:
     return shield, verify_compositional(shield, ISR, max_listed=50)
 
 
-def exhaustive_patterns(shield: LocalShield, k: int) -> tuple[bool, set[tuple[int, ...]]]:
-    """(1) of the exhaustive check of K agents, and its violations as compositional pair
-    patterns (p, q, frozen p, frozen q, p's id lower, a_p, a_q) with p before q."""
-    result = verify_exhaustive(shield.bind(ISR, k))
+def exhaustive_patterns(
+    shield: LocalShield, k: int, folder: Path
+) -> tuple[bool, set[tuple[int, ...]]]:
+    """(1) of the exhaustive check of K agents (every violation streamed to a JSON-lines file
+    in ``folder``, none kept in memory: K = 4 has millions), and its violations as
+    compositional pair patterns (p, q, frozen p, frozen q, p's id lower, a_p, a_q), p before q."""
+    every = folder / f"violations-{k}.jsonl"
+    options = StreamOptions(max_listed=0, all_violations=every, liveness=False)
+    result = verify_exhaustive(shield.bind(ISR, k), options=options)
     w = ISR.width
+    goals = np.asarray(ISR.goals[:k])
     out = set()
-    for v in result.violations:
-        pos = np.asarray(v.positions)
-        i, j = v.agents if v.agents is not None else (0, 1)
-        a_i, a_j = v.joint_action[i], v.joint_action[j]
-        ci, cj = int(pos[i, 0] * w + pos[i, 1]), int(pos[j, 0] * w + pos[j, 1])
-        fi = tuple(pos[i]) == ISR.goals[i]
-        fj = tuple(pos[j]) == ISR.goals[j]
-        if ci < cj:
-            out.add((ci, cj, int(fi), int(fj), 0, int(a_i), int(a_j)))
-        else:
-            out.add((cj, ci, int(fj), int(fi), 0, int(a_j), int(a_i)))
+    streamed = 0
+    with every.open() as lines:
+        for line in lines:
+            streamed += 1
+            v = json.loads(line)
+            pos = np.asarray(v["positions"])
+            i, j = v["agents"]
+            a_i, a_j = v["actions"]
+            ci, cj = int(pos[i, 0] * w + pos[i, 1]), int(pos[j, 0] * w + pos[j, 1])
+            fi, fj = (bool(np.all(pos[n] == goals[n])) for n in (i, j))
+            if ci < cj:
+                out.add((ci, cj, int(fi), int(fj), 0, int(a_i), int(a_j)))
+            else:
+                out.add((cj, ci, int(fj), int(fi), 0, int(a_j), int(a_i)))
+    assert streamed == result.violations_total
     return result.constraint1_holds, out
 
 
@@ -64,13 +75,17 @@ def exhaustive_patterns(shield: LocalShield, k: int) -> tuple[bool, set[tuple[in
         ("rule", 3),
         pytest.param("planted", 3, marks=pytest.mark.slow),
         pytest.param("learned", 3, marks=pytest.mark.slow),
+        # K = 4: 2.96M states; the learned shield's 5.1M violations take 10 min at load 15.
+        pytest.param("rule", 4, marks=pytest.mark.slow),
+        pytest.param("planted", 4, marks=pytest.mark.slow),
+        pytest.param("learned", 4, marks=pytest.mark.slow),
     ],
 )
 def test_every_exhaustive_violation_is_a_compositional_one_and_a_pass_implies_a_pass(
-    name: str, k: int
+    name: str, k: int, tmp_path: Path
 ) -> None:
     shield, comp = checked(name)
-    holds, patterns = exhaustive_patterns(shield, k)
+    holds, patterns = exhaustive_patterns(shield, k, tmp_path)
     assert patterns <= comp.pattern_set()
     if comp.constraint1_holds:
         assert holds and not patterns
@@ -351,7 +366,9 @@ def test_checking_the_two_views_separately_reports_every_violation_the_join_does
 
 
 @pytest.mark.parametrize("k", [2, pytest.param(3, marks=pytest.mark.slow)])
-def test_without_the_join_a_shield_that_is_safe_for_every_k_would_be_refused(k: int) -> None:
+def test_without_the_join_a_shield_that_is_safe_for_every_k_would_be_refused(
+    k: int, tmp_path: Path
+) -> None:
     table = third_agent_table()
     comp = verify_compositional(table, ISR)
     assert comp.holds
@@ -360,7 +377,7 @@ def test_without_the_join_a_shield_that_is_safe_for_every_k_would_be_refused(k: 
     # Agents at (1, 0) and (1, 2) stepping into (1, 1): allowed for some view of each, never
     # for views that agree on (0, 1), the cell above the target.
     assert (1 * w + 0, 1 * w + 2, 0, 0, 0, 4, 3) in naive
-    holds, exhaustive = exhaustive_patterns(table, k)
+    holds, exhaustive = exhaustive_patterns(table, k, tmp_path)
     assert holds and not exhaustive
 
 
