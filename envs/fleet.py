@@ -130,17 +130,27 @@ def transition_tables(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _collide(
-    cells: np.ndarray, nxt: np.ndarray, occ: np.ndarray, scratch: np.ndarray, num_cells: int
+    cells: np.ndarray,
+    nxt: np.ndarray,
+    occ: np.ndarray,
+    scratch: np.ndarray,
+    num_cells: int,
+    base: np.ndarray | None = None,
+    me: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Colliding agents ``[B, K]`` and colliding pair counts ``[B]``, in O(B * K).
 
     ``occ`` is the flat ``[B * num_cells]`` grid of the agent standing on each current cell
     (-1 where empty); ``scratch`` a grid of the same size filled with -1, left so on return.
+    ``base`` int64 ``[B, 1]`` (env * num_cells) and ``me`` int32 ``[B * K]`` (each agent's
+    index): the env's precomputed copies, which save two allocations per step.
     """
     b, k = cells.shape
-    base = (np.arange(b, dtype=np.int64) * num_cells)[:, None]
+    if base is None:
+        base = (np.arange(b, dtype=np.int64) * num_cells)[:, None]
     key = (nxt + base).ravel()
-    me = np.tile(np.arange(k, dtype=np.int32), b)
+    if me is None:
+        me = np.tile(np.arange(k, dtype=np.int32), b)
     # Same next cell: the last writer of each cell wins; whoever lost collides with it.
     scratch[key] = me
     winner = scratch[key]
@@ -270,6 +280,11 @@ class FleetVecEnv:
             np.broadcast_to(np.arange(agents, dtype=np.int32), (num_envs, agents))
         )
         self._all_rows = np.arange(num_envs)
+        self._me = self._slots.ravel()
+        # Under restart no agent is ever frozen: one read-only all-False array serves each step.
+        self._never_frozen = np.zeros((num_envs, agents), dtype=bool)
+        self._never_frozen.flags.writeable = False
+        self._step_rewards = np.full((num_envs, agents), cfg.step_reward, dtype=np.float64)
         self._started = False
 
     # -- state -----------------------------------------------------------------------------
@@ -380,7 +395,7 @@ class FleetVecEnv:
 
     def _planes(self, rows: np.ndarray) -> np.ndarray:
         out = np.zeros((rows.size, 2, self._num_cells), dtype=np.uint8)
-        r = np.arange(rows.size)[:, None]
+        r = self._all_rows[:, None] if rows is self._all_rows else np.arange(rows.size)[:, None]
         out[r, 0, self._cells[rows]] = 1
         out[r, 1, self._goals[rows]] = 1
         return out.reshape(rows.size, -1)
@@ -425,15 +440,20 @@ class FleetVecEnv:
         acts = check_actions(actions, self.num_envs, self.num_agents, self.num_actions)
         cfg = self.config
         cells = self._cells
-        frozen = self.frozen
+        restart = cfg.on_goal != "freeze"
+        frozen = self._never_frozen if restart else self.frozen
         nxt, bumped = next_cells(self._target, self._bump, cells, acts, frozen)
-        colliding, pairs = _collide(cells, nxt, self._occ, self._scratch, self._num_cells)
+        colliding, pairs = _collide(
+            cells, nxt, self._occ, self._scratch, self._num_cells, self._base, self._me
+        )
         is_unsafe = pairs > 0
         if cfg.collision == "block" and is_unsafe.any():
             nxt = self._block(cells, nxt, colliding)
-        arrived = (nxt == self._goals) & ~frozen
+        arrived = nxt == self._goals
+        if not restart:
+            arrived &= ~frozen
         agent_reward = (
-            np.where(frozen, 0.0, cfg.step_reward)
+            (self._step_rewards if restart else np.where(frozen, 0.0, cfg.step_reward))
             + cfg.wall_penalty * bumped
             + cfg.collision_penalty * colliding
             + cfg.goal_reward * arrived

@@ -84,6 +84,16 @@ class SquareWindow:
             self._wall_table = strips[self._pcell[:, None] + self._strip_start].reshape(h * w, -1)
         self._wall_strips = strips.copy() if self._wall_table is None else strips[:0]
         self._agent_strips = np.zeros((0, side), dtype=np.uint8)
+        # Per batch shape (B, K): each env's offset into the agent strips [B, 1] and the flat
+        # agent index [B * K], built once instead of on every call.
+        self._shape_tables: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def _tables(self, b: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+        hit = self._shape_tables.get((b, k))
+        if hit is None:
+            offsets = (np.arange(b, dtype=np.int64) * self._padded_size)[:, None]
+            hit = self._shape_tables[b, k] = (offsets, np.arange(b * k))
+        return hit
 
     def __call__(self, cells: np.ndarray, goals: np.ndarray) -> np.ndarray:
         b, k = cells.shape
@@ -91,7 +101,8 @@ class SquareWindow:
         s2 = side * side
         if self._agent_strips.shape[0] < b * self._padded_size:
             self._agent_strips = np.zeros((b * self._padded_size, side), dtype=np.uint8)
-        pc = self._pcell[cells] + (np.arange(b, dtype=np.int64) * self._padded_size)[:, None]
+        env_offset, flat_index = self._tables(b, k)
+        pc = self._pcell[cells] + env_offset
         starts = pc[..., None] + self._strip_start  # [B, K, S]
         out = np.empty((b, k, self.obs_dim), dtype=np.uint8)
         if self._wall_table is not None:
@@ -112,7 +123,7 @@ class SquareWindow:
         cr = np.minimum(np.maximum(dr, -r), r)
         cc = np.minimum(np.maximum(dc, -r), r)
         target = 2 * s2 + (cr + r) * side + cc + r
-        out.reshape(b * k, self.obs_dim)[np.arange(b * k), target.ravel()] = 1
+        out.reshape(b * k, self.obs_dim)[flat_index, target.ravel()] = 1
         out[..., 3 * s2] = dr < 0
         out[..., 3 * s2 + 1] = dr > 0
         out[..., 3 * s2 + 2] = dc < 0

@@ -340,3 +340,35 @@ def test_the_pettingzoo_view_passes_the_api_and_seed_tests() -> None:
     kwargs = {"layout": "random-10-10-20", "agents": 4, "obs_radius": 2, "horizon": 50}
     parallel_api_test(parallel_env("fleet", **kwargs), num_cycles=60)
     parallel_seed_test(lambda: parallel_env("fleet", **kwargs))
+
+
+@pytest.mark.parametrize("on_goal", ["restart", "freeze"])
+def test_every_step_matches_the_predicate_the_window_and_the_reward_rule(on_goal: str) -> None:
+    # The step's precomputed tables (agent indices, env offsets, the restart rewards) must give
+    # what the pure functions give from the state alone, step after step.
+    env = make(
+        "fleet", layout="random-12-12-25", agents=12, num_envs=3, seed=4, on_goal=on_goal,
+        step_reward=-0.01, wall_penalty=-0.1, obs_radius=3, horizon=10**6,
+    )  # fmt: skip
+    assert isinstance(env, FleetVecEnv)
+    obs, _ = env.reset(seed=4)
+    rng = np.random.default_rng(4)
+    walls, w = env.grid.walls, env.grid.width
+    _, bump = fleet.transition_tables(walls)
+    for _ in range(60):
+        pos, goals, frozen = env.positions, env.goals, env.frozen
+        win = square_window(walls, pos, goals, 3).reshape(3, 12, -1)
+        assert np.array_equal(obs, np.concatenate([win, goal_direction(pos, goals)], axis=-1))
+        acts = rng.integers(0, 5, (3, 12))
+        truth = unsafe(pos, acts, frozen, walls)
+        obs, reward, term, _, info = env.step(acts)
+        assert np.array_equal(info["colliding"], truth.colliding)
+        assert np.array_equal(info["collisions"], truth.pairs)
+        bumped = bump[pos[..., 0] * w + pos[..., 1], acts] & ~frozen
+        arrived = np.all(env.positions == goals, axis=-1) & ~frozen
+        rule = (
+            np.where(frozen, 0.0, -0.01) + -0.1 * bumped + -1.0 * truth.colliding + 1.0 * arrived
+        ).astype(np.float32)
+        live = ~term
+        assert np.array_equal(info["agent_reward"][live], rule[live])
+        assert np.array_equal(reward, info["agent_reward"].sum(axis=1).astype(np.float32))
