@@ -719,7 +719,8 @@ def repair_local(shield: Any, layout: Layout) -> LocalRepairOutcome:
     The compositional check's violations become an exception table keyed by view code
     (``local_learning.repair_exceptions``): in each view that takes part in a violation, only
     the moves the join needs blocked are removed (one side of each violating pair, the mover;
-    of two movers, the one allowed more weakly), an emptied set keeps {stay}, and a table's
+    of two movers, the one whose block removes fewer (view, action) pairs), an emptied set
+    keeps {stay}, and a table's
     empty sets get {stay}; every other view keeps its set. A certified input is returned as it
     is. The result is checked again (``verify_compositional``)."""
     from shieldkit.local_learning import repair_exceptions
@@ -731,7 +732,7 @@ def repair_local(shield: Any, layout: Layout) -> LocalRepairOutcome:
     iterations = 0
     if not before.holds:
         repaired = copy.deepcopy(shield)
-        iterations = repair_exceptions(repaired, [layout])
+        iterations = repair_exceptions(repaired, [layout], blame="fewer")
     after = verify_compositional(repaired, layout, max_listed=10)
     plan = build_plan(shield, layout)
     codes = np.concatenate(plan.codes) if plan.codes else np.zeros(0, dtype=np.int64)

@@ -195,3 +195,11 @@ def test_an_unbound_local_shield_serves_any_number_of_agents_and_says_so() -> No
     assert not fit_problems(meta, agents=7, env_id="gridworld")
     bound = rule_table().bind(ISR, 3).meta
     assert bound.agents_label == "3" and fit_problems(bound, agents=2) == ["3 agents, not 2"]
+
+
+def test_an_unknown_blame_rule_is_refused() -> None:
+    from shieldkit.errors import ShieldkitError
+    from shieldkit.local_learning import compositional_counterexamples
+
+    with pytest.raises(ShieldkitError, match="unknown blame rule 'both'"):
+        compositional_counterexamples(rule_table(), ISR, blame="both")

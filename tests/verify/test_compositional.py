@@ -75,7 +75,8 @@ def exhaustive_patterns(
         ("rule", 3),
         pytest.param("planted", 3, marks=pytest.mark.slow),
         pytest.param("learned", 3, marks=pytest.mark.slow),
-        # K = 4: 2.96M states; the learned shield's 5.1M violations take 10 min at load 15.
+        # K = 4: 2.96M states; the learned shield's 5.1M violations, each streamed and read
+        # back, took 21 min at load 25 (rule 110 s, planted 175 s).
         pytest.param("rule", 4, marks=pytest.mark.slow),
         pytest.param("planted", 4, marks=pytest.mark.slow),
         pytest.param("learned", 4, marks=pytest.mark.slow),
