@@ -248,7 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="N",
-        help=f"states per chunk of the streaming exhaustive check (default {DEFAULT_CHUNK_SIZE})",
+        help=f"states per chunk of the streaming exhaustive check (default {DEFAULT_CHUNK_SIZE}); "
+        "a local-view shield's compositional check: (class, offset, class) triples per chunk "
+        "(default 256)",
     )
     _max_violations_flag(p, "in the JSON and report")
     p.add_argument(
@@ -276,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--backend",
         choices=["local", "ray"],
         default="local",
-        help="run the exhaustive check's chunks here or as Ray tasks",
+        help="run the exhaustive (or a local-view shield's compositional) check's chunks here "
+        "or as Ray tasks",
     )
     p.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
     p.add_argument(
@@ -382,20 +385,29 @@ def build_parser() -> argparse.ArgumentParser:
         _cmd_repair,
         "turn a gridworld shield that fails verification into a certified one",
     )
-    p.add_argument("path", help="run directory, learned shield file, or table shield file")
+    p.add_argument(
+        "path", help="run directory, learned shield file, table shield file, or local-view shield"
+    )
     p.add_argument("--out", required=True, metavar="FILE", help="where the repaired shield goes")
     p.add_argument("--json", default=None, metavar="FILE", help="write the before/after JSON")
     p.add_argument(
+        "--layout",
+        default=None,
+        metavar="L",
+        help="local-view shields: the map to certify on for every K (a gridworld layout or a "
+        "fleet map; default: the one the file records)",
+    )
+    p.add_argument(
         "--rounds",
         type=int,
-        default=DEFAULT_REPAIR_ROUNDS,
-        help="fine-tuning rounds before the exception table (0: exception table only)",
+        default=None,
+        help=f"fine-tuning rounds before the exception table (default {DEFAULT_REPAIR_ROUNDS}; 0: only the table)",
     )
     p.add_argument(
         "--steps",
         type=int,
-        default=DEFAULT_REPAIR_STEPS,
-        help="Adam steps per fine-tuning round",
+        default=None,
+        help=f"Adam steps per fine-tuning round (default {DEFAULT_REPAIR_STEPS})",
     )
     p.add_argument(
         "--min-margin",

@@ -7,8 +7,10 @@ from __future__ import annotations
 from typing import Any
 
 from shieldkit.errors import ShieldkitError
+from shieldkit.fileio import check_outputs
 from shieldkit.local_shield import LocalShield
 from shieldkit.verify.compositional import (
+    DEFAULT_TRIPLES_PER_CHUNK,
     compositional_lines,
     layout_for,
     recorded_layout,
@@ -21,9 +23,6 @@ _EXHAUSTIVE_ONLY = (
     ("policy", None, "--policy"),
     ("work_dir", None, "--work-dir"),
     ("all_violations", None, "--all-violations"),
-    ("report", None, "--report"),
-    ("chunk_size", None, "--chunk-size"),
-    ("address", None, "--address"),
 )
 
 
@@ -41,17 +40,58 @@ def run_local_verify(args: Any, shield: LocalShield) -> int:
     for name, default, flag in _EXHAUSTIVE_ONLY:
         if getattr(args, name, default) not in (default, False):
             raise ShieldkitError(f"{flag} is not an option of the compositional check")
-    if getattr(args, "backend", "local") not in (None, "local"):
-        raise ShieldkitError("--backend ray shards the exhaustive check, not the compositional one")
+    backend = getattr(args, "backend", None) or "local"
+    address = getattr(args, "address", None)
+    chunk_size = getattr(args, "chunk_size", None)
     if any(getattr(args, f, None) is not None for f in AUDIT_FLAGS):
+        for flag, value in (
+            ("--backend ray", backend != "local"),
+            ("--address", address),
+            ("--chunk-size", chunk_size),
+        ):
+            if value:
+                raise ShieldkitError(f"{flag} is not an option of the liveness audit")
         return run_fleet_audit(args, shield)
+    if backend not in ("local", "ray"):
+        raise ShieldkitError(f"unknown backend {backend!r}: use local or ray")
+    if address and backend != "ray":
+        raise ShieldkitError("--address is for --backend ray")
+    if chunk_size is not None and chunk_size <= 0:
+        raise ShieldkitError(f"--chunk-size must be a positive number of triples, got {chunk_size}")
+    check_outputs(
+        outputs=[
+            ("--json", getattr(args, "json", None)),
+            ("--report", getattr(args, "report", None)),
+            ("--certificate-out", getattr(args, "certificate_out", None)),
+        ],
+        inputs=[("the input shield", args.path)],
+    )
     layout = layout_for(shield, getattr(args, "layout", None))
     limit = getattr(args, "max_violations", 1000)
-    result = verify_compositional(shield, layout, max_listed=limit)
+    runner = None
+    if backend == "ray":
+        from shieldkit.verify.distributed import check_reachable, compositional_ray_runner
+
+        if address:
+            check_reachable(address)
+        runner = compositional_ray_runner(address)
+    result = verify_compositional(
+        shield,
+        layout,
+        max_listed=limit,
+        chunk_size=DEFAULT_TRIPLES_PER_CHUNK if chunk_size is None else chunk_size,
+        runner=runner,
+        backend=backend,
+    )
     print("\n".join(compositional_lines(result)))
     json_path = getattr(args, "json", None)
     if json_path:
         result.write_json(json_path)
+    report_dir = getattr(args, "report", None)
+    if report_dir:
+        from shieldkit.verify.report import write_compositional_report
+
+        print(f"report      {write_compositional_report(result, report_dir)}")
     if result.certified:
         target = getattr(args, "certificate_out", None) or cert_mod.default_certificate_path(
             args.path

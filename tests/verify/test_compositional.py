@@ -15,35 +15,15 @@ from shieldkit.envs.local_view import ViewSpec
 from shieldkit.local_shield import (
     LearnedLocalShield,
     LocalShield,
-    LocalTableShield,
-    load_local_table,
     local_table_from_dict,
 )
 from shieldkit.shield_io import load_shield
 from shieldkit.verify.compositional import CompositionalResult, verify_compositional
 from shieldkit.verify.exhaustive import verify_exhaustive
-from tests.helpers import one_line
+from shieldkit.verify.streaming import StreamOptions
+from tests.helpers import RULE_FILE, one_line, planted_table, rule_table
 
 ISR = load_layout("isr")
-RULE_FILE = Path(__file__).parents[2] / "examples" / "local_rules" / "yield_contested_cells.json"
-
-
-def rule_table() -> LocalTableShield:
-    """The audited rule: never move into a cell another agent could move into."""
-    return load_local_table(RULE_FILE)
-
-
-def planted_table() -> LocalTableShield:
-    """The audited rule without its two 'an agent two cells to my right / left' rules: two
-    agents two cells apart in a row, the middle cell empty, may both step into it."""
-    raw = json.loads(RULE_FILE.read_text())
-    raw["rules"] = [
-        r
-        for r in raw["rules"]
-        if not (r["pattern"][2] in ("????A", "A????") and r["note"].startswith("no "))
-    ]
-    assert len(raw["rules"]) == 18
-    return local_table_from_dict(raw, "planted")
 
 
 @cache
@@ -56,23 +36,33 @@ def checked(name: str) -> tuple[LocalShield, CompositionalResult]:
     return shield, verify_compositional(shield, ISR, max_listed=50)
 
 
-def exhaustive_patterns(shield: LocalShield, k: int) -> tuple[bool, set[tuple[int, ...]]]:
-    """(1) of the exhaustive check of K agents, and its violations as compositional pair
-    patterns (p, q, frozen p, frozen q, p's id lower, a_p, a_q) with p before q."""
-    result = verify_exhaustive(shield.bind(ISR, k))
+def exhaustive_patterns(
+    shield: LocalShield, k: int, folder: Path
+) -> tuple[bool, set[tuple[int, ...]]]:
+    """(1) of the exhaustive check of K agents (every violation streamed to a JSON-lines file
+    in ``folder``, none kept in memory: K = 4 has millions), and its violations as
+    compositional pair patterns (p, q, frozen p, frozen q, p's id lower, a_p, a_q), p before q."""
+    every = folder / f"violations-{k}.jsonl"
+    options = StreamOptions(max_listed=0, all_violations=every, liveness=False)
+    result = verify_exhaustive(shield.bind(ISR, k), options=options)
     w = ISR.width
+    goals = np.asarray(ISR.goals[:k])
     out = set()
-    for v in result.violations:
-        pos = np.asarray(v.positions)
-        i, j = v.agents if v.agents is not None else (0, 1)
-        a_i, a_j = v.joint_action[i], v.joint_action[j]
-        ci, cj = int(pos[i, 0] * w + pos[i, 1]), int(pos[j, 0] * w + pos[j, 1])
-        fi = tuple(pos[i]) == ISR.goals[i]
-        fj = tuple(pos[j]) == ISR.goals[j]
-        if ci < cj:
-            out.add((ci, cj, int(fi), int(fj), 0, int(a_i), int(a_j)))
-        else:
-            out.add((cj, ci, int(fj), int(fi), 0, int(a_j), int(a_i)))
+    streamed = 0
+    with every.open() as lines:
+        for line in lines:
+            streamed += 1
+            v = json.loads(line)
+            pos = np.asarray(v["positions"])
+            i, j = v["agents"]
+            a_i, a_j = v["actions"]
+            ci, cj = int(pos[i, 0] * w + pos[i, 1]), int(pos[j, 0] * w + pos[j, 1])
+            fi, fj = (bool(np.all(pos[n] == goals[n])) for n in (i, j))
+            if ci < cj:
+                out.add((ci, cj, int(fi), int(fj), 0, int(a_i), int(a_j)))
+            else:
+                out.add((cj, ci, int(fj), int(fi), 0, int(a_j), int(a_i)))
+    assert streamed == result.violations_total
     return result.constraint1_holds, out
 
 
@@ -85,13 +75,18 @@ def exhaustive_patterns(shield: LocalShield, k: int) -> tuple[bool, set[tuple[in
         ("rule", 3),
         pytest.param("planted", 3, marks=pytest.mark.slow),
         pytest.param("learned", 3, marks=pytest.mark.slow),
+        # K = 4: 2.96M states; the learned shield's 5.1M violations, each streamed and read
+        # back, took 21 min at load 25 (rule 110 s, planted 175 s).
+        pytest.param("rule", 4, marks=pytest.mark.slow),
+        pytest.param("planted", 4, marks=pytest.mark.slow),
+        pytest.param("learned", 4, marks=pytest.mark.slow),
     ],
 )
 def test_every_exhaustive_violation_is_a_compositional_one_and_a_pass_implies_a_pass(
-    name: str, k: int
+    name: str, k: int, tmp_path: Path
 ) -> None:
     shield, comp = checked(name)
-    holds, patterns = exhaustive_patterns(shield, k)
+    holds, patterns = exhaustive_patterns(shield, k, tmp_path)
     assert patterns <= comp.pattern_set()
     if comp.constraint1_holds:
         assert holds and not patterns
@@ -267,3 +262,163 @@ def test_every_field_of_an_any_k_certificate_is_re_derived(
     capsys.readouterr()
     assert main(["verify", str(target), "--certificate", str(cert_path)]) == 1
     assert field in one_line(capsys)
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_the_compositional_check_over_ray_gives_the_local_json_field_for_field(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("ray")
+    path = tmp_path / "planted.json"
+    planted_table().save(path)
+    base = ["verify", str(path), "--layout", "isr", "--chunk-size", "16"]
+    assert main([*base, "--json", str(tmp_path / "local.json")]) == 1
+    assert main([*base, "--backend", "ray", "--json", str(tmp_path / "ray.json")]) == 1
+    assert "chunks, backend ray" in capsys.readouterr().out
+    local, sharded = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("local", "ray"))
+    assert local["constraint1"]["count"] > 0 and local["triples"] > 16
+    local["seconds"] = sharded["seconds"] = 0
+    assert local == sharded
+
+
+def test_an_unreachable_ray_address_for_the_compositional_check_is_exit_two(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    args = ["verify", str(RULE_FILE), "--layout", "isr", "--backend", "ray"]
+    assert main([*args, "--address", "127.0.0.1:1"]) == 2
+    assert "cannot reach the Ray cluster at 127.0.0.1:1" in one_line(capsys)
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--chunk-size", "0"], "--chunk-size must be a positive number of triples"),
+        (["--address", "127.0.0.1:1"], "--address is for --backend ray"),
+        (["--audit-agents", "3", "--backend", "ray"], "not an option of the liveness audit"),
+    ],
+)
+def test_bad_sharding_flags_of_the_compositional_check_are_exit_two(
+    extra: list[str], needle: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["verify", str(RULE_FILE), "--layout", "isr", *extra]) == 2
+    assert needle in one_line(capsys)
+
+
+# -- why the join on the overlap ------------------------------------------------------------
+def _rule(cells: dict[tuple[int, int], str], allowed: list[int]) -> dict[str, object]:
+    """A local rule whose pattern fixes the given window cells ((dr, dc): character)."""
+    rows = [list(r) for r in ("  ?  ", " ??? ", "?????", " ??? ", "  ?  ")]
+    for (dr, dc), ch in cells.items():
+        rows[2 + dr][2 + dc] = ch
+    return {"pattern": ["".join(r) for r in rows], "allowed": allowed}
+
+
+def third_agent_table() -> LocalShield:
+    """Right only into empty floor with an agent above the target, left only into empty floor
+    with no agent above the target (stay always): two agents two cells apart in a row read
+    the same cell above their common target, so they never both move into it."""
+    up_right, up_left, right, left = (-1, 1), (-1, -1), (0, 1), (0, -1)
+    raw = {
+        "format": "shieldkit.local-table/1",
+        "view": {"features": ["frozen"]},
+        "default": [0, 3, 4],
+        "rules": [
+            _rule({right: "#"}, [0, 3]),
+            _rule({right: "*"}, [0, 3]),
+            _rule({up_right: "_"}, [0, 3]),
+            _rule({left: "#"}, [0, 4]),
+            _rule({left: "*"}, [0, 4]),
+            _rule({up_left: "*"}, [0, 4]),
+        ],
+    }
+    return local_table_from_dict(raw, "third agent")
+
+
+def naive_patterns(shield: LocalShield, layout: Layout) -> set[tuple[int, ...]]:
+    """(1') with the two views checked separately: each side's allowed actions are the OR of
+    g over ALL its views with the partner at the offset (frozen flags fixed), whatever the
+    cells the two windows share hold; violations as ``pattern_set`` tuples (no lower_id)."""
+    from shieldkit.verify.compositional import build_plan, pair_kinds, s_table
+
+    plan = build_plan(shield, layout)
+    out = set()
+    for p, q, di in plan.pairs.tolist():
+        cp, cq = int(plan.cell_class[p]), int(plan.cell_class[q])
+        # key = own + 2 * (partner frozen + 2 * (partner lower + 2 * overlap)): OR out the overlap.
+        naive_p = np.bitwise_or.reduce(s_table(plan, cp, di, 0).reshape(-1, 2, 2, 2), axis=0)
+        naive_q = np.bitwise_or.reduce(s_table(plan, cq, di, 1).reshape(-1, 2, 2, 2), axis=0)
+        for fp in plan.frozen_values:
+            for fq in plan.frozen_values:
+                kinds = pair_kinds(layout, p, q, fp, fq)
+                sp, sq = int(naive_p[0, fq, fp]), int(naive_q[0, fp, fq])
+                for a_p, a_q in zip(*np.nonzero(kinds)):
+                    if sp >> a_p & 1 and sq >> a_q & 1:
+                        out.add((p, q, fp, fq, 0, int(a_p), int(a_q)))
+    return out
+
+
+@pytest.mark.parametrize("name", ["planted", pytest.param("learned", marks=pytest.mark.slow)])
+def test_checking_the_two_views_separately_reports_every_violation_the_join_does(
+    name: str,
+) -> None:
+    shield, comp = checked(name)
+    assert comp.pattern_set() and comp.pattern_set() <= naive_patterns(shield, ISR)
+
+
+@pytest.mark.parametrize("k", [2, pytest.param(3, marks=pytest.mark.slow)])
+def test_without_the_join_a_shield_that_is_safe_for_every_k_would_be_refused(
+    k: int, tmp_path: Path
+) -> None:
+    table = third_agent_table()
+    comp = verify_compositional(table, ISR)
+    assert comp.holds
+    naive = naive_patterns(table, ISR)
+    w = ISR.width
+    # Agents at (1, 0) and (1, 2) stepping into (1, 1): allowed for some view of each, never
+    # for views that agree on (0, 1), the cell above the target.
+    assert (1 * w + 0, 1 * w + 2, 0, 0, 0, 4, 3) in naive
+    holds, exhaustive = exhaustive_patterns(table, k, tmp_path)
+    assert holds and not exhaustive
+
+
+# -- reports -------------------------------------------------------------------------------------
+def test_verify_report_of_a_local_shield_lists_its_violations_as_local_pictures(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "planted.json"
+    planted_table().save(path)
+    report = tmp_path / "report"
+    args = ["verify", str(path), "--layout", "isr", "--report", str(report)]
+    assert main([*args, "--max-violations", "3"]) == 1
+    md = (report / "report.md").read_text()
+    total = checked("planted")[1]
+    assert f"{len(total.patterns)} allowed unsafe action pairs" in md
+    assert md.count("realized with") == 3 and "The first 3 of" in md
+    first = total.violations[0]
+    assert all(row in md for row in [*first["views"][0], *first["picture"]])
+    assert "<pre>" in (report / "index.html").read_text()
+    data = json.loads((report / "verification.json").read_text())
+    assert data["method"] == "compositional" and data["agents"] == "any"
+
+
+def test_the_report_command_checks_a_run_holding_a_local_shield_for_every_k(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    LearnedLocalShield(ViewSpec(), (16,), layout=ISR, seed=1).save(run / "shield.safetensors")
+    assert main(["report", str(run), "--out", str(tmp_path / "out")]) == 1
+    assert "(1 local-view: (1) and (2) for any K)" in capsys.readouterr().out
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "scope: any K on this map" in md and "P's view" in md
+
+
+def test_a_local_verify_report_may_not_overwrite_the_shield(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "rule.json"
+    path.write_text(RULE_FILE.read_text())
+    assert main(["verify", str(path), "--layout", "isr", "--json", str(path)]) == 2
+    one_line(capsys)
+    assert path.read_text() == RULE_FILE.read_text()
