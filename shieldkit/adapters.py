@@ -8,9 +8,8 @@ Reward timing (why the parallel API is the better route to train on): ``parallel
 steps the underlying parallel env only after the last agent of a cycle has acted, so the
 reward an agent reads from ``last()`` on its turn belongs to the previous joint step, and an
 agent whose turn comes before the step that ends the episode never sees that step's terminal
-reward (the goal bonus, or the collision penalty) in its own transition. Measured in issue 35:
-at the same budget, a learner on the AEC route reached the goal in 2.5% of episodes against
-100% on the parallel route. ``env`` warns once per process (``AECRewardTimingWarning``).
+reward (the goal bonus, or the collision penalty) in its own transition (what that costs a
+learner: docs/measurements.md). ``env`` warns once per process (``AECRewardTimingWarning``).
 """
 
 from __future__ import annotations

@@ -196,9 +196,8 @@ def logit_center_loss(logits: torch.Tensor) -> torch.Tensor:
     ``logits`` [N, K, A] -> [N]. The softmax ignores a common shift of a row, so PPO and the
     entropy have gradients that sum to zero over each row and never hold the level; L^US is
     the one policy loss whose gradient does not (it pulls unsafe logits towards a
-    stop-gradient target). On ISR the mean logit was measured drifting down exponentially,
-    from -0.2 at 1.5e5 steps to -2,500 at 3.75e5, and every run collapsed around there. This
-    loss has the same gradient for every action of a row, so it changes no probability.
+    stop-gradient target), so the level drifts (docs/measurements.md). This loss has the
+    same gradient for every action of a row, so it changes no probability.
     """
     return logits.mean(dim=-1).square().sum(dim=-1)
 
@@ -210,8 +209,8 @@ the level ``logit_center_loss`` pins (``shield_diagnostics.csv``; not in the pap
 
 def policy_logit_level(logits: torch.Tensor) -> dict[str, float]:
     """``POLICY_LEVEL_COLUMNS`` of raw actor logits ``[N, K, A]`` (N >= 1): percentiles over the
-    N x K rows of mean_a pi_i*(a|s). The softmax ignores the level, so it drifts unseen; on
-    ISR it fell exponentially before every policy collapse measured (reports/paper_regime/)."""
+    N x K rows of mean_a pi_i*(a|s). The softmax ignores the level, so it drifts unseen
+    otherwise (docs/measurements.md)."""
     level = logits.detach().double().mean(dim=-1).flatten()
     q = torch.quantile(level, torch.tensor([0.01, 0.5], dtype=torch.float64))
     return {"policy_level_p01": float(q[0]), "policy_level_p50": float(q[1])}

@@ -87,8 +87,8 @@ def mlp(in_features: int, out_features: int, hidden: Sequence[int] = PAPER_HIDDE
 def adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Adam:
     """Adam (the paper's optimizer) with torch's fused kernel.
 
-    The same update as the default implementation; on CPU the default loops over parameters
-    with several passes each, and was measured at 5x the fused step's time for the paper's
-    networks (4M parameters: 32 ms vs 6 ms), more than the minibatch's matmuls.
+    The same update as the default implementation, which on the CPU loops over the
+    parameters with several passes each and costs more than the minibatch's matmuls
+    (docs/measurements.md).
     """
     return torch.optim.Adam(params, lr=lr, fused=True)

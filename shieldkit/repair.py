@@ -432,7 +432,7 @@ def check_repairable(shield: Shield) -> None:
 def after_method(shield: Shield, method: str = "auto") -> str:
     """How a repaired shield is verified: ``auto`` is ``both`` (exhaustive and z3) where z3's
     whole-space query applies (ISR K = 2: seconds), else ``exhaustive`` (z3's per-state
-    queries take about 2 ms a state: over 6 minutes for ISR K = 3)."""
+    queries are too slow for a command's default: docs/measurements.md)."""
     if method != "auto":
         return method
     from shieldkit.verify.smt import WHOLE_SPACE_MAX_ENTRIES
@@ -633,9 +633,8 @@ def save_certified(
 def set_torch_threads(threads: int) -> None:
     """torch's intra-op threads for the rest of the process (``--threads``; 0: leave torch's
     default). The command's default is one, as in training (``TrainConfig.torch_threads``):
-    on the shared 2-core machine at load 4-5 a fine-tuning step of ISR K = 3 (8,192 states,
-    hidden 128-128) took 62 ms with one thread and 190-580 ms with torch's default two, whose
-    threads wait for each other; one thread also makes the fine-tuning reproducible."""
+    on a shared 2-core machine torch's two threads wait for each other and a fine-tuning step
+    is slower (docs/measurements.md); one thread also makes the fine-tuning reproducible."""
     if threads < 0:
         raise ShieldkitError(f"--threads must be >= 0, got {threads}")
     if threads:

@@ -46,8 +46,8 @@ MAX_TABLE_BYTES = 32 * MiB
 
 MAX_TABLE_STATES = 262_144
 """States a table shield may list: twice the most that ``shieldkit repair`` writes
-(``verify.streaming.KEEP_EVALUATION_UP_TO``), 3.5x every state of ISR with K = 3. Checking
-them costs about 40 us a state (10 s at the limit on a busy core)."""
+(``verify.streaming.KEEP_EVALUATION_UP_TO``), 3.5x every state of ISR with K = 3 (what
+checking them costs: docs/measurements.md)."""
 
 MAX_HEADER_BYTES = 16 * MiB
 """A safetensors header (the tensor index and the JSON metadata, layout text included): 2.1 KB

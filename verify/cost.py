@@ -26,13 +26,12 @@ from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, check_agents
 from shieldkit.errors import ShieldkitError
 
 STREAM_STATES_PER_SECOND = 50_000
-"""States per second of the streaming exhaustive check, on the low side: 66,000 for the
-SUNY-sized map with K = 4 (27.6 million states in 7 minutes), 100,000 for ISR K = 3 with a
-table shield, on 2 busy CPU cores."""
+"""States per second of the streaming exhaustive check, on the low side of the measured rates
+(docs/measurements.md)."""
 
 Z3_STATES_PER_SECOND = 500
-"""States per second of the z3 and both methods: z3's per-state queries take about 2 ms a
-state (its whole-space query, for ISR K = 2 only, does 600 a second)."""
+"""States per second of the z3 and both methods, set by z3's per-state queries
+(docs/measurements.md)."""
 
 STREAM_BYTES_PER_STATE_AND_AGENT = 1
 """The streaming check keeps each state's allowed sets as one 5-bit mask per agent

@@ -14,8 +14,8 @@ permissive certified decentralized shield must block M"). Liveness can only rais
 
 For K >= 3, ``largest_box_sizes`` finds the same sizes without trying 31^K boxes: it splits
 each state's conflict graph into components and, in each, tries only the boxes of a smallest
-vertex cover (its docstring says why that is exact). ``most_permissive_blocked`` on ISR with
-K = 3 (74,046 states) took 0.3 s instead of 15 s with 31^3 boxes per state (2 busy cores).
+vertex cover (its docstring says why that is exact; the time it saves:
+docs/measurements.md).
 
 ``best_boxes`` also answers the repair questions: the largest safe box inside the shield's
 current sets (fewest allowed joint actions lost), or the largest one that keeps a given joint
@@ -59,9 +59,8 @@ STATES_PER_CHUNK = 65_536
 """States whose pair tables ``most_permissive_blocked`` builds at a time."""
 
 BOUND_MAX_AGENTS = 4
-"""The largest K for which the verifier computes the bound (``verify.streaming``). ISR with
-K = 4 (2,961,840 states): about 2 s more classification (4.4 -> 6.3 s at load 3) in a check of
-about 30 s; with K = 3, 0.1 s. Each further agent multiplies the states by about the floor
+"""The largest K for which the verifier computes the bound (``verify.streaming``; its cost
+at K = 4: docs/measurements.md). Each further agent multiplies the states by about the floor
 cells and a fully connected component's cover boxes by 31."""
 
 

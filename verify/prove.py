@@ -340,7 +340,7 @@ def naive_normalisation_counterexample(
 
 
 def prove_log_space_normalisation(actions: int, threshold: float = THRESHOLD) -> ProofResult:
-    """The implemented formula end to end in float32, for small A (A = 5: ~10 s; 6 times out).
+    """The implemented formula end to end in float32, for small A (A = 6 times out).
 
     l_k any finite float32, ``top`` any index, F_k = EXP(min(fl(l_k - l_top), 0)) with EXP
     uninterpreted but for (E): EXP(+-0) = 1 and 0 <= EXP(x) <= 1 for x <= 0. Claim: some
@@ -371,7 +371,7 @@ def run_all_proofs(
 
     ``naive_actions`` sizes the naive counterexample query (A = 5: a few seconds);
     ``direct_actions`` the end-to-end float32 checks of the implemented formula (A = 5, the
-    gridworld's actions: about 10 s on 2 cores; A = 6 times out at 60 s, hence the lemmas).
+    gridworld's actions; A = 6 times out, hence the lemmas: docs/measurements.md).
     """
     results = [prove_theorem2(k) for k in range(1, 9)]
     results += [prove_theorem1(k) for k in range(1, 9)]

@@ -14,7 +14,7 @@ allowed sets, in one of two ways:
 
 - ``per_state``: one solver with the specification asserted once over symbolic positions and
   actions; for every state, ``push``, fix the positions, restrict each a_i to H_i(s), ask
-  "is some allowed joint action unsafe?", ``pop`` (about 1 ms per state).
+  "is some allowed joint action unsafe?", ``pop`` (its rate: ``verify.cost``).
 - ``whole``: one query over the whole state space: positions are symbolic (distinct floor
   cells), the allowed sets are a z3 function ``Mask_i(r_0, c_0, ..., r_K-1, c_K-1)`` given
   by its table of 5-bit masks, and z3 is asked for any state and joint action that is
