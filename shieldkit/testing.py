@@ -43,9 +43,10 @@ that close to the threshold without breaking any contract."""
 
 
 def ground_truth_unsafe(env: Any, actions: np.ndarray) -> np.ndarray:
-    """The ground-truth ``unsafe`` of shieldkit's own environments, on the state before the
-    step: bool ``[B]``. TypeError for another environment (pass ``unsafe_fn`` instead)."""
-    from shieldkit.envs import gridworld, overcooked
+    """The ground-truth ``unsafe`` of shieldkit's own environments (gridworld, Overcooked,
+    fleet), on the state before the step: bool ``[B]``. TypeError for another environment
+    (pass ``unsafe_fn`` instead)."""
+    from shieldkit.envs import fleet, gridworld, overcooked
 
     if isinstance(env, gridworld.GridworldVecEnv):
         return gridworld.unsafe(
@@ -53,6 +54,8 @@ def ground_truth_unsafe(env: Any, actions: np.ndarray) -> np.ndarray:
         ).unsafe
     if isinstance(env, overcooked.OvercookedVecEnv):
         return overcooked.unsafe(env.layout, env.get_states(), actions)
+    if isinstance(env, fleet.FleetVecEnv):
+        return fleet.unsafe(env.positions, actions, env.frozen, env.grid.walls).unsafe
     raise TypeError(
         f"no ground-truth unsafe predicate known for {type(env).__name__}; pass unsafe_fn"
     )

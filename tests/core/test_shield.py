@@ -24,7 +24,8 @@ from shieldkit.shield import (
     safety_target,
     shield_architecture,
 )
-from shieldkit.shield_meta import Shield, ShieldMeta
+from shieldkit.shield_meta import ShieldMeta
+from shieldkit.testing import check_shield
 from tests.strategies import (
     ACTIONS,
     AGENTS,
@@ -363,13 +364,10 @@ def test_learned_shield_has_the_shield_protocol_shapes_and_a_nonempty_set_per_ag
 ) -> None:
     k, a, obs_dim = sizes
     shield = make_shield(k, a, obs_dim, seed)
-    assert isinstance(shield, Shield)
     obs = np.random.default_rng(seed).integers(0, 3, (7, k, obs_dim)).astype(np.uint8)
-    safety = shield.safety(obs)
+    # Shapes, dtypes, F_i in [0, 1] with max exactly 1, allowed = F_i > t, round trips.
+    check_shield(shield, obs, normalized=True)
     allowed = shield.allowed(obs)
-    assert safety.shape == (7, k, a) and safety.dtype == np.float32
-    assert allowed.shape == (7, k, a) and allowed.dtype == np.bool_
-    assert ((safety >= 0) & (safety <= 1)).all() and (safety.max(-1) == 1.0).all()
     assert allowed.any(-1).all()
     with torch.no_grad():
         mask = shield.allowed_mask(torch.from_numpy(obs.astype(np.float32))).numpy()

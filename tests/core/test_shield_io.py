@@ -20,6 +20,7 @@ from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import check_compatible, load_shield, save_shield
 from shieldkit.shield_meta import SHIELD_FORMAT, Shield, ShieldMeta
+from shieldkit.testing import check_shield
 
 CONFIG = ShieldConfig(hidden=(12, 8))
 
@@ -223,9 +224,10 @@ def test_check_compatible_names_every_mismatch() -> None:
     assert "\n" not in str(info.value)
 
 
-def test_metadata_round_trips_through_json() -> None:
-    meta = make_shield().meta
-    assert ShieldMeta.from_json(meta.to_json()) == meta
+def test_metadata_round_trips_through_json_and_the_file() -> None:
+    shield = make_shield()
+    check_shield(shield, observations())
+    meta = shield.meta
     with pytest.raises(ShieldkitError, match="JSON"):
         dataclasses.replace(meta, env_config={"x": object()}).to_json()
 

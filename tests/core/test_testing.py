@@ -1,5 +1,8 @@
 """The shipped contract checks: every shieldkit env and shield kind passes, and each broken
-rule is caught with a sentence naming it."""
+rule is caught with a sentence naming it.
+
+The environments' and the shields' own test modules call these checks instead of restating
+the contract by hand; what they add is each one's own rules."""
 
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ import torch
 from shieldkit.envs import make
 from shieldkit.envs.gridworld import NUM_ACTIONS, encode_obs, enumerate_states, load_layout
 from shieldkit.exception_table import ExceptionShield
+from shieldkit.local_shield import LearnedLocalShield, load_local_table
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield, stay_only
@@ -21,15 +25,40 @@ from shieldkit.testing import check_shield, check_vec_env, ground_truth_unsafe
 ISR = load_layout("isr")
 
 
+RULE_FILE = Path(__file__).parents[2] / "examples" / "local_rules" / "yield_contested_cells.json"
+
+
 @pytest.mark.parametrize(
-    ("env_id", "layout", "agents"),
-    [("gridworld", "isr", 2), ("gridworld", "isr", 3), ("overcooked", "cramped_room", 2)],
+    ("env_id", "layout", "agents", "options"),
+    [
+        ("gridworld", "isr", 2, {}),
+        ("gridworld", "isr", 3, {}),
+        ("overcooked", "cramped_room", 2, {}),
+        ("overcooked", "coordination_ring", 2, {"auto_cook": False}),
+        ("fleet", "random-16-16-30", 20, {}),
+        ("fleet", "random-16-16-30", 20, {"collision": "terminate"}),
+    ],
+    ids=lambda v: v if isinstance(v, str) else None,
 )
 def test_every_shieldkit_env_keeps_the_vec_env_contract(
-    env_id: str, layout: str, agents: int
+    env_id: str, layout: str, agents: int, options: dict[str, Any]
 ) -> None:
-    env = make(env_id, layout=layout, agents=agents, num_envs=4, seed=0, horizon=20)
+    env = make(env_id, layout=layout, agents=agents, num_envs=4, seed=0, horizon=20, **options)
     check_vec_env(env, steps=60)
+
+
+def test_the_fleet_contract_is_checked_against_its_ground_truth_on_steps_that_collide() -> None:
+    env = make("fleet", layout="random-16-16-30", agents=20, num_envs=4, seed=0, horizon=20)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    flagged = 0
+    for _ in range(20):
+        actions = rng.integers(0, env.num_actions, size=(4, 20))
+        truth = ground_truth_unsafe(env, actions)
+        _, _, _, _, info = env.step(actions)
+        assert np.array_equal(info["unsafe"], truth)
+        flagged += int(truth.sum())
+    assert flagged > 0
 
 
 def test_the_gridworld_keeps_the_contract_when_unsafe_steps_do_not_terminate() -> None:
@@ -136,6 +165,18 @@ def _exceptions() -> ExceptionShield:
 )  # fmt: skip
 def test_every_shield_kind_keeps_the_shield_protocol(make_shield: Any, tmp_path: Path) -> None:
     check_shield(make_shield(), _obs(), path=None)
+
+
+@pytest.mark.parametrize("agents", [2, 3])
+@pytest.mark.parametrize(
+    "make_local",
+    [lambda: LearnedLocalShield(layout=ISR, hidden=(16, 16), seed=0), lambda: load_local_table(RULE_FILE)],
+    ids=["learned local", "local table"],
+)  # fmt: skip
+def test_a_local_shield_bound_to_a_layout_keeps_the_shield_protocol_for_any_k(
+    make_local: Any, agents: int
+) -> None:
+    check_shield(make_local().bind(ISR, agents), _obs(agents))
 
 
 class _Lying:

@@ -15,6 +15,7 @@ from shieldkit.envs.fleet import FleetConfig, FleetVecEnv, unsafe
 from shieldkit.envs.local_view import ViewSpec, view_features, views
 from shieldkit.envs.maps import GridMap, parse_map, random_map
 from shieldkit.envs.views import goal_direction, square_window
+from shieldkit.testing import check_vec_env
 from tests.strategies import SEEDS
 
 ISR = gw.load_layout("isr")
@@ -218,9 +219,9 @@ def test_the_same_seed_gives_the_same_trajectory() -> None:
             out.append(env.step(rng.integers(0, 5, (2, 20)))[0])
         return out
 
-    a, b, c = run(5), run(5), run(6)
-    assert all(np.array_equal(x, y) for x, y in zip(a, b))
-    assert not all(np.array_equal(x, y) for x, y in zip(a, c))
+    env = make("fleet", layout="random-16-16-30", agents=20, num_envs=2, seed=5, horizon=7)
+    check_vec_env(env, seed=5, steps=20)
+    assert not all(np.array_equal(x, y) for x, y in zip(run(5), run(6)))
 
 
 def test_the_horizon_truncates_and_resets_in_the_same_step_with_final_observations() -> None:

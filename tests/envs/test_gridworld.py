@@ -26,6 +26,7 @@ from shieldkit.envs.gridworld import (
     pair_unsafe_tables,
     unsafe,
 )
+from shieldkit.testing import check_vec_env
 
 ISR = load_layout("isr")
 STAY, UP, DOWN, LEFT, RIGHT = range(5)
@@ -195,14 +196,8 @@ def test_the_horizon_truncates_and_the_env_resets_in_the_same_step() -> None:
 
 
 def test_the_step_labels_agree_with_the_batched_predicate() -> None:
-    env = make("gridworld", layout="isr", agents=3, num_envs=512, seed=1)
-    env.reset()
-    rng = np.random.default_rng(0)
-    for _ in range(30):
-        pos = env.positions
-        acts = rng.integers(0, 5, (512, 3))
-        _, _, _, _, info = env.step(acts)
-        assert np.array_equal(info["unsafe"], unsafe(ISR, pos, acts).unsafe)
+    # check_vec_env compares info["unsafe"] with gridworld.unsafe on the state before each step.
+    check_vec_env(make("gridworld", layout="isr", agents=3, num_envs=512, seed=1), seed=1, steps=30)
 
 
 def test_the_same_seed_gives_the_same_trajectory() -> None:

@@ -32,6 +32,7 @@ from shieldkit.envs.overcooked import (
     unsafe,
     with_positions,
 )
+from shieldkit.testing import check_vec_env
 
 LAYOUTS = ("cramped_room", "coordination_ring")
 NORTH, SOUTH, EAST, WEST, STAY, INTERACT = range(6)
@@ -143,11 +144,11 @@ def test_incremental_observation_equals_full_encoding_over_random_rollouts() -> 
             env = oc(layout, n=32, auto_cook=auto, horizon=120)
             for _ in range(260):
                 acts = np.where(rng.random((32, 2)) < 0.4, INTERACT, rng.integers(0, 6, (32, 2)))
-                obs, _, _, truncated, info = env.step(acts)
+                obs, *_ = env.step(acts)
                 assert np.array_equal(obs, env.encode(env.get_states()))
                 assert np.array_equal(env.state(), obs[:, 0])
-                if not truncated.any():
-                    assert np.array_equal(info["final_obs"], obs)
+            # final_obs, final_state and the horizon (120) across resets: the shipped check.
+            check_vec_env(oc(layout, n=8, auto_cook=auto, horizon=120), steps=130)
 
 
 def craft(**fields: Any) -> OvercookedState:
@@ -285,15 +286,8 @@ def test_default_horizon_is_five_hundred_steps() -> None:
 
 
 def test_same_seed_gives_the_same_trajectory() -> None:
-    rng = np.random.default_rng(3)
-    acts = rng.integers(0, 6, (50, 4, 2))
-    runs = []
-    for _ in range(2):
-        env = oc(n=4)
-        env.reset(seed=11)
-        runs.append([env.step(a) for a in acts])
-    for a, b in zip(*runs):
-        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    # check_vec_env replays reset(seed) and the same actions and compares every step.
+    check_vec_env(oc(n=4), seed=11, steps=50)
 
 
 def test_with_positions_moves_only_the_chefs() -> None:

@@ -14,6 +14,7 @@ from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.shield_io import load_shield
 from shieldkit.shield_meta import Shield
 from shieldkit.table import TableShield, load_table_shield, table_shield_from_dict
+from shieldkit.testing import check_shield
 
 ISR = load_layout("isr")
 
@@ -59,11 +60,12 @@ def test_default_may_be_all_none_or_explicit_lists(default: Any, expected: Any) 
 def test_a_saved_table_round_trips_through_load_shield(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     original = TableShield.from_function(ISR, 2, lambda p: rng.random((2, 5)) < 0.5)
-    path = original.save(tmp_path / "t.json")
+    path = tmp_path / "t.json"
+    obs = encode_obs(ISR, enumerate_states(ISR, 2))
+    # Saved to path and loaded back: the same metadata and the same allowed sets on every state.
+    check_shield(original, obs, path=path)
     loaded = load_shield(path)
     assert isinstance(loaded, TableShield)
-    obs = encode_obs(ISR, enumerate_states(ISR, 2))
-    assert np.array_equal(loaded.allowed(obs), original.allowed(obs))
     assert loaded.meta.format == "shieldkit.table/1" and loaded.meta.obs_dim == obs.shape[-1]
 
 
