@@ -1,14 +1,16 @@
-"""Shared test helpers: a small random learned ISR shield, and the one-line stderr checks of
-the CLI's contract (no traceback, one line)."""
+"""Shared test helpers: a small random learned ISR shield, a random table shield, and the
+one-line stderr checks of the CLI's contract (no traceback, one line)."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
-from shieldkit.envs.gridworld import load_layout, obs_dim
+from shieldkit.envs.gridworld import Layout, enumerate_states, load_layout, obs_dim
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_meta import ShieldMeta
+from shieldkit.table import TableShield
 
 
 def isr_learned_shield(
@@ -41,3 +43,13 @@ def one_line(capsys: pytest.CaptureFixture[str]) -> str:
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "Traceback" not in err, err
     return err
+
+
+def random_table(layout: Layout, k: int, seed: int, p: float = 0.7) -> TableShield:
+    """A table shield listing every state of ``layout`` with K = ``k``: each action allowed
+    with probability ``p`` (``seed``), agent 0's set empty in every 11th state."""
+    states = enumerate_states(layout, k)
+    rng = np.random.default_rng(seed)
+    masks = rng.random((len(states), k, 5)) < p
+    masks[::11, 0] = False  # some empty sets
+    return TableShield(layout, k, states, masks, np.zeros((k, 5), dtype=bool))

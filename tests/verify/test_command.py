@@ -274,23 +274,3 @@ def test_episodes_on_a_gridworld_shield_is_refused_with_a_hint(
     path = most_permissive_table(ISR, 2).save(tmp_path / "best.json")
     assert main(["verify", str(path), "--episodes", "5"]) == 2
     assert "enumerates every state" in one_line_error(capsys)
-
-
-def test_listing_first_cuts_every_list_and_keeps_every_count_and_the_verdict() -> None:
-    from shieldkit.verify.exhaustive import verify_exhaustive
-
-    nothing = TableShield(ISR, 2, np.zeros((0, 2, 2)), np.zeros((0, 2, 5)), np.zeros((2, 5), bool))
-    for shield in (stay_only(ISR, 2), nothing):
-        full = verify_exhaustive(shield)
-        cut = full.listing_first(1)
-        assert full.liveness is not None and cut.liveness is not None
-        assert full.empty_total + full.liveness.deadlocked_total > 2
-        assert (cut.empty_total, cut.liveness.deadlocked_total) == (
-            full.empty_total,
-            full.liveness.deadlocked_total,
-        )
-        assert cut.empty == full.empty[:1]
-        assert cut.liveness.deadlocked == full.liveness.deadlocked[:1]
-        assert cut.holds == full.holds and cut.truncated
-        with pytest.raises(ValueError, match="0 or more"):
-            full.listing_first(-1)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,6 @@ from shieldkit.envs.gridworld import Layout, enumerate_states, load_layout, pair
 from shieldkit.errors import ShieldkitError
 from shieldkit.table import TableShield, stay_only
 from shieldkit.verify.exhaustive import build_result, check_evaluation, evaluate_shield
-from shieldkit.verify.liveness import implicit_goal_distances
 from shieldkit.verify.statespace import (
     PairTables,
     StateSpace,
@@ -23,18 +21,11 @@ from shieldkit.verify.statespace import (
     safe_box_counts,
 )
 from shieldkit.verify.streaming import ChunkResult, StreamOptions, check_chunk, verify_streaming
-from tests.verify.reference import goal_distances, joint_action_counts
+from tests.helpers import random_table
+from tests.verify.reference import joint_action_counts
 
 ISR = load_layout("isr")
 SMALL = Layout.parse("....\n.#..\n0.1.\n..2.\n", "small")
-
-
-def random_table(layout: Layout, k: int, seed: int, p: float = 0.7) -> TableShield:
-    states = enumerate_states(layout, k)
-    rng = np.random.default_rng(seed)
-    masks = rng.random((len(states), k, 5)) < p
-    masks[::11, 0] = False  # some empty sets
-    return TableShield(layout, k, states, masks, np.zeros((k, 5), dtype=bool))
 
 
 def allow_everything(layout: Layout, k: int) -> TableShield:
@@ -86,76 +77,6 @@ def test_safe_joint_actions_in_the_box_are_counted_exactly() -> None:
     allowed_safe = safe_box_counts(tables, cells, bits_to_codes(masks)).sum()
     every = safe_box_counts(tables, cells, np.full((len(states), 3), 31, np.uint8)).sum()
     assert (every, allowed_safe) == (safe, safe - blocked)
-
-
-@pytest.mark.parametrize(("layout", "k"), [(ISR, 2), (SMALL, 3)])
-def test_the_implicit_backward_search_gives_the_edge_list_searchs_distances(
-    layout: Layout, k: int
-) -> None:
-    from shieldkit.verify.liveness import DenseKeys
-
-    space = StateSpace.of(layout, k)
-    tables = PairTables.of(space)
-    masks = np.random.default_rng(k).random((space.count, k, 5)) < 0.6
-    keys = DenseKeys(space, tables)
-    packed = np.zeros(keys.size, dtype=np.uint32)
-    keys.pack_codes(0, bits_to_codes(masks), packed)
-    states = enumerate_states(layout, k)
-    for allowed, table in ((masks, packed), (None, None)):
-        implicit = keys.by_rank(implicit_goal_distances(space, tables, table, keys=keys))
-        assert np.array_equal(implicit, goal_distances(layout, states, allowed))
-
-
-DEAD_END = Layout.parse("01...\n##.#.\n..2..\n", "dead_end")
-"""Agent 0's goal is a dead end behind agent 1's: the map itself deadlocks some states."""
-
-
-@pytest.mark.parametrize(("k", "seed", "p"), [(2, 0, 0.6), (2, 1, 0.8), (3, 0, 0.6), (3, 1, 0.85)])
-def test_the_map_search_from_the_shields_unreached_states_splits_them_like_the_edge_list(
-    k: int, seed: int, p: float
-) -> None:
-    from shieldkit.verify.liveness import DenseKeys, map_live_keys
-
-    shield = random_table(DEAD_END, k, seed, p)
-    states = enumerate_states(DEAD_END, k)
-    masks = evaluate_shield(shield).allowed
-    live = goal_distances(DEAD_END, states, masks) >= 0
-    map_live = goal_distances(DEAD_END, states, None) >= 0
-    assert (~live & map_live).any() and (~map_live).any() and not live.all()
-    result = verify_streaming(shield, StreamOptions(chunk_size=97)).liveness
-    assert result is not None
-    positions = [tuple(map(tuple, s)) for s in states.tolist()]
-    assert list(result.deadlocked) == [positions[n] for n in np.flatnonzero(map_live & ~live)]
-    assert list(result.map_deadlocked) == [positions[n] for n in np.flatnonzero(~map_live)]
-    # Both ways of the map's search (from the unreached states, from the goal) agree.
-    space = StateSpace.of(DEAD_END, k)
-    tables = PairTables.of(space)
-    keys = DenseKeys(space, tables)
-    packed = np.zeros(keys.size, dtype=np.uint32)
-    keys.pack_codes(0, bits_to_codes(masks), packed)
-    shield_live = implicit_goal_distances(space, tables, packed, keys=keys) >= 0
-    for above in (0.0, 1.0):
-        found = map_live_keys(space, tables, shield_live, keys=keys, from_goal_above=above)
-        assert np.array_equal(keys.by_rank(found), map_live)
-
-
-@pytest.mark.parametrize(("layout", "k"), [(DEAD_END, 2), (DEAD_END, 3), (ISR, 2)])
-def test_check_liveness_gives_the_edge_list_searchs_distances_in_the_evaluations_order(
-    layout: Layout, k: int
-) -> None:
-    from shieldkit.verify.liveness import check_liveness
-
-    ev = evaluate_shield(random_table(layout, k, seed=2, p=0.75))
-    order = np.random.default_rng(0).permutation(len(ev.states))
-    shuffled = replace(
-        ev, states=ev.states[order], safety=ev.safety[order], allowed=ev.allowed[order]
-    )
-    for e in (ev, shuffled):
-        found = check_liveness(e)
-        assert np.array_equal(found.distance, goal_distances(layout, e.states, e.allowed))
-        assert np.array_equal(found.map_distance, goal_distances(layout, e.states, None))
-        goal = np.asarray(layout.goals[:k])
-        assert np.array_equal(e.states[found.goal_index], goal)
 
 
 @pytest.mark.parametrize("chunk_size", [1, 97, 1806, 10_000])
