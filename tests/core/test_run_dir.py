@@ -1,6 +1,8 @@
 """Run directories you can trust (issue 18): one writer, checked checkpoints, no silent repair,
 OS errors as exit 2, the checkpoint's own config, the non-finite guard, stale temp files,
-permissions, and SIGTERM/SIGINT. One test (at least) per numbered item of the issue."""
+permissions, and SIGTERM/SIGINT. One test (at least) per numbered item of the issue. Then
+``shieldkit.run_dir`` itself: the metrics header and reader, ``read_config``, and the resume
+comparison (``config_changes``, ``config_additions``)."""
 
 from __future__ import annotations
 
@@ -15,13 +17,16 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
-from shieldkit import fileio
+from shieldkit import fileio, run_dir
 from shieldkit.cli import main
 from shieldkit.config import CI
-from shieldkit.errors import NonFiniteError, ShieldkitError
+from shieldkit.errors import NonFiniteError, ShieldFileError, ShieldkitError
 from shieldkit.train import Trainer, train
 
 SMALL = dataclasses.replace(CI, total_steps=1_200, checkpoint_every=400, progress=False)
@@ -383,3 +388,71 @@ def test_a_config_json_written_before_shield_config_had_a_network_part_still_res
     # Every saved key path keeps its value; fields added to the code since may join them.
     assert flat(saved).items() <= flat(written).items()
     assert {"shield.hidden", "shield.threshold", "shield.lr"} <= set(flat(saved))
+
+
+# -- shieldkit.run_dir: the header, the readers and the resume comparison ------------------------
+
+JSON_LEAF = st.one_of(st.integers(-5, 5), st.booleans(), st.text(max_size=3), st.none())
+CONFIG = st.dictionaries(
+    st.sampled_from(["seed", "lr", "shield", "hidden", "env_config", "total_steps", "x"]),
+    st.one_of(JSON_LEAF, st.dictionaries(st.sampled_from(["a", "b", "lr"]), JSON_LEAF, max_size=3)),
+    max_size=5,
+)
+
+
+def test_the_metrics_header_has_one_allowed_column_per_agent_and_every_logged_term() -> None:
+    for agents in (1, 2, 4):
+        header = run_dir.metric_columns(agents)
+        assert header[:5] == ["env_steps", "episode", "return", "length", "unsafe_actions"]
+        assert [c for c in header if c.startswith("allowed_agent")] == [
+            f"allowed_agent{k}" for k in range(agents)
+        ]
+        assert set(run_dir.POLICY_COLUMNS) | set(run_dir.SHIELD_COLUMNS) <= set(header)
+        assert len(set(header)) == len(header)
+
+
+def test_metrics_are_read_as_numeric_columns_with_empty_cells_as_nan(tmp_path: Path) -> None:
+    path = tmp_path / "metrics.csv"
+    path.write_text("env_steps,return,note,loss_us\n100,-3.5,warm,\n200,7,cold,0.25\n")
+    columns = run_dir.read_metrics(path)
+    assert set(columns) == {"env_steps", "return", "loss_us"}  # a text column is left out
+    assert columns["env_steps"].tolist() == [100.0, 200.0]
+    assert np.isnan(columns["loss_us"][0]) and columns["loss_us"][1] == 0.25
+    path.write_text("env_steps,return\n")
+    assert run_dir.read_metrics(path) == {}
+
+
+def test_a_run_config_is_read_or_refused_in_one_line_naming_the_file(tmp_path: Path) -> None:
+    assert run_dir.read_config(tmp_path) is None
+    (tmp_path / "config.json").write_text('{"seed": 1, "bonus": Infinity}')
+    assert run_dir.read_config(tmp_path) == {"seed": 1, "bonus": float("inf")}
+    for text in ("[1, 2]", "{not json"):
+        (tmp_path / "config.json").write_text(text)
+        with pytest.raises(ShieldFileError) as info:
+            run_dir.read_config(tmp_path)
+        assert str(tmp_path / "config.json") in str(info.value) and "\n" not in str(info.value)
+
+
+def test_a_resume_compares_nested_values_and_ignores_what_may_change() -> None:
+    saved = {"seed": 0, "total_steps": 100, "shield": {"lr": 0.001, "hidden": [8]}, "gone": 1}
+    resolved = {"seed": 0, "total_steps": 900, "shield": {"lr": 0.002, "hidden": [8], "new": 3}}
+    # total_steps may change; a field the code no longer has is a change; one it added is not.
+    assert run_dir.config_changes(saved, resolved) == ["gone", "shield.lr"]
+    assert run_dir.config_additions(saved, resolved) == ["shield.new=3"]
+    # env_config is one value: a key added or dropped there is a change, not an addition.
+    with_env = {"seed": 0, "env_config": {"horizon": 50}}
+    assert run_dir.config_changes(with_env, {"seed": 0, "env_config": {}}) == ["env_config"]
+    assert run_dir.config_additions({"env_config": {}}, {"env_config": {"horizon": 5}}) == []
+
+
+@given(saved=CONFIG, added=CONFIG)
+def test_a_config_against_itself_plus_new_fields_has_no_changes_and_lists_just_those_fields(
+    saved: dict[str, object], added: dict[str, object]
+) -> None:
+    fresh = {k: v for k, v in added.items() if k not in saved}
+    resolved = {**saved, **fresh}
+    changes = run_dir.config_changes(saved, resolved)
+    # Only an env_config the saved run lacks while today's holds overrides can differ.
+    assert changes == (["env_config"] if fresh.get("env_config") else [])
+    listed = {entry.split("=", 1)[0] for entry in run_dir.config_additions(saved, resolved)}
+    assert listed == set(fresh)
