@@ -53,3 +53,7 @@ def random_table(layout: Layout, k: int, seed: int, p: float = 0.7) -> TableShie
     masks = rng.random((len(states), k, 5)) < p
     masks[::11, 0] = False  # some empty sets
     return TableShield(layout, k, states, masks, np.zeros((k, 5), dtype=bool))
+
+
+TEN_GOALS = "............\n.0.1.2.3.4..\n............\n.5.6.7.8.9..\n............\n............\n"
+"""A 72-cell open map with ten goals: about 1.9e18 states with K = 10."""

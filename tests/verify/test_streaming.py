@@ -9,20 +9,15 @@ import numpy as np
 import pytest
 
 from shieldkit.cli import main
-from shieldkit.envs.gridworld import Layout, enumerate_states, load_layout, pair_unsafe_tables
+from shieldkit.envs.gridworld import Layout, load_layout
 from shieldkit.errors import ShieldkitError
 from shieldkit.table import TableShield, stay_only
 from shieldkit.verify.exhaustive import build_result, check_evaluation, evaluate_shield
 from shieldkit.verify.statespace import (
-    PairTables,
     StateSpace,
-    bits_to_codes,
-    mask_bits,
-    safe_box_counts,
 )
 from shieldkit.verify.streaming import ChunkResult, StreamOptions, check_chunk, verify_streaming
 from tests.helpers import random_table
-from tests.verify.reference import joint_action_counts
 
 ISR = load_layout("isr")
 SMALL = Layout.parse("....\n.#..\n0.1.\n..2.\n", "small")
@@ -43,40 +38,6 @@ def streamed_json(shield: TableShield, **options: object) -> dict:
     data = verify_streaming(shield, StreamOptions(**options)).to_json()  # type: ignore[arg-type]
     data["seconds"] = 0
     return data
-
-
-@pytest.mark.parametrize(("layout", "k"), [(ISR, 1), (ISR, 2), (ISR, 3), (SMALL, 3)])
-def test_the_state_of_an_index_is_the_enumerated_state_and_back(layout: Layout, k: int) -> None:
-    space = StateSpace.of(layout, k)
-    cells = space.unrank_range(0, space.count)
-    assert np.array_equal(space.positions(cells), enumerate_states(layout, k))
-    assert np.array_equal(space.rank(cells), np.arange(space.count))
-
-
-def test_pair_bitmask_tables_equal_the_simulators_pair_tables() -> None:
-    space = StateSpace.of(ISR, 3)
-    tables = PairTables.of(space)
-    idx = np.random.default_rng(0).choice(space.count, 3000, replace=False)
-    cells = space.unrank(idx)
-    same, swap = pair_unsafe_tables(ISR, space.positions(cells))
-    for i in range(3):
-        for j in range(3):
-            if i != j:
-                s_mask, w_mask = tables.conflicts(i, j, cells)
-                assert np.array_equal(mask_bits(s_mask), same[:, i, j])
-                assert np.array_equal(mask_bits(w_mask), swap[:, i, j])
-
-
-def test_safe_joint_actions_in_the_box_are_counted_exactly() -> None:
-    states = enumerate_states(ISR, 3)
-    masks = np.random.default_rng(1).random((len(states), 3, 5)) < 0.6
-    space = StateSpace.of(ISR, 3)
-    tables = PairTables.of(space)
-    cells = space.unrank_range(0, space.count)
-    safe, blocked, _ = joint_action_counts(ISR, states, masks)
-    allowed_safe = safe_box_counts(tables, cells, bits_to_codes(masks)).sum()
-    every = safe_box_counts(tables, cells, np.full((len(states), 3), 31, np.uint8)).sum()
-    assert (every, allowed_safe) == (safe, safe - blocked)
 
 
 @pytest.mark.parametrize("chunk_size", [1, 97, 1806, 10_000])

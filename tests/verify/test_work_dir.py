@@ -17,14 +17,12 @@ import pytest
 import torch
 
 from shieldkit.cli import main
-from shieldkit.contract import DEFAULT_MAX_STATES
 from shieldkit.envs.gridworld import Layout, load_layout, obs_dim
 from shieldkit.errors import ShieldkitError
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import save_shield
 from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield, stay_only
-from shieldkit.verify.cost import check_feasible, estimate_check
 from shieldkit.verify.permissive import most_permissive_table
 from shieldkit.verify.statespace import StateSpace
 from shieldkit.verify.streaming import (
@@ -36,11 +34,9 @@ from shieldkit.verify.streaming import (
     shield_digest,
     verify_streaming,
 )
-from tests.helpers import isr_learned_shield, one_line_error
+from tests.helpers import TEN_GOALS, isr_learned_shield, one_line_error
 
 ISR = load_layout("isr")
-TEN_GOALS = "............\n.0.1.2.3.4..\n............\n.5.6.7.8.9..\n............\n............\n"
-"""A 72-cell open map with ten goals: about 1.9e18 states with K = 10."""
 
 
 def allow_everything(layout: Layout, k: int) -> TableShield:
@@ -276,31 +272,6 @@ def test_a_shield_object_is_bound_by_its_contents_and_one_without_any_refuses_a_
 # -- refusing early what cannot finish ----------------------------------------------------------
 
 
-@pytest.mark.parametrize("k", [1, 2, 3, 4])
-def test_the_estimated_states_are_the_state_spaces_count(k: int) -> None:
-    est = estimate_check(ISR, k)
-    space = StateSpace.of(ISR, k)
-    assert est.states == space.count and est.keys == space.num_floor**k
-
-
-def test_the_estimate_of_ten_agents_is_exact_in_python_integers() -> None:
-    layout = Layout.parse(TEN_GOALS, "ten")
-    est = estimate_check(layout, 10)
-    assert est.states == math.perm(72, 10) and est.keys == 72**10
-    assert est.memory_bytes > 2**64  # beyond any fixed-width integer
-
-
-def test_the_estimated_memory_covers_what_the_liveness_search_reports() -> None:
-    small = Layout.parse("....\n.#..\n0.1.\n..2.\n", "small")
-    result = verify_streaming(allow_everything(small, 3))
-    assert result.liveness is not None and result.liveness.memory_bytes is not None
-    assert estimate_check(small, 3).memory_bytes >= result.liveness.memory_bytes
-    assert (
-        estimate_check(small, 3, liveness=False).memory_bytes
-        < estimate_check(small, 3).memory_bytes
-    )
-
-
 def _ten_agent_table(tmp_path: Path) -> Path:
     (tmp_path / "ten.layout").write_text(TEN_GOALS)
     path = tmp_path / "ten.json"
@@ -364,14 +335,3 @@ def test_a_max_states_that_is_not_positive_is_exit_two_with_one_line(
     good, _ = shield_files
     assert main(["verify", str(good), "--max-states", value]) == 2
     assert "--max-states must be a positive number" in one_line_error(capsys)
-
-
-def test_the_default_limit_lets_todays_largest_checks_run_and_refuses_more_memory_than_there_is() -> (
-    None
-):
-    # A SUNY-sized map: 74 floor cells, 27.6 million states with K = 4.
-    suny = Layout.parse("\n".join(["." * 10] * 7 + ["0123######"]) + "\n", "suny-sized")
-    est = check_feasible(suny, 4, available=8 * 2**30)
-    assert est.states == 27_615_024 < DEFAULT_MAX_STATES and est.memory_bytes < 2**30
-    with pytest.raises(ShieldkitError, match=re.escape("more than the 256.0 MiB available")):
-        check_feasible(suny, 4, available=2**28)
