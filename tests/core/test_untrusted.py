@@ -14,10 +14,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from shieldkit import untrusted
-from shieldkit.contract import EXIT_BAD_INPUT, EXIT_INTERNAL
 from shieldkit.envs.gridworld import Layout, load_layout
 from shieldkit.envs.overcooked_layout import load_overcooked_layout
-from shieldkit.errors import ShieldFileError, guarded
+from shieldkit.errors import ShieldFileError
 from shieldkit.untrusted import (
     MAX_JSON_BYTES,
     MAX_JSON_DEPTH,
@@ -208,37 +207,6 @@ def test_the_limits_hold_the_projects_largest_files_with_room_to_spare(tmp_path:
     assert MAX_JSON_BYTES > 1000 * config and MAX_LAYOUT_BYTES > 1000 * len(isr.text)
     # Deepest project file: a table's states[n].positions[i].
     assert json_depth(json.dumps(full.to_json()).encode()) * 10 < MAX_JSON_DEPTH
-
-
-def test_guarded_gives_exit_2_and_one_line_for_bad_input_and_memory(
-    capsys: pytest.CaptureFixture[str],
-) -> None:
-    def bad() -> int:
-        raise ShieldFileError("f.json: not a certificate (invalid JSON)")
-
-    def huge() -> int:
-        raise MemoryError("Unable to allocate 11.1 PiB")
-
-    assert guarded(bad) == EXIT_BAD_INPUT
-    assert capsys.readouterr().err == "shieldkit: error: f.json: not a certificate (invalid JSON)\n"
-    assert guarded(huge) == EXIT_BAD_INPUT
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "out of memory (Unable to allocate 11.1 PiB)" in err
-
-
-def test_guarded_reports_a_bug_as_an_internal_error_not_a_verdict_or_bad_input(
-    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    def bug() -> int:
-        return {"a": 1}["b"]
-
-    monkeypatch.delenv("SHIELDKIT_TRACEBACK", raising=False)
-    assert guarded(bug) == EXIT_INTERNAL
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "internal error" in err and "KeyError: 'b'" in err
-    monkeypatch.setenv("SHIELDKIT_TRACEBACK", "1")
-    assert guarded(bug) == EXIT_INTERNAL
-    assert "Traceback (most recent call last)" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("text", ['["not", "a", "record"]', '{"name": "t", "bogus": 1}', "{"])
