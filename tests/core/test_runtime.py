@@ -1,5 +1,7 @@
-"""The numpy runtime's batched path: all K agents' networks in one matmul per layer and one
-normalisation, bit for bit each agent's own evaluation (what verify checks and a robot runs)."""
+"""``shieldkit.runtime``, the numpy runtime of exported shields: its batched path (all K agents'
+networks in one matmul per layer and one normalisation) is bit for bit each agent's own
+evaluation (what verify checks and a robot runs); bad observations and NaN logits are refused.
+Export itself and the artifacts' files are tested in ``test_export.py``."""
 
 from __future__ import annotations
 
