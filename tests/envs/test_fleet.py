@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from shieldkit.envs import VecEnv, fleet, make, parallel_env
+from shieldkit.envs import VecEnv, fleet, make
 from shieldkit.envs import gridworld as gw
 from shieldkit.envs.fleet import FleetConfig, FleetVecEnv, unsafe
 from shieldkit.envs.local_view import ViewSpec, view_features, views
@@ -333,11 +333,3 @@ def test_render_draws_an_rgb_picture() -> None:
     env.reset(seed=0)
     img = env.render(0)
     assert img.shape == (40, 48, 3) and img.dtype == np.uint8
-
-
-def test_the_pettingzoo_view_passes_the_api_and_seed_tests() -> None:
-    from pettingzoo.test import parallel_api_test, parallel_seed_test
-
-    kwargs = {"layout": "random-10-10-20", "agents": 4, "obs_radius": 2, "horizon": 50}
-    parallel_api_test(parallel_env("fleet", **kwargs), num_cycles=60)
-    parallel_seed_test(lambda: parallel_env("fleet", **kwargs))

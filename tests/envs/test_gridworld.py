@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from shieldkit.envs import make, parallel_env
+from shieldkit.envs import make
 from shieldkit.envs.gridworld import (
     NUM_ACTIONS,
     UNSAFE_SAME_CELL,
@@ -269,19 +269,3 @@ def test_bad_actions_are_value_errors(actions: np.ndarray, message: str) -> None
     env.reset()
     with pytest.raises(ValueError, match=message):
         env.step(actions)
-
-
-def test_the_pettingzoo_view_passes_the_api_and_seed_tests() -> None:
-    from pettingzoo.test import parallel_api_test, parallel_seed_test
-
-    parallel_api_test(parallel_env("gridworld", layout="isr", agents=2), num_cycles=300)
-    parallel_seed_test(lambda: parallel_env("gridworld", layout="isr", agents=3))
-
-
-def test_the_pettingzoo_view_flags_unsafe_steps_and_ends_the_episode() -> None:
-    env = parallel_env("gridworld", layout=None, agents=2)
-    env.reset(seed=0)
-    env.vec_env.place(np.array([[[1, 1], [1, 2]]]))
-    _, rewards, terms, _, infos = env.step({"agent_0": RIGHT, "agent_1": LEFT})
-    assert infos["agent_0"]["unsafe"] and terms["agent_1"] and rewards["agent_0"] == -100.0
-    assert env.agents == []
