@@ -31,7 +31,8 @@ from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import load_shield, save_shield
 from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield
-from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
+from shieldkit.verify.evaluation import evaluate_shield
+from shieldkit.verify.exhaustive import verify_exhaustive
 from shieldkit.verify.liveness import check_liveness
 from shieldkit.verify.permissive import most_permissive_blocked
 from shieldkit.verify.smt import verify_z3

@@ -424,7 +424,7 @@ def gridworld_allowed_unsafe(ev: Any) -> tuple[np.ndarray, np.ndarray]:
     ``unsafe`` (checked).
     """
     from shieldkit.envs.gridworld import unsafe
-    from shieldkit.verify.exhaustive import pair_violations
+    from shieldkit.verify.evaluation import pair_violations
 
     pairs = pair_violations(ev.layout, ev.states, ev.allowed, ev.freeze_on_goal)
     n, i, j, a_i, a_j = np.nonzero(pairs)
@@ -545,7 +545,7 @@ def search_gridworld(
     labelled safe. The rows' observations are the environment's encoding of the positions and
     the state is the shared observation, as ``GridworldVecEnv`` gives them.
     """
-    from shieldkit.verify.exhaustive import evaluate_shield
+    from shieldkit.verify.evaluation import evaluate_shield
 
     start = time.perf_counter()
     meta = shield.meta

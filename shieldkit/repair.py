@@ -443,7 +443,7 @@ def after_method(shield: Shield, method: str = "auto") -> str:
 
 def state_count(shield: Shield) -> int:
     """The states of a gridworld shield's layout with its K agents."""
-    from shieldkit.verify.exhaustive import shield_layout
+    from shieldkit.verify.evaluation import shield_layout
     from shieldkit.verify.statespace import StateSpace
 
     return StateSpace.of(shield_layout(shield), shield.meta.agents).count
@@ -456,7 +456,7 @@ def repair(
 
     ``method``: how the result is verified (``after_method``)."""
     from shieldkit.verify.command import verify_shield
-    from shieldkit.verify.exhaustive import evaluate_shield, shield_layout
+    from shieldkit.verify.evaluation import evaluate_shield, shield_layout
 
     cfg = config or RepairConfig()
     start = time.perf_counter()

@@ -762,7 +762,7 @@ class Trainer:
         the nearest certified sets (``repair.finetune_until_certified``) and keep the result
         if it certifies; then one search, logged as ``phase = repair``."""
         from shieldkit.repair import RepairConfig, certified_targets, finetune_until_certified
-        from shieldkit.verify.exhaustive import evaluate_shield
+        from shieldkit.verify.evaluation import evaluate_shield
 
         start = time.perf_counter()
         ev = evaluate_shield(self.shield)

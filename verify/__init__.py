@@ -22,7 +22,7 @@ from typing import Any
 
 _EXPORTS = {
     "verify_exhaustive": "exhaustive",
-    "evaluate_shield": "exhaustive",
+    "evaluate_shield": "evaluation",
     "verify_z3": "smt",
     "verify_both": "smt",
     "verify_sampled": "sampled",

@@ -225,7 +225,8 @@ def verify_shield(
             "--episodes is for the rollout audits of Overcooked shields; a gridworld check "
             "enumerates every state and needs no rollouts"
         )
-    from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
+    from shieldkit.verify.evaluation import evaluate_shield
+    from shieldkit.verify.exhaustive import verify_exhaustive
 
     if method == "exhaustive":
         opts = stream or StreamOptions()

@@ -44,12 +44,7 @@ from shieldkit.envs.gridworld import NUM_ACTIONS, Layout
 from shieldkit.shield_meta import Shield
 from shieldkit.verify.evaluation import (
     ShieldEvaluation,
-    check_shield_fits,
     covers_all_states,
-    evaluate_shield,
-    pair_violations,
-    shield_layout,
-    violation_arrays,
 )
 from shieldkit.verify.liveness import LivenessFindings, check_liveness, liveness_summary
 from shieldkit.verify.numerics import ChunkNumerics, Numerics, reduce_numerics
@@ -65,20 +60,7 @@ from shieldkit.verify.streaming import (
     violation_list,
 )
 
-__all__ = [
-    "ExhaustiveFindings",
-    "ShieldEvaluation",
-    "build_result",
-    "check_evaluation",
-    "check_shield_fits",
-    "covers_all_states",
-    "evaluate_shield",
-    "pair_violations",
-    "shield_layout",
-    "verify_exhaustive",
-    "violation_arrays",
-]
-"""Also exported from here: the evaluation's names, where callers have always found them."""
+__all__ = ["ExhaustiveFindings", "build_result", "check_evaluation", "verify_exhaustive"]
 
 
 @dataclass(frozen=True)

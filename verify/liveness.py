@@ -33,7 +33,7 @@ from shieldkit.verify.statespace import PairTables, StateSpace, bits_to_codes, t
 
 
 class EvaluatedStates(Protocol):
-    """What the search reads of a shield evaluation (``verify.exhaustive.ShieldEvaluation``)."""
+    """What the search reads of a shield evaluation (``verify.evaluation.ShieldEvaluation``)."""
 
     @property
     def layout(self) -> Layout:

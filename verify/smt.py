@@ -38,14 +38,8 @@ import z3
 
 from shieldkit.envs.gridworld import Layout
 from shieldkit.shield_meta import Shield
-from shieldkit.verify.exhaustive import (
-    ExhaustiveFindings,
-    ShieldEvaluation,
-    build_result,
-    check_evaluation,
-    covers_all_states,
-    evaluate_shield,
-)
+from shieldkit.verify.evaluation import ShieldEvaluation, covers_all_states, evaluate_shield
+from shieldkit.verify.exhaustive import ExhaustiveFindings, build_result, check_evaluation
 from shieldkit.verify.results import (
     Agreement,
     Disagreement,

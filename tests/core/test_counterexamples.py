@@ -358,7 +358,7 @@ def test_deadlocked_states_add_one_safe_progress_joint_action_each() -> None:
 
 
 def test_a_deadlock_limit_keeps_the_progress_rows_of_the_states_nearest_the_goal() -> None:
-    from shieldkit.verify.exhaustive import evaluate_shield
+    from shieldkit.verify.evaluation import evaluate_shield
     from shieldkit.verify.liveness import check_liveness
 
     layout = load_layout("isr")
@@ -612,7 +612,7 @@ def test_a_posed_search_without_pose_pairs_is_refused() -> None:
 def test_overblocked_rows_are_blocked_actions_that_could_be_allowed_without_a_violation() -> None:
     from shieldkit.counterexamples import gridworld_overblocked
     from shieldkit.envs.gridworld import pair_unsafe_tables
-    from shieldkit.verify.exhaustive import evaluate_shield
+    from shieldkit.verify.evaluation import evaluate_shield
 
     layout = load_layout("isr")
     states = enumerate_states(layout, 2)

@@ -17,7 +17,8 @@ from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import load_shield, save_shield
 from shieldkit.shield_meta import ShieldMeta
 from shieldkit.table import TableShield, stay_only
-from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
+from shieldkit.verify.evaluation import evaluate_shield
+from shieldkit.verify.exhaustive import verify_exhaustive
 
 ISR = load_layout("isr")
 SMALL = Layout.parse("0.1.\n.#..\n..2.\n", "small")  # 110 states for K = 2

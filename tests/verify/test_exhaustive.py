@@ -9,12 +9,8 @@ import pytest
 
 from shieldkit.envs.gridworld import enumerate_states, load_layout, unsafe
 from shieldkit.table import TableShield, stay_only
-from shieldkit.verify.exhaustive import (
-    check_evaluation,
-    evaluate_shield,
-    pair_violations,
-    verify_exhaustive,
-)
+from shieldkit.verify.evaluation import evaluate_shield, pair_violations
+from shieldkit.verify.exhaustive import check_evaluation, verify_exhaustive
 from tests.verify.reference import joint_action_counts
 
 ISR = load_layout("isr")

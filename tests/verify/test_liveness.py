@@ -21,7 +21,7 @@ from shieldkit.envs.gridworld import (
 )
 from shieldkit.table import TableShield, stay_only
 from shieldkit.verify import liveness
-from shieldkit.verify.exhaustive import evaluate_shield
+from shieldkit.verify.evaluation import evaluate_shield
 from shieldkit.verify.liveness import (
     DenseKeys,
     StateIndex,

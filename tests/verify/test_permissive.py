@@ -18,7 +18,8 @@ from shieldkit.envs.gridworld import (
     pair_unsafe_tables,
 )
 from shieldkit.table import TableShield, stay_only
-from shieldkit.verify.exhaustive import check_evaluation, evaluate_shield, verify_exhaustive
+from shieldkit.verify.evaluation import evaluate_shield
+from shieldkit.verify.exhaustive import check_evaluation, verify_exhaustive
 from shieldkit.verify.permissive import (
     MAX_BOXES_PER_CHUNK,
     SUBSETS,

@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 
 from shieldkit.envs.gridworld import Layout, enumerate_states, load_layout, unsafe
 from shieldkit.table import TableShield, stay_only
-from shieldkit.verify.exhaustive import evaluate_shield, verify_exhaustive
+from shieldkit.verify.evaluation import evaluate_shield
+from shieldkit.verify.exhaustive import verify_exhaustive
 from shieldkit.verify.smt import (
     GridworldSpec,
     choose_query,

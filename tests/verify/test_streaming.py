@@ -12,7 +12,8 @@ from shieldkit.cli import main
 from shieldkit.envs.gridworld import Layout, load_layout
 from shieldkit.errors import ShieldkitError
 from shieldkit.table import TableShield, stay_only
-from shieldkit.verify.exhaustive import build_result, check_evaluation, evaluate_shield
+from shieldkit.verify.evaluation import evaluate_shield
+from shieldkit.verify.exhaustive import build_result, check_evaluation
 from shieldkit.verify.statespace import (
     StateSpace,
 )
