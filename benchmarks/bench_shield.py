@@ -17,9 +17,9 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from shieldkit.nets import PAPER_HIDDEN, mlp
+from shieldkit.nets import mlp
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
-from shieldkit.shield_meta import ShieldMeta
+from shieldkit.shield_meta import PAPER_HIDDEN, ShieldMeta
 
 OBS_DIM = 38  # ISR with K = 2: K * (H + W) = 2 * 19
 NUM_ACTIONS = 5

@@ -26,10 +26,9 @@ import numpy as np
 import torch
 
 from shieldkit.envs.gridworld import load_layout, obs_dim
-from shieldkit.nets import PAPER_HIDDEN
 from shieldkit.shield import LearnedShield, ShieldConfig, shield_architecture
 from shieldkit.shield_io import load_shield, save_shield
-from shieldkit.shield_meta import ShieldMeta
+from shieldkit.shield_meta import PAPER_HIDDEN, ShieldMeta
 from shieldkit.table import TableShield
 from shieldkit.verify.evaluation import evaluate_shield
 from shieldkit.verify.exhaustive import verify_exhaustive

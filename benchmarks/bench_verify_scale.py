@@ -41,7 +41,7 @@ from typing import Any
 
 import torch
 
-from shieldkit.nets import PAPER_HIDDEN
+from shieldkit.shield_meta import PAPER_HIDDEN
 
 HERE = Path(__file__).resolve().parent
 SUNY = HERE / "layouts" / "suny74.txt"

@@ -73,7 +73,6 @@ import numpy as np
 
 from shieldkit.envs.base import StepResult, check_actions
 from shieldkit.envs.overcooked_layout import (
-    BUILTIN_LAYOUTS,
     COUNTER,
     DIRECTIONS,
     DISH,
@@ -90,10 +89,8 @@ from shieldkit.envs.overcooked_layout import (
     SOUP_BASE,
     TOMATO,
     TOMATO_DISPENSER,
-    UNSUPPORTED_REFERENCE_LAYOUTS,
     OvercookedLayout,
     load_overcooked_layout,
-    parse_layout,
 )
 
 ACTION_NAMES = ("north", "south", "east", "west", "stay", "interact")
@@ -971,24 +968,18 @@ def make_overcooked(
 
 __all__ = [
     "ACTION_NAMES",
-    "BUILTIN_LAYOUTS",
     "COLLISION_KINDS",
     "NUM_ACTIONS",
     "NUM_PLANES",
-    "SOUP_BASE",
-    "UNSUPPORTED_REFERENCE_LAYOUTS",
     "OvercookedConfig",
-    "OvercookedLayout",
     "OvercookedState",
     "OvercookedVecEnv",
     "collision_kind",
     "encode_obs",
     "floor_placements",
     "intended_positions",
-    "load_overcooked_layout",
     "make_overcooked",
     "overcooked_unsafe",
-    "parse_layout",
     "reachable_poses",
     "render_state",
     "repose_obs",

@@ -19,8 +19,8 @@ from shieldkit.contract import MIN_MARGIN
 from shieldkit.envs.gridworld import GridworldConfig
 from shieldkit.envs.overcooked import OvercookedConfig
 from shieldkit.errors import ShieldkitError
-from shieldkit.nets import PAPER_HIDDEN
 from shieldkit.shield import ShieldConfig
+from shieldkit.shield_meta import PAPER_HIDDEN
 
 METHODS = ("shielded", "unshielded", "reward-aug", "cegis")
 """Training methods: the learned shield pre-posed (the paper's method), plain MAPPO, MAPPO with

@@ -22,7 +22,8 @@ import torch
 from torch import nn
 
 from shieldkit.errors import NonFiniteError
-from shieldkit.nets import PAPER_HIDDEN, GroupedMLP, mlp
+from shieldkit.nets import GroupedMLP, mlp
+from shieldkit.shield_meta import PAPER_HIDDEN
 
 if TYPE_CHECKING:
     from shieldkit.config import MappoConfig

@@ -16,7 +16,7 @@ from torch import nn
 
 from shieldkit.shield_meta import PAPER_HIDDEN
 
-__all__ = ["PAPER_HIDDEN", "GroupedLinear", "GroupedMLP", "adam", "mlp"]
+__all__ = ["GroupedLinear", "GroupedMLP", "adam", "mlp"]
 
 
 class GroupedLinear(nn.Module):

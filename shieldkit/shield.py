@@ -19,8 +19,8 @@ from torch import nn
 from torch.nn import functional as F_nn
 
 from shieldkit.errors import NonFiniteError, ShieldkitError
-from shieldkit.nets import PAPER_HIDDEN, GroupedLinear, GroupedMLP, mlp
-from shieldkit.shield_meta import ShieldMeta
+from shieldkit.nets import GroupedLinear, GroupedMLP, mlp
+from shieldkit.shield_meta import PAPER_HIDDEN, ShieldMeta
 
 ArrayT = TypeVar("ArrayT", torch.Tensor, np.ndarray)
 """A torch tensor or a numpy array (``allowed_actions`` works on either)."""

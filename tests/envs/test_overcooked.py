@@ -15,7 +15,6 @@ from shieldkit.envs import make
 from shieldkit.envs.base import VecEnv
 from shieldkit.envs.overcooked import (
     NUM_ACTIONS,
-    SOUP_BASE,
     OvercookedConfig,
     OvercookedState,
     OvercookedVecEnv,
@@ -23,7 +22,6 @@ from shieldkit.envs.overcooked import (
     encode_obs,
     floor_placements,
     intended_positions,
-    load_overcooked_layout,
     make_overcooked,
     overcooked_unsafe,
     reachable_poses,
@@ -32,6 +30,7 @@ from shieldkit.envs.overcooked import (
     unsafe,
     with_positions,
 )
+from shieldkit.envs.overcooked_layout import SOUP_BASE, load_overcooked_layout
 from shieldkit.testing import check_vec_env
 
 LAYOUTS = ("cramped_room", "coordination_ring")

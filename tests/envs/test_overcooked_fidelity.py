@@ -27,14 +27,13 @@ import numpy as np
 import pytest
 
 from shieldkit.envs import describe_envs, make
-from shieldkit.envs.overcooked import (
+from shieldkit.envs.overcooked import OvercookedVecEnv, overcooked_unsafe
+from shieldkit.envs.overcooked_layout import (
     BUILTIN_LAYOUTS,
+    SERVING,
     UNSUPPORTED_REFERENCE_LAYOUTS,
-    OvercookedVecEnv,
     load_overcooked_layout,
-    overcooked_unsafe,
 )
-from shieldkit.envs.overcooked_layout import SERVING
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures" / "overcooked"
 LAYOUTS = ("cramped_room", "coordination_ring", "tomato_room")
