@@ -24,9 +24,9 @@ from typing import Any, Union
 from shieldkit.contract import DEFAULT_PRESET, MIN_MARGIN
 from shieldkit.envs.spec import ENV_SPECS, TRAINABLE_ENV_IDS
 from shieldkit.errors import ShieldkitError
-from shieldkit.nets import PAPER_HIDDEN
 from shieldkit.run_dir import MOVED_CONFIG_KEYS, upgrade_config
 from shieldkit.shield import ShieldConfig, ShieldNetConfig
+from shieldkit.shield_meta import PAPER_HIDDEN
 
 METHODS = ("shielded", "unshielded", "reward-aug", "cegis")
 """Training methods: the learned shield pre-posed (the paper's method), plain MAPPO, MAPPO with

@@ -445,7 +445,7 @@ def check_repairable(shield: Shield) -> None:
 def after_method(shield: Shield, method: str = "auto") -> str:
     """How a repaired shield is verified: ``auto`` is ``both`` (exhaustive and z3) where z3's
     whole-space query applies (ISR K = 2: seconds), else ``exhaustive`` (z3's per-state
-    queries take about 2 ms a state: over 6 minutes for ISR K = 3)."""
+    queries are too slow for a command's default: docs/measurements.md)."""
     if method != "auto":
         return method
     from shieldkit.verify.smt import WHOLE_SPACE_MAX_ENTRIES
@@ -456,7 +456,7 @@ def after_method(shield: Shield, method: str = "auto") -> str:
 
 def state_count(shield: Shield) -> int:
     """The states of a gridworld shield's layout with its K agents."""
-    from shieldkit.verify.exhaustive import shield_layout
+    from shieldkit.verify.evaluation import shield_layout
     from shieldkit.verify.statespace import StateSpace
 
     return StateSpace.of(shield_layout(shield), shield.meta.agents).count
@@ -469,7 +469,7 @@ def repair(
 
     ``method``: how the result is verified (``after_method``)."""
     from shieldkit.verify.command import verify_shield
-    from shieldkit.verify.exhaustive import evaluate_shield, shield_layout
+    from shieldkit.verify.evaluation import evaluate_shield, shield_layout
 
     cfg = config or RepairConfig()
     start = time.perf_counter()
@@ -847,9 +847,8 @@ def run_local_repair(args: argparse.Namespace, shield: Any, source: Path, out: P
 def set_torch_threads(threads: int) -> None:
     """torch's intra-op threads for the rest of the process (``--threads``; 0: leave torch's
     default). The command's default is one, as in training (``TrainConfig.torch_threads``):
-    on the shared 2-core machine at load 4-5 a fine-tuning step of ISR K = 3 (8,192 states,
-    hidden 128-128) took 62 ms with one thread and 190-580 ms with torch's default two, whose
-    threads wait for each other; one thread also makes the fine-tuning reproducible."""
+    on a shared 2-core machine torch's two threads wait for each other and a fine-tuning step
+    is slower (docs/measurements.md); one thread also makes the fine-tuning reproducible."""
     if threads < 0:
         raise ShieldkitError(f"--threads must be >= 0, got {threads}")
     if threads:

@@ -3,38 +3,25 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from shieldkit.cli import main
-from shieldkit.envs.gridworld import Layout, enumerate_states, load_layout, pair_unsafe_tables
+from shieldkit.envs.gridworld import Layout, load_layout
 from shieldkit.errors import ShieldkitError
 from shieldkit.table import TableShield, stay_only
-from shieldkit.verify.exhaustive import build_result, check_evaluation, evaluate_shield
-from shieldkit.verify.liveness import implicit_goal_distances
+from shieldkit.verify.evaluation import evaluate_shield
+from shieldkit.verify.exhaustive import build_result, check_evaluation
 from shieldkit.verify.statespace import (
-    PairTables,
     StateSpace,
-    bits_to_codes,
-    mask_bits,
-    safe_box_counts,
 )
 from shieldkit.verify.streaming import ChunkResult, StreamOptions, check_chunk, verify_streaming
-from tests.verify.reference import goal_distances, joint_action_counts
+from tests.helpers import random_table
 
 ISR = load_layout("isr")
 SMALL = Layout.parse("....\n.#..\n0.1.\n..2.\n", "small")
-
-
-def random_table(layout: Layout, k: int, seed: int, p: float = 0.7) -> TableShield:
-    states = enumerate_states(layout, k)
-    rng = np.random.default_rng(seed)
-    masks = rng.random((len(states), k, 5)) < p
-    masks[::11, 0] = False  # some empty sets
-    return TableShield(layout, k, states, masks, np.zeros((k, 5), dtype=bool))
 
 
 def allow_everything(layout: Layout, k: int) -> TableShield:
@@ -52,110 +39,6 @@ def streamed_json(shield: TableShield, **options: object) -> dict:
     data = verify_streaming(shield, StreamOptions(**options)).to_json()  # type: ignore[arg-type]
     data["seconds"] = 0
     return data
-
-
-@pytest.mark.parametrize(("layout", "k"), [(ISR, 1), (ISR, 2), (ISR, 3), (SMALL, 3)])
-def test_the_state_of_an_index_is_the_enumerated_state_and_back(layout: Layout, k: int) -> None:
-    space = StateSpace.of(layout, k)
-    cells = space.unrank_range(0, space.count)
-    assert np.array_equal(space.positions(cells), enumerate_states(layout, k))
-    assert np.array_equal(space.rank(cells), np.arange(space.count))
-
-
-def test_pair_bitmask_tables_equal_the_simulators_pair_tables() -> None:
-    space = StateSpace.of(ISR, 3)
-    tables = PairTables.of(space)
-    idx = np.random.default_rng(0).choice(space.count, 3000, replace=False)
-    cells = space.unrank(idx)
-    same, swap = pair_unsafe_tables(ISR, space.positions(cells))
-    for i in range(3):
-        for j in range(3):
-            if i != j:
-                s_mask, w_mask = tables.conflicts(i, j, cells)
-                assert np.array_equal(mask_bits(s_mask), same[:, i, j])
-                assert np.array_equal(mask_bits(w_mask), swap[:, i, j])
-
-
-def test_safe_joint_actions_in_the_box_are_counted_exactly() -> None:
-    states = enumerate_states(ISR, 3)
-    masks = np.random.default_rng(1).random((len(states), 3, 5)) < 0.6
-    space = StateSpace.of(ISR, 3)
-    tables = PairTables.of(space)
-    cells = space.unrank_range(0, space.count)
-    safe, blocked, _ = joint_action_counts(ISR, states, masks)
-    allowed_safe = safe_box_counts(tables, cells, bits_to_codes(masks)).sum()
-    every = safe_box_counts(tables, cells, np.full((len(states), 3), 31, np.uint8)).sum()
-    assert (every, allowed_safe) == (safe, safe - blocked)
-
-
-@pytest.mark.parametrize(("layout", "k"), [(ISR, 2), (SMALL, 3)])
-def test_the_implicit_backward_search_gives_the_edge_list_searchs_distances(
-    layout: Layout, k: int
-) -> None:
-    from shieldkit.verify.liveness import DenseKeys
-
-    space = StateSpace.of(layout, k)
-    tables = PairTables.of(space)
-    masks = np.random.default_rng(k).random((space.count, k, 5)) < 0.6
-    keys = DenseKeys(space, tables)
-    packed = np.zeros(keys.size, dtype=np.uint32)
-    keys.pack_codes(0, bits_to_codes(masks), packed)
-    states = enumerate_states(layout, k)
-    for allowed, table in ((masks, packed), (None, None)):
-        implicit = keys.by_rank(implicit_goal_distances(space, tables, table, keys=keys))
-        assert np.array_equal(implicit, goal_distances(layout, states, allowed))
-
-
-DEAD_END = Layout.parse("01...\n##.#.\n..2..\n", "dead_end")
-"""Agent 0's goal is a dead end behind agent 1's: the map itself deadlocks some states."""
-
-
-@pytest.mark.parametrize(("k", "seed", "p"), [(2, 0, 0.6), (2, 1, 0.8), (3, 0, 0.6), (3, 1, 0.85)])
-def test_the_map_search_from_the_shields_unreached_states_splits_them_like_the_edge_list(
-    k: int, seed: int, p: float
-) -> None:
-    from shieldkit.verify.liveness import DenseKeys, map_live_keys
-
-    shield = random_table(DEAD_END, k, seed, p)
-    states = enumerate_states(DEAD_END, k)
-    masks = evaluate_shield(shield).allowed
-    live = goal_distances(DEAD_END, states, masks) >= 0
-    map_live = goal_distances(DEAD_END, states, None) >= 0
-    assert (~live & map_live).any() and (~map_live).any() and not live.all()
-    result = verify_streaming(shield, StreamOptions(chunk_size=97)).liveness
-    assert result is not None
-    positions = [tuple(map(tuple, s)) for s in states.tolist()]
-    assert list(result.deadlocked) == [positions[n] for n in np.flatnonzero(map_live & ~live)]
-    assert list(result.map_deadlocked) == [positions[n] for n in np.flatnonzero(~map_live)]
-    # Both ways of the map's search (from the unreached states, from the goal) agree.
-    space = StateSpace.of(DEAD_END, k)
-    tables = PairTables.of(space)
-    keys = DenseKeys(space, tables)
-    packed = np.zeros(keys.size, dtype=np.uint32)
-    keys.pack_codes(0, bits_to_codes(masks), packed)
-    shield_live = implicit_goal_distances(space, tables, packed, keys=keys) >= 0
-    for above in (0.0, 1.0):
-        found = map_live_keys(space, tables, shield_live, keys=keys, from_goal_above=above)
-        assert np.array_equal(keys.by_rank(found), map_live)
-
-
-@pytest.mark.parametrize(("layout", "k"), [(DEAD_END, 2), (DEAD_END, 3), (ISR, 2)])
-def test_check_liveness_gives_the_edge_list_searchs_distances_in_the_evaluations_order(
-    layout: Layout, k: int
-) -> None:
-    from shieldkit.verify.liveness import check_liveness
-
-    ev = evaluate_shield(random_table(layout, k, seed=2, p=0.75))
-    order = np.random.default_rng(0).permutation(len(ev.states))
-    shuffled = replace(
-        ev, states=ev.states[order], safety=ev.safety[order], allowed=ev.allowed[order]
-    )
-    for e in (ev, shuffled):
-        found = check_liveness(e)
-        assert np.array_equal(found.distance, goal_distances(layout, e.states, e.allowed))
-        assert np.array_equal(found.map_distance, goal_distances(layout, e.states, None))
-        goal = np.asarray(layout.goals[:k])
-        assert np.array_equal(e.states[found.goal_index], goal)
 
 
 @pytest.mark.parametrize("chunk_size", [1, 97, 1806, 10_000])
