@@ -232,8 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--method",
             default=None,
-            help="gridworld: enumerate every state (exhaustive, the default), ask z3, or both and "
-            "compare; Overcooked: sampled (rollout states, the default), position (every "
+            help="gridworld: enumerate every state (exhaustive, the default), ask z3, both and "
+            "compare, or storm (the Storm model checker beside the exhaustive check, compared; "
+            "extra storm); Overcooked: sampled (rollout states, the default), position (every "
             "reachable chef placement, with bound propagation) or ibp (bound propagation only)",
         ),
         VERIFY_METHODS,

@@ -56,8 +56,14 @@ CERTIFIED = "certified"
 """``verdict`` of a certified shield (a re-derivation that does not certify says
 ``NOT certified``)."""
 
-METHOD_NAMES = ("exhaustive", "z3")
+METHOD_NAMES = ("exhaustive", "z3", "storm")
 """The methods a "K agents on this map" certificate may name."""
+
+METHOD_SETS = {
+    frozenset({"exhaustive", "z3"}): "both",
+    frozenset({"exhaustive", "storm"}): "storm",
+}
+"""The ``verify --method`` that reruns a certificate naming two engines."""
 
 LOCAL_METHOD_NAMES = ("compositional",)
 """The methods an "any K on this map" certificate may name."""
@@ -134,7 +140,9 @@ def shield_entry(shield: Shield, file: Path) -> dict[str, Any]:
 
 
 def _methods(result: VerificationResult) -> list[str]:
-    return {"both": ["exhaustive", "z3"]}.get(result.method, [result.method])
+    return {"both": ["exhaustive", "z3"], "storm": ["exhaustive", "storm"]}.get(
+        result.method, [result.method]
+    )
 
 
 def build_certificate(
@@ -308,9 +316,9 @@ def load_certificate(path: str | Path) -> dict[str, Any]:
 def certificate_method(certificate: dict[str, Any]) -> str:
     """The ``verify --method`` that reruns the certificate's checks."""
     methods = set(certificate["methods"])
-    if methods == set(METHOD_NAMES):
-        return "both"
-    if len(methods) == 1 and next(iter(methods)) in METHOD_NAMES:
+    if frozenset(methods) in METHOD_SETS:
+        return METHOD_SETS[frozenset(methods)]
+    if len(methods) == 1 and next(iter(methods)) in ("exhaustive", "z3"):
         return next(iter(methods))
     raise ShieldFileError(f"certificate names unknown methods {sorted(methods)}")
 

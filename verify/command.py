@@ -1,4 +1,4 @@
-"""``shieldkit verify PATH [--method exhaustive|z3|both] [--json FILE] [--report DIR]``.
+"""``shieldkit verify PATH [--method exhaustive|z3|both|storm] [--json FILE] [--report DIR]``.
 
 PATH is a run directory (its ``shield.safetensors``), a learned shield file, or a table shield
 file. Gridworld shields are checked on every state (exhaustively, with z3, or both) for
@@ -51,8 +51,9 @@ from shieldkit.verify.streaming import StreamOptions
 if TYPE_CHECKING:
     from shieldkit.verify.sampled import Policy
 
-METHODS = ("exhaustive", "z3", "both")
-"""Methods for gridworld shields (every state)."""
+METHODS = ("exhaustive", "z3", "both", "storm")
+"""Methods for gridworld shields (every state); ``storm`` checks with the exhaustive engine
+and the Storm model checker (optional: stormpy) and compares them (``verify.storm``)."""
 
 OVERCOOKED_METHODS = ("sampled", "position", "ibp")
 """Methods for Overcooked shields: the rollout audit, the position-complete audit (every
@@ -234,10 +235,14 @@ def verify_shield(
 
             return verify_streaming(shield, opts, runner=ray_runner(opts.address))
         return verify_exhaustive(shield, options=opts)
+    if method == "storm":
+        from shieldkit.verify.storm import import_stormpy
+
+        import_stormpy()  # before any state is evaluated: a missing extra is one line
     from shieldkit.verify.cost import check_feasible
     from shieldkit.verify.evaluation import check_shield_fits, shield_layout
 
-    # z3 and both evaluate every state at once: refuse what cannot fit before enumerating.
+    # z3, both and storm evaluate every state at once: refuse what cannot fit before enumerating.
     layout = shield_layout(shield)
     check_shield_fits(shield, layout)
     limit = None if stream is None else stream.max_states
@@ -251,6 +256,10 @@ def verify_shield(
     evaluation = evaluate_shield(shield, layout)
     from shieldkit.verify import smt
 
+    if method == "storm":
+        from shieldkit.verify.storm import verify_storm
+
+        return _listed(verify_storm(shield, evaluation), stream)
     if method == "z3":
         return _listed(smt.verify_z3(shield, evaluation=evaluation, query=z3_query), stream)
     return _listed(smt.verify_both(shield, evaluation=evaluation, query=z3_query), stream)
@@ -346,7 +355,18 @@ def summary_lines(result: VerificationResult) -> list[str]:
     if result.agreement is not None:
         a = result.agreement
         word = "agree" if a.agree else f"DISAGREE on {_plural(len(a.disagreements), 'state')}"
-        lines.append(f"exhaustive vs z3: {word} ({a.states_compared:,} states compared)")
+        lines.append(f"exhaustive vs {a.engine}: {word} ({a.states_compared:,} states compared)")
+        for d in a.disagreements[:5]:
+            lines.append(
+                f"    {list(map(list, d.positions))}: {d.check} violated by exhaustive "
+                f"{d.exhaustive}, by {a.engine} {d.z3}"
+            )
+        if len(a.disagreements) > 5:
+            lines.append(f"    ... and {len(a.disagreements) - 5:,} more (see --json)")
+        if a.engine == "storm":
+            from shieldkit.verify.storm import storm_lines
+
+            lines += storm_lines(result)
     bound = ""
     if result.most_permissive_count is not None:
         bound = (
@@ -470,7 +490,7 @@ def stream_options(args: argparse.Namespace, path: str | Path) -> StreamOptions:
 
 
 def exit_code(result: VerificationResult) -> int:
-    """0 when the result holds; 1 for a violation, a deadlock or an exhaustive/z3 disagreement."""
+    """0 when the result holds; 1 for a violation, a deadlock or a disagreement of two engines."""
     return EXIT_OK if result.holds else EXIT_VIOLATION
 
 

@@ -112,7 +112,7 @@ def summary_rows(result: VerificationResult) -> list[tuple[str, str]]:
         a = result.agreement
         rows.append(
             (
-                "exhaustive vs z3",
+                f"exhaustive vs {a.engine}",
                 "agree" if a.agree else f"DISAGREE on {len(a.disagreements)} states",
             )
         )
@@ -538,9 +538,9 @@ def _md_section(section: RunSection, images: dict[str, Path], base: Path) -> lis
         out.append("")
     if r.agreement is not None and not r.agreement.agree:
         out += [
-            "### Exhaustive vs z3 disagreements",
+            f"### Exhaustive vs {r.agreement.engine} disagreements",
             "",
-            "| positions | check | exhaustive | z3 |",
+            f"| positions | check | exhaustive | {r.agreement.engine} |",
             "|---|---|---|---|",
         ]
         out += [
@@ -612,14 +612,14 @@ def _html_section(section: RunSection, images: dict[str, Path]) -> str:
             )
         )
     if r.agreement is not None and not r.agreement.agree:
-        parts.append("<h3>Exhaustive vs z3 disagreements</h3>")
+        parts.append(f"<h3>Exhaustive vs {r.agreement.engine} disagreements</h3>")
         parts.append(
             _html_table(
                 [
                     (str([list(p) for p in d.positions]), d.check, str(d.exhaustive), str(d.z3))
                     for d in r.agreement.disagreements
                 ],
-                ("positions", "check", "exhaustive", "z3"),
+                ("positions", "check", "exhaustive", r.agreement.engine),
             )
         )
     return "\n".join(parts)

@@ -25,9 +25,11 @@ from every state some sequence of allowed, safe joint actions reaches every agen
 no safe joint actions at all reach the goal (the map's fault, not the shield's; they do not fail
 the shield). It is ``null`` for sampled audits and for checks of a subset of the states.
 
-``agreement`` is ``null`` unless both the exhaustive and the z3 check ran; then it is
-``{agree, states_compared, disagreements: [{positions, check, exhaustive, z3}]}``, where
-``check`` names the constraint (``constraint1`` or ``constraint2``) on which they differ.
+``agreement`` is ``null`` unless the exhaustive check and a second engine ran (z3 for
+``both``, Storm for ``storm``); then it is ``{agree, engine, states_compared, disagreements:
+[{positions, check, exhaustive, z3}]}`` (the last key is the engine's name), where ``check``
+names the constraint (``constraint1`` or ``constraint2``) on which they differ; Storm also
+compares ``liveness``, ``map_liveness`` and ``distance`` (``verify.storm``).
 Sampled audits (Overcooked) add nothing to these fields; their statistical statement is in
 ``method`` (``sampled``) and ``sampled`` (see :class:`SampledStats`).
 """
@@ -115,7 +117,9 @@ class Disagreement:
     exhaustive: bool
     """Whether the exhaustive check found the constraint violated in this state."""
     z3: bool
-    """Whether z3 found the constraint violated in this state."""
+    """Whether the second engine (z3, or Storm: ``engine``) found it violated here."""
+    engine: str = "z3"
+    """The second engine: ``z3`` (``--method both``) or ``storm``; its JSON key."""
 
     def to_json(self) -> dict[str, Any]:
         """JSON form."""
@@ -123,7 +127,7 @@ class Disagreement:
             "positions": [list(p) for p in self.positions],
             "check": self.check,
             "exhaustive": self.exhaustive,
-            "z3": self.z3,
+            self.engine: self.z3,
         }
 
 
@@ -135,6 +139,8 @@ class Agreement:
     """States both methods decided."""
     disagreements: tuple[Disagreement, ...] = ()
     """Every state where they differ."""
+    engine: str = "z3"
+    """The second engine beside the exhaustive one: ``z3`` or ``storm`` (``--method storm``)."""
 
     @property
     def agree(self) -> bool:
@@ -145,6 +151,7 @@ class Agreement:
         """JSON form."""
         return {
             "agree": self.agree,
+            "engine": self.engine,
             "states_compared": self.states_compared,
             "disagreements": [d.to_json() for d in self.disagreements],
         }
@@ -275,7 +282,7 @@ class VerificationResult:
     """The float error bounds of the checked entries against their |F_i - t|
     (``verify.numerics``; None where none is computed: the Overcooked audits)."""
     agreement: Agreement | None = None
-    """Exhaustive vs z3, when both ran."""
+    """Exhaustive vs z3 (``both``) or vs Storm (``storm``), when two engines ran."""
     liveness: Liveness | None = None
     """Property (3), when every state was enumerated (None for sampled audits)."""
     most_permissive_count: int | None = None
@@ -386,7 +393,9 @@ class VerificationResult:
     def certified(self) -> bool:
         """Every state enumerated, and (1), (2), (3) hold (the condition for a certificate)."""
         return (
-            self.holds and self.liveness is not None and self.method in ("exhaustive", "z3", "both")
+            self.holds
+            and self.liveness is not None
+            and self.method in ("exhaustive", "z3", "both", "storm")
         )
 
     def listing_first(self, max_listed: int) -> VerificationResult:
@@ -536,7 +545,8 @@ def verdict(result: VerificationResult) -> str:
             "incomplete: the rest is not shown unsafe either)"
         )
     if not result.holds:
-        return "NOT CERTIFIED: exhaustive and z3 disagree (simulator or specification bug)"
+        engine = "z3" if result.agreement is None else result.agreement.engine
+        return f"NOT CERTIFIED: exhaustive and {engine} disagree (simulator or specification bug)"
     if result.method == "sampled":
         return "no violation found (statistical, not a proof)"
     if result.method == "position":
