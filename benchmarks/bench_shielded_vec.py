@@ -6,8 +6,11 @@ measures, on ISR with K = 2 and random agents that pick uniformly among their al
 (the same sampling code in every arm), environment steps per second (B per vector step):
 
 - ``ShieldedVecEnv(shield=None)``: the unshielded baseline with the same interface;
-- ``ShieldedVecEnv(shield)`` with a learned shield of the ``quick`` preset's size (128-128),
-  evaluated by torch (``LearnedShield``) and by the numpy runtime of its export;
+- ``ShieldedVecEnv(shield, memo=False)`` with a learned shield of the ``quick`` preset's size
+  (128-128), evaluated by torch (``LearnedShield``) and by the numpy runtime of its export,
+  every step;
+- the same two with the per-state memo (``memo=True``, the default on ISR): the shield runs
+  only on states not seen before (the untimed warm-up block fills most of ISR's 1,806);
 - ``ShieldedParallelEnv`` over ``parallel_env`` (one env, one shield call per step), shielded
   and with an allow-everything table, for the per-env comparison the issue measured.
 
@@ -145,9 +148,17 @@ def main() -> None:
         one = steps  # PettingZoo steps per block (one env each)
         runs = {
             "vec_unshielded": vec_block(ShieldedVecEnv("gridworld", None, b, seed=0), steps),
-            "vec_shielded_torch": vec_block(ShieldedVecEnv("gridworld", shield, b, seed=0), steps),
+            "vec_shielded_torch": vec_block(
+                ShieldedVecEnv("gridworld", shield, b, seed=0, memo=False), steps
+            ),
             "vec_shielded_numpy_runtime": vec_block(
-                ShieldedVecEnv("gridworld", deployed, b, seed=0), steps
+                ShieldedVecEnv("gridworld", deployed, b, seed=0, memo=False), steps
+            ),
+            "vec_shielded_torch_memo": vec_block(
+                ShieldedVecEnv("gridworld", shield, b, seed=0, memo=True), steps
+            ),
+            "vec_shielded_numpy_runtime_memo": vec_block(
+                ShieldedVecEnv("gridworld", deployed, b, seed=0, memo=True), steps
             ),
             "parallel_unshielded": parallel_block(
                 ShieldedParallelEnv(parallel_env("gridworld"), everything), one
@@ -158,7 +169,12 @@ def main() -> None:
         }
         results, rounds = interleaved_rates(runs, args.repeats)
     base = results["vec_unshielded"]["median"]
-    arms = {"torch": "vec_shielded_torch", "numpy_runtime": "vec_shielded_numpy_runtime"}
+    arms = {
+        "torch": "vec_shielded_torch",
+        "numpy_runtime": "vec_shielded_numpy_runtime",
+        "torch_memo": "vec_shielded_torch_memo",
+        "numpy_runtime_memo": "vec_shielded_numpy_runtime_memo",
+    }
     report = {
         "envs": b,
         "repeats": args.repeats,
@@ -178,7 +194,7 @@ def main() -> None:
     }
     for name, rate in results.items():
         print(
-            f"{name:28s} {rate['median']:>12,.0f} env steps/s  ({rate['low']:,.0f}-{rate['high']:,.0f})"
+            f"{name:32s} {rate['median']:>12,.0f} env steps/s  ({rate['low']:,.0f}-{rate['high']:,.0f})"
         )
     for name, ratio in report["ratio_shielded_over_unshielded"].items():
         per_round = report["ratio_per_round_median"][name]

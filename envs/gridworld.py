@@ -433,6 +433,12 @@ class GridworldVecEnv:
 
     # -- state -----------------------------------------------------------------------------
     @property
+    def cells(self) -> np.ndarray:
+        """Current positions as flat cell indices ``row * W + col``, int ``[B, K]`` (the
+        array itself, not a copy: read it, do not change it)."""
+        return self._cells
+
+    @property
     def positions(self) -> np.ndarray:
         """Current positions, int ``[B, K, 2]``."""
         return np.stack(np.divmod(self._cells, self.layout.width), axis=-1)
