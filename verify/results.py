@@ -27,7 +27,8 @@ the shield). It is ``null`` for sampled audits and for checks of a subset of the
 
 ``agreement`` is ``null`` unless the exhaustive check and a second engine ran (z3 for
 ``both``, Storm for ``storm``); then it is ``{agree, engine, states_compared, disagreements:
-[{positions, check, exhaustive, z3}]}`` (the last key is the engine's name), where ``check``
+[{positions, check, exhaustive, z3}]}`` (the last key is the engine's name; Storm adds its own
+``counts``: ``verify.storm.storm_counts``), where ``check``
 names the constraint (``constraint1`` or ``constraint2``) on which they differ; Storm also
 compares ``liveness``, ``map_liveness`` and ``distance`` (``verify.storm``).
 Sampled audits (Overcooked) add nothing to these fields; their statistical statement is in
@@ -141,6 +142,10 @@ class Agreement:
     """Every state where they differ."""
     engine: str = "z3"
     """The second engine beside the exhaustive one: ``z3`` or ``storm`` (``--method storm``)."""
+    counts: dict[str, int] = field(default_factory=dict)
+    """The second engine's own counts per property (Storm's: ``violating_states``,
+    ``unsafe_joint_actions``, ``empty_sets``, ``deadlocked``, ``map_deadlocked``,
+    ``live_states``); empty for z3."""
 
     @property
     def agree(self) -> bool:
@@ -149,12 +154,15 @@ class Agreement:
 
     def to_json(self) -> dict[str, Any]:
         """JSON form."""
-        return {
+        out: dict[str, Any] = {
             "agree": self.agree,
             "engine": self.engine,
             "states_compared": self.states_compared,
             "disagreements": [d.to_json() for d in self.disagreements],
         }
+        if self.counts:
+            out["counts"] = dict(self.counts)
+        return out
 
 
 @dataclass(frozen=True)

@@ -331,7 +331,24 @@ def compare_storm(
         for check, mine, theirs, differ in checks
         for s in np.flatnonzero(differ)
     ]
-    return Agreement(states_compared=len(states), disagreements=tuple(out), engine=ENGINE)
+    return Agreement(
+        states_compared=len(states),
+        disagreements=tuple(out),
+        engine=ENGINE,
+        counts=storm_counts(storm),
+    )
+
+
+def storm_counts(storm: StormFindings) -> dict[str, int]:
+    """Storm's counts per property, as the agreement's JSON ``counts`` gives them."""
+    return {
+        "violating_states": int(storm.violating.sum()),
+        "unsafe_joint_actions": storm.unsafe_joint_actions,
+        "empty_sets": int(storm.empty.sum()),
+        "deadlocked": int(storm.deadlocked.sum()),
+        "map_deadlocked": int((~storm.map_live).sum()),
+        "live_states": int(storm.live.sum()),
+    }
 
 
 def verify_storm(shield: Any, evaluation: ShieldEvaluation) -> VerificationResult:

@@ -137,6 +137,14 @@ def test_verify_method_storm_writes_a_certificate_naming_both_engines_that_re_ch
     data = json.loads(out.read_text())
     assert data["method"] == "storm" and data["agreement"]["engine"] == "storm"
     assert data["agreement"]["agree"] is True
+    assert data["agreement"]["counts"] == {
+        "violating_states": 0,
+        "unsafe_joint_actions": 0,
+        "empty_sets": 0,
+        "deadlocked": 0,
+        "map_deadlocked": 0,
+        "live_states": 1806,
+    }
     text = capsys.readouterr().out
     assert "exhaustive vs storm: agree (1,806 states compared)" in text
     assert "1,807 MDP states" in text
