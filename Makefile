@@ -18,7 +18,7 @@ TEST_WORKERS ?= 2
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q $(PIP_C) -e '.[test,ray,export]'
+	$(BIN)/python -m pip install -q $(PIP_C) -e '.[test,ray,export,storm]'
 	touch $(STAMP)
 
 setup: $(STAMP)
