@@ -35,8 +35,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from shieldkit.cegis.schedule import CegisSchedule
 from shieldkit.config import apply_overrides, preset_config
+from shieldkit.shield_losses import BatchSampler
 from shieldkit.train import Trainer
+from shieldkit.train_command import make_trainer
 
 DOMAINS = {
     "isr": ("gridworld", "isr"),
@@ -73,28 +76,27 @@ def measure(
     searches: list[float] = []
     rounds: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(cfg, Path(tmp) / "run")
-        search_fn = trainer._search_counterexamples
-        update_fn = trainer._update_shield
+        trainer = make_trainer(cfg, Path(tmp) / "run")
+        cegis = trainer.schedule
+        assert isinstance(cegis, CegisSchedule)
+        search_fn = cegis.search
+        update_fn = trainer.update_shield
 
-        def timed_search(shield_round: int, phase: str = "train") -> Any:
+        def timed_search(trainer: Trainer, shield_round: int, phase: str = "train") -> Any:
             start = time.perf_counter()
-            found = search_fn(shield_round, phase)
+            found = search_fn(trainer, shield_round, phase)
             searches.append(time.perf_counter() - start)
             return found
 
-        def timed_update(final: bool = False, store_unsafe_only: bool = False) -> None:
-            before_search = trainer.timings["counterexamples"]
+        def timed_update(sampler: BatchSampler | None = None) -> None:
             start = time.perf_counter()
-            update_fn(final, store_unsafe_only)
-            rounds.append(
-                time.perf_counter() - start - (trainer.timings["counterexamples"] - before_search)
-            )
+            update_fn(sampler)
+            rounds.append(time.perf_counter() - start)
 
-        trainer._search_counterexamples = timed_search  # type: ignore[method-assign]
-        trainer._update_shield = timed_update  # type: ignore[method-assign]
+        cegis.search = timed_search  # type: ignore[method-assign]
+        trainer.update_shield = timed_update  # type: ignore[method-assign]
         trainer.run()
-        store_rows = len(trainer.store)
+        store_rows = len(cegis.store)
     search_s, round_s = float(np.median(searches)), float(np.median(rounds))
     return {
         "domain": domain,

@@ -39,6 +39,7 @@ import torch
 
 from shieldkit.config import PAPER, TrainConfig
 from shieldkit.train import Trainer
+from shieldkit.train_command import make_trainer
 
 
 def mlp_flops(sizes: Sequence[int]) -> int:
@@ -114,7 +115,7 @@ def bench_env(
                 checkpoint_every=saved["checkpoint_every"],
                 total_steps=saved["total_steps"],
             )
-        trainer = Trainer(config, run_dir)
+        trainer = make_trainer(config, run_dir)
         torch.set_num_threads(threads)
         first, first_episodes = trainer.env_steps, trainer.episodes
         # stop_at_steps stops as if killed: no final checkpoint enters the timing.

@@ -40,7 +40,8 @@ def blocking_counts(
     ``overblocked``, ``blocked_far`` (blocked actions in states with no possible collision),
     ``joint_blocked`` (safe joint actions outside H_0 x H_1) and ``joint_blocked_min`` (the
     fewest any safe decentralized shield blocks there: the largest safe box), per state."""
-    from shieldkit.counterexamples import overcooked_overblocked, overcooked_unsafe_table
+    from shieldkit.cegis.overcooked import overcooked_overblocked
+    from shieldkit.cegis.overcooked_geometry import overcooked_unsafe_table
     from shieldkit.envs.overcooked import NUM_ACTIONS
     from shieldkit.verify.permissive import largest_box_sizes, mask_codes
 

@@ -11,6 +11,10 @@ Integrity: beside the checkpoint, a small ``manifest.json`` (written last, atomi
 the checkpoint's SHA-256 and the length and SHA-256 of each log (``metrics.csv``) up to the
 checkpoint's row. ``check_manifest`` compares them on resume; a mismatch is a ShieldkitError
 naming the file and what to do (never a silent repair).
+
+A training run's checkpoint holds a ``TrainerCheckpoint`` (``payload`` is the dict written);
+``write_run_checkpoint`` and ``read_run_checkpoint`` write and read it with the manifest, and
+``check_resumable`` compares a resumed run's config with the recorded one.
 """
 
 from __future__ import annotations
@@ -18,14 +22,24 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import torch
 
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_text
+from shieldkit.run_dir import (
+    CHECKPOINT_FILE,
+    DIAGNOSTICS_FILE,
+    METRICS_FILE,
+    config_additions,
+    config_changes,
+)
 from shieldkit.untrusted import read_json
 
 CHECKPOINT_FORMAT = "shieldkit.checkpoint/1"
@@ -237,3 +251,250 @@ def check_logs(run_dir: Path, logs: dict[str, Any]) -> None:
                 "file was changed or damaged); restore it from a backup, or train again into an "
                 "empty --out"
             )
+
+
+# -- the trainer's run directory ----------------------------------------------------------------
+
+
+def write_log(log: TextIO, text: str | None) -> None:
+    """Append ``text`` to the open log ``log`` (None: flush and fsync it, as before a
+    checkpoint records its length); an OSError names the file."""
+    try:
+        if text is None:
+            log.flush()
+            os.fsync(log.fileno())
+        else:
+            log.write(text)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), log.name) from None
+
+
+def cut_log(path: Path, length: int) -> None:
+    """Drop the rows after the checkpoint's: shorten the log ``path`` to ``length`` bytes. A
+    file shorter than that is refused (``check_logs``), never padded."""
+    if path.stat().st_size < length:
+        raise ShieldkitError(f"{path} is shorter than its checkpoint records; cannot resume")
+    os.truncate(path, length)
+
+
+def check_resumable(saved: dict[str, Any], resolved: dict[str, Any], where: str) -> tuple[str, ...]:
+    """Refuse to resume the run recorded at ``where`` whose config ``saved`` differs from
+    ``resolved`` (both ``config_to_dict`` output); returns ``key=value`` of the fields
+    ``saved`` lacks (added to shieldkit since it was written), filled from ``resolved``."""
+    changed = config_changes(saved, resolved)
+    if changed:
+        raise ShieldkitError(
+            f"{where} was trained with another config ({', '.join(changed)} "
+            f"differ); resume with the same settings or choose another --out"
+        )
+    return tuple(config_additions(saved, resolved))
+
+
+_CHECKPOINT_KEYS = (
+    "integrity",
+    "env_steps",
+    "episodes",
+    "next_shield_at",
+    "next_checkpoint_at",
+    "episodes_since_update",
+    "metrics_bytes",
+    "finished",
+    "policy",
+    "policy_opt",
+    "episode",
+    "last_losses",
+    "recent",
+    "segment",
+    "segment_steps",
+    "obs",
+    "state",
+    "env",
+    "rng",
+    "config",
+    "shield",
+    "shield_opt",
+    "buffer",
+    "diagnostics_bytes",
+)
+
+
+@dataclass(frozen=True)
+class TrainerCheckpoint:
+    """The payload of a run's ``checkpoint.pt``: everything a resumed ``train.Trainer`` needs,
+    in the order written (``payload``). Shapes: B envs, T steps of the rollout segment, K
+    agents. Fields of a method's schedule (``cegis``: the store) are ``extra``."""
+
+    env_steps: int
+    """Environment steps done (all B envs together)."""
+    episodes: int
+    """Finished episodes."""
+    next_shield_at: int
+    """The step count at which the next shield update round runs."""
+    next_checkpoint_at: int
+    """The step count at which the next checkpoint is written."""
+    episodes_since_update: int
+    """Episodes finished since the last MAPPO round."""
+    metrics_bytes: int
+    """The length of ``metrics.csv`` at the checkpoint."""
+    finished: bool
+    """The run reached ``total_steps`` (and ran its final rounds)."""
+    policy: dict[str, Any]
+    """The MAPPO policy's ``state_dict``."""
+    policy_opt: dict[str, Any]
+    """Its optimizer's ``state_dict``."""
+    episode: dict[str, np.ndarray]
+    """The running episodes' ``return``, ``length``, ``unsafe`` [B] and ``allowed`` [B, K]."""
+    last_losses: dict[str, float]
+    """The latest loss statistics (the metrics rows repeat them)."""
+    recent: list[tuple[float, int]]
+    """(return, unsafe actions) of the latest finished episodes (the progress bar's)."""
+    segment: dict[str, np.ndarray]
+    """The rollout since the last MAPPO round: each recorded quantity stacked [T, B, ...]."""
+    segment_steps: int
+    """T, the steps in ``segment``."""
+    obs: np.ndarray
+    """The current observations [B, K, obs_dim]."""
+    state: np.ndarray
+    """The current global states [B, state_dim]."""
+    env: dict[str, Any]
+    """The environments' state (``capture_env_state``)."""
+    rng: dict[str, Any]
+    """torch's global RNG state (``torch``), the action sampler's (``sample``) and the numpy
+    Generator of the update rounds (``numpy``)."""
+    config: str | None
+    """The run's config as JSON (``config_to_dict``; None in checkpoints before it was kept)."""
+    shield: dict[str, Any] | None = None
+    """Shielded methods: the learned shield's ``state_dict``."""
+    shield_opt: dict[str, Any] | None = None
+    """Its optimizer's ``state_dict``."""
+    buffer: dict[str, Any] | None = None
+    """The replay buffer's ``state_dict``."""
+    diagnostics_bytes: int | None = None
+    """The length of ``shield_diagnostics.csv`` at the checkpoint (None: none kept)."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """The schedule's entries (``cegis``: ``counterexamples``, ``clean_shield``,
+    ``search_log_bytes``), written after the trainer's."""
+    integrity: bool = True
+    """The checkpoint is vouched for by ``manifest.json`` (False only in checkpoints of an
+    older shieldkit, which had none)."""
+
+    def payload(self) -> dict[str, Any]:
+        """The dict written to ``checkpoint.pt`` (``checkpoint_bytes``): the keys of the
+        format in their order, those of a shielded run only when set, then ``extra``."""
+        out: dict[str, Any] = {}
+        for key in _CHECKPOINT_KEYS:
+            value = getattr(self, key)
+            if key == "integrity":
+                if value:
+                    out[key] = MANIFEST_FILE
+            elif key == "recent":
+                out[key] = [list(item) for item in value]
+            elif value is not None:
+                out[key] = value
+        out.update(self.extra)
+        return out
+
+    @staticmethod
+    def from_payload(data: dict[str, Any], path: Path) -> TrainerCheckpoint:
+        """The checkpoint ``load_checkpoint(path)`` read; ShieldkitError when it is not a
+        trainer's checkpoint (a key missing, or an inconsistent rollout segment)."""
+        required = [k for k in _CHECKPOINT_KEYS[1:20] if k != "config"]
+        missing = [k for k in required if k not in data]
+        if missing:
+            raise ShieldkitError(f"{path}: not a training checkpoint ({missing[0]} is missing)")
+        steps = int(data["segment_steps"])
+        segment = dict(data["segment"])
+        if any(len(rows) != steps for rows in segment.values()):
+            raise ShieldkitError(f"{path}: inconsistent rollout segment")
+        known = {*_CHECKPOINT_KEYS, "format"}
+        diag = data.get("diagnostics_bytes")
+        return TrainerCheckpoint(
+            env_steps=int(data["env_steps"]),
+            episodes=int(data["episodes"]),
+            next_shield_at=int(data["next_shield_at"]),
+            next_checkpoint_at=int(data["next_checkpoint_at"]),
+            episodes_since_update=int(data["episodes_since_update"]),
+            metrics_bytes=int(data["metrics_bytes"]),
+            finished=bool(data["finished"]),
+            policy=data["policy"],
+            policy_opt=data["policy_opt"],
+            episode=dict(data["episode"]),
+            last_losses={k: float(v) for k, v in data["last_losses"].items()},
+            recent=[(float(r), int(u)) for r, u in data["recent"]],
+            segment=segment,
+            segment_steps=steps,
+            obs=data["obs"],
+            state=data["state"],
+            env=data["env"],
+            rng=data["rng"],
+            config=str(data["config"]) if "config" in data else None,
+            shield=data.get("shield"),
+            shield_opt=data.get("shield_opt"),
+            buffer=data.get("buffer"),
+            diagnostics_bytes=None if diag is None else int(diag),
+            extra={k: v for k, v in data.items() if k not in known},
+            integrity="integrity" in data,
+        )
+
+    def log_lengths(self, logs: dict[str, str]) -> dict[str, int]:
+        """``{log file name: bytes at the checkpoint}`` of ``metrics.csv``, the diagnostics
+        (when kept) and each of ``logs`` (``{file name: extra key}``) that ``extra`` records."""
+        out = {METRICS_FILE: self.metrics_bytes}
+        for name, key in logs.items():
+            if key in self.extra:
+                out[name] = int(self.extra[key])
+        if self.diagnostics_bytes is not None:
+            out[DIAGNOSTICS_FILE] = self.diagnostics_bytes
+        return out
+
+
+def write_run_checkpoint(
+    run_dir: Path,
+    checkpoint: TrainerCheckpoint,
+    logs: dict[str, str],
+    previous: dict[str, Any] | None,
+    write_files: Callable[[], dict[str, str]],
+) -> dict[str, Any]:
+    """Write ``checkpoint`` as ``run_dir``'s ``checkpoint.pt``, then the files of
+    ``write_files`` (it returns ``{name: SHA-256}``: the policy and shield files), then the
+    manifest; returns the manifest's record of the new checkpoint. The manifest is first
+    rewritten with the new checkpoint as *pending* next to ``previous`` (the record of the
+    checkpoint on disk), so a kill at any moment leaves a checkpoint the manifest vouches for.
+    ``logs``: the schedule's logs (see ``TrainerCheckpoint.log_lengths``)."""
+    records = {
+        name: log_record(run_dir / name, length)
+        for name, length in checkpoint.log_lengths(logs).items()
+    }
+    data = checkpoint_bytes(checkpoint.payload())
+    record = checkpoint_record(hashlib.sha256(data).hexdigest(), checkpoint.env_steps, records)
+    write_manifest(run_dir, previous, pending=record)
+    atomic_write_bytes(run_dir / CHECKPOINT_FILE, data)
+    write_manifest(run_dir, record, files=write_files())
+    return record
+
+
+def read_run_checkpoint(
+    run_dir: Path, logs: dict[str, str]
+) -> tuple[TrainerCheckpoint, dict[str, Any] | None, list[str]]:
+    """Read ``run_dir``'s ``checkpoint.pt`` after checking it and its logs against the
+    manifest: the checkpoint, the manifest's record of it (None for a checkpoint of an older
+    shieldkit without a manifest, whose logs are checked for their length alone) and notes
+    for the user. ``logs``: the schedule's logs (see ``TrainerCheckpoint.log_lengths``)."""
+    path = run_dir / CHECKPOINT_FILE
+    manifest = read_manifest(run_dir)
+    record = check_manifest(run_dir, path, manifest) if manifest is not None else None
+    checkpoint = TrainerCheckpoint.from_payload(load_checkpoint(path), path)
+    notes = []
+    if record is None:
+        if checkpoint.integrity:
+            raise ShieldkitError(
+                f"{run_dir / MANIFEST_FILE} is missing, so {path} cannot be checked; restore it "
+                "from a backup, or train again into an empty --out"
+            )
+        lengths = checkpoint.log_lengths(logs)
+        check_logs(run_dir, {name: {"bytes": n} for name, n in lengths.items()})
+        notes.append(
+            f"{path} was written by an older shieldkit without a manifest; resuming "
+            "unchecked (the next checkpoint writes one)"
+        )
+    return checkpoint, record, notes

@@ -114,7 +114,7 @@ def _cmd_envs(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from shieldkit.train import run_train_command
+    from shieldkit.train_command import run_train_command
 
     return run_train_command(args)
 

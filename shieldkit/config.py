@@ -25,7 +25,7 @@ from shieldkit.shield import ShieldConfig
 METHODS = ("shielded", "unshielded", "reward-aug", "cegis")
 """Training methods: the learned shield pre-posed (the paper's method), plain MAPPO, MAPPO with
 a penalty, and ``cegis``: the shielded method plus counterexample-guided shield training
-(``CounterexampleConfig``, ``shieldkit.counterexamples``; not in the paper)."""
+(``CounterexampleConfig``, ``shieldkit.cegis``; not in the paper)."""
 
 SHIELDED_METHODS = ("shielded", "cegis")
 """The methods that train a shield and mask the policy with it."""
@@ -124,7 +124,7 @@ class CounterexampleConfig:
     Every ``every`` shield update rounds the current shield is searched for the joint actions
     it allows that are unsafe (and, on gridworlds, for states it deadlocks); they go, labelled
     by the environment's own safety predicate, into a bounded store
-    (``shieldkit.counterexamples.CounterexampleStore``) from which ``fraction`` of every
+    (``shieldkit.cegis.store.CounterexampleStore``) from which ``fraction`` of every
     shield minibatch is drawn. This assumes what the paper does not: a safety oracle for
     counterfactual joint actions (the simulator's ``unsafe`` predicate evaluated on joint
     actions nobody took). Only ``method = "cegis"`` reads these fields.

@@ -43,7 +43,7 @@ def run_demo_command(args: argparse.Namespace) -> int:
     from shieldkit.repair import summary_lines as repair_lines
     from shieldkit.run_dir import METRICS_FILE, read_metrics
     from shieldkit.shield_io import load_shield
-    from shieldkit.train import train
+    from shieldkit.train_command import train
     from shieldkit.verify.command import summary_lines, verify_shield
     from shieldkit.verify.prove import format_table, run_all_proofs
     from shieldkit.verify.report import RunSection, write_sections

@@ -32,7 +32,7 @@ CHECKPOINT_FILE = "checkpoint.pt"
 POLICY_FILENAME = "policy.safetensors"
 """The policy file inside a run directory (``shieldkit.policy_io``)."""
 SEARCH_FILE = "counterexamples.csv"
-"""``cegis``: one row per counterexample search (``train.SEARCH_COLUMNS``)."""
+"""``cegis``: one row per counterexample search (``cegis.schedule.SEARCH_COLUMNS``)."""
 DIAGNOSTICS_FILE = "shield_diagnostics.csv"
 """Shielded methods: one row every ``DIAGNOSTICS_EVERY`` shield rounds, ``env_steps``,
 ``shield_round``, ``shield_losses.DIAGNOSTIC_COLUMNS`` (the unbiased false-safe rate over every

@@ -6,10 +6,8 @@ paper's L(s, a)), as TorchRL's losses do. Shapes: N transitions, K agents.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Literal
+from typing import Literal, Protocol
 
 import numpy as np
 import torch
@@ -25,9 +23,6 @@ from shieldkit.shield import (
     round_safety,
     safety_target,
 )
-
-if TYPE_CHECKING:
-    from shieldkit.counterexamples import CounterexampleStore
 
 Reduction = Literal["mean", "sum", "none"]
 
@@ -199,10 +194,20 @@ def unsafe_priorities(
     return weights
 
 
-def store_sequences(config: ShieldConfig, fraction: float) -> int:
-    """Sequences of each shield minibatch drawn from the counterexample store:
-    round(``batch_sequences`` x ``fraction``) (``CounterexampleConfig.fraction``)."""
-    return round(config.batch_sequences * fraction)
+class BatchSampler(Protocol):
+    """Draws one shield minibatch of ``batch_sequences`` x ``sequence_length`` rows: the
+    paper's draws (``sample_minibatch``), or those mixed with counterexample rows
+    (``shieldkit.cegis.store.StoreSampler``)."""
+
+    def __call__(
+        self,
+        buffer: ReplayBuffer,
+        config: ShieldConfig,
+        rng: np.random.Generator,
+        weights: np.ndarray | None,
+    ) -> ReplayBatch:
+        """One minibatch from ``buffer`` (``weights``: ``unsafe_priorities`` of the round)."""
+        ...
 
 
 def sample_minibatch(
@@ -210,37 +215,12 @@ def sample_minibatch(
     config: ShieldConfig,
     rng: np.random.Generator,
     weights: np.ndarray | None = None,
-    store: CounterexampleStore | None = None,
-    store_fraction: float = 0.0,
-    store_unsafe_only: bool = False,
-    store_balanced: bool = False,
-    replay_targets: Callable[[ReplayBatch], torch.Tensor] | None = None,
 ) -> ReplayBatch:
-    """One shield minibatch: ``batch_sequences`` sequences of ``sequence_length`` steps of the
-    replay buffer (``ReplayBuffer.sample`` with ``unsafe_fraction`` and ``weights``).
-
-    With a nonempty ``store`` (``cegis``), ``store_sequences(config, store_fraction)`` of the
-    sequences are instead ``sequence_length`` rows each drawn uniformly from the store; those
-    rows come after the replay buffer's (``store_unsafe_only``: from its unsafe rows alone;
-    ``store_balanced``: half from its unsafe and half from its safe rows).
-    ``replay_targets`` (``cegis`` with K >= 3) gives the replay rows their ``target_agents``
-    (bool [N, K]) from the batch. Without a store and targets, the draws are exactly the paper's.
-    """
-    from_store = store_sequences(config, store_fraction) if store is not None and len(store) else 0
-    from_replay = config.batch_sequences - from_store
-    parts = []
-    if from_replay:
-        replay = buffer.sample(
-            from_replay, config.sequence_length, rng, config.unsafe_fraction, weights
-        )
-        if replay_targets is not None:
-            replay = dataclasses.replace(replay, target_agents=replay_targets(replay))
-        parts.append(replay)
-    if from_store:
-        assert store is not None
-        rows = from_store * config.sequence_length
-        parts.append(store.sample(rows, rng, store_unsafe_only, store_balanced))
-    return parts[0] if len(parts) == 1 else ReplayBatch.concat(parts)
+    """The paper's shield minibatch: ``batch_sequences`` sequences of ``sequence_length`` steps
+    of the replay buffer (``ReplayBuffer.sample`` with ``unsafe_fraction`` and ``weights``)."""
+    return buffer.sample(
+        config.batch_sequences, config.sequence_length, rng, config.unsafe_fraction, weights
+    )
 
 
 def shield_update(
@@ -249,40 +229,25 @@ def shield_update(
     buffer: ReplayBuffer,
     config: ShieldConfig,
     rng: np.random.Generator,
-    store: CounterexampleStore | None = None,
-    store_fraction: float = 0.0,
-    store_unsafe_only: bool = False,
-    store_balanced: bool = False,
-    replay_targets: Callable[[ReplayBatch], torch.Tensor] | None = None,
+    sampler: BatchSampler | None = None,
 ) -> dict[str, float]:
     """One update round: ``updates_per_round`` Adam steps on minibatches of the buffer.
 
     Each minibatch is ``batch_sequences`` sequences of ``sequence_length`` steps (paper:
     10 steps of 16 x 10 every 1000 env steps; ``unsafe_fraction`` of them around unsafe steps,
-    drawn by ``unsafe_priorities`` evaluated once at the start of the round). ``store`` and
-    ``store_fraction`` (the ``cegis`` method, not in the paper): that fraction of the sequences
-    comes from the counterexample store (``sample_minibatch``; ``store_unsafe_only`` draws its
-    unsafe rows alone, ``store_balanced`` both labels equally; ``replay_targets`` as there).
-    Returns the statistics of shield_loss averaged over the round (over the whole minibatch,
-    store rows included), plus ``shield_updates``. Raises NonFiniteError if the loss is not
-    finite.
+    drawn by ``unsafe_priorities`` evaluated once at the start of the round). ``sampler``
+    draws each minibatch (None: ``sample_minibatch``, the paper's draws; the ``cegis`` method,
+    not in the paper, mixes in counterexample rows). Returns the statistics of shield_loss
+    averaged over the round (over the whole minibatch, store rows included), plus
+    ``shield_updates``. Raises NonFiniteError if the loss is not finite.
     """
+    draw = sample_minibatch if sampler is None else sampler
     shield.train()
     device = shield.device
     totals: dict[str, float] = {}
     weights = unsafe_priorities(shield, buffer, config)
     for _ in range(config.updates_per_round):
-        batch = sample_minibatch(
-            buffer,
-            config,
-            rng,
-            weights,
-            store,
-            store_fraction,
-            store_unsafe_only,
-            store_balanced,
-            replay_targets,
-        ).to(device)
+        batch = draw(buffer, config, rng, weights).to(device)
         loss, stats = shield_loss(shield, batch, config)
         if not torch.isfinite(loss):
             bad = [f"{n} = {v}" for n, v in stats.items() if not math.isfinite(v)]

@@ -1,9 +1,11 @@
-"""The shielded MAPPO trainer and ``shieldkit train`` (Sections 3.2 and 4.2, Hyperparameters).
+"""The shielded MAPPO trainer (Sections 3.2 and 4.2, Hyperparameters).
 
-One loop steps B environments together. The schedule counts environment steps summed over
-the B environments: every ``shield.update_every`` steps one shield update round
-(``shieldkit.shield_losses.shield_update``), every ``mappo.episodes_per_update`` finished
-episodes one MAPPO update round on the steps collected since the previous round. Methods:
+``Trainer.run`` is the paper's algorithm, one loop over B environments stepped together: act
+(actions sampled from the policy masked by H_i(s) of the current shield), step, store the
+transition in the shield's replay buffer and the policy's rollout segment; every
+``shield.update_every`` environment steps (summed over the B envs) one shield update round
+(``shieldkit.shield_losses.shield_update``); every ``mappo.episodes_per_update`` finished
+episodes one MAPPO update round on the steps collected since the previous one. Methods:
 
 - ``shielded``: the learned shield is pre-posed: actions are sampled from the policy masked by
   H_i(s) = shield.allowed_mask(obs) of the shield as it is at that step; the mask is recorded
@@ -11,30 +13,26 @@ episodes one MAPPO update round on the steps collected since the previous round.
 - ``unshielded``: plain MAPPO (all actions allowed, no shield is trained).
 - ``reward-aug``: unshielded, and ``reward_aug_penalty`` is added to the training reward of
   every unsafe step. ``metrics.csv`` always logs the environment's original reward.
-- ``cegis`` (not in the paper): ``shielded`` plus counterexample-guided shield training
-  (``shieldkit.counterexamples``): before every ``counterexamples.every``-th shield round the
-  current shield is searched for the joint actions it allows that are unsafe (and, on
-  gridworlds, its deadlocked states), the finds go into a counterexample store, and
-  ``counterexamples.fraction`` of every shield minibatch is drawn from that store. Acting,
-  the recorded masks and the MAPPO losses are those of ``shielded``: every step's mask is the
-  H_i(s) of the shield that masked that step. Each search appends a row to
-  ``counterexamples.csv``.
+- ``cegis`` (not in the paper): ``shielded`` with a ``ShieldSchedule`` handed in
+  (``shieldkit.cegis.schedule.CegisSchedule``, built by ``shieldkit.train_command``), which
+  the trainer calls before every shield round and after the last step, and whose sampler
+  draws the shield's minibatches. Acting, the recorded masks and the MAPPO losses are those of
+  ``shielded``: every step's mask is the H_i(s) of the shield that masked that step.
 
 Run directory (its file names, the resume comparison and the metrics reader:
-``shieldkit.run_dir``): ``config.json``, ``metrics.csv`` (one row per finished episode),
-``checkpoint.pt`` (resumable), ``policy.safetensors``, when shielded ``shield.safetensors``,
-and with ``cegis`` ``counterexamples.csv`` (one row per search, see ``SEARCH_COLUMNS``). A checkpoint is written every ``checkpoint_every`` steps and at the
-end; ``metrics.csv`` is truncated back to the checkpoint on resume, so a run killed at any
-moment and resumed writes the same file as an uninterrupted run.
+``shieldkit.run_dir``; the checkpoint: ``shieldkit.checkpoint``): ``config.json``,
+``metrics.csv`` (one row per finished episode), ``checkpoint.pt`` (resumable),
+``policy.safetensors``, when shielded ``shield.safetensors`` and ``shield_diagnostics.csv``,
+and the schedule's logs (``cegis``: ``counterexamples.csv``). A checkpoint is written every
+``checkpoint_every`` steps and at the end; the logs are truncated back to the checkpoint on
+resume, so a run killed at any moment and resumed writes the same files as an uninterrupted
+run.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import copy
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -43,37 +41,28 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, ClassVar, Protocol, TextIO
 
 import numpy as np
 import torch
 
 from shieldkit.checkpoint import (
-    MANIFEST_FILE,
+    TrainerCheckpoint,
     capture_env_state,
-    check_logs,
-    check_manifest,
-    checkpoint_bytes,
-    checkpoint_record,
-    load_checkpoint,
-    log_record,
-    read_manifest,
+    check_resumable,
+    cut_log,
+    read_run_checkpoint,
     restore_env_state,
     sha256_prefix,
-    write_manifest,
+    write_log,
+    write_run_checkpoint,
 )
-from shieldkit.config import (
-    SHIELDED_METHODS,
-    TrainConfig,
-    apply_overrides,
-    config_to_dict,
-    preset_config,
-)
-from shieldkit.contract import EXIT_SIGNAL_BASE
+from shieldkit.config import SHIELDED_METHODS, TrainConfig, config_to_dict
 from shieldkit.errors import NonFiniteError, ShieldkitError
-from shieldkit.fileio import atomic_write_bytes, atomic_write_text, run_dir_lock
+from shieldkit.fileio import atomic_write_text, run_dir_lock
 from shieldkit.mappo import MappoPolicy, PolicyBatch, check_finite, gae, mappo_update
 from shieldkit.mappo import sample_actions as _sample_actions
 from shieldkit.nets import adam
@@ -88,44 +77,20 @@ from shieldkit.run_dir import (
     SEARCH_FILE,
     SHIELD_COLUMNS,
     SHIELD_FILENAME,
-    config_additions,
-    config_changes,
     metric_columns,
     read_config,
 )
 from shieldkit.shield import allowed_actions
+from shieldkit.shield_losses import BatchSampler
 from shieldkit.untrusted import parse_json
 
 DIAGNOSTICS_EVERY = 10
 """Shield rounds between two rows of ``shield_diagnostics.csv`` (round 0 is the first)."""
 
-SEARCH_COLUMNS = (
-    "env_steps",
-    "phase",
-    "shield_round",
-    "states_searched",
-    "violating_states",
-    "unsafe_rows",
-    "deadlocked_states",
-    "progress_rows",
-    "overblocked_rows",
-    "new_rows",
-    "store_rows",
-)
-"""``counterexamples.csv`` (``cegis``): one row per search, before shield round
-``shield_round`` (0 = the first); ``phase`` is ``train``; ``certify`` for the searches after
-the extra update rounds of ``counterexamples.certify_rounds`` (``shield_round`` + 1, + 2, ...
-counts those rounds, which precede the regular round); or ``final`` for the rounds after the
-last environment step (``counterexamples.final_rounds``); states searched, states where the shield allowed an unsafe
-joint action, those joint actions (rows labelled unsafe), deadlocked states and their progress
-joint actions (rows labelled safe), blocked actions that could be allowed without a violation
-(rows labelled safe, ``counterexamples.permissive``), rows new to the store, rows the store
-then held."""
-
 
 @dataclass(frozen=True)
 class RunResult:
-    """What ``train`` returns."""
+    """What ``Trainer.run`` returns."""
 
     out_dir: Path
     """The run directory."""
@@ -141,6 +106,55 @@ class RunResult:
     """Wall time of this call."""
     signal: int | None = None
     """The signal (SIGTERM, SIGINT) that stopped the run after a checkpoint; None otherwise."""
+
+
+class ShieldSchedule(Protocol):
+    """What a method adds around the shield rounds (``cegis``:
+    ``shieldkit.cegis.schedule.CegisSchedule``). The trainer calls ``before_shield_round``
+    before each regular shield round and ``after_last_step`` once after the last environment
+    step; both may run extra rounds through ``Trainer.update_shield``. The schedule keeps its
+    logs in the run directory and its part of the checkpoint."""
+
+    logs: ClassVar[dict[str, str]]
+    """The schedule's logs in the run directory: ``{file name: the checkpoint entry holding its
+    length}`` (each is cut back to that length on resume)."""
+
+    def sampler(self) -> BatchSampler:
+        """The minibatch draws of a regular shield round."""
+        ...
+
+    def masking_shield(self, shield: Any) -> Any:
+        """The shield that masks the policy, given the one being trained."""
+        ...
+
+    def before_shield_round(self, trainer: Trainer, shield_round: int) -> None:
+        """Called before regular shield round ``shield_round`` (0 = the first)."""
+        ...
+
+    def after_last_step(self, trainer: Trainer, shield_round: int) -> None:
+        """Called once after the last environment step (``shield_round``: rounds done)."""
+        ...
+
+    def open_log(self, out_dir: Path) -> None:
+        """Open the schedule's logs in ``out_dir`` for appending."""
+        ...
+
+    def close(self) -> None:
+        """Close the logs."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """The checkpoint's entries of the schedule (after flushing its logs)."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any], shield: Any, out_dir: Path) -> None:
+        """Restore ``state_dict`` output; cut the logs in ``out_dir`` back to their lengths."""
+        ...
+
+
+ScheduleFactory = Callable[[TrainConfig, Any], ShieldSchedule]
+"""Builds a run's ``ShieldSchedule`` from its config and environment (e.g. the
+``CegisSchedule`` class)."""
 
 
 def open_diagnostics(path: Path) -> tuple[TextIO, tuple[str, ...]]:
@@ -199,14 +213,30 @@ class Trainer:
 
     ``Trainer(config, out_dir)`` builds everything from ``config`` (seeded) and, when
     ``out_dir`` holds a checkpoint, continues from it (``resume=False`` refuses instead).
+    ``schedule`` builds the method's ``ShieldSchedule`` from ``(config, env)``; ``cegis``
+    needs one (``shieldkit.train_command.make_trainer`` hands it in).
     """
 
-    def __init__(self, config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = True):
+    def __init__(
+        self,
+        config: TrainConfig,
+        out_dir: str | os.PathLike[str],
+        resume: bool = True,
+        schedule: ScheduleFactory | None = None,
+    ):
         self.config = config
         self.out_dir = Path(out_dir)
+        self.shielded = config.method in SHIELDED_METHODS
+        if config.method == "cegis" and schedule is None:
+            raise ShieldkitError(
+                "the cegis method needs its schedule (shieldkit.train_command.make_trainer)"
+            )
+        if schedule is not None and not self.shielded:
+            raise ShieldkitError(f"the {config.method} method trains no shield to schedule")
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
         torch.use_deterministic_algorithms(True)
+        # -- setup: the environments, the policy, the shield and its replay buffer (seeded)
         self.env = _make_env(config)
         env = self.env
         self.agents: int = env.num_agents
@@ -216,30 +246,16 @@ class Trainer:
             env.num_agents, env.obs_dim, env.state_dim, env.num_actions, config.mappo.hidden
         )
         self.policy_opt = adam(self.policy.parameters(), config.mappo.lr)
-        self.shielded = config.method in SHIELDED_METHODS
-        self.cegis = config.method == "cegis"
         self.shield: Any = None
         self.shield_opt: torch.optim.Optimizer | None = None
         self.buffer: Any = None
-        self.store: Any = None
-        """The ``cegis`` CounterexampleStore (None for the other methods)."""
-        self._search_cache: Any = None
-        """``cegis``: the ``counterexamples.SearchCache`` its searches share (the pose pairs,
-        and the states between searches with no environment step between)."""
-        self.clean_shield: Any = None
-        """``counterexamples.act_with_clean``: a copy of the last shield a search found clean,
-        which masks the policy (None until the first clean search, or when the option is off)."""
-        self.replay_targets: Any = None
-        """``cegis`` on a gridworld with K >= 3: the replay buffer's unsafe transitions target
-        their colliding agents, as the store's rows do (``gridworld_replay_targets``)."""
-        if self.cegis and config.env == "gridworld" and env.num_agents >= 3:
-            from shieldkit.counterexamples import gridworld_replay_targets
-
-            self.replay_targets = gridworld_replay_targets(env.layout, env.config.freeze_on_goal)
         if self.shielded:
             self._build_shield()
+        self.schedule: ShieldSchedule | None = None if schedule is None else schedule(config, env)
+        """The method's schedule around the shield rounds (None: the paper's methods)."""
         self.sample_gen = torch.Generator().manual_seed(config.seed)
         self.rng = np.random.default_rng([config.seed, 1])
+        # -- the loop's counters and the running episodes
         b, k = self.num_envs, self.agents
         self.env_steps = 0
         self.episodes = 0
@@ -262,6 +278,7 @@ class Trainer:
         self.state = np.array(env.state(), copy=True)
         self.resumed_from: int | None = None
         self.finished = False
+        # -- what the run reports and writes
         self.timings = {
             "rollout": 0.0,
             "shield": 0.0,
@@ -273,11 +290,11 @@ class Trainer:
         searches (``cegis``)."""
         self.counts = {"rollout_rows": 0, "shield_rows": 0, "mappo_rows": 0, "value_rows": 0}
         self._metrics: TextIO | None = None
-        self._search_log: TextIO | None = None
         self._diag_log: TextIO | None = None
         self._diag_columns: tuple[str, ...] = ()
         """The columns of ``shield_diagnostics.csv`` (its header's, for a resumed run)."""
-        self._tb: Any = None
+        self.tensorboard: Any = None
+        """The TensorBoard ``SummaryWriter`` while ``run`` runs with ``config.tensorboard``."""
         self.added_fields: tuple[str, ...] = ()
         """``key=value`` of the config fields the resumed run's config.json lacked (fields
         added to shieldkit since it was saved), filled with this config's values."""
@@ -295,15 +312,6 @@ class Trainer:
         except BaseException:
             self.close()
             raise
-
-    def close(self) -> None:
-        """Close the logs and release the run directory's lock (``run()`` does it at its end)."""
-        for log in (self._metrics, self._search_log, self._diag_log):
-            if log is not None and not log.closed:
-                log.close()
-        self._lock.close()
-
-    # -- construction ------------------------------------------------------------------------
 
     def _build_shield(self) -> None:
         from shieldkit.replay import ReplayBuffer
@@ -331,267 +339,103 @@ class Trainer:
         self.buffer = ReplayBuffer(
             capacity, env.num_envs, env.num_agents, env.obs_dim, env.state_dim
         )
-        if self.cegis:
-            from shieldkit.counterexamples import CounterexampleStore, SearchCache
-
-            self.store = CounterexampleStore(
-                cfg.counterexamples.capacity, env.num_agents, env.obs_dim, env.state_dim
-            )
-            self._search_cache = SearchCache()
-
-    def _prepare_dir(self, resume: bool) -> None:
-        out = self.out_dir
-        resolved = config_to_dict(self.config)
-        ckpt = out / CHECKPOINT_FILE
-        if ckpt.exists():
-            if not resume:
-                raise ShieldkitError(f"{out} already holds a checkpoint (resume is off)")
-            self._check_resumable(out / CONFIG_FILE, resolved)
-            self._load(ckpt, resolved)
-        elif (out / METRICS_FILE).exists():
-            # Killed before its first checkpoint: start again, if it is the same run.
-            if not (out / CONFIG_FILE).exists():
-                raise ShieldkitError(
-                    f"{out} holds a {METRICS_FILE} but no checkpoint; choose an empty --out"
-                )
-            self._check_resumable(out / CONFIG_FILE, resolved)
-            os.truncate(out / METRICS_FILE, 0)
-            for name in (SEARCH_FILE, DIAGNOSTICS_FILE):
-                if (out / name).exists():
-                    os.truncate(out / name, 0)
-        atomic_write_text(out / CONFIG_FILE, json.dumps(resolved, indent=2, sort_keys=True) + "\n")
-        self._metrics = open(out / METRICS_FILE, "a", newline="")
-        if self._metrics.tell() == 0:
-            self._metrics.write(",".join(metric_columns(self.agents)) + "\n")
-            self._metrics.flush()
-        if self.cegis:
-            self._search_log = open(out / SEARCH_FILE, "a", newline="")
-            if self._search_log.tell() == 0:
-                self._search_log.write(",".join(SEARCH_COLUMNS) + "\n")
-                self._search_log.flush()
-        if self.shielded:
-            self._diag_log, self._diag_columns = open_diagnostics(out / DIAGNOSTICS_FILE)
-
-    def _check_resumable(
-        self, config_path: Path, resolved: dict[str, Any], saved: dict[str, Any] | None = None
-    ) -> None:
-        """Refuse a resume whose config differs from ``saved`` (the config stored in the
-        checkpoint) or, when there is none, from ``config_path`` (config.json)."""
-        if saved is None:
-            saved = read_config(config_path.parent)
-            if saved is None:
-                return
-            where = str(config_path.parent)
-        else:
-            where = str(config_path.parent / CHECKPOINT_FILE)
-        changed = config_changes(saved, resolved)
-        if changed:
-            raise ShieldkitError(
-                f"{where} was trained with another config ({', '.join(changed)} "
-                f"differ); resume with the same settings or choose another --out"
-            )
-        added = set(self.added_fields) | set(config_additions(saved, resolved))
-        self.added_fields = tuple(sorted(added))
-
-    # -- checkpoints -------------------------------------------------------------------------
-
-    def _payload(self) -> dict[str, Any]:
-        assert self._metrics is not None
-        self._write_log(self._metrics, None)
-        payload: dict[str, Any] = {
-            "integrity": MANIFEST_FILE,
-            "env_steps": self.env_steps,
-            "episodes": self.episodes,
-            "next_shield_at": self.next_shield_at,
-            "next_checkpoint_at": self.next_checkpoint_at,
-            "episodes_since_update": self.episodes_since_update,
-            "metrics_bytes": self._metrics.tell(),
-            "finished": self.finished,
-            "policy": self.policy.state_dict(),
-            "policy_opt": self.policy_opt.state_dict(),
-            "episode": {
-                "return": self.ep_return,
-                "length": self.ep_length,
-                "unsafe": self.ep_unsafe,
-                "allowed": self.ep_allowed,
-            },
-            "last_losses": dict(self.last_losses),
-            "recent": [list(item) for item in self.recent],
-            "segment": {name: np.stack(rows) for name, rows in self.segment.items()},
-            "segment_steps": len(next(iter(self.segment.values()), [])),
-            "obs": self.obs,
-            "state": self.state,
-            "env": capture_env_state(self.env),
-            "rng": {
-                "torch": torch.get_rng_state(),
-                "sample": self.sample_gen.get_state(),
-                "numpy": self.rng,
-            },
-            "config": json.dumps(config_to_dict(self.config), sort_keys=True),
-        }
-        if self.shielded:
-            assert self.shield_opt is not None
-            payload["shield"] = self.shield.state_dict()
-            payload["shield_opt"] = self.shield_opt.state_dict()
-            payload["buffer"] = self.buffer.state_dict()
-            assert self._diag_log is not None
-            self._write_log(self._diag_log, None)
-            payload["diagnostics_bytes"] = self._diag_log.tell()
-        if self.cegis:
-            assert self._search_log is not None
-            self._write_log(self._search_log, None)
-            payload["counterexamples"] = self.store.state_dict()
-            if self.clean_shield is not None:
-                payload["clean_shield"] = self.clean_shield.state_dict()
-            payload["search_log_bytes"] = self._search_log.tell()
-
-        return payload
-
-    def _write_log(self, log: TextIO, text: str | None) -> None:
-        """Append ``text`` to ``log`` (None: flush and fsync it); an OSError names the file."""
-        try:
-            if text is None:
-                log.flush()
-                os.fsync(log.fileno())
-            else:
-                log.write(text)
-        except OSError as exc:
-            raise OSError(exc.errno, exc.strerror or str(exc), log.name) from None
-
-    def save(self) -> None:
-        """Write the checkpoint, then the policy and shield files (all atomic), then the
-        manifest. The manifest is first rewritten with the new checkpoint as *pending*, so a
-        kill at any moment leaves a checkpoint the manifest vouches for."""
-        start = time.perf_counter()
-        out = self.out_dir
-        payload = self._payload()
-        logs = {METRICS_FILE: log_record(out / METRICS_FILE, int(payload["metrics_bytes"]))}
-        if self.cegis:
-            logs[SEARCH_FILE] = log_record(out / SEARCH_FILE, int(payload["search_log_bytes"]))
-        if self.shielded:
-            nbytes = int(payload["diagnostics_bytes"])
-            logs[DIAGNOSTICS_FILE] = log_record(out / DIAGNOSTICS_FILE, nbytes)
-        data = checkpoint_bytes(payload)
-        record = checkpoint_record(hashlib.sha256(data).hexdigest(), self.env_steps, logs)
-        write_manifest(out, self._record_now, pending=record)
-        atomic_write_bytes(out / CHECKPOINT_FILE, data)
-        self.checkpoint_step = self.env_steps
-        self.save_policy(out / POLICY_FILENAME)
-        files = {POLICY_FILENAME: sha256_prefix(out / POLICY_FILENAME)}
-        if self.shielded:
-            from shieldkit.shield_io import save_shield
-
-            save_shield(self.masking_shield, out / SHIELD_FILENAME)
-            files[SHIELD_FILENAME] = sha256_prefix(out / SHIELD_FILENAME)
-        write_manifest(out, record, files=files)
-        self._record_now = record
-        self.timings["checkpoint"] += time.perf_counter() - start
-
-    def save_policy(self, path: Path) -> None:
-        """``policy.safetensors``: actor and critic weights plus JSON metadata."""
-        save_policy(
-            self.policy,
-            path,
-            env_id=self.config.env,
-            layout=self.config.resolved_layout,
-            method=self.config.method,
-            env_steps=self.env_steps,
-        )
-
-    def _load(self, path: Path, resolved: dict[str, Any]) -> None:
-        """Check ``path`` against the manifest, then its config against ``resolved``, then
-        restore everything from it."""
-        out = self.out_dir
-        manifest = read_manifest(out)
-        record = check_manifest(out, path, manifest) if manifest is not None else None
-        data = load_checkpoint(path)
-        if record is None:
-            if "integrity" in data:
-                raise ShieldkitError(
-                    f"{out / MANIFEST_FILE} is missing, so {path} cannot be checked; restore it "
-                    "from a backup, or train again into an empty --out"
-                )
-            logs = {METRICS_FILE: {"bytes": int(data["metrics_bytes"])}}
-            if self.cegis and "search_log_bytes" in data:
-                logs[SEARCH_FILE] = {"bytes": int(data["search_log_bytes"])}
-            if self.shielded and "diagnostics_bytes" in data:
-                logs[DIAGNOSTICS_FILE] = {"bytes": int(data["diagnostics_bytes"])}
-            check_logs(out, logs)
-            self.notes.append(
-                f"{path} was written by an older shieldkit without a manifest; resuming "
-                "unchecked (the next checkpoint writes one)"
-            )
-        if "config" in data:
-            saved = parse_json(
-                str(data["config"]), str(path), "checkpoint", part="config", allow_nonfinite=True
-            )
-            if not isinstance(saved, dict):
-                raise ShieldkitError(f"{path}: the checkpoint's config is not a JSON object")
-            self._check_resumable(out / CONFIG_FILE, resolved, saved)
-        self._record_now = record
-        self.env_steps = int(data["env_steps"])
-        self.episodes = int(data["episodes"])
-        self.next_shield_at = int(data["next_shield_at"])
-        self.next_checkpoint_at = int(data["next_checkpoint_at"])
-        self.episodes_since_update = int(data["episodes_since_update"])
-        self.finished = bool(data["finished"])
-        self.policy.load_state_dict(data["policy"])
-        self.policy_opt.load_state_dict(data["policy_opt"])
-        ep = data["episode"]
-        self.ep_return, self.ep_length = ep["return"], ep["length"]
-        self.ep_unsafe, self.ep_allowed = ep["unsafe"], ep["allowed"]
-        self.last_losses = {k: float(v) for k, v in data["last_losses"].items()}
-        self.recent = deque(((float(r), int(u)) for r, u in data["recent"]), maxlen=64)
-        steps = int(data["segment_steps"])
-        self.segment = {name: list(rows) for name, rows in data["segment"].items()}
-        if any(len(rows) != steps for rows in self.segment.values()):
-            raise ShieldkitError(f"{path}: inconsistent rollout segment")
-        self.obs, self.state = data["obs"], data["state"]
-        restore_env_state(self.env, data["env"])
-        torch.set_rng_state(data["rng"]["torch"])
-        self.sample_gen.set_state(data["rng"]["sample"])
-        self.rng = data["rng"]["numpy"]
-        if self.shielded:
-            assert self.shield_opt is not None
-            self.shield.load_state_dict(data["shield"])
-            self.shield_opt.load_state_dict(data["shield_opt"])
-            self.buffer.load_state_dict(data["buffer"])
-            diag = self.out_dir / DIAGNOSTICS_FILE
-            if diag.exists():  # a checkpoint of an older shieldkit has no diagnostics: drop them
-                _cut(diag, int(data.get("diagnostics_bytes", 0)))
-        if self.cegis:
-            self.store.load_state_dict(data["counterexamples"])
-            if "clean_shield" in data:
-                self._keep_clean_shield()
-                self.clean_shield.load_state_dict(data["clean_shield"])
-            log = self.out_dir / SEARCH_FILE
-            if log.exists():  # checked above: never extends the file
-                _cut(log, int(data["search_log_bytes"]))
-
-        metrics = self.out_dir / METRICS_FILE
-        if int(data["metrics_bytes"]) == 0 or not metrics.exists():
-            raise ShieldkitError(f"{path}: {METRICS_FILE} is missing; cannot resume")
-        _cut(metrics, int(data["metrics_bytes"]))
-        self.resumed_from = self.env_steps
-        self.checkpoint_step = self.env_steps
-        if self.finished and self.env_steps < self.config.total_steps:
-            self.finished = False
 
     # -- the loop ----------------------------------------------------------------------------
 
+    def run(self) -> RunResult:
+        """Train until ``total_steps`` (or ``stop_at_steps``); returns a ``RunResult``."""
+        start = time.perf_counter()
+        cfg = self.config
+        assert self._metrics is not None
+        self._open_tensorboard()
+        restore = self._catch_signals()
+        bar = self._progress()
+        last_postfix = 0.0
+        stopped = False
+        try:
+            while self.env_steps < cfg.total_steps:
+                tick = time.perf_counter()
+                rows = self._step()
+                self.timings["rollout"] += time.perf_counter() - tick
+                if rows:
+                    write_log(self._metrics, "\n".join(rows) + "\n")
+                    if self.tensorboard is not None:
+                        ret, unsafe = self.recent[-1]
+                        self.tensorboard.add_scalar("episode/return", ret, self.env_steps)
+                        self.tensorboard.add_scalar(
+                            "episode/unsafe_actions", unsafe, self.env_steps
+                        )
+                if self.shielded:
+                    while self.env_steps >= self.next_shield_at:
+                        self._shield_round()
+                        self.next_shield_at += self.shield_interval
+                if self.episodes_since_update >= cfg.mappo.episodes_per_update:
+                    self._update_policy()
+                bar.update(self.num_envs)
+                now = time.perf_counter()
+                if self.recent and now - last_postfix > 0.5:
+                    last_postfix = now
+                    recent = list(self.recent)[-16:]
+                    # refresh=False: the bar redraws on its own schedule (mininterval), so a
+                    # log file still gets one line every 30 s.
+                    bar.set_postfix(
+                        ret=f"{np.mean([r for r, _ in recent]):.1f}",
+                        unsafe=f"{np.mean([u for _, u in recent]):.2f}",
+                        refresh=False,
+                    )
+                if self.env_steps >= self.next_checkpoint_at:
+                    while self.next_checkpoint_at <= self.env_steps:
+                        self.next_checkpoint_at += cfg.checkpoint_every
+                    if self.env_steps < cfg.total_steps:
+                        self.save()
+                if cfg.stop_at_steps is not None and self.env_steps >= cfg.stop_at_steps:
+                    stopped = True
+                    break
+                if self._stop_signal is not None:  # SIGTERM/SIGINT: checkpoint, then stop
+                    if self.env_steps < cfg.total_steps:
+                        self.save()
+                        stopped = True
+                        break
+            if not stopped:
+                # Not again when resuming a finished run.
+                if self.schedule is not None and not self.finished:
+                    self.schedule.after_last_step(self, self.next_shield_round)
+                self.finished = True
+                self.save()
+        except NonFiniteError as exc:
+            kept = (
+                f"the last good checkpoint, at step {self.checkpoint_step}, is kept in "
+                f"{self.out_dir}"
+                if self.checkpoint_step is not None
+                else "no checkpoint was written yet"
+            )
+            raise NonFiniteError(
+                f"{exc} at step {self.env_steps}; training stopped, {kept}"
+            ) from None
+        finally:
+            restore()
+            bar.close()
+            if self.tensorboard is not None:
+                self.tensorboard.close()
+            self.close()
+        return RunResult(
+            out_dir=self.out_dir,
+            env_steps=self.env_steps,
+            episodes=self.episodes,
+            finished=self.finished,
+            resumed_from=self.resumed_from,
+            seconds=time.perf_counter() - start,
+            signal=self._stop_signal if stopped else None,
+        )
+
     @property
     def masking_shield(self) -> Any:
-        """The shield that masks the policy: the last clean one under
-        ``counterexamples.act_with_clean`` once a search found one, else the shield being
-        trained (None when unshielded)."""
-        return self.clean_shield if self.clean_shield is not None else self.shield
-
-    def _keep_clean_shield(self) -> None:
-        """Make ``clean_shield`` a copy of the shield being trained."""
-        if self.clean_shield is None:
-            self.clean_shield = copy.deepcopy(self.shield)
-        else:
-            self.clean_shield.load_state_dict(self.shield.state_dict())
+        """The shield that masks the policy: the schedule's choice (``cegis`` with
+        ``act_with_clean``: the last clean one), else the shield being trained (None when
+        unshielded)."""
+        if self.schedule is not None:
+            return self.schedule.masking_shield(self.shield)
+        return self.shield
 
     def _act(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Actions [B, K], their log-probs [B, K] and the masks [B, K, A] for the current obs."""
@@ -670,142 +514,32 @@ class Trainer:
         self.state = np.array(self.env.state(), copy=True)
         return rows
 
-    def _search_counterexamples(self, shield_round: int, phase: str = "train") -> Any:
-        """``cegis``: search the current shield, add the finds to the store, log one row;
-        returns the ``counterexamples.SearchResult``."""
-        from shieldkit.counterexamples import search
+    @property
+    def next_shield_round(self) -> int:
+        """The index of the next regular shield round (0 = the first): the rounds done."""
+        return (self.next_shield_at - self.shield_interval) // self.shield_interval
 
-        start = time.perf_counter()
-        cx = self.config.counterexamples
-        found = search(
-            self.shield,
-            self.env,
-            self.buffer,
-            cx.window,
-            cx.liveness,
-            cx.permissive,
-            cx.deadlocks,
-            cx.pose_configurations,
-            cache=self._search_cache,
-        )
-        new = self.store.add(found.rows, shield_round)
-        values = (
-            self.env_steps,
-            phase,
-            shield_round,
-            found.states_searched,
-            found.violating_states,
-            found.unsafe_rows,
-            found.deadlocked_states,
-            found.progress_rows,
-            found.overblocked_rows,
-            new,
-            len(self.store),
-        )
-        assert self._search_log is not None
-        self._search_log.write(",".join(str(v) for v in values) + "\n")
-        self.timings["counterexamples"] += time.perf_counter() - start
-        if self._tb is not None:
-            self._tb.add_scalar("cegis/violating_states", found.violating_states, self.env_steps)
-            self._tb.add_scalar("cegis/deadlocked_states", found.deadlocked_states, self.env_steps)
-            self._tb.add_scalar("cegis/store_rows", len(self.store), self.env_steps)
-        return found
+    def _shield_round(self) -> None:
+        """One regular shield update round (the schedule's hook first), then every
+        ``DIAGNOSTICS_EVERY``-th round a diagnostics row."""
+        shield_round = self.next_shield_round
+        sampler = None
+        if self.schedule is not None:
+            self.schedule.before_shield_round(self, shield_round)
+            sampler = self.schedule.sampler()
+        self.update_shield(sampler)
+        if shield_round % DIAGNOSTICS_EVERY == 0:
+            self._log_diagnostics(shield_round)
 
-    def _certify(self, found: Any, searches: int, shield_round: int, phase: str) -> bool:
-        """While the last search ``found`` something and fewer than ``searches`` more searches
-        ran: one shield update round whose store draws are the unsafe rows alone (the safe
-        rows, which pull decisions open, stay out of these corrections; with
-        ``counterexamples.certify_deadlocks``, after a search that found deadlocked states,
-        the store's ordinary draws, so that the round also opens ways out), then another search,
-        logged as ``phase`` with ``shield_round`` counting up. True when the last search found
-        nothing; under ``act_with_clean`` that shield then masks the policy."""
-        for extra in range(1, searches + 1):
-            if _clean(found):
-                break
-            unsafe_only = not (
-                self.config.counterexamples.certify_deadlocks and found.progress_rows
-            )
-            self._update_shield(final=True, store_unsafe_only=unsafe_only)
-            found = self._search_counterexamples(shield_round + extra, phase)
-        clean = _clean(found)
-        if clean and self.config.counterexamples.act_with_clean:
-            self._keep_clean_shield()
-        return clean
-
-    def _final_rounds(self) -> None:
-        """``cegis``, after the last environment step: up to ``counterexamples.final_rounds``
-        searches, with a ``_certify`` update round between two, so that the shield ends on a
-        search that found nothing when it can: on a gridworld that search is the exhaustive
-        check of (1) and of liveness (3). Under ``act_with_clean`` the run's shield is the last
-        clean one either way."""
-        cx = self.config.counterexamples
-        done = (self.next_shield_at - self.shield_interval) // self.shield_interval
-        clean = False
-        if cx.final_rounds:
-            found = self._search_counterexamples(done, "final")
-            clean = self._certify(found, cx.final_rounds - 1, done, "final")
-        if cx.final_repair and self.env.env_id == "gridworld":
-            if not clean or not self._wide_enough():
-                self._final_repair(done + cx.final_rounds)
-
-    def _wide_enough(self) -> bool:
-        """The shield is certified and decides no entry closer to t than
-        ``counterexamples.min_margin`` (one exhaustive verification)."""
-        from shieldkit.repair import wide_enough
-        from shieldkit.verify.command import verify_shield
-
-        result = verify_shield(self.shield, "exhaustive")
-        return wide_enough(result, self.config.counterexamples.min_margin)
-
-    def _final_repair(self, shield_round: int) -> None:
-        """``counterexamples.final_repair``: fine-tune the trained shield's networks towards
-        the nearest certified sets (``repair.finetune_until_certified``) and keep the result
-        if it certifies; then one search, logged as ``phase = repair``."""
-        from shieldkit.repair import RepairConfig, certified_targets, finetune_until_certified
-        from shieldkit.verify.exhaustive import evaluate_shield
-
-        start = time.perf_counter()
-        ev = evaluate_shield(self.shield)
-        targets = certified_targets(ev.layout, ev.states, ev.allowed, ev.freeze_on_goal)
-        cx = self.config.counterexamples
-        config = RepairConfig(rounds=cx.final_repair, min_margin=cx.min_margin)
-        tuned, _, certified, _ = finetune_until_certified(
-            self.shield, ev.layout, ev.states, targets, config
-        )
-        if certified:
-            self.shield.load_state_dict(tuned.state_dict())
-        self.timings["counterexamples"] += time.perf_counter() - start
-        found = self._search_counterexamples(shield_round, "repair")
-        if _clean(found) and self.config.counterexamples.act_with_clean:
-            self._keep_clean_shield()
-
-    def _update_shield(self, final: bool = False, store_unsafe_only: bool = False) -> None:
-        """One shield update round; ``final``: a certify or final round (no search before it,
-        no diagnostics row), whose store draws are its unsafe rows alone when
-        ``store_unsafe_only``."""
+    def update_shield(self, sampler: BatchSampler | None = None) -> None:
+        """One shield update round (``shield_update``) whose minibatches ``sampler`` draws
+        (None: the paper's draws from the replay buffer)."""
         from shieldkit.shield_losses import MAY_BE_NAN, shield_update
 
         cfg = self.config.shield
-        shield_round = (self.next_shield_at - self.shield_interval) // self.shield_interval
-        if self.cegis and not final:
-            cx = self.config.counterexamples
-            if cx.every and shield_round % cx.every == 0:
-                found = self._search_counterexamples(shield_round)
-                self._certify(found, cx.certify_rounds, shield_round, "certify")
         start = time.perf_counter()
         assert self.shield_opt is not None
-        stats = shield_update(
-            self.shield,
-            self.shield_opt,
-            self.buffer,
-            cfg,
-            self.rng,
-            self.store,
-            self.config.counterexamples.fraction,
-            store_unsafe_only=store_unsafe_only,
-            store_balanced=self.config.counterexamples.balanced,
-            replay_targets=self.replay_targets,
-        )
+        stats = shield_update(self.shield, self.shield_opt, self.buffer, cfg, self.rng, sampler)
         for name, value in stats.items():
             if name not in MAY_BE_NAN and not math.isfinite(value):
                 raise NonFiniteError(f"{name} became {value}")
@@ -814,8 +548,6 @@ class Trainer:
         rows = cfg.updates_per_round * cfg.batch_sequences * cfg.sequence_length
         self.counts["shield_rows"] += rows
         self.timings["shield"] += time.perf_counter() - start
-        if not final and shield_round % DIAGNOSTICS_EVERY == 0:
-            self._log_diagnostics(shield_round)
 
     def _log_diagnostics(self, shield_round: int) -> None:
         """One row of ``shield_diagnostics.csv`` (and TensorBoard scalars): the shield's
@@ -833,11 +565,13 @@ class Trainer:
         values = [str(self.env_steps), str(shield_round)]
         values += [_fmt(diag.get(c, math.nan)) for c in names]
         assert self._diag_log is not None
-        self._write_log(self._diag_log, ",".join(values) + "\n")
-        if self._tb is not None:
+        write_log(self._diag_log, ",".join(values) + "\n")
+        if self.tensorboard is not None:
             for name in names:
                 group = "policy" if name in POLICY_LEVEL_COLUMNS else "shield"
-                self._tb.add_scalar(f"{group}/{name}", diag.get(name, math.nan), self.env_steps)
+                self.tensorboard.add_scalar(
+                    f"{group}/{name}", diag.get(name, math.nan), self.env_steps
+                )
         self.timings["shield"] += time.perf_counter() - start
 
     def _update_policy(self) -> None:
@@ -881,9 +615,197 @@ class Trainer:
         self.segment = {}
         self.episodes_since_update = 0
         self.timings["mappo"] += time.perf_counter() - start
-        if self._tb is not None:
+        if self.tensorboard is not None:
             for name, value in stats.items():
-                self._tb.add_scalar(f"mappo/{name}", value, self.env_steps)
+                self.tensorboard.add_scalar(f"mappo/{name}", value, self.env_steps)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+
+    def _logs(self) -> dict[str, str]:
+        return {} if self.schedule is None else self.schedule.logs
+
+    def _snapshot(self) -> TrainerCheckpoint:
+        """Everything ``_restore`` needs, the logs flushed first."""
+        assert self._metrics is not None
+        write_log(self._metrics, None)
+        shielded: dict[str, Any] = {}
+        if self.shielded:
+            assert self.shield_opt is not None and self._diag_log is not None
+            write_log(self._diag_log, None)
+            shielded = {
+                "shield": self.shield.state_dict(),
+                "shield_opt": self.shield_opt.state_dict(),
+                "buffer": self.buffer.state_dict(),
+                "diagnostics_bytes": self._diag_log.tell(),
+            }
+        return TrainerCheckpoint(
+            env_steps=self.env_steps,
+            episodes=self.episodes,
+            next_shield_at=self.next_shield_at,
+            next_checkpoint_at=self.next_checkpoint_at,
+            episodes_since_update=self.episodes_since_update,
+            metrics_bytes=self._metrics.tell(),
+            finished=self.finished,
+            policy=self.policy.state_dict(),
+            policy_opt=self.policy_opt.state_dict(),
+            episode={
+                "return": self.ep_return,
+                "length": self.ep_length,
+                "unsafe": self.ep_unsafe,
+                "allowed": self.ep_allowed,
+            },
+            last_losses=dict(self.last_losses),
+            recent=list(self.recent),
+            segment={name: np.stack(rows) for name, rows in self.segment.items()},
+            segment_steps=len(next(iter(self.segment.values()), [])),
+            obs=self.obs,
+            state=self.state,
+            env=capture_env_state(self.env),
+            rng={
+                "torch": torch.get_rng_state(),
+                "sample": self.sample_gen.get_state(),
+                "numpy": self.rng,
+            },
+            config=json.dumps(config_to_dict(self.config), sort_keys=True),
+            **shielded,
+            extra={} if self.schedule is None else self.schedule.state_dict(),
+        )
+
+    def save(self) -> None:
+        """Write the checkpoint, then the policy and shield files (all atomic), then the
+        manifest (``checkpoint.write_run_checkpoint``)."""
+        start = time.perf_counter()
+        out = self.out_dir
+
+        def write_files() -> dict[str, str]:
+            self.checkpoint_step = self.env_steps
+            self.save_policy(out / POLICY_FILENAME)
+            files = {POLICY_FILENAME: sha256_prefix(out / POLICY_FILENAME)}
+            if self.shielded:
+                from shieldkit.shield_io import save_shield
+
+                save_shield(self.masking_shield, out / SHIELD_FILENAME)
+                files[SHIELD_FILENAME] = sha256_prefix(out / SHIELD_FILENAME)
+            return files
+
+        checkpoint = self._snapshot()
+        self._record_now = write_run_checkpoint(
+            out, checkpoint, self._logs(), self._record_now, write_files
+        )
+        self.timings["checkpoint"] += time.perf_counter() - start
+
+    def save_policy(self, path: Path) -> None:
+        """``policy.safetensors``: actor and critic weights plus JSON metadata."""
+        save_policy(
+            self.policy,
+            path,
+            env_id=self.config.env,
+            layout=self.config.resolved_layout,
+            method=self.config.method,
+            env_steps=self.env_steps,
+        )
+
+    def _restore(self, resolved: dict[str, Any]) -> None:
+        """Check the checkpoint against the manifest, then its config against ``resolved``,
+        then restore everything from it and cut the logs back to it."""
+        out = self.out_dir
+        path = out / CHECKPOINT_FILE
+        data, record, notes = read_run_checkpoint(out, self._logs())
+        self.notes.extend(notes)
+        if data.config is not None:
+            saved = parse_json(
+                data.config, str(path), "checkpoint", part="config", allow_nonfinite=True
+            )
+            if not isinstance(saved, dict):
+                raise ShieldkitError(f"{path}: the checkpoint's config is not a JSON object")
+            self._add_fields(check_resumable(saved, resolved, str(path)))
+        self._record_now = record
+        self.env_steps = data.env_steps
+        self.episodes = data.episodes
+        self.next_shield_at = data.next_shield_at
+        self.next_checkpoint_at = data.next_checkpoint_at
+        self.episodes_since_update = data.episodes_since_update
+        self.finished = data.finished
+        self.policy.load_state_dict(data.policy)
+        self.policy_opt.load_state_dict(data.policy_opt)
+        ep = data.episode
+        self.ep_return, self.ep_length = ep["return"], ep["length"]
+        self.ep_unsafe, self.ep_allowed = ep["unsafe"], ep["allowed"]
+        self.last_losses = dict(data.last_losses)
+        self.recent = deque(data.recent, maxlen=64)
+        self.segment = {name: list(rows) for name, rows in data.segment.items()}
+        self.obs, self.state = data.obs, data.state
+        restore_env_state(self.env, data.env)
+        torch.set_rng_state(data.rng["torch"])
+        self.sample_gen.set_state(data.rng["sample"])
+        self.rng = data.rng["numpy"]
+        if self.shielded:
+            assert self.shield_opt is not None and data.shield_opt is not None
+            self.shield.load_state_dict(data.shield)
+            self.shield_opt.load_state_dict(data.shield_opt)
+            self.buffer.load_state_dict(data.buffer)
+            diag = out / DIAGNOSTICS_FILE
+            if diag.exists():  # a checkpoint of an older shieldkit has no diagnostics: drop them
+                cut_log(diag, data.diagnostics_bytes or 0)
+        if self.schedule is not None:
+            self.schedule.load_state_dict(data.extra, self.shield, out)
+        metrics = out / METRICS_FILE
+        if data.metrics_bytes == 0 or not metrics.exists():
+            raise ShieldkitError(f"{path}: {METRICS_FILE} is missing; cannot resume")
+        cut_log(metrics, data.metrics_bytes)
+        self.resumed_from = self.env_steps
+        self.checkpoint_step = self.env_steps
+        if self.finished and self.env_steps < self.config.total_steps:
+            self.finished = False
+
+    # -- the run directory -------------------------------------------------------------------
+
+    def _prepare_dir(self, resume: bool) -> None:
+        out = self.out_dir
+        resolved = config_to_dict(self.config)
+        if (out / CHECKPOINT_FILE).exists():
+            if not resume:
+                raise ShieldkitError(f"{out} already holds a checkpoint (resume is off)")
+            self._check_config_json(resolved)
+            self._restore(resolved)
+        elif (out / METRICS_FILE).exists():
+            # Killed before its first checkpoint: start again, if it is the same run.
+            if not (out / CONFIG_FILE).exists():
+                raise ShieldkitError(
+                    f"{out} holds a {METRICS_FILE} but no checkpoint; choose an empty --out"
+                )
+            self._check_config_json(resolved)
+            os.truncate(out / METRICS_FILE, 0)
+            for name in (SEARCH_FILE, DIAGNOSTICS_FILE):
+                if (out / name).exists():
+                    os.truncate(out / name, 0)
+        atomic_write_text(out / CONFIG_FILE, json.dumps(resolved, indent=2, sort_keys=True) + "\n")
+        self._metrics = open(out / METRICS_FILE, "a", newline="")
+        if self._metrics.tell() == 0:
+            self._metrics.write(",".join(metric_columns(self.agents)) + "\n")
+            self._metrics.flush()
+        if self.schedule is not None:
+            self.schedule.open_log(out)
+        if self.shielded:
+            self._diag_log, self._diag_columns = open_diagnostics(out / DIAGNOSTICS_FILE)
+
+    def _check_config_json(self, resolved: dict[str, Any]) -> None:
+        """Refuse a resume whose config differs from the run directory's config.json."""
+        saved = read_config(self.out_dir)
+        if saved is not None:
+            self._add_fields(check_resumable(saved, resolved, str(self.out_dir)))
+
+    def _add_fields(self, added: tuple[str, ...]) -> None:
+        self.added_fields = tuple(sorted(set(self.added_fields) | set(added)))
+
+    def close(self) -> None:
+        """Close the logs and release the run directory's lock (``run()`` does it at its end)."""
+        for log in (self._metrics, self._diag_log):
+            if log is not None and not log.closed:
+                log.close()
+        if self.schedule is not None:
+            self.schedule.close()
+        self._lock.close()
 
     def _open_tensorboard(self) -> None:
         if not self.config.tensorboard:
@@ -894,7 +816,7 @@ class Trainer:
             raise ShieldkitError(
                 "--tensorboard needs the tensorboard package (pip install 'shieldkit[tensorboard]')"
             ) from None
-        self._tb = SummaryWriter(str(self.out_dir / "tensorboard"))
+        self.tensorboard = SummaryWriter(str(self.out_dir / "tensorboard"))
 
     def _progress(self) -> Any:
         from tqdm import tqdm
@@ -912,89 +834,6 @@ class Trainer:
             disable=not self.config.progress,
             file=sys.stderr,
             desc=f"{self.config.method} {self.config.env}/{self.config.resolved_layout}",
-        )
-
-    def run(self) -> RunResult:
-        """Train until ``total_steps`` (or ``stop_at_steps``); returns a ``RunResult``."""
-        start = time.perf_counter()
-        cfg = self.config
-        assert self._metrics is not None
-        self._open_tensorboard()
-        restore = self._catch_signals()
-        bar = self._progress()
-        last_postfix = 0.0
-        stopped = False
-        try:
-            while self.env_steps < cfg.total_steps:
-                tick = time.perf_counter()
-                rows = self._step()
-                self.timings["rollout"] += time.perf_counter() - tick
-                if rows:
-                    self._write_log(self._metrics, "\n".join(rows) + "\n")
-                    if self._tb is not None:
-                        ret, unsafe = self.recent[-1]
-                        self._tb.add_scalar("episode/return", ret, self.env_steps)
-                        self._tb.add_scalar("episode/unsafe_actions", unsafe, self.env_steps)
-                if self.shielded:
-                    while self.env_steps >= self.next_shield_at:
-                        self._update_shield()
-                        self.next_shield_at += self.shield_interval
-                if self.episodes_since_update >= cfg.mappo.episodes_per_update:
-                    self._update_policy()
-                bar.update(self.num_envs)
-                now = time.perf_counter()
-                if self.recent and now - last_postfix > 0.5:
-                    last_postfix = now
-                    recent = list(self.recent)[-16:]
-                    # refresh=False: the bar redraws on its own schedule (mininterval), so a
-                    # log file still gets one line every 30 s.
-                    bar.set_postfix(
-                        ret=f"{np.mean([r for r, _ in recent]):.1f}",
-                        unsafe=f"{np.mean([u for _, u in recent]):.2f}",
-                        refresh=False,
-                    )
-                if self.env_steps >= self.next_checkpoint_at:
-                    while self.next_checkpoint_at <= self.env_steps:
-                        self.next_checkpoint_at += cfg.checkpoint_every
-                    if self.env_steps < cfg.total_steps:
-                        self.save()
-                if cfg.stop_at_steps is not None and self.env_steps >= cfg.stop_at_steps:
-                    stopped = True
-                    break
-                if self._stop_signal is not None:  # SIGTERM/SIGINT: checkpoint, then stop
-                    if self.env_steps < cfg.total_steps:
-                        self.save()
-                        stopped = True
-                        break
-            if not stopped:
-                if self.cegis and not self.finished:  # not again when resuming a finished run
-                    self._final_rounds()
-                self.finished = True
-                self.save()
-        except NonFiniteError as exc:
-            kept = (
-                f"the last good checkpoint, at step {self.checkpoint_step}, is kept in "
-                f"{self.out_dir}"
-                if self.checkpoint_step is not None
-                else "no checkpoint was written yet"
-            )
-            raise NonFiniteError(
-                f"{exc} at step {self.env_steps}; training stopped, {kept}"
-            ) from None
-        finally:
-            restore()
-            bar.close()
-            if self._tb is not None:
-                self._tb.close()
-            self.close()
-        return RunResult(
-            out_dir=self.out_dir,
-            env_steps=self.env_steps,
-            episodes=self.episodes,
-            finished=self.finished,
-            resumed_from=self.resumed_from,
-            seconds=time.perf_counter() - start,
-            signal=self._stop_signal if stopped else None,
         )
 
     def _catch_signals(self) -> Any:
@@ -1016,11 +855,6 @@ class Trainer:
                 signal.signal(sig, old)
 
         return restore
-
-
-def _clean(found: Any) -> bool:
-    """A counterexample search found no allowed unsafe joint action and no deadlocked state."""
-    return bool(found.unsafe_rows == 0 and found.progress_rows == 0)
 
 
 def _first_nonfinite(tensor: torch.Tensor) -> float:
@@ -1049,84 +883,3 @@ def check_training_state(what: str, module: torch.nn.Module, optimizer: Any) -> 
                 value = _first_nonfinite(tensor)
                 name = names.get(id(param), "a parameter")
                 raise NonFiniteError(f"{what} optimizer state {key} of {name} became {value}")
-
-
-def _cut(path: Path, length: int) -> None:
-    """Drop the rows after the checkpoint's: shorten ``path`` to ``length`` bytes. A file
-    shorter than that is refused (``check_logs``), never padded."""
-    if path.stat().st_size < length:
-        raise ShieldkitError(f"{path} is shorter than its checkpoint records; cannot resume")
-    os.truncate(path, length)
-
-
-def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = True) -> RunResult:
-    """Train with ``config`` into ``out_dir`` (resuming from its checkpoint if it has one)."""
-    return Trainer(config, out_dir, resume=resume).run()
-
-
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The resolved ``TrainConfig`` of ``shieldkit train`` flags: the preset for the domain
-    (``preset_config``), then the explicit flags, then every ``--set KEY=VALUE`` in order."""
-    config = preset_config(args.preset, args.env, args.method)
-    changes: dict[str, Any] = {"seed": args.seed}
-    if args.layout is not None:
-        changes["layout"] = args.layout
-    if args.agents is not None:
-        changes["agents"] = args.agents
-    if args.steps is not None:
-        changes["total_steps"] = args.steps
-    if args.num_envs is not None:
-        changes["num_envs"] = args.num_envs
-    if args.tensorboard:
-        changes["tensorboard"] = True
-    if args.no_progress:
-        changes["progress"] = False
-    config = dataclasses.replace(config, **changes)
-    return apply_overrides(config, list(args.set))
-
-
-def default_run_dir(config: TrainConfig) -> Path:
-    """``runs/<env>-<layout>-k<K>-<method>-seed<S>`` (layout files by their stem)."""
-    layout = Path(config.resolved_layout).stem
-    return (
-        Path("runs") / f"{config.env}-{layout}-k{config.agents}-{config.method}-seed{config.seed}"
-    )
-
-
-def run_train_command(args: argparse.Namespace) -> int:
-    """``shieldkit train``: returns the exit code. A NonFiniteError propagates to
-    ``shieldkit.cli.main``, which prints it as one line and exits 2, as for every command."""
-    config = config_from_args(args)
-    return run_training(config, Path(args.out) if args.out is not None else None)
-
-
-def run_training(config: TrainConfig, out: Path | None = None) -> int:
-    """Train (or resume) into ``out`` (None: ``default_run_dir``) as ``shieldkit train`` does:
-    its notes on stderr, its last line on stdout; returns its exit code (0, or
-    ``EXIT_SIGNAL_BASE`` + the signal that stopped it after a checkpoint)."""
-    out = default_run_dir(config) if out is None else out
-    trainer = Trainer(config, out)
-    if trainer.added_fields:
-        print(
-            f"note: {out / CONFIG_FILE} predates the fields {', '.join(trainer.added_fields)}; "
-            "the run continues with these values (--set chooses others)",
-            file=sys.stderr,
-        )
-    for note in trainer.notes:
-        print(f"note: {note}", file=sys.stderr)
-    result = trainer.run()
-    if result.signal is not None:
-        name = signal.Signals(result.signal).name
-        print(
-            f"shieldkit: {name} received: checkpoint written at step {result.env_steps} in "
-            f"{out}; run the same command to resume",
-            file=sys.stderr,
-        )
-        return EXIT_SIGNAL_BASE + result.signal
-    state = "finished" if result.finished else "stopped"
-    resumed = f", resumed from {result.resumed_from}" if result.resumed_from is not None else ""
-    print(
-        f"{state}: {result.env_steps} steps, {result.episodes} episodes in "
-        f"{result.seconds:.1f} s{resumed} -> {out}"
-    )
-    return 0

@@ -1,7 +1,7 @@
 """``shieldkit experiment paper``: the paper's grid of methods x domains x trials (Section 5).
 
-Each trial trains as ``shieldkit train`` does (``shieldkit.train.run_training``, with the config
-those flags give, so a trial run by hand and a trial run here are the same thing) into
+Each trial trains as ``shieldkit train`` does (``shieldkit.train_command.run_training``, with
+the config those flags give, so a trial run by hand and a trial run here are the same thing) into
 ``OUT/runs/<domain>-<method>-s<seed>/``; gridworld trials are then verified exhaustively as
 ``shieldkit verify`` does (``verification.json``, and ``certificate.json`` when certified).
 Trials run on a local process pool or as Ray tasks (``--backend ray``), into the same

@@ -61,7 +61,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
 
 
 def _run_trial_locked(spec: TrialSpec) -> TrialResult:
-    from shieldkit.train import run_training
+    from shieldkit.train_command import run_training
     from shieldkit.verify.results import positions_key
 
     run_dir = Path(spec.run_dir)

@@ -228,7 +228,7 @@ def test_the_summary_table_says_per_gridworld_trial_whether_it_is_certified() ->
 
 def test_a_trial_trains_with_the_config_its_shieldkit_train_flags_give(tmp_path: Path) -> None:
     from shieldkit.cli import build_parser
-    from shieldkit.train import config_from_args
+    from shieldkit.train_command import config_from_args
 
     (spec,) = make_specs(tmp_path, 1, "ci", 600, ("cegis",), ISR_ONLY, ("mappo.lr=0.001",))
     argv = ["train", "gridworld", "--layout", "isr", "--agents", "2", "--method", "cegis"]

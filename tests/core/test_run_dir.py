@@ -22,7 +22,8 @@ from shieldkit import fileio
 from shieldkit.cli import main
 from shieldkit.config import CI
 from shieldkit.errors import NonFiniteError, ShieldkitError
-from shieldkit.train import Trainer, train
+from shieldkit.train import Trainer
+from shieldkit.train_command import make_trainer, train
 
 SMALL = dataclasses.replace(CI, total_steps=1_200, checkpoint_every=400, progress=False)
 CLI = [sys.executable, "-m", "shieldkit.cli", "train", "gridworld", "--preset", "ci",
@@ -68,7 +69,7 @@ def test_a_second_writer_exits_2_naming_the_pid_that_holds_the_run_directory(
     out = tmp_path / "run"
     # The first writer is a trainer of this process that holds the lock from its construction:
     # a training subprocess beside the second would only compete with it for the cores.
-    first = Trainer(SMALL, out)
+    first = make_trainer(SMALL, out)
     second = subprocess.run(
         [*CLI, "--steps", "1200", "--out", str(out)], capture_output=True, text=True
     )
@@ -82,9 +83,9 @@ def test_a_second_writer_exits_2_naming_the_pid_that_holds_the_run_directory(
 def test_the_lock_is_released_when_the_writer_ends_and_refuses_a_second_trainer_in_process(
     tmp_path: Path,
 ) -> None:
-    trainer = Trainer(SMALL, tmp_path)
+    trainer = make_trainer(SMALL, tmp_path)
     with pytest.raises(ShieldkitError, match=rf"PID {os.getpid()}"):
-        Trainer(SMALL, tmp_path)
+        make_trainer(SMALL, tmp_path)
     trainer.run()
     assert train(dataclasses.replace(SMALL, total_steps=1_600), tmp_path).finished
 
@@ -112,10 +113,10 @@ def test_a_checkpoint_with_flipped_bytes_is_refused_with_exit_2(
 def test_a_kill_between_the_checkpoint_and_its_manifest_still_resumes_exactly(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import shieldkit.train as train_module
+    import shieldkit.checkpoint as checkpoint_module
 
     train(SMALL, tmp_path / "full")
-    real = train_module.write_manifest
+    real = checkpoint_module.write_manifest
     calls: list[int] = []
 
     def die_before_the_final_manifest(run_dir: Path, current: object, **kw: object) -> None:
@@ -124,10 +125,10 @@ def test_a_kill_between_the_checkpoint_and_its_manifest_still_resumes_exactly(
             raise SystemExit("killed")
         real(run_dir, current, **kw)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(train_module, "write_manifest", die_before_the_final_manifest)
+    monkeypatch.setattr(checkpoint_module, "write_manifest", die_before_the_final_manifest)
     with pytest.raises(SystemExit):
         train(SMALL, tmp_path / "cut")
-    monkeypatch.setattr(train_module, "write_manifest", real)
+    monkeypatch.setattr(checkpoint_module, "write_manifest", real)
     assert train(SMALL, tmp_path / "cut").resumed_from == 800
     full = (tmp_path / "full" / "metrics.csv").read_bytes()
     assert full == (tmp_path / "cut" / "metrics.csv").read_bytes()
@@ -280,7 +281,7 @@ def test_the_guard_says_a_checkpoint_is_kept_only_when_there_is_one(
     for steps, expected in ((0, "no checkpoint was written yet"), (900, "at step 800, is kept")):
         monkeypatch.setattr(train_module, "check_training_state", fail_after(steps))
         run = tmp_path / str(steps)
-        holder[:] = [Trainer(SMALL, run)]
+        holder[:] = [make_trainer(SMALL, run)]
         with pytest.raises(NonFiniteError, match=expected) as info:
             holder[0].run()
         assert "actors.0.weight became inf at step" in str(info.value)
@@ -367,7 +368,7 @@ def test_a_config_json_written_before_shield_config_had_a_network_part_still_res
     out.mkdir()
     shutil.copy(old, out / "config.json")
     (out / "metrics.csv").write_text("")  # killed before its first checkpoint: a restart
-    trainer = Trainer(config, out)
+    trainer = make_trainer(config, out)
     trainer.close()
     saved, written = json.loads(old.read_text()), json.loads((out / "config.json").read_text())
 

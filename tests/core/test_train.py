@@ -26,8 +26,10 @@ from shieldkit.config import (
     preset_config,
 )
 from shieldkit.errors import NonFiniteError, ShieldkitError
+from shieldkit.run_dir import metric_columns
 from shieldkit.shield_io import load_shield
-from shieldkit.train import Trainer, metric_columns, train
+from shieldkit.train_command import make_trainer, train
+from tests.core.cegis_fixtures import CEGIS, cegis_schedule, search_rows
 
 SMALL = dataclasses.replace(CI, total_steps=1_200, checkpoint_every=400, progress=False)
 
@@ -210,8 +212,10 @@ def test_a_run_saved_before_env_overrides_existed_resumes_only_without_them() ->
 
 
 def test_vectorized_shield_units_run_b_times_fewer_shield_rounds(tmp_path: Path) -> None:
-    env_unit = Trainer(SMALL, tmp_path / "env")
-    vector = Trainer(apply_overrides(SMALL, ["shield.update_unit=vector"]), tmp_path / "vector")
+    env_unit = make_trainer(SMALL, tmp_path / "env")
+    vector = make_trainer(
+        apply_overrides(SMALL, ["shield.update_unit=vector"]), tmp_path / "vector"
+    )
     assert vector.shield_interval == SMALL.num_envs * env_unit.shield_interval
     assert env_unit.shield_interval == SMALL.shield.update_every
 
@@ -258,7 +262,7 @@ def test_checkpoints_load_with_weights_only(tmp_path: Path) -> None:
 
 
 def test_the_shielded_trainer_samples_only_actions_its_shield_allows(tmp_path: Path) -> None:
-    trainer = Trainer(SMALL, tmp_path)
+    trainer = make_trainer(SMALL, tmp_path)
     for _ in range(50):
         actions, _, mask = trainer._act()
         allowed = trainer.shield.allowed(trainer.obs)
@@ -322,14 +326,6 @@ def test_progress_bar_writes_a_handful_of_redraws_when_stderr_is_a_file(
     assert err.count("\r") <= 4
 
 
-CEGIS = apply_overrides(
-    dataclasses.replace(SMALL, method="cegis"),
-    ["shield.update_every=200", "counterexamples.every=2", "counterexamples.capacity=300"],
-)
-"""cegis at the ci preset with a shield round every 200 steps and a search every other round,
-so that searches, store evictions and store draws happen before and after a checkpoint."""
-
-
 def test_a_killed_and_resumed_cegis_run_writes_the_same_metrics_searches_and_weights(
     tmp_path: Path,
 ) -> None:
@@ -342,7 +338,7 @@ def test_a_killed_and_resumed_cegis_run_writes_the_same_metrics_searches_and_wei
     for name in ("metrics.csv", "counterexamples.csv"):
         full = (tmp_path / "full" / name).read_bytes()
         assert full == (tmp_path / "cut" / name).read_bytes(), name
-    searches = _search_rows(tmp_path / "full")
+    searches = search_rows(tmp_path / "full")
     train_rounds = [int(r["shield_round"]) for r in searches if r["phase"] == "train"]
     assert train_rounds == [0, 2, 4]
     final = [r for r in searches if r["phase"] == "final"]
@@ -359,11 +355,13 @@ def test_a_killed_and_resumed_cegis_run_writes_the_same_metrics_searches_and_wei
 def test_a_three_agent_cegis_run_targets_the_colliding_agents_in_its_replay_draws(
     tmp_path: Path,
 ) -> None:
-    trainer = Trainer(dataclasses.replace(CEGIS, agents=3, total_steps=600), tmp_path / "k3")
-    assert trainer.replay_targets is not None
-    assert Trainer(CEGIS, tmp_path / "k2").replay_targets is None  # K = 2: every agent collides
+    trainer = make_trainer(dataclasses.replace(CEGIS, agents=3, total_steps=600), tmp_path / "k3")
+    assert cegis_schedule(trainer).replay_targets is not None
+    k2 = make_trainer(CEGIS, tmp_path / "k2")
+    assert cegis_schedule(k2).replay_targets is None  # K = 2: every agent collides
+    k2.close()
     trainer.run()
-    assert _search_rows(tmp_path / "k3")
+    assert search_rows(tmp_path / "k3")
 
 
 def test_a_killed_and_resumed_run_that_acts_with_clean_shields_resumes_identically(
@@ -376,112 +374,8 @@ def test_a_killed_and_resumed_run_that_acts_with_clean_shields_resumes_identical
     assert train(cfg, tmp_path / "cut").resumed_from == 800
     for name in ("metrics.csv", "counterexamples.csv"):
         assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "cut" / name).read_bytes()
-    phases = {r["phase"] for r in _search_rows(tmp_path / "full")}
+    phases = {r["phase"] for r in search_rows(tmp_path / "full")}
     assert "certify" in phases
-
-
-def _fake_search(trainer: Trainer, results: list[int]) -> list[dict[str, torch.Tensor]]:
-    """Replace the trainer's search by one that reports ``results`` violations in turn and
-    records the shield's weights at each search."""
-    seen: list[dict[str, torch.Tensor]] = []
-
-    def search(shield_round: int, phase: str = "train") -> types.SimpleNamespace:
-        seen.append({k: v.clone() for k, v in trainer.shield.state_dict().items()})
-        return types.SimpleNamespace(unsafe_rows=results[len(seen) - 1], progress_rows=0)
-
-    trainer._search_counterexamples = search  # type: ignore[method-assign]
-    return seen
-
-
-def test_certify_rounds_update_and_search_again_until_a_search_finds_nothing(
-    tmp_path: Path,
-) -> None:
-    cfg = apply_overrides(CEGIS, ["counterexamples.certify_rounds=5"])
-    trainer = Trainer(cfg, tmp_path)
-    for _ in range(20):
-        trainer._step()
-    seen = _fake_search(trainer, [4, 2, 0, 7])
-    trainer._update_shield()
-    assert len(seen) == 3  # two correction rounds, then the clean search ends it
-    assert trainer.clean_shield is None  # act_with_clean is off: the trained shield masks
-    trainer.close()
-
-
-@pytest.mark.parametrize("certify_deadlocks", [False, True])
-def test_certify_rounds_after_a_deadlock_draw_the_safe_rows_only_when_asked(
-    tmp_path: Path, certify_deadlocks: bool
-) -> None:
-    items = [
-        "counterexamples.certify_rounds=3",
-        f"counterexamples.certify_deadlocks={certify_deadlocks}",
-    ]
-    trainer = Trainer(apply_overrides(CEGIS, items), tmp_path)
-    found = iter([(0, 4), (2, 0), (0, 0)])  # (unsafe rows, progress rows) per search
-    trainer._search_counterexamples = lambda *a, **k: types.SimpleNamespace(  # type: ignore[method-assign]
-        **dict(zip(("unsafe_rows", "progress_rows"), next(found)))
-    )
-    draws: list[bool] = []
-    trainer._update_shield = lambda final=False, store_unsafe_only=False: draws.append(  # type: ignore[method-assign]
-        store_unsafe_only
-    )
-    trainer._certify(trainer._search_counterexamples(0), 3, 0, "certify")
-    assert draws == [not certify_deadlocks, True]
-    trainer.close()
-
-
-def test_a_clean_search_puts_that_shield_in_service_and_the_trained_one_moves_on(
-    tmp_path: Path,
-) -> None:
-    items = ["counterexamples.certify_rounds=5", "counterexamples.act_with_clean=true"]
-    trainer = Trainer(apply_overrides(CEGIS, items), tmp_path)
-    for _ in range(20):
-        trainer._step()
-    seen = _fake_search(trainer, [3, 0])
-    trainer._update_shield()
-    clean = trainer.clean_shield
-    assert clean is not None and trainer.masking_shield is clean
-    assert all(torch.equal(clean.state_dict()[k], v) for k, v in seen[-1].items())
-    # The regular round after the clean search changed the trained shield, not the clean one.
-    assert any(
-        not torch.equal(clean.state_dict()[k], v) for k, v in trainer.shield.state_dict().items()
-    )
-    before = clean.allowed(trainer.obs)
-    trainer._step()
-    assert np.array_equal(trainer.segment["mask"][-1], before)
-    trainer.close()
-
-
-def _search_rows(run: Path) -> list[dict[str, str]]:
-    with open(run / "counterexamples.csv", newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
-@pytest.mark.parametrize(("rounds", "certifies"), [(2, False), (30, True)])
-def test_final_repair_keeps_the_fine_tuned_networks_only_when_they_certify(
-    tmp_path: Path, rounds: int, certifies: bool
-) -> None:
-    """A 600-step run ends with a shield that permits a collision in all 217 ISR states where
-    one is possible; 2 repair rounds do not certify it (the run's shield is the trained one,
-    byte for byte), 30 do. The search logged after them agrees with the verifier."""
-    from shieldkit.verify.command import verify_shield
-
-    base = apply_overrides(
-        dataclasses.replace(CEGIS, total_steps=600), ["counterexamples.final_rounds=1"]
-    )
-    cfg = apply_overrides(base, [f"counterexamples.final_repair={rounds}"])
-    train(cfg, tmp_path / "run")
-    rows = _search_rows(tmp_path / "run")
-    final, repair = rows[-2], rows[-1]
-    assert final["phase"] == "final" and repair["phase"] == "repair"
-    assert final["violating_states"] == "217"
-    clean = repair["unsafe_rows"] == "0" and repair["progress_rows"] == "0"
-    assert clean == certifies
-    assert verify_shield(load_shield(tmp_path / "run"), "exhaustive").certified == certifies
-    if not certifies:
-        train(base, tmp_path / "without")
-        a = load_file(str(tmp_path / "run" / "shield.safetensors"))
-        b = load_file(str(tmp_path / "without" / "shield.safetensors"))
-        assert all(torch.equal(a[key], b[key]) for key in a)
 
 
 def test_a_cegis_run_records_its_counterexample_config_and_refuses_another_on_resume(
@@ -517,13 +411,13 @@ def test_cegis_with_the_search_off_trains_exactly_as_shielded(tmp_path: Path) ->
     train(dataclasses.replace(CEGIS, method="shielded"), tmp_path / "shielded")
     off = (tmp_path / "off" / "metrics.csv").read_bytes()
     assert off == (tmp_path / "shielded" / "metrics.csv").read_bytes()
-    assert _search_rows(tmp_path / "off") == []
+    assert search_rows(tmp_path / "off") == []
 
 
 def test_the_cegis_policy_is_masked_and_trained_with_the_shield_that_masked_each_step(
     tmp_path: Path,
 ) -> None:
-    trainer = Trainer(apply_overrides(CEGIS, ["counterexamples.every=1"]), tmp_path)
+    trainer = make_trainer(apply_overrides(CEGIS, ["counterexamples.every=1"]), tmp_path)
     expected = []
     changed = False
     for step in range(60):
@@ -532,26 +426,12 @@ def test_the_cegis_policy_is_masked_and_trained_with_the_shield_that_masked_each
         assert np.array_equal(trainer.segment["mask"][-1], before)
         expected.append(before)
         if step % 10 == 9:  # a shield round (with a search) between two steps
-            trainer._update_shield()
+            trainer._shield_round()
             changed |= not np.array_equal(trainer.shield.allowed(trainer.obs), before)
-    assert len(trainer.store) > 0
+    assert len(cegis_schedule(trainer).store) > 0
     # The MAPPO round reads exactly the recorded masks (PPO-Delta, entropy and L^US).
     assert all(np.array_equal(a, b) for a, b in zip(trainer.segment["mask"], expected))
     assert changed, "the shield rounds should have changed some decision"
-
-
-def test_the_final_rounds_stop_at_the_first_search_that_finds_nothing(tmp_path: Path) -> None:
-    cfg = apply_overrides(CEGIS, ["counterexamples.final_rounds=30"])
-    result = train(cfg, tmp_path)
-    final = [r for r in _search_rows(tmp_path) if r["phase"] == "final"]
-    assert result.finished and final and all(int(r["env_steps"]) == 1_200 for r in final)
-    clean = [int(r["unsafe_rows"]) + int(r["progress_rows"]) == 0 for r in final]
-    # Every search but a last clean one found something; 30 rounds or the clean one ends it.
-    assert not any(clean[:-1]) and (clean[-1] or len(final) == 30)
-    # Resuming the finished run adds no searches.
-    before = (tmp_path / "counterexamples.csv").read_bytes()
-    train(cfg, tmp_path)
-    assert (tmp_path / "counterexamples.csv").read_bytes() == before
 
 
 def test_an_overcooked_cegis_run_searches_its_replay_window_and_resumes_identically(
@@ -563,7 +443,7 @@ def test_an_overcooked_cegis_run_searches_its_replay_window_and_resumes_identica
     assert train(cfg, tmp_path / "cut").resumed_from == 400
     for name in ("metrics.csv", "counterexamples.csv"):
         assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "cut" / name).read_bytes()
-    searches = _search_rows(tmp_path / "full")
+    searches = search_rows(tmp_path / "full")
     assert searches and all(int(r["states_searched"]) <= 500 for r in searches)
     assert all(int(r["deadlocked_states"]) == 0 for r in searches)  # no liveness search
 
@@ -582,8 +462,8 @@ def test_an_overcooked_cegis_run_with_posed_configurations_resumes_identically(
         assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "cut" / name).read_bytes()
     plain = dataclasses.replace(cfg, counterexamples=CEGIS.counterexamples)
     train(plain, tmp_path / "plain")
-    posed_rows = sum(int(r["unsafe_rows"]) for r in _search_rows(tmp_path / "full"))
-    plain_rows = sum(int(r["unsafe_rows"]) for r in _search_rows(tmp_path / "plain"))
+    posed_rows = sum(int(r["unsafe_rows"]) for r in search_rows(tmp_path / "full"))
+    plain_rows = sum(int(r["unsafe_rows"]) for r in search_rows(tmp_path / "plain"))
     assert posed_rows > plain_rows
 
 
@@ -591,7 +471,7 @@ def test_the_progress_bar_total_is_the_steps_rounded_up_to_whole_batches(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     config = dataclasses.replace(SMALL, total_steps=1_001, progress=True)
-    trainer = Trainer(config, tmp_path / "run")
+    trainer = make_trainer(config, tmp_path / "run")
     bar = trainer._progress()
     bar.close()
     trainer.close()

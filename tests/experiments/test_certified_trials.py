@@ -81,7 +81,7 @@ def test_an_overcooked_trial_with_a_shield_gets_the_position_audit_of_its_final_
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from shieldkit.config import preset_config
-    from shieldkit.train import run_training
+    from shieldkit.train_command import run_training
 
     run = tmp_path / "runs" / "cramped_room-shielded-s0"
     config = dataclasses.replace(preset_config("ci", "overcooked"), total_steps=200)

@@ -9,7 +9,7 @@ import numpy as np
 
 from experiments.late_collisions import count_late, main
 from shieldkit.config import CI
-from shieldkit.train import train
+from shieldkit.train_command import train
 
 
 def test_late_unsafe_transitions_are_classed_as_first_or_repeated_and_by_the_shield() -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from experiments.overcooked_blocking import main, run_counts
 from shieldkit.config import CI
-from shieldkit.train import train
+from shieldkit.train_command import train
 
 
 def test_the_script_writes_one_row_per_overcooked_run(tmp_path: Path) -> None:

@@ -13,7 +13,7 @@ import pytest
 from experiments import paper_regime
 from experiments.make_report import load_run, smooth
 from shieldkit.config import CI, apply_overrides
-from shieldkit.train import train
+from shieldkit.train_command import train
 
 
 @pytest.fixture(scope="module")
