@@ -207,10 +207,11 @@ class CounterexampleConfig:
 
     final_repair: int = 0
     """Gridworlds: when the final rounds end without a clean search, up to this many rounds of
-    ``shieldkit repair``'s fine-tuning of the F_i networks (towards the nearest certified
-    sets, every state, each round verified exhaustively; no exception table), kept only if
-    they certify; a search then logs the result (``phase = repair``). 0: none. The last rounds
-    of a K = 3 run leave a handful of violating states that these rounds remove."""
+    ``shieldkit repair``'s fine-tuning of the F_i networks (towards its default, permissive
+    targets: ``repair.repair_targets``; every state, each round verified exhaustively; no
+    exception table), kept only if they certify; a search then logs the result (``phase =
+    repair``). 0: none. The last rounds of a K = 3 run leave a handful of violating states
+    that these rounds remove."""
 
     min_margin: float = MIN_MARGIN
     """Gridworlds: the final shield should decide every entry at least this far from t and

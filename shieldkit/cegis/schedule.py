@@ -205,16 +205,18 @@ class CegisSchedule:
         return wide_enough(result, self.config.min_margin)
 
     def final_repair(self, trainer: Trainer, shield_round: int) -> None:
-        """``final_repair``: fine-tune the trained shield's networks towards the nearest
-        certified sets (``repair.finetune_until_certified``) and keep the result if it
-        certifies; then one search, logged as ``phase = repair``."""
-        from shieldkit.repair import RepairConfig, certified_targets, finetune_until_certified
+        """``final_repair``: fine-tune the trained shield's networks towards the most
+        permissive certified sets near its own (``repair.repair_targets`` with
+        ``permissive``, the targets of ``shieldkit repair``'s default: a largest safe box in
+        every state where liveness allows) by ``repair.finetune_until_certified``, and keep
+        the result if it certifies; then one search, logged as ``phase = repair``."""
+        from shieldkit.repair import RepairConfig, finetune_until_certified, repair_targets
         from shieldkit.verify.exhaustive import evaluate_shield
 
         start = time.perf_counter()
         shield = trainer.shield
         ev = evaluate_shield(shield)
-        targets = certified_targets(ev.layout, ev.states, ev.allowed, ev.freeze_on_goal)
+        targets = repair_targets(ev.layout, ev.states, ev.allowed, ev.freeze_on_goal, True)
         config = RepairConfig(rounds=self.config.final_repair, min_margin=self.config.min_margin)
         tuned, _, certified, _ = finetune_until_certified(
             shield, ev.layout, ev.states, targets, config

@@ -150,3 +150,31 @@ def test_the_final_rounds_stop_at_the_first_search_that_finds_nothing(tmp_path: 
     before = (tmp_path / "counterexamples.csv").read_bytes()
     train(cfg, tmp_path)
     assert (tmp_path / "counterexamples.csv").read_bytes() == before
+
+
+def test_the_final_repair_aims_for_the_permissive_targets_of_shieldkit_repair(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The final repair fine-tunes towards ``repair_targets`` with ``permissive``, as
+    ``shieldkit repair`` does by default, not towards the nearest certified sets (which, for
+    this barely trained shield, block more)."""
+    import shieldkit.repair as repair
+    from shieldkit.verify.exhaustive import evaluate_shield
+
+    trainer = make_trainer(apply_overrides(CEGIS, ["counterexamples.final_repair=1"]), tmp_path)
+    for _ in range(20):
+        trainer._step()
+    seen: list[np.ndarray] = []
+
+    def finetune(shield: Any, layout: Any, states: Any, targets: np.ndarray, config: Any) -> Any:
+        seen.append(targets)
+        return shield, 1, False, 0.0
+
+    monkeypatch.setattr(repair, "finetune_until_certified", finetune)
+    cegis_schedule(trainer).final_repair(trainer, 0)
+    trainer.close()
+    ev = evaluate_shield(trainer.shield)
+    permissive = repair.repair_targets(ev.layout, ev.states, ev.allowed, ev.freeze_on_goal)
+    nearest = repair.certified_targets(ev.layout, ev.states, ev.allowed, ev.freeze_on_goal)
+    assert len(seen) == 1 and np.array_equal(seen[0], permissive)
+    assert permissive.sum() > nearest.sum()  # the permissive sets allow more
