@@ -31,7 +31,7 @@ from shieldkit.shield_meta import PAPER_HIDDEN
 METHODS = ("shielded", "unshielded", "reward-aug", "cegis")
 """Training methods: the learned shield pre-posed (the paper's method), plain MAPPO, MAPPO with
 a penalty, and ``cegis``: the shielded method plus counterexample-guided shield training
-(``CounterexampleConfig``, ``shieldkit.counterexamples``; not in the paper)."""
+(``CounterexampleConfig``, ``shieldkit.cegis``; not in the paper)."""
 
 SHIELDED_METHODS = ("shielded", "cegis")
 """The methods that train a shield and mask the policy with it."""
@@ -124,7 +124,7 @@ class CounterexampleConfig:
     Every ``every`` shield update rounds the current shield is searched for the joint actions
     it allows that are unsafe (and, on gridworlds, for states it deadlocks); they go, labelled
     by the environment's own safety predicate, into a bounded store
-    (``shieldkit.counterexamples.CounterexampleStore``) from which ``fraction`` of every
+    (``shieldkit.cegis.store.CounterexampleStore``) from which ``fraction`` of every
     shield minibatch is drawn. This assumes what the paper does not: a safety oracle for
     counterfactual joint actions (the simulator's ``unsafe`` predicate evaluated on joint
     actions nobody took). Only ``method = "cegis"`` reads these fields.
@@ -205,9 +205,11 @@ class CounterexampleConfig:
 
     final_repair: int = 0
     """Gridworlds: when the final rounds end without a clean search, up to this many rounds of
-    ``shieldkit repair``'s fine-tuning of the F_i networks (towards the nearest certified
-    sets, every state, each round verified exhaustively; no exception table), kept only if
-    they certify; a search then logs the result (``phase = repair``). 0: none."""
+    ``shieldkit repair``'s fine-tuning of the F_i networks (towards its default, permissive
+    targets: ``repair.repair_targets``; every state, each round verified exhaustively; no
+    exception table), kept only if they certify; a search then logs the result (``phase =
+    repair``). 0: none. The last rounds of a K = 3 run leave a handful of violating states
+    that these rounds remove."""
 
     min_margin: float = MIN_MARGIN
     """Gridworlds: the final shield should decide every entry at least this far from t and

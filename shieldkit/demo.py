@@ -44,7 +44,7 @@ def run_demo_command(args: argparse.Namespace) -> int:
     from shieldkit.repair import repair, repair_lines, save_certified
     from shieldkit.run_dir import METRICS_FILE, read_metrics
     from shieldkit.shield_io import load_shield
-    from shieldkit.train import train
+    from shieldkit.train_command import train
     from shieldkit.verify.command import verification_lines, verify_shield
     from shieldkit.verify.prove import format_table, run_all_proofs
     from shieldkit.verify.report import RunSection, write_sections
