@@ -227,7 +227,7 @@ def load_policy(path: str | Path) -> tuple[FleetPolicy, int]:
         with safe_open(str(path), framework="pt") as fh:
             raw = (fh.metadata() or {}).get(POLICY_KEY)
             tensors = {k: fh.get_tensor(k) for k in fh.keys()}
-    except (OSError, ValueError) as exc:
+    except Exception as exc:  # safetensors raises its own (Rust) error types.
         raise ShieldFileError(f"{path}: not a readable fleet policy file ({exc})") from None
     if raw is None:
         raise ShieldFileError(f"{path}: not a fleet policy file (no {POLICY_KEY} metadata)")
@@ -625,6 +625,32 @@ class DeployStats:
         return self.stay_only_steps / self.agent_steps if self.agent_steps else 0.0
 
 
+class MaskCache:
+    """H of view codes for a fixed shield, evaluated once per distinct view ever seen (a
+    deployed fleet meets the same few thousand views again and again)."""
+
+    def __init__(self, shield: LocalShield) -> None:
+        self.shield = shield
+        self.codes = np.zeros(0, dtype=np.int64)
+        self.masks = np.zeros((0, 5), dtype=bool)
+
+    def __call__(self, codes: np.ndarray) -> np.ndarray:
+        """``codes`` int64 [B, K] -> bool [B, K, A]."""
+        uniq, inverse = np.unique(codes.ravel(), return_inverse=True)
+        at = np.searchsorted(self.codes, uniq)
+        known = np.zeros(len(uniq), dtype=bool)
+        if len(self.codes):
+            known = self.codes[np.minimum(at, len(self.codes) - 1)] == uniq
+        if not known.all():
+            new = uniq[~known]
+            codes_all = np.concatenate([self.codes, new])
+            masks_all = np.concatenate([self.masks, self.shield.allowed_for_views(new)])
+            order = np.argsort(codes_all)
+            self.codes, self.masks = codes_all[order], masks_all[order]
+            at = np.searchsorted(self.codes, uniq)
+        return self.masks[at][inverse.ravel()].reshape(*codes.shape, -1)
+
+
 def deploy(
     policy: FleetPolicy,
     shield: LocalShield | None,
@@ -654,10 +680,11 @@ def deploy(
     steps = -(-agent_steps // (b * agents))
     stay = np.eye(5, dtype=bool)[STAY]
     collisions = goals = stay_only = 0
+    cache = MaskCache(shield) if shield is not None else None
     t0 = time.perf_counter()
     for _ in range(steps):
-        if shield is not None:
-            mask = _shield_masks(shield, env.local_codes(shield.spec))
+        if shield is not None and cache is not None:
+            mask = cache(env.local_codes(shield.spec))
             stay_only += int((mask == stay).all(-1).sum())
         else:
             mask = np.ones((b, agents, 5), dtype=bool)

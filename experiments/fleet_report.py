@@ -1,0 +1,333 @@
+"""The fleet report (reports/fleet/): shielded MAPPO at K = 32 on the warehouse, deployed.
+
+Two steps, each a subcommand:
+
+- ``evaluate --seed S``: for seed S's shielded and unshielded runs under ``RUNS``, checks
+  the final shield on the training map and on an unseen map (``verify_compositional``; on a
+  map where it fails, a copy repaired there with ``repair_exceptions`` is what is deployed as
+  "shielded"), deploys at K = 32, 100, 300 on both maps (lifelong goals, collisions blocked):
+  the shielded policy inside its certified shield (``--check-steps`` agent-steps: the
+  collision count is a simulation check of the certificate), and for ``--compare-steps``
+  each: the same policy with the shield removed, the unshielded run's policy, the shielded
+  policy inside the hand-written rule ``examples/local_rules/yield_contested_cells.json``;
+  then the statistical liveness audit (``verify.fleet_audit``) of the final shield. Writes
+  ``RUNS/eval-sS.json`` after every deployment, so a cut-short evaluation leaves its part.
+- ``report``: reads the runs' ``summary.json`` and ``metrics.csv`` and the eval files, writes
+  ``reports/fleet/summary.json`` (``summarize``), the figures and the README's tables
+  (``tables``); anything missing is reported "not measured".
+
+    .venv/bin/python -m experiments.fleet_report evaluate --seed 0
+    .venv/bin/python -m experiments.fleet_report report
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+RUNS = Path("runs/fleet")
+"""Where the training runs and the evaluation files live."""
+OUT = Path("reports/fleet")
+"""The report folder."""
+TRAIN_MAP = "warehouse-10-20-10-2-1"
+"""The training map (61 x 129, 3,869 free cells)."""
+UNSEEN_MAP = "warehouse-8-16-8-2-1"
+"""A generated warehouse the runs never saw (49 x 91, 2,411 free cells)."""
+FLEET_SIZES = (32, 100, 300)
+"""K at deployment."""
+SEEDS = (0, 1, 2)
+"""Training seeds."""
+RULE = Path("examples/local_rules/yield_contested_cells.json")
+"""The hand-written certified local rule."""
+VARIANTS = ("shielded", "shield_removed", "unshielded", "rule")
+"""What is deployed: the shielded run's policy in its shield, the same policy with no
+shield, the unshielded run's policy, the shielded run's policy in the hand-written rule."""
+
+
+def _write(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def evaluate(
+    seed: int,
+    runs: Path = RUNS,
+    check_steps: int = 1_000_000,
+    compare_steps: int = 200_000,
+    audit_episodes: int = 20,
+    audit_steps: int = 1000,
+    sizes: tuple[int, ...] = FLEET_SIZES,
+    maps: tuple[str, ...] = (TRAIN_MAP, UNSEEN_MAP),
+) -> dict[str, Any]:
+    """The ``evaluate`` step of seed ``seed`` (module docstring); returns what it wrote."""
+    import torch
+
+    from shieldkit.envs.maps import load_map
+    from shieldkit.fleet_train import deploy, load_policy
+    from shieldkit.local_learning import repair_exceptions
+    from shieldkit.local_shield import load_local_table
+    from shieldkit.shield_io import load_shield
+    from shieldkit.verify.compositional import map_layout, verify_compositional
+    from shieldkit.verify.fleet_audit import audit_fleet
+
+    torch.set_num_threads(1)
+    shielded_dir, unshielded_dir = runs / f"shielded-s{seed}", runs / f"unshielded-s{seed}"
+    policy, radius = load_policy(shielded_dir / "policy.safetensors")
+    plain, _ = load_policy(unshielded_dir / "policy.safetensors")
+    rule = load_local_table(RULE)
+    out: dict[str, Any] = {"seed": seed, "maps": {}, "deploy": [], "audit": None}
+    path = runs / f"eval-s{seed}.json"
+    for map_name in maps:
+        shield: Any = load_shield(shielded_dir / "shield.safetensors")
+        t0 = time.perf_counter()
+        check = verify_compositional(
+            shield, map_layout(map_name), freeze_on_goal=True, max_listed=0
+        )
+        entry: dict[str, Any] = {
+            "certified": check.certified,
+            "violations": len(check.patterns),
+            "check_seconds": time.perf_counter() - t0,
+            "repaired_here": False,
+        }
+        if not check.certified:
+            repair_exceptions(shield, [map_layout(map_name)], True)
+            again = verify_compositional(
+                shield, map_layout(map_name), freeze_on_goal=True, max_listed=0
+            )
+            entry.update(repaired_here=True, certified_after_repair=again.certified)
+        out["maps"][map_name] = entry
+        for k in sizes:
+            runs_of = (
+                ("shielded", policy, shield, check_steps),
+                ("shield_removed", policy, None, compare_steps),
+                ("unshielded", plain, None, compare_steps),
+                ("rule", policy, rule, compare_steps),
+            )
+            for variant, pol, sh, steps in runs_of:
+                d = deploy(pol, sh, map_name, k, steps, seed=1000 + seed, obs_radius=radius)
+                out["deploy"].append(
+                    {
+                        "map": map_name,
+                        "agents": k,
+                        "variant": variant,
+                        "agent_steps": d.agent_steps,
+                        "collisions": d.collisions,
+                        "goals": d.goals,
+                        "throughput": d.throughput,
+                        "stay_only_share": d.stay_only_share,
+                        "seconds": d.seconds,
+                    }
+                )
+                _write(path, out)
+    final: Any = load_shield(shielded_dir / "shield.safetensors")
+    audit = audit_fleet(final, load_map(TRAIN_MAP), 32, audit_episodes, audit_steps, seed)
+    out["audit"] = audit.to_json()
+    _write(path, out)
+    return out
+
+
+def _read_metrics(path: Path) -> list[dict[str, float]]:
+    if not path.is_file():
+        return []
+    with path.open() as fh:
+        return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(fh)]
+
+
+def summarize(runs: Path = RUNS) -> dict[str, Any]:
+    """The report's numbers from the run and eval files under ``runs`` (missing ones are
+    left out and listed in ``not_measured``)."""
+    summary: dict[str, Any] = {"training": {}, "deploy": [], "maps": {}, "audit": {}}
+    missing: list[str] = []
+    for seed in SEEDS:
+        for mode in ("shielded", "unshielded"):
+            name = f"{mode}-s{seed}"
+            f = runs / name / "summary.json"
+            if not f.is_file():
+                missing.append(f"training run {name}")
+                continue
+            s = json.loads(f.read_text())
+            summary["training"][name] = {
+                "agent_steps": s["agent_steps"],
+                "train_seconds": s["train_seconds"],
+                "agent_steps_per_second": s["agent_steps_per_second"],
+                "phases": s["phases"],
+                "peak_share": s.get("peak_share"),
+                "matmul_peak_flops": s.get("matmul_peak_flops"),
+                "final_goals_per_agent_1000": s["final"].get("goals_per_agent_1000"),
+                "certification": s.get("certification") or None,
+            }
+        ev = runs / f"eval-s{seed}.json"
+        if not ev.is_file():
+            missing.append(f"evaluation of seed {seed}")
+            continue
+        e = json.loads(ev.read_text())
+        for row in e["deploy"]:
+            summary["deploy"].append({"seed": seed, **row})
+        summary["maps"][str(seed)] = e["maps"]
+        if e.get("audit"):
+            a = e["audit"]
+            summary["audit"][str(seed)] = {
+                k: a[k]
+                for k in ("agents", "episodes", "steps", "success", "deadlocks", "unsafe_steps")
+            }
+            summary["audit"][str(seed)]["deadlocks"] = {"episodes": a["deadlocks"]["episodes"]}
+        else:
+            missing.append(f"liveness audit of seed {seed}")
+    summary["not_measured"] = missing
+    return summary
+
+
+def aggregate(deploy: list[dict[str, Any]]) -> dict[tuple[str, int, str], dict[str, float]]:
+    """Per (map, K, variant): seeds, summed agent-steps and collisions, mean throughput and
+    stay-only share over the seeds."""
+    groups: dict[tuple[str, int, str], list[dict[str, Any]]] = {}
+    for row in deploy:
+        groups.setdefault((row["map"], int(row["agents"]), row["variant"]), []).append(row)
+    out = {}
+    for key, rows in groups.items():
+        n = len(rows)
+        out[key] = {
+            "seeds": n,
+            "agent_steps": sum(r["agent_steps"] for r in rows),
+            "min_agent_steps": min(r["agent_steps"] for r in rows),
+            "collisions": sum(r["collisions"] for r in rows),
+            "throughput": sum(r["throughput"] for r in rows) / n,
+            "stay_only_share": sum(r["stay_only_share"] for r in rows) / n,
+        }
+    return out
+
+
+def tables(summary: dict[str, Any]) -> str:
+    """The README's markdown tables of ``summary``."""
+    lines = [
+        "| map | K | variant | seeds | agent-steps (per seed) | collisions (all seeds) | "
+        "goals / agent / 1,000 steps | stay-only share |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    agg = aggregate(summary["deploy"])
+    for (m, k, v), a in sorted(
+        agg.items(), key=lambda kv: (kv[0][0], kv[0][1], VARIANTS.index(kv[0][2]))
+    ):
+        lines.append(
+            f"| {m} | {k} | {v} | {a['seeds']} | {a['min_agent_steps']:,} | {a['collisions']:,} "
+            f"| {a['throughput']:.3f} | {a['stay_only_share']:.4f} |"
+        )
+    lines += [
+        "",
+        "| run | agent-steps | train s | agent-steps/s | rollout s | shield s | MAPPO s | "
+        "certify s | shield % of peak | MAPPO % of peak | certified | exceptions |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, t in sorted(summary["training"].items()):
+        p, share = t["phases"], t.get("peak_share") or {}
+        cert = t.get("certification") or {}
+
+        def pct(x: float | None) -> str:
+            return "n/a" if x is None else f"{100 * x:.1f}"
+
+        lines.append(
+            f"| {name} | {t['agent_steps']:,} | {t['train_seconds']:.0f} | "
+            f"{t['agent_steps_per_second']:,.0f} | {p['rollout']:.0f} | {p['shield_update']:.0f} | "
+            f"{p['mappo_update']:.0f} | {p['certify']:.0f} | {pct(share.get('shield_update'))} | "
+            f"{pct(share.get('mappo_update'))} | {cert.get('certified', 'n/a')} | "
+            f"{cert.get('exceptions', 'n/a')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def figures(summary: dict[str, Any], runs: Path, out: Path) -> list[Path]:
+    """``throughput.png`` (goals per agent per 1,000 steps by variant and K, training map)
+    and ``training.png`` (the runs' curves); matplotlib imported here."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    agg = aggregate(summary["deploy"])
+    if agg:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+        for ax, m in zip(axes, (TRAIN_MAP, UNSEEN_MAP), strict=True):
+            for n, v in enumerate(VARIANTS):
+                xs = [i + 0.2 * n for i, k in enumerate(FLEET_SIZES) if (m, k, v) in agg]
+                ys = [agg[m, k, v]["throughput"] for k in FLEET_SIZES if (m, k, v) in agg]
+                ax.bar(xs, ys, width=0.2, label=v)
+            ax.set_xticks(
+                [i + 0.3 for i in range(len(FLEET_SIZES))], [f"K={k}" for k in FLEET_SIZES]
+            )
+            ax.set_title(m)
+        axes[0].set_ylabel("goals / agent / 1,000 steps")
+        axes[0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "throughput.png", dpi=110)
+        plt.close(fig)
+        written.append(out / "throughput.png")
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+    for seed in SEEDS:
+        for mode, style in (("shielded", "-"), ("unshielded", "--")):
+            rows = _read_metrics(runs / f"{mode}-s{seed}" / "metrics.csv")
+            if not rows:
+                continue
+            x = [r["agent_steps"] for r in rows]
+            axes[0].plot(
+                x, [r["goals_per_agent_1000"] for r in rows], style, label=f"{mode} s{seed}"
+            )
+            axes[1].plot(x, [r["collisions_per_agent_1000"] for r in rows], style)
+    axes[0].set_ylabel("goals / agent / 1,000 steps")
+    axes[1].set_ylabel("collisions / agent / 1,000 steps")
+    for ax in axes:
+        ax.set_xlabel("agent-steps")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "training.png", dpi=110)
+    plt.close(fig)
+    written.append(out / "training.png")
+    return written
+
+
+def report(runs: Path = RUNS, out: Path = OUT) -> dict[str, Any]:
+    """The ``report`` step: ``summary.json``, the figures and ``tables.md`` in ``out``."""
+    summary = summarize(runs)
+    figures(summary, runs, out)
+    (out / "tables.md").write_text(tables(summary))
+    _write(out / "summary.json", summary)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``evaluate`` or ``report`` (module docstring)."""
+    p = argparse.ArgumentParser(description="the fleet report")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("evaluate")
+    e.add_argument("--seed", type=int, required=True)
+    e.add_argument("--runs", type=Path, default=RUNS)
+    e.add_argument("--check-steps", type=int, default=1_000_000)
+    e.add_argument("--compare-steps", type=int, default=200_000)
+    e.add_argument("--audit-episodes", type=int, default=20)
+    r = sub.add_parser("report")
+    r.add_argument("--runs", type=Path, default=RUNS)
+    r.add_argument("--out", type=Path, default=OUT)
+    args = p.parse_args(argv)
+    try:
+        if args.cmd == "evaluate":
+            evaluate(
+                args.seed, args.runs, args.check_steps, args.compare_steps, args.audit_episodes
+            )
+        else:
+            report(args.runs, args.out)
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
