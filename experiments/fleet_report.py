@@ -12,9 +12,12 @@ Two steps, each a subcommand:
   policy inside the hand-written rule ``examples/local_rules/yield_contested_cells.json``;
   then the statistical liveness audit (``verify.fleet_audit``) of the final shield. Writes
   ``RUNS/eval-sS.json`` after every deployment, so a cut-short evaluation leaves its part.
+- ``share``: the share of matmul peak of one MAPPO and one shield update step at the runs'
+  shapes, the peak measured around them in the same process (``update_share``); writes
+  ``RUNS/update_share.json``.
 - ``report``: reads the runs' ``summary.json`` and ``metrics.csv`` and the eval files, writes
-  ``reports/fleet/summary.json`` (``summarize``), the figures and the README's tables
-  (``tables``); anything missing is reported "not measured".
+  ``reports/fleet/summary.json`` (``summarize``) and the figures, and prints the README's
+  tables (``tables``); anything missing is listed in ``not_measured``.
 
     .venv/bin/python -m experiments.fleet_report evaluate --seed 0
     .venv/bin/python -m experiments.fleet_report report
@@ -133,6 +136,87 @@ def evaluate(
     return out
 
 
+def update_share(reps: int = 5) -> dict[str, float]:
+    """The share of float32 matmul peak that one MAPPO update step and one shield update step
+    reach, at the report's shapes (2,560 agent rows of the 367-value window through 128-128
+    actor and critic; 4,096 pair rows through the 128-128 shield), each timed between two
+    peak measurements in this process, so both sides of the ratio see the same load."""
+    import numpy as np
+    import torch
+
+    from shieldkit.envs.local_view import ViewSpec
+    from shieldkit.fleet_mappo import AgentBatch, FleetMappoConfig, FleetPolicy, policy_loss
+    from shieldkit.fleet_train import PairReplay, _mlp_flops, matmul_peak, shield_step
+    from shieldkit.local_shield import LearnedLocalShield
+    from shieldkit.nets import adam
+
+    torch.set_num_threads(1)
+    cfg = FleetMappoConfig()
+    rows = 8 * 10 * 32
+    policy = FleetPolicy(367, 5, (128, 128))
+    opt = adam(policy.parameters(), 1e-4)
+    mask = torch.ones(rows, 5, dtype=torch.bool)
+    batch = AgentBatch(
+        torch.randint(0, 2, (rows, 367), dtype=torch.uint8),
+        torch.randint(0, 5, (rows,)),
+        mask,
+        torch.full((rows,), -1.6),
+        torch.randn(rows),
+        torch.randn(rows),
+    )
+    shield = LearnedLocalShield(ViewSpec(()), (128, 128), seed=0)
+    s_opt = adam(shield.net.parameters(), 1e-4)
+    rng = np.random.default_rng(0)
+    replay = PairReplay(100_000)
+    codes = rng.integers(0, 3**12, 100_000)
+    partner = np.where(rng.random(100_000) < 0.3, rng.integers(0, 3**12, 100_000), -1)
+    replay.add(
+        codes,
+        rng.integers(0, 5, 100_000),
+        partner,
+        rng.integers(0, 5, 100_000),
+        rng.random(100_000) < 0.05,
+    )
+    peaks = [matmul_peak(1024, 1.0)]
+
+    def timed(fn: Any) -> float:
+        fn()
+        best = float("inf")
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t0)
+        return best
+
+    def mappo() -> None:
+        loss, _ = policy_loss(policy, batch, cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    views = [0]
+
+    def shield_once() -> None:
+        views[0] = shield_step(shield, s_opt, replay, replay.sample(rng, 4096), cfg)[2]
+
+    t_mappo = timed(mappo)
+    peaks.append(matmul_peak(1024, 1.0))
+    t_shield = timed(shield_once)
+    peaks.append(matmul_peak(1024, 1.0))
+    peak = max(peaks)
+    f_mappo = policy.matmul_flops(rows)[1]
+    f_shield = 3 * _mlp_flops(shield.net, views[0])
+    return {
+        "matmul_peak_flops": peak,
+        "mappo_step_seconds": t_mappo,
+        "mappo_step_flops": f_mappo,
+        "mappo_share": f_mappo / t_mappo / peak,
+        "shield_step_seconds": t_shield,
+        "shield_step_flops": f_shield,
+        "shield_share": f_shield / t_shield / peak,
+    }
+
+
 def _read_metrics(path: Path) -> list[dict[str, float]]:
     if not path.is_file():
         return []
@@ -180,6 +264,11 @@ def summarize(runs: Path = RUNS) -> dict[str, Any]:
             summary["audit"][str(seed)]["deadlocks"] = {"episodes": a["deadlocks"]["episodes"]}
         else:
             missing.append(f"liveness audit of seed {seed}")
+    share = runs / "update_share.json"
+    if share.is_file():
+        summary["update_share"] = json.loads(share.read_text())
+    else:
+        missing.append("share of matmul peak in the update steps")
     summary["not_measured"] = missing
     return summary
 
@@ -294,11 +383,12 @@ def figures(summary: dict[str, Any], runs: Path, out: Path) -> list[Path]:
 
 
 def report(runs: Path = RUNS, out: Path = OUT) -> dict[str, Any]:
-    """The ``report`` step: ``summary.json``, the figures and ``tables.md`` in ``out``."""
+    """The ``report`` step: ``summary.json`` and the figures in ``out``; prints ``tables``
+    (the README's two measured tables)."""
     summary = summarize(runs)
     figures(summary, runs, out)
-    (out / "tables.md").write_text(tables(summary))
     _write(out / "summary.json", summary)
+    print(tables(summary), end="")
     return summary
 
 
@@ -312,6 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--check-steps", type=int, default=1_000_000)
     e.add_argument("--compare-steps", type=int, default=200_000)
     e.add_argument("--audit-episodes", type=int, default=20)
+    sh = sub.add_parser("share")
+    sh.add_argument("--runs", type=Path, default=RUNS)
     r = sub.add_parser("report")
     r.add_argument("--runs", type=Path, default=RUNS)
     r.add_argument("--out", type=Path, default=OUT)

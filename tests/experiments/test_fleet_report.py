@@ -1,0 +1,89 @@
+"""experiments/fleet_report.py: the summary, tables and figures from run and eval files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from experiments.fleet_report import TRAIN_MAP, aggregate, figures, main, summarize, tables
+
+
+def _fake_runs(root: Path, seeds: tuple[int, ...]) -> None:
+    """Run summaries and eval files as the trainer and ``evaluate`` write them."""
+    for seed in seeds:
+        for mode in ("shielded", "unshielded"):
+            d = root / f"{mode}-s{seed}"
+            d.mkdir(parents=True)
+            cert = {"certified": True, "exceptions": 5} if mode == "shielded" else {}
+            phases = {"rollout": 3.0, "shield_update": 1.0, "mappo_update": 2.0, "certify": 4.0}
+            (d / "summary.json").write_text(
+                json.dumps(
+                    {
+                        "agent_steps": 1000,
+                        "train_seconds": 6.0,
+                        "agent_steps_per_second": 166.0,
+                        "phases": phases,
+                        "peak_share": {"shield_update": 0.5, "mappo_update": 0.25},
+                        "final": {"goals_per_agent_1000": 0.1},
+                        "certification": cert,
+                    }
+                )
+            )
+            (d / "metrics.csv").write_text(
+                "round,agent_steps,goals_per_agent_1000,collisions_per_agent_1000\n0,500,0.1,2\n"
+                "1,1000,0.2,1\n"
+            )
+        rows = [
+            {"map": TRAIN_MAP, "agents": 32, "variant": v, "agent_steps": 100, "collisions": c,
+             "goals": 2 + seed, "throughput": 20.0 + 10 * seed, "stay_only_share": 0.5 * (v == "shielded"),
+             "seconds": 1.0}
+            for v, c in (("shielded", 0), ("unshielded", 7))
+        ]  # fmt: skip
+        (root / f"eval-s{seed}.json").write_text(
+            json.dumps({"seed": seed, "maps": {TRAIN_MAP: {"certified": True}}, "deploy": rows,
+                        "audit": None})
+        )  # fmt: skip
+
+
+def test_the_summary_aggregates_seeds_and_lists_what_is_missing(tmp_path: Path) -> None:
+    _fake_runs(tmp_path, (0, 1))
+    s = summarize(tmp_path)
+    agg = aggregate(s["deploy"])
+    assert agg[TRAIN_MAP, 32, "unshielded"]["collisions"] == 14
+    assert agg[TRAIN_MAP, 32, "shielded"]["throughput"] == pytest.approx(25.0)
+    assert agg[TRAIN_MAP, 32, "shielded"]["seeds"] == 2
+    assert "training run shielded-s2" in s["not_measured"]
+    assert "liveness audit of seed 0" in s["not_measured"]
+    assert "share of matmul peak in the update steps" in s["not_measured"]
+    text = tables(s)
+    assert "| shielded-s0 | 1,000 |" in text and "| 50.0 | 25.0 | True | 5 |" in text
+
+
+def test_the_report_writes_its_summary_and_both_figures(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs, out = tmp_path / "runs", tmp_path / "out"
+    _fake_runs(runs, (0,))
+    assert main(["report", "--runs", str(runs), "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["deploy"]
+    assert (out / "throughput.png").stat().st_size > 0
+    assert (out / "training.png").stat().st_size > 0
+    assert "| warehouse-10-20-10-2-1 | 32 | shielded |" in capsys.readouterr().out
+
+
+def test_figures_without_deployments_still_draw_the_training_curves(tmp_path: Path) -> None:
+    _fake_runs(tmp_path / "r", (0,))
+    s = summarize(tmp_path / "r")
+    s["deploy"] = []
+    written = figures(s, tmp_path / "r", tmp_path / "o")
+    assert [p.name for p in written] == ["training.png"]
+
+
+def test_evaluating_a_seed_without_runs_exits_2_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["evaluate", "--seed", "0", "--runs", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ")

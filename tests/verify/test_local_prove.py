@@ -1,0 +1,35 @@
+"""z3 proofs of the fleet trainer's guarantees, and the locality lemma against the env."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from shieldkit.envs.fleet import unsafe
+from shieldkit.verify.local_prove import run_local_proofs
+
+
+def test_every_fleet_guarantee_is_proved_by_z3() -> None:
+    results = run_local_proofs()
+    assert len(results) == 9
+    assert all(r.holds and r.result == "proved" for r in results), [
+        (r.statement, r.result) for r in results if not r.holds
+    ]
+
+
+def test_the_envs_colliding_pairs_are_all_within_distance_two() -> None:
+    # The lemma's premise is the env's rule: check it on every pair of cells of an open 5x5
+    # floor and every pair of actions.
+    walls = np.zeros((5, 5), dtype=bool)
+    cells = list(itertools.product(range(5), range(5)))
+    far = 0
+    for p, q in itertools.combinations(cells, 2):
+        pos = np.array([[p, q]] * 25)
+        acts = np.array(list(itertools.product(range(5), range(5))))
+        hit = unsafe(pos, acts, np.zeros((25, 2), bool), walls).unsafe
+        d = abs(p[0] - q[0]) + abs(p[1] - q[1])
+        if hit.any():
+            assert 1 <= d <= 2
+        far += d > 2
+    assert far > 0
