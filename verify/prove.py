@@ -8,6 +8,10 @@ reports that z3 finds it.
 
 What is proved, and in which arithmetic:
 
+- The fleet trainer's guarantees (``shieldkit.fleet_mappo``; docs/design.md, "Shielded MAPPO
+  at fleet scale"): locality (integers), the pair mixing min(F_i, F_j) is IGS, and pairwise
+  Theorem 1 (reals, K = 2..8); see ``prove_locality``.
+
 - Theorem 2 (the mixing F = max(D, min_i F_i) satisfies IGS), over the reals, K = 1..8.
 - Theorem 1 (IGS of the safety indicator implies constraint (1)), over the reals, K = 1..8,
   for one state and one joint action (the constraint is pointwise in (s, a)).
@@ -47,6 +51,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import z3
@@ -364,6 +369,65 @@ def prove_log_space_normalisation(actions: int, threshold: float = THRESHOLD) ->
     return _prove(f"float32: exp(min(l - l_top, 0)) keeps (2) end to end, A={actions}", build)
 
 
+# -- the fleet trainer (shieldkit.fleet_mappo) --------------------------------------------
+def _next_cell(s: z3.Solver, name: str, row: z3.ArithRef, col: z3.ArithRef) -> tuple[Any, Any]:
+    """A next cell of (row, col): itself or one of its 4 neighbours."""
+    dr, dc = z3.Int(f"dr_{name}"), z3.Int(f"dc_{name}")
+    s.add(z3.Or([z3.And(dr == a, dc == b) for a, b in ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))]))
+    return row + dr, col + dc
+
+
+def prove_locality() -> ProofResult:
+    """Locality: a same-next-cell or swap collision of two agents on distinct cells implies
+    1 <= |p - q|_1 <= 2 (integers; any walls, any freezing)."""
+
+    def build(s: z3.Solver) -> None:
+        pr, pc, qr, qc = z3.Ints("pr pc qr qc")
+        npr, npc = _next_cell(s, "p", pr, pc)
+        nqr, nqc = _next_cell(s, "q", qr, qc)
+        s.add(z3.Or(pr != qr, pc != qc))
+        same = z3.And(npr == nqr, npc == nqc)
+        swap = z3.And(npr == qr, npc == qc, nqr == pr, nqc == pc)
+        dist = z3.If(pr >= qr, pr - qr, qr - pr) + z3.If(pc >= qc, pc - qc, qc - pc)
+        s.add(z3.Or(same, swap), dist > 2)
+
+    return _prove("Locality: a colliding pair is within Manhattan distance 2 (integers)", build)
+
+
+def prove_pairwise_theorem1(agents: int) -> ProofResult:
+    """Pairwise Theorem 1 for ``agents`` agents: IGS of every pair's indicator and every
+    F_i > t imply that no pair is unsafe. Negation: all of that and some U_ij."""
+
+    def build(s: z3.Solver) -> None:
+        f = [z3.Real(f"F_{i}") for i in range(agents)]
+        t = z3.Real("t")
+        s.add(t > 0, t < 1, *[z3.And(fi >= 0, fi <= 1) for fi in f])
+        unsafe = []
+        for i in range(agents):
+            for j in range(i + 1, agents):
+                u = z3.Bool(f"U_{i}_{j}")
+                unsafe.append(u)
+                indicator = z3.If(u, z3.RealVal(0), z3.RealVal(1))
+                s.add(_real_min([f[i], f[j]]) <= indicator)
+        s.add(*[fi > t for fi in f], z3.Or(*unsafe))
+
+    return _prove(
+        f"Pairwise Theorem 1: pair IGS => no unsafe pair in H_1 x ... x H_K, K={agents} (reals)",
+        build,
+    )
+
+
+def prove_pair_mixing_igs() -> ProofResult:
+    """min(F_i, F_j) satisfies IGS for the pair: never F_i > F_ij and F_j > F_ij."""
+
+    def build(s: z3.Solver) -> None:
+        fi, fj = z3.Reals("F_i F_j")
+        m = _real_min([fi, fj])
+        s.add(fi > m, fj > m)
+
+    return _prove("Pair mixing min(F_i, F_j) satisfies IGS (reals)", build)
+
+
 def run_all_proofs(
     naive_actions: int = 5, direct_actions: Sequence[int] = (2, 5)
 ) -> list[ProofResult]:
@@ -384,6 +448,8 @@ def run_all_proofs(
     ]
     results += [prove_lemma_composition(a) for a in range(2, 11)]
     results += [prove_log_space_normalisation(a) for a in direct_actions]
+    results += [prove_locality(), prove_pair_mixing_igs()]
+    results += [prove_pairwise_theorem1(k) for k in range(2, 9)]
     return results
 
 

@@ -1,4 +1,4 @@
-"""z3 proofs of the fleet trainer's guarantees, and the locality lemma against the env."""
+"""z3 proofs of the fleet trainer's guarantees (in ``shieldkit prove``), and the locality lemma against the env."""
 
 from __future__ import annotations
 
@@ -7,12 +7,19 @@ import itertools
 import numpy as np
 
 from shieldkit.envs.fleet import unsafe
-from shieldkit.verify.local_prove import run_local_proofs
+from shieldkit.verify.prove import (
+    prove_locality,
+    prove_pair_mixing_igs,
+    prove_pairwise_theorem1,
+    run_all_proofs,
+)
 
 
-def test_every_fleet_guarantee_is_proved_by_z3() -> None:
-    results = run_local_proofs()
-    assert len(results) == 9
+def test_every_fleet_guarantee_is_proved_by_z3_and_listed_by_shieldkit_prove() -> None:
+    results = [prove_locality(), prove_pair_mixing_igs()]
+    results += [prove_pairwise_theorem1(k) for k in range(2, 9)]
+    listed = {r.statement for r in run_all_proofs(naive_actions=2, direct_actions=())}
+    assert {r.statement for r in results} <= listed
     assert all(r.holds and r.result == "proved" for r in results), [
         (r.statement, r.result) for r in results if not r.holds
     ]
