@@ -12,6 +12,8 @@ Two steps, each a subcommand:
   policy inside the hand-written rule ``examples/local_rules/yield_contested_cells.json``;
   then the statistical liveness audit (``verify.fleet_audit``) of the final shield. Writes
   ``RUNS/eval-sS.json`` after every deployment, so a cut-short evaluation leaves its part.
+- ``random-walk``: the uniform random policy's throughput at K = 32 on both maps
+  (``random_walk``), ``RUNS/random_walk.json``.
 - ``share``: the share of matmul peak of one MAPPO and one shield update step at the runs'
   shapes, the peak measured around them in the same process (``update_share``); writes
   ``RUNS/update_share.json``.
@@ -28,6 +30,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -217,6 +220,27 @@ def update_share(reps: int = 5) -> dict[str, float]:
     }
 
 
+def random_walk(agent_steps: int = 600_000, agents: int = 32, seed: int = 7) -> dict[str, Any]:
+    """Goals per agent per 1,000 steps of the uniform random policy (a policy whose logits are
+    all 0), no shield, on both maps: the level an untrained fleet reaches."""
+    import torch
+
+    from shieldkit.fleet_mappo import FleetPolicy
+    from shieldkit.fleet_train import deploy
+
+    torch.set_num_threads(1)
+    policy = FleetPolicy(367, 5, (8,))
+    with torch.no_grad():
+        for param in policy.actor[-1].parameters():
+            param.zero_()
+    out = {}
+    for m in (TRAIN_MAP, UNSEEN_MAP):
+        d = deploy(policy, None, m, agents, agent_steps, seed=seed)
+        out[m] = {"agents": agents, "agent_steps": d.agent_steps, "goals": d.goals,
+                  "throughput": d.throughput}  # fmt: skip
+    return out
+
+
 def _read_metrics(path: Path) -> list[dict[str, float]]:
     if not path.is_file():
         return []
@@ -264,6 +288,11 @@ def summarize(runs: Path = RUNS) -> dict[str, Any]:
             summary["audit"][str(seed)]["deadlocks"] = {"episodes": a["deadlocks"]["episodes"]}
         else:
             missing.append(f"liveness audit of seed {seed}")
+    walk = runs / "random_walk.json"
+    if walk.is_file():
+        summary["random_walk"] = json.loads(walk.read_text())
+    else:
+        missing.append("the uniform random policy's throughput")
     share = runs / "update_share.json"
     if share.is_file():
         summary["update_share"] = json.loads(share.read_text())
@@ -402,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--check-steps", type=int, default=1_000_000)
     e.add_argument("--compare-steps", type=int, default=200_000)
     e.add_argument("--audit-episodes", type=int, default=20)
+    w = sub.add_parser("random-walk")
+    w.add_argument("--runs", type=Path, default=RUNS)
     sh = sub.add_parser("share")
     sh.add_argument("--runs", type=Path, default=RUNS)
     r = sub.add_parser("report")
@@ -413,6 +444,10 @@ def main(argv: list[str] | None = None) -> int:
             evaluate(
                 args.seed, args.runs, args.check_steps, args.compare_steps, args.audit_episodes
             )
+        elif args.cmd == "random-walk":
+            _write(args.runs / "random_walk.json", random_walk())
+        elif args.cmd == "share":
+            _write(args.runs / "update_share.json", {**update_share(), "load": os.getloadavg()[0]})
         else:
             report(args.runs, args.out)
     except (OSError, ValueError) as exc:

@@ -57,6 +57,7 @@ def test_the_summary_aggregates_seeds_and_lists_what_is_missing(tmp_path: Path) 
     assert "training run shielded-s2" in s["not_measured"]
     assert "liveness audit of seed 0" in s["not_measured"]
     assert "share of matmul peak in the update steps" in s["not_measured"]
+    assert "the uniform random policy's throughput" in s["not_measured"]
     text = tables(s)
     assert "| shielded-s0 | 1,000 |" in text and "| 50.0 | 25.0 | True | 5 |" in text
 
@@ -87,3 +88,25 @@ def test_evaluating_a_seed_without_runs_exits_2_with_one_line(
     assert main(["evaluate", "--seed", "0", "--runs", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ")
+
+
+def test_the_uniform_random_policy_baseline_counts_goals_on_both_maps() -> None:
+    from experiments.fleet_report import UNSEEN_MAP, random_walk
+
+    out = random_walk(agent_steps=2000, agents=4, seed=1)
+    assert set(out) == {TRAIN_MAP, UNSEEN_MAP}
+    for row in out.values():
+        assert row["agent_steps"] >= 2000
+        assert row["throughput"] == pytest.approx(1000 * row["goals"] / row["agent_steps"])
+
+
+def test_the_update_share_is_a_fraction_of_a_peak_measured_alongside() -> None:
+    from experiments.fleet_report import update_share
+
+    out = update_share(reps=1)
+    assert out["matmul_peak_flops"] > 0
+    assert 0 < out["mappo_share"] and 0 < out["shield_share"]
+    assert (
+        out["mappo_step_flops"]
+        == 2 * 3 * 2560 * 2 * (367 * 128 + 128 * 128) + 3 * 2 * 2560 * 128 * 6
+    )
