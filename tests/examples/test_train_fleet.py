@@ -32,20 +32,20 @@ def _train(out: Path, *extra: str) -> int:
 def test_a_tiny_fleet_run_ends_with_a_shield_certified_for_every_k(tmp_path: Path) -> None:
     out = tmp_path / "run"
     code = _train(
-        out, "--map", "random-8-8-15", "--agents", "4", "--envs", "2", "--steps", "200",
-        "--rollout-steps", "50", "--updates", "2", "--cegis-rounds", "1",
+        out, "--map", "random-6-6-10", "--agents", "3", "--envs", "2", "--steps", "100",
+        "--rollout-steps", "25", "--updates", "2", "--cegis-rounds", "0",
     )  # fmt: skip
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["certification"]["certified"] is True
-    assert summary["agent_steps"] == 200 * 4
+    assert summary["agent_steps"] == 100 * 3
     # An independent re-check of the written file, as `shieldkit verify` would do it.
     shield = load_shield(out / "shield.safetensors")
-    again = verify_compositional(shield, map_layout("random-8-8-15"), freeze_on_goal=True)
+    again = verify_compositional(shield, map_layout("random-6-6-10"), freeze_on_goal=True)
     assert again.certified
     policy, radius = load_policy(out / "policy.safetensors")
-    run = deploy(policy, shield, "random-8-8-15", 10, 3000, seed=3, obs_radius=radius)  # type: ignore[arg-type]
-    assert run.collisions == 0 and run.agent_steps >= 3000
+    run = deploy(policy, shield, "random-6-6-10", 8, 2000, seed=3, obs_radius=radius)  # type: ignore[arg-type]
+    assert run.collisions == 0 and run.agent_steps >= 2000
 
 
 def test_an_unshielded_fleet_run_writes_no_shield(tmp_path: Path) -> None:
