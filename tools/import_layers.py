@@ -24,7 +24,12 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("verify", ("shieldkit.verify", "shieldkit.export")),
     (
         "learning from verification",
-        ("shieldkit.cegis", "shieldkit.repair", "shieldkit.local_learning"),
+        (
+            "shieldkit.cegis",
+            "shieldkit.repair",
+            "shieldkit.local_learning",
+            "shieldkit.fleet_train",
+        ),
     ),
     ("commands", ("shieldkit.train_command", "shieldkit.demo", "shieldkit.sweep")),
     ("cli", ("shieldkit.cli",)),
