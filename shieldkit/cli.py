@@ -22,7 +22,7 @@ from shieldkit.contract import (
     EXIT_OK,
     MIN_MARGIN,
 )
-from shieldkit.errors import guarded
+from shieldkit.errors import ShieldkitError, guarded
 
 DESCRIPTION = (
     "Learn decentralized safety shields for multi-agent RL, train MAPPO under them, and "
@@ -156,9 +156,33 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from shieldkit.demo import run_demo_command
+    fleet_only = [
+        flag
+        for flag, value in (
+            ("--floor", args.floor),
+            ("--robots", args.robots),
+            ("--floor-steps", args.floor_steps),
+            ("--seed", args.seed),
+        )
+        if value is not None
+    ]
+    if not args.fleet:
+        if fleet_only:
+            raise ShieldkitError(f"{fleet_only[0]} is an option of shieldkit demo --fleet")
+        if args.out is None:
+            args.out = "runs/demo"
+        from shieldkit.demo import run_demo_command
 
-    return run_demo_command(args)
+        return run_demo_command(args)
+    if args.steps is not None:
+        raise ShieldkitError(
+            "--steps is the training length of the ISR demo; with --fleet give --floor-steps"
+        )
+    if args.out is None:
+        args.out = "runs/demo-fleet"
+    from shieldkit.fleet_demo import run_fleet_demo_command
+
+    return run_fleet_demo_command(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -486,13 +510,41 @@ def build_parser() -> argparse.ArgumentParser:
         _cmd_demo,
         "the main job on ISR: train a shielded run, then verify, repair, prove and report",
     )
-    p.add_argument("--out", default="runs/demo", help="where the run, shields and report go")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="where the run, shields and report go (default: runs/demo; with --fleet "
+        "runs/demo-fleet)",
+    )
     p.add_argument(
         "--steps",
         type=int,
         default=None,
         help="training steps (default: the quick preset's 300,000; fewer for a faster look), "
         "rounded up to whole batches of B = 16 parallel environments (3000 trains 3,008)",
+    )
+    p.add_argument(
+        "--fleet",
+        action="store_true",
+        help="the fleet demo instead: learn a local-view shield, certify it for every number "
+        "of robots, run a warehouse floor of robots under it, animate it",
+    )
+    p.add_argument(
+        "--floor",
+        default=None,
+        help="with --fleet: the floor map (default: warehouse-10-20-10-2-1)",
+    )
+    p.add_argument(
+        "--robots", type=int, default=None, help="with --fleet: robots on the floor (default: 100)"
+    )
+    p.add_argument(
+        "--floor-steps",
+        type=int,
+        default=None,
+        help="with --fleet: steps the floor runs (default: 3000)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="with --fleet: the seed of everything (default: 0)"
     )
     return parser
 

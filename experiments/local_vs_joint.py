@@ -1,0 +1,338 @@
+"""ISR with K = 2, 3 and 4: a local-view shield against joint-state shields on the same task.
+
+Usage (from the repository root)::
+
+    .venv/bin/python -m experiments.local_vs_joint --out reports/local_vs_joint \\
+        --joint "demo, learned=runs/lvj/demo/run" \\
+        --joint "demo, repaired=runs/lvj/demo/repaired.safetensors" \\
+        --joint "cegis K=3=runs/lvj/k3_cegis" [--local FILE] [--agents 2,3,4]
+
+The local shield (one network g shared by every agent, read on the agent's safety view,
+``shieldkit.local_learning``) is learned here from random play on ISR with K = 2, 3 and 4,
+with cegis on the compositional check of ISR and the local exception table where needed, and
+saved under ``--work`` (raw data, kept out of git); ``--local FILE`` takes a saved one instead.
+One local shield serves every K. Each ``--joint NAME=PATH`` is a joint-state shield (the
+paper's architecture: F_i over the whole joint state, one network per agent) of a run
+directory or shield file; its K is the one it was trained for.
+
+For each shield and K the script records
+
+- certified or not: the exhaustive verifier of every state of K agents ((1) no allowed unsafe
+  joint action, (2) no empty set, (3) liveness), for the local shield bound to K
+  (``LocalShield.bind``) as for the joint ones; and for the local shield the compositional
+  check ((1) and (2) for every K at once, ``verify.compositional``);
+- the safe joint actions it blocks against the exact optimum, the fewest that any
+  decentralized shield satisfying (1) and (2) must block (``verify.permissive``: per state
+  the largest safe box; 807 of 44,488 on ISR with K = 2).
+
+It writes ``OUT/summary.json`` (the rows), ``OUT/blocked.png`` (blocked safe joint actions
+over the optimum, per K and shield) and ``OUT/README.md`` (the table, the figure and this
+command). ``--summary OUT/summary.json`` rewrites the README and the figure from the summary
+alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+DEFAULT_AGENTS = (2, 3, 4)
+"""The numbers of agents compared."""
+
+
+@dataclass(frozen=True)
+class Row:
+    """One shield at one K."""
+
+    shield: str
+    """The shield's name (``local`` or the ``--joint`` name)."""
+    kind: str
+    """``local`` (one shared view network) or ``joint`` (per-agent joint-state networks)."""
+    agents: int
+    """K."""
+    certified: bool
+    """The exhaustive verifier: (1), (2) and (3) hold on every state of K agents."""
+    violations: int
+    """Allowed unsafe joint actions (K = 2) or agent pairs (K > 2), constraint (1)."""
+    violating_states: int
+    """States with a constraint (1) failure."""
+    empty_sets: int
+    """Empty allowed sets, constraint (2)."""
+    deadlocked_states: int
+    """States from which the shield's allowed safe joint actions never reach every goal."""
+    compositional: bool | None
+    """Local shields: the compositional check passes ((1), (2) for every K); None: joint."""
+    blocked: int
+    """Safe joint actions the shield blocks, over every state."""
+    optimum: int
+    """The fewest safe joint actions any decentralized shield with (1) and (2) must block."""
+    safe_joint_actions: int
+    """Safe joint actions over every state."""
+    states: int
+    """States checked."""
+    seconds: float
+    """Time of the exhaustive check."""
+
+    @property
+    def over_optimum(self) -> float:
+        """Blocked safe joint actions over the optimum (1.0: as permissive as possible)."""
+        return self.blocked / self.optimum if self.optimum else float("nan")
+
+
+def verified_row(name: str, kind: str, shield: Any, compositional: bool | None = None) -> Row:
+    """The exhaustive verification of a K-agent gridworld shield as a row."""
+    from shieldkit.verify.command import verify_shield
+
+    result = verify_shield(shield, "exhaustive")
+    if result.most_permissive_count is None:
+        raise ValueError(f"{name}: the verifier computed no optimum for K = {result.agents}")
+    return Row(
+        shield=name,
+        kind=kind,
+        agents=result.agents,
+        certified=result.certified,
+        violations=result.violations_total,
+        violating_states=result.violating_states,
+        empty_sets=result.empty_total,
+        deadlocked_states=0 if result.liveness is None else result.liveness.deadlocked_total,
+        compositional=compositional,
+        blocked=result.conservativeness_count,
+        optimum=result.most_permissive_count,
+        safe_joint_actions=result.safe_joint_actions,
+        states=result.states_checked,
+        seconds=round(result.seconds, 2),
+    )
+
+
+def learn_local(seed: int, isr_steps: int, rounds: int) -> Any:
+    """The local shield of this comparison: random play on ISR with K = 2, 3, 4 (``isr_steps``
+    joint steps x 8 envs each), ``learn_local_shield`` with the default config (128-128, the
+    paper's eps_F, t, alpha_det) on ISR. Returns the ``LocalLearnResult``."""
+    from shieldkit.envs.gridworld import load_layout
+    from shieldkit.local_learning import (
+        LocalData,
+        LocalLearnConfig,
+        collect_gridworld,
+        learn_local_shield,
+    )
+
+    isr = load_layout("isr")
+    data = LocalData.empty()
+    for k in DEFAULT_AGENTS:
+        data = data.merge(collect_gridworld(isr, k, isr_steps, num_envs=8, seed=seed + k))
+    return learn_local_shield(data, [isr], LocalLearnConfig(rounds=rounds, seed=seed))
+
+
+def local_rows(shield: Any, agents: Sequence[int]) -> list[Row]:
+    """The local shield: its compositional check on ISR, then bound to each K and verified."""
+    from shieldkit.envs.gridworld import load_layout
+    from shieldkit.verify.compositional import verify_compositional
+
+    isr = load_layout("isr")
+    every_k = verify_compositional(shield, isr, max_listed=10).certified
+    return [verified_row("local", "local", shield.bind(isr, k), every_k) for k in agents]
+
+
+def parse_joint(spec: str) -> tuple[str, Path]:
+    """``NAME=PATH`` (the name may hold ``=``; the path is after the last one)."""
+    name, sep, path = spec.rpartition("=")
+    if not sep or not name or not path:
+        raise ValueError(f"--joint needs NAME=PATH, got {spec!r}")
+    return name, Path(path)
+
+
+# -- the report --------------------------------------------------------------------------------
+def table(rows: Sequence[dict[str, Any]]) -> str:
+    """The Markdown table of the rows."""
+    head = (
+        "| K | shield | kind | certified (exhaustive: 1, 2, 3) | (1) violations | "
+        "deadlocked states | compositional (every K) | safe joint actions blocked | "
+        "optimum | blocked / optimum |\n|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    body = []
+    for r in sorted(rows, key=lambda r: (r["agents"], r["kind"] != "joint", r["shield"])):
+        comp = "n/a" if r["compositional"] is None else ("yes" if r["compositional"] else "no")
+        ratio = r["blocked"] / r["optimum"] if r["optimum"] else float("nan")
+        body.append(
+            f"| {r['agents']} | {r['shield']} | {r['kind']} | "
+            f"{'yes' if r['certified'] else 'no'} | {r['violations']:,} | "
+            f"{r['deadlocked_states']:,} | {comp} | {r['blocked']:,} of "
+            f"{r['safe_joint_actions']:,} | {r['optimum']:,} | {ratio:.2f} |"
+        )
+    return head + "\n".join(body) + "\n"
+
+
+def figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
+    """Blocked safe joint actions over the optimum, one bar per shield, grouped by K."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    agents = sorted({r["agents"] for r in rows})
+    names = sorted({r["shield"] for r in rows}, key=lambda n: (n == "local", n))
+    fig = Figure(figsize=(7.0, 3.6))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    width = 0.8 / max(1, len(names))
+    for i, name in enumerate(names):
+        xs, ys = [], []
+        for j, k in enumerate(agents):
+            for r in rows:
+                if r["shield"] == name and r["agents"] == k and r["optimum"]:
+                    xs.append(j + (i - (len(names) - 1) / 2) * width)
+                    ys.append(r["blocked"] / r["optimum"])
+        ax.bar(xs, ys, width, label=name, hatch="//" if name == "local" else None)
+    ax.axhline(1.0, color="black", lw=1, ls="--", label="optimum (most permissive)")
+    ax.set_xticks(range(len(agents)), [f"K = {k}" for k in agents])
+    ax.set_ylabel("safe joint actions blocked / optimum")
+    ax.set_title("ISR: what each shield blocks against the exact optimum")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def readme(summary: dict[str, Any]) -> str:
+    """The report's README from its summary."""
+    rows = summary["rows"]
+    local = [r for r in rows if r["kind"] == "local"]
+    lines = [
+        "# ISR: a local-view shield against joint-state shields",
+        "",
+        "Question: on ISR with K = 2, 3 and 4, what does reading only the cells within distance "
+        "2 (one network shared by every agent, `shieldkit.local_learning`) cost against the "
+        "paper's joint-state shield (per-agent networks over the whole joint state) on the "
+        "same task? Certified or not, and how many safe joint actions each blocks against the "
+        "exact optimum (`shieldkit.verify.permissive`: per state the largest safe box).",
+        "",
+        table(rows),
+        "![blocked safe joint actions over the optimum](blocked.png)",
+        "",
+        "Columns: *certified* is the exhaustive verifier on every state of K agents ((1) no "
+        "allowed unsafe joint action, (2) no empty set, (3) liveness), for the local shield "
+        "bound to K as for the joint ones; *(1) violations* counts allowed unsafe joint "
+        "actions (K = 2) or agent pairs (K > 2); *compositional* is the check of (1) and (2) "
+        "for every K at once (local shields only); *optimum* is the fewest safe joint actions "
+        "that any decentralized shield with (1) and (2) must block.",
+        "",
+    ]
+    if local:
+        loc = summary.get("local", {})
+        ratios = ", ".join(
+            f"K = {r['agents']}: {r['blocked'] / r['optimum']:.2f}x" for r in local if r["optimum"]
+        )
+        lines += [
+            "## The local shield",
+            "",
+            f"One file for every K: {loc.get('hidden', '?')} MLP on the safety view "
+            f"({', '.join(loc.get('features', [])) or 'occupancy only'}), networks alone "
+            f"certified by the compositional check: {loc.get('network_certified', '?')}, "
+            f"exception table: {loc.get('exceptions', '?')} views. Blocked over the optimum: "
+            f"{ratios}.",
+            "",
+        ]
+    lines += [
+        "## Recreate",
+        "",
+        "The joint shields come from `shieldkit demo` (K = 2, the learned and the repaired "
+        "shield) and `shieldkit train gridworld --agents K --method cegis` runs, named in "
+        "`summary.json` (`joint`); then:",
+        "",
+        "```",
+        summary["command"],
+        "```",
+        "",
+        f"Measured at load {summary.get('load', '?')} (2-core machine shared by other jobs); "
+        "`--summary reports/local_vs_joint/summary.json` rewrites this README and the figure "
+        "from the summary alone.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_report(summary: dict[str, Any], out: Path) -> None:
+    """README.md and blocked.png from the summary (and summary.json itself)."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    figure(summary["rows"], out / "blocked.png")
+    (out / "README.md").write_text(readme(summary))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line (see the module docstring); 0 when every row was produced."""
+    import os
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="the report directory")
+    parser.add_argument("--joint", action="append", default=[], help="NAME=PATH (repeatable)")
+    parser.add_argument("--local", type=Path, default=None, help="a saved local shield")
+    parser.add_argument("--work", type=Path, default=Path("runs/local_vs_joint"))
+    parser.add_argument("--agents", default=",".join(map(str, DEFAULT_AGENTS)))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--isr-steps", type=int, default=20_000)
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--summary", type=Path, default=None)
+    args = parser.parse_args(argv)
+    if args.summary is not None:
+        write_report(json.loads(args.summary.read_text()), args.out)
+        return 0
+    from shieldkit.shield_io import load_shield
+
+    try:
+        agents = [int(k) for k in args.agents.split(",")]
+        joints = [parse_joint(s) for s in args.joint]
+    except ValueError as exc:
+        sys.stderr.write(f"local_vs_joint: {exc}\n")
+        return 2
+    t0 = time.perf_counter()
+    local_info: dict[str, Any] = {}
+    shield: Any
+    if args.local is not None:
+        shield = load_shield(args.local)
+        local_path = args.local
+    else:
+        learned = learn_local(args.seed, args.isr_steps, args.rounds)
+        shield = learned.shield
+        args.work.mkdir(parents=True, exist_ok=True)
+        local_path = shield.save(args.work / "local.safetensors")
+        local_info = {
+            "network_certified": learned.network_certified,
+            "learn_seconds": round(learned.seconds, 1),
+        }
+    local_info.update(
+        {
+            "file": str(local_path),
+            "hidden": "-".join(map(str, getattr(shield, "hidden", ()))) or "table",
+            "features": list(shield.spec.features),
+            "exceptions": len(getattr(shield, "exceptions", {})),
+        }
+    )
+    print(f"local shield {local_path}")
+    rows = local_rows(shield, agents)
+    for name, path in joints:
+        rows.append(verified_row(name, "joint", load_shield(path)))
+        print(f"joint {name}: K = {rows[-1].agents}, certified {rows[-1].certified}")
+    command = "python -m experiments.local_vs_joint " + " ".join(
+        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
+    )
+    summary: dict[str, Any] = {
+        "rows": [asdict(r) for r in rows],
+        "local": local_info,
+        "joint": {name: str(path) for name, path in joints},
+        "command": command,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "load": round(os.getloadavg()[0], 1),
+    }
+    write_report(summary, args.out)
+    print(table(summary["rows"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
