@@ -2,18 +2,20 @@
 
 Usage (from the repository root)::
 
-    .venv/bin/python -m experiments.local_vs_joint --out reports/local_vs_joint \\
-        --joint "demo, learned=runs/lvj/demo/run" \\
-        --joint "demo, repaired=runs/lvj/demo/repaired.safetensors" \\
-        --joint "cegis K=3=runs/lvj/k3_cegis" [--local FILE] [--agents 2,3,4]
+    .venv/bin/python -m experiments.local_vs_joint --out DIR [--learn paper|worst-case ...] \\
+        [--local NAME=PATH ...] [--joint NAME=PATH ...] [--agents 2,3,4]
+    .venv/bin/python -m experiments.local_vs_joint --out DIR --summary S.json [S.json ...] \\
+        [--note TEXT ...]
 
-The local shield (one network g shared by every agent, read on the agent's safety view,
-``shieldkit.local_learning``) is learned here from random play on ISR with K = 2, 3 and 4,
-with cegis on the compositional check of ISR and the local exception table where needed, and
-saved under ``--work`` (raw data, kept out of git); ``--local FILE`` takes a saved one instead.
-One local shield serves every K. Each ``--joint NAME=PATH`` is a joint-state shield (the
-paper's architecture: F_i over the whole joint state, one network per agent) of a run
-directory or shield file; its K is the one it was trained for.
+Each ``--learn LABELS`` learns a local shield (one network g shared by every agent, read on
+the agent's safety view, ``shieldkit.local_learning``) from random play on ISR with K = 2, 3
+and 4, its rows labelled by their share of unsafe steps (``paper``) or worst case
+(``worst-case``, ``local_learning.worst_case_labels``), with cegis on the compositional check
+of ISR and the local exception table where needed, and saves it under ``--work`` (raw data,
+kept out of git); ``--local NAME=PATH`` takes a saved one. One local shield serves every K.
+Each ``--joint NAME=PATH`` is a joint-state shield (the paper's architecture: F_i over the
+whole joint state, one network per agent) of a run directory or shield file; its K is the one
+it was trained for.
 
 For each shield and K the script records
 
@@ -26,9 +28,8 @@ For each shield and K the script records
   the largest safe box; 807 of 44,488 on ISR with K = 2).
 
 It writes ``OUT/summary.json`` (the rows), ``OUT/blocked.png`` (blocked safe joint actions
-over the optimum, per K and shield) and ``OUT/README.md`` (the table, the figure and this
-command). ``--summary OUT/summary.json`` rewrites the README and the figure from the summary
-alone.
+over the optimum, per K and shield) and ``OUT/README.md`` (the table, the figure and the
+command). The second form merges the summaries of several such runs into one report.
 """
 
 from __future__ import annotations
@@ -111,33 +112,44 @@ def verified_row(name: str, kind: str, shield: Any, compositional: bool | None =
     )
 
 
-def learn_local(seed: int, isr_steps: int, rounds: int) -> Any:
-    """The local shield of this comparison: random play on ISR with K = 2, 3, 4 (``isr_steps``
-    joint steps x 8 envs each), ``learn_local_shield`` with the default config (128-128, the
-    paper's eps_F, t, alpha_det) on ISR. Returns the ``LocalLearnResult``."""
+LABELS = ("paper", "worst-case")
+"""How the interaction rows are labelled: by their share of unsafe steps (the paper's L^F on
+aggregated rows) or worst case (``local_learning.worst_case_labels``)."""
+
+
+def learn_local(seed: int, isr_steps: int, rounds: int, labels: str) -> Any:
+    """A local shield of this comparison: random play on ISR with K = 2, 3, 4 (``isr_steps``
+    joint steps x 8 envs each), labelled ``labels``, then ``learn_local_shield`` with the
+    default config (128-128, the paper's eps_F, t, alpha_det) on ISR. Returns the
+    ``LocalLearnResult``."""
     from shieldkit.envs.gridworld import load_layout
     from shieldkit.local_learning import (
         LocalData,
         LocalLearnConfig,
         collect_gridworld,
         learn_local_shield,
+        worst_case_labels,
     )
 
+    if labels not in LABELS:
+        raise ValueError(f"--learn takes one of {', '.join(LABELS)}, got {labels!r}")
     isr = load_layout("isr")
     data = LocalData.empty()
     for k in DEFAULT_AGENTS:
         data = data.merge(collect_gridworld(isr, k, isr_steps, num_envs=8, seed=seed + k))
+    if labels == "worst-case":
+        data = worst_case_labels(data)
     return learn_local_shield(data, [isr], LocalLearnConfig(rounds=rounds, seed=seed))
 
 
-def local_rows(shield: Any, agents: Sequence[int]) -> list[Row]:
-    """The local shield: its compositional check on ISR, then bound to each K and verified."""
+def local_rows(name: str, shield: Any, agents: Sequence[int]) -> list[Row]:
+    """A local shield: its compositional check on ISR, then bound to each K and verified."""
     from shieldkit.envs.gridworld import load_layout
     from shieldkit.verify.compositional import verify_compositional
 
     isr = load_layout("isr")
     every_k = verify_compositional(shield, isr, max_listed=10).certified
-    return [verified_row("local", "local", shield.bind(isr, k), every_k) for k in agents]
+    return [verified_row(name, "local", shield.bind(isr, k), every_k) for k in agents]
 
 
 def parse_joint(spec: str) -> tuple[str, Path]:
@@ -223,20 +235,22 @@ def readme(summary: dict[str, Any]) -> str:
         "",
     ]
     if local:
-        loc = summary.get("local", {})
-        ratios = ", ".join(
-            f"K = {r['agents']}: {r['blocked'] / r['optimum']:.2f}x" for r in local if r["optimum"]
-        )
-        lines += [
-            "## The local shield",
-            "",
-            f"One file for every K: {loc.get('hidden', '?')} MLP on the safety view "
-            f"({', '.join(loc.get('features', [])) or 'occupancy only'}), networks alone "
-            f"certified by the compositional check: {loc.get('network_certified', '?')}, "
-            f"exception table: {loc.get('exceptions', '?')} views. Blocked over the optimum: "
-            f"{ratios}.",
-            "",
-        ]
+        lines += ["## The local shields", ""]
+        for name, loc in summary.get("local", {}).items():
+            mine = [r for r in local if r["shield"] == name and r["optimum"]]
+            ratios = ", ".join(
+                f"K = {r['agents']}: {r['blocked'] / r['optimum']:.2f}x" for r in mine
+            )
+            lines.append(
+                f"- **{name}**: one file for every K, {loc.get('hidden', '?')} MLP on the safety "
+                f"view ({', '.join(loc.get('features', [])) or 'occupancy only'}); networks "
+                f"alone certified by the compositional check: "
+                f"{loc.get('network_certified', '?')}; exception table: "
+                f"{loc.get('exceptions', '?'):,} views; blocked over the optimum: {ratios}."
+            )
+        lines.append("")
+    if summary.get("notes"):
+        lines += ["## Notes", "", *[f"- {note}" for note in summary["notes"]], ""]
     lines += [
         "## Recreate",
         "",
@@ -245,12 +259,12 @@ def readme(summary: dict[str, Any]) -> str:
         "`summary.json` (`joint`); then:",
         "",
         "```",
-        summary["command"],
+        *summary["commands"],
         "```",
         "",
-        f"Measured at load {summary.get('load', '?')} (2-core machine shared by other jobs); "
-        "`--summary reports/local_vs_joint/summary.json` rewrites this README and the figure "
-        "from the summary alone.",
+        f"Measured at load {', '.join(map(str, summary.get('load', [])))} (the 1-minute load "
+        "average of a 2-core machine shared by other jobs, at the end of each command); "
+        "`--summary SUMMARY.json ...` rewrites this README and the figure from summaries alone.",
         "",
     ]
     return "\n".join(lines)
@@ -264,57 +278,84 @@ def write_report(summary: dict[str, Any], out: Path) -> None:
     (out / "README.md").write_text(readme(summary))
 
 
+def merge(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One summary of several runs of this script: their rows, shields and commands."""
+    out: dict[str, Any] = {
+        "rows": [],
+        "local": {},
+        "joint": {},
+        "commands": [],
+        "load": [],
+        "notes": [],
+    }
+    for s in summaries:
+        for key in ("rows", "commands", "load", "notes"):
+            out[key] += s.get(key, [])
+        out["local"].update(s["local"])
+        out["joint"].update(s["joint"])
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line (see the module docstring); 0 when every row was produced."""
     import os
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="the report directory")
+    parser.add_argument("--learn", action="append", default=[], help=f"one of {LABELS}")
+    parser.add_argument("--local", action="append", default=[], help="NAME=PATH (saved)")
     parser.add_argument("--joint", action="append", default=[], help="NAME=PATH (repeatable)")
-    parser.add_argument("--local", type=Path, default=None, help="a saved local shield")
     parser.add_argument("--work", type=Path, default=Path("runs/local_vs_joint"))
     parser.add_argument("--agents", default=",".join(map(str, DEFAULT_AGENTS)))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--isr-steps", type=int, default=20_000)
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--summary", type=Path, default=None)
+    parser.add_argument("--summary", type=Path, nargs="+", default=None)
+    parser.add_argument("--note", action="append", default=[], help="with --summary: a note")
     args = parser.parse_args(argv)
     if args.summary is not None:
-        write_report(json.loads(args.summary.read_text()), args.out)
+        merged = merge([json.loads(p.read_text()) for p in args.summary])
+        merged["notes"] = [*merged.get("notes", []), *args.note]
+        write_report(merged, args.out)
         return 0
     from shieldkit.shield_io import load_shield
 
     try:
         agents = [int(k) for k in args.agents.split(",")]
+        locals_ = [parse_joint(s) for s in args.local]
         joints = [parse_joint(s) for s in args.joint]
+        for labels in args.learn:
+            if labels not in LABELS:
+                raise ValueError(f"--learn takes one of {', '.join(LABELS)}, got {labels!r}")
     except ValueError as exc:
         sys.stderr.write(f"local_vs_joint: {exc}\n")
         return 2
     t0 = time.perf_counter()
+    rows: list[Row] = []
     local_info: dict[str, Any] = {}
-    shield: Any
-    if args.local is not None:
-        shield = load_shield(args.local)
-        local_path = args.local
-    else:
-        learned = learn_local(args.seed, args.isr_steps, args.rounds)
-        shield = learned.shield
+    shields: list[tuple[str, Path, Any, dict[str, Any]]] = []
+    for labels in args.learn:
+        learned = learn_local(args.seed, args.isr_steps, args.rounds, labels)
         args.work.mkdir(parents=True, exist_ok=True)
-        local_path = shield.save(args.work / "local.safetensors")
-        local_info = {
+        path = learned.shield.save(args.work / f"local-{labels}.safetensors")
+        info = {
+            "labels": labels,
             "network_certified": learned.network_certified,
             "learn_seconds": round(learned.seconds, 1),
         }
-    local_info.update(
-        {
-            "file": str(local_path),
+        shields.append((f"local, {labels} labels", path, learned.shield, info))
+    for name, path in locals_:
+        shields.append((name, path, load_shield(path), {}))
+    for name, path, shield, info in shields:
+        local_info[name] = {
+            **info,
+            "file": str(path),
             "hidden": "-".join(map(str, getattr(shield, "hidden", ()))) or "table",
             "features": list(shield.spec.features),
             "exceptions": len(getattr(shield, "exceptions", {})),
         }
-    )
-    print(f"local shield {local_path}")
-    rows = local_rows(shield, agents)
+        rows += local_rows(name, shield, agents)
+        print(f"{name}: {path}")
     for name, path in joints:
         rows.append(verified_row(name, "joint", load_shield(path)))
         print(f"joint {name}: K = {rows[-1].agents}, certified {rows[-1].certified}")
@@ -325,9 +366,9 @@ def main(argv: list[str] | None = None) -> int:
         "rows": [asdict(r) for r in rows],
         "local": local_info,
         "joint": {name: str(path) for name, path in joints},
-        "command": command,
+        "commands": [command],
         "seconds": round(time.perf_counter() - t0, 1),
-        "load": round(os.getloadavg()[0], 1),
+        "load": [round(os.getloadavg()[0], 1)],
     }
     write_report(summary, args.out)
     print(table(summary["rows"]))

@@ -3,7 +3,9 @@ warehouse floor of 100 robots under it with zero collisions.
 
 1. **Interaction** (``collect_demo_data``): seeded random play on ISR (K = 2, 3, 4) and on the
    fleet env on a small generated warehouse (``FleetDemoConfig.train_map``), labelled by the
-   envs' own collision predicates (``local_learning.collect_gridworld`` / ``collect_fleet``).
+   envs' own collision predicates (``local_learning.collect_gridworld`` / ``collect_fleet``),
+   worst case: a (view, action) that collided in any step is unsafe
+   (``local_learning.worst_case_labels``).
 2. **Learning and certification** (``local_learning.learn_local_shield``): one network shared
    by every agent, read on the agent's safety view (docs/design.md, "Learning a local-view
    shield"), cegis on the compositional check of the floor and of the training map, then the
@@ -81,6 +83,11 @@ class FleetDemoConfig:
     """Fleet interaction: joint steps times the 4 parallel envs."""
     isr_steps: int = 4000
     """ISR interaction per K (2, 3, 4): joint steps times the 8 parallel envs."""
+    worst_case_labels: bool = True
+    """Label every (view, action) that collided in any interaction step unsafe in all of
+    them (``local_learning.worst_case_labels``) instead of by its share of unsafe steps: the
+    shares let moves next to a neighbour through, and cegis's repairs then hold almost every
+    robot to {stay}."""
     learn: LocalLearnConfig = field(
         default_factory=lambda: LocalLearnConfig(
             hidden=(32, 32), train_steps=1000, retrain_steps=300, rounds=3
@@ -368,7 +375,12 @@ def write_animation(walls: np.ndarray, run: FloorRun, path: Path, fps: int, titl
 def collect_demo_data(config: FleetDemoConfig) -> Any:
     """The interaction data: ISR with K = 2, 3, 4 and the fleet env on the training map."""
     from shieldkit.envs.gridworld import load_layout
-    from shieldkit.local_learning import LocalData, collect_fleet, collect_gridworld
+    from shieldkit.local_learning import (
+        LocalData,
+        collect_fleet,
+        collect_gridworld,
+        worst_case_labels,
+    )
 
     spec = _spec(config)
     isr = load_layout("isr")
@@ -377,7 +389,7 @@ def collect_demo_data(config: FleetDemoConfig) -> Any:
         data = data.merge(
             collect_gridworld(isr, k, config.isr_steps, num_envs=8, seed=config.seed + k, spec=spec)
         )
-    return data.merge(
+    data = data.merge(
         collect_fleet(
             config.train_map,
             config.train_agents,
@@ -386,6 +398,7 @@ def collect_demo_data(config: FleetDemoConfig) -> Any:
             spec=spec,
         )
     )
+    return worst_case_labels(data) if config.worst_case_labels else data
 
 
 def _spec(config: FleetDemoConfig) -> Any:
@@ -469,7 +482,7 @@ def _run_fleet_demo(config: FleetDemoConfig, out: Path, say: Any) -> FleetDemoRe
     seconds["interaction"] = time.perf_counter() - t0
     say(
         f"      {data.transitions:,} agent-steps, {len(data):,} distinct (view, action) rows, "
-        f"{int(data.unsafe.sum()):,} of them unsafe"
+        f"{int((data.unsafe > 0).sum()):,} of them unsafe"
     )
 
     floor_layout, train_layout = _layout(config.floor), _layout(config.train_map)

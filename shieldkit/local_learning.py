@@ -224,6 +224,22 @@ def collect_fleet(
     return data
 
 
+def worst_case_labels(data: LocalData) -> LocalData:
+    """The rows with every (view, action) that collided in ANY of its transitions labelled
+    unsafe in all of them (unsafe share 1), the others as they are. With the aggregated share
+    u, L^F pushes F towards 1 - u (1 - eps_F), which allows an action that collides only with
+    some partner actions (u well below 1/2: moving next to a neighbour that could move into
+    the same cell); cegis then has to remove each such violation, and its blocks and the
+    exception table end up blocking far more than the violation needs. Labelled worst case,
+    the network starts close to the rule "never move where a neighbour could move", which the
+    compositional check nearly certifies as it is (measured in reports/local_vs_joint)."""
+    hit = data.unsafe > 0
+    total = data.unsafe + data.safe
+    return LocalData(
+        data.codes, data.actions, np.where(hit, total, 0.0), np.where(hit, 0.0, data.safe)
+    )
+
+
 # -- losses ------------------------------------------------------------------------------------
 def local_safety_loss(
     f_taken: torch.Tensor, unsafe_share: torch.Tensor, eps_f: float
