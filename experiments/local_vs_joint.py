@@ -187,7 +187,7 @@ def figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
     from matplotlib.figure import Figure
 
     agents = sorted({r["agents"] for r in rows})
-    names = sorted({r["shield"] for r in rows}, key=lambda n: (n == "local", n))
+    names = sorted({r["shield"] for r in rows}, key=lambda n: (n.startswith("local"), n))
     fig = Figure(figsize=(7.0, 3.6))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
@@ -199,10 +199,12 @@ def figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
                 if r["shield"] == name and r["agents"] == k and r["optimum"]:
                     xs.append(j + (i - (len(names) - 1) / 2) * width)
                     ys.append(r["blocked"] / r["optimum"])
-        ax.bar(xs, ys, width, label=name, hatch="//" if name == "local" else None)
+        local = any(r["shield"] == name and r["kind"] == "local" for r in rows)
+        ax.bar(xs, ys, width, label=name, hatch="//" if local else None)
     ax.axhline(1.0, color="black", lw=1, ls="--", label="optimum (most permissive)")
     ax.set_xticks(range(len(agents)), [f"K = {k}" for k in agents])
-    ax.set_ylabel("safe joint actions blocked / optimum")
+    ax.set_yscale("log")
+    ax.set_ylabel("safe joint actions blocked / optimum (log)")
     ax.set_title("ISR: what each shield blocks against the exact optimum")
     ax.legend(fontsize=8)
     fig.tight_layout()
