@@ -485,13 +485,17 @@ def _run_fleet_demo(config: FleetDemoConfig, out: Path, say: Any) -> FleetDemoRe
         f"{int((data.unsafe > 0).sum()):,} of them unsafe"
     )
 
-    floor_layout, train_layout = _layout(config.floor), _layout(config.train_map)
+    floor_layout = _layout(config.floor)
+    # The shield is certified on the floor and on the map it learned on (once if they are one).
+    layouts = [floor_layout]
+    if config.train_map != config.floor:
+        layouts.append(_layout(config.train_map))
     say(
         f"[2/4] learning one shared local-view shield, cegis on the compositional check of "
         f"{config.floor} and {config.train_map}"
     )
     t0 = time.perf_counter()
-    learned = learn_local_shield(data, [floor_layout, train_layout], config.learn)
+    learned = learn_local_shield(data, layouts, config.learn)
     seconds["learning_and_certification"] = time.perf_counter() - t0
     shield = learned.shield
     shield_path = shield.save(out / SHIELD_FILE)
@@ -504,9 +508,9 @@ def _run_fleet_demo(config: FleetDemoConfig, out: Path, say: Any) -> FleetDemoRe
         f"      networks alone certified: {'yes' if learned.network_certified else 'no'}; "
         f"exception table: {learned.exceptions:,} views"
     )
-    floor_result, train_result = learned.results
+    floor_result = learned.results[0]
     for res in learned.results:
-        res.write_json(out / f"compositional-{res.layout.name}.json")
+        res.write_json(out / f"compositional-{Path(res.layout.name).stem}.json")
     say("\n".join("      " + line for line in summary_lines(floor_result)))
     cert_path: Path | None = None
     if floor_result.certified:
@@ -557,7 +561,7 @@ def _run_fleet_demo(config: FleetDemoConfig, out: Path, say: Any) -> FleetDemoRe
         say(f"[4/4] writing the report -> {out}")
     seconds["total"] = time.perf_counter() - t_start
     seconds["cpu_total"] = time.process_time() - cpu_start
-    report = _report(config, learned, floor_result, train_result, runs, cert_path, animation)
+    report = _report(config, learned, runs, cert_path, animation)
     report["seconds"] = {k: round(v, 2) for k, v in seconds.items()}
     atomic_write_text(out / REPORT_JSON, json.dumps(report, indent=2) + "\n")
     lines = final_table(report)
@@ -568,8 +572,6 @@ def _run_fleet_demo(config: FleetDemoConfig, out: Path, say: Any) -> FleetDemoRe
 def _report(
     config: FleetDemoConfig,
     learned: Any,
-    floor_result: Any,
-    train_result: Any,
     runs: dict[str, FloorRun],
     cert_path: Path | None,
     animation: Path | None,
@@ -601,7 +603,7 @@ def _report(
                 for r in learned.rounds
             ],
         },
-        "compositional": [check(floor_result), check(train_result)],
+        "compositional": [check(res) for res in learned.results],
         "certificate": None if cert_path is None else cert_path.name,
         "floor": {name: run.to_json() for name, run in runs.items()},
         "animation": None if animation is None else animation.name,

@@ -26,26 +26,47 @@ from shieldkit.fleet_demo import (
 from shieldkit.local_learning import LocalLearnConfig
 from tests.helpers import one_line_error
 
-TINY = FleetDemoConfig(
-    floor="warehouse-3-2-2-1-1",
-    robots=8,
-    steps=60,
-    train_map="warehouse-3-2-2-1-1",
-    train_agents=4,
-    fleet_steps=400,
-    isr_steps=400,
-    learn=LocalLearnConfig(
-        hidden=(16,), train_steps=40, retrain_steps=20, rounds=1, batch_size=128
-    ),
-    frames=12,
-)
-"""A floor of 5 x 27 cells, 8 robots, a 16-unit network: seconds, not minutes."""
+AISLES = """type octile
+height 5
+width 9
+map
+.........
+.@@.@.@@.
+.........
+.@@.@.@@.
+.........
+"""
+"""A floor of shelves between one-cell aisles: windows of few free cells, a check of seconds."""
+
+
+def tiny_config(floor: Path) -> FleetDemoConfig:
+    """6 robots on the aisle floor, a 16-unit network, little interaction."""
+    return FleetDemoConfig(
+        floor=str(floor),
+        robots=6,
+        steps=60,
+        train_map=str(floor),
+        train_agents=3,
+        fleet_steps=400,
+        isr_steps=400,
+        learn=LocalLearnConfig(
+            hidden=(16,), train_steps=40, retrain_steps=20, rounds=1, batch_size=128
+        ),
+        frames=12,
+    )
 
 
 @pytest.fixture(scope="module")
-def tiny_demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def tiny_floor(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("floor") / "aisles.map"
+    path.write_text(AISLES)
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_demo(tmp_path_factory: pytest.TempPathFactory, tiny_floor: Path) -> Path:
     out = tmp_path_factory.mktemp("fleet") / "demo"
-    run_fleet_demo(TINY, out, say=lambda _text: None)
+    run_fleet_demo(tiny_config(tiny_floor), out, say=lambda _text: None)
     return out
 
 
@@ -56,7 +77,7 @@ def test_the_tiny_fleet_demo_is_certified_for_every_k_and_its_floor_never_collid
     assert report["verdict"] == "certified"
     assert all(c["certified_every_k"] for c in report["compositional"])
     shielded = report["floor"]["shielded"]
-    assert shielded["robots"] == 8 and shielded["steps"] == 60
+    assert shielded["robots"] == 6 and shielded["steps"] == 60
     assert shielded["collisions"] == 0 and shielded["unsafe_steps"] == 0
     # The same greedy policy without the shield collides on this crowded floor.
     assert report["floor"]["unshielded"]["collisions"] > 0
@@ -66,10 +87,11 @@ def test_the_tiny_fleet_demo_is_certified_for_every_k_and_its_floor_never_collid
 def test_the_animation_is_a_gif_with_one_frame_per_drawn_step(tiny_demo: Path) -> None:
     with Image.open(tiny_demo / ANIMATION_FILE) as gif:
         assert gif.format == "GIF"
-        assert gif.n_frames == TINY.frames
+        assert gif.n_frames == 12
         assert gif.size[0] > gif.size[1] > 0  # the floor is wider than it is high
         gif.seek(gif.n_frames - 1)
-        assert len(set(np.asarray(gif.convert("RGB")).reshape(-1, 3).tolist()[::7])) > 2
+        colours = {tuple(c) for c in np.asarray(gif.convert("RGB")).reshape(-1, 3).tolist()}
+        assert len(colours) > 2  # shelves, floor, robots at least
 
 
 def test_the_fleet_demos_certificate_rechecks_from_the_command_line(
@@ -83,10 +105,10 @@ def test_the_fleet_demos_certificate_rechecks_from_the_command_line(
 
 
 def test_the_same_seed_gives_the_same_shield_animation_and_report(
-    tiny_demo: Path, tmp_path: Path
+    tiny_demo: Path, tiny_floor: Path, tmp_path: Path
 ) -> None:
     again = tmp_path / "again"
-    run_fleet_demo(TINY, again, say=lambda _text: None)
+    run_fleet_demo(tiny_config(tiny_floor), again, say=lambda _text: None)
     for name in (SHIELD_FILE, ANIMATION_FILE):
         assert (again / name).read_bytes() == (tiny_demo / name).read_bytes(), name
     first, second = (json.loads((d / REPORT_JSON).read_text()) for d in (tiny_demo, again))
