@@ -131,9 +131,9 @@ def distance_field(target: np.ndarray, goal: int) -> np.ndarray:
     while frontier.size:
         d += 1
         nxt = target[frontier, 1:].ravel()
-        nxt = nxt[dist[nxt] == n]
+        # Each new cell once: copies would multiply with the shortest paths in open areas.
+        nxt = np.unique(nxt[dist[nxt] == n])
         dist[nxt] = d
-        # A cell reached twice in one level appears twice; it expands to the same cells.
         frontier = nxt
     return dist
 
