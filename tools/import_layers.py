@@ -31,7 +31,10 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "shieldkit.fleet_train",
         ),
     ),
-    ("commands", ("shieldkit.train_command", "shieldkit.demo", "shieldkit.sweep")),
+    (
+        "commands",
+        ("shieldkit.train_command", "shieldkit.demo", "shieldkit.fleet_demo", "shieldkit.sweep"),
+    ),
     ("cli", ("shieldkit.cli",)),
 )
 """The layers, bottom first: (name, the modules it holds). ``shieldkit.export`` sits with
