@@ -467,7 +467,7 @@ def run_fleet_demo(config: FleetDemoConfig, out: Path, say: Any = print) -> Flee
 def _run_fleet_demo(config: FleetDemoConfig, out: Path, say: Any) -> FleetDemoResult:
     from shieldkit.local_learning import learn_local_shield
     from shieldkit.verify import certificate as cert_mod
-    from shieldkit.verify.compositional import summary_lines
+    from shieldkit.verify.compositional import compositional_lines
 
     t_start = time.perf_counter()
     cpu_start = time.process_time()
@@ -511,7 +511,7 @@ def _run_fleet_demo(config: FleetDemoConfig, out: Path, say: Any) -> FleetDemoRe
     floor_result = learned.results[0]
     for res in learned.results:
         res.write_json(out / f"compositional-{Path(res.layout.name).stem}.json")
-    say("\n".join("      " + line for line in summary_lines(floor_result)))
+    say("\n".join("      " + line for line in compositional_lines(floor_result)))
     cert_path: Path | None = None
     if floor_result.certified:
         cert_path = cert_mod.write_certificate(
