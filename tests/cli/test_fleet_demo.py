@@ -104,6 +104,7 @@ def test_the_fleet_demos_certificate_rechecks_from_the_command_line(
     assert "re-checked" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # 12 s: a second full tiny demo
 def test_the_same_seed_gives_the_same_shield_animation_and_report(
     tiny_demo: Path, tiny_floor: Path, tmp_path: Path
 ) -> None:

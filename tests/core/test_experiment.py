@@ -125,6 +125,7 @@ def test_a_tiny_grid_runs_aggregates_and_keeps_finished_trials(
             run_experiment(out, **{**TINY_GRID, **change}, report_only=True)
 
 
+@pytest.mark.slow  # 16 s; the trainer's own kill-and-resume tests (test_run_dir) run by default
 def test_a_killed_experiment_resumes_to_the_uninterrupted_result(
     tiny_grid: Path, tmp_path: Path
 ) -> None:
@@ -167,6 +168,7 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(
 
 
 @pytest.mark.ray
+@pytest.mark.slow  # 18 s, most of it Ray's start-up; the local pool's table is tested by default
 def test_the_ray_backend_gives_the_same_table_as_the_local_pool(
     tiny_grid: Path, tmp_path: Path
 ) -> None:

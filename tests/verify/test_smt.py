@@ -96,7 +96,8 @@ def test_z3_and_exhaustive_agree_on_random_two_agent_table_shields(
     assert_agree(random_table(SMALL, 2, seed, density), query)
 
 
-@settings(max_examples=3)
+# One K = 3 shield per run (about 13 s each); the two-agent test above draws the many.
+@settings(max_examples=1)
 @given(
     seed=st.integers(0, 2**31 - 1),
     density=st.sampled_from([0.2, 0.5, 0.8]),
