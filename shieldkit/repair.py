@@ -831,17 +831,8 @@ def run_local_repair(args: argparse.Namespace, shield: Any, source: Path, out: P
             out.unlink()
             raise ShieldkitError(f"the repaired shield read back from {out} does not verify")
         written = out
-    print("\n".join(local_repair_lines(outcome, written)))
-    if cert_path is not None:
-        print(f"certificate {cert_path}")
-    if args.json:
-        data = outcome.to_json() | {
-            "input": str(source),
-            "output": str(written) if written else None,
-        }
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
-    return EXIT_OK if outcome.certified else EXIT_VIOLATION
+    lines = local_repair_lines(outcome, written)
+    return _report_repair(lines, cert_path, outcome, source, written, args.json)
 
 
 def set_torch_threads(threads: int) -> None:
@@ -908,14 +899,30 @@ def run_repair_command(args: argparse.Namespace) -> int:
             out.unlink()
             raise ShieldkitError(f"the repaired shield read back from {out} does not verify")
         written = out
-    print("\n".join(repair_lines(outcome, written)))
-    if written is not None:
+    lines = repair_lines(outcome, written)
+    return _report_repair(
+        lines, cert_path if written else None, outcome, source, written, args.json
+    )
+
+
+def _report_repair(
+    lines: list[str],
+    cert_path: Path | None,
+    outcome: Any,
+    source: Path,
+    written: Path | None,
+    json_path: str | None,
+) -> int:
+    """Print a repair's summary and certificate path, write its ``--json``, and give the
+    exit code: 0 when the repaired shield is certified, 1 when not."""
+    print("\n".join(lines))
+    if cert_path is not None:
         print(f"certificate {cert_path}")
-    if args.json:
+    if json_path:
         data = outcome.to_json() | {
             "input": str(source),
             "output": str(written) if written else None,
         }
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(json_path, json.dumps(data, indent=2) + "\n")
     return EXIT_OK if outcome.certified else EXIT_VIOLATION
