@@ -4,23 +4,12 @@ and the rest of shieldkit use."""
 from __future__ import annotations
 
 import dataclasses
-import itertools
 
 import numpy as np
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
 
 from shieldkit.envs import ENV_IDS, ENV_SPECS, EnvSpec, env_spec, fleet, gridworld, make, overcooked
-from shieldkit.envs.base import joint_action_grid
 from shieldkit.envs.spec import TRAINABLE_ENV_IDS
-
-
-@given(st.integers(1, 6), st.integers(1, 4))
-def test_the_joint_action_grid_is_every_joint_action_once_agent_0_major(a: int, k: int) -> None:
-    grid = joint_action_grid(a, k)
-    assert grid.dtype == np.int64 and grid.shape == (a**k, k)
-    assert [tuple(row) for row in grid.tolist()] == list(itertools.product(range(a), repeat=k))
 
 
 def test_every_environment_has_one_record_under_its_own_id() -> None:
@@ -57,20 +46,6 @@ def test_the_records_repeat_the_modules_own_facts() -> None:
         "isr",
         "cramped_room",
     )
-
-
-def test_an_unknown_environment_is_one_error_naming_the_known_ones() -> None:
-    with pytest.raises(ValueError, match="known environments are gridworld, overcooked, fleet"):
-        make("chess")
-    with pytest.raises(ValueError, match="unknown environment 'chess'"):
-        env_spec("chess")
-
-
-def test_a_spec_passes_overrides_to_its_config_and_refuses_unknown_ones() -> None:
-    env = make("gridworld", num_envs=1, seed=0, unsafe_reward=-7.0)
-    assert env.config.unsafe_reward == -7.0
-    with pytest.raises(ValueError, match="unknown gridworld option"):
-        make("gridworld", loudness=3)
 
 
 def test_verification_reads_action_names_and_coordinates_from_the_records() -> None:

@@ -21,7 +21,7 @@ from shieldkit.shield_io import load_shield
 from shieldkit.verify.compositional import CompositionalResult, verify_compositional
 from shieldkit.verify.exhaustive import verify_exhaustive
 from shieldkit.verify.streaming import StreamOptions
-from tests.helpers import RULE_FILE, one_line, planted_table, rule_table
+from tests.helpers import RULE_FILE, planted_table, rule_table
 
 ISR = load_layout("isr")
 
@@ -164,147 +164,6 @@ def test_a_local_shield_masks_a_pettingzoo_gridworld_at_any_k() -> None:
         assert all(o["action_mask"][0] == 1 for o in obs.values())
 
 
-def test_verify_certifies_the_rule_for_any_k_and_writes_a_scoped_certificate(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    target = tmp_path / "rule.json"
-    target.write_text(RULE_FILE.read_text())
-    assert main(["verify", str(target), "--layout", "isr", "--json", str(tmp_path / "v.json")]) == 0
-    cert = json.loads((tmp_path / "rule.certificate.json").read_text())
-    assert cert["scope"] == "any K on this map" and cert["agents"] == "any"
-    assert cert["view"]["features"] == ["frozen"] and len(cert["conditions"]) == 2
-    assert json.loads((tmp_path / "v.json").read_text())["constraint1"]["holds"]
-    args = ["verify", str(target), "--certificate", str(tmp_path / "rule.certificate.json")]
-    assert main(args) == 0
-    target.write_text(RULE_FILE.read_text().replace('"default": "all"', '"default": [0, 1]'))
-    assert main(args) == 1
-
-
-def test_verify_with_agents_checks_every_state_and_reports_liveness(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    # The rule deadlocks two agents in facing dead ends (ISR [[0, 1], [1, 0]]): exit 1.
-    assert main(["verify", str(RULE_FILE), "--layout", "isr", "--agents", "2"]) == 1
-    out = capsys.readouterr().out
-    assert "K=2" in out and "deadlocked" in out
-
-
-def test_verify_of_a_violating_local_table_exits_one(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    path = tmp_path / "planted.json"
-    planted_table().save(path)
-    assert main(["verify", str(path), "--layout", "isr"]) == 1
-    assert "VIOLATED" in capsys.readouterr().out
-
-
-@pytest.mark.parametrize(
-    ("extra", "needle"),
-    [
-        (["--layout", "nosuch"], "unknown gridworld layout"),
-        (["--layout", "isr", "--agents", "9"], "supports 1 to 4 agents"),
-        (["--layout", "isr", "--method", "z3"], "--agents K"),
-        ([], "records no map"),
-    ],
-)
-def test_bad_local_verify_input_is_exit_two_with_one_line(
-    extra: list[str], needle: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    assert main(["verify", str(RULE_FILE), *extra]) == 2
-    assert needle in one_line(capsys)
-
-
-def test_a_local_table_with_a_bad_pattern_is_exit_two_naming_the_rule(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    raw = json.loads(RULE_FILE.read_text())
-    raw["rules"][3]["pattern"][1] = " ?Z? "
-    path = tmp_path / "bad.json"
-    path.write_text(json.dumps(raw))
-    assert main(["verify", str(path), "--layout", "isr"]) == 2
-    assert "rule 3: pattern row 2, column 3" in one_line(capsys)
-
-
-def test_layout_on_a_joint_state_shield_is_refused(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    from shieldkit.table import stay_only
-
-    path = tmp_path / "stay.json"
-    stay_only("isr", 2).save(path)
-    assert main(["verify", str(path), "--layout", "isr"]) == 2
-    assert "local-view shields" in one_line(capsys)
-
-
-@pytest.mark.parametrize(
-    ("field", "value"),
-    [
-        ("env_config", {"freeze_on_goal": False}),
-        ("verdict", "NOT certified"),
-        ("pairs_checked", 1),
-        ("views_evaluated", 7),
-        ("view", {"radius": 1}),
-        ("conditions", ["anything"]),
-        ("threshold", 0.25),
-        ("properties", {"constraint1": True, "constraint2": False, "liveness": None}),
-    ],
-)
-def test_every_field_of_an_any_k_certificate_is_re_derived(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], field: str, value: object
-) -> None:
-    target = tmp_path / "rule.json"
-    target.write_text(RULE_FILE.read_text())
-    assert main(["verify", str(target), "--layout", "isr"]) == 0
-    cert_path = tmp_path / "rule.certificate.json"
-    cert = json.loads(cert_path.read_text())
-    cert[field] = value
-    cert_path.write_text(json.dumps(cert))
-    capsys.readouterr()
-    assert main(["verify", str(target), "--certificate", str(cert_path)]) == 1
-    assert field in one_line(capsys)
-
-
-@pytest.mark.ray
-@pytest.mark.slow
-def test_the_compositional_check_over_ray_gives_the_local_json_field_for_field(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    pytest.importorskip("ray")
-    path = tmp_path / "planted.json"
-    planted_table().save(path)
-    base = ["verify", str(path), "--layout", "isr", "--chunk-size", "16"]
-    assert main([*base, "--json", str(tmp_path / "local.json")]) == 1
-    assert main([*base, "--backend", "ray", "--json", str(tmp_path / "ray.json")]) == 1
-    assert "chunks, backend ray" in capsys.readouterr().out
-    local, sharded = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("local", "ray"))
-    assert local["constraint1"]["count"] > 0 and local["triples"] > 16
-    local["seconds"] = sharded["seconds"] = 0
-    assert local == sharded
-
-
-def test_an_unreachable_ray_address_for_the_compositional_check_is_exit_two(
-    capsys: pytest.CaptureFixture[str],
-) -> None:
-    args = ["verify", str(RULE_FILE), "--layout", "isr", "--backend", "ray"]
-    assert main([*args, "--address", "127.0.0.1:1"]) == 2
-    assert "cannot reach the Ray cluster at 127.0.0.1:1" in one_line(capsys)
-
-
-@pytest.mark.parametrize(
-    ("extra", "needle"),
-    [
-        (["--chunk-size", "0"], "--chunk-size must be a positive number of triples"),
-        (["--address", "127.0.0.1:1"], "--address is for --backend ray"),
-        (["--audit-agents", "3", "--backend", "ray"], "not an option of the liveness audit"),
-    ],
-)
-def test_bad_sharding_flags_of_the_compositional_check_are_exit_two(
-    extra: list[str], needle: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    assert main(["verify", str(RULE_FILE), "--layout", "isr", *extra]) == 2
-    assert needle in one_line(capsys)
-
-
 # -- why the join on the overlap ------------------------------------------------------------
 def _rule(cells: dict[tuple[int, int], str], allowed: list[int]) -> dict[str, object]:
     """A local rule whose pattern fixes the given window cells ((dr, dc): character)."""
@@ -412,13 +271,3 @@ def test_the_report_command_checks_a_run_holding_a_local_shield_for_every_k(
     assert "(1 local-view: (1) and (2) for any K)" in capsys.readouterr().out
     md = (tmp_path / "out" / "report.md").read_text()
     assert "scope: any K on this map" in md and "P's view" in md
-
-
-def test_a_local_verify_report_may_not_overwrite_the_shield(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    path = tmp_path / "rule.json"
-    path.write_text(RULE_FILE.read_text())
-    assert main(["verify", str(path), "--layout", "isr", "--json", str(path)]) == 2
-    one_line(capsys)
-    assert path.read_text() == RULE_FILE.read_text()

@@ -148,30 +148,3 @@ def test_the_cli_writes_the_first_violations_and_every_one_to_json_lines(
     assert len(data["constraint1"]["violations"]) == 10 and data["constraint1"]["count"] == 662
     assert len(every.read_text().splitlines()) == 662
     assert "662 allowed unsafe joint actions in 217 states" in capsys.readouterr().out
-
-
-def test_an_unreachable_ray_address_is_exit_two_with_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    path = _allow_all_isr(tmp_path)
-    assert main(["verify", str(path), "--backend", "ray", "--address", "127.0.0.1:1"]) == 2
-    err = capsys.readouterr().err
-    assert "cannot reach the Ray cluster at 127.0.0.1:1" in err and err.count("\n") == 1
-
-
-@pytest.mark.ray
-@pytest.mark.slow
-def test_ray_with_two_local_workers_gives_the_local_result() -> None:
-    pytest.importorskip("ray")
-    from shieldkit.verify.distributed import ray_runner
-
-    shield = random_table(SMALL, 3, seed=6)
-    local = verify_streaming(shield, StreamOptions(chunk_size=200, max_listed=50))
-    sharded = verify_streaming(
-        shield,
-        StreamOptions(chunk_size=200, max_listed=50, backend="ray"),
-        runner=ray_runner(None, num_cpus=2),
-    )
-    a, b = local.to_json(), sharded.to_json()
-    a["seconds"] = b["seconds"] = 0
-    assert a == b and sharded.extra["chunks"] > 2

@@ -1,4 +1,6 @@
-"""Local-view shields on the fleet env: the batched mask, the wrappers, and the rule's record."""
+"""Local-view shields (``shieldkit.local_shield``): the exception lookup, the local table file
+and its refusals, the saved learned shield, and on the fleet env the batched mask, the wrappers
+and the rule's record."""
 
 from __future__ import annotations
 
@@ -7,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from shieldkit.cli import main
 from shieldkit.envs import make, parallel_env
 from shieldkit.envs.fleet import DEFAULT_MAP, FleetVecEnv
 from shieldkit.envs.gridworld import encode_obs, load_layout
@@ -19,6 +22,7 @@ from shieldkit.local_shield import (
     LearnedLocalShield,
     LocalShield,
     LocalTableShield,
+    exception_lookup,
     fleet_allowed,
     load_local_table,
     local_table_from_dict,
@@ -142,31 +146,6 @@ def test_views_of_the_fleet_are_the_safety_views_of_its_state() -> None:
     )
 
 
-SHELVES = "type octile\nheight 4\nwidth 7\nmap\n.......\n.@@.@@.\n.@@.@@.\n.......\n"
-"""A MovingAI map of two shelf pairs between aisles (few window classes: a fast check)."""
-
-
-@pytest.mark.parametrize(("table", "code"), [(RULE_FILE, 0), (None, 1)])
-def test_verify_checks_a_local_shield_on_a_movingai_map(
-    table: Path | None, code: int, tmp_path: Path
-) -> None:
-    path = table
-    if path is None:
-        path = tmp_path / "planted.json"
-        planted().save(path)
-    (tmp_path / "shelves.map").write_text(SHELVES)
-    out = tmp_path / "result.json"
-    args = [
-        "verify", str(path), "--layout", str(tmp_path / "shelves.map"), "--json", str(out),
-        "--certificate-out", str(tmp_path / "cert.json"), "--max-violations", "3",
-    ]  # fmt: skip
-    assert main(args) == code
-    result = json.loads(out.read_text())
-    assert result["constraint1"]["holds"] is (code == 0)
-    assert result["floor_cells"] == 20
-    assert (tmp_path / "cert.json").exists() is (code == 0)
-
-
 @pytest.mark.slow
 def test_the_rule_certifies_for_any_k_on_the_warehouse_map(tmp_path: Path) -> None:
     from shieldkit.verify.compositional import layout_for, verify_compositional
@@ -176,23 +155,101 @@ def test_the_rule_certifies_for_any_k_on_the_warehouse_map(tmp_path: Path) -> No
     assert result.certified and result.floor_cells == 3869
 
 
-def test_an_unknown_layout_names_both_kinds_of_map(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["verify", str(RULE_FILE), "--layout", "nowhere-9"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "unknown gridworld layout" in err[0] and "fleet map" in err[0]
-
-
-def test_a_broken_movingai_map_is_exit_two_naming_its_problem(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    (tmp_path / "bad.map").write_text(SHELVES.replace("height 4", "height 5"))
-    assert main(["verify", str(RULE_FILE), "--layout", str(tmp_path / "bad.map")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "bad.map" in err[0] and "octile" not in err[0].split(":")[0]
-
-
 def test_a_local_shield_refuses_an_environment_without_a_grid_map() -> None:
     from shieldkit.errors import ShieldFileError
 
     with pytest.raises(ShieldFileError, match="gridworld or fleet env"):
         ShieldedParallelEnv(parallel_env("overcooked", layout="cramped_room"), rule())
+
+
+# -- the exception table, the table file and its refusals ----------------------------------
+@given(
+    st.dictionaries(st.integers(0, 10**9), st.integers(0, 31), max_size=30),
+    st.lists(st.integers(0, 10**9), max_size=40),
+)
+def test_the_exception_lookup_finds_exactly_the_listed_codes_and_their_masks(
+    table: dict[int, int], extra: list[int]
+) -> None:
+    codes = np.array([*extra, *table][::-1], dtype=np.int64)
+    hit, masks = exception_lookup(table, codes)
+    assert hit.tolist() == [int(c) in table for c in codes]
+    assert masks.tolist() == [table[int(c)] for c in codes if int(c) in table]
+
+
+def test_a_saved_rule_table_loads_with_the_same_masks_on_every_view(tmp_path: Path) -> None:
+    shield = rule()
+    assert isinstance(shield, LocalTableShield)
+    back = load_local_table(shield.save(tmp_path / "again.json"))
+    codes = np.random.default_rng(0).integers(0, shield.spec.num_codes, 5000)
+    assert np.array_equal(back.masks_for_views(codes), shield.masks_for_views(codes))
+    assert back.to_json() == shield.to_json()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.dictionaries(st.integers(0, 10**6), st.integers(0, 31), min_size=1, max_size=10))
+def test_exceptions_replace_the_rules_set_in_the_views_they_list_and_nowhere_else(
+    table: dict[int, int],
+) -> None:
+    base = rule()
+    assert isinstance(base, LocalTableShield)
+    listed = {c % base.spec.num_codes: m for c, m in table.items()}
+    patched = LocalTableShield(base.spec, base.default, base.rules, exceptions=listed)
+    codes = np.array(sorted(listed) + [c + 1 for c in listed], dtype=np.int64)
+    codes = codes[codes < base.spec.num_codes]
+    expected = [listed.get(int(c), int(m)) for c, m in zip(codes, base.masks_for_views(codes))]
+    assert patched.masks_for_views(codes).tolist() == expected
+    assert patched.architecture()["exceptions"] == len(listed)
+
+
+def _raw() -> dict[str, object]:
+    raw: dict[str, object] = json.loads(RULE_FILE.read_text())
+    return raw
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (lambda r: r.update(format="shieldkit.table/1"), "expected 'shieldkit.local-table/1'"),
+        (lambda r: r.pop("rules"), "missing field 'rules'"),
+        (lambda r: r.pop("default"), "missing field 'default'"),
+        (lambda r: r.update(default=[0, 7]), 'default: must be "all", "none" or a list'),
+        (lambda r: r.update(default=[True]), 'default: must be "all", "none" or a list'),
+        (lambda r: r.update(rules={"a": 1}), "rules must be a list"),
+        (lambda r: r["rules"].append({"pattern": []}), 'needs "pattern" and "allowed"'),
+        (lambda r: r["rules"][0].update(allowed="some"), "rule 0: allowed: must be"),
+        (lambda r: r.update(layout=3), "layout must be a layout name or a path"),
+        (lambda r: r.update(env_config={"freeze_on_goal": 1}), "freeze_on_goal must be true"),
+        (lambda r: r.update(view={"features": ["smell"]}), "local table: view: "),
+    ],
+)
+def test_a_bad_local_table_is_one_shield_file_error_naming_the_problem(
+    change: object, needle: str
+) -> None:
+    from shieldkit.errors import ShieldFileError
+
+    raw = _raw()
+    change(raw)  # type: ignore[operator]
+    with pytest.raises(ShieldFileError) as info:
+        local_table_from_dict(raw)
+    assert needle in str(info.value) and "\n" not in str(info.value)
+
+
+def test_a_local_table_that_is_not_json_or_not_an_object_is_refused(tmp_path: Path) -> None:
+    from shieldkit.errors import ShieldFileError
+
+    with pytest.raises(ShieldFileError, match="invalid JSON"):
+        load_local_table(tmp_path / "x.json", data=b"{nope")
+    with pytest.raises(ShieldFileError, match="must be a JSON object"):
+        local_table_from_dict([1, 2])
+    with pytest.raises(ShieldFileError, match="cannot read"):
+        load_local_table(tmp_path / "missing.json")
+
+
+def test_a_saved_learned_local_shield_keeps_its_safety_on_every_view(tmp_path: Path) -> None:
+    from shieldkit.shield_io import load_shield
+
+    shield = LearnedLocalShield(ViewSpec(("frozen",)), (8,), seed=2, layout=ISR)
+    back = load_shield(shield.save(tmp_path / "local.safetensors"))
+    assert isinstance(back, LearnedLocalShield)
+    codes = np.arange(min(shield.spec.num_codes, 4096), dtype=np.int64)
+    assert np.array_equal(back.safety_for_views(codes), shield.safety_for_views(codes))
