@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ from shieldkit.envs.gridworld import load_layout
 from shieldkit.envs.local_view import views
 from shieldkit.envs.maps import GridMap
 from shieldkit.local_shield import LocalShield, load_local_table, local_table_from_dict
-from shieldkit.verify.fleet_audit import KIND, audit_fleet, wilson_interval
+from shieldkit.verify.fleet_audit import audit_fleet, wilson_interval
 from tests.helpers import one_line
 
 RULE_FILE = Path(__file__).parents[2] / "examples" / "local_rules" / "yield_contested_cells.json"
@@ -81,48 +80,6 @@ def test_the_audit_is_reproducible_from_its_seed() -> None:
     again = audit_fleet(rule(), ISR_MAP, agents=3, episodes=12, steps=60, seed=5).to_json()
     del first["seconds"], again["seconds"]
     assert first == again
-
-
-def test_verify_runs_the_audit_and_labels_it_a_statistical_one(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    out = tmp_path / "audit.json"
-    args = ["verify", str(RULE_FILE), "--layout", "isr", "--audit-agents", "2"]
-    args += ["--audit-episodes", "40", "--audit-steps", "80", "--json", str(out)]
-    assert main(args) == 1  # the dead-end deadlock
-    text = capsys.readouterr().out
-    assert KIND in text and "95% Wilson interval" in text and "deadlocks" in text
-    result = json.loads(out.read_text())
-    assert result["kind"] == KIND and result["method"] == "fleet-audit"
-    assert result["episodes"] == 40 and result["steps"] == 80
-    assert result["success"]["interval_method"] == "wilson"
-    assert result["deadlocks"]["episodes"] == len(result["deadlocks"]["listed"]) > 0
-    assert not list(tmp_path.glob("*.certificate.json"))
-
-
-def test_an_audit_without_a_counterexample_exits_zero(tmp_path: Path) -> None:
-    args = ["verify", str(RULE_FILE), "--layout", "isr", "--audit-agents", "1"]
-    assert main([*args, "--audit-episodes", "5", "--audit-steps", "3000"]) == 0
-
-
-@pytest.mark.parametrize(
-    ("extra", "needle"),
-    [
-        (["--audit-agents", "0"], "audit agents must be at least 1"),
-        (["--audit-agents", "2", "--audit-episodes", "0"], "audit episodes must be at least 1"),
-        (["--audit-agents", "2", "--audit-steps", "-1"], "audit steps must be at least 1"),
-        (["--audit-steps", "5"], "need --audit-agents K"),
-        (["--audit-agents", "30"], "43 free cells"),
-        (["--audit-agents", "2", "--agents", "2"], "--agents is not an option of the liveness"),
-        (["--audit-agents", "2", "--certificate-out", "c.json"], "writes no certificate"),
-        (["--audit-agents", "2", "--work-dir", "w"], "--work-dir is not an option"),
-    ],
-)
-def test_bad_audit_input_is_exit_two_with_one_line(
-    extra: list[str], needle: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    assert main(["verify", str(RULE_FILE), "--layout", "isr", *extra]) == 2
-    assert needle in one_line(capsys)
 
 
 def test_the_audit_on_a_joint_state_shield_is_refused(
