@@ -260,8 +260,10 @@ def local_certificate(
 
 
 def write_certificate(certificate: dict[str, Any], path: str | Path) -> Path:
-    """Write a certificate atomically; returns the path."""
-    return atomic_write_text(path, json.dumps(certificate, indent=2) + "\n")
+    """Write a certificate atomically (parents created, as ``--json``'s are); returns the path."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write_text(target, json.dumps(certificate, indent=2) + "\n")
 
 
 def _malformed(source: str, name: str, value: Any, expected: str) -> ShieldFileError:

@@ -243,16 +243,15 @@ def test_the_summary_json_and_certificate_agree_on_a_passing_rule(
     assert result["constraint1"]["holds"] and cert["scope"] == "any K on this map"
 
 
-@pytest.mark.xfail(strict=True, reason="fileio names its temporary file, not the output path")
-def test_a_certificate_out_in_a_missing_directory_is_refused_naming_that_path(
+def test_a_certificate_out_in_a_missing_directory_gets_that_directory_as_json_does(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     target = tmp_path / "rule.json"
     target.write_text(RULE_FILE.read_text())
-    cert_out = tmp_path / "missing" / "c.json"
-    assert main(["verify", str(target), "--layout", "isr", "--certificate-out", str(cert_out)]) == 2
-    line = one_line(capsys)
-    assert str(cert_out) in line and ".tmp" not in line
+    cert_out = tmp_path / "missing" / "deeper" / "c.json"
+    assert main(["verify", str(target), "--layout", "isr", "--certificate-out", str(cert_out)]) == 0
+    assert json.loads(cert_out.read_text())["scope"] == "any K on this map"
+    assert not list(cert_out.parent.glob("*.tmp"))
 
 
 # -- the liveness audit (run_fleet_audit) ---------------------------------------------------
