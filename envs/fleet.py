@@ -36,6 +36,7 @@ moves, and occupancy grids (one per env) for collisions and views.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -132,6 +133,17 @@ def transition_tables(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return target.astype(np.int64), ~free
 
 
+def _env_sums(values: np.ndarray, b: int) -> np.ndarray:
+    """int64 ``[B]``: the sums of the B envs' entries of bool or int ``values`` (``[B, K]`` or
+    ``[B * K]``); at B = 1 one ``np.count_nonzero`` or ``sum``, cheaper than a reduction over an
+    axis."""
+    if b == 1:
+        total = np.count_nonzero(values) if values.dtype == bool else int(values.sum())
+        return np.array([total], dtype=np.int64)
+    out: np.ndarray = values.reshape(b, -1).sum(axis=1, dtype=np.int64)
+    return out
+
+
 def _collide(
     cells: np.ndarray,
     nxt: np.ndarray,
@@ -143,50 +155,58 @@ def _collide(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Colliding agents ``[B, K]`` and colliding pair counts ``[B]``, in O(B * K).
 
-    ``occ`` is the flat ``[B * num_cells]`` grid of the agent standing on each current cell
-    (-1 where empty); ``scratch`` a grid of the same size filled with -1, left so on return.
-    ``base`` int64 ``[B, 1]`` (env * num_cells) and ``me`` int32 ``[B * K]`` (each agent's
-    index): the env's precomputed copies, which save two allocations per step.
+    ``occ`` is the flat ``[B * num_cells]`` grid of the agent standing on each current cell, as
+    its flat index ``env * K + agent`` (-1 where empty); ``scratch`` a grid of the same size
+    whose contents do not matter (every entry read is written first). ``base`` int64 ``[B, 1]``
+    (env * num_cells) and ``me`` int32 ``[B * K]`` (``arange(B * K)``): the env's precomputed
+    copies, which save two allocations per step.
     """
     b, k = cells.shape
     if base is None:
         base = (np.arange(b, dtype=np.int64) * num_cells)[:, None]
-    key = (nxt + base).ravel()
     if me is None:
-        me = np.tile(np.arange(k, dtype=np.int32), b)
+        me = np.arange(b * k, dtype=np.int32)
+    # At B = 1 the base is 0: skip the add (each numpy call costs more than its work at K = 100).
+    key = nxt.ravel() if b == 1 else (nxt + base).ravel()
     # Same next cell: the last writer of each cell wins; whoever lost collides with it.
     scratch[key] = me
     winner = scratch[key]
     lost = winner != me
-    colliding = lost.copy()
-    pairs = np.zeros(b, dtype=np.int64)
-    if lost.any():
-        colliding.reshape(b, k)[np.flatnonzero(lost) // k, winner[lost]] = True
-        shared, count = np.unique(key[colliding], return_counts=True)
-        np.add.at(pairs, shared // num_cells, count * (count - 1) // 2)
-    scratch[key] = -1
-    # Swap: the agent j on my next cell moves onto my current cell.
+    if np.count_nonzero(lost):
+        # A cell that n agents share has one winner and n - 1 losers: n (n - 1) / 2 pairs.
+        losers = np.bincount(winner[lost], minlength=b * k)
+        colliding = lost | (losers > 0)
+        pairs = _env_sums(losers * (losers + 1) // 2, b)
+    else:
+        colliding = lost
+        pairs = np.zeros(b, dtype=np.int64)
+    # Swap: the agent j on my next cell (not me, not an empty cell) moves onto my current cell.
+    flat_cells = cells.ravel()
     other = occ[key]
-    moving = (other >= 0) & (other != me)
-    if moving.any():
-        flat = np.flatnonzero(moving)
-        env = flat // k
-        j = other[flat]
-        swap = nxt[env, j] == cells.ravel()[flat]
-        if swap.any():
-            colliding[flat[swap]] = True
-            # Each swap is seen from both of its agents.
-            pairs += np.bincount(env[swap], minlength=b) // 2
+    swap = nxt.reshape(-1)[other] == flat_cells
+    swap &= other >= 0
+    swap &= other != me
+    if np.count_nonzero(swap):
+        colliding |= swap
+        # Each swap is seen from both of its agents.
+        pairs = pairs + _env_sums(swap, b) // 2
     return colliding.reshape(b, k), pairs
 
 
 def next_cells(
-    target: np.ndarray, bump: np.ndarray, cells: np.ndarray, actions: np.ndarray, frozen: np.ndarray
+    target: np.ndarray,
+    bump: np.ndarray,
+    cells: np.ndarray,
+    actions: np.ndarray,
+    frozen: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Next cells after wall blocking and freezing, and the bump flags: ``[B, K]`` each."""
-    nxt = target[cells, actions]
-    bumped = bump[cells, actions]
-    if frozen.any():
+    """Next cells after wall blocking and freezing, and the bump flags: ``[B, K]`` each
+    (``frozen`` None: no agent is frozen)."""
+    # Flat indices into the [H*W, A] tables: 1-D indexing is much cheaper than 2-D fancy.
+    flat = cells * target.shape[1] + actions
+    nxt = target.reshape(-1)[flat]
+    bumped = bump.reshape(-1)[flat]
+    if frozen is not None and np.count_nonzero(frozen):
         nxt = np.where(frozen, cells, nxt)
         bumped = bumped & ~frozen
     return nxt, bumped
@@ -219,7 +239,7 @@ def unsafe(
         hi = min(n, lo + chunk)
         m = hi - lo
         occ = np.full(m * num_cells, -1, dtype=np.int32)
-        occ[(cells[lo:hi] + (np.arange(m) * num_cells)[:, None]).ravel()] = np.tile(np.arange(k), m)
+        occ[(cells[lo:hi] + (np.arange(m) * num_cells)[:, None]).ravel()] = np.arange(m * k)
         scratch = np.full(m * num_cells, -1, dtype=np.int32)
         colliding[lo:hi], pairs[lo:hi] = _collide(cells[lo:hi], nxt[lo:hi], occ, scratch, num_cells)
     return FleetUnsafe((pairs > 0).reshape(lead), colliding.reshape(*lead, k), pairs.reshape(lead))
@@ -277,17 +297,26 @@ class FleetVecEnv:
         size = num_envs * self._num_cells
         self._occ = np.full(size, -1, dtype=np.int32)
         self._scratch = np.full(size, -1, dtype=np.int32)
+        self._mark = np.full(size, -1, dtype=np.int32)
         self._goal_owner = np.full(size, -1, dtype=np.int32)
         self._base = (np.arange(num_envs, dtype=np.int64) * self._num_cells)[:, None]
-        self._slots = np.ascontiguousarray(
-            np.broadcast_to(np.arange(agents, dtype=np.int32), (num_envs, agents))
-        )
         self._all_rows = np.arange(num_envs)
-        self._me = self._slots.ravel()
-        # Under restart no agent is ever frozen: one read-only all-False array serves each step.
-        self._never_frozen = np.zeros((num_envs, agents), dtype=bool)
-        self._never_frozen.flags.writeable = False
+        # The occupancy grid holds each agent's flat index env * K + agent.
+        self._me = np.arange(num_envs * agents, dtype=np.int32)
         self._step_rewards = np.full((num_envs, agents), cfg.step_reward, dtype=np.float64)
+        # The per-agent reward terms to add (coefficient, info key): a zero coefficient adds
+        # +0.0 or -0.0, which changes no sum unless it is +0.0 onto a -0.0, and the sum can be
+        # -0.0 only when step_reward is -0.0 (then +0.0 terms stay, for bit-identical rewards).
+        minus_zero_start = math.copysign(1.0, cfg.step_reward) < 0
+        self._reward_terms = tuple(
+            (coef, name)
+            for coef, name in (
+                (cfg.wall_penalty, "bumped"),
+                (cfg.collision_penalty, "colliding"),
+                (cfg.goal_reward, "arrived"),
+            )
+            if coef != 0.0 or (minus_zero_start and math.copysign(1.0, coef) > 0)
+        )
         self._started = False
 
     # -- state -----------------------------------------------------------------------------
@@ -333,7 +362,7 @@ class FleetVecEnv:
         self._goal_owner[(self._goals[rows] + base).ravel()] = -1
         self._cells[rows] = starts
         self._goals[rows] = goals
-        self._occ[(starts + base).ravel()] = slots
+        self._occ[(starts + base).ravel()] = (rows[:, None] * k + np.arange(k)).ravel()
         self._goal_owner[(goals + base).ravel()] = slots
         self._t[rows] = 0
 
@@ -397,11 +426,19 @@ class FleetVecEnv:
         return self._planes(np.arange(self.num_envs))
 
     def _planes(self, rows: np.ndarray) -> np.ndarray:
-        out = np.zeros((rows.size, 2, self._num_cells), dtype=np.uint8)
-        r = self._all_rows[:, None] if rows is self._all_rows else np.arange(rows.size)[:, None]
-        out[r, 0, self._cells[rows]] = 1
-        out[r, 1, self._goals[rows]] = 1
-        return out.reshape(rows.size, -1)
+        n, size = rows.size, self._num_cells
+        out = np.zeros(n * 2 * size, dtype=np.uint8)
+        if rows is self._all_rows:
+            cells, goals = self._cells, self._goals
+        else:
+            cells, goals = self._cells[rows], self._goals[rows]
+        # Flat indices into the [n, 2, H*W] planes (no zero offset added at n = 1).
+        if n > 1:
+            offset = (np.arange(n, dtype=np.int64) * (2 * size))[:, None]
+            cells, goals = cells + offset, goals + offset
+        out[cells] = 1
+        out[goals + size] = 1
+        return out.reshape(n, -1)
 
     # -- dynamics --------------------------------------------------------------------------
     def _redraw_goals(self, arrived: np.ndarray) -> None:
@@ -427,11 +464,14 @@ class FleetVecEnv:
         enter the cell of an agent kept in place (repeated: a chain of followers stops)."""
         new = colliding & (nxt != cells)
         nxt = np.where(colliding, cells, nxt)
-        mark = self._scratch
-        while new.any():
-            held = cells[new] + self._base[np.nonzero(new)[0], 0]
+        mark = self._mark
+        batched = cells.shape[0] > 1
+        cell_key = cells + self._base if batched else cells
+        while np.count_nonzero(new):
+            held = cell_key[new]
             mark[held] = 1
-            new = (nxt != cells) & (mark[nxt + self._base] == 1)
+            new = nxt != cells
+            new &= mark[nxt + self._base if batched else nxt] == 1
             mark[held] = -1
             nxt = np.where(new, cells, nxt)
         return nxt
@@ -444,23 +484,22 @@ class FleetVecEnv:
         cfg = self.config
         cells = self._cells
         restart = cfg.on_goal != "freeze"
-        frozen = self._never_frozen if restart else self.frozen
+        frozen = None if restart else self.frozen
         nxt, bumped = next_cells(self._target, self._bump, cells, acts, frozen)
         colliding, pairs = _collide(
             cells, nxt, self._occ, self._scratch, self._num_cells, self._base, self._me
         )
         is_unsafe = pairs > 0
-        if cfg.collision == "block" and is_unsafe.any():
+        if cfg.collision == "block" and np.count_nonzero(is_unsafe):
             nxt = self._block(cells, nxt, colliding)
         arrived = nxt == self._goals
-        if not restart:
+        if frozen is not None:
             arrived &= ~frozen
-        agent_reward = (
-            (self._step_rewards if restart else np.where(frozen, 0.0, cfg.step_reward))
-            + cfg.wall_penalty * bumped
-            + cfg.collision_penalty * colliding
-            + cfg.goal_reward * arrived
-        ).astype(np.float32)
+        flags = {"bumped": bumped, "colliding": colliding, "arrived": arrived}
+        total = self._step_rewards if frozen is None else np.where(frozen, 0.0, cfg.step_reward)
+        for coef, name in self._reward_terms:
+            total = total + coef * flags[name]
+        agent_reward = total.astype(np.float32)
         reward = agent_reward.sum(axis=1)
         terminated = np.zeros(self.num_envs, dtype=bool)
         if cfg.collision == "terminate":
@@ -471,16 +510,20 @@ class FleetVecEnv:
         self._t += 1
         truncated = (self._t >= cfg.horizon) & ~terminated
         # Move the agents on the occupancy grid: clear the old cells, then write the new.
-        self._occ[(cells + self._base).ravel()] = -1
+        if self.num_envs == 1:
+            self._occ[cells] = -1
+            self._occ[nxt] = self._me
+        else:
+            self._occ[cells + self._base] = -1
+            self._occ[(nxt + self._base).ravel()] = self._me
         self._cells = nxt
-        self._occ[(nxt + self._base).ravel()] = self._slots.ravel()
-        if cfg.on_goal == "restart" and arrived.any():
+        if cfg.on_goal == "restart" and np.count_nonzero(arrived):
             self._redraw_goals(arrived)
         all_rows = self._all_rows
         obs = self._observe(all_rows)
         final_obs, final_state = obs, self._planes(all_rows)
         done = terminated | truncated
-        if done.any():
+        if np.count_nonzero(done):
             rows = np.flatnonzero(done)
             final_obs, final_state = obs.copy(), final_state.copy()
             starts, goals = self._draw_instances(rows.size)
@@ -490,8 +533,8 @@ class FleetVecEnv:
             "unsafe": is_unsafe,
             "collisions": pairs,
             "colliding": colliding,
-            "wall_bumps": bumped.sum(axis=1),
-            "arrivals": arrived.sum(axis=1),
+            "wall_bumps": _env_sums(bumped, self.num_envs),
+            "arrivals": _env_sums(arrived, self.num_envs),
             "agent_reward": agent_reward,
             "final_obs": final_obs,
             "final_state": final_state,

@@ -84,50 +84,63 @@ class SquareWindow:
             self._wall_table = strips[self._pcell[:, None] + self._strip_start].reshape(h * w, -1)
         self._wall_strips = strips.copy() if self._wall_table is None else strips[:0]
         self._agent_strips = np.zeros((0, side), dtype=np.uint8)
-        # Per batch shape (B, K): each env's offset into the agent strips [B, 1] and the flat
-        # agent index [B * K], built once instead of on every call.
-        self._shape_tables: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._pcell_side = self._pcell * side
+        # The goal plane and the four direction bits depend only on the goal's offset clipped to
+        # [-(r + 1), r + 1] per axis (one wider than the window, so that r = 0 keeps the signs):
+        # one table row per clipped offset, reached through per-axis tables indexed by the
+        # offset shifted to be non-negative (row + H - 1 of the goal minus row of the agent).
+        reach = radius + 1
+        span = 2 * reach + 1
+        clip = np.arange(-reach, reach + 1)
+        cr, cc = (a.ravel() for a in np.meshgrid(clip, clip, indexing="ij"))
+        goal_table = np.zeros((span * span, side * side + 4), dtype=np.uint8)
+        inner = (np.clip(cr, -radius, radius) + radius) * side + np.clip(cc, -radius, radius)
+        goal_table[np.arange(span * span), inner + radius] = 1
+        goal_table[:, side * side :] = np.stack([cr < 0, cr > 0, cc < 0, cc > 0], axis=-1)
+        self._goal_table = goal_table
+        self._row_shifted = rows + h - 1
+        self._col_shifted = cols + w - 1
+        self._clip_row = (np.clip(np.arange(-(h - 1), h), -reach, reach) + reach) * span
+        self._clip_col = np.clip(np.arange(-(w - 1), w), -reach, reach) + reach
+        # Per batch size B: each env's offset into the agent strips [B, 1], built once.
+        self._env_offsets: dict[int, np.ndarray] = {}
 
-    def _tables(self, b: int, k: int) -> tuple[np.ndarray, np.ndarray]:
-        hit = self._shape_tables.get((b, k))
+    def _offsets(self, b: int) -> np.ndarray:
+        hit = self._env_offsets.get(b)
         if hit is None:
-            offsets = (np.arange(b, dtype=np.int64) * self._padded_size)[:, None]
-            hit = self._shape_tables[b, k] = (offsets, np.arange(b * k))
+            hit = self._env_offsets[b] = (np.arange(b, dtype=np.int64) * self._padded_size)[:, None]
         return hit
 
     def __call__(self, cells: np.ndarray, goals: np.ndarray) -> np.ndarray:
         b, k = cells.shape
-        side, r = self.side, self.radius
+        side = self.side
         s2 = side * side
         if self._agent_strips.shape[0] < b * self._padded_size:
             self._agent_strips = np.zeros((b * self._padded_size, side), dtype=np.uint8)
-        env_offset, flat_index = self._tables(b, k)
-        pc = self._pcell[cells] + env_offset
-        starts = pc[..., None] + self._strip_start  # [B, K, S]
+        env_offset = self._offsets(b)
+        # Plain 1-D indexing and ndarray.take (not np.take's wrapper), and no add of a zero
+        # offset at B = 1: at K = 100 each numpy call's fixed cost is more than its work.
+        pc = self._pcell[cells]
+        entries = self._pcell_side[cells]
+        if b > 1:
+            pc += env_offset
+            entries += env_offset * side
         out = np.empty((b, k, self.obs_dim), dtype=np.uint8)
         if self._wall_table is not None:
-            out[..., :s2] = np.take(self._wall_table, cells, axis=0)
+            out[..., :s2] = self._wall_table.take(cells, axis=0)
         else:
             local = self._pcell[cells][..., None] + self._strip_start
-            out[..., :s2] = np.take(self._wall_strips, local, axis=0).reshape(b, k, s2)
-        entries = (pc[..., None] * side + self._strip_entry).ravel()
+            out[..., :s2] = self._wall_strips.take(local, axis=0).reshape(b, k, s2)
+        entries = (entries[..., None] + self._strip_entry).ravel()
         strips = self._agent_strips.reshape(-1)
         strips[entries] = 1
-        out[..., s2 : 2 * s2] = np.take(self._agent_strips, starts, axis=0).reshape(b, k, s2)
+        starts = pc[..., None] + self._strip_start  # [B, K, S]
+        out[..., s2 : 2 * s2] = self._agent_strips.take(starts, axis=0).reshape(b, k, s2)
         strips[entries] = 0
         out[..., s2 + s2 // 2] = 0  # the agent itself
-        out[..., 2 * s2 :] = 0
-        dr = self._row[goals] - self._row[cells]
-        dc = self._col[goals] - self._col[cells]
-        # np.minimum / np.maximum: np.clip's wrapper costs more than the work at K = 100.
-        cr = np.minimum(np.maximum(dr, -r), r)
-        cc = np.minimum(np.maximum(dc, -r), r)
-        target = 2 * s2 + (cr + r) * side + cc + r
-        out.reshape(b * k, self.obs_dim)[flat_index, target.ravel()] = 1
-        out[..., 3 * s2] = dr < 0
-        out[..., 3 * s2 + 1] = dr > 0
-        out[..., 3 * s2 + 2] = dc < 0
-        out[..., 3 * s2 + 3] = dc > 0
+        offset = self._clip_row[self._row_shifted[goals] - self._row[cells]]
+        offset += self._clip_col[self._col_shifted[goals] - self._col[cells]]
+        out[..., 2 * s2 :] = self._goal_table.take(offset, axis=0)
         return out
 
 
