@@ -539,7 +539,7 @@ class FleetVecEnv:
             "final_obs": final_obs,
             "final_state": final_state,
         }
-        return obs, reward.astype(np.float32), terminated, truncated, info
+        return obs, reward.astype(np.float32, copy=False), terminated, truncated, info
 
     def render(self, index: int = 0) -> np.ndarray:
         """An RGB picture ``[H * 4, W * 4, 3]`` uint8: obstacles, goals (light), agents."""
