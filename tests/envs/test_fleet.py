@@ -336,12 +336,19 @@ def test_render_draws_an_rgb_picture() -> None:
 
 
 @pytest.mark.parametrize("on_goal", ["restart", "freeze"])
-def test_every_step_matches_the_predicate_the_window_and_the_reward_rule(on_goal: str) -> None:
-    # The step's precomputed tables (agent indices, env offsets, the restart rewards) must give
-    # what the pure functions give from the state alone, step after step.
+@pytest.mark.parametrize(
+    ("num_envs", "step_reward", "wall_penalty"), [(3, -0.01, -0.1), (1, -0.0, 0.0), (1, 0.0, -0.0)]
+)
+def test_every_step_matches_the_predicate_the_window_and_the_reward_rule(
+    on_goal: str, num_envs: int, step_reward: float, wall_penalty: float
+) -> None:
+    # The step's precomputed tables (agent indices, env offsets, the restart rewards, the B = 1
+    # shortcuts, the skipped zero reward terms) must give what the pure functions give from the
+    # state alone, step after step, down to the sign of a zero reward.
+    b = num_envs
     env = make(
-        "fleet", layout="random-12-12-25", agents=12, num_envs=3, seed=4, on_goal=on_goal,
-        step_reward=-0.01, wall_penalty=-0.1, obs_radius=3, horizon=10**6,
+        "fleet", layout="random-12-12-25", agents=12, num_envs=b, seed=4, on_goal=on_goal,
+        step_reward=step_reward, wall_penalty=wall_penalty, obs_radius=3, horizon=10**6,
     )  # fmt: skip
     assert isinstance(env, FleetVecEnv)
     obs, _ = env.reset(seed=4)
@@ -350,9 +357,9 @@ def test_every_step_matches_the_predicate_the_window_and_the_reward_rule(on_goal
     _, bump = fleet.transition_tables(walls)
     for _ in range(60):
         pos, goals, frozen = env.positions, env.goals, env.frozen
-        win = square_window(walls, pos, goals, 3).reshape(3, 12, -1)
+        win = square_window(walls, pos, goals, 3).reshape(b, 12, -1)
         assert np.array_equal(obs, np.concatenate([win, goal_direction(pos, goals)], axis=-1))
-        acts = rng.integers(0, 5, (3, 12))
+        acts = rng.integers(0, 5, (b, 12))
         truth = unsafe(pos, acts, frozen, walls)
         obs, reward, term, _, info = env.step(acts)
         assert np.array_equal(info["colliding"], truth.colliding)
@@ -360,8 +367,11 @@ def test_every_step_matches_the_predicate_the_window_and_the_reward_rule(on_goal
         bumped = bump[pos[..., 0] * w + pos[..., 1], acts] & ~frozen
         arrived = np.all(env.positions == goals, axis=-1) & ~frozen
         rule = (
-            np.where(frozen, 0.0, -0.01) + -0.1 * bumped + -1.0 * truth.colliding + 1.0 * arrived
+            np.where(frozen, 0.0, step_reward)
+            + wall_penalty * bumped
+            + -1.0 * truth.colliding
+            + 1.0 * arrived
         ).astype(np.float32)
         live = ~term
-        assert np.array_equal(info["agent_reward"][live], rule[live])
+        assert info["agent_reward"][live].tobytes() == rule[live].tobytes()
         assert np.array_equal(reward, info["agent_reward"].sum(axis=1).astype(np.float32))
