@@ -357,18 +357,15 @@ def compositional_counterexamples(
         build_plan,
         check_triple,
         overlap_offsets,
-        side_keys,
+        plan_side_keys,
     )
 
     plan = build_plan(shield, layout, freeze_on_goal)
     spec = plan.spec
     f_spec, l_spec = bool(spec.bit("frozen")), bool(spec.bit("lower_id"))
-    side_cache: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def side(cls: int, di: int, s: int) -> tuple[np.ndarray, np.ndarray]:
-        if (cls, di, s) not in side_cache:
-            side_cache[cls, di, s] = side_keys(spec, plan.codes[cls], POSITIVE[di], s)
-        return side_cache[cls, di, s]
+        return plan_side_keys(plan, cls, di, s)
 
     safety_cache: dict[int, np.ndarray] = {}
 
@@ -377,33 +374,48 @@ def compositional_counterexamples(
             safety_cache[cls] = shield.safety_for_views(plan.codes[cls])
         return safety_cache[cls]
 
-    def matching(
-        cls: int, di: int, s: int, keys: np.ndarray, acts: np.ndarray, strength: bool
-    ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
-        """The views realizing each (key, action) and, with ``strength``, per hit the largest
-        F(view, action) among them."""
-        all_keys, valid = side(cls, di, s)
-        masks = plan.masks[cls]
+    allowing_cache: dict[tuple[int, int, int, int], np.ndarray] = {}
+
+    def allowing(cls: int, di: int, s: int, a: int) -> np.ndarray:
+        """Indices of the side's views that have a partner and allow ``a``."""
+        group = (cls, di, s, a)
+        if group not in allowing_cache:
+            _, valid = side(cls, di, s)
+            allowing_cache[group] = np.flatnonzero(valid & (((plan.masks[cls] >> a) & 1) == 1))
+        return allowing_cache[group]
+
+    strength_cache: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def strength(cls: int, di: int, s: int, keys: np.ndarray, acts: np.ndarray) -> np.ndarray:
+        """Per hit, the largest F(view, action) among the side's views with its key that
+        allow its action (one table per side and action, shared by every triple)."""
+        all_keys, _ = side(cls, di, s)
         top_f = np.zeros(len(keys))
-        codes_out, acts_out = [], []
         for a in np.unique(acts):
-            sel = np.flatnonzero(valid & (((masks >> a) & 1) == 1))
-            want = acts == a
-            sel = sel[np.isin(all_keys[sel], keys[want])]
-            codes_out.append(plan.codes[cls][sel])
-            acts_out.append(np.full(sel.size, a, dtype=np.int64))
-            if not strength or not sel.size:
+            sel = allowing(cls, di, s, int(a))
+            if not sel.size:
                 continue
-            # The largest F(view, a) per key, looked up for each hit.
-            f_sel = safety(cls)[sel, a]
-            k_sel = all_keys[sel]
-            order = np.argsort(k_sel, kind="stable")
-            k_sorted, f_sorted = k_sel[order], f_sel[order]
-            starts = np.flatnonzero(np.r_[True, k_sorted[1:] != k_sorted[:-1]])
-            top = np.maximum.reduceat(f_sorted, starts)
-            at = np.searchsorted(k_sorted[starts], keys[want])
-            top_f[want] = top[np.minimum(at, len(starts) - 1)]
-        return codes_out, acts_out, top_f
+            group = (cls, di, s, int(a))
+            if group not in strength_cache:
+                f_sel = safety(cls)[sel, a]
+                k_sel = all_keys[sel]
+                order = np.argsort(k_sel, kind="stable")
+                k_sorted, f_sorted = k_sel[order], f_sel[order]
+                starts = np.flatnonzero(np.r_[True, k_sorted[1:] != k_sorted[:-1]])
+                strength_cache[group] = (k_sorted[starts], np.maximum.reduceat(f_sorted, starts))
+            uniq, top = strength_cache[group]
+            want = acts == a
+            at = np.searchsorted(uniq, keys[want])
+            top_f[want] = top[np.minimum(at, len(uniq) - 1)]
+        return top_f
+
+    # Keys to block per (class, offset, side, action), gathered over every triple and matched
+    # against the side's views once at the end (the result is a set: order does not matter).
+    to_block: dict[tuple[int, int, int, int], list[np.ndarray]] = {}
+
+    def block(cls: int, di: int, s: int, keys: np.ndarray, acts: np.ndarray) -> None:
+        for a in np.unique(acts):
+            to_block.setdefault((cls, di, s, int(a)), []).append(keys[acts == a])
 
     def views_to_block(cls: int, di: int, s: int, keys: np.ndarray, acts: np.ndarray) -> np.ndarray:
         """Per hit, how many views of the side have its key and allow its action."""
@@ -446,8 +458,8 @@ def compositional_counterexamples(
                     views_to_block(cq, di, 1, key_q[both], h.a_q[both])
                 )
             else:
-                _, _, strength_p = matching(cp, di, 0, key_p[both], h.a_p[both], True)
-                _, _, strength_q = matching(cq, di, 1, key_q[both], h.a_q[both], True)
+                strength_p = strength(cp, di, 0, key_p[both], h.a_p[both])
+                strength_q = strength(cq, di, 1, key_q[both], h.a_q[both])
                 weaker_p[both] = strength_p <= strength_q
         block_p = moves_p & (~moves_q | weaker_p)
         block_q = moves_q & ~block_p
@@ -456,9 +468,13 @@ def compositional_counterexamples(
             (1, cq, key_q, h.a_q, block_q),
         ):
             if chosen.any():
-                c, a, _ = matching(cls, di, s, keys[chosen], acts[chosen], False)
-                codes.extend(c)
-                actions.extend(a)
+                block(cls, di, s, keys[chosen], acts[chosen])
+    for (cls, di, s, a), parts in to_block.items():
+        all_keys, _ = side(cls, di, s)
+        sel = allowing(cls, di, s, a)
+        sel = sel[np.isin(all_keys[sel], np.concatenate(parts))]
+        codes.append(plan.codes[cls][sel])
+        actions.append(np.full(sel.size, a, dtype=np.int64))
     if not codes:
         z = np.zeros(0, dtype=np.int64)
         return Blocks(z, z, hits_total)

@@ -130,6 +130,9 @@ class Plan:
     triple_pair: np.ndarray
     """int ``[T]``: a representative pair of each triple."""
     _s_cache: dict[tuple[int, int, int], np.ndarray] = field(default_factory=dict)
+    _side_cache: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = field(
+        default_factory=dict
+    )
 
     @property
     def frozen_values(self) -> tuple[int, ...]:
@@ -213,6 +216,18 @@ def side_keys(
     return key, valid
 
 
+def plan_side_keys(plan: Plan, cls: int, di: int, side: int) -> tuple[np.ndarray, np.ndarray]:
+    """``side_keys`` of one class's views for offset ``POSITIVE[di]``, computed once per plan
+    (the S tables and the counterexamples of cegis both read them)."""
+    cache_key = (cls, di, side)
+    hit = plan._side_cache.get(cache_key)
+    if hit is None:
+        hit = plan._side_cache[cache_key] = side_keys(
+            plan.spec, plan.codes[cls], POSITIVE[di], side
+        )
+    return hit
+
+
 def key_space(spec: ViewSpec, d: tuple[int, int]) -> int:
     """The number of keys of ``side_keys`` for offset d."""
     return int(8 * spec.radix ** len(overlap_offsets(d)))
@@ -226,7 +241,7 @@ def s_table(plan: Plan, cls: int, di: int, side: int) -> np.ndarray:
     if hit is not None:
         return hit
     d = POSITIVE[di]
-    keys, valid = side_keys(plan.spec, plan.codes[cls], d, side)
+    keys, valid = plan_side_keys(plan, cls, di, side)
     masks = plan.masks[cls][valid]
     keys = keys[valid]
     size = key_space(plan.spec, d)
