@@ -64,15 +64,7 @@ def compare(name: str, shield: Shield, repeats: int) -> dict[str, Any]:
                 storm_times.append(time.perf_counter() - start)
     assert findings is not None and storm is not None and findings.liveness is not None
     live = findings.liveness
-    agreement = compare_storm(
-        ev.states,
-        findings.violating,
-        findings.empty,
-        live.live,
-        live.map_live,
-        live.distance,
-        storm,
-    )
+    agreement = compare_storm(ev.states, findings, storm)
     return {
         "shield": name,
         "agents": ev.agents,

@@ -34,7 +34,7 @@ import dataclasses
 import itertools
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -42,6 +42,9 @@ from shieldkit.envs.gridworld import NUM_ACTIONS, Layout, next_positions, unsafe
 from shieldkit.errors import ShieldkitError
 from shieldkit.verify.evaluation import ShieldEvaluation
 from shieldkit.verify.results import Agreement, Disagreement, VerificationResult, positions_key
+
+if TYPE_CHECKING:
+    from shieldkit.verify.exhaustive import ExhaustiveFindings
 
 ENGINE = "storm"
 """The engine's name in ``Agreement`` and ``Disagreement``."""
@@ -300,20 +303,19 @@ def check_with_storm(ev: ShieldEvaluation) -> StormFindings:
 
 
 def compare_storm(
-    states: np.ndarray,
-    violating: np.ndarray,
-    empty: np.ndarray,
-    live: np.ndarray,
-    map_live: np.ndarray,
-    distance: np.ndarray,
-    storm: StormFindings,
+    states: np.ndarray, findings: ExhaustiveFindings, storm: StormFindings
 ) -> Agreement:
-    """Every state where the built-in engine (the arrays, each ``[N]``; ``empty`` ``[N, K]``)
-    and Storm differ: on (1) (``constraint1``), (2) (``constraint2``), liveness under the shield
+    """Every state where the built-in engine (``findings``: ``check_evaluation``'s, liveness
+    included; its arrays ``[N]``, ``empty`` ``[N, K]``) and Storm differ: on (1) (``constraint1``), (2) (``constraint2``), liveness under the shield
     (``liveness``: live or not), on the map (``map_liveness``) or the distance to the goal of a
     state both find live (``distance``). Each entry's two values say whether each engine
     found the property violated there (for ``constraint2``: some set empty, the entry listed
     also when only which agents' sets are empty differs; for ``distance``: both False)."""
+    if findings.liveness is None:
+        raise ValueError("compare_storm needs the built-in engine's liveness findings")
+    violating, empty = findings.violating, findings.empty
+    live, map_live = findings.liveness.live, findings.liveness.map_live
+    distance = findings.liveness.distance
     checks: tuple[tuple[str, np.ndarray, np.ndarray, np.ndarray], ...] = (
         ("constraint1", violating, storm.violating, violating != storm.violating),
         (
@@ -363,16 +365,7 @@ def verify_storm(shield: Any, evaluation: ShieldEvaluation) -> VerificationResul
         raise ShieldkitError("--method storm needs every state of the layout evaluated")
     builtin = time.perf_counter() - start
     storm = check_with_storm(evaluation)
-    live = findings.liveness
-    agreement = compare_storm(
-        evaluation.states,
-        findings.violating,
-        findings.empty,
-        live.live,
-        live.map_live,
-        live.distance,
-        storm,
-    )
+    agreement = compare_storm(evaluation.states, findings, storm)
     base = build_result(
         evaluation,
         findings,

@@ -159,6 +159,9 @@ def test_every_field_of_an_any_k_certificate_is_re_derived(
         (["--chunk-size", "0"], "--chunk-size must be a positive number of triples"),
         (["--address", "127.0.0.1:1"], "--address is for --backend ray"),
         (["--audit-agents", "3", "--backend", "ray"], "not an option of the liveness audit"),
+        (["--audit-agents", "2", "--address", "127.0.0.1:1"], "--address is not an option"),
+        (["--audit-agents", "2", "--chunk-size", "4"], "--chunk-size is not an option"),
+        (["--chunk-size", "-3"], "got -3"),
     ],
 )
 def test_bad_sharding_flags_of_the_compositional_check_are_exit_two(
@@ -194,21 +197,6 @@ def test_a_flag_of_the_exhaustive_check_is_refused_by_the_compositional_one(
     assert main(["verify", str(RULE_FILE), "--layout", "isr", *args]) == 2
     assert f"{extra[0]} is not an option of the compositional check" in one_line(capsys)
     assert list(tmp_path.iterdir()) == []
-
-
-@pytest.mark.parametrize(
-    ("extra", "needle"),
-    [
-        (["--audit-agents", "2", "--address", "127.0.0.1:1"], "--address is not an option"),
-        (["--audit-agents", "2", "--chunk-size", "4"], "--chunk-size is not an option"),
-        (["--chunk-size", "-3"], "got -3"),
-    ],
-)
-def test_sharding_flags_outside_a_sharded_check_are_exit_two(
-    extra: list[str], needle: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    assert main(["verify", str(RULE_FILE), "--layout", "isr", *extra]) == 2
-    assert needle in one_line(capsys)
 
 
 def test_a_certificate_whose_goal_rule_is_not_a_boolean_is_exit_two(

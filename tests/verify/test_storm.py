@@ -106,20 +106,11 @@ def test_a_disagreement_lists_the_differing_states_and_fails_the_verification() 
     ev = evaluate_shield(most_permissive_table(ISR, 2))
     findings = check_evaluation(ev)
     storm = check_with_storm(ev)
-    live = findings.liveness
-    assert live is not None
+    assert findings.liveness is not None
     flipped = storm.violating.copy()
     flipped[[3, 7]] = True
     wrong = dataclasses.replace(storm, violating=flipped)
-    agreement = compare_storm(
-        ev.states,
-        findings.violating,
-        findings.empty,
-        live.live,
-        live.map_live,
-        live.distance,
-        wrong,
-    )
+    agreement = compare_storm(ev.states, findings, wrong)
     assert not agreement.agree
     assert [(d.check, d.exhaustive, d.z3) for d in agreement.disagreements] == [
         ("constraint1", False, True)
