@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -84,3 +85,14 @@ def random_table(layout: Layout, k: int, seed: int, p: float = 0.7) -> TableShie
 
 TEN_GOALS = "............\n.0.1.2.3.4..\n............\n.5.6.7.8.9..\n............\n............\n"
 """A 72-cell open map with ten goals: about 1.9e18 states with K = 10."""
+
+
+def flat_config(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Dotted key -> value of a nested config dict (``env_config`` kept whole)."""
+    out: dict[str, Any] = {}
+    for key, value in d.items():
+        if isinstance(value, dict) and key != "env_config":
+            out.update(flat_config(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out

@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
 
 import pytest
 from hypothesis import given
@@ -31,7 +30,7 @@ from shieldkit.contract import DEFAULT_PRESET
 from shieldkit.errors import ShieldkitError
 from shieldkit.run_dir import MOVED_CONFIG_KEYS, upgrade_config
 from shieldkit.shield import ShieldConfig, ShieldNetConfig
-from tests.helpers import one_line_error
+from tests.helpers import flat_config, one_line_error
 
 OLD_CONFIG = (
     Path(__file__).resolve().parents[1] / "fixtures" / "runs" / "ci-isr-shielded-config.json"
@@ -42,19 +41,8 @@ OLD_CONFIG = (
 DOMAINS = ("gridworld", "overcooked")
 
 
-def flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Dotted key -> value of a nested config dict (``env_config`` kept whole)."""
-    out: dict[str, Any] = {}
-    for key, value in d.items():
-        if isinstance(value, dict) and key != "env_config":
-            out.update(flat(value, f"{prefix}{key}."))
-        else:
-            out[prefix + key] = value
-    return out
-
-
 def differing_keys(a: TrainConfig, b: TrainConfig) -> set[str]:
-    left, right = flat(config_to_dict(a)), flat(config_to_dict(b))
+    left, right = flat_config(config_to_dict(a)), flat_config(config_to_dict(b))
     return {key for key in left if left[key] != right[key]}
 
 
@@ -301,8 +289,8 @@ def test_an_old_config_json_is_upgraded_to_todays_keys_by_one_function() -> None
     new = upgrade_config(old)
     assert new != old and old == json.loads(OLD_CONFIG.read_text())  # a copy, input untouched
     assert "hidden" not in new["shield"] and new["shield"]["network"]["hidden"] == [32, 32]
-    moved = {MOVED_CONFIG_KEYS.get(k, k): v for k, v in flat(old).items()}
-    assert flat(new) == moved
+    moved = {MOVED_CONFIG_KEYS.get(k, k): v for k, v in flat_config(old).items()}
+    assert flat_config(new) == moved
     assert upgrade_config(new) == new
     today = config_to_dict(CI)
     assert upgrade_config(today) == today
@@ -331,7 +319,7 @@ def test_an_old_run_directory_resumes_through_the_cli_and_is_rewritten_in_todays
             "--out", str(out), "--no-progress"]  # fmt: skip
     assert main(args) == 0
     written = json.loads((out / "config.json").read_text())
-    assert flat(upgrade_config(old)).items() <= flat(written).items()
+    assert flat_config(upgrade_config(old)).items() <= flat_config(written).items()
     assert "hidden" not in written["shield"]
     assert "differ" not in capsys.readouterr().err
 

@@ -30,6 +30,7 @@ from shieldkit.errors import NonFiniteError, ShieldFileError, ShieldkitError
 from shieldkit.run_dir import upgrade_config
 from shieldkit.train import Trainer
 from shieldkit.train_command import make_trainer, train
+from tests.helpers import flat_config
 
 SMALL = dataclasses.replace(CI, total_steps=1_200, checkpoint_every=400, progress=False)
 CLI = [sys.executable, "-m", "shieldkit.cli", "train", "gridworld", "--preset", "ci",
@@ -378,20 +379,11 @@ def test_a_config_json_written_before_shield_config_had_a_network_field_still_re
     trainer.close()
     saved, written = json.loads(old.read_text()), json.loads((out / "config.json").read_text())
 
-    def flat(d: dict[str, object], prefix: str = "") -> dict[str, object]:
-        out: dict[str, object] = {}
-        for key, value in d.items():
-            if isinstance(value, dict) and key != "env_config":
-                out.update(flat(value, f"{prefix}{key}."))
-            else:
-                out[prefix + key] = value
-        return out
-
     # Every saved key path keeps its value at its place today (the network fields moved to
     # shield.network); fields added to the code since may join them.
-    assert flat(upgrade_config(saved)).items() <= flat(written).items()
-    assert {"shield.hidden", "shield.threshold", "shield.lr"} <= set(flat(saved))
-    assert {"shield.network.hidden", "shield.network.threshold"} <= set(flat(written))
+    assert flat_config(upgrade_config(saved)).items() <= flat_config(written).items()
+    assert {"shield.hidden", "shield.threshold", "shield.lr"} <= set(flat_config(saved))
+    assert {"shield.network.hidden", "shield.network.threshold"} <= set(flat_config(written))
 
 
 # -- shieldkit.run_dir: the header, the readers and the resume comparison ------------------------
