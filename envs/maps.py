@@ -362,3 +362,40 @@ def load_map(spec: str | Path) -> GridMap:
         f"unknown map {key!r}: known maps are {', '.join(BUILTIN_MAPS)}, "
         "warehouse-L-R-N-h-a, random-H-W-D[-sSEED], or the path of a MovingAI .map file"
     )
+
+
+# -- distances -------------------------------------------------------------------------------
+def distance_field(target: np.ndarray, goal: int) -> np.ndarray:
+    """Shortest-path distance (in moves) of every cell to ``goal`` by breadth-first search over
+    the wall-blocked moves ``target`` ``[H*W, A]`` (``envs.fleet.transition_tables``); cells
+    that cannot reach it get ``H*W``. int64 ``[H*W]``. Moves are symmetric on a grid, so the
+    distance from the goal is the distance to it."""
+    n = target.shape[0]
+    dist = np.full(n, n, dtype=np.int64)
+    dist[goal] = 0
+    frontier = np.array([goal], dtype=np.int64)
+    d = 0
+    while frontier.size:
+        d += 1
+        nxt = target[frontier, 1:].ravel()
+        # Each new cell once: copies would multiply with the shortest paths in open areas.
+        nxt = np.unique(nxt[dist[nxt] == n])
+        dist[nxt] = d
+        frontier = nxt
+    return dist
+
+
+class GoalDistances:
+    """Distance fields per goal cell, computed once each (lifelong goals repeat)."""
+
+    def __init__(self, target: np.ndarray) -> None:
+        self.target = target
+        """Wall-blocked moves ``[H*W, A]``."""
+        self._cache: dict[int, np.ndarray] = {}
+
+    def __call__(self, goal: int) -> np.ndarray:
+        """The distance field of ``goal`` ``[H*W]``."""
+        field_ = self._cache.get(goal)
+        if field_ is None:
+            field_ = self._cache[goal] = distance_field(self.target, goal)
+        return field_

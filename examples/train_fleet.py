@@ -47,6 +47,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--batch-sequences", type=int, default=d.batch_sequences, help="sequences per minibatch"
     )
+    p.add_argument(
+        "--progress-reward",
+        type=float,
+        default=d.progress_reward,
+        help="shaping per move gained toward the goal (0: goal reward only)",
+    )
     p.add_argument("--cegis-rounds", type=int, default=d.cegis_rounds, help="cegis rounds")
     p.add_argument("--unshielded", action="store_true", help="unshielded MAPPO (no shield)")
     p.add_argument("--seed", type=int, default=d.seed)
@@ -72,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             updates=args.updates,
             batch_sequences=args.batch_sequences,
             cegis_rounds=args.cegis_rounds,
+            progress_reward=args.progress_reward,
             shielded=not args.unshielded,
             seed=args.seed,
         )

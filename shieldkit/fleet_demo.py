@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from shieldkit.envs.maps import GoalDistances
 from shieldkit.errors import ShieldkitError
 from shieldkit.fileio import atomic_write_text
 from shieldkit.local_learning import LocalLearnConfig
@@ -118,42 +119,6 @@ class FleetDemoConfig:
 
 
 # -- the floor's policy ------------------------------------------------------------------------
-def distance_field(target: np.ndarray, goal: int) -> np.ndarray:
-    """Shortest-path distance (in moves) of every cell to ``goal`` by breadth-first search over
-    the wall-blocked moves ``target`` ``[H*W, A]`` (``envs.fleet.transition_tables``); cells
-    that cannot reach it get ``H*W``. int64 ``[H*W]``. Moves are symmetric on a grid, so the
-    distance from the goal is the distance to it."""
-    n = target.shape[0]
-    dist = np.full(n, n, dtype=np.int64)
-    dist[goal] = 0
-    frontier = np.array([goal], dtype=np.int64)
-    d = 0
-    while frontier.size:
-        d += 1
-        nxt = target[frontier, 1:].ravel()
-        # Each new cell once: copies would multiply with the shortest paths in open areas.
-        nxt = np.unique(nxt[dist[nxt] == n])
-        dist[nxt] = d
-        frontier = nxt
-    return dist
-
-
-class GoalDistances:
-    """Distance fields per goal cell, computed once each (lifelong goals repeat)."""
-
-    def __init__(self, target: np.ndarray) -> None:
-        self.target = target
-        """Wall-blocked moves ``[H*W, A]``."""
-        self._cache: dict[int, np.ndarray] = {}
-
-    def __call__(self, goal: int) -> np.ndarray:
-        """The distance field of ``goal`` ``[H*W]``."""
-        field_ = self._cache.get(goal)
-        if field_ is None:
-            field_ = self._cache[goal] = distance_field(self.target, goal)
-        return field_
-
-
 class ViewMasks:
     """A shield's allowed sets per view code, evaluated once per distinct view (a floor shows
     the same few thousand views again and again)."""

@@ -128,6 +128,11 @@ class FleetMappoConfig:
     row is the unit here)."""
     buffer_capacity: int = 2_000_000
     """Pair rows the shield's replay buffer keeps (the paper's 2e6 transitions)."""
+    progress_reward: float = 0.1
+    """Potential-based shaping (Ng, Harada and Russell 1999): each step an agent earns this
+    times the shortest-path moves it gained toward its goal (``progress_shaping``). Not in the
+    paper, whose episodes are short; on a lifelong warehouse the goal reward alone is too
+    sparse to learn from at this machine's budget. 0 turns it off."""
     cegis_rounds: int = 3
     """Rounds of the compositional cegis after training (check, add rows, retrain)."""
     cegis_steps: int = 300
@@ -160,6 +165,8 @@ class FleetMappoConfig:
             raise ShieldkitError("need 0 < eps_f < threshold < 1")
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ShieldkitError("need 0 < gamma <= 1 and 0 <= gae_lambda <= 1")
+        if self.progress_reward < 0:
+            raise ShieldkitError(f"progress_reward must be at least 0, got {self.progress_reward}")
         if not 0.0 <= self.counterexample_fraction < 1.0:
             raise ShieldkitError("counterexample_fraction must lie in [0, 1)")
         if self.lr <= 0 or self.shield_lr <= 0:

@@ -40,6 +40,7 @@ import torch
 
 from shieldkit.envs.fleet import FleetVecEnv, make_fleet, next_cells, transition_tables
 from shieldkit.envs.local_view import ViewSpec, view_features
+from shieldkit.envs.maps import GoalDistances
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_text
 from shieldkit.fleet_mappo import (
@@ -195,6 +196,33 @@ def shield_step(
     optimizer.step()
     shield.net.eval()
     return float(loss_f.detach()), int(unsafe.sum()), len(ci) + int(partner.sum())
+
+
+def _flat(positions: np.ndarray, width: int) -> np.ndarray:
+    """Flat cells ``row * width + col`` of positions int ``[B, K, 2]`` -> ``[B, K]``."""
+    out: np.ndarray = positions[..., 0] * width + positions[..., 1]
+    return out
+
+
+def progress_shaping(
+    distances: GoalDistances,
+    goals: np.ndarray,
+    cells: np.ndarray,
+    next_cells: np.ndarray,
+    coef: float,
+) -> np.ndarray:
+    """The shaping reward coef (d(s, g) - d(s', g)) of each agent, float32 ``[B, K]``.
+
+    Potential-based shaping F = gamma Phi(s') - Phi(s) with Phi = -coef d(s, g) (Ng, Harada and
+    Russell 1999), taken at gamma = 1 so that it telescopes to coef d(start, g) whatever the
+    path: the shortest-path distance gained toward the agent's goal ``g`` as it was before the
+    step. ``goals``, ``cells``, ``next_cells`` int ``[B, K]`` flat cells (``next_cells`` the
+    cells after the step, before any reset); a blocked or staying agent gains 0."""
+    out = np.empty(goals.size, dtype=np.float32)
+    for n, (g, c, c2) in enumerate(zip(goals.ravel(), cells.ravel(), next_cells.ravel())):
+        field_ = distances(int(g))
+        out[n] = field_[c] - field_[c2]
+    return (coef * out).reshape(goals.shape)
 
 
 # -- policy files --------------------------------------------------------------------------
@@ -365,6 +393,7 @@ def train_fleet(
         shield_opt = adam(shield.net.parameters(), cfg.shield_lr)
     replay = PairReplay(cfg.buffer_capacity)
     target, bump = transition_tables(grid.walls)
+    distances = GoalDistances(target)
     run = FleetRun(cfg, policy, shield, env.config.obs_radius)
     times = run.times
     obs, _ = env.reset(seed=cfg.seed)
@@ -404,8 +433,15 @@ def train_fleet(
                 moving += b * k
             buf_obs[t], buf_act[t] = flat_obs, acts.ravel()
             buf_mask[t], buf_logp[t] = mask.reshape(b * k, 5), logp_t.numpy().ravel()
+            before = _flat(env.positions, grid.width), _flat(env.goals, grid.width)
             obs, _, _, trunc, info = env.step(acts)
             buf_rew[t] = info["agent_reward"].ravel()
+            if cfg.progress_reward:
+                # A truncated env is already reset: its agents' shaping that step is 0.
+                after = np.where(trunc[:, None], before[0], _flat(env.positions, grid.width))
+                buf_rew[t] += progress_shaping(
+                    distances, before[1], before[0], after, cfg.progress_reward
+                ).ravel()
             goals += int(info["arrivals"].sum())
             collisions += int(info["collisions"].sum())
             if trunc.any():

@@ -12,14 +12,13 @@ from PIL import Image
 
 from shieldkit.cli import main
 from shieldkit.envs.fleet import transition_tables
-from shieldkit.envs.maps import load_map
+from shieldkit.envs.maps import distance_field, load_map
 from shieldkit.fleet_demo import (
     ANIMATION_FILE,
     REPORT_JSON,
     REPORT_TEXT,
     SHIELD_FILE,
     FleetDemoConfig,
-    distance_field,
     greedy_actions,
     run_fleet_demo,
 )

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shieldkit.envs.fleet import transition_tables, unsafe
-from shieldkit.envs.maps import load_map
+from shieldkit.envs.maps import GoalDistances, load_map
 from shieldkit.errors import ShieldFileError, ShieldkitError
 from shieldkit.fleet_mappo import (
     AgentBatch,
@@ -26,7 +26,7 @@ from shieldkit.fleet_mappo import (
     pair_unsafe,
     policy_loss,
 )
-from shieldkit.fleet_train import PairReplay, load_policy, save_policy, step_rows
+from shieldkit.fleet_train import PairReplay, load_policy, progress_shaping, save_policy, step_rows
 from shieldkit.mappo import sample_actions
 from tests.strategies import SEEDS
 
@@ -205,8 +205,39 @@ def test_a_policy_file_round_trips_and_a_foreign_file_is_refused(tmp_path) -> No
 
 @pytest.mark.parametrize(
     "field, value",
-    [("agents", 0), ("rollout_steps", 0), ("eps_f", 0.7), ("gamma", 0.0), ("lr", -1.0)],
+    [
+        ("agents", 0),
+        ("rollout_steps", 0),
+        ("eps_f", 0.7),
+        ("gamma", 0.0),
+        ("lr", -1.0),
+        ("progress_reward", -0.1),
+    ],
 )
 def test_a_bad_fleet_config_value_is_refused(field: str, value: float) -> None:
     with pytest.raises(ShieldkitError):
         FleetMappoConfig(**{field: value})  # type: ignore[arg-type]
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=SEEDS)
+def test_the_progress_shaping_of_a_walk_telescopes_to_the_distance_gained(seed: int) -> None:
+    grid = load_map("warehouse-4-2-2-1-1")
+    target, _ = transition_tables(grid.walls)
+    distances = GoalDistances(target)
+    rng = np.random.default_rng(seed)
+    free = np.flatnonzero(~grid.walls.ravel())
+    goals = rng.choice(free, (2, 3))
+    cells = rng.choice(free, (2, 3))
+    start, total = cells.copy(), np.zeros((2, 3), np.float32)
+    for _ in range(30):
+        nxt = target[cells, rng.integers(0, 5, cells.shape)]
+        step = progress_shaping(distances, goals, cells, nxt, 0.1)
+        assert step.dtype == np.float32 and step.shape == (2, 3)
+        # One move changes the distance by at most one cell; staying (or a wall) gains 0.
+        assert (np.abs(step) <= 0.1 + 1e-6).all() and (step[nxt == cells] == 0).all()
+        total += step
+        cells = nxt
+    d = np.array([[distances(int(g))[c] for g, c in zip(gr, cr)] for gr, cr in zip(goals, start)])
+    e = np.array([[distances(int(g))[c] for g, c in zip(gr, cr)] for gr, cr in zip(goals, cells)])
+    np.testing.assert_allclose(total, 0.1 * (d - e), atol=1e-4)
