@@ -10,7 +10,8 @@ Two steps, each a subcommand:
   collision count is a simulation check of the certificate), and for ``--compare-steps``
   each: the same policy with the shield removed, the unshielded run's policy, the shielded
   policy inside the hand-written rule ``examples/local_rules/yield_contested_cells.json``;
-  then the statistical liveness audit (``verify.fleet_audit``) of the final shield. Writes
+  then the statistical liveness audit (``verify.fleet_audit``) of the final shield, once with
+  uniformly random allowed actions and once with the trained policy inside the shield. Writes
   ``RUNS/eval-sS.json`` after every deployment, so a cut-short evaluation leaves its part.
 - ``random-walk``: the uniform random policy's throughput at K = 32 on both maps
   (``random_walk``), ``RUNS/random_walk.json``.
@@ -76,7 +77,7 @@ def evaluate(
     import torch
 
     from shieldkit.envs.maps import load_map
-    from shieldkit.fleet_train import deploy, load_policy
+    from shieldkit.fleet_train import deploy, load_policy, masked_sampler
     from shieldkit.local_learning import repair_exceptions
     from shieldkit.local_shield import load_local_table
     from shieldkit.shield_io import load_shield
@@ -135,6 +136,17 @@ def evaluate(
     final: Any = load_shield(shielded_dir / "shield.safetensors")
     audit = audit_fleet(final, load_map(TRAIN_MAP), 32, audit_episodes, audit_steps, seed)
     out["audit"] = audit.to_json()
+    trained = audit_fleet(
+        final,
+        load_map(TRAIN_MAP),
+        32,
+        audit_episodes,
+        audit_steps,
+        seed,
+        policy=masked_sampler(policy, seed),
+        policy_name=f"the shielded run's policy (seed {seed}), sampled inside each allowed set",
+    )
+    out["audit_policy"] = trained.to_json()
     _write(path, out)
     return out
 
@@ -279,15 +291,19 @@ def summarize(runs: Path = RUNS) -> dict[str, Any]:
         for row in e["deploy"]:
             summary["deploy"].append({"seed": seed, **row})
         summary["maps"][str(seed)] = e["maps"]
-        if e.get("audit"):
-            a = e["audit"]
-            summary["audit"][str(seed)] = {
-                k: a[k]
-                for k in ("agents", "episodes", "steps", "success", "deadlocks", "unsafe_steps")
+        for key, label in (("audit", "random policy"), ("audit_policy", "trained policy")):
+            a = e.get(key)
+            if not a:
+                missing.append(f"liveness audit ({label}) of seed {seed}")
+                continue
+            summary.setdefault(key, {})[str(seed)] = {
+                **{
+                    k: a[k]
+                    for k in ("agents", "episodes", "steps", "success", "unsafe_steps", "policy")
+                    if k in a
+                },
+                "deadlocks": {"episodes": a["deadlocks"]["episodes"]},
             }
-            summary["audit"][str(seed)]["deadlocks"] = {"episodes": a["deadlocks"]["episodes"]}
-        else:
-            missing.append(f"liveness audit of seed {seed}")
     walk = runs / "random_walk.json"
     if walk.is_file():
         summary["random_walk"] = json.loads(walk.read_text())
@@ -299,6 +315,7 @@ def summarize(runs: Path = RUNS) -> dict[str, Any]:
     else:
         missing.append("share of matmul peak in the update steps")
     summary["not_measured"] = missing
+    summary["targets"] = targets(summary)
     return summary
 
 
@@ -322,6 +339,48 @@ def aggregate(deploy: list[dict[str, Any]]) -> dict[tuple[str, int, str], dict[s
     return out
 
 
+def targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """Issue 34's throughput targets per (map, K), from the seed means of ``aggregate``:
+    the shielded fleet's throughput over unshielded MAPPO's (target: at least 0.9, within
+    10%) and over the hand-written rule's (target: above 1), with the per-seed ratios."""
+    agg = aggregate(summary["deploy"])
+    per_seed: dict[tuple[str, int, str, int], float] = {
+        (r["map"], int(r["agents"]), r["variant"], int(r["seed"])): r["throughput"]
+        for r in summary["deploy"]
+    }
+    out = []
+    for m, k in sorted({(m, k) for m, k, _ in agg}):
+        if not all((m, k, v) in agg for v in ("shielded", "unshielded", "rule")):
+            continue
+        shielded = agg[m, k, "shielded"]["throughput"]
+        seeds = sorted({sd for mm, kk, v, sd in per_seed if (mm, kk, v) == (m, k, "shielded")})
+        ratios = [
+            per_seed[m, k, "shielded", sd] / per_seed[m, k, "unshielded", sd]
+            for sd in seeds
+            if per_seed.get((m, k, "unshielded", sd))
+        ]
+        vs_plain = (
+            shielded / agg[m, k, "unshielded"]["throughput"]
+            if agg[m, k, "unshielded"]["throughput"]
+            else None
+        )
+        vs_rule = (
+            shielded / agg[m, k, "rule"]["throughput"] if agg[m, k, "rule"]["throughput"] else None
+        )
+        out.append(
+            {
+                "map": m,
+                "agents": k,
+                "shielded_over_unshielded": vs_plain,
+                "per_seed_over_unshielded": ratios,
+                "within_10_percent": vs_plain is not None and vs_plain >= 0.9,
+                "shielded_over_rule": vs_rule,
+                "above_rule": vs_rule is not None and vs_rule > 1.0,
+            }
+        )
+    return out
+
+
 def tables(summary: dict[str, Any]) -> str:
     """The README's markdown tables of ``summary``."""
     lines = [
@@ -337,6 +396,25 @@ def tables(summary: dict[str, Any]) -> str:
             f"| {m} | {k} | {v} | {a['seeds']} | {a['min_agent_steps']:,} | {a['collisions']:,} "
             f"| {a['throughput']:.3f} | {a['stay_only_share']:.4f} |"
         )
+    rows = targets(summary)
+    if rows:
+        lines += [
+            "",
+            "| map | K | shielded / unshielded MAPPO (seed mean) | per seed | within 10% | "
+            "shielded / rule | above the rule |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for t in rows:
+            seeds = ", ".join(f"{r:.2f}" for r in t["per_seed_over_unshielded"])
+            plain = t["shielded_over_unshielded"]
+            rule = t["shielded_over_rule"]
+            lines.append(
+                f"| {t['map']} | {t['agents']} | "
+                f"{'n/a' if plain is None else f'{plain:.3f}'} | {seeds} | "
+                f"{'yes' if t['within_10_percent'] else 'no'} | "
+                f"{'n/a' if rule is None else f'{rule:.2f}'} | "
+                f"{'yes' if t['above_rule'] else 'no'} |"
+            )
     lines += [
         "",
         "| run | agent-steps | train s | agent-steps/s | rollout s | shield s | MAPPO s | "

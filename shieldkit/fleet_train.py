@@ -735,3 +735,24 @@ def deploy(
     return DeployStats(
         agents, steps * b * agents, collisions, goals, stay_only, time.perf_counter() - t0
     )
+
+
+def masked_sampler(
+    policy: FleetPolicy, seed: int = 0
+) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The policy as a function (windows uint8 ``[B, K, O]``, allowed bool ``[B, K, A]``) ->
+    actions int64 ``[B, K]`` sampled inside the allowed sets, as ``deploy`` acts (the form
+    ``verify.fleet_audit.audit_fleet`` takes)."""
+    gen = torch.Generator().manual_seed(seed)
+
+    def act(obs: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+        b, k = allowed.shape[:2]
+        with torch.inference_mode():
+            logits = policy.logits(torch.from_numpy(obs.reshape(b * k, -1)))
+            acts, _ = sample_actions(
+                logits[:, None, :], torch.from_numpy(allowed.reshape(b * k, 1, -1)), gen
+            )
+        out: np.ndarray = acts.numpy().reshape(b, k)
+        return out
+
+    return act

@@ -4,10 +4,11 @@ Liveness (every agent can still reach its goal) does not decompose over agent pa
 "any K" certificate leaves it out. This audit samples it for one K on one map: N episodes of
 the fleet env (``on_goal="freeze"``, starts and goals drawn per episode, seeded) in which
 every agent takes a uniformly random action of its allowed set H_i (the shield applied to
-every agent at once, ``fleet_allowed``), each for at most T steps. It reports
+every agent at once, ``fleet_allowed``), or the action a given policy picks inside H_i, each
+for at most T steps. It reports
 
 - the fraction of episodes in which every agent reached its goal within T steps, with a 95%
-  Wilson score interval (a statement about this K, this map and this random policy only);
+  Wilson score interval (a statement about this K, this map and this policy only);
 - the deadlocks: episodes that reached a state where no agent off its goal has an allowed
   action that moves it (each one's H_i, after wall blocking, only keeps it in place), so the
   state never changes again under the shield, whatever the policy; the first few such states
@@ -21,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from statistics import NormalDist
@@ -43,6 +45,12 @@ CONFIDENCE = 0.95
 """Confidence of the reported interval."""
 BATCH_CELLS = 1 << 24
 """Episodes run together: at most this many map cells over the batch's occupancy grids."""
+RANDOM_POLICY = "uniform random over each agent's allowed set"
+"""How the audit's JSON names the policy when none is given."""
+
+AuditPolicy = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""A policy for the audit: (observations uint8 ``[B, K, O]`` (the env's POGEMA window),
+allowed bool ``[B, K, A]``) -> actions int ``[B, K]``, each inside its allowed set."""
 
 
 def wilson_interval(
@@ -91,6 +99,8 @@ class FleetAudit:
     """Mean episode length of the successful episodes (None without one)."""
     seconds: float
     """Wall time of the audit."""
+    policy: str = RANDOM_POLICY
+    """What chose the actions (the JSON's ``policy``)."""
 
     @property
     def rate(self) -> float:
@@ -118,7 +128,7 @@ class FleetAudit:
             "episodes": self.episodes,
             "steps": self.steps,
             "seed": self.seed,
-            "policy": "uniform random over each agent's allowed set",
+            "policy": self.policy,
             "env_config": {"on_goal": "freeze", "collision": "block"},
             "success": {
                 "count": self.successes,
@@ -140,13 +150,19 @@ class FleetAudit:
 
 
 def _batch(
-    shield: LocalShield, grid: GridMap, agents: int, count: int, steps: int, seed: int
+    shield: LocalShield,
+    grid: GridMap,
+    agents: int,
+    count: int,
+    steps: int,
+    seed: int,
+    policy: AuditPolicy | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]], int]:
     """Run ``count`` episodes together: (success [count], length [count], deadlock step
     [count] (-1: none), the deadlock states, unsafe steps)."""
     env = FleetVecEnv(grid, agents, count, seed, FleetConfig(horizon=steps + 1))
     rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed)
     target, _ = transition_tables(grid.walls)
     width = grid.width
     live = np.ones(count, dtype=bool)
@@ -176,8 +192,14 @@ def _batch(
         live &= ~stuck
         if not live.any():
             break
-        actions = np.argmax(rng.random(allowed.shape) * allowed, axis=-1)
-        _, _, terminated, _, info = env.step(actions)
+        if policy is None:
+            actions = np.argmax(rng.random(allowed.shape) * allowed, axis=-1)
+        else:
+            actions = np.asarray(policy(obs, allowed))
+            chosen = np.take_along_axis(allowed, actions[..., None], axis=-1)
+            if not chosen.all():
+                raise ValueError("the audit's policy chose an action outside the allowed set")
+        obs, _, terminated, _, info = env.step(actions)
         unsafe += int(info["unsafe"][live].sum())
         done = live & terminated
         success |= done
@@ -196,9 +218,13 @@ def audit_fleet(
     steps: int = 500,
     seed: int = 0,
     max_listed: int = 10,
+    policy: AuditPolicy | None = None,
+    policy_name: str | None = None,
 ) -> FleetAudit:
-    """Sample ``episodes`` shielded random episodes of ``agents`` agents on ``grid`` (see the
-    module docstring). ValueError for a count below 1 or more agents than the map holds."""
+    """Sample ``episodes`` shielded episodes of ``agents`` agents on ``grid`` (see the module
+    docstring), with uniformly random allowed actions or ``policy``'s (named ``policy_name``
+    in the result). ValueError for a count below 1, more agents than the map holds, or a
+    policy action outside its allowed set."""
     for name, value in (("agents", agents), ("episodes", episodes), ("steps", steps)):
         if value < 1:
             raise ValueError(f"audit {name} must be at least 1, got {value}")
@@ -209,7 +235,9 @@ def audit_fleet(
     listed: list[dict[str, Any]] = []
     for lo in range(0, episodes, per_batch):
         count = min(per_batch, episodes - lo)
-        ok, length, stuck_at, states, bad = _batch(shield, grid, agents, count, steps, seed + lo)
+        ok, length, stuck_at, states, bad = _batch(
+            shield, grid, agents, count, steps, seed + lo, policy
+        )
         successes += int(ok.sum())
         deadlocked += int((stuck_at >= 0).sum())
         unsafe += bad
@@ -229,6 +257,7 @@ def audit_fleet(
         unsafe_steps=unsafe,
         mean_steps_to_success=float(np.mean(lengths)) if lengths else None,
         seconds=time.perf_counter() - start,
+        policy=RANDOM_POLICY if policy is None else (policy_name or "a given policy"),
     )
 
 
@@ -240,10 +269,15 @@ def audit_lines(audit: FleetAudit) -> list[str]:
         if audit.mean_steps_to_success is not None
         else ""
     )
+    chooser = (
+        "uniform random allowed actions"
+        if audit.policy == RANDOM_POLICY
+        else f"actions of {audit.policy}"
+    )
     lines = [
         f"audit       {KIND}: liveness of {audit.agents} agents on {audit.layout}, "
-        f"{audit.episodes} episodes of at most {audit.steps} steps, uniform random allowed "
-        f"actions, goals freeze (seed {audit.seed}, {audit.seconds:.1f} s)",
+        f"{audit.episodes} episodes of at most {audit.steps} steps, {chooser}, goals freeze "
+        f"(seed {audit.seed}, {audit.seconds:.1f} s)",
         f"reached     every agent on its goal in {audit.successes} of {audit.episodes} episodes "
         f"({audit.rate:.1%}; 95% Wilson interval {lo:.1%} to {hi:.1%}){mean}",
         f"deadlocks   {audit.deadlocked} episodes reached a state no agent can leave under the "

@@ -26,7 +26,14 @@ from shieldkit.fleet_mappo import (
     pair_unsafe,
     policy_loss,
 )
-from shieldkit.fleet_train import PairReplay, load_policy, progress_shaping, save_policy, step_rows
+from shieldkit.fleet_train import (
+    PairReplay,
+    load_policy,
+    masked_sampler,
+    progress_shaping,
+    save_policy,
+    step_rows,
+)
 from shieldkit.mappo import sample_actions
 from tests.strategies import SEEDS
 
@@ -241,3 +248,16 @@ def test_the_progress_shaping_of_a_walk_telescopes_to_the_distance_gained(seed: 
     d = np.array([[distances(int(g))[c] for g, c in zip(gr, cr)] for gr, cr in zip(goals, start)])
     e = np.array([[distances(int(g))[c] for g, c in zip(gr, cr)] for gr, cr in zip(goals, cells)])
     np.testing.assert_allclose(total, 0.1 * (d - e), atol=1e-4)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=SEEDS)
+def test_the_masked_sampler_acts_only_inside_each_allowed_set(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    allowed = rng.random((3, 4, 5)) < 0.4
+    allowed[..., 0] = True  # stay is always allowed, as constraint (2) guarantees
+    obs = rng.integers(0, 2, (3, 4, 16), dtype=np.uint8)
+    act = masked_sampler(FleetPolicy(16, 5, (8,)), seed)
+    actions = act(obs, allowed)
+    assert actions.shape == (3, 4)
+    assert np.take_along_axis(allowed, actions[..., None], axis=-1).all()

@@ -39,7 +39,7 @@ def _fake_runs(root: Path, seeds: tuple[int, ...]) -> None:
             {"map": TRAIN_MAP, "agents": 32, "variant": v, "agent_steps": 100, "collisions": c,
              "goals": 2 + seed, "throughput": 20.0 + 10 * seed, "stay_only_share": 0.5 * (v == "shielded"),
              "seconds": 1.0}
-            for v, c in (("shielded", 0), ("unshielded", 7))
+            for v, c in (("shielded", 0), ("unshielded", 7), ("rule", 0))
         ]  # fmt: skip
         (root / f"eval-s{seed}.json").write_text(
             json.dumps({"seed": seed, "maps": {TRAIN_MAP: {"certified": True}}, "deploy": rows,
@@ -55,11 +55,17 @@ def test_the_summary_aggregates_seeds_and_lists_what_is_missing(tmp_path: Path) 
     assert agg[TRAIN_MAP, 32, "shielded"]["throughput"] == pytest.approx(25.0)
     assert agg[TRAIN_MAP, 32, "shielded"]["seeds"] == 2
     assert "training run shielded-s2" in s["not_measured"]
-    assert "liveness audit of seed 0" in s["not_measured"]
+    assert "liveness audit (random policy) of seed 0" in s["not_measured"]
+    assert "liveness audit (trained policy) of seed 0" in s["not_measured"]
     assert "share of matmul peak in the update steps" in s["not_measured"]
     assert "the uniform random policy's throughput" in s["not_measured"]
     text = tables(s)
     assert "| shielded-s0 | 1,000 |" in text and "| 50.0 | 25.0 | True | 5 |" in text
+    # Every variant has the same throughput per seed here: ratio 1 (within 10%), not above.
+    (row,) = s["targets"]
+    assert row["shielded_over_unshielded"] == pytest.approx(1.0) and row["within_10_percent"]
+    assert row["per_seed_over_unshielded"] == [pytest.approx(1.0)] * 2 and not row["above_rule"]
+    assert "| warehouse-10-20-10-2-1 | 32 | 1.000 | 1.00, 1.00 | yes | 1.00 | no |" in text
 
 
 def test_the_report_writes_its_summary_and_both_figures(

@@ -75,6 +75,27 @@ def test_without_rules_the_audit_counts_unsafe_steps_and_with_stay_only_deadlock
     assert all(state["step"] == 0 for state in still.deadlocks)
 
 
+def test_a_given_policy_chooses_the_actions_and_is_named_in_the_result() -> None:
+    def stay(obs: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+        assert obs.shape[:2] == allowed.shape[:2] and obs.dtype == np.uint8
+        return np.zeros(allowed.shape[:2], dtype=np.int64)
+
+    audit = audit_fleet(rule(), ISR_MAP, 2, 5, 30, seed=0, policy=stay, policy_name="stay")
+    # Staying is always allowed and never moves anyone home: no success, nothing unsafe.
+    assert audit.successes == 0 and audit.unsafe_steps == 0
+    assert audit.to_json()["policy"] == "stay"
+    random = audit_fleet(rule(), ISR_MAP, 2, 5, 30, seed=0).to_json()["policy"]
+    assert random == "uniform random over each agent's allowed set"
+
+
+def test_a_policy_that_leaves_the_allowed_set_is_refused() -> None:
+    def up(obs: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+        return np.ones(allowed.shape[:2], dtype=np.int64)
+
+    with pytest.raises(ValueError, match="outside the allowed set"):
+        audit_fleet(table([0, 2, 3, 4]), ISR_MAP, 2, 3, 10, seed=0, policy=up)
+
+
 def test_the_audit_is_reproducible_from_its_seed() -> None:
     first = audit_fleet(rule(), ISR_MAP, agents=3, episodes=12, steps=60, seed=5).to_json()
     again = audit_fleet(rule(), ISR_MAP, agents=3, episodes=12, steps=60, seed=5).to_json()
