@@ -5,7 +5,7 @@ Usage (from the repository root)::
     .venv/bin/python -m experiments.local_vs_joint --out DIR [--learn paper|worst-case ...] \\
         [--local NAME=PATH ...] [--joint NAME=PATH ...] [--agents 2,3,4]
     .venv/bin/python -m experiments.local_vs_joint --out DIR --summary S.json [S.json ...] \\
-        [--note TEXT ...]
+        [--note TEXT ...] [--drop-note PREFIX ...] [--shield-command CMD ...]
 
 Each ``--learn LABELS`` learns a local shield (one network g shared by every agent, read on
 the agent's safety view, ``shieldkit.local_learning``) from random play on ISR with K = 2, 3
@@ -29,7 +29,11 @@ For each shield and K the script records
 
 It writes ``OUT/summary.json`` (the rows), ``OUT/blocked.png`` (blocked safe joint actions
 over the optimum, per K and shield) and ``OUT/README.md`` (the table, the figure and the
-command). The second form merges the summaries of several such runs into one report.
+command). The second form merges the summaries of several such runs into one report (a
+shield measured at the same K in two of them is refused, exit 2); ``--note`` adds a note,
+``--drop-note`` removes the notes that start with its text (exit 2 if none does), and
+``--shield-command`` records a command that made a joint shield, which the README's Recreate
+section lists before the rows' commands.
 """
 
 from __future__ import annotations
@@ -181,26 +185,52 @@ def table(rows: Sequence[dict[str, Any]]) -> str:
     return head + "\n".join(body) + "\n"
 
 
+def shield_order(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The shields of the rows, joint ones first, then by name (the figure's legend)."""
+    local = {r["shield"] for r in rows if r["kind"] == "local"}
+    return sorted({r["shield"] for r in rows}, key=lambda name: (name in local, name))
+
+
+def bar_slots(rows: Sequence[dict[str, Any]]) -> tuple[float, list[tuple[str, float, float]]]:
+    """Where ``figure`` draws the rows with an optimum: (bar width, ``(shield, x, blocked /
+    optimum)`` per row).
+
+    Group j holds the shields measured at the j-th smallest K, in ``shield_order``; it is
+    centred on x = j and has slots only for its own shields, so a shield measured at one K
+    leaves no gap at the others. Every bar is 0.8 over the largest group wide."""
+    drawn = [r for r in rows if r["optimum"]]
+    agents = sorted({r["agents"] for r in rows})
+    order = shield_order(rows)
+    groups = [
+        [n for n in order if any(r["shield"] == n and r["agents"] == k for r in drawn)]
+        for k in agents
+    ]
+    width = 0.8 / max([1, *map(len, groups)])
+    ratio = {(r["shield"], r["agents"]): r["blocked"] / r["optimum"] for r in drawn}
+    slots = [
+        (name, j + (i - (len(names) - 1) / 2) * width, ratio[name, k])
+        for j, (k, names) in enumerate(zip(agents, groups))
+        for i, name in enumerate(names)
+    ]
+    return width, slots
+
+
 def figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
-    """Blocked safe joint actions over the optimum, one bar per shield, grouped by K."""
+    """Blocked safe joint actions over the optimum, one bar per row, grouped by K
+    (``bar_slots``); local shields hatched."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     agents = sorted({r["agents"] for r in rows})
-    names = sorted({r["shield"] for r in rows}, key=lambda n: (n.startswith("local"), n))
+    local = {r["shield"] for r in rows if r["kind"] == "local"}
+    width, slots = bar_slots(rows)
     fig = Figure(figsize=(7.0, 3.6))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    width = 0.8 / max(1, len(names))
-    for i, name in enumerate(names):
-        xs, ys = [], []
-        for j, k in enumerate(agents):
-            for r in rows:
-                if r["shield"] == name and r["agents"] == k and r["optimum"]:
-                    xs.append(j + (i - (len(names) - 1) / 2) * width)
-                    ys.append(r["blocked"] / r["optimum"])
-        local = any(r["shield"] == name and r["kind"] == "local" for r in rows)
-        ax.bar(xs, ys, width, label=name, hatch="//" if local else None)
+    for name in shield_order(rows):
+        xs = [x for n, x, _ in slots if n == name]
+        ys = [y for n, _, y in slots if n == name]
+        ax.bar(xs, ys, width, label=name, hatch="//" if name in local else None)
     ax.axhline(1.0, color="black", lw=1, ls="--", label="optimum (most permissive)")
     ax.set_xticks(range(len(agents)), [f"K = {k}" for k in agents])
     ax.set_yscale("log")
@@ -253,12 +283,20 @@ def readme(summary: dict[str, Any]) -> str:
         lines.append("")
     if summary.get("notes"):
         lines += ["## Notes", "", *[f"- {note}" for note in summary["notes"]], ""]
+    lines += ["## Recreate", ""]
+    if summary.get("shield_commands"):
+        lines += [
+            "The joint shields (their files are named in `summary.json`, `joint`) come from:",
+            "",
+            "```",
+            *summary["shield_commands"],
+            "```",
+            "",
+            "then the rows:",
+        ]
+    else:
+        lines.append("The joint shields are the files named in `summary.json` (`joint`); then:")
     lines += [
-        "## Recreate",
-        "",
-        "The joint shields come from `shieldkit demo` (K = 2, the learned and the repaired "
-        "shield) and `shieldkit train gridworld --agents K --method cegis` runs, named in "
-        "`summary.json` (`joint`); then:",
         "",
         "```",
         *summary["commands"],
@@ -281,21 +319,38 @@ def write_report(summary: dict[str, Any], out: Path) -> None:
 
 
 def merge(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """One summary of several runs of this script: their rows, shields and commands."""
+    """One summary of several runs of this script: their rows, shields, commands and notes, in
+    order. ValueError if two hold a row of the same shield and K (a table row must be one
+    measurement; drop one summary instead)."""
     out: dict[str, Any] = {
         "rows": [],
         "local": {},
         "joint": {},
+        "shield_commands": [],
         "commands": [],
         "load": [],
         "notes": [],
     }
+    seen: set[tuple[str, int]] = set()
     for s in summaries:
-        for key in ("rows", "commands", "load", "notes"):
+        for r in s.get("rows", []):
+            if (r["shield"], r["agents"]) in seen:
+                raise ValueError(f"two summaries hold the row {r['shield']!r} at K = {r['agents']}")
+            seen.add((r["shield"], r["agents"]))
+        for key in ("rows", "shield_commands", "commands", "load", "notes"):
             out[key] += s.get(key, [])
-        out["local"].update(s["local"])
-        out["joint"].update(s["joint"])
+        out["local"].update(s.get("local", {}))
+        out["joint"].update(s.get("joint", {}))
     return out
+
+
+def drop_notes(notes: Sequence[str], prefixes: Sequence[str]) -> list[str]:
+    """``notes`` without those that start with one of ``prefixes``; ValueError if a prefix
+    starts none (a stale note must not survive a typo)."""
+    for prefix in prefixes:
+        if not any(note.startswith(prefix) for note in notes):
+            raise ValueError(f"--drop-note {prefix!r} starts no note")
+    return [note for note in notes if not any(note.startswith(p) for p in prefixes)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -314,10 +369,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--summary", type=Path, nargs="+", default=None)
     parser.add_argument("--note", action="append", default=[], help="with --summary: a note")
+    parser.add_argument(
+        "--drop-note",
+        action="append",
+        default=[],
+        help="with --summary: drop the notes that start with this text (repeatable)",
+    )
+    parser.add_argument(
+        "--shield-command",
+        action="append",
+        default=[],
+        help="with --summary: a command that made a joint shield (repeatable)",
+    )
     args = parser.parse_args(argv)
     if args.summary is not None:
-        merged = merge([json.loads(p.read_text()) for p in args.summary])
-        merged["notes"] = [*merged.get("notes", []), *args.note]
+        try:
+            merged = merge([json.loads(p.read_text()) for p in args.summary])
+            merged["notes"] = drop_notes([*merged["notes"], *args.note], args.drop_note)
+        except (OSError, ValueError) as exc:
+            sys.stderr.write(f"local_vs_joint: {exc}\n")
+            return 2
+        merged["shield_commands"] += args.shield_command
         write_report(merged, args.out)
         return 0
     from shieldkit.shield_io import load_shield
@@ -368,6 +440,7 @@ def main(argv: list[str] | None = None) -> int:
         "rows": [asdict(r) for r in rows],
         "local": local_info,
         "joint": {name: str(path) for name, path in joints},
+        "shield_commands": [],
         "commands": [command],
         "seconds": round(time.perf_counter() - t0, 1),
         "load": [round(os.getloadavg()[0], 1)],

@@ -1,15 +1,17 @@
 """``experiments.local_vs_joint``: one row per shield and K, the verdicts the verifiers give,
-blocking never below the exact optimum, and a report that regenerates from its summary."""
+blocking never below the exact optimum, a report that regenerates from its summary, and
+summaries merged without losing or doubling a row."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 from PIL import Image
 
-from experiments.local_vs_joint import main, parse_joint
+from experiments.local_vs_joint import bar_slots, main, parse_joint
 from shieldkit.envs.gridworld import load_layout
 from shieldkit.local_learning import (
     LocalData,
@@ -79,4 +81,149 @@ def test_a_bad_joint_spec_is_one_line_and_exit_two(
     assert main(["--out", str(tmp_path / "r"), "--joint", "nothing"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "NAME=PATH" in err
+    assert not (tmp_path / "r").exists()
+
+
+def _row(shield: str, kind: str, agents: int, blocked: int, optimum: int) -> dict[str, Any]:
+    return {
+        "shield": shield,
+        "kind": kind,
+        "agents": agents,
+        "blocked": blocked,
+        "optimum": optimum,
+    }
+
+
+def test_each_k_gets_bars_only_for_its_own_shields_centred_and_apart() -> None:
+    rows = [
+        _row("demo, learned", "joint", 2, 20, 10),
+        _row("demo, repaired", "joint", 2, 10, 10),
+        _row("local", "local", 2, 500, 10),
+        _row("train, learned", "joint", 3, 3, 30),
+        _row("local", "local", 3, 300, 30),
+        _row("train, learned", "joint", 4, 8, 4),
+        _row("no optimum", "joint", 4, 5, 0),
+    ]
+    width, slots = bar_slots(rows)
+    # One bar per row with an optimum, at its ratio; the largest group (3 bars) sets the width.
+    assert width == pytest.approx(0.8 / 3)
+    assert sorted((n, round(y, 6)) for n, _, y in slots) == [
+        ("demo, learned", 2.0),
+        ("demo, repaired", 1.0),
+        ("local", 10.0),
+        ("local", 50.0),
+        ("train, learned", 0.1),
+        ("train, learned", 2.0),
+    ]
+    by_group: dict[int, list[float]] = {}
+    for _, x, _ in slots:
+        by_group.setdefault(round(x), []).append(x)
+    # K = 2, 3, 4 are groups 0, 1, 2, each centred on its index, bars one width apart: the
+    # shield measured only at K = 2 leaves no gap at K = 3 or 4.
+    assert {j: len(xs) for j, xs in by_group.items()} == {0: 3, 1: 2, 2: 1}
+    for j, xs in by_group.items():
+        assert sum(xs) / len(xs) == pytest.approx(j)
+        assert all(b - a == pytest.approx(width) for a, b in zip(sorted(xs), sorted(xs)[1:]))
+    # Joint shields first within a group.
+    group1 = [n for n, x, _ in sorted(slots, key=lambda s: s[1]) if round(x) == 1]
+    assert group1 == ["train, learned", "local"]
+
+
+def _summary(path: Path, shield: str, agents: int, note: str) -> Path:
+    row = {
+        "shield": shield,
+        "kind": "joint",
+        "agents": agents,
+        "certified": True,
+        "violations": 0,
+        "violating_states": 0,
+        "empty_sets": 0,
+        "deadlocked_states": 0,
+        "compositional": None,
+        "blocked": 807,
+        "optimum": 807,
+        "safe_joint_actions": 44_488,
+        "states": 1806,
+        "seconds": 0.1,
+    }
+    summary = {
+        "rows": [row],
+        "local": {},
+        "joint": {shield: f"runs/{shield}"},
+        "commands": [f"python -m experiments.local_vs_joint --joint {shield}"],
+        "load": [1.0],
+        "notes": [note],
+    }
+    path.write_text(json.dumps(summary))
+    return path
+
+
+def test_merged_summaries_keep_every_row_and_note_and_list_the_shield_commands_first(
+    tmp_path: Path,
+) -> None:
+    a = _summary(tmp_path / "a.json", "demo, repaired", 2, "old note")
+    b = _summary(tmp_path / "b.json", "train, repaired", 3, "new note")
+    out = tmp_path / "merged"
+    argv = ["--out", str(out), "--summary", str(a), str(b), "--note", "added"]
+    assert main([*argv, "--shield-command", "shieldkit train gridworld --agents 3"]) == 0
+    merged = json.loads((out / "summary.json").read_text())
+    assert [(r["shield"], r["agents"]) for r in merged["rows"]] == [
+        ("demo, repaired", 2),
+        ("train, repaired", 3),
+    ]
+    assert merged["notes"] == ["old note", "new note", "added"]
+    assert merged["joint"] == {
+        "demo, repaired": "runs/demo, repaired",
+        "train, repaired": "runs/train, repaired",
+    }
+    text = (out / "README.md").read_text()
+    recreate = text[text.index("## Recreate") :]
+    assert recreate.index("shieldkit train gridworld --agents 3") < recreate.index(
+        "python -m experiments.local_vs_joint --joint demo"
+    )
+    assert "| 3 | train, repaired | joint | yes |" in text
+    # The merged summary alone recreates the README, shield commands included.
+    again = tmp_path / "again"
+    assert main(["--out", str(again), "--summary", str(out / "summary.json")]) == 0
+    assert (again / "README.md").read_text() == text
+
+
+def test_a_dropped_note_is_gone_and_the_others_stay(tmp_path: Path) -> None:
+    a = _summary(
+        tmp_path / "a.json", "demo, repaired", 2, "Joint-state shields for K = 3 were not trained"
+    )
+    b = _summary(tmp_path / "b.json", "train, repaired", 3, "K = 3 trained")
+    out = tmp_path / "merged"
+    argv = ["--out", str(out), "--summary", str(a), str(b), "--drop-note", "Joint-state shields"]
+    assert main(argv) == 0
+    assert json.loads((out / "summary.json").read_text())["notes"] == ["K = 3 trained"]
+    assert "were not trained" not in (out / "README.md").read_text()
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        ("same row twice", "two summaries hold the row 'demo, repaired' at K = 2"),
+        ("a note prefix that starts no note", "--drop-note 'no such note' starts no note"),
+        ("a missing summary", "No such file"),
+        ("a summary that is not JSON", "Expecting value"),
+    ],
+)
+def test_a_bad_merge_is_one_line_exit_two_and_writes_nothing(
+    case: str, message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a = _summary(tmp_path / "a.json", "demo, repaired", 2, "a note")
+    argv = ["--out", str(tmp_path / "r"), "--summary", str(a)]
+    if case == "same row twice":
+        argv.append(str(_summary(tmp_path / "b.json", "demo, repaired", 2, "another")))
+    elif case == "a note prefix that starts no note":
+        argv += ["--drop-note", "no such note"]
+    elif case == "a missing summary":
+        argv.append(str(tmp_path / "missing.json"))
+    else:
+        (tmp_path / "bad.json").write_text("not json")
+        argv.append(str(tmp_path / "bad.json"))
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("local_vs_joint: ") and message in err
     assert not (tmp_path / "r").exists()
