@@ -84,6 +84,9 @@ class Row:
     """States checked."""
     seconds: float
     """Time of the exhaustive check."""
+    file: str = ""
+    """The shield file or run directory verified (summaries written before rows named their
+    file hold it in their ``joint`` or ``local`` map instead, which ``merge`` reads)."""
 
     @property
     def over_optimum(self) -> float:
@@ -91,8 +94,11 @@ class Row:
         return self.blocked / self.optimum if self.optimum else float("nan")
 
 
-def verified_row(name: str, kind: str, shield: Any, compositional: bool | None = None) -> Row:
-    """The exhaustive verification of a K-agent gridworld shield as a row."""
+def verified_row(
+    name: str, kind: str, shield: Any, file: Path, compositional: bool | None = None
+) -> Row:
+    """The exhaustive verification of a K-agent gridworld shield (read from ``file``) as a
+    row."""
     from shieldkit.verify.command import verify_shield
 
     result = verify_shield(shield, "exhaustive")
@@ -113,6 +119,7 @@ def verified_row(name: str, kind: str, shield: Any, compositional: bool | None =
         safe_joint_actions=result.safe_joint_actions,
         states=result.states_checked,
         seconds=round(result.seconds, 2),
+        file=str(file),
     )
 
 
@@ -146,14 +153,15 @@ def learn_local(seed: int, isr_steps: int, rounds: int, labels: str) -> Any:
     return learn_local_shield(data, [isr], LocalLearnConfig(rounds=rounds, seed=seed))
 
 
-def local_rows(name: str, shield: Any, agents: Sequence[int]) -> list[Row]:
-    """A local shield: its compositional check on ISR, then bound to each K and verified."""
+def local_rows(name: str, shield: Any, agents: Sequence[int], file: Path) -> list[Row]:
+    """A local shield (read from ``file``): its compositional check on ISR, then bound to each
+    K and verified."""
     from shieldkit.envs.gridworld import load_layout
     from shieldkit.verify.compositional import verify_compositional
 
     isr = load_layout("isr")
     every_k = verify_compositional(shield, isr, max_listed=10).certified
-    return [verified_row(name, "local", shield.bind(isr, k), every_k) for k in agents]
+    return [verified_row(name, "local", shield.bind(isr, k), file, every_k) for k in agents]
 
 
 def parse_joint(spec: str) -> tuple[str, Path]:
@@ -286,7 +294,7 @@ def readme(summary: dict[str, Any]) -> str:
     lines += ["## Recreate", ""]
     if summary.get("shield_commands"):
         lines += [
-            "The joint shields (their files are named in `summary.json`, `joint`) come from:",
+            "The joint shields (each row's `file` in `summary.json`) come from:",
             "",
             "```",
             *summary["shield_commands"],
@@ -295,7 +303,9 @@ def readme(summary: dict[str, Any]) -> str:
             "then the rows:",
         ]
     else:
-        lines.append("The joint shields are the files named in `summary.json` (`joint`); then:")
+        lines.append(
+            "The joint shields are the files named in `summary.json` (each row's `file`); then:"
+        )
     lines += [
         "",
         "```",
@@ -319,13 +329,13 @@ def write_report(summary: dict[str, Any], out: Path) -> None:
 
 
 def merge(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """One summary of several runs of this script: their rows, shields, commands and notes, in
-    order. ValueError if two hold a row of the same shield and K (a table row must be one
-    measurement; drop one summary instead)."""
+    """One summary of several runs of this script: their rows, local shields, commands and
+    notes, in order; a row without its ``file`` takes it from its summary's ``joint`` (name ->
+    path) or ``local`` map, as older summaries kept it. ValueError if two hold a row of the
+    same shield and K (a table row must be one measurement; drop one summary instead)."""
     out: dict[str, Any] = {
         "rows": [],
         "local": {},
-        "joint": {},
         "shield_commands": [],
         "commands": [],
         "load": [],
@@ -337,10 +347,16 @@ def merge(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
             if (r["shield"], r["agents"]) in seen:
                 raise ValueError(f"two summaries hold the row {r['shield']!r} at K = {r['agents']}")
             seen.add((r["shield"], r["agents"]))
-        for key in ("rows", "shield_commands", "commands", "load", "notes"):
+        files = {
+            **{name: info.get("file", "") for name, info in s.get("local", {}).items()},
+            **s.get("joint", {}),
+        }
+        out["rows"] += [
+            {**r, "file": r.get("file") or files.get(r["shield"], "")} for r in s.get("rows", [])
+        ]
+        for key in ("shield_commands", "commands", "load", "notes"):
             out[key] += s.get(key, [])
         out["local"].update(s.get("local", {}))
-        out["joint"].update(s.get("joint", {}))
     return out
 
 
@@ -428,10 +444,10 @@ def main(argv: list[str] | None = None) -> int:
             "features": list(shield.spec.features),
             "exceptions": len(getattr(shield, "exceptions", {})),
         }
-        rows += local_rows(name, shield, agents)
+        rows += local_rows(name, shield, agents, path)
         print(f"{name}: {path}")
     for name, path in joints:
-        rows.append(verified_row(name, "joint", load_shield(path)))
+        rows.append(verified_row(name, "joint", load_shield(path), path))
         print(f"joint {name}: K = {rows[-1].agents}, certified {rows[-1].certified}")
     command = "python -m experiments.local_vs_joint " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
@@ -439,7 +455,6 @@ def main(argv: list[str] | None = None) -> int:
     summary: dict[str, Any] = {
         "rows": [asdict(r) for r in rows],
         "local": local_info,
-        "joint": {name: str(path) for name, path in joints},
         "shield_commands": [],
         "commands": [command],
         "seconds": round(time.perf_counter() - t0, 1),

@@ -51,6 +51,9 @@ def test_every_shield_gets_a_row_with_its_verdicts_and_blocking_against_the_opti
     # The compositional check passed, so the exhaustive check of K = 2 finds no violation.
     assert local["compositional"] and local["violations"] == 0 and local["empty_sets"] == 0
     assert local["blocked"] >= local["optimum"] == 807
+    # Each row names the file it verified.
+    assert Path(best["file"]).name == "optimum.json"
+    assert Path(local["file"]).name == "local.safetensors"
 
 
 def test_the_readme_holds_the_table_the_figure_and_the_command(report: Path) -> None:
@@ -130,6 +133,7 @@ def test_each_k_gets_bars_only_for_its_own_shields_centred_and_apart() -> None:
 
 
 def _summary(path: Path, shield: str, agents: int, note: str) -> Path:
+    """A summary as the script wrote them before rows named their file: in ``joint``."""
     row = {
         "shield": shield,
         "kind": "joint",
@@ -172,10 +176,8 @@ def test_merged_summaries_keep_every_row_and_note_and_list_the_shield_commands_f
         ("train, repaired", 3),
     ]
     assert merged["notes"] == ["old note", "new note", "added"]
-    assert merged["joint"] == {
-        "demo, repaired": "runs/demo, repaired",
-        "train, repaired": "runs/train, repaired",
-    }
+    # Rows of older summaries take their file from those summaries' joint map.
+    assert [r["file"] for r in merged["rows"]] == ["runs/demo, repaired", "runs/train, repaired"]
     text = (out / "README.md").read_text()
     recreate = text[text.index("## Recreate") :]
     assert recreate.index("shieldkit train gridworld --agents 3") < recreate.index(
@@ -186,6 +188,21 @@ def test_merged_summaries_keep_every_row_and_note_and_list_the_shield_commands_f
     again = tmp_path / "again"
     assert main(["--out", str(again), "--summary", str(out / "summary.json")]) == 0
     assert (again / "README.md").read_text() == text
+
+
+def test_a_merge_keeps_every_row_of_an_older_summary_and_of_a_new_one_with_its_file(
+    report: Path, tmp_path: Path
+) -> None:
+    old = _summary(tmp_path / "old.json", "demo, repaired", 2, "old note")
+    out = tmp_path / "merged"
+    assert main(["--out", str(out), "--summary", str(old), str(report / "summary.json")]) == 0
+    rows = json.loads((out / "summary.json").read_text())["rows"]
+    files = {(r["shield"], r["agents"]): Path(r["file"]).name for r in rows}
+    assert files == {
+        ("demo, repaired", 2): "demo, repaired",
+        ("local", 2): "local.safetensors",
+        ("most permissive=K2", 2): "optimum.json",
+    }
 
 
 def test_a_dropped_note_is_gone_and_the_others_stay(tmp_path: Path) -> None:
