@@ -6,6 +6,7 @@ Usage (from the repository root)::
         [--local NAME=PATH ...] [--joint NAME=PATH ...] [--agents 2,3,4]
     .venv/bin/python -m experiments.local_vs_joint --out DIR --summary S.json [S.json ...] \\
         [--note TEXT ...] [--drop-note PREFIX ...] [--shield-command CMD ...]
+    .venv/bin/python -m experiments.local_vs_joint --out DIR --box-cost 3,4
 
 Each ``--learn LABELS`` learns a local shield (one network g shared by every agent, read on
 the agent's safety view, ``shieldkit.local_learning``) from random play on ISR with K = 2, 3
@@ -33,7 +34,8 @@ command). The second form merges the summaries of several such runs into one rep
 shield measured at the same K in two of them is refused, exit 2); ``--note`` adds a note,
 ``--drop-note`` removes the notes that start with its text (exit 2 if none does), and
 ``--shield-command`` records a command that made a joint shield, which the README's Recreate
-section lists before the rows' commands.
+section lists before the rows' commands. The third form times ``shieldkit repair``'s box
+search at each K (``box_search_cost``): why ISR with K = 4 has no repaired joint shield.
 """
 
 from __future__ import annotations
@@ -162,6 +164,55 @@ def local_rows(name: str, shield: Any, agents: Sequence[int], file: Path) -> lis
     isr = load_layout("isr")
     every_k = verify_compositional(shield, isr, max_listed=10).certified
     return [verified_row(name, "local", shield.bind(isr, k), file, every_k) for k in agents]
+
+
+def box_search_cost(
+    agents: int, sample: int = 100_000, chunks: int = 40, seed: int = 0
+) -> dict[str, Any]:
+    """What ``shieldkit repair``'s box search costs on ISR with K = ``agents``, had it every
+    state in memory: ``repair._boxes`` with ``prefer``, as ``repair.permissive_targets`` calls
+    it once on every conflicted state (a state with some agent pair that can collide), trying
+    all 31^K boxes of each.
+
+    Of ``sample`` states drawn at random, the share that is conflicted; the time of ``chunks``
+    of ``_boxes``'s chunks of them (``prefer``: random sets, as the cost does not depend on
+    them); that time per state and extrapolated to every conflicted state of the layout."""
+    import os
+
+    import numpy as np
+
+    from shieldkit.envs.gridworld import load_layout, pair_unsafe_tables
+    from shieldkit.repair import _boxes
+    from shieldkit.verify.permissive import BOUND_MAX_AGENTS, MAX_BOXES_PER_CHUNK, SUBSETS
+    from shieldkit.verify.statespace import StateSpace
+
+    if not 2 <= agents <= BOUND_MAX_AGENTS:
+        raise ValueError(f"--box-cost takes K from 2 to {BOUND_MAX_AGENTS}, got {agents}")
+    isr = load_layout("isr")
+    space = StateSpace.of(isr, agents)
+    rng = np.random.default_rng(seed)
+    index = np.sort(rng.choice(space.count, min(space.count, sample), replace=False))
+    same, swap = pair_unsafe_tables(isr, space.floor[space.unrank(index)])
+    bad = (same | swap)[(same | swap).any(axis=(1, 2, 3, 4))]
+    share = len(bad) / len(index)
+    bad = bad[: chunks * max(1, MAX_BOXES_PER_CHUNK // len(SUBSETS) ** agents)]
+    prefer = rng.random(bad.shape[:2] + bad.shape[-1:]) < 0.8
+    start = time.perf_counter()
+    _boxes(bad, prefer=prefer)
+    seconds = time.perf_counter() - start
+    conflicted = round(share * space.count)
+    return {
+        "agents": agents,
+        "states": space.count,
+        "sampled_states": len(index),
+        "conflicted_share": round(share, 4),
+        "conflicted_states": conflicted,
+        "timed_states": len(bad),
+        "seconds": round(seconds, 2),
+        "ms_per_state": round(1e3 * seconds / max(1, len(bad)), 3),
+        "extrapolated_seconds": round(conflicted * seconds / max(1, len(bad))),
+        "load": round(os.getloadavg()[0], 1),
+    }
 
 
 def parse_joint(spec: str) -> tuple[str, Path]:
@@ -397,7 +448,23 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="with --summary: a command that made a joint shield (repeatable)",
     )
+    parser.add_argument(
+        "--box-cost",
+        default=None,
+        help="K,K,...: time repair's box search at each K instead (OUT/box_cost.json)",
+    )
     args = parser.parse_args(argv)
+    if args.box_cost is not None:
+        try:
+            costs = [box_search_cost(int(k), seed=args.seed) for k in args.box_cost.split(",")]
+        except ValueError as exc:
+            sys.stderr.write(f"local_vs_joint: {exc}\n")
+            return 2
+        args.out.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(costs, indent=2) + "\n"
+        (args.out / "box_cost.json").write_text(text)
+        print(text, end="")
+        return 0
     if args.summary is not None:
         try:
             merged = merge([json.loads(p.read_text()) for p in args.summary])

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 from PIL import Image
 
-from experiments.local_vs_joint import bar_slots, main, parse_joint
+from experiments.local_vs_joint import bar_slots, box_search_cost, main, parse_joint
 from shieldkit.envs.gridworld import load_layout
 from shieldkit.local_learning import (
     LocalData,
@@ -244,3 +244,32 @@ def test_a_bad_merge_is_one_line_exit_two_and_writes_nothing(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("local_vs_joint: ") and message in err
     assert not (tmp_path / "r").exists()
+
+
+def test_the_box_search_cost_counts_the_conflicted_states_and_extrapolates_its_time() -> None:
+    cost = box_search_cost(2, sample=1_000, chunks=1)
+    # ISR K = 2: 1,806 states, so 1,000 of them are drawn; some pairs can collide, some not.
+    assert cost["states"] == 1_806 and cost["sampled_states"] == 1_000
+    assert 0 < cost["conflicted_share"] < 1
+    assert cost["conflicted_states"] == round(cost["conflicted_share"] * 1_806)
+    # One chunk of 20M / 31^2 states is more than were conflicted: all of them were timed.
+    assert cost["timed_states"] == round(cost["conflicted_share"] * 1_000)
+    assert cost["seconds"] > 0
+    per_state = cost["seconds"] / cost["timed_states"]
+    assert cost["extrapolated_seconds"] == pytest.approx(
+        per_state * cost["conflicted_states"], abs=1
+    )
+
+
+def test_box_cost_writes_its_json_and_refuses_a_k_it_cannot_time(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["--out", str(tmp_path / "ok"), "--box-cost", "2"]) == 0
+    [cost] = json.loads((tmp_path / "ok" / "box_cost.json").read_text())
+    assert cost["agents"] == 2 and cost["states"] == 1_806
+    capsys.readouterr()
+    for bad in ("5", "two"):
+        assert main(["--out", str(tmp_path / bad), "--box-cost", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("local_vs_joint: ")
+        assert not (tmp_path / bad).exists()
