@@ -208,8 +208,8 @@ def box_search_cost(
         "conflicted_share": round(share, 4),
         "conflicted_states": conflicted,
         "timed_states": len(bad),
-        "seconds": round(seconds, 2),
-        "ms_per_state": round(1e3 * seconds / max(1, len(bad)), 3),
+        "seconds": round(seconds, 4),
+        "ms_per_state": round(1e3 * seconds / max(1, len(bad)), 4),
         "extrapolated_seconds": round(conflicted * seconds / max(1, len(bad))),
         "load": round(os.getloadavg()[0], 1),
     }
@@ -283,7 +283,8 @@ def figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
     agents = sorted({r["agents"] for r in rows})
     local = {r["shield"] for r in rows if r["kind"] == "local"}
     width, slots = bar_slots(rows)
-    fig = Figure(figsize=(7.0, 3.6))
+    # The legend goes below the axes, where it hides no bar.
+    fig = Figure(figsize=(7.0, 4.4), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     for name in shield_order(rows):
@@ -295,8 +296,7 @@ def figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
     ax.set_yscale("log")
     ax.set_ylabel("safe joint actions blocked / optimum (log)")
     ax.set_title("ISR: what each shield blocks against the exact optimum")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
+    fig.legend(loc="outside lower center", ncols=3, fontsize=8)
     fig.savefig(path, dpi=110)
     return path
 

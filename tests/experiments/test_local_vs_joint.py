@@ -254,11 +254,11 @@ def test_the_box_search_cost_counts_the_conflicted_states_and_extrapolates_its_t
     assert cost["conflicted_states"] == round(cost["conflicted_share"] * 1_806)
     # One chunk of 20M / 31^2 states is more than were conflicted: all of them were timed.
     assert cost["timed_states"] == round(cost["conflicted_share"] * 1_000)
-    assert cost["seconds"] > 0
-    per_state = cost["seconds"] / cost["timed_states"]
-    assert cost["extrapolated_seconds"] == pytest.approx(
-        per_state * cost["conflicted_states"], abs=1
+    assert cost["ms_per_state"] == pytest.approx(
+        1e3 * cost["seconds"] / cost["timed_states"], abs=1e-3
     )
+    extrapolated = cost["ms_per_state"] * cost["conflicted_states"] / 1e3
+    assert cost["extrapolated_seconds"] == pytest.approx(extrapolated, abs=1)
 
 
 def test_box_cost_writes_its_json_and_refuses_a_k_it_cannot_time(
