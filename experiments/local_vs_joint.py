@@ -411,6 +411,14 @@ def merge(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def read_summary(path: Path) -> dict[str, Any]:
+    """A ``summary.json`` of this script; ValueError unless it is JSON holding an object."""
+    summary = json.loads(path.read_text())
+    if not isinstance(summary, dict) or not isinstance(summary.get("rows", []), list):
+        raise ValueError(f"{path} is not a summary of this script (a JSON object with rows)")
+    return summary
+
+
 def drop_notes(notes: Sequence[str], prefixes: Sequence[str]) -> list[str]:
     """``notes`` without those that start with one of ``prefixes``; ValueError if a prefix
     starts none (a stale note must not survive a typo)."""
@@ -467,10 +475,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.summary is not None:
         try:
-            merged = merge([json.loads(p.read_text()) for p in args.summary])
+            merged = merge([read_summary(p) for p in args.summary])
             merged["notes"] = drop_notes([*merged["notes"], *args.note], args.drop_note)
         except (OSError, ValueError) as exc:
             sys.stderr.write(f"local_vs_joint: {exc}\n")
+            return 2
+        except KeyError as exc:
+            sys.stderr.write(f"local_vs_joint: a summary's row has no {exc}\n")
             return 2
         merged["shield_commands"] += args.shield_command
         write_report(merged, args.out)

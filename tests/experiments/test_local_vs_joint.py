@@ -224,6 +224,8 @@ def test_a_dropped_note_is_gone_and_the_others_stay(tmp_path: Path) -> None:
         ("a note prefix that starts no note", "--drop-note 'no such note' starts no note"),
         ("a missing summary", "No such file"),
         ("a summary that is not JSON", "Expecting value"),
+        ("a summary that is a JSON list", "is not a summary of this script"),
+        ("a row without a shield", "a summary's row has no 'shield'"),
     ],
 )
 def test_a_bad_merge_is_one_line_exit_two_and_writes_nothing(
@@ -238,7 +240,12 @@ def test_a_bad_merge_is_one_line_exit_two_and_writes_nothing(
     elif case == "a missing summary":
         argv.append(str(tmp_path / "missing.json"))
     else:
-        (tmp_path / "bad.json").write_text("not json")
+        text = {
+            "a summary that is not JSON": "not json",
+            "a summary that is a JSON list": "[1, 2]",
+            "a row without a shield": json.dumps({"rows": [{"agents": 2}]}),
+        }[case]
+        (tmp_path / "bad.json").write_text(text)
         argv.append(str(tmp_path / "bad.json"))
     assert main(argv) == 2
     err = capsys.readouterr().err
