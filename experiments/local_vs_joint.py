@@ -5,7 +5,8 @@ Usage (from the repository root)::
     .venv/bin/python -m experiments.local_vs_joint --out DIR [--learn paper|worst-case ...] \\
         [--local NAME=PATH ...] [--joint NAME=PATH ...] [--agents 2,3,4]
     .venv/bin/python -m experiments.local_vs_joint --out DIR --summary S.json [S.json ...] \\
-        [--note TEXT ...]
+        [--note TEXT ...] [--drop-note PREFIX ...] [--shield-command CMD ...]
+    .venv/bin/python -m experiments.local_vs_joint --out DIR --box-cost 3,4
 
 Each ``--learn LABELS`` learns a local shield (one network g shared by every agent, read on
 the agent's safety view, ``shieldkit.local_learning``) from random play on ISR with K = 2, 3
@@ -29,7 +30,12 @@ For each shield and K the script records
 
 It writes ``OUT/summary.json`` (the rows), ``OUT/blocked.png`` (blocked safe joint actions
 over the optimum, per K and shield) and ``OUT/README.md`` (the table, the figure and the
-command). The second form merges the summaries of several such runs into one report.
+command). The second form merges the summaries of several such runs into one report (a
+shield measured at the same K in two of them is refused, exit 2); ``--note`` adds a note,
+``--drop-note`` removes the notes that start with its text (exit 2 if none does), and
+``--shield-command`` records a command that made a joint shield, which the README's Recreate
+section lists before the rows' commands. The third form times ``shieldkit repair``'s box
+search at each K (``box_search_cost``): why ISR with K = 4 has no repaired joint shield.
 """
 
 from __future__ import annotations
@@ -80,6 +86,9 @@ class Row:
     """States checked."""
     seconds: float
     """Time of the exhaustive check."""
+    file: str = ""
+    """The shield file or run directory verified (summaries written before rows named their
+    file hold it in their ``joint`` or ``local`` map instead, which ``merge`` reads)."""
 
     @property
     def over_optimum(self) -> float:
@@ -87,8 +96,11 @@ class Row:
         return self.blocked / self.optimum if self.optimum else float("nan")
 
 
-def verified_row(name: str, kind: str, shield: Any, compositional: bool | None = None) -> Row:
-    """The exhaustive verification of a K-agent gridworld shield as a row."""
+def verified_row(
+    name: str, kind: str, shield: Any, file: Path, compositional: bool | None = None
+) -> Row:
+    """The exhaustive verification of a K-agent gridworld shield (read from ``file``) as a
+    row."""
     from shieldkit.verify.command import verify_shield
 
     result = verify_shield(shield, "exhaustive")
@@ -109,6 +121,7 @@ def verified_row(name: str, kind: str, shield: Any, compositional: bool | None =
         safe_joint_actions=result.safe_joint_actions,
         states=result.states_checked,
         seconds=round(result.seconds, 2),
+        file=str(file),
     )
 
 
@@ -142,14 +155,64 @@ def learn_local(seed: int, isr_steps: int, rounds: int, labels: str) -> Any:
     return learn_local_shield(data, [isr], LocalLearnConfig(rounds=rounds, seed=seed))
 
 
-def local_rows(name: str, shield: Any, agents: Sequence[int]) -> list[Row]:
-    """A local shield: its compositional check on ISR, then bound to each K and verified."""
+def local_rows(name: str, shield: Any, agents: Sequence[int], file: Path) -> list[Row]:
+    """A local shield (read from ``file``): its compositional check on ISR, then bound to each
+    K and verified."""
     from shieldkit.envs.gridworld import load_layout
     from shieldkit.verify.compositional import verify_compositional
 
     isr = load_layout("isr")
     every_k = verify_compositional(shield, isr, max_listed=10).certified
-    return [verified_row(name, "local", shield.bind(isr, k), every_k) for k in agents]
+    return [verified_row(name, "local", shield.bind(isr, k), file, every_k) for k in agents]
+
+
+def box_search_cost(
+    agents: int, sample: int = 100_000, chunks: int = 40, seed: int = 0
+) -> dict[str, Any]:
+    """What ``shieldkit repair``'s box search costs on ISR with K = ``agents``, had it every
+    state in memory: ``repair._boxes`` with ``prefer``, as ``repair.permissive_targets`` calls
+    it once on every conflicted state (a state with some agent pair that can collide), trying
+    all 31^K boxes of each.
+
+    Of ``sample`` states drawn at random, the share that is conflicted; the time of ``chunks``
+    of ``_boxes``'s chunks of them (``prefer``: random sets, as the cost does not depend on
+    them); that time per state and extrapolated to every conflicted state of the layout."""
+    import os
+
+    import numpy as np
+
+    from shieldkit.envs.gridworld import load_layout, pair_unsafe_tables
+    from shieldkit.repair import _boxes
+    from shieldkit.verify.permissive import BOUND_MAX_AGENTS, MAX_BOXES_PER_CHUNK, SUBSETS
+    from shieldkit.verify.statespace import StateSpace
+
+    if not 2 <= agents <= BOUND_MAX_AGENTS:
+        raise ValueError(f"--box-cost takes K from 2 to {BOUND_MAX_AGENTS}, got {agents}")
+    isr = load_layout("isr")
+    space = StateSpace.of(isr, agents)
+    rng = np.random.default_rng(seed)
+    index = np.sort(rng.choice(space.count, min(space.count, sample), replace=False))
+    same, swap = pair_unsafe_tables(isr, space.floor[space.unrank(index)])
+    bad = (same | swap)[(same | swap).any(axis=(1, 2, 3, 4))]
+    share = len(bad) / len(index)
+    bad = bad[: chunks * max(1, MAX_BOXES_PER_CHUNK // len(SUBSETS) ** agents)]
+    prefer = rng.random(bad.shape[:2] + bad.shape[-1:]) < 0.8
+    start = time.perf_counter()
+    _boxes(bad, prefer=prefer)
+    seconds = time.perf_counter() - start
+    conflicted = round(share * space.count)
+    return {
+        "agents": agents,
+        "states": space.count,
+        "sampled_states": len(index),
+        "conflicted_share": round(share, 4),
+        "conflicted_states": conflicted,
+        "timed_states": len(bad),
+        "seconds": round(seconds, 4),
+        "ms_per_state": round(1e3 * seconds / max(1, len(bad)), 4),
+        "extrapolated_seconds": round(conflicted * seconds / max(1, len(bad))),
+        "load": round(os.getloadavg()[0], 1),
+    }
 
 
 def parse_joint(spec: str) -> tuple[str, Path]:
@@ -181,33 +244,59 @@ def table(rows: Sequence[dict[str, Any]]) -> str:
     return head + "\n".join(body) + "\n"
 
 
+def shield_order(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The shields of the rows, joint ones first, then by name (the figure's legend)."""
+    local = {r["shield"] for r in rows if r["kind"] == "local"}
+    return sorted({r["shield"] for r in rows}, key=lambda name: (name in local, name))
+
+
+def bar_slots(rows: Sequence[dict[str, Any]]) -> tuple[float, list[tuple[str, float, float]]]:
+    """Where ``figure`` draws the rows with an optimum: (bar width, ``(shield, x, blocked /
+    optimum)`` per row).
+
+    Group j holds the shields measured at the j-th smallest K, in ``shield_order``; it is
+    centred on x = j and has slots only for its own shields, so a shield measured at one K
+    leaves no gap at the others. Every bar is 0.8 over the largest group wide."""
+    drawn = [r for r in rows if r["optimum"]]
+    agents = sorted({r["agents"] for r in rows})
+    order = shield_order(rows)
+    groups = [
+        [n for n in order if any(r["shield"] == n and r["agents"] == k for r in drawn)]
+        for k in agents
+    ]
+    width = 0.8 / max([1, *map(len, groups)])
+    ratio = {(r["shield"], r["agents"]): r["blocked"] / r["optimum"] for r in drawn}
+    slots = [
+        (name, j + (i - (len(names) - 1) / 2) * width, ratio[name, k])
+        for j, (k, names) in enumerate(zip(agents, groups))
+        for i, name in enumerate(names)
+    ]
+    return width, slots
+
+
 def figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
-    """Blocked safe joint actions over the optimum, one bar per shield, grouped by K."""
+    """Blocked safe joint actions over the optimum, one bar per row, grouped by K
+    (``bar_slots``); local shields hatched."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     agents = sorted({r["agents"] for r in rows})
-    names = sorted({r["shield"] for r in rows}, key=lambda n: (n.startswith("local"), n))
-    fig = Figure(figsize=(7.0, 3.6))
+    local = {r["shield"] for r in rows if r["kind"] == "local"}
+    width, slots = bar_slots(rows)
+    # The legend goes below the axes, where it hides no bar.
+    fig = Figure(figsize=(7.0, 4.4), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    width = 0.8 / max(1, len(names))
-    for i, name in enumerate(names):
-        xs, ys = [], []
-        for j, k in enumerate(agents):
-            for r in rows:
-                if r["shield"] == name and r["agents"] == k and r["optimum"]:
-                    xs.append(j + (i - (len(names) - 1) / 2) * width)
-                    ys.append(r["blocked"] / r["optimum"])
-        local = any(r["shield"] == name and r["kind"] == "local" for r in rows)
-        ax.bar(xs, ys, width, label=name, hatch="//" if local else None)
+    for name in shield_order(rows):
+        xs = [x for n, x, _ in slots if n == name]
+        ys = [y for n, _, y in slots if n == name]
+        ax.bar(xs, ys, width, label=name, hatch="//" if name in local else None)
     ax.axhline(1.0, color="black", lw=1, ls="--", label="optimum (most permissive)")
     ax.set_xticks(range(len(agents)), [f"K = {k}" for k in agents])
     ax.set_yscale("log")
     ax.set_ylabel("safe joint actions blocked / optimum (log)")
     ax.set_title("ISR: what each shield blocks against the exact optimum")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
+    fig.legend(loc="outside lower center", ncols=3, fontsize=8)
     fig.savefig(path, dpi=110)
     return path
 
@@ -253,12 +342,22 @@ def readme(summary: dict[str, Any]) -> str:
         lines.append("")
     if summary.get("notes"):
         lines += ["## Notes", "", *[f"- {note}" for note in summary["notes"]], ""]
+    lines += ["## Recreate", ""]
+    if summary.get("shield_commands"):
+        lines += [
+            "The joint shields (each row's `file` in `summary.json`) come from:",
+            "",
+            "```",
+            *summary["shield_commands"],
+            "```",
+            "",
+            "then the rows:",
+        ]
+    else:
+        lines.append(
+            "The joint shields are the files named in `summary.json` (each row's `file`); then:"
+        )
     lines += [
-        "## Recreate",
-        "",
-        "The joint shields come from `shieldkit demo` (K = 2, the learned and the repaired "
-        "shield) and `shieldkit train gridworld --agents K --method cegis` runs, named in "
-        "`summary.json` (`joint`); then:",
         "",
         "```",
         *summary["commands"],
@@ -281,21 +380,52 @@ def write_report(summary: dict[str, Any], out: Path) -> None:
 
 
 def merge(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """One summary of several runs of this script: their rows, shields and commands."""
+    """One summary of several runs of this script: their rows, local shields, commands and
+    notes, in order; a row without its ``file`` takes it from its summary's ``joint`` (name ->
+    path) or ``local`` map, as older summaries kept it. ValueError if two hold a row of the
+    same shield and K (a table row must be one measurement; drop one summary instead)."""
     out: dict[str, Any] = {
         "rows": [],
         "local": {},
-        "joint": {},
+        "shield_commands": [],
         "commands": [],
         "load": [],
         "notes": [],
     }
+    seen: set[tuple[str, int]] = set()
     for s in summaries:
-        for key in ("rows", "commands", "load", "notes"):
+        for r in s.get("rows", []):
+            if (r["shield"], r["agents"]) in seen:
+                raise ValueError(f"two summaries hold the row {r['shield']!r} at K = {r['agents']}")
+            seen.add((r["shield"], r["agents"]))
+        files = {
+            **{name: info.get("file", "") for name, info in s.get("local", {}).items()},
+            **s.get("joint", {}),
+        }
+        out["rows"] += [
+            {**r, "file": r.get("file") or files.get(r["shield"], "")} for r in s.get("rows", [])
+        ]
+        for key in ("shield_commands", "commands", "load", "notes"):
             out[key] += s.get(key, [])
-        out["local"].update(s["local"])
-        out["joint"].update(s["joint"])
+        out["local"].update(s.get("local", {}))
     return out
+
+
+def read_summary(path: Path) -> dict[str, Any]:
+    """A ``summary.json`` of this script; ValueError unless it is JSON holding an object."""
+    summary = json.loads(path.read_text())
+    if not isinstance(summary, dict) or not isinstance(summary.get("rows", []), list):
+        raise ValueError(f"{path} is not a summary of this script (a JSON object with rows)")
+    return summary
+
+
+def drop_notes(notes: Sequence[str], prefixes: Sequence[str]) -> list[str]:
+    """``notes`` without those that start with one of ``prefixes``; ValueError if a prefix
+    starts none (a stale note must not survive a typo)."""
+    for prefix in prefixes:
+        if not any(note.startswith(prefix) for note in notes):
+            raise ValueError(f"--drop-note {prefix!r} starts no note")
+    return [note for note in notes if not any(note.startswith(p) for p in prefixes)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -314,10 +444,46 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--summary", type=Path, nargs="+", default=None)
     parser.add_argument("--note", action="append", default=[], help="with --summary: a note")
+    parser.add_argument(
+        "--drop-note",
+        action="append",
+        default=[],
+        help="with --summary: drop the notes that start with this text (repeatable)",
+    )
+    parser.add_argument(
+        "--shield-command",
+        action="append",
+        default=[],
+        help="with --summary: a command that made a joint shield (repeatable)",
+    )
+    parser.add_argument(
+        "--box-cost",
+        default=None,
+        help="K,K,...: time repair's box search at each K instead (OUT/box_cost.json)",
+    )
     args = parser.parse_args(argv)
+    if args.box_cost is not None:
+        try:
+            costs = [box_search_cost(int(k), seed=args.seed) for k in args.box_cost.split(",")]
+        except ValueError as exc:
+            sys.stderr.write(f"local_vs_joint: {exc}\n")
+            return 2
+        args.out.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(costs, indent=2) + "\n"
+        (args.out / "box_cost.json").write_text(text)
+        print(text, end="")
+        return 0
     if args.summary is not None:
-        merged = merge([json.loads(p.read_text()) for p in args.summary])
-        merged["notes"] = [*merged.get("notes", []), *args.note]
+        try:
+            merged = merge([read_summary(p) for p in args.summary])
+            merged["notes"] = drop_notes([*merged["notes"], *args.note], args.drop_note)
+        except (OSError, ValueError) as exc:
+            sys.stderr.write(f"local_vs_joint: {exc}\n")
+            return 2
+        except KeyError as exc:
+            sys.stderr.write(f"local_vs_joint: a summary's row has no {exc}\n")
+            return 2
+        merged["shield_commands"] += args.shield_command
         write_report(merged, args.out)
         return 0
     from shieldkit.shield_io import load_shield
@@ -356,10 +522,10 @@ def main(argv: list[str] | None = None) -> int:
             "features": list(shield.spec.features),
             "exceptions": len(getattr(shield, "exceptions", {})),
         }
-        rows += local_rows(name, shield, agents)
+        rows += local_rows(name, shield, agents, path)
         print(f"{name}: {path}")
     for name, path in joints:
-        rows.append(verified_row(name, "joint", load_shield(path)))
+        rows.append(verified_row(name, "joint", load_shield(path), path))
         print(f"joint {name}: K = {rows[-1].agents}, certified {rows[-1].certified}")
     command = "python -m experiments.local_vs_joint " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
@@ -367,7 +533,7 @@ def main(argv: list[str] | None = None) -> int:
     summary: dict[str, Any] = {
         "rows": [asdict(r) for r in rows],
         "local": local_info,
-        "joint": {name: str(path) for name, path in joints},
+        "shield_commands": [],
         "commands": [command],
         "seconds": round(time.perf_counter() - t0, 1),
         "load": [round(os.getloadavg()[0], 1)],
