@@ -219,6 +219,40 @@ def view_features(codes: np.ndarray, spec: ViewSpec = ViewSpec()) -> np.ndarray:
     return flat
 
 
+STEPS: tuple[tuple[int, int], ...] = ((-1, 0), (1, 0), (0, -1), (0, 1))
+"""The displacement of actions 1-4 (up, down, left, right; action 0 stays), as the
+gridworld's ``MOVES``."""
+
+
+def free_moves(codes: np.ndarray, spec: ViewSpec = ViewSpec()) -> np.ndarray:
+    """The moves no other agent can make unsafe: bool ``[N, A]`` of view codes ``[N]``.
+
+    Action a (1-4) is free in a view when its target cell is empty floor and none of the
+    target's other three neighbours holds an agent that can move (an agent not marked frozen;
+    without the ``frozen`` feature every agent can). All four neighbours of the target lie
+    within distance 2, so the view decides it. A free move is safe whatever the others do:
+    only an agent next to the target could also enter it, none is there but the mover, and an
+    empty target rules out a swap. So adding free moves to any shield's sets keeps (1) and (2)
+    (``verify.compositional`` re-checks it anyway). Column 0 (stay) is False.
+    """
+    _, values = decode(codes, spec)
+    out = np.zeros((len(values), 1 + len(STEPS)), dtype=bool)
+    still = spec.bit("frozen")
+    for a, (dr, dc) in enumerate(STEPS, start=1):
+        ok = values[:, _OFFSET_INDEX[dr, dc]] == EMPTY
+        for nr, nc in STEPS:
+            cell = (dr + nr, dc + nc)
+            if cell == (0, 0):
+                continue
+            v = values[:, _OFFSET_INDEX[cell]]
+            mover = v >= AGENT
+            if still:
+                mover &= ((v - AGENT) & still) == 0
+            ok &= ~mover
+        out[:, a] = ok
+    return out
+
+
 def feature_dim(spec: ViewSpec = ViewSpec()) -> int:
     """Length of ``view_features``'s vectors."""
     return NUM_CELLS * spec.radix + spec.own_values - 1

@@ -53,6 +53,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         default=d.progress_reward,
         help="shaping per move gained toward the goal (0: goal reward only)",
     )
+    p.add_argument(
+        "--free-moves",
+        action="store_true",
+        help="add every free move of a view to the shield's sets (safe whatever others do)",
+    )
     p.add_argument("--cegis-rounds", type=int, default=d.cegis_rounds, help="cegis rounds")
     p.add_argument("--unshielded", action="store_true", help="unshielded MAPPO (no shield)")
     p.add_argument("--seed", type=int, default=d.seed)
@@ -79,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
             batch_sequences=args.batch_sequences,
             cegis_rounds=args.cegis_rounds,
             progress_reward=args.progress_reward,
+            free_moves=args.free_moves,
             shielded=not args.unshielded,
             seed=args.seed,
         )

@@ -6,8 +6,9 @@ Two steps, each a subcommand:
   the final shield on the training map and on an unseen map (``verify_compositional``; on a
   map where it fails, a copy repaired there with ``repair_exceptions`` is what is deployed as
   "shielded"), deploys at K = 32, 100, 300 on both maps (lifelong goals, collisions blocked):
-  the shielded policy inside its certified shield (``--check-steps`` agent-steps: the
-  collision count is a simulation check of the certificate), and for ``--compare-steps``
+  the shielded policy inside its certified shield and inside the same shield with every free
+  move added (``free_moves``, re-checked; ``--check-steps`` agent-steps each: the collision
+  count is a simulation check of the certificate), and for ``--compare-steps``
   each: the same policy with the shield removed, the unshielded run's policy, the shielded
   policy inside the hand-written rule ``examples/local_rules/yield_contested_cells.json``;
   then the statistical liveness audit (``verify.fleet_audit``) of the final shield, once with
@@ -15,6 +16,8 @@ Two steps, each a subcommand:
   ``RUNS/eval-sS.json`` after every deployment, so a cut-short evaluation leaves its part.
 - ``random-walk``: the uniform random policy's throughput at K = 32 on both maps
   (``random_walk``), ``RUNS/random_walk.json``.
+- ``moves``: what the deployed policies' moves are (follow, contested, free) at each K on the
+  training map (``move_kinds``), ``RUNS/move_kinds.json``.
 - ``share``: the share of matmul peak of one MAPPO and one shield update step at the runs'
   shapes, the peak measured around them in the same process (``update_share``); writes
   ``RUNS/update_share.json``.
@@ -51,9 +54,12 @@ SEEDS = (0, 1, 2)
 """Training seeds."""
 RULE = Path("examples/local_rules/yield_contested_cells.json")
 """The hand-written certified local rule."""
-VARIANTS = ("shielded", "shield_removed", "unshielded", "rule")
-"""What is deployed: the shielded run's policy in its shield, the same policy with no
-shield, the unshielded run's policy, the shielded run's policy in the hand-written rule."""
+VARIANTS = ("shielded", "free_moves", "shield_removed", "unshielded", "rule")
+"""What is deployed: the shielded run's policy in its shield, the same in its shield with
+every free move added (``LearnedLocalShield.free_moves``, re-certified), the same policy with
+no shield, the unshielded run's policy, the shielded run's policy in the hand-written rule."""
+SHIELDED = ("shielded", "free_moves")
+"""The variants deployed for ``check_steps`` (the certified ones of the shielded run)."""
 
 
 def _write(path: Path, data: Any) -> None:
@@ -109,10 +115,19 @@ def evaluate(
                 shield, map_layout(map_name), freeze_on_goal=True, max_listed=0
             )
             entry.update(repaired_here=True, certified_after_repair=again.certified)
+        relaxed: Any = load_shield(shielded_dir / "shield.safetensors")
+        relaxed.free_moves = True
+        widened = verify_compositional(
+            relaxed, map_layout(map_name), freeze_on_goal=True, max_listed=0
+        )
+        if not widened.certified:
+            repair_exceptions(relaxed, [map_layout(map_name)], True)
+        entry["free_moves_certified"] = widened.certified
         out["maps"][map_name] = entry
         for k in sizes:
             runs_of = (
                 ("shielded", policy, shield, check_steps),
+                ("free_moves", policy, relaxed, check_steps),
                 ("shield_removed", policy, None, compare_steps),
                 ("unshielded", plain, None, compare_steps),
                 ("rule", policy, rule, compare_steps),
@@ -148,6 +163,90 @@ def evaluate(
     )
     out["audit_policy"] = trained.to_json()
     _write(path, out)
+    return out
+
+
+def move_kinds(
+    seed: int,
+    runs: Path = RUNS,
+    agent_steps: int = 200_000,
+    sizes: tuple[int, ...] = FLEET_SIZES,
+    map_name: str = TRAIN_MAP,
+) -> list[dict[str, Any]]:
+    """What the moves of the deployed policies are, per K on ``map_name``: the unshielded
+    run's policy with no mask, and the shielded run's policy inside its shield, without and
+    with the free moves added. A move is an
+    action that leaves the cell (not stay, not into a wall); its target cell either holds an
+    agent now (*follow*: safe only if that agent leaves, which no decentralized shield here
+    can know, since every allowed set keeps "stay"), is empty but next to another agent
+    (*contested*), or neither (*free*). Also the share of follow moves that turned out safe
+    (the mover was not in a colliding pair). Shares are of all agent-steps."""
+    import numpy as np
+
+    from shieldkit.envs.fleet import make_fleet, transition_tables
+    from shieldkit.fleet_train import MaskCache, load_policy, masked_sampler
+    from shieldkit.shield_io import load_shield
+
+    out = []
+    variants = (
+        ("unshielded", runs / f"unshielded-s{seed}", False),
+        ("shielded", runs / f"shielded-s{seed}", True),
+        ("free_moves", runs / f"shielded-s{seed}", True),
+    )
+    for variant, run_dir, shielded in variants:
+        policy, radius = load_policy(run_dir / "policy.safetensors")
+        shield: Any = load_shield(run_dir / "shield.safetensors") if shielded else None
+        if shield is not None:
+            shield.free_moves = variant == "free_moves"
+        for k in sizes:
+            b = max(1, 256 // k)
+            env = make_fleet(
+                map_name, k, b, 1000 + seed, on_goal="restart", collision="block",
+                obs_radius=radius,
+            )  # fmt: skip
+            target, _ = transition_tables(env.grid.walls)
+            act = masked_sampler(policy, 1000 + seed)
+            cache = MaskCache(shield) if shield is not None else None
+            obs, _ = env.reset(seed=1000 + seed)
+            counts = dict.fromkeys(("moves", "follow", "contested", "follow_safe", "stay_only"), 0)
+            steps = -(-agent_steps // (b * k))
+            size = env.grid.walls.size
+            base = (np.arange(b) * size)[:, None]
+            for _ in range(steps):
+                pos = env.positions
+                cells = pos[..., 0] * env.grid.width + pos[..., 1]
+                if cache is not None:
+                    allowed = cache(env.local_codes(shield.spec))
+                    counts["stay_only"] += int((allowed == np.eye(5, dtype=bool)[0]).all(-1).sum())
+                else:
+                    allowed = np.ones((b, k, 5), dtype=bool)
+                acts = act(obs, allowed)
+                tgt = target[cells, acts]
+                moving = tgt != cells
+                occ = np.zeros(b * size, dtype=bool)
+                occ[(cells + base).ravel()] = True
+                follow = moving & occ[tgt + base]
+                near = occ[target[tgt, 1:] + base[..., None]].sum(-1)
+                # The mover itself is next to its target: another agent makes it contested.
+                contested = moving & ~follow & (near > 1)
+                obs, _, _, _, info = env.step(acts)
+                counts["moves"] += int(moving.sum())
+                counts["follow"] += int(follow.sum())
+                counts["contested"] += int(contested.sum())
+                counts["follow_safe"] += int((follow & ~info["colliding"]).sum())
+            total = steps * b * k
+            out.append(
+                {
+                    "seed": seed,
+                    "variant": variant,
+                    "agents": k,
+                    "agent_steps": total,
+                    **{f"{name}_share": n / total for name, n in counts.items()},
+                    "follow_safe_of_follow": (
+                        counts["follow_safe"] / counts["follow"] if counts["follow"] else None
+                    ),
+                }
+            )
     return out
 
 
@@ -349,13 +448,13 @@ def targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
         for r in summary["deploy"]
     }
     out = []
-    for m, k in sorted({(m, k) for m, k, _ in agg}):
-        if not all((m, k, v) in agg for v in ("shielded", "unshielded", "rule")):
+    for m, k, variant in sorted({(m, k, v) for m, k, v in agg if v in SHIELDED}):
+        if not all((m, k, v) in agg for v in ("unshielded", "rule")):
             continue
-        shielded = agg[m, k, "shielded"]["throughput"]
-        seeds = sorted({sd for mm, kk, v, sd in per_seed if (mm, kk, v) == (m, k, "shielded")})
+        shielded = agg[m, k, variant]["throughput"]
+        seeds = sorted({sd for mm, kk, v, sd in per_seed if (mm, kk, v) == (m, k, variant)})
         ratios = [
-            per_seed[m, k, "shielded", sd] / per_seed[m, k, "unshielded", sd]
+            per_seed[m, k, variant, sd] / per_seed[m, k, "unshielded", sd]
             for sd in seeds
             if per_seed.get((m, k, "unshielded", sd))
         ]
@@ -371,6 +470,7 @@ def targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
             {
                 "map": m,
                 "agents": k,
+                "variant": variant,
                 "shielded_over_unshielded": vs_plain,
                 "per_seed_over_unshielded": ratios,
                 "within_10_percent": vs_plain is not None and vs_plain >= 0.9,
@@ -400,16 +500,16 @@ def tables(summary: dict[str, Any]) -> str:
     if rows:
         lines += [
             "",
-            "| map | K | shielded / unshielded MAPPO (seed mean) | per seed | within 10% | "
-            "shielded / rule | above the rule |",
-            "|---|---|---|---|---|---|---|",
+            "| map | K | variant | / unshielded MAPPO (seed mean) | per seed | within 10% | "
+            "/ rule | above the rule |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for t in rows:
             seeds = ", ".join(f"{r:.2f}" for r in t["per_seed_over_unshielded"])
             plain = t["shielded_over_unshielded"]
             rule = t["shielded_over_rule"]
             lines.append(
-                f"| {t['map']} | {t['agents']} | "
+                f"| {t['map']} | {t['agents']} | {t['variant']} | "
                 f"{'n/a' if plain is None else f'{plain:.3f}'} | {seeds} | "
                 f"{'yes' if t['within_10_percent'] else 'no'} | "
                 f"{'n/a' if rule is None else f'{rule:.2f}'} | "
@@ -511,6 +611,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--audit-episodes", type=int, default=20)
     w = sub.add_parser("random-walk")
     w.add_argument("--runs", type=Path, default=RUNS)
+    mk = sub.add_parser("moves")
+    mk.add_argument("--runs", type=Path, default=RUNS)
     sh = sub.add_parser("share")
     sh.add_argument("--runs", type=Path, default=RUNS)
     r = sub.add_parser("report")
@@ -524,6 +626,9 @@ def main(argv: list[str] | None = None) -> int:
             )
         elif args.cmd == "random-walk":
             _write(args.runs / "random_walk.json", random_walk())
+        elif args.cmd == "moves":
+            rows = [row for seed in SEEDS for row in move_kinds(seed, args.runs)]
+            _write(args.runs / "move_kinds.json", rows)
         elif args.cmd == "share":
             _write(args.runs / "update_share.json", {**update_share(), "load": os.getloadavg()[0]})
         else:

@@ -133,6 +133,10 @@ class FleetMappoConfig:
     times the shortest-path moves it gained toward its goal (``progress_shaping``). Not in the
     paper, whose episodes are short; on a lifelong warehouse the goal reward alone is too
     sparse to learn from at this machine's budget. 0 turns it off."""
+    free_moves: bool = False
+    """Add every free move of a view to the shield's set (``local_view.free_moves``: safe
+    whatever the others do) during training and in the final file. Not in the paper, whose
+    shield is learned alone; the fleet report measures it added after training."""
     cegis_rounds: int = 3
     """Rounds of the compositional cegis after training (check, add rows, retrain)."""
     cegis_steps: int = 300

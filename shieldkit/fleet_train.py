@@ -389,6 +389,7 @@ def train_fleet(
             True,
             seed=cfg.seed,
             layout_ref=cfg.map_name,
+            free_moves=cfg.free_moves,
         )
         shield_opt = adam(shield.net.parameters(), cfg.shield_lr)
     replay = PairReplay(cfg.buffer_capacity)

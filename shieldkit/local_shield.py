@@ -9,7 +9,9 @@ id or the map beyond the window, so one shield serves any number of agents on an
   normalization (``shieldkit.shield.normalized_safety``: POSACT / max POSACT, so F_i = 1 at
   the argmax and H_i is never empty), H_i = {a : F_i > t}. File: safetensors weights plus
   JSON metadata under ``__metadata__["shieldkit.local-shield"]`` (format
-  ``shieldkit.local-shield/1``, the view, hidden sizes, threshold, optional layout).
+  ``shieldkit.local-shield/1``, the view, hidden sizes, threshold, optional layout, optional
+  exception table, optional ``"free_moves": true``: every free move of a view,
+  ``local_view.free_moves``, is added to its set).
 - ``LocalTableShield``: hand-written rules, JSON format ``shieldkit.local-table/1``::
 
       {"format": "shieldkit.local-table/1", "view": {"features": ["frozen"]},
@@ -61,6 +63,7 @@ from shieldkit.envs.local_view import (
     view_features,
     views,
 )
+from shieldkit.envs.local_view import free_moves as view_free_moves
 from shieldkit.errors import NonFiniteError, ShieldFileError, ShieldkitError
 from shieldkit.fileio import atomic_write_bytes, atomic_write_text
 from shieldkit.shield_meta import ANY_AGENTS, ShieldMeta
@@ -568,6 +571,7 @@ class LearnedLocalShield(LocalShield):
         layout_ref: str | None = None,
         device: str | None = None,
         exceptions: dict[int, int] | None = None,
+        free_moves: bool = False,
     ) -> None:
         import torch
 
@@ -576,6 +580,9 @@ class LearnedLocalShield(LocalShield):
         super().__init__(spec or ViewSpec(), threshold, layout, freeze_on_goal, layout_ref)
         # The exception table replaces the network's set: F = 1 on its actions, 0 elsewhere.
         self.exceptions = dict(exceptions or {})
+        self.free_moves = bool(free_moves)
+        """Add every free move of the view (``local_view.free_moves``) to the set, F = 1 on
+        it, after the network and the exception table: safe whatever the other agents do."""
         self.hidden = tuple(int(h) for h in hidden)
         if not self.hidden or min(self.hidden) <= 0:
             raise ShieldkitError(f"hidden layer sizes must be positive, got {list(hidden)}")
@@ -618,13 +625,18 @@ class LearnedLocalShield(LocalShield):
         if self.exceptions:
             hit, masks = exception_lookup(self.exceptions, codes)
             out[hit] = ((masks[:, None] >> np.arange(NUM_ACTIONS)) & 1).astype(np.float32)
+        if self.free_moves:
+            out[view_free_moves(codes, self.spec)] = 1.0
         return out
 
     def architecture(self) -> dict[str, Any]:
-        """Kind, view, hidden sizes, POSACT and (when there is one) the exception count."""
+        """Kind, view, hidden sizes, POSACT and (when there are) the exception count and the
+        free moves."""
         out = {**super().architecture(), "hidden": list(self.hidden), "posact": "softplus"}
         if self.exceptions:
             out["exceptions"] = len(self.exceptions)
+        if self.free_moves:
+            out["free_moves"] = True
         return out
 
     def metadata(self) -> dict[str, Any]:
@@ -641,6 +653,7 @@ class LearnedLocalShield(LocalShield):
             "layout_text": None if lay is None else lay.text,
             "env_config": {"freeze_on_goal": self.freeze_on_goal},
             **({"exceptions": exceptions_to_json(self.exceptions)} if self.exceptions else {}),
+            **({"free_moves": True} if self.free_moves else {}),
         }
 
     def save(self, path: str | Path) -> Path:
@@ -722,6 +735,9 @@ def learned_local_from_header(path: Path, header: dict[str, Any]) -> LearnedLoca
         raise ShieldFileError(f"{source}: env_config.freeze_on_goal must be true or false")
     layout = _layout_of(raw.get("layout"), raw.get("layout_text"), source)
     table = exceptions_from_json(raw["exceptions"], spec, source) if "exceptions" in raw else None
+    free = raw.get("free_moves", False)
+    if not isinstance(free, bool):
+        raise ShieldFileError(f"{source}: metadata free_moves must be true or false")
     with torch.device("meta"):
         shield = LearnedLocalShield(
             spec,
@@ -731,5 +747,6 @@ def learned_local_from_header(path: Path, header: dict[str, Any]) -> LearnedLoca
             freeze,
             layout_ref=raw.get("layout"),
             exceptions=table,
+            free_moves=free,
         )
     return shield

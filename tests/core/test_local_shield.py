@@ -253,3 +253,51 @@ def test_a_saved_learned_local_shield_keeps_its_safety_on_every_view(tmp_path: P
     assert isinstance(back, LearnedLocalShield)
     codes = np.arange(min(shield.spec.num_codes, 4096), dtype=np.int64)
     assert np.array_equal(back.safety_for_views(codes), shield.safety_for_views(codes))
+
+
+def test_free_moves_widen_a_learned_shields_sets_and_survive_its_file(tmp_path: Path) -> None:
+    from shieldkit.envs.local_view import free_moves
+    from shieldkit.shield_io import load_shield
+
+    shield = LearnedLocalShield(ViewSpec(("frozen",)), (8,), seed=2, layout=ISR)
+    codes = np.random.default_rng(1).integers(0, shield.spec.num_codes, 4096)
+    before = shield.allowed_for_views(codes)
+    shield.free_moves = True
+    after = shield.allowed_for_views(codes)
+    assert np.array_equal(after, before | free_moves(codes, shield.spec))
+    assert shield.architecture()["free_moves"] is True
+    back = load_shield(shield.save(tmp_path / "free.safetensors"))
+    assert isinstance(back, LearnedLocalShield) and back.free_moves
+    assert np.array_equal(back.allowed_for_views(codes), after)
+
+
+def test_a_learned_shield_with_free_moves_passes_the_check_its_base_passes() -> None:
+    from shieldkit.local_learning import repair_exceptions
+    from shieldkit.verify.compositional import map_layout, verify_compositional
+
+    layout = map_layout("random-8-8-15")
+    shield = LearnedLocalShield(ViewSpec(()), (8,), seed=4, layout=layout)
+    repair_exceptions(shield, [layout], True)
+    base = verify_compositional(shield, layout, freeze_on_goal=True)
+    shield.free_moves = True
+    widened = verify_compositional(shield, layout, freeze_on_goal=True)
+    assert base.certified and widened.certified
+
+
+def test_a_free_moves_field_that_is_not_a_boolean_is_refused(tmp_path: Path) -> None:
+    import struct
+
+    from shieldkit.errors import ShieldFileError
+    from shieldkit.shield_io import load_shield
+
+    path = LearnedLocalShield(ViewSpec(()), (4,), seed=0).save(tmp_path / "s.safetensors")
+    data = path.read_bytes()
+    n = struct.unpack("<Q", data[:8])[0]
+    header = json.loads(data[8 : 8 + n])
+    meta = json.loads(header["__metadata__"]["shieldkit.local-shield"])
+    meta["free_moves"] = "yes"
+    header["__metadata__"]["shieldkit.local-shield"] = json.dumps(meta)
+    raw = json.dumps(header).encode()
+    path.write_bytes(struct.pack("<Q", len(raw)) + raw + data[8 + n :])
+    with pytest.raises(ShieldFileError, match="free_moves"):
+        load_shield(path)

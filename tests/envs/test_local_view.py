@@ -14,6 +14,7 @@ from shieldkit.envs.local_view import (
     ViewSpec,
     decode,
     encode,
+    free_moves,
     parse_picture,
     picture,
     views,
@@ -166,3 +167,42 @@ def test_a_pattern_names_the_row_and_column_of_a_bad_character() -> None:
         parse_picture(["? ?  ", " ??? ", "??@??", " ??? ", "  ?  "])
     with pytest.raises(ValueError, match="lower_id"):
         parse_picture(["  <  ", " ??? ", "??@??", " ??? ", "  ?  "])
+
+
+@settings(max_examples=30, deadline=None)
+@given(spec=SPECS, seed=SEEDS, k=st.integers(2, 40))
+def test_free_moves_never_collide_whatever_the_other_agents_do(
+    spec: ViewSpec, seed: int, k: int
+) -> None:
+    from shieldkit.envs.fleet import transition_tables, unsafe
+
+    rng = np.random.default_rng(seed)
+    pos, frozen = random_state(seed, k)
+    if "frozen" not in spec.features:
+        frozen[:] = False
+    free = free_moves(views(ISR.walls, pos, frozen, None, spec)[0], spec)
+    walls_target, _ = transition_tables(ISR.walls)
+    cells = pos[..., 0] * ISR.width + pos[..., 1]
+    # Agents with a free move take one; every other agent does anything at all.
+    acts = rng.integers(0, 5, (1, k))
+    pick = rng.random((k, 5)) * free
+    mover = free.any(axis=1) & (rng.random(k) < 0.7) & ~frozen[0]
+    acts[0, mover] = pick[mover].argmax(axis=1)
+    result = unsafe(pos, acts, frozen, ISR.walls)
+    colliding = result.colliding[0]
+    # A free mover is never in a colliding pair (others may collide among themselves).
+    assert not colliding[mover].any()
+    assert (walls_target[cells[0, mover], acts[0, mover]] != cells[0, mover]).all()
+
+
+def test_free_moves_are_exactly_the_moves_of_the_hand_written_yield_rule() -> None:
+    from pathlib import Path
+
+    from shieldkit.local_shield import load_local_table
+
+    rule = load_local_table(
+        Path(__file__).parents[2] / "examples" / "local_rules" / "yield_contested_cells.json"
+    )
+    codes = np.random.default_rng(0).integers(0, rule.spec.num_codes, 50_000)
+    assert np.array_equal(free_moves(codes, rule.spec)[:, 1:], rule.allowed_for_views(codes)[:, 1:])
+    assert not free_moves(codes, rule.spec)[:, 0].any()

@@ -65,7 +65,9 @@ def test_the_summary_aggregates_seeds_and_lists_what_is_missing(tmp_path: Path) 
     (row,) = s["targets"]
     assert row["shielded_over_unshielded"] == pytest.approx(1.0) and row["within_10_percent"]
     assert row["per_seed_over_unshielded"] == [pytest.approx(1.0)] * 2 and not row["above_rule"]
-    assert "| warehouse-10-20-10-2-1 | 32 | 1.000 | 1.00, 1.00 | yes | 1.00 | no |" in text
+    assert (
+        "| warehouse-10-20-10-2-1 | 32 | shielded | 1.000 | 1.00, 1.00 | yes | 1.00 | no |" in text
+    )
 
 
 def test_the_report_writes_its_summary_and_both_figures(
