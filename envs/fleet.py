@@ -412,7 +412,10 @@ class FleetVecEnv:
                 return self._window(self._cells, self._goals)
             return self._window(self._cells[rows], self._goals[rows])
         pos = np.stack(np.divmod(self._cells[rows], self.grid.width), axis=-1)
-        codes = views(self.grid.walls, pos, self.frozen[rows], None, LOCAL_OBS_VIEW)
+        # A terminating collision leaves two agents on one cell until the same-step reset: the
+        # final observation of that row is the view of that state (``views``'s ``shared``).
+        shared = self.config.collision == "terminate"
+        codes = views(self.grid.walls, pos, self.frozen[rows], None, LOCAL_OBS_VIEW, shared)
         feats = view_features(codes.ravel(), LOCAL_OBS_VIEW)
         return feats.reshape(len(rows), self.num_agents, -1).astype(np.uint8)
 

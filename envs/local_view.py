@@ -129,13 +129,17 @@ def views(
     frozen: np.ndarray | None = None,
     ids: np.ndarray | None = None,
     spec: ViewSpec = ViewSpec(),
+    shared: bool = False,
 ) -> np.ndarray:
     """The view code of every agent: int64 ``[B, K]``.
 
     ``walls`` bool ``[H, W]``; ``positions`` int ``[B, K, 2]`` on distinct floor cells;
     ``frozen`` bool ``[B, K]`` (None: nobody); ``ids`` int ``[B, K]`` priorities, only compared
     with each other (None: the agent index). ValueError for an agent off the map, on a wall, or
-    on another agent's cell.
+    on another agent's cell, unless ``shared``: then agents may share a cell (the state right
+    after a collision, which only a terminating step leaves), and a shared cell shows the agent
+    of the lowest index there to the agents around it (an agent never sees its own cell, so the
+    agents that share one do not see each other).
     """
     walls = np.asarray(walls, dtype=bool)
     pos = np.asarray(positions, dtype=np.int64)
@@ -161,9 +165,16 @@ def views(
     occ = np.full((b, h + 2 * RADIUS, w + 2 * RADIUS), -1, dtype=np.int64)
     rows = np.broadcast_to(np.arange(b)[:, None], (b, k))
     agent = np.broadcast_to(np.arange(k)[None, :], (b, k))
-    occ[rows, r + RADIUS, c + RADIUS] = agent
-    if (occ[rows, r + RADIUS, c + RADIUS] != agent).any():
-        raise ValueError("two agents on one cell")
+    if shared:
+        # The lowest index wins a shared cell: ufunc.at is unbuffered and order-free, where
+        # an assignment's winner among repeated indices is unspecified.
+        occ.fill(k)
+        np.minimum.at(occ, (rows, r + RADIUS, c + RADIUS), agent)
+        occ[occ == k] = -1
+    else:
+        occ[rows, r + RADIUS, c + RADIUS] = agent
+        if (occ[rows, r + RADIUS, c + RADIUS] != agent).any():
+            raise ValueError("two agents on one cell")
     # All 12 window cells of every agent at once: [B, K, 12] gathers.
     off = np.asarray(OFFSETS, dtype=np.int64)
     nr = (r + RADIUS)[..., None] + off[:, 0]

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from shieldkit.envs import VecEnv, fleet, make
 from shieldkit.envs import gridworld as gw
 from shieldkit.envs.fleet import FleetConfig, FleetVecEnv, unsafe
-from shieldkit.envs.local_view import ViewSpec, view_features, views
+from shieldkit.envs.local_view import AGENT, EMPTY, OFFSETS, ViewSpec, decode, view_features, views
 from shieldkit.envs.maps import GridMap, parse_map, random_map
 from shieldkit.envs.views import goal_direction, square_window
 from shieldkit.testing import check_vec_env
@@ -164,6 +164,48 @@ def test_under_terminate_an_unsafe_step_gives_its_reward_and_resets_in_the_same_
     assert info["colliding"].tolist() == [[True, True]]
     cells = {tuple(p) for p in env.positions[0].tolist()}
     assert len(cells) == 2 and obs.shape == info["final_obs"].shape
+
+
+def test_under_terminate_the_local_view_final_observation_shows_the_two_agents_on_one_cell() -> (
+    None
+):
+    # Agents 1 and 2 move onto (1, 1) and the episode ends; its final observation is the view
+    # of that state (the old builder refused it and the step raised).
+    env = _placed(
+        [[1, 3], [1, 0], [1, 2]], [[0, 4], [0, 0], [2, 4]], collision="terminate", obs="local"
+    )
+    obs, reward, term, _, info = env.step(np.array([[STAY, RIGHT, LEFT]]))
+    assert term.tolist() == [True] and reward[0] == -100.0
+    assert info["colliding"].tolist() == [[False, True, True]]
+    spec = fleet.LOCAL_OBS_VIEW
+    after = np.array([[[1, 3], [1, 1], [1, 1]]])
+    codes = views(env.grid.walls, after, None, None, spec, shared=True)
+    assert info["final_obs"][0].tolist() == view_features(codes[0], spec).astype(np.uint8).tolist()
+    _, values = decode(codes[0], spec)
+    at = {o: j for j, o in enumerate(OFFSETS)}
+    # Agent 0 sees an agent of a higher id on the shared cell; agents 1 and 2 see agent 0 (id
+    # lower than theirs) two cells right, and not each other.
+    assert values[0, at[(0, -2)]] == AGENT
+    assert values[1, at[(0, 2)]] == values[2, at[(0, 2)]] == AGENT + spec.bit("lower_id")
+    assert values[1, at[(0, 1)]] == values[2, at[(0, -1)]] == EMPTY
+    # The step's observation is the reset episode's.
+    assert np.array_equal(obs[0], view_features(env.local_codes(spec)[0], spec).astype(np.uint8))
+
+
+def test_a_shared_cell_shows_the_agent_of_the_lowest_index_and_is_refused_unless_allowed() -> None:
+    spec = fleet.LOCAL_OBS_VIEW
+    walls = np.zeros((3, 5), dtype=bool)
+    pos = np.array([[[1, 3], [1, 1], [1, 1]]])
+    with pytest.raises(ValueError, match="two agents on one cell"):
+        views(walls, pos, None, None, spec)
+    frozen = np.array([[False, True, False]])
+    _, values = decode(views(walls, pos, frozen, None, spec, shared=True)[0], spec)
+    # Agent 1 (frozen, lower id than 2) and agent 2 share (1, 1): agent 0 sees agent 1's features.
+    assert values[0, OFFSETS.index((0, -2))] == AGENT + spec.bit("frozen")
+    _, swapped = decode(
+        views(walls, pos[:, [0, 2, 1]], frozen[:, [0, 2, 1]], None, spec, True)[0], spec
+    )
+    assert swapped[0, OFFSETS.index((0, -2))] == AGENT
 
 
 def test_freeze_ends_the_episode_when_every_agent_is_on_its_goal() -> None:
