@@ -144,6 +144,20 @@ def _env_sums(values: np.ndarray, b: int) -> np.ndarray:
     return out
 
 
+class Collisions(NamedTuple):
+    """What ``_collide`` finds, and the two by-products that blocking reuses."""
+
+    colliding: np.ndarray
+    """bool ``[B, K]``: the agent is in a colliding pair."""
+    pairs: np.ndarray
+    """int64 ``[B]``: the number of colliding agent pairs."""
+    follow: np.ndarray
+    """int32 ``[B * K]``: the flat index of the agent standing on each agent's next cell (-1:
+    nobody; the agent itself when it does not move)."""
+    moved: np.ndarray
+    """bool ``[B * K]``: the agent's next cell is not its current cell."""
+
+
 def _collide(
     cells: np.ndarray,
     nxt: np.ndarray,
@@ -152,45 +166,60 @@ def _collide(
     num_cells: int,
     base: np.ndarray | None = None,
     me: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Colliding agents ``[B, K]`` and colliding pair counts ``[B]``, in O(B * K).
+    ext: np.ndarray | None = None,
+) -> Collisions:
+    """Colliding agents and pair counts of one step, in O(B * K).
 
     ``occ`` is the flat ``[B * num_cells]`` grid of the agent standing on each current cell, as
     its flat index ``env * K + agent`` (-1 where empty); ``scratch`` a grid of the same size
     whose contents do not matter (every entry read is written first). ``base`` int64 ``[B, 1]``
-    (env * num_cells) and ``me`` int32 ``[B * K]`` (``arange(B * K)``): the env's precomputed
-    copies, which save two allocations per step.
+    (env * num_cells), ``me`` int32 ``[B * K]`` (``arange(B * K)``) and ``ext`` int64
+    ``[B * K + 1]`` (any contents): the env's preallocated copies, which save allocations per
+    step.
     """
     b, k = cells.shape
+    n = b * k
     if base is None:
         base = (np.arange(b, dtype=np.int64) * num_cells)[:, None]
     if me is None:
-        me = np.arange(b * k, dtype=np.int32)
+        me = np.arange(n, dtype=np.int32)
+    if ext is None:
+        ext = np.empty(n + 1, dtype=np.int64)
     # At B = 1 the base is 0: skip the add (each numpy call costs more than its work at K = 100).
     key = nxt.ravel() if b == 1 else (nxt + base).ravel()
     # Same next cell: the last writer of each cell wins; whoever lost collides with it.
     scratch[key] = me
-    winner = scratch[key]
+    winner = scratch.take(key)
     lost = winner != me
-    if np.count_nonzero(lost):
+    nlost = np.count_nonzero(lost)
+    if nlost:
         # A cell that n agents share has one winner and n - 1 losers: n (n - 1) / 2 pairs.
-        losers = np.bincount(winner[lost], minlength=b * k)
+        losers = np.bincount(winner[lost], minlength=n)
         colliding = lost | (losers > 0)
-        pairs = _env_sums(losers * (losers + 1) // 2, b)
     else:
         colliding = lost
-        pairs = np.zeros(b, dtype=np.int64)
-    # Swap: the agent j on my next cell (not me, not an empty cell) moves onto my current cell.
+    # Swap: the agent j on my next cell moves onto my current cell, and I move. The next cells
+    # with one more entry, -1 (no cell), read by "nobody" (index -1): no mask for empty cells.
     flat_cells = cells.ravel()
-    other = occ[key]
-    swap = nxt.reshape(-1)[other] == flat_cells
-    swap &= other >= 0
-    swap &= other != me
-    if np.count_nonzero(swap):
+    flat_nxt = nxt.ravel()
+    ext[:n] = flat_nxt
+    ext[n] = -1
+    follow = occ.take(key)
+    moved = flat_nxt != flat_cells
+    swap = ext.take(follow) == flat_cells
+    swap &= moved
+    nswap = np.count_nonzero(swap)
+    if nswap:
         colliding |= swap
-        # Each swap is seen from both of its agents.
-        pairs = pairs + _env_sums(swap, b) // 2
-    return colliding.reshape(b, k), pairs
+    if b == 1:
+        # Sum of l (l + 1) / 2 over the winners' loser counts l, and each swap seen twice.
+        same = (int(losers @ losers) + nlost) // 2 if nlost else 0
+        pairs = np.array([same + nswap // 2], dtype=np.int64)
+    else:
+        pairs = _env_sums(losers * (losers + 1) // 2, b) if nlost else np.zeros(b, np.int64)
+        if nswap:
+            pairs = pairs + _env_sums(swap, b) // 2
+    return Collisions(colliding.reshape(b, k), pairs, follow, moved)
 
 
 def next_cells(
@@ -241,7 +270,8 @@ def unsafe(
         occ = np.full(m * num_cells, -1, dtype=np.int32)
         occ[(cells[lo:hi] + (np.arange(m) * num_cells)[:, None]).ravel()] = np.arange(m * k)
         scratch = np.full(m * num_cells, -1, dtype=np.int32)
-        colliding[lo:hi], pairs[lo:hi] = _collide(cells[lo:hi], nxt[lo:hi], occ, scratch, num_cells)
+        found = _collide(cells[lo:hi], nxt[lo:hi], occ, scratch, num_cells)
+        colliding[lo:hi], pairs[lo:hi] = found.colliding, found.pairs
     return FleetUnsafe((pairs > 0).reshape(lead), colliding.reshape(*lead, k), pairs.reshape(lead))
 
 
@@ -297,13 +327,18 @@ class FleetVecEnv:
         size = num_envs * self._num_cells
         self._occ = np.full(size, -1, dtype=np.int32)
         self._scratch = np.full(size, -1, dtype=np.int32)
-        self._mark = np.full(size, -1, dtype=np.int32)
         self._goal_owner = np.full(size, -1, dtype=np.int32)
         self._base = (np.arange(num_envs, dtype=np.int64) * self._num_cells)[:, None]
         self._all_rows = np.arange(num_envs)
         # The occupancy grid holds each agent's flat index env * K + agent.
-        self._me = np.arange(num_envs * agents, dtype=np.int32)
-        self._step_rewards = np.full((num_envs, agents), cfg.step_reward, dtype=np.float64)
+        n = num_envs * agents
+        self._me = np.arange(n, dtype=np.int32)
+        # Per-agent arrays with one more entry, which index -1 ("nobody") reads: the next cells
+        # (``_collide``) and the agents blocking has just held (``_block``, False there).
+        self._ext = np.empty(n + 1, dtype=np.int64)
+        self._held = np.zeros(n + 1, dtype=bool)
+        self._target_flat = self._target.reshape(-1)
+        self._bump_flat = self._bump.reshape(-1)
         # The per-agent reward terms to add (coefficient, info key): a zero coefficient adds
         # +0.0 or -0.0, which changes no sum unless it is +0.0 onto a -0.0, and the sum can be
         # -0.0 only when step_reward is -0.0 (then +0.0 terms stay, for bit-identical rewards).
@@ -317,7 +352,24 @@ class FleetVecEnv:
             )
             if coef != 0.0 or (minus_zero_start and math.copysign(1.0, coef) > 0)
         )
+        self._reward_table = self._agent_reward_table()
         self._started = False
+
+    def _agent_reward_table(self) -> np.ndarray:
+        """float32 ``[2 ** (terms + 1)]``: the agent reward of each combination of the reward
+        terms' flags (bit j: term j of ``_reward_terms``) and, at the top bit, frozen (only under
+        freeze). One gather per step instead of a multiply and an add per term; each entry is
+        the float64 sum of the terms in their order, then cast, as the rule adds them."""
+        cfg = self.config
+        terms = len(self._reward_terms)
+        table = np.zeros(2 ** (terms + 1), dtype=np.float32)
+        for code in range(table.size):
+            frozen = code >> terms & 1 and cfg.on_goal == "freeze"
+            total = np.float64(0.0 if frozen else cfg.step_reward)
+            for j, (coef, _) in enumerate(self._reward_terms):
+                total = total + np.float64(coef) * np.float64(code >> j & 1)
+            table[code] = np.float32(total)
+        return table
 
     # -- state -----------------------------------------------------------------------------
     @property
@@ -462,70 +514,98 @@ class FleetVecEnv:
             self._goal_owner[key[ok]] = agent[ok]
             env, agent = env[~ok], agent[~ok]
 
-    def _block(self, cells: np.ndarray, nxt: np.ndarray, colliding: np.ndarray) -> np.ndarray:
+    def _block(self, cells: np.ndarray, nxt: np.ndarray, found: Collisions) -> np.ndarray:
         """Next cells with every colliding agent kept in place, and then every agent that would
-        enter the cell of an agent kept in place (repeated: a chain of followers stops)."""
-        new = colliding & (nxt != cells)
-        nxt = np.where(colliding, cells, nxt)
-        mark = self._mark
-        batched = cells.shape[0] > 1
-        cell_key = cells + self._base if batched else cells
-        while np.count_nonzero(new):
-            held = cell_key[new]
-            mark[held] = 1
-            new = nxt != cells
-            new &= mark[nxt + self._base if batched else nxt] == 1
-            mark[held] = -1
-            nxt = np.where(new, cells, nxt)
-        return nxt
+        enter the cell of an agent kept in place (repeated: a chain of followers stops).
+
+        ``nxt`` is changed in place and returned. An agent that enters the cell of agent j is
+        one whose ``found.follow`` is j, so each round is one gather of the agents held last
+        round (``_held``, whose extra entry answers "nobody" with False)."""
+        n = cells.size
+        flat_nxt, flat_cells = nxt.reshape(-1), cells.reshape(-1)
+        held = self._held
+        last = held[:n]
+        # Only a held agent that meant to move changes anything (one staying keeps its cell).
+        np.logical_and(found.colliding.reshape(-1), found.moved, out=last)
+        np.copyto(flat_nxt, flat_cells, where=last)
+        free = found.moved ^ last
+        while True:
+            new = held.take(found.follow)
+            new &= free
+            if not np.count_nonzero(new):
+                return nxt
+            free ^= new
+            np.copyto(flat_nxt, flat_cells, where=new)
+            last[:] = new
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step all B environments with joint actions ``[B, K]``; same-step auto-reset."""
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        acts = check_actions(actions, self.num_envs, self.num_agents, self.num_actions)
+        b = self.num_envs
+        acts = check_actions(actions, b, self.num_agents, self.num_actions)
         cfg = self.config
         cells = self._cells
-        restart = cfg.on_goal != "freeze"
-        frozen = None if restart else self.frozen
-        nxt, bumped = next_cells(self._target, self._bump, cells, acts, frozen)
-        colliding, pairs = _collide(
-            cells, nxt, self._occ, self._scratch, self._num_cells, self._base, self._me
+        freeze = cfg.on_goal == "freeze"
+        frozen = self.frozen if freeze else None
+        # Flat indices into the [H*W, A] tables: 1-D gathers are the cheapest numpy calls.
+        flat = cells * NUM_ACTIONS
+        flat += acts
+        nxt = self._target_flat.take(flat)
+        bumped = self._bump_flat.take(flat)
+        if frozen is not None and np.count_nonzero(frozen):
+            nxt = np.where(frozen, cells, nxt)
+            bumped &= ~frozen
+        found = _collide(
+            cells, nxt, self._occ, self._scratch, self._num_cells, self._base, self._me, self._ext
         )
+        colliding, pairs = found.colliding, found.pairs
         is_unsafe = pairs > 0
-        if cfg.collision == "block" and np.count_nonzero(is_unsafe):
-            nxt = self._block(cells, nxt, colliding)
+        terminate = cfg.collision == "terminate"
+        if not terminate and np.count_nonzero(is_unsafe):
+            nxt = self._block(cells, nxt, found)
         arrived = nxt == self._goals
         if frozen is not None:
             arrived &= ~frozen
+        # The agent rewards: one gather of the table of flag combinations (bit j: term j).
         flags = {"bumped": bumped, "colliding": colliding, "arrived": arrived}
-        total = self._step_rewards if frozen is None else np.where(frozen, 0.0, cfg.step_reward)
-        for coef, name in self._reward_terms:
-            total = total + coef * flags[name]
-        agent_reward = total.astype(np.float32)
+        code: np.ndarray | None = None
+        for j, (_, name) in enumerate(self._reward_terms):
+            bits = flags[name].view(np.uint8)
+            code = bits if code is None else code + (bits << j)
+        if frozen is not None:
+            top = frozen.view(np.uint8) << len(self._reward_terms)
+            code = top if code is None else code + top
+        if code is None:
+            agent_reward = np.full(cells.shape, self._reward_table[0], dtype=np.float32)
+        else:
+            agent_reward = self._reward_table.take(code)
         reward = agent_reward.sum(axis=1)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        if cfg.collision == "terminate":
+        terminated = np.zeros(b, dtype=bool)
+        if terminate:
             reward = np.where(is_unsafe, np.float32(cfg.unsafe_reward), reward)
             terminated |= is_unsafe
-        if cfg.on_goal == "freeze":
+        if freeze:
             terminated |= np.all(nxt == self._goals, axis=1)
         self._t += 1
-        truncated = (self._t >= cfg.horizon) & ~terminated
+        truncated = self._t >= cfg.horizon
+        if terminate or freeze:
+            truncated &= ~terminated
         # Move the agents on the occupancy grid: clear the old cells, then write the new.
-        if self.num_envs == 1:
+        if b == 1:
             self._occ[cells] = -1
             self._occ[nxt] = self._me
         else:
             self._occ[cells + self._base] = -1
             self._occ[(nxt + self._base).ravel()] = self._me
         self._cells = nxt
-        if cfg.on_goal == "restart" and np.count_nonzero(arrived):
+        arrivals = np.count_nonzero(arrived)
+        if not freeze and arrivals:
             self._redraw_goals(arrived)
         all_rows = self._all_rows
         obs = self._observe(all_rows)
         final_obs, final_state = obs, self._planes(all_rows)
-        done = terminated | truncated
+        done = terminated | truncated if terminate or freeze else truncated
         if np.count_nonzero(done):
             rows = np.flatnonzero(done)
             final_obs, final_state = obs.copy(), final_state.copy()
@@ -536,13 +616,13 @@ class FleetVecEnv:
             "unsafe": is_unsafe,
             "collisions": pairs,
             "colliding": colliding,
-            "wall_bumps": _env_sums(bumped, self.num_envs),
-            "arrivals": _env_sums(arrived, self.num_envs),
+            "wall_bumps": _env_sums(bumped, b),
+            "arrivals": (np.array([arrivals], dtype=np.int64) if b == 1 else _env_sums(arrived, b)),
             "agent_reward": agent_reward,
             "final_obs": final_obs,
             "final_state": final_state,
         }
-        return obs, reward.astype(np.float32, copy=False), terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
     def render(self, index: int = 0) -> np.ndarray:
         """An RGB picture ``[H * 4, W * 4, 3]`` uint8: obstacles, goals (light), agents."""

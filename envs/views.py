@@ -77,18 +77,26 @@ class SquareWindow:
         self._strip_entry = -np.arange(side, dtype=np.int64) * (side - 1)
         flat = np.concatenate([pw.ravel(), np.ones(side, np.uint8)])
         strips = np.lib.stride_tricks.sliding_window_view(flat, side)[: pw.size]
-        # Each cell's whole obstacle plane when that table is small (one contiguous row per
-        # agent gathers fastest), else its strips.
+        # Per-cell tables when they are small (each saves an add per plane and step, which at
+        # K = 100 costs more than its work): each cell's whole obstacle plane (one contiguous row
+        # per agent gathers fastest), its S strip starts and its S entries in the strip table.
+        # Else the obstacle plane gathers strips and the indices are added up per call.
         self._wall_table: np.ndarray | None = None
-        if h * w * side * side <= WALL_TABLE_BYTES:
+        self._start_table: np.ndarray | None = None
+        self._entry_table: np.ndarray | None = None
+        if h * w * side * (side + 16) <= WALL_TABLE_BYTES:
             self._wall_table = strips[self._pcell[:, None] + self._strip_start].reshape(h * w, -1)
+            self._start_table = self._pcell[:, None] + self._strip_start
+            self._entry_table = self._pcell[:, None] * side + self._strip_entry
         self._wall_strips = strips.copy() if self._wall_table is None else strips[:0]
         self._agent_strips = np.zeros((0, side), dtype=np.uint8)
+        self._agent_flat = self._agent_strips.reshape(-1)
         self._pcell_side = self._pcell * side
         # The goal plane and the four direction bits depend only on the goal's offset clipped to
         # [-(r + 1), r + 1] per axis (one wider than the window, so that r = 0 keeps the signs):
-        # one table row per clipped offset, reached through per-axis tables indexed by the
-        # offset shifted to be non-negative (row + H - 1 of the goal minus row of the agent).
+        # one table row per clipped offset. The row comes from one difference of per-cell keys
+        # row * M + col (M = 2W - 1 tells every column difference apart), shifted to be
+        # non-negative, through a table of the clipped offset's row.
         reach = radius + 1
         span = 2 * reach + 1
         clip = np.arange(-reach, reach + 1)
@@ -98,10 +106,12 @@ class SquareWindow:
         goal_table[np.arange(span * span), inner + radius] = 1
         goal_table[:, side * side :] = np.stack([cr < 0, cr > 0, cc < 0, cc > 0], axis=-1)
         self._goal_table = goal_table
-        self._row_shifted = rows + h - 1
-        self._col_shifted = cols + w - 1
-        self._clip_row = (np.clip(np.arange(-(h - 1), h), -reach, reach) + reach) * span
-        self._clip_col = np.clip(np.arange(-(w - 1), w), -reach, reach) + reach
+        m = 2 * w - 1
+        self._cell_key = rows * m + cols
+        self._goal_key = self._cell_key + (h - 1) * m + (w - 1)
+        clip_row = (np.clip(np.arange(-(h - 1), h), -reach, reach) + reach) * span
+        clip_col = np.clip(np.arange(-(w - 1), w), -reach, reach) + reach
+        self._goal_row = (clip_row[:, None] + clip_col[None, :]).ravel()
         # Per batch size B: each env's offset into the agent strips [B, 1], built once.
         self._env_offsets: dict[int, np.ndarray] = {}
 
@@ -114,34 +124,35 @@ class SquareWindow:
     def __call__(self, cells: np.ndarray, goals: np.ndarray) -> np.ndarray:
         b, k = cells.shape
         side = self.side
-        s2 = side * side
         if self._agent_strips.shape[0] < b * self._padded_size:
             self._agent_strips = np.zeros((b * self._padded_size, side), dtype=np.uint8)
-        env_offset = self._offsets(b)
+            self._agent_flat = self._agent_strips.reshape(-1)
         # Plain 1-D indexing and ndarray.take (not np.take's wrapper), and no add of a zero
         # offset at B = 1: at K = 100 each numpy call's fixed cost is more than its work.
-        pc = self._pcell[cells]
-        entries = self._pcell_side[cells]
-        if b > 1:
-            pc += env_offset
-            entries += env_offset * side
-        out = np.empty((b, k, self.obs_dim), dtype=np.uint8)
         if self._wall_table is not None:
-            out[..., :s2] = self._wall_table.take(cells, axis=0)
+            walls = self._wall_table.take(cells, axis=0)
+            entries = self._entry_table.take(cells, axis=0)  # type: ignore[union-attr]
+            starts = self._start_table.take(cells, axis=0)  # type: ignore[union-attr]
         else:
-            local = self._pcell[cells][..., None] + self._strip_start
-            out[..., :s2] = self._wall_strips.take(local, axis=0).reshape(b, k, s2)
-        entries = (entries[..., None] + self._strip_entry).ravel()
-        strips = self._agent_strips.reshape(-1)
-        strips[entries] = 1
-        starts = pc[..., None] + self._strip_start  # [B, K, S]
-        out[..., s2 : 2 * s2] = self._agent_strips.take(starts, axis=0).reshape(b, k, s2)
-        strips[entries] = 0
-        out[..., s2 + s2 // 2] = 0  # the agent itself
-        offset = self._clip_row[self._row_shifted[goals] - self._row[cells]]
-        offset += self._clip_col[self._col_shifted[goals] - self._col[cells]]
-        out[..., 2 * s2 :] = self._goal_table.take(offset, axis=0)
-        return out
+            pc = self._pcell[cells]
+            local = pc[..., None] + self._strip_start
+            walls = self._wall_strips.take(local, axis=0).reshape(b, k, side * side)
+            entries = self._pcell_side[cells][..., None] + self._strip_entry
+            starts = local
+        if b > 1:
+            offset = self._offsets(b)[..., None]
+            entries = entries + offset * side
+            starts = starts + offset
+        # Mark every agent in the S strips that hold its cell, gather, unmark.
+        flat = self._agent_flat
+        flat[entries] = 1
+        agents = self._agent_strips.take(starts, axis=0)  # [B, K, S, S]
+        flat[entries] = 0
+        agents[..., self.radius, self.radius] = 0  # the agent itself
+        goal = self._goal_table.take(
+            self._goal_row.take(self._goal_key.take(goals) - self._cell_key.take(cells)), axis=0
+        )
+        return np.concatenate((walls, agents.reshape(b, k, side * side), goal), axis=-1)
 
 
 def square_window(
