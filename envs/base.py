@@ -76,9 +76,10 @@ def check_actions(actions: Any, num_envs: int, num_agents: int, num_actions: int
             arr = arr.astype(np.int64)
         else:
             raise ValueError(f"actions must be integers, got dtype {arr.dtype}")
-    # One compare of the values cast to unsigned (a negative wraps above A): cheaper than
-    # a min and a max.
-    if arr.size and np.count_nonzero(arr.astype(np.uint64) >= num_actions):
+    # One compare of the values read as unsigned (a negative wraps above A): cheaper than
+    # a min and a max; int64 is reinterpreted in place rather than cast into a copy.
+    unsigned = arr.view(np.uint64) if arr.dtype == np.int64 else arr.astype(np.uint64)
+    if arr.size and np.count_nonzero(unsigned >= num_actions):
         bad = arr[(arr < 0) | (arr >= num_actions)].flat[0]
         raise ValueError(f"action {bad} out of range: actions are integers in [0, {num_actions})")
     return arr

@@ -156,6 +156,8 @@ class Collisions(NamedTuple):
     nobody; the agent itself when it does not move)."""
     moved: np.ndarray
     """bool ``[B * K]``: the agent's next cell is not its current cell."""
+    any: bool
+    """Some pair collides (in any env)."""
 
 
 def _collide(
@@ -174,8 +176,8 @@ def _collide(
     its flat index ``env * K + agent`` (-1 where empty); ``scratch`` a grid of the same size
     whose contents do not matter (every entry read is written first). ``base`` int64 ``[B, 1]``
     (env * num_cells), ``me`` int32 ``[B * K]`` (``arange(B * K)``) and ``ext`` int64
-    ``[B * K + 1]`` (any contents): the env's preallocated copies, which save allocations per
-    step.
+    ``[B * K + 1]`` (last entry -1, the rest any contents): the env's preallocated copies, which
+    save allocations per step.
     """
     b, k = cells.shape
     n = b * k
@@ -185,41 +187,50 @@ def _collide(
         me = np.arange(n, dtype=np.int32)
     if ext is None:
         ext = np.empty(n + 1, dtype=np.int64)
+        ext[n] = -1
     # At B = 1 the base is 0: skip the add (each numpy call costs more than its work at K = 100).
     key = nxt.ravel() if b == 1 else (nxt + base).ravel()
     # Same next cell: the last writer of each cell wins; whoever lost collides with it.
     scratch[key] = me
-    winner = scratch.take(key)
+    winner = scratch[key]
     lost = winner != me
     nlost = np.count_nonzero(lost)
+    colliding = lost
+    same = 0
     if nlost:
+        winners = winner[lost]
         # A cell that n agents share has one winner and n - 1 losers: n (n - 1) / 2 pairs.
-        losers = np.bincount(winner[lost], minlength=n)
-        colliding = lost | (losers > 0)
-    else:
-        colliding = lost
+        if b == 1:
+            # The losers and their winners: every agent on a shared cell. When every shared
+            # cell has two agents (as many winners as losers), the pairs are the losers.
+            colliding[winners] = True
+            same = int(nlost)
+            if np.count_nonzero(colliding) != 2 * nlost:
+                losers = np.bincount(winners)
+                same = (int(losers @ losers) + int(nlost)) // 2
+        else:
+            losers = np.bincount(winners, minlength=n)
+            colliding = np.logical_or(lost, losers)
     # Swap: the agent j on my next cell moves onto my current cell, and I move. The next cells
     # with one more entry, -1 (no cell), read by "nobody" (index -1): no mask for empty cells.
     flat_cells = cells.ravel()
     flat_nxt = nxt.ravel()
     ext[:n] = flat_nxt
-    ext[n] = -1
-    follow = occ.take(key)
+    follow = occ[key]
     moved = flat_nxt != flat_cells
-    swap = ext.take(follow) == flat_cells
+    swap = ext[follow] == flat_cells
     swap &= moved
     nswap = np.count_nonzero(swap)
     if nswap:
         colliding |= swap
     if b == 1:
-        # Sum of l (l + 1) / 2 over the winners' loser counts l, and each swap seen twice.
-        same = (int(losers @ losers) + nlost) // 2 if nlost else 0
+        # Each swap is seen from both of its agents.
         pairs = np.array([same + nswap // 2], dtype=np.int64)
     else:
         pairs = _env_sums(losers * (losers + 1) // 2, b) if nlost else np.zeros(b, np.int64)
         if nswap:
             pairs = pairs + _env_sums(swap, b) // 2
-    return Collisions(colliding.reshape(b, k), pairs, follow, moved)
+    return Collisions(colliding.reshape(b, k), pairs, follow, moved, bool(nlost or nswap))
 
 
 def next_cells(
@@ -335,10 +346,16 @@ class FleetVecEnv:
         self._me = np.arange(n, dtype=np.int32)
         # Per-agent arrays with one more entry, which index -1 ("nobody") reads: the next cells
         # (``_collide``) and the agents blocking has just held (``_block``, False there).
-        self._ext = np.empty(n + 1, dtype=np.int64)
+        self._ext = np.full(n + 1, -1, dtype=np.int64)
         self._held = np.zeros(n + 1, dtype=bool)
         self._target_flat = self._target.reshape(-1)
+        self._never_frozen = np.zeros((num_envs, agents), dtype=bool)
         self._bump_flat = self._bump.reshape(-1)
+        # The step's scalar operands as 0-d arrays: a Python number costs a conversion per call.
+        self._c_actions = np.array(NUM_ACTIONS, dtype=np.int64)
+        self._c_one = np.array(1, dtype=np.int64)
+        self._c_zero = np.array(0, dtype=np.int64)
+        self._c_horizon = np.array(cfg.horizon, dtype=np.int64)
         # The per-agent reward terms to add (coefficient, info key): a zero coefficient adds
         # +0.0 or -0.0, which changes no sum unless it is +0.0 onto a -0.0, and the sum can be
         # -0.0 only when step_reward is -0.0 (then +0.0 terms stay, for bit-identical rewards).
@@ -353,6 +370,12 @@ class FleetVecEnv:
             if coef != 0.0 or (minus_zero_start and math.copysign(1.0, coef) > 0)
         )
         self._reward_table = self._agent_reward_table()
+        # The flags that make a reward table index and their bits (0-d shift amounts).
+        names = [name for _, name in self._reward_terms]
+        names += ["frozen"] if cfg.on_goal == "freeze" else []
+        self._code_bits = tuple(
+            (name, j, np.array(j, dtype=np.uint8)) for j, name in enumerate(names)
+        )
         self._started = False
 
     def _agent_reward_table(self) -> np.ndarray:
@@ -492,7 +515,7 @@ class FleetVecEnv:
             offset = (np.arange(n, dtype=np.int64) * (2 * size))[:, None]
             cells, goals = cells + offset, goals + offset
         out[cells] = 1
-        out[goals + size] = 1
+        out[size:][goals] = 1
         return out.reshape(n, -1)
 
     # -- dynamics --------------------------------------------------------------------------
@@ -520,23 +543,21 @@ class FleetVecEnv:
 
         ``nxt`` is changed in place and returned. An agent that enters the cell of agent j is
         one whose ``found.follow`` is j, so each round is one gather of the agents held last
-        round (``_held``, whose extra entry answers "nobody" with False)."""
+        round (``_held``, whose extra entry answers "nobody" with False), and the held movers
+        go back to their cells once, at the end."""
         n = cells.size
-        flat_nxt, flat_cells = nxt.reshape(-1), cells.reshape(-1)
         held = self._held
         last = held[:n]
         # Only a held agent that meant to move changes anything (one staying keeps its cell).
         np.logical_and(found.colliding.reshape(-1), found.moved, out=last)
-        np.copyto(flat_nxt, flat_cells, where=last)
         free = found.moved ^ last
         while True:
-            new = held.take(found.follow)
-            new &= free
-            if not np.count_nonzero(new):
-                return nxt
-            free ^= new
-            np.copyto(flat_nxt, flat_cells, where=new)
-            last[:] = new
+            np.logical_and(held[found.follow], free, out=last)
+            if not np.count_nonzero(last):
+                break
+            free ^= last
+        np.copyto(nxt.reshape(-1), cells.reshape(-1), where=found.moved ^ free)
+        return nxt
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step all B environments with joint actions ``[B, K]``; same-step auto-reset."""
@@ -547,48 +568,53 @@ class FleetVecEnv:
         cfg = self.config
         cells = self._cells
         freeze = cfg.on_goal == "freeze"
-        frozen = self.frozen if freeze else None
+        # Under restart nobody is frozen: a shared all-False array the step only reads.
+        frozen = self.frozen if freeze else self._never_frozen
         # Flat indices into the [H*W, A] tables: 1-D gathers are the cheapest numpy calls.
-        flat = cells * NUM_ACTIONS
+        flat = cells * self._c_actions
         flat += acts
-        nxt = self._target_flat.take(flat)
-        bumped = self._bump_flat.take(flat)
-        if frozen is not None and np.count_nonzero(frozen):
+        nxt = self._target_flat[flat]
+        bumped = self._bump_flat[flat]
+        nfrozen = np.count_nonzero(frozen) if freeze else 0
+        if nfrozen:
             nxt = np.where(frozen, cells, nxt)
             bumped &= ~frozen
         found = _collide(
             cells, nxt, self._occ, self._scratch, self._num_cells, self._base, self._me, self._ext
         )
         colliding, pairs = found.colliding, found.pairs
-        is_unsafe = pairs > 0
+        is_unsafe = pairs > self._c_zero
         terminate = cfg.collision == "terminate"
-        if not terminate and np.count_nonzero(is_unsafe):
+        if not terminate and found.any:
             nxt = self._block(cells, nxt, found)
         arrived = nxt == self._goals
-        if frozen is not None:
+        if nfrozen:
             arrived &= ~frozen
-        # The agent rewards: one gather of the table of flag combinations (bit j: term j).
-        flags = {"bumped": bumped, "colliding": colliding, "arrived": arrived}
+        bumps, arrivals = np.count_nonzero(bumped), np.count_nonzero(arrived)
+        # The agent rewards: one gather of the table of flag combinations (bit j: term j); a
+        # flag that is False everywhere (arrivals are rare) adds nothing to the index.
+        flags = {"bumped": bumped, "colliding": colliding, "arrived": arrived, "frozen": frozen}
+        counts = {"bumped": bumps, "colliding": found.any, "arrived": arrivals, "frozen": nfrozen}
         code: np.ndarray | None = None
-        for j, (_, name) in enumerate(self._reward_terms):
-            bits = flags[name].view(np.uint8)
-            code = bits if code is None else code + (bits << j)
-        if frozen is not None:
-            top = frozen.view(np.uint8) << len(self._reward_terms)
-            code = top if code is None else code + top
+        for name, j, shift in self._code_bits:
+            if counts[name]:
+                bits = flags[name].view(np.uint8)
+                if j:
+                    bits = bits << shift
+                code = bits if code is None else code + bits
         if code is None:
             agent_reward = np.full(cells.shape, self._reward_table[0], dtype=np.float32)
         else:
-            agent_reward = self._reward_table.take(code)
-        reward = agent_reward.sum(axis=1)
+            agent_reward = self._reward_table[code]
+        reward = np.add.reduce(agent_reward, axis=1)  # ndarray.sum without its Python layer
         terminated = np.zeros(b, dtype=bool)
         if terminate:
             reward = np.where(is_unsafe, np.float32(cfg.unsafe_reward), reward)
             terminated |= is_unsafe
         if freeze:
             terminated |= np.all(nxt == self._goals, axis=1)
-        self._t += 1
-        truncated = self._t >= cfg.horizon
+        self._t += self._c_one
+        truncated = self._t >= self._c_horizon
         if terminate or freeze:
             truncated &= ~terminated
         # Move the agents on the occupancy grid: clear the old cells, then write the new.
@@ -599,7 +625,6 @@ class FleetVecEnv:
             self._occ[cells + self._base] = -1
             self._occ[(nxt + self._base).ravel()] = self._me
         self._cells = nxt
-        arrivals = np.count_nonzero(arrived)
         if not freeze and arrivals:
             self._redraw_goals(arrived)
         all_rows = self._all_rows
@@ -616,7 +641,7 @@ class FleetVecEnv:
             "unsafe": is_unsafe,
             "collisions": pairs,
             "colliding": colliding,
-            "wall_bumps": _env_sums(bumped, b),
+            "wall_bumps": np.array([bumps], dtype=np.int64) if b == 1 else _env_sums(bumped, b),
             "arrivals": (np.array([arrivals], dtype=np.int64) if b == 1 else _env_sums(arrived, b)),
             "agent_reward": agent_reward,
             "final_obs": final_obs,

@@ -127,8 +127,9 @@ class SquareWindow:
         if self._agent_strips.shape[0] < b * self._padded_size:
             self._agent_strips = np.zeros((b * self._padded_size, side), dtype=np.uint8)
             self._agent_flat = self._agent_strips.reshape(-1)
-        # Plain 1-D indexing and ndarray.take (not np.take's wrapper), and no add of a zero
-        # offset at B = 1: at K = 100 each numpy call's fixed cost is more than its work.
+        # 1-D tables by plain indexing, row tables by ndarray.take (each the cheaper there; not
+        # np.take's wrapper), and no add of a zero offset at B = 1: at K = 100 each numpy
+        # call's fixed cost is more than its work.
         if self._wall_table is not None:
             walls = self._wall_table.take(cells, axis=0)
             entries = self._entry_table.take(cells, axis=0)  # type: ignore[union-attr]
@@ -150,7 +151,7 @@ class SquareWindow:
         flat[entries] = 0
         agents[..., self.radius, self.radius] = 0  # the agent itself
         goal = self._goal_table.take(
-            self._goal_row.take(self._goal_key.take(goals) - self._cell_key.take(cells)), axis=0
+            self._goal_row[self._goal_key[goals] - self._cell_key[cells]], axis=0
         )
         return np.concatenate((walls, agents.reshape(b, k, side * side), goal), axis=-1)
 

@@ -124,6 +124,22 @@ def test_moving_into_the_same_cell_is_unsafe_and_blocked_by_default() -> None:
     assert not term[0] and reward[0] == pytest.approx(-2.0)
 
 
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_three_agents_into_one_cell_are_three_pairs_and_a_swap_one_more(num_envs: int) -> None:
+    # (1, 1) is entered from three sides; the agents on (0, 3) and (0, 4) swap; (2, 4) stays.
+    # One env steps alone (B = 1 counts its pairs without a per-cell histogram when every
+    # shared cell has two agents) or next to a copy of itself.
+    cells = [[0, 1], [1, 0], [1, 2], [0, 3], [0, 4], [2, 4]]
+    goals = [[2, 0], [2, 1], [2, 2], [2, 3], [1, 4], [1, 3]]
+    env = FleetVecEnv(OPEN, 6, num_envs=num_envs, seed=0)
+    env.place(np.array([cells] * num_envs), np.array([goals] * num_envs))
+    acts = np.array([[DOWN, RIGHT, LEFT, RIGHT, LEFT, STAY]] * num_envs)
+    _, _, _, _, info = env.step(acts)
+    assert info["collisions"].tolist() == [4] * num_envs
+    assert info["colliding"].tolist() == [[True, True, True, True, True, False]] * num_envs
+    assert env.positions.tolist() == [cells] * num_envs
+
+
 def test_swapping_cells_is_unsafe() -> None:
     env = _placed([[1, 0], [1, 1]], [[0, 0], [0, 4]])
     _, _, _, _, info = env.step(np.array([[RIGHT, LEFT]]))
