@@ -17,6 +17,11 @@ import numpy as np
 
 WALL_TABLE_BYTES = 64 * 1024 * 1024
 """Largest per-cell obstacle-window table a ``SquareWindow`` precomputes (else it gathers)."""
+JOIN_AGENTS = 2048
+"""Most agents (B * K) whose window planes one ``np.concatenate`` joins (the fewest calls).
+Past it each plane is written into the output and freed at once: the temporaries of a join
+would outgrow what glibc's malloc keeps mapped between steps (its trim threshold), and every
+step would fault their pages in again (3-4x slower at B = 4, K = 1,000)."""
 
 
 def _check_positions(walls: np.ndarray, positions: np.ndarray) -> np.ndarray:
@@ -124,36 +129,51 @@ class SquareWindow:
     def __call__(self, cells: np.ndarray, goals: np.ndarray) -> np.ndarray:
         b, k = cells.shape
         side = self.side
+        s2 = side * side
         if self._agent_strips.shape[0] < b * self._padded_size:
             self._agent_strips = np.zeros((b * self._padded_size, side), dtype=np.uint8)
             self._agent_flat = self._agent_strips.reshape(-1)
         # 1-D tables by plain indexing, row tables by ndarray.take (each the cheaper there; not
         # np.take's wrapper), and no add of a zero offset at B = 1: at K = 100 each numpy
         # call's fixed cost is more than its work.
-        if self._wall_table is not None:
-            walls = self._wall_table.take(cells, axis=0)
-            entries = self._entry_table.take(cells, axis=0)  # type: ignore[union-attr]
-            starts = self._start_table.take(cells, axis=0)  # type: ignore[union-attr]
+        local: np.ndarray | None = None
+        if self._entry_table is not None and self._start_table is not None:
+            entries = self._entry_table.take(cells, axis=0)
+            starts = self._start_table.take(cells, axis=0)
         else:
-            pc = self._pcell[cells]
-            local = pc[..., None] + self._strip_start
-            walls = self._wall_strips.take(local, axis=0).reshape(b, k, side * side)
+            local = self._pcell[cells][..., None] + self._strip_start
             entries = self._pcell_side[cells][..., None] + self._strip_entry
-            starts = local
+            starts = local.copy()
         if b > 1:
             offset = self._offsets(b)[..., None]
-            entries = entries + offset * side
-            starts = starts + offset
+            entries += offset * side
+            starts += offset
         # Mark every agent in the S strips that hold its cell, gather, unmark.
         flat = self._agent_flat
         flat[entries] = 1
-        agents = self._agent_strips.take(starts, axis=0)  # [B, K, S, S]
+        agents = self._agent_strips.take(starts, axis=0).reshape(b, k, s2)
         flat[entries] = 0
-        agents[..., self.radius, self.radius] = 0  # the agent itself
-        goal = self._goal_table.take(
-            self._goal_row[self._goal_key[goals] - self._cell_key[cells]], axis=0
-        )
-        return np.concatenate((walls, agents.reshape(b, k, side * side), goal), axis=-1)
+        del entries, starts
+        goal_rows = self._goal_row[self._goal_key[goals] - self._cell_key[cells]]
+        if b * k <= JOIN_AGENTS:
+            walls = self._walls(cells, local)
+            agents[..., s2 // 2] = 0  # the agent itself
+            return np.concatenate((walls, agents, self._goal_table.take(goal_rows, axis=0)), -1)
+        out = np.empty((b, k, self.obs_dim), dtype=np.uint8)
+        out[..., s2 : 2 * s2] = agents
+        del agents
+        out[..., :s2] = self._walls(cells, local)
+        out[..., s2 + s2 // 2] = 0
+        out[..., 2 * s2 :] = self._goal_table.take(goal_rows, axis=0)
+        return out
+
+    def _walls(self, cells: np.ndarray, local: np.ndarray | None) -> np.ndarray:
+        """The obstacle planes ``[B, K, S * S]`` (``local``: the strip starts of the cells, when
+        there is no per-cell table)."""
+        if self._wall_table is not None:
+            return self._wall_table.take(cells, axis=0)
+        assert local is not None
+        return self._wall_strips.take(local, axis=0).reshape(*cells.shape, -1)
 
 
 def square_window(

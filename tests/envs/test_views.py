@@ -39,19 +39,27 @@ def test_the_square_window_shows_obstacles_agents_and_the_goal_on_its_border() -
 
 
 @given(SEEDS, st.integers(min_value=1, max_value=10), st.integers(min_value=0, max_value=4))
-def test_both_obstacle_paths_of_the_square_window_agree(seed: int, k: int, radius: int) -> None:
+def test_both_obstacle_paths_and_both_joins_of_the_square_window_agree(
+    seed: int, k: int, radius: int
+) -> None:
     pos = _state(GRID, seed, k)
     goals = _state(GRID, seed + 7, k)
     w = GRID.shape[1]
     cells, gcells = pos[..., 0] * w + pos[..., 1], goals[..., 0] * w + goals[..., 1]
+    # Two envs per batch (the second one's agents on the first one's goals), so that the env
+    # offsets of the strip table are exercised too.
+    both = np.concatenate([cells, gcells]), np.concatenate([gcells, cells])
     table = SquareWindow(GRID, radius)(cells, gcells)
-    old = views.WALL_TABLE_BYTES
+    old_bytes, old_join = views.WALL_TABLE_BYTES, views.JOIN_AGENTS
     try:
-        views.WALL_TABLE_BYTES = 0
-        strips = SquareWindow(GRID, radius)(cells, gcells)
+        outs = []
+        for wall_bytes, join in ((old_bytes, old_join), (0, old_join), (old_bytes, 0), (0, 0)):
+            views.WALL_TABLE_BYTES, views.JOIN_AGENTS = wall_bytes, join
+            outs.append(SquareWindow(GRID, radius)(*both))
     finally:
-        views.WALL_TABLE_BYTES = old
-    assert np.array_equal(table, strips)
+        views.WALL_TABLE_BYTES, views.JOIN_AGENTS = old_bytes, old_join
+    for out in outs:
+        assert np.array_equal(out[:1], table) and np.array_equal(out, outs[0])
     # The other-agent plane holds exactly the other agents within the window.
     side = 2 * radius + 1
     planes = table[0, :, side * side : 2 * side * side].reshape(k, side, side)
