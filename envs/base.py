@@ -60,6 +60,12 @@ class VecEnv(Protocol):
         ...
 
 
+_INT64 = np.dtype(np.int64)
+_UINT64 = np.dtype(np.uint64)
+_BOUNDS: dict[int, np.ndarray] = {}
+"""``check_actions``'s A as uint64 0-d arrays, one per A seen."""
+
+
 def check_actions(actions: Any, num_envs: int, num_agents: int, num_actions: int) -> np.ndarray:
     """Validate joint actions: shape ``[B, K]``, integer values in ``[0, A)``.
 
@@ -76,10 +82,14 @@ def check_actions(actions: Any, num_envs: int, num_agents: int, num_actions: int
             arr = arr.astype(np.int64)
         else:
             raise ValueError(f"actions must be integers, got dtype {arr.dtype}")
-    # One compare of the values read as unsigned (a negative wraps above A): cheaper than
-    # a min and a max; int64 is reinterpreted in place rather than cast into a copy.
-    unsigned = arr.view(np.uint64) if arr.dtype == np.int64 else arr.astype(np.uint64)
-    if arr.size and np.count_nonzero(unsigned >= num_actions):
+    # One compare of the values read as unsigned (a negative wraps above A) with A as a 0-d
+    # array (a Python int is converted on every call): cheaper than a min and a max; int64 is
+    # reinterpreted in place rather than cast into a copy.
+    unsigned = arr.view(_UINT64) if arr.dtype is _INT64 else arr.astype(_UINT64)
+    bound = _BOUNDS.get(num_actions)
+    if bound is None:
+        bound = _BOUNDS[num_actions] = np.array(num_actions, dtype=_UINT64)
+    if arr.size and np.count_nonzero(unsigned >= bound):
         bad = arr[(arr < 0) | (arr >= num_actions)].flat[0]
         raise ValueError(f"action {bad} out of range: actions are integers in [0, {num_actions})")
     return arr
