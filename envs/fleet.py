@@ -152,7 +152,7 @@ class Collisions(NamedTuple):
     pairs: np.ndarray
     """int64 ``[B]``: the number of colliding agent pairs."""
     follow: np.ndarray
-    """int32 ``[B * K]``: the flat index of the agent standing on each agent's next cell (-1:
+    """int ``[B * K]``: the flat index of the agent standing on each agent's next cell (-1:
     nobody; the agent itself when it does not move)."""
     moved: np.ndarray
     """bool ``[B * K]``: the agent's next cell is not its current cell."""
@@ -175,7 +175,7 @@ def _collide(
     ``occ`` is the flat ``[B * num_cells]`` grid of the agent standing on each current cell, as
     its flat index ``env * K + agent`` (-1 where empty); ``scratch`` a grid of the same size
     whose contents do not matter (every entry read is written first). ``base`` int64 ``[B, 1]``
-    (env * num_cells), ``me`` int32 ``[B * K]`` (``arange(B * K)``) and ``ext`` int64
+    (env * num_cells), ``me`` int ``[B * K]`` (``arange(B * K)``) and ``ext`` int64
     ``[B * K + 1]`` (last entry -1, the rest any contents): the env's preallocated copies, which
     save allocations per step.
     """
@@ -184,7 +184,7 @@ def _collide(
     if base is None:
         base = (np.arange(b, dtype=np.int64) * num_cells)[:, None]
     if me is None:
-        me = np.arange(n, dtype=np.int32)
+        me = np.arange(n, dtype=occ.dtype)
     if ext is None:
         ext = np.empty(n + 1, dtype=np.int64)
         ext[n] = -1
@@ -336,14 +336,16 @@ class FleetVecEnv:
         self._goals = np.zeros((num_envs, agents), dtype=np.int64)
         self._t = np.zeros(num_envs, dtype=np.int64)
         size = num_envs * self._num_cells
-        self._occ = np.full(size, -1, dtype=np.int32)
-        self._scratch = np.full(size, -1, dtype=np.int32)
+        # int64, not int32: an int32 index array costs a conversion in every gather and
+        # scatter it drives (0.3 against 1.6 us for a scatter at K = 100).
+        self._occ = np.full(size, -1, dtype=np.int64)
+        self._scratch = np.full(size, -1, dtype=np.int64)
         self._goal_owner = np.full(size, -1, dtype=np.int32)
         self._base = (np.arange(num_envs, dtype=np.int64) * self._num_cells)[:, None]
         self._all_rows = np.arange(num_envs)
         # The occupancy grid holds each agent's flat index env * K + agent.
         n = num_envs * agents
-        self._me = np.arange(n, dtype=np.int32)
+        self._me = np.arange(n, dtype=np.int64)
         # Per-agent arrays with one more entry, which index -1 ("nobody") reads: the next cells
         # (``_collide``) and the agents blocking has just held (``_block``, False there).
         self._ext = np.full(n + 1, -1, dtype=np.int64)
@@ -374,7 +376,7 @@ class FleetVecEnv:
         names = [name for _, name in self._reward_terms]
         names += ["frozen"] if cfg.on_goal == "freeze" else []
         self._code_bits = tuple(
-            (name, j, np.array(j, dtype=np.uint8)) for j, name in enumerate(names)
+            (name, j, np.array(j, dtype=np.intp)) for j, name in enumerate(names)
         )
         self._started = False
 
@@ -598,9 +600,8 @@ class FleetVecEnv:
         code: np.ndarray | None = None
         for name, j, shift in self._code_bits:
             if counts[name]:
-                bits = flags[name].view(np.uint8)
-                if j:
-                    bits = bits << shift
+                # An intp index (a uint8 one costs a conversion: 1.2 against 0.3 us).
+                bits = np.left_shift(flags[name], shift) if j else flags[name].astype(np.intp)
                 code = bits if code is None else code + bits
         if code is None:
             agent_reward = np.full(cells.shape, self._reward_table[0], dtype=np.float32)
