@@ -8,6 +8,9 @@ to the current ones (both use today's ``local_view``, ``maps``, ``base``). Then:
   collision rules, both observations, B = 1 and 4, K = 2, 100, 1,000) stepped ``--steps`` times
   by both, every returned array compared byte for byte (the rows of ``final_obs`` of a step that
   terminated on a collision under ``obs="local"`` excepted: the old code raised there);
+- ``--wide``: the same comparison over 25 steps of 512 more cases: K = 1, 3 (open 3 x 4), 9
+  (``random-12-12-25``) and 300 (warehouse), B = 1 and 3, window radii 0, 2 and 5, rewards with
+  signed zeros, every term and no term, horizon 7;
 - ``--golden``: the old code's digests of that test, to paste into its ``GOLDEN``;
 - ``--time``: env steps/s of both at B = 1 (warehouse and random 64x64 at K = 100; warehouse at
   K = 1,000), window observations, lifelong goals, blocked collisions (``bench_fleet.py``'s
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import itertools
 import statistics
 import subprocess
 import sys
@@ -79,36 +83,78 @@ def _maker(cls: Any) -> Any:
     return make_env
 
 
+def _same_run(old: Any, grid: GridMap, k: int, b: int, config: FleetConfig, steps: int) -> bool:
+    """Step the old and the new env alike; True when every returned array is byte-identical
+    (the rows of ``final_obs`` of a step that terminated on a collision under ``obs="local"``
+    excepted: the old code raised there)."""
+    envs = [cls(grid, k, num_envs=b, seed=3, config=config) for cls in (old, FleetVecEnv)]
+    firsts = [e.reset(seed=3)[0] for e in envs]
+    same = firsts[0].tobytes() == firsts[1].tobytes()
+    rng = np.random.default_rng(5)
+    for _ in range(steps):
+        acts = rng.integers(0, 5, (b, k))
+        outs = [e.step(acts) for e in envs]
+        for a, n in zip(outs[0][:4], outs[1][:4]):
+            same &= a.dtype == n.dtype and a.shape == n.shape and a.tobytes() == n.tobytes()
+        ia, ib = outs[0][4], outs[1][4]
+        same &= sorted(ia) == sorted(ib)
+        for key in ia:
+            a, n = ia[key], ib[key]
+            if key == "final_obs" and config.obs == "local" and config.collision == "terminate":
+                keep = ~(outs[0][2] & ia["unsafe"])
+                a, n = a[keep], n[keep]
+            same &= a.dtype == n.dtype and a.shape == n.shape and a.tobytes() == n.tobytes()
+        same &= np.array_equal(envs[0].positions, envs[1].positions)
+        same &= np.array_equal(envs[0].goals, envs[1].goals)
+    return bool(same)
+
+
 def check(old: Any, steps: int) -> int:
-    """Step both over every case; the number of cases that differ (each printed)."""
+    """Step both over every case of the golden test; the number that differ (each printed)."""
     bad = 0
     for on_goal, collision, obs, b, k in CASES:
         config = FleetConfig(on_goal=on_goal, collision=collision, obs=obs, horizon=HORIZON)
-        envs = [
-            cls(case_grid(k), k, num_envs=b, seed=3, config=config) for cls in (old, FleetVecEnv)
-        ]
-        firsts = [e.reset(seed=3)[0] for e in envs]
-        same = firsts[0].tobytes() == firsts[1].tobytes()
-        rng = np.random.default_rng(5)
-        for _ in range(steps):
-            acts = rng.integers(0, 5, (b, k))
-            outs = [e.step(acts) for e in envs]
-            for a, n in zip(outs[0][:4], outs[1][:4]):
-                same &= a.dtype == n.dtype and a.shape == n.shape and a.tobytes() == n.tobytes()
-            ia, ib = outs[0][4], outs[1][4]
-            same &= sorted(ia) == sorted(ib)
-            for key in ia:
-                a, n = ia[key], ib[key]
-                if key == "final_obs" and obs == "local" and collision == "terminate":
-                    keep = ~(outs[0][2] & ia["unsafe"])
-                    a, n = a[keep], n[keep]
-                same &= a.dtype == n.dtype and a.shape == n.shape and a.tobytes() == n.tobytes()
-            same &= np.array_equal(envs[0].positions, envs[1].positions)
-            same &= np.array_equal(envs[0].goals, envs[1].goals)
-        if not same:
+        if not _same_run(old, case_grid(k), k, b, config, steps):
             bad += 1
             print(f"DIFFERENT: {on_goal}/{collision}/{obs}/B{b}/K{k}")
     print(f"{len(CASES) - bad} of {len(CASES)} cases byte-identical over {steps} steps")
+    return bad
+
+
+REWARDS: list[dict[str, float]] = [
+    {},
+    {"step_reward": -0.0, "wall_penalty": 0.0},
+    {"step_reward": -0.01, "wall_penalty": -0.1, "goal_reward": 0.5, "collision_penalty": -0.25},
+    {"wall_penalty": -0.0, "collision_penalty": 0.0, "goal_reward": 0.0},
+]
+"""``--wide``'s reward settings: the defaults, signed zeros, every term, no term."""
+
+
+def wide(old: Any, steps: int) -> int:
+    """Also K = 1, 3, 9, 300, B = 1 and 3, radii 0, 2, 5 and ``REWARDS``, horizon 7."""
+    grids = {
+        1: GridMap("open-3x4", np.zeros((3, 4), dtype=bool)),
+        3: GridMap("open-3x4", np.zeros((3, 4), dtype=bool)),
+        9: load_map("random-12-12-25"),
+        300: load_map("warehouse-10-20-10-2-1"),
+    }
+    bad = total = 0
+    for k, grid in grids.items():
+        for on_goal, collision, obs, b, radius, rewards in itertools.product(
+            ("freeze", "restart"), ("block", "terminate"), ("window", "local"), (1, 3),
+            (0, 2, 5), REWARDS,
+        ):  # fmt: skip
+            if obs == "local" and radius != 5:
+                continue
+            config = FleetConfig(
+                on_goal=on_goal, collision=collision, obs=obs, obs_radius=radius, horizon=7,
+                **rewards,  # type: ignore[arg-type]
+            )  # fmt: skip
+            total += 1
+            if not _same_run(old, grid, k, b, config, steps):
+                bad += 1
+                print(f"DIFFERENT: K{k} {on_goal}/{collision}/{obs}/B{b}/r{radius} {rewards}")
+    print(f"{total - bad} of {total} wide cases byte-identical over {steps} steps")
     return bad
 
 
@@ -154,6 +200,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rev", default="d74ebf1")
     parser.add_argument("--check", action="store_true")
+    parser.add_argument("--wide", action="store_true")
     parser.add_argument("--golden", action="store_true")
     parser.add_argument("--time", action="store_true")
     parser.add_argument("--steps", type=int, default=60)
@@ -169,6 +216,8 @@ def main() -> int:
                 print(f'    "{key}": "{case_digest(_maker(old), *case)}",')
         if args.check:
             status = 1 if check(old, args.steps) else 0
+        if args.wide:
+            status = 1 if wide(old, min(args.steps, 25)) or status else 0
         if args.time:
             timing(old, args.rounds, args.repeats)
     return status
