@@ -3,7 +3,9 @@
 Each case steps a seeded fleet with seeded random actions and hashes everything a step returns
 (observations, rewards, terminated, truncated, every info array) and the positions and goals
 after it. ``GOLDEN`` was generated from the step at commit d74ebf1 (the branch point of the
-fast paths), so a fast path that changes any output, a dtype or a shape fails here.
+fast paths) by ``benchmarks/fleet_ab.py --golden``, so a fast path that changes any output, a
+dtype or a shape fails here. A change of the rules that is meant regenerates them from its own
+commit (``--golden --rev COMMIT``) and says so.
 
 Under ``collision="terminate"`` with ``obs="local"`` that old step raised on a colliding step
 (its view builder refused two agents on one cell); its digests were made with the rows of
