@@ -21,7 +21,8 @@ JOIN_AGENTS = 2048
 """Most agents (B * K) whose window planes one ``np.concatenate`` joins (the fewest calls).
 Past it each plane is written into the output and freed at once: the temporaries of a join
 would outgrow what glibc's malloc keeps mapped between steps (its trim threshold), and every
-step would fault their pages in again (3-4x slower at B = 4, K = 1,000)."""
+step would fault their pages in again (B = 4, K = 1,000 on random-128-128-30: 4-9 ms a step
+against 1.0-1.5)."""
 
 
 def _check_positions(walls: np.ndarray, positions: np.ndarray) -> np.ndarray:
@@ -73,7 +74,6 @@ class SquareWindow:
         wp = pw.shape[1]
         self._padded_size = pw.size
         rows, cols = np.divmod(np.arange(h * w, dtype=np.int64), w)
-        self._row, self._col = rows, cols
         self._pcell = (rows + radius) * wp + cols + radius
         # A window is S strips of S cells, each strip a row of a "strip" table [cells, S]
         # (strip p = the S cells from padded cell p on): a plane is one row gather of S strips.
@@ -136,14 +136,12 @@ class SquareWindow:
         # 1-D tables by plain indexing, row tables by ndarray.take (each the cheaper there; not
         # np.take's wrapper), and no add of a zero offset at B = 1: at K = 100 each numpy
         # call's fixed cost is more than its work.
-        local: np.ndarray | None = None
         if self._entry_table is not None and self._start_table is not None:
             entries = self._entry_table.take(cells, axis=0)
             starts = self._start_table.take(cells, axis=0)
         else:
-            local = self._pcell[cells][..., None] + self._strip_start
             entries = self._pcell_side[cells][..., None] + self._strip_entry
-            starts = local.copy()
+            starts = self._pcell[cells][..., None] + self._strip_start
         if b > 1:
             offset = self._offsets(b)[..., None]
             entries += offset * side
@@ -156,23 +154,22 @@ class SquareWindow:
         del entries, starts
         goal_rows = self._goal_row[self._goal_key[goals] - self._cell_key[cells]]
         if b * k <= JOIN_AGENTS:
-            walls = self._walls(cells, local)
+            walls = self._walls(cells)
             agents[..., s2 // 2] = 0  # the agent itself
             return np.concatenate((walls, agents, self._goal_table.take(goal_rows, axis=0)), -1)
         out = np.empty((b, k, self.obs_dim), dtype=np.uint8)
         out[..., s2 : 2 * s2] = agents
         del agents
-        out[..., :s2] = self._walls(cells, local)
+        out[..., :s2] = self._walls(cells)
         out[..., s2 + s2 // 2] = 0
         out[..., 2 * s2 :] = self._goal_table.take(goal_rows, axis=0)
         return out
 
-    def _walls(self, cells: np.ndarray, local: np.ndarray | None) -> np.ndarray:
-        """The obstacle planes ``[B, K, S * S]`` (``local``: the strip starts of the cells, when
-        there is no per-cell table)."""
+    def _walls(self, cells: np.ndarray) -> np.ndarray:
+        """The obstacle planes ``[B, K, S * S]`` of agents on ``cells`` ``[B, K]``."""
         if self._wall_table is not None:
             return self._wall_table.take(cells, axis=0)
-        assert local is not None
+        local = self._pcell[cells][..., None] + self._strip_start
         return self._wall_strips.take(local, axis=0).reshape(*cells.shape, -1)
 
 
