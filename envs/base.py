@@ -60,6 +60,14 @@ class VecEnv(Protocol):
         ...
 
 
+def constant(value: Any, dtype: Any) -> np.ndarray:
+    """A read-only 0-d array: the operand of a hot numpy call, where a Python scalar would be
+    converted on every call (about 0.2-0.5 us each at K = 100)."""
+    out = np.array(value, dtype=dtype)
+    out.flags.writeable = False
+    return out
+
+
 _INT64 = np.dtype(np.int64)
 _UINT64 = np.dtype(np.uint64)
 _BOUNDS: dict[int, np.ndarray] = {}

@@ -43,7 +43,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from shieldkit.envs.base import StepResult, check_actions
+from shieldkit.envs.base import StepResult, check_actions, constant
 from shieldkit.envs.gridworld import ACTION_NAMES, MOVES
 from shieldkit.envs.local_view import FEATURES, ViewSpec, feature_dim, view_features, views
 from shieldkit.envs.maps import GridMap, Scenario, load_map, read_scen
@@ -60,6 +60,8 @@ DEFAULT_AGENTS = 100
 """K when none is given."""
 LOCAL_OBS_VIEW = ViewSpec(FEATURES)
 """The safety view that ``obs="local"`` shows: every feature (frozen, lower id)."""
+_ONE_U8 = constant(1, np.uint8)
+_TRUE = constant(True, bool)
 UNSAFE_GRID_CELLS = 1 << 22
 """Cells of the occupancy grids ``unsafe`` builds at once (it walks a large batch in chunks)."""
 
@@ -203,7 +205,7 @@ def _collide(
         if b == 1:
             # The losers and their winners: every agent on a shared cell. When every shared
             # cell has two agents (as many winners as losers), the pairs are the losers.
-            colliding[winners] = True
+            colliding[winners] = _TRUE
             same = int(nlost)
             if np.count_nonzero(colliding) != 2 * nlost:
                 losers = np.bincount(winners)
@@ -354,10 +356,14 @@ class FleetVecEnv:
         self._never_frozen = np.zeros((num_envs, agents), dtype=bool)
         self._bump_flat = self._bump.reshape(-1)
         # The step's scalar operands as 0-d arrays: a Python number costs a conversion per call.
-        self._c_actions = np.array(NUM_ACTIONS, dtype=np.int64)
-        self._c_one = np.array(1, dtype=np.int64)
-        self._c_zero = np.array(0, dtype=np.int64)
-        self._c_horizon = np.array(cfg.horizon, dtype=np.int64)
+        self._c_actions = constant(NUM_ACTIONS, np.int64)
+        self._c_one = constant(1, np.int64)
+        self._c_zero = constant(0, np.int64)
+        self._c_empty = constant(-1, np.int64)
+        # The agent indices shaped as the cells: a scatter whose values broadcast costs
+        # several times one whose values match the index (2.1 against 0.3 us at K = 100).
+        self._me_bk = self._me.reshape(num_envs, agents)
+        self._c_horizon = constant(cfg.horizon, np.int64)
         # The per-agent reward terms to add (coefficient, info key): a zero coefficient adds
         # +0.0 or -0.0, which changes no sum unless it is +0.0 onto a -0.0, and the sum can be
         # -0.0 only when step_reward is -0.0 (then +0.0 terms stay, for bit-identical rewards).
@@ -375,9 +381,7 @@ class FleetVecEnv:
         # The flags that make a reward table index and their bits (0-d shift amounts).
         names = [name for _, name in self._reward_terms]
         names += ["frozen"] if cfg.on_goal == "freeze" else []
-        self._code_bits = tuple(
-            (name, j, np.array(j, dtype=np.intp)) for j, name in enumerate(names)
-        )
+        self._code_bits = tuple((name, j, constant(j, np.intp)) for j, name in enumerate(names))
         self._started = False
 
     def _agent_reward_table(self) -> np.ndarray:
@@ -516,8 +520,8 @@ class FleetVecEnv:
         if n > 1:
             offset = (np.arange(n, dtype=np.int64) * (2 * size))[:, None]
             cells, goals = cells + offset, goals + offset
-        out[cells] = 1
-        out[size:][goals] = 1
+        out[cells] = _ONE_U8
+        out[size:][goals] = _ONE_U8
         return out.reshape(n, -1)
 
     # -- dynamics --------------------------------------------------------------------------
@@ -620,8 +624,8 @@ class FleetVecEnv:
             truncated &= ~terminated
         # Move the agents on the occupancy grid: clear the old cells, then write the new.
         if b == 1:
-            self._occ[cells] = -1
-            self._occ[nxt] = self._me
+            self._occ[cells] = self._c_empty
+            self._occ[nxt] = self._me_bk
         else:
             self._occ[cells + self._base] = -1
             self._occ[(nxt + self._base).ravel()] = self._me

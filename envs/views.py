@@ -15,8 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from shieldkit.envs.base import constant
+
 WALL_TABLE_BYTES = 64 * 1024 * 1024
 """Largest per-cell obstacle-window table a ``SquareWindow`` precomputes (else it gathers)."""
+_ONE = constant(1, np.uint8)
+_ZERO = constant(0, np.uint8)
 JOIN_AGENTS = 2048
 """Most agents (B * K) whose window planes one ``np.concatenate`` joins (the fewest calls).
 Past it each plane is written into the output and freed at once: the temporaries of a join
@@ -148,20 +152,20 @@ class SquareWindow:
             starts += offset
         # Mark every agent in the S strips that hold its cell, gather, unmark.
         flat = self._agent_flat
-        flat[entries] = 1
+        flat[entries] = _ONE
         agents = self._agent_strips.take(starts, axis=0).reshape(b, k, s2)
-        flat[entries] = 0
+        flat[entries] = _ZERO
         del entries, starts
         goal_rows = self._goal_row[self._goal_key[goals] - self._cell_key[cells]]
         if b * k <= JOIN_AGENTS:
             walls = self._walls(cells)
-            agents[..., s2 // 2] = 0  # the agent itself
+            agents[..., s2 // 2] = _ZERO  # the agent itself
             return np.concatenate((walls, agents, self._goal_table.take(goal_rows, axis=0)), -1)
         out = np.empty((b, k, self.obs_dim), dtype=np.uint8)
         out[..., s2 : 2 * s2] = agents
         del agents
         out[..., :s2] = self._walls(cells)
-        out[..., s2 + s2 // 2] = 0
+        out[..., s2 + s2 // 2] = _ZERO
         out[..., 2 * s2 :] = self._goal_table.take(goal_rows, axis=0)
         return out
 
