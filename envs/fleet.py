@@ -43,7 +43,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from shieldkit.envs.base import StepResult, check_actions
+from shieldkit.envs.base import StepResult, check_actions, constant
 from shieldkit.envs.gridworld import ACTION_NAMES, MOVES
 from shieldkit.envs.local_view import FEATURES, ViewSpec, feature_dim, view_features, views
 from shieldkit.envs.maps import GridMap, Scenario, load_map, read_scen
@@ -60,6 +60,8 @@ DEFAULT_AGENTS = 100
 """K when none is given."""
 LOCAL_OBS_VIEW = ViewSpec(FEATURES)
 """The safety view that ``obs="local"`` shows: every feature (frozen, lower id)."""
+_ONE_U8 = constant(1, np.uint8)
+_TRUE = constant(True, bool)
 UNSAFE_GRID_CELLS = 1 << 22
 """Cells of the occupancy grids ``unsafe`` builds at once (it walks a large batch in chunks)."""
 
@@ -144,6 +146,22 @@ def _env_sums(values: np.ndarray, b: int) -> np.ndarray:
     return out
 
 
+class Collisions(NamedTuple):
+    """What ``_collide`` finds, and the two by-products that blocking reuses."""
+
+    colliding: np.ndarray
+    """bool ``[B, K]``: the agent is in a colliding pair."""
+    pairs: np.ndarray
+    """int64 ``[B]``: the number of colliding agent pairs."""
+    follow: np.ndarray
+    """int ``[B * K]``: the flat index of the agent standing on each agent's next cell (-1:
+    nobody; the agent itself when it does not move)."""
+    moved: np.ndarray
+    """bool ``[B * K]``: the agent's next cell is not its current cell."""
+    any: bool
+    """Some pair collides (in any env)."""
+
+
 def _collide(
     cells: np.ndarray,
     nxt: np.ndarray,
@@ -152,45 +170,69 @@ def _collide(
     num_cells: int,
     base: np.ndarray | None = None,
     me: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Colliding agents ``[B, K]`` and colliding pair counts ``[B]``, in O(B * K).
+    ext: np.ndarray | None = None,
+) -> Collisions:
+    """Colliding agents and pair counts of one step, in O(B * K).
 
     ``occ`` is the flat ``[B * num_cells]`` grid of the agent standing on each current cell, as
     its flat index ``env * K + agent`` (-1 where empty); ``scratch`` a grid of the same size
     whose contents do not matter (every entry read is written first). ``base`` int64 ``[B, 1]``
-    (env * num_cells) and ``me`` int32 ``[B * K]`` (``arange(B * K)``): the env's precomputed
-    copies, which save two allocations per step.
+    (env * num_cells), ``me`` int ``[B * K]`` (``arange(B * K)``) and ``ext`` int64
+    ``[B * K + 1]`` (last entry -1, the rest any contents): the env's preallocated copies, which
+    save allocations per step.
     """
     b, k = cells.shape
+    n = b * k
     if base is None:
         base = (np.arange(b, dtype=np.int64) * num_cells)[:, None]
     if me is None:
-        me = np.arange(b * k, dtype=np.int32)
+        me = np.arange(n, dtype=occ.dtype)
+    if ext is None:
+        ext = np.empty(n + 1, dtype=np.int64)
+        ext[n] = -1
     # At B = 1 the base is 0: skip the add (each numpy call costs more than its work at K = 100).
     key = nxt.ravel() if b == 1 else (nxt + base).ravel()
     # Same next cell: the last writer of each cell wins; whoever lost collides with it.
     scratch[key] = me
     winner = scratch[key]
     lost = winner != me
-    if np.count_nonzero(lost):
+    nlost = np.count_nonzero(lost)
+    colliding = lost
+    same = 0
+    if nlost:
+        winners = winner[lost]
         # A cell that n agents share has one winner and n - 1 losers: n (n - 1) / 2 pairs.
-        losers = np.bincount(winner[lost], minlength=b * k)
-        colliding = lost | (losers > 0)
-        pairs = _env_sums(losers * (losers + 1) // 2, b)
-    else:
-        colliding = lost
-        pairs = np.zeros(b, dtype=np.int64)
-    # Swap: the agent j on my next cell (not me, not an empty cell) moves onto my current cell.
+        if b == 1:
+            # The losers and their winners: every agent on a shared cell. When every shared
+            # cell has two agents (as many winners as losers), the pairs are the losers.
+            colliding[winners] = _TRUE
+            same = int(nlost)
+            if np.count_nonzero(colliding) != 2 * nlost:
+                losers = np.bincount(winners)
+                same = (int(losers @ losers) + int(nlost)) // 2
+        else:
+            losers = np.bincount(winners, minlength=n)
+            colliding = np.logical_or(lost, losers)
+    # Swap: the agent j on my next cell moves onto my current cell, and I move. The next cells
+    # with one more entry, -1 (no cell), read by "nobody" (index -1): no mask for empty cells.
     flat_cells = cells.ravel()
-    other = occ[key]
-    swap = nxt.reshape(-1)[other] == flat_cells
-    swap &= other >= 0
-    swap &= other != me
-    if np.count_nonzero(swap):
+    flat_nxt = nxt.ravel()
+    ext[:n] = flat_nxt
+    follow = occ[key]
+    moved = flat_nxt != flat_cells
+    swap = ext[follow] == flat_cells
+    swap &= moved
+    nswap = np.count_nonzero(swap)
+    if nswap:
         colliding |= swap
+    if b == 1:
         # Each swap is seen from both of its agents.
-        pairs = pairs + _env_sums(swap, b) // 2
-    return colliding.reshape(b, k), pairs
+        pairs = np.array([same + nswap // 2], dtype=np.int64)
+    else:
+        pairs = _env_sums(losers * (losers + 1) // 2, b) if nlost else np.zeros(b, np.int64)
+        if nswap:
+            pairs = pairs + _env_sums(swap, b) // 2
+    return Collisions(colliding.reshape(b, k), pairs, follow, moved, bool(nlost or nswap))
 
 
 def next_cells(
@@ -241,7 +283,8 @@ def unsafe(
         occ = np.full(m * num_cells, -1, dtype=np.int32)
         occ[(cells[lo:hi] + (np.arange(m) * num_cells)[:, None]).ravel()] = np.arange(m * k)
         scratch = np.full(m * num_cells, -1, dtype=np.int32)
-        colliding[lo:hi], pairs[lo:hi] = _collide(cells[lo:hi], nxt[lo:hi], occ, scratch, num_cells)
+        found = _collide(cells[lo:hi], nxt[lo:hi], occ, scratch, num_cells)
+        colliding[lo:hi], pairs[lo:hi] = found.colliding, found.pairs
     return FleetUnsafe((pairs > 0).reshape(lead), colliding.reshape(*lead, k), pairs.reshape(lead))
 
 
@@ -295,15 +338,32 @@ class FleetVecEnv:
         self._goals = np.zeros((num_envs, agents), dtype=np.int64)
         self._t = np.zeros(num_envs, dtype=np.int64)
         size = num_envs * self._num_cells
-        self._occ = np.full(size, -1, dtype=np.int32)
-        self._scratch = np.full(size, -1, dtype=np.int32)
-        self._mark = np.full(size, -1, dtype=np.int32)
+        # int64, not int32: an int32 index array costs a conversion in every gather and
+        # scatter it drives (0.3 against 1.6 us for a scatter at K = 100).
+        self._occ = np.full(size, -1, dtype=np.int64)
+        self._scratch = np.full(size, -1, dtype=np.int64)
         self._goal_owner = np.full(size, -1, dtype=np.int32)
         self._base = (np.arange(num_envs, dtype=np.int64) * self._num_cells)[:, None]
         self._all_rows = np.arange(num_envs)
         # The occupancy grid holds each agent's flat index env * K + agent.
-        self._me = np.arange(num_envs * agents, dtype=np.int32)
-        self._step_rewards = np.full((num_envs, agents), cfg.step_reward, dtype=np.float64)
+        n = num_envs * agents
+        self._me = np.arange(n, dtype=np.int64)
+        # Per-agent arrays with one more entry, which index -1 ("nobody") reads: the next cells
+        # (``_collide``) and the agents blocking has just held (``_block``, False there).
+        self._ext = np.full(n + 1, -1, dtype=np.int64)
+        self._held = np.zeros(n + 1, dtype=bool)
+        self._target_flat = self._target.reshape(-1)
+        self._never_frozen = np.zeros((num_envs, agents), dtype=bool)
+        self._bump_flat = self._bump.reshape(-1)
+        # The step's scalar operands as 0-d arrays: a Python number costs a conversion per call.
+        self._c_actions = constant(NUM_ACTIONS, np.int64)
+        self._c_one = constant(1, np.int64)
+        self._c_zero = constant(0, np.int64)
+        self._c_empty = constant(-1, np.int64)
+        # The agent indices shaped as the cells: a scatter whose values broadcast costs
+        # several times one whose values match the index (2.1 against 0.3 us at K = 100).
+        self._me_bk = self._me.reshape(num_envs, agents)
+        self._c_horizon = constant(cfg.horizon, np.int64)
         # The per-agent reward terms to add (coefficient, info key): a zero coefficient adds
         # +0.0 or -0.0, which changes no sum unless it is +0.0 onto a -0.0, and the sum can be
         # -0.0 only when step_reward is -0.0 (then +0.0 terms stay, for bit-identical rewards).
@@ -317,7 +377,28 @@ class FleetVecEnv:
             )
             if coef != 0.0 or (minus_zero_start and math.copysign(1.0, coef) > 0)
         )
+        self._reward_table = self._agent_reward_table()
+        # The flags that make a reward table index and their bits (0-d shift amounts).
+        names = [name for _, name in self._reward_terms]
+        names += ["frozen"] if cfg.on_goal == "freeze" else []
+        self._code_bits = tuple((name, j, constant(j, np.intp)) for j, name in enumerate(names))
         self._started = False
+
+    def _agent_reward_table(self) -> np.ndarray:
+        """float32 ``[2 ** (terms + 1)]``: the agent reward of each combination of the reward
+        terms' flags (bit j: term j of ``_reward_terms``) and, at the top bit, frozen (only under
+        freeze). One gather per step instead of a multiply and an add per term; each entry is
+        the float64 sum of the terms in their order, then cast, as the rule adds them."""
+        cfg = self.config
+        terms = len(self._reward_terms)
+        table = np.zeros(2 ** (terms + 1), dtype=np.float32)
+        for code in range(table.size):
+            frozen = code >> terms & 1 and cfg.on_goal == "freeze"
+            total = np.float64(0.0 if frozen else cfg.step_reward)
+            for j, (coef, _) in enumerate(self._reward_terms):
+                total = total + np.float64(coef) * np.float64(code >> j & 1)
+            table[code] = np.float32(total)
+        return table
 
     # -- state -----------------------------------------------------------------------------
     @property
@@ -412,7 +493,10 @@ class FleetVecEnv:
                 return self._window(self._cells, self._goals)
             return self._window(self._cells[rows], self._goals[rows])
         pos = np.stack(np.divmod(self._cells[rows], self.grid.width), axis=-1)
-        codes = views(self.grid.walls, pos, self.frozen[rows], None, LOCAL_OBS_VIEW)
+        # A terminating collision leaves two agents on one cell until the same-step reset: the
+        # final observation of that row is the view of that state (``views``'s ``shared``).
+        shared = self.config.collision == "terminate"
+        codes = views(self.grid.walls, pos, self.frozen[rows], None, LOCAL_OBS_VIEW, shared)
         feats = view_features(codes.ravel(), LOCAL_OBS_VIEW)
         return feats.reshape(len(rows), self.num_agents, -1).astype(np.uint8)
 
@@ -436,8 +520,8 @@ class FleetVecEnv:
         if n > 1:
             offset = (np.arange(n, dtype=np.int64) * (2 * size))[:, None]
             cells, goals = cells + offset, goals + offset
-        out[cells] = 1
-        out[goals + size] = 1
+        out[cells] = _ONE_U8
+        out[size:][goals] = _ONE_U8
         return out.reshape(n, -1)
 
     # -- dynamics --------------------------------------------------------------------------
@@ -459,70 +543,99 @@ class FleetVecEnv:
             self._goal_owner[key[ok]] = agent[ok]
             env, agent = env[~ok], agent[~ok]
 
-    def _block(self, cells: np.ndarray, nxt: np.ndarray, colliding: np.ndarray) -> np.ndarray:
+    def _block(self, cells: np.ndarray, nxt: np.ndarray, found: Collisions) -> np.ndarray:
         """Next cells with every colliding agent kept in place, and then every agent that would
-        enter the cell of an agent kept in place (repeated: a chain of followers stops)."""
-        new = colliding & (nxt != cells)
-        nxt = np.where(colliding, cells, nxt)
-        mark = self._mark
-        batched = cells.shape[0] > 1
-        cell_key = cells + self._base if batched else cells
-        while np.count_nonzero(new):
-            held = cell_key[new]
-            mark[held] = 1
-            new = nxt != cells
-            new &= mark[nxt + self._base if batched else nxt] == 1
-            mark[held] = -1
-            nxt = np.where(new, cells, nxt)
+        enter the cell of an agent kept in place (repeated: a chain of followers stops).
+
+        ``nxt`` is changed in place and returned. An agent that enters the cell of agent j is
+        one whose ``found.follow`` is j, so each round is one gather of the agents held last
+        round (``_held``, whose extra entry answers "nobody" with False), and the held movers
+        go back to their cells once, at the end."""
+        n = cells.size
+        held = self._held
+        last = held[:n]
+        # Only a held agent that meant to move changes anything (one staying keeps its cell).
+        np.logical_and(found.colliding.reshape(-1), found.moved, out=last)
+        free = found.moved ^ last
+        while True:
+            np.logical_and(held[found.follow], free, out=last)
+            if not np.count_nonzero(last):
+                break
+            free ^= last
+        np.copyto(nxt.reshape(-1), cells.reshape(-1), where=found.moved ^ free)
         return nxt
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step all B environments with joint actions ``[B, K]``; same-step auto-reset."""
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        acts = check_actions(actions, self.num_envs, self.num_agents, self.num_actions)
+        b = self.num_envs
+        acts = check_actions(actions, b, self.num_agents, self.num_actions)
         cfg = self.config
         cells = self._cells
-        restart = cfg.on_goal != "freeze"
-        frozen = None if restart else self.frozen
-        nxt, bumped = next_cells(self._target, self._bump, cells, acts, frozen)
-        colliding, pairs = _collide(
-            cells, nxt, self._occ, self._scratch, self._num_cells, self._base, self._me
+        freeze = cfg.on_goal == "freeze"
+        # Under restart nobody is frozen: a shared all-False array the step only reads.
+        frozen = self.frozen if freeze else self._never_frozen
+        # Flat indices into the [H*W, A] tables: 1-D gathers are the cheapest numpy calls.
+        flat = cells * self._c_actions
+        flat += acts
+        nxt = self._target_flat[flat]
+        bumped = self._bump_flat[flat]
+        nfrozen = np.count_nonzero(frozen) if freeze else 0
+        if nfrozen:
+            nxt = np.where(frozen, cells, nxt)
+            bumped &= ~frozen
+        found = _collide(
+            cells, nxt, self._occ, self._scratch, self._num_cells, self._base, self._me, self._ext
         )
-        is_unsafe = pairs > 0
-        if cfg.collision == "block" and np.count_nonzero(is_unsafe):
-            nxt = self._block(cells, nxt, colliding)
+        colliding, pairs = found.colliding, found.pairs
+        is_unsafe = pairs > self._c_zero
+        terminate = cfg.collision == "terminate"
+        if not terminate and found.any:
+            nxt = self._block(cells, nxt, found)
         arrived = nxt == self._goals
-        if frozen is not None:
+        if nfrozen:
             arrived &= ~frozen
-        flags = {"bumped": bumped, "colliding": colliding, "arrived": arrived}
-        total = self._step_rewards if frozen is None else np.where(frozen, 0.0, cfg.step_reward)
-        for coef, name in self._reward_terms:
-            total = total + coef * flags[name]
-        agent_reward = total.astype(np.float32)
-        reward = agent_reward.sum(axis=1)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        if cfg.collision == "terminate":
+        bumps, arrivals = np.count_nonzero(bumped), np.count_nonzero(arrived)
+        # The agent rewards: one gather of the table of flag combinations (bit j: term j); a
+        # flag that is False everywhere (arrivals are rare) adds nothing to the index.
+        flags = {"bumped": bumped, "colliding": colliding, "arrived": arrived, "frozen": frozen}
+        counts = {"bumped": bumps, "colliding": found.any, "arrived": arrivals, "frozen": nfrozen}
+        code: np.ndarray | None = None
+        for name, j, shift in self._code_bits:
+            if counts[name]:
+                # An intp index (a uint8 one costs a conversion: 1.2 against 0.3 us).
+                bits = np.left_shift(flags[name], shift) if j else flags[name].astype(np.intp)
+                code = bits if code is None else code + bits
+        if code is None:
+            agent_reward = np.full(cells.shape, self._reward_table[0], dtype=np.float32)
+        else:
+            agent_reward = self._reward_table[code]
+        reward = np.add.reduce(agent_reward, axis=1)  # ndarray.sum without its Python layer
+        terminated = np.zeros(b, dtype=bool)
+        if terminate:
             reward = np.where(is_unsafe, np.float32(cfg.unsafe_reward), reward)
             terminated |= is_unsafe
-        if cfg.on_goal == "freeze":
+        if freeze:
             terminated |= np.all(nxt == self._goals, axis=1)
-        self._t += 1
-        truncated = (self._t >= cfg.horizon) & ~terminated
+        self._t += self._c_one
+        truncated = self._t >= self._c_horizon
+        if terminate or freeze:
+            truncated &= ~terminated
         # Move the agents on the occupancy grid: clear the old cells, then write the new.
-        if self.num_envs == 1:
-            self._occ[cells] = -1
-            self._occ[nxt] = self._me
+        if b == 1:
+            self._occ[cells] = self._c_empty
+            self._occ[nxt] = self._me_bk
         else:
             self._occ[cells + self._base] = -1
             self._occ[(nxt + self._base).ravel()] = self._me
         self._cells = nxt
-        if cfg.on_goal == "restart" and np.count_nonzero(arrived):
+        if not freeze and arrivals:
             self._redraw_goals(arrived)
         all_rows = self._all_rows
         obs = self._observe(all_rows)
         final_obs, final_state = obs, self._planes(all_rows)
-        done = terminated | truncated
+        done = terminated | truncated if terminate or freeze else truncated
         if np.count_nonzero(done):
             rows = np.flatnonzero(done)
             final_obs, final_state = obs.copy(), final_state.copy()
@@ -533,13 +646,13 @@ class FleetVecEnv:
             "unsafe": is_unsafe,
             "collisions": pairs,
             "colliding": colliding,
-            "wall_bumps": _env_sums(bumped, self.num_envs),
-            "arrivals": _env_sums(arrived, self.num_envs),
+            "wall_bumps": np.array([bumps], dtype=np.int64) if b == 1 else _env_sums(bumped, b),
+            "arrivals": (np.array([arrivals], dtype=np.int64) if b == 1 else _env_sums(arrived, b)),
             "agent_reward": agent_reward,
             "final_obs": final_obs,
             "final_state": final_state,
         }
-        return obs, reward.astype(np.float32, copy=False), terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
     def render(self, index: int = 0) -> np.ndarray:
         """An RGB picture ``[H * 4, W * 4, 3]`` uint8: obstacles, goals (light), agents."""
