@@ -411,11 +411,58 @@ def summarize(runs: Path = RUNS) -> dict[str, Any]:
     share = runs / "update_share.json"
     if share.is_file():
         summary["update_share"] = json.loads(share.read_text())
+        first = runs / "shielded-s0" / "summary.json"
+        if first.is_file():
+            cfg = json.loads(first.read_text())["config"]
+            steps = max(1, cfg["rollout_steps"] * cfg["num_envs"] // 1000) * cfg["shield_updates"]
+            summary["update_share"]["round"] = {
+                "mappo_steps": cfg["updates"],
+                "shield_steps": steps,
+                "share": update_phase_share(summary["update_share"], cfg["updates"], steps),
+            }
     else:
         missing.append("share of matmul peak in the update steps")
+    kinds = runs / "move_kinds.json"
+    if kinds.is_file():
+        summary["move_kinds"] = mean_move_kinds(json.loads(kinds.read_text()))
+    else:
+        missing.append("the kinds of the deployed policies' moves")
     summary["not_measured"] = missing
     summary["targets"] = targets(summary)
     return summary
+
+
+MOVE_SHARES = ("moves_share", "follow_share", "contested_share", "stay_only_share")
+"""The shares of agent-steps that ``move_kinds`` measures (means over the seeds)."""
+
+
+def mean_move_kinds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``move_kinds`` rows averaged over the seeds per (variant, K), with the range of the
+    share of follow moves that were safe."""
+    groups: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row["variant"], int(row["agents"])), []).append(row)
+    out = []
+    for (variant, k), rs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        safe = [r["follow_safe_of_follow"] for r in rs if r["follow_safe_of_follow"] is not None]
+        out.append(
+            {
+                "variant": variant,
+                "agents": k,
+                "seeds": len(rs),
+                **{name: sum(r[name] for r in rs) / len(rs) for name in MOVE_SHARES},
+                "follow_safe_of_follow": [min(safe), max(safe)] if safe else None,
+            }
+        )
+    return out
+
+
+def update_phase_share(share: dict[str, Any], updates: int, shield_steps: int) -> float:
+    """The share of matmul peak of one round's update phases together: ``updates`` MAPPO steps
+    and ``shield_steps`` shield steps at the step times and FLOPs ``update_share`` measured."""
+    flops = updates * share["mappo_step_flops"] + shield_steps * share["shield_step_flops"]
+    seconds = updates * share["mappo_step_seconds"] + shield_steps * share["shield_step_seconds"]
+    return float(flops / seconds / share["matmul_peak_flops"])
 
 
 def aggregate(deploy: list[dict[str, Any]]) -> dict[tuple[str, int, str], dict[str, float]]:
@@ -514,6 +561,21 @@ def tables(summary: dict[str, Any]) -> str:
                 f"{'yes' if t['within_10_percent'] else 'no'} | "
                 f"{'n/a' if rule is None else f'{rule:.2f}'} | "
                 f"{'yes' if t['above_rule'] else 'no'} |"
+            )
+    kinds = summary.get("move_kinds") or []
+    if kinds:
+        lines += [
+            "",
+            "| K | policy | moves | follow | contested | stay-only | safe follows |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in kinds:
+            safe = r["follow_safe_of_follow"]
+            lines.append(
+                f"| {r['agents']} | {r['variant']} | {r['moves_share']:.3f} | "
+                f"{r['follow_share']:.4f} | {r['contested_share']:.4f} | "
+                f"{r['stay_only_share']:.4f} | "
+                f"{'n/a' if safe is None else f'{safe[0]:.2f}-{safe[1]:.2f}'} |"
             )
     lines += [
         "",

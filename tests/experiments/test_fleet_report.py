@@ -58,6 +58,7 @@ def test_the_summary_aggregates_seeds_and_lists_what_is_missing(tmp_path: Path) 
     assert "liveness audit (random policy) of seed 0" in s["not_measured"]
     assert "liveness audit (trained policy) of seed 0" in s["not_measured"]
     assert "share of matmul peak in the update steps" in s["not_measured"]
+    assert "the kinds of the deployed policies' moves" in s["not_measured"]
     assert "the uniform random policy's throughput" in s["not_measured"]
     text = tables(s)
     assert "| shielded-s0 | 1,000 |" in text and "| 50.0 | 25.0 | True | 5 |" in text
@@ -118,3 +119,26 @@ def test_the_update_share_is_a_fraction_of_a_peak_measured_alongside() -> None:
         out["mappo_step_flops"]
         == 2 * 3 * 2560 * 2 * (367 * 128 + 128 * 128) + 3 * 2 * 2560 * 128 * 6
     )
+
+
+def test_the_move_kinds_are_averaged_over_seeds_with_the_range_of_safe_follows() -> None:
+    from experiments.fleet_report import mean_move_kinds
+
+    rows = [
+        {"seed": s, "variant": "unshielded", "agents": 32, "moves_share": 0.9 + 0.02 * s,
+         "follow_share": 0.01, "contested_share": 0.02, "stay_only_share": 0.0,
+         "follow_safe_of_follow": 0.8 + 0.1 * s}
+        for s in (0, 1)
+    ]  # fmt: skip
+    (row,) = mean_move_kinds(rows)
+    assert row["seeds"] == 2 and row["moves_share"] == pytest.approx(0.91)
+    assert row["follow_safe_of_follow"] == [pytest.approx(0.8), pytest.approx(0.9)]
+
+
+def test_the_round_share_weighs_each_update_step_by_its_time() -> None:
+    from experiments.fleet_report import update_phase_share
+
+    share = {"matmul_peak_flops": 100.0, "mappo_step_flops": 60.0, "mappo_step_seconds": 1.0,
+             "shield_step_flops": 10.0, "shield_step_seconds": 1.0}  # fmt: skip
+    # 3 MAPPO steps (60% of peak) and 1 shield step (10%): 190 FLOPs in 4 s of a 100 FLOP/s peak.
+    assert update_phase_share(share, 3, 1) == pytest.approx(190 / 4 / 100)
