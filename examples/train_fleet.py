@@ -9,6 +9,8 @@ directory (config.json, metrics.csv, shield.safetensors, policy.safetensors, sum
 
     python examples/train_fleet.py --out runs/fleet-s0 --steps 200000 --seed 0
     python examples/train_fleet.py --out runs/fleet-u0 --unshielded
+    python examples/train_fleet.py --out runs/fleet-f0 --init-policy runs/fleet-s0/policy.safetensors \
+        --fixed-shield runs/fleet-s0/shield.safetensors --steps 20000    # fine-tune inside it
 
 Exit status: 0 when the shield is certified (or the run is unshielded), 1 when it is not,
 2 on bad input (one line on stderr).
@@ -22,12 +24,15 @@ import dataclasses
 import pstats
 import sys
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from shieldkit.errors import ShieldkitError
 from shieldkit.fleet_mappo import FleetMappoConfig
-from shieldkit.fleet_train import matmul_peak, train_fleet, write_run
+from shieldkit.fleet_train import load_policy, matmul_peak, train_fleet, write_run
+from shieldkit.local_shield import LocalShield
+from shieldkit.shield_io import load_shield
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -57,6 +62,13 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "--free-moves",
         action="store_true",
         help="add every free move of a view to the shield's sets (safe whatever others do)",
+    )
+    p.add_argument(
+        "--init-policy", help="start from this fleet policy file (fine-tuning) instead of a new one"
+    )
+    p.add_argument(
+        "--fixed-shield",
+        help="a certified local shield file to act inside, neither trained nor repaired",
     )
     p.add_argument("--cegis-rounds", type=int, default=d.cegis_rounds, help="cegis rounds")
     p.add_argument("--unshielded", action="store_true", help="unshielded MAPPO (no shield)")
@@ -110,7 +122,11 @@ def main(argv: list[str] | None = None) -> int:
         peak = matmul_peak()
         if profiler is not None:
             profiler.enable()
-        run = train_fleet(cfg, progress=show)
+        init = load_policy(args.init_policy)[0] if args.init_policy else None
+        fixed: Any = load_shield(args.fixed_shield) if args.fixed_shield else None
+        if fixed is not None and not isinstance(fixed, LocalShield):
+            raise ShieldkitError(f"{args.fixed_shield}: not a local-view shield")
+        run = train_fleet(cfg, progress=show, policy=init, fixed_shield=fixed)
         if profiler is not None:
             profiler.disable()
         out = write_run(run, args.out, peak)

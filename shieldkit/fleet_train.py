@@ -322,7 +322,7 @@ class FleetRun:
     """The run's configuration."""
     policy: FleetPolicy
     """The trained shared policy."""
-    shield: LearnedLocalShield | None
+    shield: LocalShield | None
     """The certified (or not) shield; None for an unshielded run."""
     obs_radius: int
     """The policy's window radius."""
@@ -353,10 +353,17 @@ def _shield_masks(shield: LocalShield | None, codes: np.ndarray) -> np.ndarray:
 def train_fleet(
     config: FleetMappoConfig,
     progress: Callable[[dict[str, float]], None] | None = None,
+    policy: FleetPolicy | None = None,
+    fixed_shield: LocalShield | None = None,
 ) -> FleetRun:
     """Train the shared policy (and, when ``config.shielded``, the shared shield, then
-    ``certify`` it) on the fleet env. ``progress`` gets each metrics row."""
-    from shieldkit.verify.compositional import map_layout
+    ``certify`` it) on the fleet env. ``progress`` gets each metrics row.
+
+    Fine-tuning: ``policy`` starts from a trained policy instead of a fresh one, and
+    ``fixed_shield`` (a certified local shield) masks every step and is neither trained nor
+    repaired: the policy learns inside the shield it will be deployed with. Its certificate is
+    checked again at the end (``verify_compositional`` on its map)."""
+    from shieldkit.verify.compositional import map_layout, verify_compositional
 
     start = time.perf_counter()
     cfg = config
@@ -374,14 +381,22 @@ def train_fleet(
     )
     grid = env.grid
     b, k = cfg.num_envs, cfg.agents
-    policy = FleetPolicy(env.obs_dim, env.num_actions, cfg.policy_hidden)
+    if policy is None:
+        policy = FleetPolicy(env.obs_dim, env.num_actions, cfg.policy_hidden)
+    elif policy.obs_dim != env.obs_dim:
+        raise ShieldkitError(
+            f"the initial policy reads {policy.obs_dim} values, the env gives {env.obs_dim}"
+        )
+    policy.train()
     opt = adam(policy.parameters(), cfg.lr)
     spec = ViewSpec(cfg.features)
-    shield: LearnedLocalShield | None = None
+    shield: LocalShield | None = fixed_shield
     shield_opt: torch.optim.Optimizer | None = None
-    if cfg.shielded:
+    if fixed_shield is not None:
+        spec = fixed_shield.spec
+    elif cfg.shielded:
         layout = map_layout(cfg.map_name)
-        shield = LearnedLocalShield(
+        learned = LearnedLocalShield(
             spec,
             cfg.shield_hidden,
             cfg.threshold,
@@ -391,7 +406,7 @@ def train_fleet(
             layout_ref=cfg.map_name,
             free_moves=cfg.free_moves,
         )
-        shield_opt = adam(shield.net.parameters(), cfg.shield_lr)
+        shield, shield_opt = learned, adam(learned.net.parameters(), cfg.shield_lr)
     replay = PairReplay(cfg.buffer_capacity)
     target, bump = transition_tables(grid.walls)
     distances = GoalDistances(target)
@@ -426,10 +441,11 @@ def train_fleet(
                 )
             acts = acts_t.numpy().reshape(b, k)
             if shield is not None:
-                pos = env.positions
-                cells = pos[..., 0] * grid.width + pos[..., 1]
-                nxt, _ = next_cells(target, bump, cells, acts, np.zeros((b, k), bool))
-                replay.add(*step_rows(codes, acts, cells, nxt, grid.walls.shape))
+                if shield_opt is not None:
+                    pos = env.positions
+                    cells = pos[..., 0] * grid.width + pos[..., 1]
+                    nxt, _ = next_cells(target, bump, cells, acts, np.zeros((b, k), bool))
+                    replay.add(*step_rows(codes, acts, cells, nxt, grid.walls.shape))
                 stay_only += int((mask.reshape(-1, 5) == np.eye(5, dtype=bool)[STAY]).all(1).sum())
                 moving += b * k
             buf_obs[t], buf_act[t] = flat_obs, acts.ravel()
@@ -457,7 +473,7 @@ def train_fleet(
         t1 = time.perf_counter()
         times.rollout += t1 - t0
         shield_loss, shield_unsafe = float("nan"), 0
-        if shield is not None and shield_opt is not None:
+        if isinstance(shield, LearnedLocalShield) and shield_opt is not None:
             for _ in range(shield_rounds * cfg.shield_updates):
                 rows_idx = replay.sample(rng, cfg.shield_batch)
                 shield_loss, n_unsafe, n_views = shield_step(
@@ -508,10 +524,24 @@ def train_fleet(
         run.metrics.append(row)
         if progress is not None:
             progress(row)
-    if shield is not None and shield_opt is not None:
-        t3 = time.perf_counter()
+    t3 = time.perf_counter()
+    if isinstance(shield, LearnedLocalShield) and shield_opt is not None:
         run.certification = certify(shield, shield_opt, replay, cfg, rng)
-        times.certify = time.perf_counter() - t3
+    elif fixed_shield is not None:
+        if fixed_shield.layout is None:
+            raise ShieldkitError("the fixed shield records no map to check its certificate on")
+        check = verify_compositional(fixed_shield, fixed_shield.layout, freeze_on_goal=True)
+        run.certification = {
+            "certified": bool(check.certified),
+            "network_certified": None,
+            "exceptions": len(fixed_shield.exceptions),
+            "rounds": [],
+            "fixed_shield": True,
+            "check_seconds": check.seconds,
+            "constraint1_violations": len(check.patterns),
+            "constraint2_empty": check.empty_total,
+        }
+    times.certify = time.perf_counter() - t3
     run.seconds = time.perf_counter() - start
     return run
 

@@ -156,6 +156,10 @@ class LocalShield:
         """What certificates and metadata record about the function g."""
         return {"kind": self.kind, "view": self.spec.to_json()}
 
+    def save(self, path: str | Path) -> Path:
+        """Write the shield's file atomically; returns the path."""
+        raise NotImplementedError
+
     # -- gridworld observations ------------------------------------------------------------
     def view_codes(
         self, layout: Layout, positions: np.ndarray, freeze_on_goal: bool | None = None

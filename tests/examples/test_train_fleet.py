@@ -91,3 +91,42 @@ def test_a_small_warehouse_fleet_trains_certifies_and_runs_without_collisions(
     for k in (16, 60):
         run = deploy(policy, shield, "random-20-20-10", k, 20_000, seed=k, obs_radius=radius)  # type: ignore[arg-type]
         assert run.collisions == 0
+
+
+def test_fine_tuning_inside_a_fixed_certified_shield_keeps_the_shield(tmp_path: Path) -> None:
+    import numpy as np
+
+    first, tuned = tmp_path / "run", tmp_path / "tuned"
+    tiny = ("--map", "random-6-6-10", "--agents", "3", "--envs", "2", "--rollout-steps", "25")
+    assert _train(first, *tiny, "--steps", "100", "--updates", "2", "--cegis-rounds", "0") == 0
+    code = _train(
+        tuned, *tiny, "--steps", "50", "--updates", "2",
+        "--init-policy", str(first / "policy.safetensors"),
+        "--fixed-shield", str(first / "shield.safetensors"),
+    )  # fmt: skip
+    assert code == 0
+    cert = json.loads((tuned / "summary.json").read_text())["certification"]
+    assert cert["certified"] is True and cert["fixed_shield"] is True
+    before, after = (
+        load_shield(first / "shield.safetensors"),
+        load_shield(tuned / "shield.safetensors"),
+    )
+    codes = np.arange(4096, dtype=np.int64)
+    assert np.array_equal(before.allowed_for_views(codes), after.allowed_for_views(codes))  # type: ignore[union-attr]
+    old, _ = load_policy(first / "policy.safetensors")
+    new, _ = load_policy(tuned / "policy.safetensors")
+    assert any((a != b).any() for a, b in zip(old.parameters(), new.parameters(), strict=True))
+
+
+def test_a_fixed_shield_that_is_not_a_local_shield_exits_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from shieldkit.table import stay_only
+
+    joint = tmp_path / "joint.json"
+    stay_only("isr", 2).save(joint)
+    code = _train(tmp_path / "out", "--map", "random-6-6-10", "--agents", "3", "--steps", "20",
+                  "--rollout-steps", "10", "--fixed-shield", str(joint))  # fmt: skip
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a local-view shield" in err[0]
