@@ -23,7 +23,9 @@ Two steps, each a subcommand:
   ``RUNS/update_share.json``.
 - ``report``: reads the runs' ``summary.json`` and ``metrics.csv`` and the eval files, writes
   ``reports/fleet/summary.json`` (``summarize``) and the figures, and prints the README's
-  tables (``tables``); anything missing is listed in ``not_measured``.
+  tables (``tables``); anything missing is listed in ``not_measured``. ``--arm NAME=RUNS``
+  (repeatable) adds another folder of runs evaluated the same way, e.g. the policies
+  fine-tuned inside their certified shields, under ``arms``.
 
     .venv/bin/python -m experiments.fleet_report evaluate --seed 0
     .venv/bin/python -m experiments.fleet_report report
@@ -651,13 +653,31 @@ def figures(summary: dict[str, Any], runs: Path, out: Path) -> list[Path]:
     return written
 
 
-def report(runs: Path = RUNS, out: Path = OUT) -> dict[str, Any]:
+def parse_arm(text: str) -> tuple[str, Path]:
+    """``NAME=RUNS`` of ``report --arm``; ValueError naming the text otherwise."""
+    name, sep, path = text.partition("=")
+    if not sep or not name or not path:
+        raise ValueError(f"--arm takes NAME=RUNS, got {text!r}")
+    return name, Path(path)
+
+
+def report(
+    runs: Path = RUNS, out: Path = OUT, arms: tuple[tuple[str, Path], ...] = ()
+) -> dict[str, Any]:
     """The ``report`` step: ``summary.json`` and the figures in ``out``; prints ``tables``
-    (the README's two measured tables)."""
+    (the README's measured tables). Each arm (name, runs folder laid out like ``runs``: the
+    same evaluation of other training runs) adds ``summary["arms"][name]`` and its tables."""
     summary = summarize(runs)
+    for name, folder in arms:
+        if not folder.is_dir():
+            raise ValueError(f"arm {name}: no runs folder {folder}")
+        summary.setdefault("arms", {})[name] = summarize(folder)
     figures(summary, runs, out)
     _write(out / "summary.json", summary)
     print(tables(summary), end="")
+    for name, arm in summary.get("arms", {}).items():
+        print(f"\n## arm {name}\n")
+        print(tables(arm), end="")
     return summary
 
 
@@ -680,6 +700,13 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("report")
     r.add_argument("--runs", type=Path, default=RUNS)
     r.add_argument("--out", type=Path, default=OUT)
+    r.add_argument(
+        "--arm",
+        action="append",
+        default=[],
+        metavar="NAME=RUNS",
+        help="another runs folder evaluated the same way (repeatable)",
+    )
     args = p.parse_args(argv)
     try:
         if args.cmd == "evaluate":
@@ -694,7 +721,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.cmd == "share":
             _write(args.runs / "update_share.json", {**update_share(), "load": os.getloadavg()[0]})
         else:
-            report(args.runs, args.out)
+            report(args.runs, args.out, tuple(parse_arm(a) for a in args.arm))
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -142,3 +142,19 @@ def test_the_round_share_weighs_each_update_step_by_its_time() -> None:
              "shield_step_flops": 10.0, "shield_step_seconds": 1.0}  # fmt: skip
     # 3 MAPPO steps (60% of peak) and 1 shield step (10%): 190 FLOPs in 4 s of a 100 FLOP/s peak.
     assert update_phase_share(share, 3, 1) == pytest.approx(190 / 4 / 100)
+
+
+def test_an_arm_adds_its_own_summary_and_a_bad_arm_exits_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs, tuned, out = tmp_path / "runs", tmp_path / "tuned", tmp_path / "out"
+    _fake_runs(runs, (0,))
+    _fake_runs(tuned, (0, 1))
+    assert main(["report", "--runs", str(runs), "--out", str(out), "--arm", f"tuned={tuned}"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["arms"]["tuned"]["deploy"]) == 2 * len(summary["deploy"])
+    assert "## arm tuned" in capsys.readouterr().out
+    for bad in ("tuned", f"x={tmp_path / 'missing'}"):
+        assert main(["report", "--runs", str(runs), "--out", str(out), "--arm", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ")
