@@ -38,7 +38,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -152,8 +152,15 @@ def ours_rate(layout: str, agents: int, batch: int, steps: int, repeats: int, ra
         obs_radius=radius,
         horizon=10**9,
     )
+    return batch * median_step_rate(env, batch, agents, steps, repeats)
+
+
+def median_step_rate(env: Any, batch: int, agents: int, steps: int, repeats: int) -> float:
+    """Median ``env.step`` calls per second over ``repeats`` blocks of ``steps`` calls, with
+    16 fixed random joint actions ``[batch, agents]`` cycled, after a reset and 3 warm-up
+    steps (``fleet_ab.py`` times the old and the new step the same way)."""
     env.reset(seed=0)
-    acts = np.random.default_rng(0).integers(0, env.num_actions, (16, batch, agents))
+    acts = np.random.default_rng(0).integers(0, 5, (16, batch, agents))
     for t in range(3):
         env.step(acts[t])
     rates = []
@@ -161,7 +168,7 @@ def ours_rate(layout: str, agents: int, batch: int, steps: int, repeats: int, ra
         start = time.perf_counter()
         for t in range(steps):
             env.step(acts[t % 16])
-        rates.append(steps * batch / (time.perf_counter() - start))
+        rates.append(steps / (time.perf_counter() - start))
     return statistics.median(rates)
 
 

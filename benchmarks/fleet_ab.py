@@ -28,7 +28,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.bench_fleet import median_step_rate  # noqa: E402
 from shieldkit.envs.fleet import FleetConfig, FleetVecEnv  # noqa: E402
 from shieldkit.envs.maps import GridMap, load_map  # noqa: E402
 from tests.envs.test_fleet_golden import CASES, HORIZON, case_digest, case_grid  # noqa: E402
@@ -161,17 +161,7 @@ def wide(old: Any, steps: int) -> int:
 def _rate(cls: Any, grid: GridMap, k: int, steps: int, repeats: int) -> float:
     config = FleetConfig(on_goal="restart", collision="block", obs="window", horizon=10**9)
     env = cls(grid, k, num_envs=1, seed=0, config=config)
-    env.reset(seed=0)
-    acts = np.random.default_rng(0).integers(0, 5, (16, 1, k))
-    for t in range(3):
-        env.step(acts[t])
-    rates = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for t in range(steps):
-            env.step(acts[t % 16])
-        rates.append(steps / (time.perf_counter() - start))
-    return statistics.median(rates)
+    return median_step_rate(env, 1, k, steps, repeats)
 
 
 def timing(old: Any, rounds: int, repeats: int) -> None:
