@@ -12,11 +12,17 @@ at fleet scale") on B lifelong fleet envs of K agents (collisions blocked, POGEM
    ``shield_every`` env steps, on minibatches from the replay buffer.
 3. **MAPPO round**: ``updates`` Adam steps of PPO-Delta + entropy + value + L^US on
    minibatches of 32 sequences x 10 steps x K agents.
+   Each agent's reward is the env's plus ``progress_shaping`` (``progress_reward`` per
+   shortest-path move gained toward its goal, potential-based).
 4. **cegis at the end** (``certify``): the compositional join of the map
    (``local_learning.compositional_counterexamples``) gives counterexample rows, the shield is
    retrained on them with the replay, re-checked; if still violating, ``repair_exceptions``
    writes the exception table; ``verify_compositional`` decides the final certificate (every
    K on the map, frozen agents included, so lifelong fleets are covered too).
+
+Fine-tuning (``train_fleet(policy=, fixed_shield=)``): steps 1 and 3 alone, from a trained
+policy, inside a certified shield that is neither trained nor repaired and is checked again at
+the end, so the policy learns inside the shield it is deployed with.
 
 The run directory (``write_run``): ``config.json``, ``metrics.csv``, ``shield.safetensors``
 (a local shield ``shieldkit verify`` reads), ``policy.safetensors``, ``summary.json``.
@@ -362,7 +368,7 @@ def train_fleet(
     Fine-tuning: ``policy`` starts from a trained policy instead of a fresh one, and
     ``fixed_shield`` (a certified local shield) masks every step and is neither trained nor
     repaired: the policy learns inside the shield it will be deployed with. Its certificate is
-    checked again at the end (``verify_compositional`` on its map)."""
+    checked again at the end (``verify_compositional`` on the training map)."""
     from shieldkit.verify.compositional import map_layout, verify_compositional
 
     start = time.perf_counter()
@@ -393,6 +399,8 @@ def train_fleet(
     shield: LocalShield | None = fixed_shield
     shield_opt: torch.optim.Optimizer | None = None
     if fixed_shield is not None:
+        if not cfg.shielded:
+            raise ShieldkitError("a fixed shield needs a shielded run (not --unshielded)")
         spec = fixed_shield.spec
     elif cfg.shielded:
         layout = map_layout(cfg.map_name)
@@ -528,9 +536,7 @@ def train_fleet(
     if isinstance(shield, LearnedLocalShield) and shield_opt is not None:
         run.certification = certify(shield, shield_opt, replay, cfg, rng)
     elif fixed_shield is not None:
-        if fixed_shield.layout is None:
-            raise ShieldkitError("the fixed shield records no map to check its certificate on")
-        check = verify_compositional(fixed_shield, fixed_shield.layout, freeze_on_goal=True)
+        check = verify_compositional(fixed_shield, map_layout(cfg.map_name), freeze_on_goal=True)
         run.certification = {
             "certified": bool(check.certified),
             "network_certified": None,

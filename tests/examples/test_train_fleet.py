@@ -130,3 +130,16 @@ def test_a_fixed_shield_that_is_not_a_local_shield_exits_2(
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a local-view shield" in err[0]
+
+
+def test_a_fixed_shield_with_an_unshielded_run_exits_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    first = tmp_path / "run"
+    tiny = ("--map", "random-6-6-10", "--agents", "3", "--envs", "1", "--rollout-steps", "10")
+    assert _train(first, *tiny, "--steps", "20", "--updates", "1", "--cegis-rounds", "0") == 0
+    code = _train(tmp_path / "out", *tiny, "--steps", "20", "--unshielded",
+                  "--fixed-shield", str(first / "shield.safetensors"))  # fmt: skip
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "needs a shielded run" in err[0]
