@@ -412,6 +412,17 @@ class FleetVecEnv:
         return np.stack(np.divmod(self._goals, self.grid.width), axis=-1)
 
     @property
+    def cells(self) -> np.ndarray:
+        """Current flat cells ``row * width + col``, int64 ``[B, K]`` (a copy: resets and
+        goal redraws write the env's own array in place)."""
+        return self._cells.copy()
+
+    @property
+    def goal_cells(self) -> np.ndarray:
+        """Current goals as flat cells, int64 ``[B, K]`` (a copy)."""
+        return self._goals.copy()
+
+    @property
     def frozen(self) -> np.ndarray:
         """bool ``[B, K]``: the agent stands frozen on its goal (always False under restart)."""
         if self.config.on_goal != "freeze":

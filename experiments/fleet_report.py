@@ -71,6 +71,23 @@ def _write(path: Path, data: Any) -> None:
     tmp.replace(path)
 
 
+def certify_here(shield: Any, layout: Any) -> tuple[Any, float, bool | None]:
+    """The compositional check of ``shield`` on ``layout`` (freeze on goal), and where it
+    fails, the shield repaired there in place (``repair_exceptions``) and checked again:
+    (the first check's result, its seconds, the verdict after repair or None)."""
+    from shieldkit.local_learning import repair_exceptions
+    from shieldkit.verify.compositional import verify_compositional
+
+    t0 = time.perf_counter()
+    check = verify_compositional(shield, layout, freeze_on_goal=True, max_listed=0)
+    seconds = time.perf_counter() - t0
+    if check.certified:
+        return check, seconds, None
+    repair_exceptions(shield, [layout], True)
+    again = verify_compositional(shield, layout, freeze_on_goal=True, max_listed=0)
+    return check, seconds, bool(again.certified)
+
+
 def evaluate(
     seed: int,
     runs: Path = RUNS,
@@ -86,10 +103,9 @@ def evaluate(
 
     from shieldkit.envs.maps import load_map
     from shieldkit.fleet_train import deploy, load_policy, masked_sampler
-    from shieldkit.local_learning import repair_exceptions
     from shieldkit.local_shield import load_local_table
     from shieldkit.shield_io import load_shield
-    from shieldkit.verify.compositional import map_layout, verify_compositional
+    from shieldkit.verify.compositional import map_layout
     from shieldkit.verify.fleet_audit import audit_fleet
 
     torch.set_num_threads(1)
@@ -100,31 +116,23 @@ def evaluate(
     out: dict[str, Any] = {"seed": seed, "maps": {}, "deploy": [], "audit": None}
     path = runs / f"eval-s{seed}.json"
     for map_name in maps:
+        layout = map_layout(map_name)
         shield: Any = load_shield(shielded_dir / "shield.safetensors")
-        t0 = time.perf_counter()
-        check = verify_compositional(
-            shield, map_layout(map_name), freeze_on_goal=True, max_listed=0
-        )
+        check, seconds, after = certify_here(shield, layout)
         entry: dict[str, Any] = {
             "certified": check.certified,
             "violations": len(check.patterns),
-            "check_seconds": time.perf_counter() - t0,
-            "repaired_here": False,
+            "check_seconds": seconds,
+            "repaired_here": after is not None,
         }
-        if not check.certified:
-            repair_exceptions(shield, [map_layout(map_name)], True)
-            again = verify_compositional(
-                shield, map_layout(map_name), freeze_on_goal=True, max_listed=0
-            )
-            entry.update(repaired_here=True, certified_after_repair=again.certified)
+        if after is not None:
+            entry["certified_after_repair"] = after
         relaxed: Any = load_shield(shielded_dir / "shield.safetensors")
         relaxed.free_moves = True
-        widened = verify_compositional(
-            relaxed, map_layout(map_name), freeze_on_goal=True, max_listed=0
-        )
-        if not widened.certified:
-            repair_exceptions(relaxed, [map_layout(map_name)], True)
+        widened, _, relaxed_after = certify_here(relaxed, layout)
         entry["free_moves_certified"] = widened.certified
+        if relaxed_after is not None:
+            entry["free_moves_certified_after_repair"] = relaxed_after
         out["maps"][map_name] = entry
         for k in sizes:
             runs_of = (
@@ -168,6 +176,38 @@ def evaluate(
     return out
 
 
+class MoveKinds:
+    """Counts the kinds of a deployment's moves, step by step (``fleet_train.deploy``'s
+    ``observe``; the kinds are ``move_kinds``'s)."""
+
+    def __init__(self, target: Any, size: int) -> None:
+        self.target = target
+        """Wall-blocked next cell of every (cell, action), ``[H*W, A]``."""
+        self.size = size
+        """H * W."""
+        self.counts = dict.fromkeys(("moves", "follow", "contested", "follow_safe"), 0)
+        """Agent-steps of each kind so far."""
+
+    def __call__(self, cells: Any, acts: Any, allowed: Any, info: dict[str, Any]) -> None:
+        """Count one step: cells before it and actions int [B, K], the step's info."""
+        import numpy as np
+
+        target, size = self.target, self.size
+        base = (np.arange(cells.shape[0]) * size)[:, None]
+        tgt = target[cells, acts]
+        moving = tgt != cells
+        occ = np.zeros(cells.shape[0] * size, dtype=bool)
+        occ[(cells + base).ravel()] = True
+        follow = moving & occ[tgt + base]
+        near = occ[target[tgt, 1:] + base[..., None]].sum(-1)
+        # The mover itself is next to its target: another agent makes it contested.
+        contested = moving & ~follow & (near > 1)
+        self.counts["moves"] += int(moving.sum())
+        self.counts["follow"] += int(follow.sum())
+        self.counts["contested"] += int(contested.sum())
+        self.counts["follow_safe"] += int((follow & ~info["colliding"]).sum())
+
+
 def move_kinds(
     seed: int,
     runs: Path = RUNS,
@@ -183,12 +223,15 @@ def move_kinds(
     can know, since every allowed set keeps "stay"), is empty but next to another agent
     (*contested*), or neither (*free*). Also the share of follow moves that turned out safe
     (the mover was not in a colliding pair). Shares are of all agent-steps."""
-    import numpy as np
 
-    from shieldkit.envs.fleet import make_fleet, transition_tables
-    from shieldkit.fleet_train import MaskCache, load_policy, masked_sampler
+    from shieldkit.envs.fleet import transition_tables
+    from shieldkit.envs.maps import load_map
+    from shieldkit.fleet_train import deploy, load_policy
     from shieldkit.shield_io import load_shield
 
+    grid = load_map(map_name)
+    target, _ = transition_tables(grid.walls)
+    size = grid.walls.size
     out = []
     variants = (
         ("unshielded", runs / f"unshielded-s{seed}", False),
@@ -201,42 +244,13 @@ def move_kinds(
         if shield is not None:
             shield.free_moves = variant == "free_moves"
         for k in sizes:
-            b = max(1, 256 // k)
-            env = make_fleet(
-                map_name, k, b, 1000 + seed, on_goal="restart", collision="block",
-                obs_radius=radius,
+            counter = MoveKinds(target, size)
+            run = deploy(
+                policy, shield, map_name, k, agent_steps, seed=1000 + seed, obs_radius=radius,
+                observe=counter,
             )  # fmt: skip
-            target, _ = transition_tables(env.grid.walls)
-            act = masked_sampler(policy, 1000 + seed)
-            cache = MaskCache(shield) if shield is not None else None
-            obs, _ = env.reset(seed=1000 + seed)
-            counts = dict.fromkeys(("moves", "follow", "contested", "follow_safe", "stay_only"), 0)
-            steps = -(-agent_steps // (b * k))
-            size = env.grid.walls.size
-            base = (np.arange(b) * size)[:, None]
-            for _ in range(steps):
-                pos = env.positions
-                cells = pos[..., 0] * env.grid.width + pos[..., 1]
-                if cache is not None:
-                    allowed = cache(env.local_codes(shield.spec))
-                    counts["stay_only"] += int((allowed == np.eye(5, dtype=bool)[0]).all(-1).sum())
-                else:
-                    allowed = np.ones((b, k, 5), dtype=bool)
-                acts = act(obs, allowed)
-                tgt = target[cells, acts]
-                moving = tgt != cells
-                occ = np.zeros(b * size, dtype=bool)
-                occ[(cells + base).ravel()] = True
-                follow = moving & occ[tgt + base]
-                near = occ[target[tgt, 1:] + base[..., None]].sum(-1)
-                # The mover itself is next to its target: another agent makes it contested.
-                contested = moving & ~follow & (near > 1)
-                obs, _, _, _, info = env.step(acts)
-                counts["moves"] += int(moving.sum())
-                counts["follow"] += int(follow.sum())
-                counts["contested"] += int(contested.sum())
-                counts["follow_safe"] += int((follow & ~info["colliding"]).sum())
-            total = steps * b * k
+            counts = {**counter.counts, "stay_only": run.stay_only_steps}
+            total = run.agent_steps
             out.append(
                 {
                     "seed": seed,

@@ -204,12 +204,6 @@ def shield_step(
     return float(loss_f.detach()), int(unsafe.sum()), len(ci) + int(partner.sum())
 
 
-def _flat(positions: np.ndarray, width: int) -> np.ndarray:
-    """Flat cells ``row * width + col`` of positions int ``[B, K, 2]`` -> ``[B, K]``."""
-    out: np.ndarray = positions[..., 0] * width + positions[..., 1]
-    return out
-
-
 def progress_shaping(
     distances: GoalDistances,
     goals: np.ndarray,
@@ -448,24 +442,23 @@ def train_fleet(
                     logits[:, None, :], torch.from_numpy(mask.reshape(b * k, 1, 5)), gen
                 )
             acts = acts_t.numpy().reshape(b, k)
+            cells = env.cells
             if shield is not None:
                 if shield_opt is not None:
-                    pos = env.positions
-                    cells = pos[..., 0] * grid.width + pos[..., 1]
                     nxt, _ = next_cells(target, bump, cells, acts, np.zeros((b, k), bool))
                     replay.add(*step_rows(codes, acts, cells, nxt, grid.walls.shape))
                 stay_only += int((mask.reshape(-1, 5) == np.eye(5, dtype=bool)[STAY]).all(1).sum())
                 moving += b * k
             buf_obs[t], buf_act[t] = flat_obs, acts.ravel()
             buf_mask[t], buf_logp[t] = mask.reshape(b * k, 5), logp_t.numpy().ravel()
-            before = _flat(env.positions, grid.width), _flat(env.goals, grid.width)
+            goal_cells = env.goal_cells if cfg.progress_reward else None
             obs, _, _, trunc, info = env.step(acts)
             buf_rew[t] = info["agent_reward"].ravel()
-            if cfg.progress_reward:
+            if goal_cells is not None:
                 # A truncated env is already reset: its agents' shaping that step is 0.
-                after = np.where(trunc[:, None], before[0], _flat(env.positions, grid.width))
+                after = np.where(trunc[:, None], cells, env.cells)
                 buf_rew[t] += progress_shaping(
-                    distances, before[1], before[0], after, cfg.progress_reward
+                    distances, goal_cells, cells, after, cfg.progress_reward
                 ).ravel()
             goals += int(info["arrivals"].sum())
             collisions += int(info["collisions"].sum())
@@ -543,9 +536,7 @@ def train_fleet(
             "exceptions": len(fixed_shield.exceptions),
             "rounds": [],
             "fixed_shield": True,
-            "check_seconds": check.seconds,
-            "constraint1_violations": len(check.patterns),
-            "constraint2_empty": check.empty_total,
+            **check_numbers(check),
         }
     times.certify = time.perf_counter() - t3
     run.seconds = time.perf_counter() - start
@@ -611,6 +602,14 @@ def certify(
         "network_certified": bool(clean),
         "exceptions": len(shield.exceptions),
         "rounds": rounds,
+        **check_numbers(result),
+    }
+
+
+def check_numbers(result: Any) -> dict[str, Any]:
+    """What a run's ``summary.json`` records of a final compositional check
+    (``verify_compositional``'s result) beside its verdict: its time and its counts."""
+    return {
         "check_seconds": result.seconds,
         "views_evaluated": result.views_evaluated,
         "pairs_checked": result.pairs,
@@ -734,9 +733,12 @@ def deploy(
     num_envs: int | None = None,
     horizon: int = 500,
     obs_radius: int = 5,
+    observe: Callable[[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]], None] | None = None,
 ) -> DeployStats:
-    """Run the policy (sampling inside H_i when ``shield`` is given) on lifelong fleets of
-    ``agents`` agents on ``map_name`` (collisions blocked) for at least ``agent_steps``."""
+    """Run the policy (sampling inside H_i when ``shield`` is given, ``masked_sampler``) on
+    lifelong fleets of ``agents`` agents on ``map_name`` (collisions blocked) for at least
+    ``agent_steps``. ``observe``, if given, sees every step: (cells before it int64 [B, K],
+    actions [B, K], allowed sets bool [B, K, A], the step's info)."""
     b = num_envs or max(1, 256 // agents)
     env: FleetVecEnv = make_fleet(
         map_name,
@@ -748,7 +750,7 @@ def deploy(
         horizon=horizon,
         obs_radius=obs_radius,
     )
-    gen = torch.Generator().manual_seed(seed)
+    act = masked_sampler(policy, seed)
     obs, _ = env.reset(seed=seed)
     steps = -(-agent_steps // (b * agents))
     stay = np.eye(5, dtype=bool)[STAY]
@@ -761,14 +763,13 @@ def deploy(
             stay_only += int((mask == stay).all(-1).sum())
         else:
             mask = np.ones((b, agents, 5), dtype=bool)
-        with torch.inference_mode():
-            logits = policy.logits(torch.from_numpy(obs.reshape(b * agents, -1)))
-            acts, _ = sample_actions(
-                logits[:, None, :], torch.from_numpy(mask.reshape(b * agents, 1, 5)), gen
-            )
-        obs, _, _, _, info = env.step(acts.numpy().reshape(b, agents))
+        actions = act(obs, mask)
+        cells = env.cells if observe is not None else None
+        obs, _, _, _, info = env.step(actions)
         collisions += int(info["collisions"].sum())
         goals += int(info["arrivals"].sum())
+        if observe is not None and cells is not None:
+            observe(cells, actions, mask, info)
     return DeployStats(
         agents, steps * b * agents, collisions, goals, stay_only, time.perf_counter() - t0
     )

@@ -164,7 +164,6 @@ def _batch(
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     target, _ = transition_tables(grid.walls)
-    width = grid.width
     live = np.ones(count, dtype=bool)
     success = np.zeros(count, dtype=bool)
     length = np.full(count, steps, dtype=np.int64)
@@ -175,7 +174,7 @@ def _batch(
         allowed = fleet_allowed(env, shield)
         frozen = env.frozen
         pos = env.positions
-        cells = pos[..., 0] * width + pos[..., 1]
+        cells = env.cells
         moves = allowed & (target[cells] != cells[..., None])
         stuck = live & ~(moves & ~frozen[..., None]).any(axis=(1, 2))
         for b in np.flatnonzero(stuck):

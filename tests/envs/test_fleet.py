@@ -433,3 +433,15 @@ def test_every_step_matches_the_predicate_the_window_and_the_reward_rule(
         live = ~term
         assert info["agent_reward"][live].tobytes() == rule[live].tobytes()
         assert np.array_equal(reward, info["agent_reward"].sum(axis=1).astype(np.float32))
+
+
+def test_the_flat_cells_are_the_positions_flattened_and_copies() -> None:
+    env = fleet.make_fleet("random-8-8-15", 3, 2, 0)
+    env.reset(seed=0)
+    w = env.grid.width
+    pos, goals = env.positions, env.goals
+    assert np.array_equal(env.cells, pos[..., 0] * w + pos[..., 1])
+    assert np.array_equal(env.goal_cells, goals[..., 0] * w + goals[..., 1])
+    env.cells[:] = -1  # a copy: the env keeps its own cells
+    env.goal_cells[:] = -1
+    assert np.array_equal(env.positions, pos) and np.array_equal(env.goals, goals)
